@@ -90,6 +90,24 @@ def resolve_sqt(
 
 
 # ---------------------------------------------------------------------------------------------
+# SAC's target entropy (MaxMin, REDQ): the per-environment table of REDQ's code (from MBPO),
+# matched by family; -action_dim, SAC's usual heuristic, for any other environment.
+# ---------------------------------------------------------------------------------------------
+SAC_TARGET_ENTROPY: dict[str, float] = {
+    "Hopper": -1.0,
+    "HalfCheetah": -3.0,
+    "Walker2d": -3.0,
+    "Ant": -4.0,
+    "Humanoid": -2.0,
+}
+
+
+def target_entropy(env_id: str, act_dim: int) -> float:
+    """SAC's target entropy for `env_id`: the table's value, else -act_dim."""
+    return SAC_TARGET_ENTROPY.get(env_family(env_id), -float(act_dim))
+
+
+# ---------------------------------------------------------------------------------------------
 # Seeding and devices
 # ---------------------------------------------------------------------------------------------
 def seed_everything(seed: int, torch_deterministic: bool = True, torch_threads: int = 1) -> None:
@@ -151,7 +169,7 @@ def evaluate(
     seed: int,
     episodes: int,
     gamma: float,
-    env_id: str,
+    score_env_id: str | None,
 ) -> Evaluation:
     """Run `episodes` deterministic episodes on `env`, seeded `seed` once per evaluation (TD3's
     authors re-seed a fresh env with seed + 100 each time).
@@ -160,6 +178,8 @@ def evaluate(
     its mean over the visited states against the mean discounted return actually collected from
     those states is the TD3 paper's overestimation measurement. Time-limit truncation cuts off the
     tail of the Monte Carlo return, as in that paper, so compare runs with the same limit.
+    `score_env_id` names the environment whose D4RL reference returns normalize the score (offline
+    runs); None leaves the score empty (online runs).
     """
     returns, states, mc_returns = [], [], []
     obs, _ = env.reset(seed=seed)
@@ -182,7 +202,7 @@ def evaluate(
     return Evaluation(
         return_mean=return_mean,
         return_std=float(np.std(returns)),
-        normalized_score=d4rl_normalized_score(env_id, return_mean),
+        normalized_score=None if score_env_id is None else d4rl_normalized_score(score_env_id, return_mean),
         q_estimate=float(np.mean(q_value(np.asarray(states, dtype=np.float32)))),
         mc_return=float(np.mean(np.concatenate(mc_returns))),
     )
@@ -407,7 +427,7 @@ EVAL_COLUMNS = [
 
 def make_run_dir(env_id: str, exp_name: str, seed: int, root: str | Path = "runs") -> Path:
     """`runs/{env_id}__{exp_name}__{seed}__{unix time}/`, made new (a suffix if that name is taken)."""
-    base = Path(root) / f"{env_id.replace('/', '_')}__{exp_name}__{seed}__{int(time.time())}"
+    base = Path(root).resolve() / f"{env_id.replace('/', '_')}__{exp_name}__{seed}__{int(time.time())}"
     run_dir, n = base, 1
     while True:
         try:
