@@ -347,15 +347,18 @@ def test_same_seed_gives_identical_evaluations(in_tmp):
     assert other["metrics"] != first["metrics"]
 
 
-def test_learning_check_inverted_pendulum(in_tmp):
-    """TD3+SQT balances InvertedPendulum-v5: a random policy lasts ~5-10 steps (return ~5-10);
-    we ask for a mean return of 500 (the maximum is 1,000) by 8,000 steps."""
-    args = td3_sqt.Args(env_id="InvertedPendulum-v5", total_timesteps=8000, learning_starts=1000,
-                        t_switch=2000, alpha=1.0, eval_freq=2000, eval_episodes=5)  # fmt: skip
+def test_learning_check_pendulum(in_tmp):
+    """TD3+SQT swings up and holds Pendulum-v1 within 10,000 steps. A random policy returns about
+    -1,200 to -1,500 per episode, a solved one about -150 to -200; we ask for better than -400 at
+    one of the last two evaluations. (InvertedPendulum-v5 needs ~50,000 TD3 steps: too long for CI.)
+    Batch 128 instead of 256 halves the run time; SQT is on from step 2,000 with the paper's
+    default alpha of 1."""
+    args = td3_sqt.Args(env_id="Pendulum-v1", total_timesteps=10_000, learning_starts=1000, t_switch=2000,
+                        alpha=1.0, batch_size=128, eval_freq=1000, eval_episodes=5)  # fmt: skip
     result = td3_sqt.train(args)
-    assert result["evaluations"][0]["return_mean"] < 50
+    assert result["evaluations"][0]["return_mean"] < -1000
     assert result["metrics"]["losses/sqt_penalty"] > 0
-    assert max(e["return_mean"] for e in result["evaluations"][-2:]) >= 500
+    assert max(e["return_mean"] for e in result["evaluations"][-2:]) > -400
 
 
 # --- bad input -------------------------------------------------------------------------------
