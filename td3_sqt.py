@@ -11,6 +11,7 @@ Offline:  python td3_sqt.py --offline --dataset hopper_medium-v2.hdf5
 from __future__ import annotations
 
 import copy
+import signal
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -521,10 +522,15 @@ def train(args: Args) -> dict:
 
 def main(argv: list[str] | None = None) -> None:
     args = tyro.cli(Args, args=argv)
+    # A kill (a cluster's preemption) unwinds like Ctrl-C, so `train`'s finally flushes and saves.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     try:
         train(args)
     except common.ConfigError as err:
         common.fail(err)
+    except KeyboardInterrupt:
+        print("interrupted: the outputs written so far are kept", file=sys.stderr)
+        raise SystemExit(130) from None
 
 
 if __name__ == "__main__":
