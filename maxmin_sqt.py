@@ -184,7 +184,8 @@ class Actor(nn.Module):
         u = mean + log_std.exp() * eps
         # log N(u; mean, std) - log(1 - tanh(u)^2), the second written 2 (log 2 - u - softplus(-2u))
         # so that it stays finite where tanh saturates.
-        log_prob = -0.5 * eps.pow(2) - log_std - LOG_SQRT_2PI - 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))
+        log_det = 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))
+        log_prob = -0.5 * eps.pow(2) - log_std - LOG_SQRT_2PI - log_det
         return self.squash(u), log_prob.sum(dim=-1, keepdim=True), self.squash(mean)
 
     def squash(self, u: torch.Tensor) -> torch.Tensor:
@@ -306,6 +307,7 @@ def sqt_coefficient(step: int, alpha: float, t_switch: int, ramp_steps: int) -> 
 # The agent: one step (utd_ratio critic updates, one actor and entropy update) at a time
 # ---------------------------------------------------------------------------------------------
 class MaxMin:
+    """SAC with `num_q` critics whose target is the min over all of them (REDQ with M = N)."""
     def __init__(self, obs_dim: int, act_dim: int, action_low, action_high, args: Args, device,
                  target_entropy: float):  # fmt: skip
         self.args = args

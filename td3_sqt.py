@@ -74,11 +74,11 @@ class Args:
     learning_starts: int = 25_000
     """random-action steps before training starts (online)"""
     exploration_noise: float = 0.1
-    """std of the Gaussian exploration noise, as a fraction of the action range"""
+    """std of the Gaussian exploration noise, in units of max_action (half the action range)"""
     policy_noise: float = 0.2
-    """std of the target policy smoothing noise, as a fraction of the action range"""
+    """std of the target policy smoothing noise, in units of max_action (half the action range)"""
     noise_clip: float = 0.5
-    """clip of the target policy smoothing noise, as a fraction of the action range"""
+    """clip of the target policy smoothing noise, in units of max_action (half the action range)"""
     policy_frequency: int = 2
     """critic updates per actor and target update"""
 
@@ -398,7 +398,7 @@ def train(args: Args) -> dict:
     run_dir = common.make_run_dir(env_id, args.exp_name, args.seed)
     resolved = {**asdict(args), "env_id": env_id, "alpha": alpha, "t_switch": t_switch}
     common.write_config(run_dir, {
-        "algorithm": f"{ALGORITHM}+BC+SQT" if args.offline else f"{ALGORITHM}+SQT",
+        "algorithm": ALGORITHM + ("+BC" if args.offline else "") + ("+SQT" if alpha > 0 else ""),
         "script": Path(__file__).name,
         "args": resolved,
         "sources": {**sources, "env_id": env_source},

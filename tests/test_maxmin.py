@@ -241,7 +241,7 @@ def online_run(tmp_path_factory):
         mp.chdir(tmp_path_factory.mktemp("online"))
         args = algo.Args(
             total_timesteps=2000, learning_starts=500, t_switch=1000, eval_freq=1000, eval_episodes=2,
-            batch_size=64, utd_ratio=2, save_model=True,
+            batch_size=32, utd_ratio=2, save_model=True,
         )  # fmt: skip
         return algo.train(args)
 
@@ -290,8 +290,8 @@ def test_saved_actor_loads(online_run):
 
 def test_same_seed_same_returns(in_tmp):
     def run() -> list[str]:
-        args = algo.Args(total_timesteps=600, learning_starts=300, eval_freq=300, eval_episodes=1,
-                         batch_size=32, t_switch=400)  # fmt: skip
+        args = algo.Args(total_timesteps=400, learning_starts=200, eval_freq=200, eval_episodes=1,
+                         batch_size=16, t_switch=300)  # fmt: skip
         return [row["return_mean"] for row in read_evaluations(algo.train(args)["run_dir"])]
 
     first = run()
@@ -302,7 +302,7 @@ def test_same_seed_same_returns(in_tmp):
 def test_offline_smoke(source, in_tmp, request):
     dataset = str(request.getfixturevalue("d4rl_hdf5" if source == "d4rl" else "minari_id"))
     args = algo.Args(offline=True, dataset=dataset, total_timesteps=200, eval_freq=100, eval_episodes=1,
-                     batch_size=64, t_switch=100, save_model=True)  # fmt: skip
+                     batch_size=32, t_switch=100, save_model=True)  # fmt: skip
     result = algo.train(args)
     config = json.loads((result["run_dir"] / "config.json").read_text())
     assert config["algorithm"] == "MaxMin+BC+SQT" and config["args"]["env_id"] == "Hopper-v5"
