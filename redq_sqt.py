@@ -1,0 +1,613 @@
+"""REDQ + SQT: Randomized Ensembled Double Q-learning (Chen et al., 2021), SAC with `num_q`
+critics, `utd_ratio` critic updates per environment step and the min over a random subset of
+`num_min` target critics, with the Std Q-target of "Conservative Reinforcement Learning by
+Q-function Disagreement"; offline, the same with a TD3+BC-style behavior-cloning term
+(Fujimoto & Gu, 2021) in the actor loss.
+
+    y = r + gamma * (1 - done) * (min_{i in M} Q'_i(s', a') - ent_coef * log pi(a'|s')) - alpha * std[B]
+                                                    (paper eq. 10-11; M: num_min of the N critics)
+
+Online:     python redq_sqt.py --env-id Hopper-v5           (alpha, t_switch from the paper's tables)
+Plain REDQ: python redq_sqt.py --env-id Hopper-v5 --alpha 0
+Offline:    python redq_sqt.py --offline --dataset hopper_medium-v2.hdf5
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+
+import common
+
+ALGORITHM = "REDQ"
+LOG_EVERY = 1000  # steps between loss/SPS logs; each log calls .item(), a GPU sync
+LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # SAC's log-std clamp, as in REDQ's code
+LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
+
+
+@dataclass
+class Args:
+    # --- generic (CleanRL) ---
+    exp_name: str = "redq_sqt"
+    """the name of this experiment, part of the run directory's name"""
+    seed: int = 1
+    """seed of the experiment"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = True
+    """if toggled, cuda is used when available"""
+    torch_threads: int = 1
+    """torch CPU threads; 1 is fastest when several runs share a machine"""
+    track: bool = False
+    """if toggled, the run is tracked with Weights and Biases"""
+    wandb_project_name: str = "sqt"
+    """the wandb project name"""
+    wandb_entity: str | None = None
+    """the wandb entity (team)"""
+    capture_video: bool = False
+    """if toggled, the first episode of each evaluation is recorded to `videos/` (needs moviepy)"""
+    save_model: bool = False
+    """if toggled, actor and critics are saved to `model.pt` in the run directory at the end"""
+
+    # --- REDQ (SAC base; the authors' hyperparameters) ---
+    env_id: str | None = None
+    """the environment id (default Hopper-v5; offline: the dataset's environment)"""
+    total_timesteps: int = 1_000_000
+    """environment steps online; offline, steps of utd_ratio critic updates and one actor update"""
+    learning_rate: float = 3e-4
+    """Adam learning rate of actor, critics and entropy coefficient"""
+    buffer_size: int = 1_000_000
+    """replay buffer capacity"""
+    gamma: float = 0.99
+    """discount factor"""
+    tau: float = 0.005
+    """Polyak coefficient of the target critics, applied after every critic update"""
+    batch_size: int = 256
+    """minibatch size"""
+    learning_starts: int = 5_000
+    """random-action steps before training starts (online)"""
+    num_q: int = 10
+    """number of critics N"""
+    num_min: int = 2
+    """size M of the random subset of target critics the target takes the min over, one per update"""
+    utd_ratio: int = 20
+    """critic updates per step (the update-to-data ratio); one actor and entropy update per step"""
+    ent_coef: float | None = None
+    """SAC's entropy coefficient, fixed; None: tuned automatically from 1 (log_ent_coef = 0)"""
+    target_entropy: float | None = None
+    """target entropy of the automatic tuning; None: REDQ's per-environment table, else -action_dim"""
+
+    # --- SQT ---
+    alpha: float | None = None
+    """SQT coefficient; None: the paper's Table 6 value; 0: plain REDQ"""
+    t_switch: int | None = None
+    """step at which SQT starts (environment steps online); None: the paper's Table 5 value"""
+    alpha_ramp_steps: int = 0
+    """ramp alpha linearly from 0 over this many steps after t_switch; 0 jumps, as in the paper"""
+
+    # --- offline (SAC + TD3+BC's behavior cloning) ---
+    offline: bool = False
+    """train on a fixed dataset with a behavior-cloning actor loss instead of interacting"""
+    dataset: str | None = None
+    """D4RL HDF5 file, Minari dataset id, or Minari dataset directory"""
+    bc_alpha: float = 2.5
+    """TD3+BC's alpha: actor loss bc_alpha / mean|Q| * SAC loss + (pi_mean(s) - a)^2"""
+    normalize_states: bool = True
+    """normalize states by the dataset's mean and std (offline)"""
+
+    # --- evaluation ---
+    eval_freq: int = 5000
+    """steps between evaluations (and one at step 0)"""
+    eval_episodes: int = 10
+    """deterministic episodes per evaluation"""
+
+
+def check_args(args: Args) -> None:
+    """Bad input that needs no environment or dataset to see."""
+    if args.alpha is not None and not args.alpha >= 0.0:  # `not >=` also rejects NaN
+        raise common.ConfigError(f"--alpha must be >= 0, got {args.alpha}")
+    if args.t_switch is not None and args.t_switch < 0:
+        raise common.ConfigError(f"--t-switch must be >= 0, got {args.t_switch}")
+    if args.alpha_ramp_steps < 0:
+        raise common.ConfigError(f"--alpha-ramp-steps must be >= 0, got {args.alpha_ramp_steps}")
+    if args.total_timesteps < 1:
+        raise common.ConfigError(f"--total-timesteps must be >= 1, got {args.total_timesteps}")
+    for name in ("eval_freq", "eval_episodes", "batch_size", "buffer_size", "utd_ratio"):
+        if getattr(args, name) < 1:
+            raise common.ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if args.learning_starts < 0:
+        raise common.ConfigError(f"--learning-starts must be >= 0, got {args.learning_starts}")
+    if args.num_q < 2:
+        raise common.ConfigError(f"--num-q must be >= 2 (SQT's std needs two critics), got {args.num_q}")
+    if not 1 <= args.num_min <= args.num_q:
+        raise common.ConfigError(f"--num-min must be in [1, --num-q = {args.num_q}], got {args.num_min}")
+    if args.ent_coef is not None and not (args.ent_coef >= 0.0 and math.isfinite(args.ent_coef)):
+        raise common.ConfigError(f"--ent-coef must be a finite number >= 0, got {args.ent_coef}")
+    if args.target_entropy is not None and not math.isfinite(args.target_entropy):
+        raise common.ConfigError(f"--target-entropy must be finite, got {args.target_entropy}")
+    if args.offline and args.dataset is None:
+        raise common.ConfigError("--offline needs --dataset (a D4RL HDF5 file or a Minari dataset)")
+    if args.dataset is not None and not args.offline:
+        raise common.ConfigError("--dataset is only used with --offline")
+    if args.capture_video:
+        try:
+            import moviepy  # noqa: F401
+        except ImportError:
+            raise common.ConfigError("--capture-video needs moviepy: pip install moviepy") from None
+
+
+# ---------------------------------------------------------------------------------------------
+# Networks
+# ---------------------------------------------------------------------------------------------
+class Actor(nn.Module):
+    """SAC's tanh-Gaussian policy: a shared 256-256 ReLU trunk, then mean and log-std heads.
+
+    `forward` and `sample` take the (normalized) states the buffer holds; `act` takes raw
+    observations, so a saved actor carries its offline state normalization with it."""
+
+    def __init__(self, obs_dim: int, act_dim: int, action_low=-1.0, action_high=1.0):
+        super().__init__()
+        self.trunk = nn.Sequential(
+            nn.Linear(obs_dim, 256), nn.ReLU(),
+            nn.Linear(256, 256), nn.ReLU(),
+        )  # fmt: skip
+        self.fc_mean = nn.Linear(256, act_dim)
+        self.fc_logstd = nn.Linear(256, act_dim)
+        low = torch.as_tensor(action_low, dtype=torch.float32).expand(act_dim)
+        high = torch.as_tensor(action_high, dtype=torch.float32).expand(act_dim)
+        self.register_buffer("action_scale", (high - low) / 2)
+        self.register_buffer("action_bias", (high + low) / 2)
+        self.register_buffer("obs_mean", torch.zeros(obs_dim))
+        self.register_buffer("obs_std", torch.ones(obs_dim))
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean and log-std of the Gaussian before the tanh."""
+        h = self.trunk(obs)
+        return self.fc_mean(h), self.fc_logstd(h).clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+    def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """A reparameterized action a ~ pi(.|s), its log-probability (B, 1), and the deterministic
+        action tanh(mean); both actions scaled to the bounds.
+
+        The log-probability is that of tanh(u) in [-1, 1], before scaling, as in REDQ's code: the
+        target-entropy table is meant for that space."""
+        mean, log_std = self(obs)
+        eps = torch.randn_like(mean)
+        u = mean + log_std.exp() * eps
+        # log N(u; mean, std) - log(1 - tanh(u)^2), the second written 2 (log 2 - u - softplus(-2u))
+        # so that it stays finite where tanh saturates.
+        log_det = 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))
+        log_prob = -0.5 * eps.pow(2) - log_std - LOG_SQRT_2PI - log_det
+        return self.squash(u), log_prob.sum(dim=-1, keepdim=True), self.squash(mean)
+
+    def squash(self, u: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(u) * self.action_scale + self.action_bias
+
+    def mode(self, obs: torch.Tensor) -> torch.Tensor:
+        """The deterministic action tanh(mean), scaled to the bounds."""
+        return self.squash(self(obs)[0])
+
+    def act(self, raw_obs: torch.Tensor, deterministic: bool = True) -> torch.Tensor:
+        """tanh(mean) (evaluation) or a sampled action (exploration), from raw observations."""
+        obs = (raw_obs - self.obs_mean) / self.obs_std
+        return self.mode(obs) if deterministic else self.sample(obs)[0]
+
+
+class VectorizedLinear(nn.Module):
+    """`num_q` independent linear layers applied in one batched matmul: (N, B, in) -> (N, B, out).
+
+    Each member is initialized like its own `nn.Linear`: U(-1/sqrt(in), 1/sqrt(in)) for weight and
+    bias (what kaiming_uniform_(a=sqrt(5)) gives with fan_in = in; fed the stacked (N, in, out)
+    weight, kaiming_uniform_ would take the wrong fan-in)."""
+
+    def __init__(self, in_features: int, out_features: int, num_q: int):
+        super().__init__()
+        self.weight = nn.Parameter(torch.empty(num_q, in_features, out_features))
+        self.bias = nn.Parameter(torch.empty(num_q, 1, out_features))
+        bound = in_features**-0.5
+        nn.init.uniform_(self.weight, -bound, bound)
+        nn.init.uniform_(self.bias, -bound, bound)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dim() == 2:  # the same input for every member: a stride-0 view, not a copy
+            x = x.expand(len(self.weight), *x.shape)
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+class Critic(nn.Module):
+    """`num_q` critics, each 256-256 ReLU on concat(s, a), evaluated in one call: (N, B, 1)."""
+
+    def __init__(self, obs_dim: int, act_dim: int, num_q: int):
+        super().__init__()
+        self.num_q = num_q
+        self.layers = nn.ModuleList(
+            [VectorizedLinear(obs_dim + act_dim, 256, num_q),
+             VectorizedLinear(256, 256, num_q),
+             VectorizedLinear(256, 1, num_q)]
+        )  # fmt: skip
+
+    def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        x = torch.cat([obs, act], dim=-1)
+        for i, layer in enumerate(self.layers):
+            x = layer(x)
+            if i < len(self.layers) - 1:
+                x = F.relu(x)
+        return x
+
+
+# ---------------------------------------------------------------------------------------------
+# Replay buffer
+# ---------------------------------------------------------------------------------------------
+class ReplayBuffer:
+    """float32 tensors on the training device, sampled uniformly by direct indexing."""
+
+    def __init__(self, obs_dim: int, act_dim: int, capacity: int, device: torch.device):
+        self.capacity, self.size, self.ptr = capacity, 0, 0
+        self.obs = torch.zeros((capacity, obs_dim), device=device)
+        self.actions = torch.zeros((capacity, act_dim), device=device)
+        self.rewards = torch.zeros((capacity, 1), device=device)
+        self.next_obs = torch.zeros((capacity, obs_dim), device=device)
+        self.dones = torch.zeros((capacity, 1), device=device)
+
+    def add(self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray, done: bool):
+        i = self.ptr
+        self.obs[i] = torch.as_tensor(obs)
+        self.actions[i] = torch.as_tensor(action)
+        self.rewards[i] = float(reward)
+        self.next_obs[i] = torch.as_tensor(next_obs)
+        self.dones[i] = float(done)
+        self.ptr = (self.ptr + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def sample(self, batch_size: int) -> tuple[torch.Tensor, ...]:
+        idx = torch.randint(0, self.size, (batch_size,), device=self.obs.device)
+        return self.obs[idx], self.actions[idx], self.rewards[idx], self.next_obs[idx], self.dones[idx]
+
+    @classmethod
+    def from_dataset(cls, data: common.OfflineDataset, device: torch.device) -> ReplayBuffer:
+        rb = cls(data.observations.shape[1], data.actions.shape[1], len(data), device)
+        rb.obs.copy_(torch.from_numpy(data.observations))
+        rb.actions.copy_(torch.from_numpy(data.actions))
+        rb.rewards.copy_(torch.from_numpy(data.rewards)[:, None])
+        rb.next_obs.copy_(torch.from_numpy(data.next_observations))
+        rb.dones.copy_(torch.from_numpy(data.terminals)[:, None])
+        rb.size = len(data)
+        return rb
+
+
+# ---------------------------------------------------------------------------------------------
+# SQT
+# ---------------------------------------------------------------------------------------------
+@torch.no_grad()
+def sqt_penalty(next_qs: torch.Tensor, alpha: float) -> torch.Tensor:
+    """alpha * std[B] (paper eq. 10): the batch mean of the Bessel-corrected std across the
+    critics (dim 0 of `next_qs`, shape (N, B, 1)). A scalar, with no gradient."""
+    return alpha * next_qs.std(dim=0).mean()
+
+
+def sqt_coefficient(step: int, alpha: float, t_switch: int, ramp_steps: int) -> float:
+    """The alpha in force at `step`: 0 before t_switch (REDQ bit for bit; paper Appendix), then
+    alpha, or with `ramp_steps` a linear ramp from 0 at t_switch to alpha at t_switch + ramp_steps."""
+    if step < t_switch:
+        return 0.0
+    if ramp_steps == 0:
+        return alpha
+    return alpha * min(1.0, (step - t_switch) / ramp_steps)
+
+
+# ---------------------------------------------------------------------------------------------
+# The agent: one step (utd_ratio critic updates, one actor and entropy update) at a time
+# ---------------------------------------------------------------------------------------------
+class REDQ:
+    """SAC with `num_q` critics, `utd_ratio` critic updates per step, min over a random subset."""
+    def __init__(self, obs_dim: int, act_dim: int, action_low, action_high, args: Args, device,
+                 target_entropy: float):  # fmt: skip
+        self.args = args
+        self.actor = Actor(obs_dim, act_dim, action_low, action_high).to(device)
+        self.qf = Critic(obs_dim, act_dim, args.num_q).to(device)
+        self.qf_target = copy.deepcopy(self.qf).requires_grad_(False)
+        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=args.learning_rate, fused=True)
+        self.q_optimizer = torch.optim.Adam(self.qf.parameters(), lr=args.learning_rate, fused=True)
+        self.target_entropy = target_entropy
+        self.autotune = args.ent_coef is None
+        # SAC's automatic entropy tuning; log_ent_coef starts at 0 (ent_coef = 1), as in REDQ's code.
+        self.log_ent_coef = torch.zeros((), device=device, requires_grad=True)
+        self.ent_coef_optimizer = torch.optim.Adam([self.log_ent_coef], lr=args.learning_rate, fused=True)
+        if self.autotune:
+            self.ent_coef = self.log_ent_coef.detach().exp()
+        else:
+            self.ent_coef = torch.tensor(args.ent_coef, device=device)
+        self.num_updates = 0  # critic updates
+        self.device = torch.device(device)
+        self.bc_alpha = args.bc_alpha if args.offline else None
+
+    def sample_subset(self) -> torch.Tensor:
+        """REDQ's M distinct critic indices, drawn uniformly for each update."""
+        return torch.randperm(self.args.num_q, device=self.device)[: self.args.num_min]
+
+    @torch.no_grad()
+    def target(
+        self, rewards, next_obs, dones, alpha: float, subset: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The SQT target (eq. 11) and std[B], on REDQ's soft target: the min over the target
+        critics in `subset` (default: a fresh `sample_subset()`, one for the whole batch) at
+        a' ~ pi(s'), minus the entropy term."""
+        next_actions, next_log_pi, _ = self.actor.sample(next_obs)
+        if subset is None:
+            subset = self.sample_subset()
+        # All N target critics in one call: the std is over all of them (REFERENCE decision), the
+        # min over the subset only, as REDQ does.
+        next_qs = self.qf_target(next_obs, next_actions)  # (N, B, 1)
+        sqt_std = sqt_penalty(next_qs, 1.0)  # std[B]; the penalty is alpha times it
+        min_q = next_qs[subset].min(dim=0).values - self.ent_coef * next_log_pi
+        next_q_value = rewards + (1.0 - dones) * self.args.gamma * min_q
+        return next_q_value - alpha * sqt_std, sqt_std
+
+    def update(self, batch: tuple[torch.Tensor, ...], alpha: float) -> dict[str, torch.Tensor]:
+        """`utd_ratio` critic steps, each on its own `batch_size` slice of `batch` and each followed
+        by the Polyak update, then one actor step and one entropy step on the last slice. Returns
+        detached metrics (tensors: no GPU sync here)."""
+        # One sample of utd_ratio * batch_size rows, cut into slices: the same i.i.d. uniform
+        # minibatches as utd_ratio separate samples, in one indexing call.
+        for obs, actions, rewards, next_obs, dones in zip(
+            *(x.split(self.args.batch_size) for x in batch), strict=True
+        ):
+            self.num_updates += 1
+            next_q_value, sqt_std = self.target(rewards, next_obs, dones, alpha)
+            qs = self.qf(obs, actions)
+            qf_loss = ((qs - next_q_value) ** 2).mean(dim=(1, 2)).sum()  # MSE summed over the critics
+            self.q_optimizer.zero_grad()
+            qf_loss.backward()
+            self.q_optimizer.step()
+            polyak_update(self.qf_target, self.qf, self.args.tau)
+        metrics = {
+            "losses/qf1_values": qs[0].mean().detach(),
+            "losses/qf2_values": qs[1].mean().detach(),
+            "losses/qf_loss": qf_loss.detach(),
+            "losses/sqt_std": sqt_std,
+            "losses/sqt_penalty": alpha * sqt_std,
+        }
+
+        # The actor's gradient needs no critic weight gradients: freezing the critic skips them.
+        self.qf.requires_grad_(False)
+        pi, log_pi, pi_mode = self.actor.sample(obs)
+        q_pi = self.qf(obs, pi)  # (N, B, 1)
+        q_pi_mean = q_pi.mean(dim=0)  # REDQ's actor follows the mean of all N critics
+        actor_loss = (self.ent_coef * log_pi - q_pi_mean).mean()
+        if self.bc_alpha is not None:  # TD3+BC's form: lambda = bc_alpha / mean|Q| (detached), plus BC
+            lmbda = self.bc_alpha / q_pi_mean.abs().mean().detach()
+            actor_loss = lmbda * actor_loss + F.mse_loss(pi_mode, actions)
+        self.actor_optimizer.zero_grad()
+        actor_loss.backward()
+        self.actor_optimizer.step()
+        self.qf.requires_grad_(True)
+        metrics["losses/actor_loss"] = actor_loss.detach()
+        metrics["losses/q_ensemble_mean"] = q_pi.mean().detach()
+        metrics["losses/q_ensemble_std"] = q_pi.std(dim=0).mean().detach()
+
+        if self.autotune:  # raise ent_coef while the policy's entropy -log pi is below the target
+            ent_coef_loss = -(self.log_ent_coef * (log_pi.detach() + self.target_entropy)).mean()
+            self.ent_coef_optimizer.zero_grad()
+            ent_coef_loss.backward()
+            self.ent_coef_optimizer.step()
+            self.ent_coef = self.log_ent_coef.detach().exp()
+            metrics["losses/ent_coef_loss"] = ent_coef_loss.detach()
+        metrics["losses/ent_coef"] = self.ent_coef
+        return metrics
+
+    def state_dict(self) -> dict:
+        return {
+            "actor": self.actor.state_dict(),
+            "qf": self.qf.state_dict(),
+            "qf_target": self.qf_target.state_dict(),
+            "log_ent_coef": self.log_ent_coef.detach().clone(),
+            "actor_optimizer": self.actor_optimizer.state_dict(),
+            "q_optimizer": self.q_optimizer.state_dict(),
+            "ent_coef_optimizer": self.ent_coef_optimizer.state_dict(),
+            "num_updates": self.num_updates,
+        }
+
+
+@torch.no_grad()
+def polyak_update(target: nn.Module, source: nn.Module, tau: float) -> None:
+    for target_param, param in zip(target.parameters(), source.parameters(), strict=True):
+        target_param.lerp_(param, tau)
+
+
+def load_actor(path: str | Path) -> Actor:
+    """`actor = redq_sqt.load_actor("runs/<run>/model.pt")`, then `actor.act(obs)` on raw observations."""
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    actor = Actor(ckpt["obs_dim"], ckpt["act_dim"])
+    actor.load_state_dict(ckpt["actor"])
+    return actor
+
+
+# ---------------------------------------------------------------------------------------------
+# The run
+# ---------------------------------------------------------------------------------------------
+def train(args: Args) -> dict:
+    """Train REDQ+SQT (or REDQ+BC+SQT with --offline); returns the run's directory and results."""
+    check_args(args)
+    common.seed_everything(args.seed, args.torch_deterministic, args.torch_threads)
+    device = common.pick_device(args.cuda)
+
+    # Every bad input is found here, before the run directory exists.
+    data = None
+    if args.offline:
+        data = common.load_offline_dataset(args.dataset)
+        env, env_id, env_kwargs, env_source = common.make_offline_env(args.env_id, data, args.dataset)
+    else:
+        env_id, env_kwargs = args.env_id or "Hopper-v5", {}
+        env_source = "command line" if args.env_id else "default"
+        env = common.make_env(env_id)
+    eval_env = common.make_env(
+        env_id, **env_kwargs, **({"render_mode": "rgb_array"} if args.capture_video else {})
+    )
+    alpha, t_switch, sources = common.resolve_sqt(ALGORITHM, env_id, args.alpha, args.t_switch)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    low, high = env.action_space.low, env.action_space.high
+    if args.target_entropy is None:
+        target_entropy, sources["target_entropy"] = common.target_entropy(env_id, act_dim), "REDQ's table"
+    else:
+        target_entropy, sources["target_entropy"] = args.target_entropy, "command line"
+
+    agent = REDQ(obs_dim, act_dim, low, high, args, device, target_entropy)
+    if data is not None:
+        if args.normalize_states:  # TD3+BC: per-dimension mean and std + 1e-3 of the dataset's states
+            mean, std = data.observations.mean(0), data.observations.std(0) + 1e-3
+            data.observations = (data.observations - mean) / std
+            data.next_observations = (data.next_observations - mean) / std
+            agent.actor.obs_mean.copy_(torch.from_numpy(mean))
+            agent.actor.obs_std.copy_(torch.from_numpy(std))
+        rb = ReplayBuffer.from_dataset(data, device)
+    else:
+        rb = ReplayBuffer(obs_dim, act_dim, min(args.buffer_size, args.total_timesteps), device)
+
+    run_dir = common.make_run_dir(env_id, args.exp_name, args.seed)
+    resolved = {**asdict(args), "env_id": env_id, "alpha": alpha, "t_switch": t_switch,
+                "target_entropy": target_entropy}  # fmt: skip
+    common.write_config(run_dir, {
+        "algorithm": f"{ALGORITHM}+BC+SQT" if args.offline else f"{ALGORITHM}+SQT",
+        "script": Path(__file__).name,
+        "args": resolved,
+        "sources": {**sources, "env_id": env_source},
+        "env_kwargs": env_kwargs,
+        "dataset": None if data is None else {"source": data.source, "transitions": len(data)},
+        "device": str(device),
+    })  # fmt: skip
+    writer = SummaryWriter(str(run_dir))
+    writer.add_text(
+        "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in resolved.items())
+    )
+    if args.track:
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
+                   config=resolved, name=run_dir.name, save_code=True)  # fmt: skip
+    if args.capture_video:
+        first_of_each_eval = lambda episode: episode % args.eval_episodes == 0  # noqa: E731
+        eval_env = gym.wrappers.RecordVideo(eval_env, str(run_dir / "videos"), first_of_each_eval)
+    eval_log = common.EvalLog(run_dir / "evaluations.csv")
+
+    @torch.no_grad()
+    def policy(obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        raw_obs = torch.as_tensor(obs, dtype=torch.float32, device=device)
+        return agent.actor.act(raw_obs, deterministic).cpu().numpy()
+
+    @torch.no_grad()
+    def q_value(states: np.ndarray) -> np.ndarray:
+        actor = agent.actor
+        s = (torch.as_tensor(states, device=device) - actor.obs_mean) / actor.obs_std
+        return agent.qf(s, actor.mode(s)).mean(dim=0).cpu().numpy()  # mean over the critics
+
+    start_time = time.time()
+    eval_time, train_start, evaluations = 0.0, None, []
+
+    def run_evaluation(step: int) -> None:
+        nonlocal eval_time
+        t0 = time.time()
+        ev = common.evaluate(
+            eval_env, policy, q_value, args.seed + 100, args.eval_episodes, args.gamma, env_id
+        )
+        eval_time += time.time() - t0
+        eval_log.write(step, ev, time.time() - start_time)
+        evaluations.append({"step": step, **asdict(ev)})
+        writer.add_scalar("charts/eval_return", ev.return_mean, step)
+        writer.add_scalar("charts/q_bias", ev.q_estimate - ev.mc_return, step)
+        if ev.normalized_score is not None:
+            writer.add_scalar("charts/normalized_score", ev.normalized_score, step)
+        pbar.set_postfix_str(f"eval {ev.return_mean:.1f}", refresh=False)
+
+    obs, _ = env.reset(seed=args.seed)
+    env.action_space.seed(args.seed)
+    episode_return, episode_length, metrics = 0.0, 0, {}
+    learning_starts = 0 if args.offline else args.learning_starts
+    pbar = tqdm(range(args.total_timesteps), desc=f"{ALGORITHM} {env_id}", dynamic_ncols=True,
+                mininterval=1.0 if sys.stderr.isatty() else 30.0)  # fmt: skip
+    try:
+        run_evaluation(0)
+        for global_step in pbar:
+            if not args.offline:
+                if global_step < args.learning_starts:
+                    action = env.action_space.sample()
+                else:
+                    action = policy(obs, deterministic=False)
+                next_obs, reward, terminated, truncated, _ = env.step(action)
+                # A time limit is not a termination: bootstrap through it, from the true final state.
+                rb.add(obs, action, reward, next_obs, terminated)
+                obs = next_obs
+                episode_return += float(reward)
+                episode_length += 1
+                if terminated or truncated:
+                    writer.add_scalar("charts/episodic_return", episode_return, global_step + 1)
+                    writer.add_scalar("charts/episodic_length", episode_length, global_step + 1)
+                    obs, _ = env.reset()
+                    episode_return, episode_length = 0.0, 0
+
+            if global_step >= learning_starts:
+                if train_start is None:
+                    train_start = (time.time(), eval_time)
+                # t_switch counts environment steps (offline: steps of this loop), not critic updates:
+                # all utd_ratio critic updates of one step use that step's coefficient.
+                alpha_t = sqt_coefficient(global_step, alpha, t_switch, args.alpha_ramp_steps)
+                metrics.update(agent.update(rb.sample(args.batch_size * args.utd_ratio), alpha_t))
+
+            step = global_step + 1
+            if step % LOG_EVERY == 0:
+                sps = step / (time.time() - start_time)
+                writer.add_scalar("charts/SPS", sps, step)
+                if metrics:
+                    writer.add_scalar("charts/sqt_alpha", alpha_t, step)
+                    for key, value in metrics.items():
+                        writer.add_scalar(key, value.item(), step)
+            if step % args.eval_freq == 0 or step == args.total_timesteps:
+                run_evaluation(step)
+    finally:
+        pbar.close()
+        if args.save_model:
+            torch.save({**agent.state_dict(), "obs_dim": obs_dim, "act_dim": act_dim, "args": resolved},
+                       run_dir / "model.pt")  # fmt: skip
+        eval_log.close()
+        writer.close()
+        env.close()
+        eval_env.close()
+        if args.track:
+            wandb.finish()
+
+    train_sps = None
+    if train_start is not None:
+        trained = args.total_timesteps - learning_starts
+        train_sps = trained / (time.time() - train_start[0] - (eval_time - train_start[1]) + 1e-9)
+    return {
+        "run_dir": run_dir,
+        "evaluations": evaluations,
+        "metrics": {key: value.item() for key, value in metrics.items()},
+        "alpha": alpha,
+        "t_switch": t_switch,
+        "train_sps": train_sps,
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = tyro.cli(Args, args=argv)
+    try:
+        train(args)
+    except common.ConfigError as err:
+        common.fail(err)
+
+
+if __name__ == "__main__":
+    main()
