@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import copy
 import math
+import signal
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -480,7 +481,7 @@ def train(args: Args) -> dict:
     resolved = {**asdict(args), "env_id": env_id, "alpha": alpha, "t_switch": t_switch,
                 "target_entropy": target_entropy}  # fmt: skip
     common.write_config(run_dir, {
-        "algorithm": f"{ALGORITHM}+BC+SQT" if args.offline else f"{ALGORITHM}+SQT",
+        "algorithm": ALGORITHM + ("+BC" if args.offline else "") + ("+SQT" if alpha > 0 else ""),
         "script": Path(__file__).name,
         "args": resolved,
         "sources": {**sources, "env_id": env_source},
@@ -603,10 +604,15 @@ def train(args: Args) -> dict:
 
 def main(argv: list[str] | None = None) -> None:
     args = tyro.cli(Args, args=argv)
+    # A kill (a cluster's preemption) unwinds like Ctrl-C, so `train`'s finally flushes and saves.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     try:
         train(args)
     except common.ConfigError as err:
         common.fail(err)
+    except KeyboardInterrupt:
+        print("interrupted: the outputs written so far are kept", file=sys.stderr)
+        raise SystemExit(130) from None
 
 
 if __name__ == "__main__":
