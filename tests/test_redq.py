@@ -247,10 +247,31 @@ def test_fixed_ent_coef_is_not_tuned():
     assert "losses/ent_coef_loss" not in metrics
 
 
-def test_update_runs_utd_ratio_critic_steps():
-    agent = make_agent(batch_size=16, utd_ratio=4)
+@pytest.mark.parametrize("bc_alpha", [0.0, 2.5])
+def test_offline_actor_loss_adds_behavior_cloning(bc_alpha):
+    agent = make_agent(offline=True, dataset="unused", bc_alpha=bc_alpha, batch_size=32)
+    batch = make_batch()
+    obs, actions = batch[:2]
+    with torch.no_grad():  # the actor does not change during the critic updates
+        bc = ((agent.actor.mode(obs) - actions) ** 2).mean().item()
+    actor_loss = agent.update(batch, alpha=0.0)["losses/actor_loss"].item()
+    if bc_alpha == 0.0:  # lambda = 0: the loss is exactly MSE(pi_mean(s), a)
+        assert actor_loss == pytest.approx(bc, rel=1e-6)
+    else:  # lambda * SAC loss, with lambda = 2.5 / mean|Q|, is added to it
+        assert actor_loss != pytest.approx(bc, rel=1e-3)
+
+
+def test_update_runs_utd_ratio_critic_steps_each_with_polyak():
+    # With lr 0 the critics stay put, so each Polyak step shrinks target - critic by (1 - tau).
+    agent = make_agent(batch_size=16, utd_ratio=4, tau=0.1, learning_rate=0.0)
+    with torch.no_grad():
+        for param in agent.qf_target.parameters():
+            param.add_(torch.randn_like(param))
+    gap = [t - q for t, q in zip(agent.qf_target.parameters(), agent.qf.parameters(), strict=True)]
     metrics = agent.update(make_batch(64), alpha=0.1)
     assert agent.num_updates == 4
+    for before, t, q in zip(gap, agent.qf_target.parameters(), agent.qf.parameters(), strict=True):
+        torch.testing.assert_close(t - q, before * 0.9**4, rtol=1e-4, atol=1e-6)
     assert all(torch.isfinite(value) for value in metrics.values())
     assert not any(value.requires_grad for value in metrics.values())
 
