@@ -95,7 +95,7 @@ class Args:
     alpha: float | None = None
     """SQT coefficient; None: the paper's Table 6 value; 0: plain REDQ"""
     t_switch: int | None = None
-    """step at which SQT starts (environment steps online); None: the paper's Table 5 value"""
+    """step at which SQT starts (environment steps online, not critic updates); None: paper Table 5"""
     alpha_ramp_steps: int = 0
     """ramp alpha linearly from 0 over this many steps after t_switch; 0 jumps, as in the paper"""
 
@@ -314,6 +314,7 @@ def sqt_coefficient(step: int, alpha: float, t_switch: int, ramp_steps: int) -> 
 # ---------------------------------------------------------------------------------------------
 class REDQ:
     """SAC with `num_q` critics, `utd_ratio` critic updates per step, min over a random subset."""
+
     def __init__(self, obs_dim: int, act_dim: int, action_low, action_high, args: Args, device,
                  target_entropy: float):  # fmt: skip
         self.args = args
