@@ -1,0 +1,527 @@
+"""td7_sqt.py: TD7's parts (AvgL1Norm, LAP loss, priorities and sampling, value clipping, the
+250-step copies, checkpoints) and the SQT target against hand computations, the outputs of online
+and offline runs, determinism, and every bad input."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from conftest import ROOT, assert_cli_error, hopper_episodes, write_d4rl_hdf5
+
+import common
+import td7_sqt
+
+# Small networks and batches where a test is about plumbing, not about TD7's published sizes.
+TINY = dict(hidden_dim=32, zs_dim=32, batch_size=32)
+
+
+def smoke_args(**overrides) -> td7_sqt.Args:
+    """The issue's smoke run: 2,000 steps, learning from 500, t_switch 1,000, evaluations every 1,000."""
+    base = dict(total_timesteps=2000, learning_starts=500, t_switch=1000, eval_freq=1000, eval_episodes=2, **TINY)
+    return td7_sqt.Args(**{**base, **overrides})
+
+
+def read_csv(path: Path) -> list[dict[str, str]]:
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def read_scalars(run_dir: Path) -> dict[str, dict[int, float]]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run_dir))
+    acc.Reload()
+    return {tag: {e.step: e.value for e in acc.Scalars(tag)} for tag in acc.Tags()["scalars"]}
+
+
+def random_buffer(obs_dim: int = 5, act_dim: int = 2, size: int = 500, seed: int = 0) -> td7_sqt.LAPBuffer:
+    rng = np.random.default_rng(seed)
+    rb = td7_sqt.LAPBuffer(obs_dim, act_dim, size, torch.device("cpu"))
+    for _ in range(size):
+        rb.add(rng.normal(size=obs_dim), rng.uniform(-1, 1, act_dim), rng.normal(), rng.normal(size=obs_dim),
+               rng.random() < 0.1)  # fmt: skip
+    return rb
+
+
+def tiny_agent(rb: td7_sqt.LAPBuffer, **overrides) -> td7_sqt.TD7:
+    torch.manual_seed(0)
+    args = td7_sqt.Args(hidden_dim=16, zs_dim=8, batch_size=16, **overrides)
+    obs_dim, act_dim = rb.obs.shape[1], rb.actions.shape[1]
+    return td7_sqt.TD7(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), rb, args, torch.device("cpu"))
+
+
+# --- TD7's small functions -------------------------------------------------------------------
+def test_avg_l1_norm():
+    x = torch.tensor([[1.0, -2.0, 3.0, -6.0], [0.0, 0.0, 0.0, 0.0]])
+    out = td7_sqt.avg_l1_norm(x)
+    # Row 1: mean |x| = 3. Row 2: the 1e-8 floor keeps zeros zero instead of NaN.
+    assert torch.equal(out[0], torch.tensor([1 / 3, -2 / 3, 1.0, -2.0]))
+    assert torch.equal(out[1], torch.zeros(4))
+    assert td7_sqt.avg_l1_norm(torch.randn(3, 2, 7)).abs().mean(-1).allclose(torch.ones(3, 2))
+
+
+def test_lap_huber_by_hand():
+    td = torch.tensor([[[0.5], [2.0]], [[1.0], [0.2]]])  # (2 heads, B=2, 1), already |td|
+    # Sample 1: 0.5 * 0.25 + 1.0 (td = 1 is not < 1) = 1.125. Sample 2: 2.0 + 0.5 * 0.04 = 2.02.
+    assert td7_sqt.lap_huber(td).item() == pytest.approx((1.125 + 2.02) / 2)
+
+
+def test_lap_priority_by_hand():
+    td = torch.tensor([[[0.5], [2.0], [3.0]], [[0.9], [0.2], [5.0]]])
+    # max over heads: 0.9, 2.0, 5.0; floored at 1: 1, 2, 5; to the 0.4.
+    expected = torch.tensor([1.0, 2.0**0.4, 5.0**0.4])
+    assert torch.allclose(td7_sqt.lap_priority(td, 1.0, 0.4), expected)
+
+
+def test_priority_update_max_priority_and_reset():
+    rb = td7_sqt.LAPBuffer(3, 1, 10, torch.device("cpu"))
+    for _ in range(4):
+        rb.add(np.zeros(3), np.zeros(1), 0.0, np.zeros(3), False)
+    assert torch.equal(rb.priority, torch.ones(4))  # new transitions: the max priority, 1 at first
+    rb.update_priority(torch.tensor([1, 3]), torch.tensor([2.0, 4.0]))
+    assert torch.equal(rb.priority, torch.tensor([1.0, 2.0, 1.0, 4.0]))
+    assert rb.max_priority.item() == 4.0
+    rb.add(np.zeros(3), np.zeros(1), 0.0, np.zeros(3), False)
+    assert rb.priority[4].item() == 4.0  # at the current max
+    rb.update_priority(torch.tensor([3, 4]), torch.tensor([1.5, 1.0]))
+    assert rb.max_priority.item() == 4.0  # only ever raised between resets
+    rb.reset_max_priority()
+    assert rb.max_priority.item() == 2.0
+    assert rb.tree.levels[0].item() == pytest.approx(1 + 2 + 1 + 1.5 + 1)
+
+
+def test_sum_tree_parents_are_sums_after_duplicate_writes():
+    tree = td7_sqt.SumTree(capacity=300, device=torch.device("cpu"), branching=4)  # 5 levels below the root
+    tree.update(torch.arange(300), torch.ones(300))
+    tree.update(torch.tensor([7, 7, 299, 0]), torch.tensor([3.0, 5.0, 2.0, 9.0]))  # last write wins
+    assert tree.leaves[7].item() == 5.0
+    for upper, lower in zip(tree.levels[:-1], tree.levels[1:], strict=True):
+        assert torch.allclose(upper, lower.view(-1, 4).sum(1))
+    assert tree.levels[0].item() == 300 - 3 + 5 + 2 + 9
+
+
+@pytest.mark.parametrize("branching", [128, 3])
+def test_lap_sampling_follows_priorities(branching):
+    """300k draws from 300 transitions with priorities from 1 to 5 (several tree levels with
+    branching 3): a chi-square statistic with 299 degrees of freedom has mean 299 and std 24.5;
+    6 std above is far out for a fair sampler and small against any real bias."""
+    torch.manual_seed(0)
+    size = 300
+    rb = td7_sqt.LAPBuffer(1, 1, 1000, torch.device("cpu"))  # capacity > size: empty leaves exist
+    rb.tree = td7_sqt.SumTree(1000, torch.device("cpu"), branching)
+    for _ in range(size):
+        rb.add(np.zeros(1), np.zeros(1), 0.0, np.zeros(1), False)
+    priority = 1 + 4 * torch.rand(size)
+    rb.update_priority(torch.arange(size), priority)
+    n = 300_000
+    counts = torch.zeros(size)
+    for _ in range(n // 1000):
+        idx = rb.sample(1000)[-1]
+        assert idx.max().item() < size
+        counts += torch.bincount(idx, minlength=size)
+    expected = n * priority / priority.sum()
+    chi2 = ((counts - expected) ** 2 / expected).sum().item()
+    assert chi2 < 299 + 6 * math.sqrt(2 * 299), chi2
+    # The most and least likely transitions by a factor of about 5, as their priorities say.
+    hi, lo = priority.argmax(), priority.argmin()
+    assert counts[hi] / counts[lo] == pytest.approx((priority[hi] / priority[lo]).item(), rel=0.2)
+
+
+# --- value clipping and the 250-step copies --------------------------------------------------
+def test_clip_bounds_start_at_zero_then_track_all_targets():
+    rb = random_buffer()
+    agent = tiny_agent(rb)
+    seen_min, seen_max = [], []
+    target = agent.target
+
+    def recording_target(*a, **kw):
+        y, std = target(*a, **kw)
+        seen_min.append(y.min().item())
+        seen_max.append(y.max().item())
+        return y, std
+
+    agent.target = recording_target
+    for step in range(1, 751):
+        metrics = agent.update(rb.sample(16), 0.1)
+        lo, hi = metrics["charts/value_min"].item(), metrics["charts/value_max"].item()
+        if step <= 250:
+            assert (lo, hi) == (0.0, 0.0), step  # TD7 starts with [0, 0]
+        else:  # refreshed at steps 250 and 500 from every target so far (penalty included)
+            last = (step - 1) // 250 * 250
+            assert (lo, hi) == (min(seen_min[:last]), max(seen_max[:last])), step
+
+
+def test_clip_bounds_apply_before_the_penalty():
+    rb = random_buffer()
+    agent = tiny_agent(rb)
+    obs, actions, rewards, next_obs, dones, _ = rb.sample(16)
+    # With [0, 0], the bootstrap is 0 whatever the critic says: y = r - alpha * std exactly.
+    y, std = agent.target(rewards, next_obs, dones, 0.5)
+    assert std.item() > 0
+    assert torch.equal(y, rewards - 0.5 * std)
+
+
+def snapshot(module: torch.nn.Module) -> list[torch.Tensor]:
+    return [t.detach().clone() for t in module.state_dict().values()]
+
+
+def same(a: list[torch.Tensor], b: list[torch.Tensor]) -> bool:
+    return all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
+
+
+def test_targets_and_fixed_encoders_change_only_every_250_steps_in_order():
+    rb = random_buffer()
+    agent = tiny_agent(rb)
+    enc = {0: snapshot(agent.encoder)}
+    assert same(snapshot(agent.fixed_encoder), enc[0]) and same(snapshot(agent.fixed_encoder_target), enc[0])
+    actor_target, qf_target = snapshot(agent.actor_target), snapshot(agent.qf_target)
+    for step in range(1, 501):
+        agent.update(rb.sample(16), 0.0)
+        enc[step] = snapshot(agent.encoder)
+        assert not same(enc[step], enc[step - 1])  # the encoder itself learns every step
+        boundary = step // 250 * 250
+        if step % 250 == 0:
+            assert same(snapshot(agent.actor_target), snapshot(agent.actor))
+            assert same(snapshot(agent.qf_target), snapshot(agent.qf))
+            actor_target, qf_target = snapshot(agent.actor_target), snapshot(agent.qf_target)
+            assert rb.max_priority.item() == rb.priority.max().item()  # reset with the copies
+        assert same(snapshot(agent.actor_target), actor_target), step
+        assert same(snapshot(agent.qf_target), qf_target), step
+        # The chain: fixed = encoder at the last boundary; fixed target = encoder one boundary before.
+        assert same(snapshot(agent.fixed_encoder), enc[boundary]), step
+        assert same(snapshot(agent.fixed_encoder_target), enc[max(boundary - 250, 0)]), step
+
+
+@pytest.mark.parametrize("offline", [False, True])
+def test_actor_loss_mean_of_both_heads_and_offline_bc_term(offline):
+    rb = random_buffer()
+    agent = tiny_agent(rb, offline=offline, dataset="unused" if offline else None)
+    batch = rb.sample(16)
+    assert "losses/actor_loss" not in agent.update(batch, 0.0)  # the actor steps every 2nd update
+    agent.actor_optimizer.param_groups[0]["lr"] = 0.0  # keep the actor as its loss saw it
+    loss = agent.update(batch, 0.0)["losses/actor_loss"]
+    obs, actions = batch[0], batch[1]
+    with torch.no_grad():
+        zs = agent.fixed_encoder.zs(obs)
+        pi = agent.actor(obs, zs)
+        q = agent.qf(obs, pi, agent.fixed_encoder.zsa(zs, pi), zs)  # (2, B, 1): both heads
+        expected = -q.mean()
+        if offline:  # TD7's lambda 0.1 * mean|Q| (detached) * MSE(pi(s), a)
+            expected = expected + 0.1 * q.abs().mean() * ((pi - actions) ** 2).mean()
+    assert loss.item() == pytest.approx(expected.item(), rel=1e-5)
+
+
+# --- checkpoints -----------------------------------------------------------------------------
+def test_checkpoint_schedule_on_scripted_returns():
+    ckpt = td7_sqt.Checkpointer(max_eps_when_checkpointing=3, steps_before_checkpointing=1000, reset_weight=0.9)
+    # First assessed episode: nothing to beat, one episode suffices: save, train its 50 steps.
+    assert ckpt.end_episode(50, 10.0, training_steps=0) == (True, 50)
+    assert ckpt.best_min_return == 10.0
+    # Below the checkpoint's 10: stop, keep the checkpoint, train 30.
+    assert ckpt.end_episode(30, 5.0, training_steps=50) == (False, 30)
+    assert ckpt.best_min_return == 10.0
+    assert ckpt.end_episode(40, 12.0, training_steps=80) == (True, 40)
+    # This burst (120 -> 1070) passes 1,000 training steps: 20 assessment episodes (here 3) from now,
+    # and the bar drops to 0.9 of the checkpoint's minimum: 20 * 0.9 = 18.
+    assert ckpt.end_episode(950, 20.0, training_steps=120) == (True, 950)
+    assert ckpt.best_min_return == pytest.approx(18.0)
+    assert ckpt.max_eps_before_update == 3
+    # Three episodes per assessment now; no training until it ends.
+    assert ckpt.end_episode(10, 19.0, training_steps=1070) == (False, 0)
+    assert ckpt.end_episode(12, 25.0, training_steps=1070) == (False, 0)
+    assert ckpt.end_episode(14, 18.5, training_steps=1070) == (True, 36)  # min 18.5 >= 18: saved
+    assert ckpt.best_min_return == 18.5
+    # Early stop on the second episode: both episodes' steps are trained.
+    assert ckpt.end_episode(10, 30.0, training_steps=1106) == (False, 0)
+    assert ckpt.end_episode(7, 17.0, training_steps=1106) == (False, 17)
+    assert ckpt.best_min_return == 18.5
+    assert ckpt.end_episode(5, 40.0, training_steps=1123) == (False, 0)  # a fresh assessment
+
+
+def test_checkpoint_switch_happens_at_the_exact_training_step():
+    # TD7 checks `training_steps == 750k` before each update of a burst: a burst that ends at 750k
+    # does not switch, the next one (starting at 750k) does.
+    ckpt = td7_sqt.Checkpointer(max_eps_when_checkpointing=20, steps_before_checkpointing=100, reset_weight=0.5)
+    assert ckpt.end_episode(100, 8.0, training_steps=0) == (True, 100)
+    assert (ckpt.max_eps_before_update, ckpt.best_min_return) == (1, 8.0)
+    assert ckpt.end_episode(5, 10.0, training_steps=100) == (True, 5)
+    assert (ckpt.max_eps_before_update, ckpt.best_min_return) == (20, 5.0)
+
+
+def test_checkpoint_saves_actor_and_fixed_encoder():
+    rb = random_buffer()
+    agent = tiny_agent(rb)
+    for _ in range(260):
+        agent.update(rb.sample(16), 0.0)
+    assert not same(snapshot(agent.checkpoint.actor), snapshot(agent.actor))
+    agent.save_checkpoint()
+    assert same(snapshot(agent.checkpoint.actor), snapshot(agent.actor))
+    assert same(snapshot(agent.checkpoint.encoder), snapshot(agent.fixed_encoder))  # not the current one
+    assert not same(snapshot(agent.checkpoint.encoder), snapshot(agent.encoder))
+
+
+# --- SQT -------------------------------------------------------------------------------------
+def test_sqt_penalty_two_critics():
+    # std over two values is |q1 - q2| / sqrt(2) (Bessel-corrected): samples give sqrt(2) and 0.
+    next_qs = torch.tensor([[[1.0], [2.0]], [[3.0], [2.0]]])  # (N=2, B=2, 1)
+    assert td7_sqt.sqt_penalty(next_qs, 0.5).item() == pytest.approx(0.5 * (math.sqrt(2) + 0) / 2)
+
+
+def test_sqt_penalty_three_critics():
+    # (1, 2, 3): std 1. (0, 0, 6): mean 2, var (4 + 4 + 16) / 2 = 12, std sqrt(12).
+    next_qs = torch.tensor([[[1.0], [0.0]], [[2.0], [0.0]], [[3.0], [6.0]]])  # (N=3, B=2, 1)
+    penalty = td7_sqt.sqt_penalty(next_qs, 2.0)
+    assert penalty.shape == ()
+    assert penalty.item() == pytest.approx(2.0 * (1.0 + math.sqrt(12)) / 2)
+    assert not td7_sqt.sqt_penalty(torch.randn(2, 8, 1, requires_grad=True), 1.0).requires_grad
+
+
+def td7_target_by_hand(agent: td7_sqt.TD7, rewards, next_obs, dones):
+    """TD7's target (eq. 7) written out: fixed target encoder, smoothing noise 0.2 clipped to 0.5 in
+    [-1, 1] space, min of the two target heads clipped to the value bounds."""
+    with torch.no_grad():
+        enc = agent.fixed_encoder_target
+        zs = enc.zs(next_obs)
+        noise = (torch.randn(len(next_obs), 2) * 0.2).clamp(-0.5, 0.5)
+        a2 = (agent.actor_target(next_obs, zs) + noise).clamp(-1.0, 1.0)
+        q = agent.qf_target(next_obs, a2, enc.zsa(zs, a2), zs)
+        clipped = torch.min(q[0], q[1]).clamp(agent.value_min, agent.value_max)
+        return rewards + (1 - dones) * 0.99 * clipped, q
+
+
+@pytest.fixture
+def agent_with_wide_bounds():
+    rb = random_buffer()
+    agent = tiny_agent(rb)
+    agent.value_min, agent.value_max = torch.tensor(-0.05), torch.tensor(0.05)  # clips some, not all
+    _, _, rewards, next_obs, dones, _ = rb.sample(16)
+    return agent, rewards, next_obs, dones
+
+
+def test_target_below_t_switch_is_td7_exactly(agent_with_wide_bounds):
+    agent, rewards, next_obs, dones = agent_with_wide_bounds
+    alpha = td7_sqt.sqt_coefficient(step=999, alpha=0.7, t_switch=1000, ramp_steps=0)
+    torch.manual_seed(1)
+    y, _ = agent.target(rewards, next_obs, dones, alpha)
+    torch.manual_seed(1)
+    expected, q = td7_target_by_hand(agent, rewards, next_obs, dones)
+    assert torch.equal(y, expected)
+    qmin = torch.min(q[0], q[1])
+    assert (qmin < -0.05).any() or (qmin > 0.05).any()  # the clip is exercised
+
+
+def test_target_from_t_switch_subtracts_exactly_the_penalty(agent_with_wide_bounds):
+    agent, rewards, next_obs, dones = agent_with_wide_bounds
+    alpha = td7_sqt.sqt_coefficient(step=1000, alpha=0.7, t_switch=1000, ramp_steps=0)
+    torch.manual_seed(2)
+    y1, std1 = agent.target(rewards, next_obs, dones, alpha)
+    torch.manual_seed(2)
+    base, q = td7_target_by_hand(agent, rewards, next_obs, dones)
+    # One scalar for the batch, after the clip, not multiplied by gamma or (1 - done): eq. 11.
+    assert torch.equal(y1, base - 0.7 * std1)
+    assert std1.item() == pytest.approx(((q[0] - q[1]).abs() / math.sqrt(2)).mean().item(), rel=1e-5)
+    assert std1.item() > 0
+
+
+def test_sqt_coefficient_switch_and_ramp():
+    coef = td7_sqt.sqt_coefficient
+    assert coef(999, 0.5, 1000, 0) == 0.0
+    assert coef(1000, 0.5, 1000, 0) == 0.5
+    assert coef(1050, 0.5, 1000, 100) == pytest.approx(0.25)
+    assert coef(1100, 0.5, 1000, 100) == 0.5
+
+
+def test_parts_linear_equals_one_linear_on_the_concatenation():
+    torch.manual_seed(0)
+    layer = td7_sqt.PartsLinear((5, 3), 4)
+    x, y = torch.randn(6, 5), torch.randn(6, 3)
+    w = torch.cat(list(layer.weights), 0)  # (8, 4)
+    assert torch.allclose(layer(x, y), torch.cat([x, y], 1) @ w + layer.bias, atol=1e-6)
+    assert torch.allclose(layer(y, partial=layer(x)), layer(x, y), atol=1e-6)
+    heads = td7_sqt.PartsLinear((5, 3), 4, num_q=2)
+    out = heads(x, y)
+    assert out.shape == (2, 6, 4)
+    for i in range(2):
+        wi = torch.cat([p[i] for p in heads.weights], 0)
+        assert torch.allclose(out[i], torch.cat([x, y], 1) @ wi + heads.bias[i], atol=1e-6)
+    assert max(p.abs().max().item() for p in heads.weights) <= 8**-0.5  # nn.Linear(8, 4)'s bound
+
+
+# --- whole runs ------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def online_run(tmp_path_factory):
+    import os
+
+    cwd = os.getcwd()
+    os.chdir(tmp_path_factory.mktemp("online"))
+    try:
+        result = td7_sqt.train(smoke_args(save_model=True, alpha=0.3))
+    finally:
+        os.chdir(cwd)
+    return result
+
+
+def test_online_run_writes_every_output(online_run):
+    run_dir = online_run["run_dir"]
+    assert run_dir.parent.name == "runs" and run_dir.name.startswith("Hopper-v5__td7_sqt__1__")
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["algorithm"] == "TD7+SQT"
+    assert config["args"]["alpha"] == 0.3 and config["args"]["t_switch"] == 1000
+    assert config["args"]["use_checkpoints"] is True
+    assert config["sources"] == {"alpha": "command line", "t_switch": "command line", "env_id": "default"}
+    rows = read_csv(run_dir / "evaluations.csv")
+    assert list(rows[0]) == common.EVAL_COLUMNS
+    assert [int(r["step"]) for r in rows] == [0, 1000, 2000]
+    for r in rows:
+        for key in ("return_mean", "return_std", "q_estimate", "mc_return", "wall_time_s"):
+            assert math.isfinite(float(r[key]))
+    assert all(math.isfinite(v) for v in online_run["metrics"].values())
+
+
+def test_online_run_logs_losses_checkpoints_and_penalty_switch(online_run):
+    scalars = read_scalars(online_run["run_dir"])
+    for key in ("charts/episodic_return", "charts/episodic_length", "charts/SPS", "losses/qf1_values",
+                "losses/qf2_values", "losses/qf_loss", "losses/actor_loss", "losses/encoder_loss",
+                "charts/eval_return", "charts/q_bias", "losses/sqt_std", "losses/sqt_penalty",
+                "charts/sqt_alpha", "charts/checkpoint_return", "charts/value_min",
+                "charts/value_max"):  # fmt: skip
+        assert key in scalars, key
+        assert all(math.isfinite(v) for v in scalars[key].values()), key
+    # Logged at step 1000 from bursts before env step 1000 (< t_switch), at 2000 from later ones.
+    assert scalars["losses/sqt_penalty"][1000] == 0.0 and scalars["charts/sqt_alpha"][1000] == 0.0
+    assert scalars["losses/sqt_std"][1000] > 0.0
+    assert scalars["losses/sqt_penalty"][2000] == pytest.approx(0.3 * scalars["losses/sqt_std"][2000], rel=1e-5)
+    assert scalars["losses/sqt_penalty"][2000] > 0.0
+    assert online_run["metrics"]["losses/sqt_penalty"] > 0.0
+    assert scalars["charts/value_max"][2000] > scalars["charts/value_min"][2000]  # bounds left [0, 0]
+
+
+def test_saved_model_loads_with_one_line(online_run):
+    policy = td7_sqt.load_actor(online_run["run_dir"] / "model.pt")
+    obs = torch.randn(4, 11)
+    action = policy.act(obs)
+    assert action.shape == (4, 3) and action.abs().max() <= 1.0
+    ckpt = torch.load(online_run["run_dir"] / "model.pt", weights_only=False)
+    assert {"encoder", "fixed_encoder", "fixed_encoder_target", "qf_target", "checkpoint",
+            "q_optimizer", "training_steps"} <= set(ckpt)  # fmt: skip
+    # The saved policy is the checkpoint, TD7's evaluated policy.
+    assert all(torch.equal(ckpt["policy"][k], v) for k, v in ckpt["checkpoint"].items())
+
+
+def test_online_run_without_checkpoints(in_tmp, capsys):
+    td7_sqt.main(["--total-timesteps", "1000", "--learning-starts", "300", "--t-switch", "500",
+                  "--eval-freq", "500", "--eval-episodes", "1", "--no-use-checkpoints", "--hidden-dim", "16",
+                  "--zs-dim", "16", "--batch-size", "16"])  # fmt: skip
+    (run_dir,) = Path("runs").iterdir()
+    scalars = read_scalars(run_dir)
+    assert "charts/checkpoint_return" not in scalars
+    assert math.isfinite(scalars["losses/qf_loss"][1000])
+    assert [int(r["step"]) for r in read_csv(run_dir / "evaluations.csv")] == [0, 500, 1000]
+
+
+def test_offline_run_on_d4rl_file(in_tmp, d4rl_hdf5):
+    args = td7_sqt.Args(offline=True, dataset=str(d4rl_hdf5), total_timesteps=300, eval_freq=150,
+                        eval_episodes=1, t_switch=150, **TINY)  # fmt: skip
+    result = td7_sqt.train(args)
+    config = json.loads((result["run_dir"] / "config.json").read_text())
+    assert config["algorithm"] == "TD7+BC+SQT"
+    assert config["args"]["use_checkpoints"] is False  # none offline
+    assert config["args"]["bc_alpha"] == 0.1 and config["args"]["normalize_states"] is False
+    assert config["args"]["env_id"] == "Hopper-v5" and config["sources"]["env_id"] == "D4RL file name"
+    rows = read_csv(result["run_dir"] / "evaluations.csv")
+    assert [int(r["step"]) for r in rows] == [0, 150, 300]
+    for r in rows:  # normalized with D4RL's Hopper reference returns
+        expected = 100 * (float(r["return_mean"]) + 20.272305) / (3234.3 + 20.272305)
+        assert float(r["normalized_score"]) == pytest.approx(expected, abs=1e-3)
+    assert math.isfinite(result["metrics"]["losses/actor_loss"])
+    assert result["metrics"]["losses/sqt_penalty"] > 0  # gradient step 299 >= t_switch 150
+
+
+def test_offline_run_on_minari_dataset(in_tmp, minari_id):
+    args = td7_sqt.Args(offline=True, dataset=minari_id, total_timesteps=200, eval_freq=100,
+                        eval_episodes=1, save_model=True, **TINY)  # fmt: skip
+    result = td7_sqt.train(args)
+    config = json.loads((result["run_dir"] / "config.json").read_text())
+    assert config["sources"]["env_id"] == "Minari dataset spec"
+    assert config["dataset"]["source"] == f"Minari dataset {minari_id}"
+    # The paper's TD7 Hopper values: alpha 0.01 (Table 6), t_switch 100,000 (the default) not reached.
+    assert (result["alpha"], result["t_switch"]) == (0.01, 100_000)
+    assert result["metrics"]["losses/sqt_penalty"] == 0.0
+    policy = td7_sqt.load_actor(result["run_dir"] / "model.pt")
+    assert torch.equal(policy.obs_mean, torch.zeros(11))  # TD7 offline: raw states
+
+
+def test_same_seed_gives_identical_evaluations(in_tmp):
+    args = dict(total_timesteps=900, learning_starts=300, t_switch=500, alpha=0.5, eval_freq=300,
+                eval_episodes=2, **TINY)  # fmt: skip
+    first = td7_sqt.train(td7_sqt.Args(**args))
+    second = td7_sqt.train(td7_sqt.Args(**args))
+    returns = [[r["return_mean"] for r in read_csv(res["run_dir"] / "evaluations.csv")] for res in (first, second)]
+    assert returns[0] == returns[1]
+    assert first["metrics"] == second["metrics"]
+    other = td7_sqt.train(td7_sqt.Args(**{**args, "seed": 2}))
+    assert other["metrics"] != first["metrics"]
+
+
+# --- bad input -------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def bad_datasets(tmp_path_factory):
+    eps = hopper_episodes(num_steps=200)
+    d = tmp_path_factory.mktemp("bad")
+    obs = np.concatenate([ep["observations"][:-1] for ep in eps])
+    nan_rewards = np.concatenate([ep["rewards"] for ep in eps])
+    nan_rewards[3] = np.nan
+    return {
+        "missing_key": write_d4rl_hdf5(d / "hopper_nokey.hdf5", eps, actions=None),
+        "lengths": write_d4rl_hdf5(d / "hopper_len.hdf5", eps, observations=obs[:-5]),
+        "nan": write_d4rl_hdf5(d / "hopper_nan.hdf5", eps, rewards=nan_rewards),
+        "good": write_d4rl_hdf5(d / "hopper_good.hdf5", eps),
+    }
+
+
+@pytest.mark.parametrize(
+    ("argv", "expected"),
+    [
+        (["--env-id", "NoSuchEnv-v0"], "unknown environment id 'NoSuchEnv-v0'"),
+        (["--env-id", "CartPole-v1"], "Discrete action space"),
+        (["--alpha", "-0.1"], "--alpha must be >= 0"),
+        (["--t-switch", "-5"], "--t-switch must be >= 0"),
+        (["--total-timesteps", "0"], "--total-timesteps must be >= 1"),
+        (["--target-update-rate", "0"], "--target-update-rate must be >= 1"),
+        (["--offline"], "--offline needs --dataset"),
+        (["--offline", "--dataset", "no/such/file.hdf5"], "does not exist"),
+        (["--offline", "--dataset", "nobody/nothing-v0"], "neither a file, a directory, nor a Minari dataset"),
+    ],
+)
+def test_bad_input(in_tmp, capsys, argv, expected):
+    assert_cli_error(td7_sqt.main, argv, capsys, expected)
+
+
+@pytest.mark.parametrize(
+    ("name", "extra", "expected"),
+    [
+        ("missing_key", [], "missing required key(s) ['actions']"),
+        ("lengths", [], "arrays have different lengths"),
+        ("nan", [], "'rewards' holds NaN or inf"),
+        ("good", ["--env-id", "Walker2d-v5"], "observation/action sizes 11/3 do not match Walker2d-v5's 17/6"),
+    ],
+)
+def test_bad_dataset(in_tmp, capsys, bad_datasets, name, extra, expected):
+    assert_cli_error(td7_sqt.main, ["--offline", "--dataset", str(bad_datasets[name]), *extra], capsys, expected)
+
+
+def test_bad_input_from_the_real_command_line(tmp_path):
+    proc = subprocess.run([sys.executable, str(ROOT / "td7_sqt.py"), "--alpha", "-1"], cwd=tmp_path,
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == "error: --alpha must be >= 0, got -1.0"
+    assert "Traceback" not in proc.stderr
+    assert not (tmp_path / "runs").exists()
