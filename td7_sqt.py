@@ -723,13 +723,16 @@ def train(args: Args) -> dict:
         pbar.set_postfix_str(f"eval {ev.return_mean:.1f}", refresh=False)
 
     def train_steps(n: int, alpha_t: float) -> None:
+        nonlocal trained_alpha
         for _ in range(n):
             metrics.update(agent.update(rb.sample(args.batch_size), alpha_t))
+        trained_alpha = alpha_t if n else trained_alpha
 
     rng = np.random.default_rng(args.seed)
     obs, _ = env.reset(seed=args.seed)
     env.action_space.seed(args.seed)
-    episode_return, episode_length, metrics, alpha_t = 0.0, 0, {}, 0.0
+    episode_return, episode_length, metrics = 0.0, 0, {}
+    trained_alpha = 0.0  # the alpha of the latest update, the one its logged metrics used
     # TD7 acts randomly until the first episode end after learning_starts, then trains.
     allow_train = args.offline
     pbar = tqdm(range(args.total_timesteps), desc=f"{ALGORITHM} {env_id}", dynamic_ncols=True,
@@ -778,7 +781,7 @@ def train(args: Args) -> dict:
                 sps = step / (time.time() - start_time)
                 writer.add_scalar("charts/SPS", sps, step)
                 if metrics:
-                    writer.add_scalar("charts/sqt_alpha", alpha_t, step)
+                    writer.add_scalar("charts/sqt_alpha", trained_alpha, step)
                     for key, value in metrics.items():
                         writer.add_scalar(key, value.item(), step)
             if step % args.eval_freq == 0 or step == args.total_timesteps:
