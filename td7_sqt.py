@@ -750,10 +750,10 @@ def train(args: Args) -> dict:
             else:
                 if allow_train:
                     action = explore(obs)
+                    env_action = action * action_scale + action_bias
                 else:
                     env_action = env.action_space.sample()
-                    action = ((env_action - action_bias) / action_scale).astype(np.float32)
-                env_action = action * action_scale + action_bias
+                    action = (env_action - action_bias) / action_scale
                 next_obs, reward, terminated, truncated, _ = env.step(env_action)
                 # A time limit is not a termination: bootstrap through it, from the true final state.
                 rb.add(obs, action, reward, next_obs, terminated)
