@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import copy
 import math
+import signal
 import sys
 import time
 from collections.abc import Sequence
@@ -815,10 +816,15 @@ def train(args: Args) -> dict:
 
 def main(argv: list[str] | None = None) -> None:
     args = tyro.cli(Args, args=argv)
+    # A kill (a cluster's preemption) unwinds like Ctrl-C, so `train`'s finally flushes and saves.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     try:
         train(args)
     except common.ConfigError as err:
         common.fail(err)
+    except KeyboardInterrupt:
+        print("interrupted: the outputs written so far are kept", file=sys.stderr)
+        raise SystemExit(130) from None
 
 
 if __name__ == "__main__":
