@@ -666,7 +666,7 @@ def train(args: Args) -> dict:
     resolved = {**asdict(args), "env_id": env_id, "alpha": alpha, "t_switch": t_switch,
                 "use_checkpoints": use_checkpoints}  # fmt: skip
     common.write_config(run_dir, {
-        "algorithm": f"{ALGORITHM}+BC+SQT" if args.offline else f"{ALGORITHM}+SQT",
+        "algorithm": ALGORITHM + ("+BC" if args.offline else "") + ("+SQT" if alpha > 0 else ""),
         "script": Path(__file__).name,
         "args": resolved,
         "sources": {**sources, "env_id": env_source},
