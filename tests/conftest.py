@@ -1,8 +1,11 @@
 """Fixtures every algorithm's tests share: tiny offline datasets the tests write themselves (no
-download is possible here), a scratch working directory, and the bad-input check."""
+download is possible here), malformed ones, a scratch working directory, the bad-input check,
+readers for a run's outputs, and the smoke run that several test files inspect."""
 
 from __future__ import annotations
 
+import csv
+import importlib
 import sys
 from pathlib import Path
 
@@ -15,6 +18,19 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 MINARI_ID = "sqttest/hopper/tiny-v0"
+SCRIPTS = ["td3_sqt", "td7_sqt", "maxmin_sqt", "redq_sqt"]
+
+# The issue's smoke run: 2,000 steps, learning from 500, t_switch 1,000, evaluations every 1,000.
+SMOKE = dict(total_timesteps=2000, learning_starts=500, t_switch=1000, eval_freq=1000, eval_episodes=2,
+             save_model=True)  # fmt: skip
+# Per script, what its smoke run sets on top: TD3 and TD7 a command-line alpha (MaxMin and REDQ
+# take the paper's); TD7 small networks, MaxMin and REDQ small batches and ensembles, to fit CI.
+SMOKE_OVERRIDES = {
+    "td3_sqt": dict(alpha=0.3),
+    "td7_sqt": dict(alpha=0.3, hidden_dim=32, zs_dim=32, batch_size=32),
+    "maxmin_sqt": dict(batch_size=32, utd_ratio=2),
+    "redq_sqt": dict(batch_size=32, num_q=5, utd_ratio=2),
+}
 
 
 def hopper_episodes(num_steps: int = 1500, max_len: int = 100, seed: int = 0) -> list[dict[str, np.ndarray]]:
@@ -60,6 +76,15 @@ def write_d4rl_hdf5(path: Path, episodes: list[dict[str, np.ndarray]], **replace
             if value is not None:
                 f[key] = value
     return path
+
+
+@pytest.fixture(scope="session", autouse=True)
+def one_torch_thread():
+    """One CPU thread, as every train() pins it (common.seed_everything): the unit tests then run
+    as fast, and as reproducibly, before the first run as after it."""
+    import torch
+
+    torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="session")
@@ -126,3 +151,69 @@ def assert_cli_error(main, argv: list[str], capsys, expected: str) -> None:
     assert expected in lines[0], err
     assert "Traceback" not in err
     assert not Path("runs").exists()
+
+
+def read_csv(path: Path) -> list[dict[str, str]]:
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def read_scalars(run_dir: Path) -> dict[str, dict[int, float]]:
+    """Every TensorBoard scalar of a run: tag -> {step: value}."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run_dir))
+    acc.Reload()
+    return {tag: {e.step: e.value for e in acc.Scalars(tag)} for tag in acc.Tags()["scalars"]}
+
+
+@pytest.fixture(scope="session")
+def smoke_run(tmp_path_factory):
+    """`smoke_run(name)`: the result of script `name`'s smoke run (SMOKE + SMOKE_OVERRIDES[name]),
+    trained once per session in its own directory, for test_contract.py and the algorithm files."""
+    results = {}
+
+    def run(name: str) -> dict:
+        if name not in results:
+            module = importlib.import_module(name)
+            with pytest.MonkeyPatch.context() as mp:
+                mp.chdir(tmp_path_factory.mktemp(f"smoke_{name}"))
+                results[name] = module.train(module.Args(**SMOKE, **SMOKE_OVERRIDES[name]))
+        return results[name]
+
+    return run
+
+
+# Malformed offline files (all named hopper_*, so the env is inferred as Hopper-v5), with extra
+# command-line arguments and the message each must give.
+BAD_DATASETS = {
+    "missing_actions": ([], "missing required key(s) ['actions']"),
+    "missing_rewards": ([], "missing required key(s) ['rewards']"),
+    "short_observations": ([], "arrays have different lengths"),
+    "short_rewards": ([], "arrays have different lengths"),
+    "nan_reward": ([], "'rewards' holds NaN or inf"),
+    "narrow_observations": ([], "observation/action sizes 5/3 do not match Hopper-v5's 11/3"),
+    "good": (["--env-id", "Walker2d-v5"], "observation/action sizes 11/3 do not match Walker2d-v5's 17/6"),
+}
+
+
+@pytest.fixture(scope="session")
+def bad_datasets(tmp_path_factory) -> dict[str, Path]:
+    """One file per BAD_DATASETS entry, from 200 random Hopper steps."""
+    eps = hopper_episodes(num_steps=200)
+    d = tmp_path_factory.mktemp("bad")
+    obs = np.concatenate([ep["observations"][:-1] for ep in eps])
+    rewards = np.concatenate([ep["rewards"] for ep in eps])
+    nan_rewards = rewards.copy()
+    nan_rewards[3] = np.nan
+    replace = {
+        "missing_actions": {"actions": None},
+        "missing_rewards": {"rewards": None},
+        "short_observations": {"observations": obs[:-5]},
+        "short_rewards": {"rewards": rewards[:-1]},
+        "nan_reward": {"rewards": nan_rewards},
+        "narrow_observations": {"observations": obs[:, :5]},
+        "good": {},
+    }
+    assert set(replace) == set(BAD_DATASETS)
+    return {name: write_d4rl_hdf5(d / f"hopper_{name}-v2.hdf5", eps, **kw) for name, kw in replace.items()}

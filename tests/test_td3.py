@@ -1,78 +1,19 @@
-"""td3_sqt.py: the SQT target against hand computations, the schedule, the paper's tables, offline
-data, the outputs of a run, determinism, a learning check, and every bad input."""
+"""td3_sqt.py: TD3's target with SQT against hand computations, the actor delay, the critic's
+init; and, with TD3 as the first script, common.py's paper tables, D4RL normalization and offline
+loaders; and a learning check. What every script promises is in test_contract.py."""
 
 from __future__ import annotations
 
-import csv
-import json
 import math
-import subprocess
-import sys
-from pathlib import Path
 
 import gymnasium as gym
 import h5py
 import numpy as np
 import pytest
 import torch
-from conftest import ROOT, assert_cli_error, hopper_episodes, write_d4rl_hdf5
 
 import common
 import td3_sqt
-
-
-def smoke_args(**overrides) -> td3_sqt.Args:
-    """The issue's smoke run: 2,000 steps, learning from 500, t_switch 1,000, two evaluations."""
-    base = dict(total_timesteps=2000, learning_starts=500, t_switch=1000, eval_freq=1000, eval_episodes=2)
-    return td3_sqt.Args(**{**base, **overrides})
-
-
-def read_csv(path: Path) -> list[dict[str, str]]:
-    with open(path) as f:
-        return list(csv.DictReader(f))
-
-
-def read_scalars(run_dir: Path) -> dict[str, dict[int, float]]:
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    acc = EventAccumulator(str(run_dir))
-    acc.Reload()
-    return {tag: {e.step: e.value for e in acc.Scalars(tag)} for tag in acc.Tags()["scalars"]}
-
-
-# --- sqt_penalty and the schedule ------------------------------------------------------------
-def test_sqt_penalty_two_critics():
-    # std over two values is |q1 - q2| / sqrt(2) (Bessel-corrected): samples give sqrt(2) and 0.
-    next_qs = torch.tensor([[[1.0], [2.0]], [[3.0], [2.0]]])  # (N=2, B=2, 1)
-    assert next_qs.shape == (2, 2, 1)
-    assert td3_sqt.sqt_penalty(next_qs, 0.5).item() == pytest.approx(0.5 * (math.sqrt(2) + 0) / 2)
-
-
-def test_sqt_penalty_three_critics():
-    # (1, 2, 3): std 1. (0, 0, 6): mean 2, var (4 + 4 + 16) / 2 = 12, std sqrt(12).
-    next_qs = torch.tensor([[[1.0], [0.0]], [[2.0], [0.0]], [[3.0], [6.0]]])  # (N=3, B=2, 1)
-    penalty = td3_sqt.sqt_penalty(next_qs, 2.0)
-    assert penalty.shape == ()
-    assert penalty.item() == pytest.approx(2.0 * (1.0 + math.sqrt(12)) / 2)
-
-
-def test_sqt_penalty_has_no_gradient():
-    next_qs = torch.randn(2, 8, 1, requires_grad=True)
-    assert not td3_sqt.sqt_penalty(next_qs, 1.0).requires_grad
-
-
-def test_sqt_coefficient_switch_and_ramp():
-    coef = td3_sqt.sqt_coefficient
-    assert coef(999, 0.5, 1000, 0) == 0.0
-    assert coef(1000, 0.5, 1000, 0) == 0.5
-    assert coef(10**6, 0.5, 1000, 0) == 0.5
-    # Ramp: 0 at t_switch, linear, alpha from t_switch + ramp_steps on.
-    assert coef(999, 0.5, 1000, 100) == 0.0
-    assert coef(1000, 0.5, 1000, 100) == 0.0
-    assert coef(1025, 0.5, 1000, 100) == pytest.approx(0.125)
-    assert coef(1050, 0.5, 1000, 100) == pytest.approx(0.25)
-    assert coef(1100, 0.5, 1000, 100) == 0.5
-    assert coef(5000, 0.5, 1000, 100) == 0.5
 
 
 # --- the target ------------------------------------------------------------------------------
@@ -88,22 +29,24 @@ def agent_and_batch():
     return agent, rewards, next_obs, dones
 
 
+def target_q_by_hand(agent: td3_sqt.TD3, next_obs: torch.Tensor) -> torch.Tensor:
+    """Both target critics at TD3's smoothed next action, written out independently: noise
+    0.2 * scale clipped to 0.5 * scale (scale = (high - low) / 2 = [1, 2.5]), then the bounds."""
+    scale = torch.tensor([1.0, 2.5])
+    noise = (torch.randn(len(next_obs), 2) * 0.2).clamp(-0.5, 0.5) * scale
+    with torch.no_grad():
+        a2 = (agent.actor_target(next_obs) + noise).clamp(torch.tensor([-1.0, -2.0]), torch.tensor([1.0, 3.0]))
+        return agent.qf_target(next_obs, a2)  # (2, B, 1)
+
+
 def test_target_below_t_switch_is_td3_exactly(agent_and_batch):
     agent, rewards, next_obs, dones = agent_and_batch
     alpha = td3_sqt.sqt_coefficient(step=499, alpha=0.7, t_switch=500, ramp_steps=0)
     torch.manual_seed(1)
     y, _ = agent.target(rewards, next_obs, dones, alpha)
-
-    # TD3's target written out independently: smoothing noise 0.2 * scale clipped to 0.5 * scale.
     torch.manual_seed(1)
-    scale = torch.tensor([1.0, 2.5])
-    eps = torch.randn(len(next_obs), 2)
-    noise = (eps * 0.2).clamp(-0.5, 0.5) * scale
-    with torch.no_grad():
-        a2 = (agent.actor_target(next_obs) + noise).clamp(torch.tensor([-1.0, -2.0]), torch.tensor([1.0, 3.0]))
-        q = agent.qf_target(next_obs, a2)
-        expected = rewards + (1 - dones) * 0.99 * torch.min(q[0], q[1])
-    assert torch.equal(y, expected)
+    q = target_q_by_hand(agent, next_obs)
+    assert torch.equal(y, rewards + (1 - dones) * 0.99 * torch.min(q[0], q[1]))
 
 
 def test_target_from_t_switch_subtracts_exactly_the_penalty(agent_and_batch):
@@ -117,11 +60,7 @@ def test_target_from_t_switch_subtracts_exactly_the_penalty(agent_and_batch):
     # One scalar for the whole batch, not multiplied by gamma or (1 - done): eq. 11.
     assert torch.equal(y1, y0 - 0.7 * std0)
     torch.manual_seed(2)
-    scale = torch.tensor([1.0, 2.5])
-    noise = (torch.randn(len(next_obs), 2) * 0.2).clamp(-0.5, 0.5) * scale
-    with torch.no_grad():
-        a2 = (agent.actor_target(next_obs) + noise).clamp(torch.tensor([-1.0, -2.0]), torch.tensor([1.0, 3.0]))
-        q = agent.qf_target(next_obs, a2)
+    q = target_q_by_hand(agent, next_obs)
     assert std0.item() == pytest.approx(((q[0] - q[1]).abs() / math.sqrt(2)).mean().item(), rel=1e-6)
 
 
@@ -250,103 +189,7 @@ def test_d4rl_ant_111_dims_match_ant_v5(tmp_path):
     np.testing.assert_allclose(data.observations, np.asarray(rows[:19]), rtol=1e-6)
 
 
-# --- whole runs ------------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def online_run(tmp_path_factory):
-    import os
-
-    cwd = os.getcwd()
-    os.chdir(tmp_path_factory.mktemp("online"))
-    try:
-        result = td3_sqt.train(smoke_args(save_model=True, alpha=0.3))
-    finally:
-        os.chdir(cwd)
-    return result
-
-
-def test_online_run_writes_every_output(online_run):
-    run_dir = online_run["run_dir"]
-    assert run_dir.parent.name == "runs" and run_dir.name.startswith("Hopper-v5__td3_sqt__1__")
-    config = json.loads((run_dir / "config.json").read_text())
-    assert config["algorithm"] == "TD3+SQT"
-    assert config["args"]["alpha"] == 0.3 and config["args"]["t_switch"] == 1000
-    assert config["sources"] == {"alpha": "command line", "t_switch": "command line", "env_id": "default"}
-    assert set(config["versions"]) >= {"python", "torch", "gymnasium", "mujoco"}
-    rows = read_csv(run_dir / "evaluations.csv")
-    assert list(rows[0]) == common.EVAL_COLUMNS
-    assert [int(r["step"]) for r in rows] == [0, 1000, 2000]
-    assert all(r["normalized_score"] == "" for r in rows)  # online: no D4RL score
-    for r in rows:
-        for key in ("return_mean", "return_std", "q_estimate", "mc_return", "wall_time_s"):
-            assert math.isfinite(float(r[key]))
-
-
-def test_online_run_logs_losses_and_penalty_switch(online_run):
-    scalars = read_scalars(online_run["run_dir"])
-    for key in ("charts/episodic_return", "charts/episodic_length", "charts/SPS", "losses/qf1_values",
-                "losses/qf2_values", "losses/qf_loss", "losses/actor_loss", "charts/eval_return",
-                "charts/q_bias", "losses/sqt_std", "losses/sqt_penalty"):  # fmt: skip
-        assert key in scalars, key
-        assert all(math.isfinite(v) for v in scalars[key].values()), key
-    # Logged at step 1000 from the update at env step 999 (< t_switch), at 2000 from step 1999.
-    assert scalars["losses/sqt_penalty"][1000] == 0.0
-    assert scalars["losses/sqt_std"][1000] > 0.0
-    assert scalars["losses/sqt_penalty"][2000] == pytest.approx(0.3 * scalars["losses/sqt_std"][2000], rel=1e-5)
-    assert scalars["losses/sqt_penalty"][2000] > 0.0
-    assert "charts/normalized_score" not in scalars
-
-
-def test_saved_model_loads_with_one_line(online_run):
-    actor = td3_sqt.load_actor(online_run["run_dir"] / "model.pt")
-    obs = torch.randn(4, 11)
-    action = actor.act(obs)
-    assert action.shape == (4, 3) and action.abs().max() <= 1.0
-    ckpt = torch.load(online_run["run_dir"] / "model.pt", weights_only=False)
-    assert {"qf", "qf_target", "actor_target", "actor_optimizer", "q_optimizer"} <= set(ckpt)
-
-
-def test_offline_run_on_d4rl_file(in_tmp, d4rl_hdf5):
-    args = td3_sqt.Args(offline=True, dataset=str(d4rl_hdf5), total_timesteps=300, eval_freq=150,
-                        eval_episodes=1, t_switch=150)  # fmt: skip
-    result = td3_sqt.train(args)
-    config = json.loads((result["run_dir"] / "config.json").read_text())
-    assert config["algorithm"] == "TD3+BC+SQT"
-    assert config["args"]["env_id"] == "Hopper-v5" and config["sources"]["env_id"] == "D4RL file name"
-    rows = read_csv(result["run_dir"] / "evaluations.csv")
-    assert [int(r["step"]) for r in rows] == [0, 150, 300]
-    for r in rows:  # normalized with D4RL's Hopper reference returns
-        expected = 100 * (float(r["return_mean"]) + 20.272305) / (3234.3 + 20.272305)
-        assert float(r["normalized_score"]) == pytest.approx(expected, abs=1e-3)
-    assert math.isfinite(result["metrics"]["losses/actor_loss"])
-    assert result["metrics"]["losses/sqt_penalty"] > 0  # gradient step 299 >= t_switch 150
-
-
-def test_offline_run_on_minari_dataset(in_tmp, minari_id):
-    args = td3_sqt.Args(offline=True, dataset=minari_id, total_timesteps=200, eval_freq=100,
-                        eval_episodes=1, save_model=True)  # fmt: skip
-    result = td3_sqt.train(args)
-    config = json.loads((result["run_dir"] / "config.json").read_text())
-    assert config["sources"]["env_id"] == "Minari dataset spec"
-    assert config["dataset"]["source"] == f"Minari dataset {minari_id}"
-    assert result["metrics"]["losses/sqt_penalty"] == 0.0  # paper t_switch 500,000 not reached
-    # The saved actor carries the dataset's state normalization.
-    actor = td3_sqt.load_actor(result["run_dir"] / "model.pt")
-    data = common.load_offline_dataset(minari_id)
-    np.testing.assert_allclose(actor.obs_mean.numpy(), data.observations.mean(0), rtol=1e-5, atol=1e-6)
-
-
-def test_same_seed_gives_identical_evaluations(in_tmp):
-    args = dict(total_timesteps=600, learning_starts=200, t_switch=400, alpha=0.5, eval_freq=300, eval_episodes=2,
-                batch_size=64)  # fmt: skip
-    first = td3_sqt.train(td3_sqt.Args(**args))
-    second = td3_sqt.train(td3_sqt.Args(**args))
-    returns = [[r["return_mean"] for r in read_csv(res["run_dir"] / "evaluations.csv")] for res in (first, second)]
-    assert returns[0] == returns[1]
-    assert first["metrics"] == second["metrics"]
-    other = td3_sqt.train(td3_sqt.Args(**{**args, "seed": 2}))
-    assert other["metrics"] != first["metrics"]
-
-
+# --- a learning check ----------------------------------------------------------------------
 def test_learning_check_pendulum(in_tmp):
     """TD3+SQT swings up and holds Pendulum-v1 within 10,000 steps. A random policy returns about
     -1,200 to -1,500 per episode, a solved one about -150 to -200; we ask for better than -400 at
@@ -359,57 +202,3 @@ def test_learning_check_pendulum(in_tmp):
     assert result["evaluations"][0]["return_mean"] < -1000
     assert result["metrics"]["losses/sqt_penalty"] > 0
     assert max(e["return_mean"] for e in result["evaluations"][-2:]) > -400
-
-
-# --- bad input -------------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def bad_datasets(tmp_path_factory):
-    eps = hopper_episodes(num_steps=200)
-    d = tmp_path_factory.mktemp("bad")
-    obs = np.concatenate([ep["observations"][:-1] for ep in eps])
-    nan_rewards = np.concatenate([ep["rewards"] for ep in eps])
-    nan_rewards[3] = np.nan
-    return {
-        "missing_key": write_d4rl_hdf5(d / "hopper_nokey.hdf5", eps, actions=None),
-        "lengths": write_d4rl_hdf5(d / "hopper_len.hdf5", eps, observations=obs[:-5]),
-        "nan": write_d4rl_hdf5(d / "hopper_nan.hdf5", eps, rewards=nan_rewards),
-        "good": write_d4rl_hdf5(d / "hopper_good.hdf5", eps),
-    }
-
-
-@pytest.mark.parametrize(
-    ("argv", "expected"),
-    [
-        (["--env-id", "NoSuchEnv-v0"], "unknown environment id 'NoSuchEnv-v0'"),
-        (["--env-id", "CartPole-v1"], "Discrete action space"),
-        (["--alpha", "-0.1"], "--alpha must be >= 0"),
-        (["--t-switch", "-5"], "--t-switch must be >= 0"),
-        (["--total-timesteps", "0"], "--total-timesteps must be >= 1"),
-        (["--offline"], "--offline needs --dataset"),
-        (["--offline", "--dataset", "no/such/file.hdf5"], "does not exist"),
-        (["--offline", "--dataset", "nobody/nothing-v0"], "neither a file, a directory, nor a Minari dataset"),
-    ],
-)
-def test_bad_input(in_tmp, capsys, argv, expected):
-    assert_cli_error(td3_sqt.main, argv, capsys, expected)
-
-
-@pytest.mark.parametrize(
-    ("name", "extra", "expected"),
-    [
-        ("missing_key", [], "missing required key(s) ['actions']"),
-        ("lengths", [], "arrays have different lengths"),
-        ("nan", [], "'rewards' holds NaN or inf"),
-        ("good", ["--env-id", "Walker2d-v5"], "observation/action sizes 11/3 do not match Walker2d-v5's 17/6"),
-    ],
-)
-def test_bad_dataset(in_tmp, capsys, bad_datasets, name, extra, expected):
-    assert_cli_error(td3_sqt.main, ["--offline", "--dataset", str(bad_datasets[name]), *extra], capsys, expected)
-
-
-def test_bad_input_from_the_real_command_line(tmp_path):
-    proc = subprocess.run([sys.executable, str(ROOT / "td3_sqt.py"), "--alpha", "-1"], cwd=tmp_path,
-                          capture_output=True, text=True, timeout=120)  # fmt: skip
-    assert proc.returncode == 2
-    assert proc.stderr.strip() == "error: --alpha must be >= 0, got -1.0"
-    assert not (tmp_path / "runs").exists()

@@ -1,45 +1,19 @@
 """td7_sqt.py: TD7's parts (AvgL1Norm, LAP loss, priorities and sampling, value clipping, the
-250-step copies, checkpoints) and the SQT target against hand computations, the outputs of online
-and offline runs, determinism, and every bad input."""
+250-step copies, checkpoints, PartsLinear) and its SQT target against hand computations, what only
+TD7's smoke run shows, a run without checkpoints, and the bad input only TD7 takes. What every
+script promises is in test_contract.py."""
 
 from __future__ import annotations
 
-import csv
-import json
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from conftest import ROOT, assert_cli_error, hopper_episodes, write_d4rl_hdf5
+from conftest import assert_cli_error, read_csv, read_scalars
 
-import common
 import td7_sqt
-
-# Small networks and batches where a test is about plumbing, not about TD7's published sizes.
-TINY = dict(hidden_dim=32, zs_dim=32, batch_size=32)
-
-
-def smoke_args(**overrides) -> td7_sqt.Args:
-    """The issue's smoke run: 2,000 steps, learning from 500, t_switch 1,000, evaluations every 1,000."""
-    base = dict(total_timesteps=2000, learning_starts=500, t_switch=1000, eval_freq=1000, eval_episodes=2, **TINY)
-    return td7_sqt.Args(**{**base, **overrides})
-
-
-def read_csv(path: Path) -> list[dict[str, str]]:
-    with open(path) as f:
-        return list(csv.DictReader(f))
-
-
-def read_scalars(run_dir: Path) -> dict[str, dict[int, float]]:
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    acc = EventAccumulator(str(run_dir))
-    acc.Reload()
-    return {tag: {e.step: e.value for e in acc.Scalars(tag)} for tag in acc.Tags()["scalars"]}
 
 
 def random_buffer(obs_dim: int = 5, act_dim: int = 2, size: int = 500, seed: int = 0) -> td7_sqt.LAPBuffer:
@@ -268,22 +242,7 @@ def test_checkpoint_saves_actor_and_fixed_encoder():
     assert not same(snapshot(agent.checkpoint.encoder), snapshot(agent.encoder))
 
 
-# --- SQT -------------------------------------------------------------------------------------
-def test_sqt_penalty_two_critics():
-    # std over two values is |q1 - q2| / sqrt(2) (Bessel-corrected): samples give sqrt(2) and 0.
-    next_qs = torch.tensor([[[1.0], [2.0]], [[3.0], [2.0]]])  # (N=2, B=2, 1)
-    assert td7_sqt.sqt_penalty(next_qs, 0.5).item() == pytest.approx(0.5 * (math.sqrt(2) + 0) / 2)
-
-
-def test_sqt_penalty_three_critics():
-    # (1, 2, 3): std 1. (0, 0, 6): mean 2, var (4 + 4 + 16) / 2 = 12, std sqrt(12).
-    next_qs = torch.tensor([[[1.0], [0.0]], [[2.0], [0.0]], [[3.0], [6.0]]])  # (N=3, B=2, 1)
-    penalty = td7_sqt.sqt_penalty(next_qs, 2.0)
-    assert penalty.shape == ()
-    assert penalty.item() == pytest.approx(2.0 * (1.0 + math.sqrt(12)) / 2)
-    assert not td7_sqt.sqt_penalty(torch.randn(2, 8, 1, requires_grad=True), 1.0).requires_grad
-
-
+# --- the SQT target --------------------------------------------------------------------------
 def td7_target_by_hand(agent: td7_sqt.TD7, rewards, next_obs, dones):
     """TD7's target (eq. 7) written out: fixed target encoder, smoothing noise 0.2 clipped to 0.5 in
     [-1, 1] space, min of the two target heads clipped to the value bounds."""
@@ -306,39 +265,33 @@ def agent_with_wide_bounds():
     return agent, rewards, next_obs, dones
 
 
+def target_and_hand(batch, step: int, seed: int):
+    """The agent's target at env `step` (alpha 0.7, t_switch 1000) and the hand-written TD7
+    target (no penalty) with the same smoothing noise."""
+    agent, rewards, next_obs, dones = batch
+    alpha = td7_sqt.sqt_coefficient(step=step, alpha=0.7, t_switch=1000, ramp_steps=0)
+    torch.manual_seed(seed)
+    y, std = agent.target(rewards, next_obs, dones, alpha)
+    torch.manual_seed(seed)
+    return (y, std, *td7_target_by_hand(agent, rewards, next_obs, dones))
+
+
 def test_target_below_t_switch_is_td7_exactly(agent_with_wide_bounds):
-    agent, rewards, next_obs, dones = agent_with_wide_bounds
-    alpha = td7_sqt.sqt_coefficient(step=999, alpha=0.7, t_switch=1000, ramp_steps=0)
-    torch.manual_seed(1)
-    y, _ = agent.target(rewards, next_obs, dones, alpha)
-    torch.manual_seed(1)
-    expected, q = td7_target_by_hand(agent, rewards, next_obs, dones)
+    y, _, expected, q = target_and_hand(agent_with_wide_bounds, step=999, seed=1)
     assert torch.equal(y, expected)
     qmin = torch.min(q[0], q[1])
     assert (qmin < -0.05).any() or (qmin > 0.05).any()  # the clip is exercised
 
 
 def test_target_from_t_switch_subtracts_exactly_the_penalty(agent_with_wide_bounds):
-    agent, rewards, next_obs, dones = agent_with_wide_bounds
-    alpha = td7_sqt.sqt_coefficient(step=1000, alpha=0.7, t_switch=1000, ramp_steps=0)
-    torch.manual_seed(2)
-    y1, std1 = agent.target(rewards, next_obs, dones, alpha)
-    torch.manual_seed(2)
-    base, q = td7_target_by_hand(agent, rewards, next_obs, dones)
+    y1, std1, base, q = target_and_hand(agent_with_wide_bounds, step=1000, seed=2)
     # One scalar for the batch, after the clip, not multiplied by gamma or (1 - done): eq. 11.
     assert torch.equal(y1, base - 0.7 * std1)
     assert std1.item() == pytest.approx(((q[0] - q[1]).abs() / math.sqrt(2)).mean().item(), rel=1e-5)
     assert std1.item() > 0
 
 
-def test_sqt_coefficient_switch_and_ramp():
-    coef = td7_sqt.sqt_coefficient
-    assert coef(999, 0.5, 1000, 0) == 0.0
-    assert coef(1000, 0.5, 1000, 0) == 0.5
-    assert coef(1050, 0.5, 1000, 100) == pytest.approx(0.25)
-    assert coef(1100, 0.5, 1000, 100) == 0.5
-
-
+# --- PartsLinear ---------------------------------------------------------------------------
 def test_parts_linear_equals_one_linear_on_the_concatenation():
     torch.manual_seed(0)
     layer = td7_sqt.PartsLinear((5, 3), 4)
@@ -355,65 +308,15 @@ def test_parts_linear_equals_one_linear_on_the_concatenation():
     assert max(p.abs().max().item() for p in heads.weights) <= 8**-0.5  # nn.Linear(8, 4)'s bound
 
 
-# --- whole runs ------------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def online_run(tmp_path_factory):
-    import os
-
-    cwd = os.getcwd()
-    os.chdir(tmp_path_factory.mktemp("online"))
-    try:
-        result = td7_sqt.train(smoke_args(save_model=True, alpha=0.3))
-    finally:
-        os.chdir(cwd)
-    return result
-
-
-def test_online_run_writes_every_output(online_run):
-    run_dir = online_run["run_dir"]
-    assert run_dir.parent.name == "runs" and run_dir.name.startswith("Hopper-v5__td7_sqt__1__")
-    config = json.loads((run_dir / "config.json").read_text())
-    assert config["algorithm"] == "TD7+SQT"
-    assert config["args"]["alpha"] == 0.3 and config["args"]["t_switch"] == 1000
-    assert config["args"]["use_checkpoints"] is True
-    assert config["sources"] == {"alpha": "command line", "t_switch": "command line", "env_id": "default"}
-    rows = read_csv(run_dir / "evaluations.csv")
-    assert list(rows[0]) == common.EVAL_COLUMNS
-    assert [int(r["step"]) for r in rows] == [0, 1000, 2000]
-    for r in rows:
-        for key in ("return_mean", "return_std", "q_estimate", "mc_return", "wall_time_s"):
-            assert math.isfinite(float(r[key]))
-    assert all(math.isfinite(v) for v in online_run["metrics"].values())
-
-
-def test_online_run_logs_losses_checkpoints_and_penalty_switch(online_run):
-    scalars = read_scalars(online_run["run_dir"])
-    for key in ("charts/episodic_return", "charts/episodic_length", "charts/SPS", "losses/qf1_values",
-                "losses/qf2_values", "losses/qf_loss", "losses/actor_loss", "losses/encoder_loss",
-                "charts/eval_return", "charts/q_bias", "losses/sqt_std", "losses/sqt_penalty",
-                "charts/sqt_alpha", "charts/checkpoint_return", "charts/value_min",
-                "charts/value_max"):  # fmt: skip
-        assert key in scalars, key
-        assert all(math.isfinite(v) for v in scalars[key].values()), key
-    # Logged at step 1000 from bursts before env step 1000 (< t_switch), at 2000 from later ones.
-    assert scalars["losses/sqt_penalty"][1000] == 0.0 and scalars["charts/sqt_alpha"][1000] == 0.0
-    assert scalars["losses/sqt_std"][1000] > 0.0
-    assert scalars["losses/sqt_penalty"][2000] == pytest.approx(0.3 * scalars["losses/sqt_std"][2000], rel=1e-5)
-    assert scalars["losses/sqt_penalty"][2000] > 0.0
-    assert online_run["metrics"]["losses/sqt_penalty"] > 0.0
-    assert scalars["charts/value_max"][2000] > scalars["charts/value_min"][2000]  # bounds left [0, 0]
-
-
-def test_saved_model_loads_with_one_line(online_run):
-    policy = td7_sqt.load_actor(online_run["run_dir"] / "model.pt")
-    obs = torch.randn(4, 11)
-    action = policy.act(obs)
-    assert action.shape == (4, 3) and action.abs().max() <= 1.0
-    ckpt = torch.load(online_run["run_dir"] / "model.pt", weights_only=False)
-    assert {"encoder", "fixed_encoder", "fixed_encoder_target", "qf_target", "checkpoint",
-            "q_optimizer", "training_steps"} <= set(ckpt)  # fmt: skip
+# --- runs ------------------------------------------------------------------------------------
+def test_smoke_run_evaluates_the_checkpoint_and_leaves_the_zero_bounds(smoke_run):
+    """What TD7's smoke run (test_contract.py checks its outputs) shows beyond the contract."""
+    run_dir = smoke_run("td7_sqt")["run_dir"]
+    ckpt = torch.load(run_dir / "model.pt", weights_only=False)
     # The saved policy is the checkpoint, TD7's evaluated policy.
     assert all(torch.equal(ckpt["policy"][k], v) for k, v in ckpt["checkpoint"].items())
+    scalars = read_scalars(run_dir)
+    assert scalars["charts/value_max"][2000] > scalars["charts/value_min"][2000]  # bounds left [0, 0]
 
 
 def test_online_run_without_checkpoints(in_tmp, capsys):
@@ -427,101 +330,6 @@ def test_online_run_without_checkpoints(in_tmp, capsys):
     assert [int(r["step"]) for r in read_csv(run_dir / "evaluations.csv")] == [0, 500, 1000]
 
 
-def test_offline_run_on_d4rl_file(in_tmp, d4rl_hdf5):
-    args = td7_sqt.Args(offline=True, dataset=str(d4rl_hdf5), total_timesteps=300, eval_freq=150,
-                        eval_episodes=1, t_switch=150, **TINY)  # fmt: skip
-    result = td7_sqt.train(args)
-    config = json.loads((result["run_dir"] / "config.json").read_text())
-    assert config["algorithm"] == "TD7+BC+SQT"
-    assert config["args"]["use_checkpoints"] is False  # none offline
-    assert config["args"]["bc_alpha"] == 0.1 and config["args"]["normalize_states"] is False
-    assert config["args"]["env_id"] == "Hopper-v5" and config["sources"]["env_id"] == "D4RL file name"
-    rows = read_csv(result["run_dir"] / "evaluations.csv")
-    assert [int(r["step"]) for r in rows] == [0, 150, 300]
-    for r in rows:  # normalized with D4RL's Hopper reference returns
-        expected = 100 * (float(r["return_mean"]) + 20.272305) / (3234.3 + 20.272305)
-        assert float(r["normalized_score"]) == pytest.approx(expected, abs=1e-3)
-    assert math.isfinite(result["metrics"]["losses/actor_loss"])
-    assert result["metrics"]["losses/sqt_penalty"] > 0  # gradient step 299 >= t_switch 150
-
-
-def test_offline_run_on_minari_dataset(in_tmp, minari_id):
-    args = td7_sqt.Args(offline=True, dataset=minari_id, total_timesteps=200, eval_freq=100,
-                        eval_episodes=1, save_model=True, **TINY)  # fmt: skip
-    result = td7_sqt.train(args)
-    config = json.loads((result["run_dir"] / "config.json").read_text())
-    assert config["sources"]["env_id"] == "Minari dataset spec"
-    assert config["dataset"]["source"] == f"Minari dataset {minari_id}"
-    # The paper's TD7 Hopper values: alpha 0.01 (Table 6), t_switch 100,000 (the default) not reached.
-    assert (result["alpha"], result["t_switch"]) == (0.01, 100_000)
-    assert result["metrics"]["losses/sqt_penalty"] == 0.0
-    policy = td7_sqt.load_actor(result["run_dir"] / "model.pt")
-    assert torch.equal(policy.obs_mean, torch.zeros(11))  # TD7 offline: raw states
-
-
-def test_same_seed_gives_identical_evaluations(in_tmp):
-    args = dict(total_timesteps=900, learning_starts=300, t_switch=500, alpha=0.5, eval_freq=300,
-                eval_episodes=2, **TINY)  # fmt: skip
-    first = td7_sqt.train(td7_sqt.Args(**args))
-    second = td7_sqt.train(td7_sqt.Args(**args))
-    returns = [[r["return_mean"] for r in read_csv(res["run_dir"] / "evaluations.csv")] for res in (first, second)]
-    assert returns[0] == returns[1]
-    assert first["metrics"] == second["metrics"]
-    other = td7_sqt.train(td7_sqt.Args(**{**args, "seed": 2}))
-    assert other["metrics"] != first["metrics"]
-
-
-# --- bad input -------------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def bad_datasets(tmp_path_factory):
-    eps = hopper_episodes(num_steps=200)
-    d = tmp_path_factory.mktemp("bad")
-    obs = np.concatenate([ep["observations"][:-1] for ep in eps])
-    nan_rewards = np.concatenate([ep["rewards"] for ep in eps])
-    nan_rewards[3] = np.nan
-    return {
-        "missing_key": write_d4rl_hdf5(d / "hopper_nokey.hdf5", eps, actions=None),
-        "lengths": write_d4rl_hdf5(d / "hopper_len.hdf5", eps, observations=obs[:-5]),
-        "nan": write_d4rl_hdf5(d / "hopper_nan.hdf5", eps, rewards=nan_rewards),
-        "good": write_d4rl_hdf5(d / "hopper_good.hdf5", eps),
-    }
-
-
-@pytest.mark.parametrize(
-    ("argv", "expected"),
-    [
-        (["--env-id", "NoSuchEnv-v0"], "unknown environment id 'NoSuchEnv-v0'"),
-        (["--env-id", "CartPole-v1"], "Discrete action space"),
-        (["--alpha", "-0.1"], "--alpha must be >= 0"),
-        (["--t-switch", "-5"], "--t-switch must be >= 0"),
-        (["--total-timesteps", "0"], "--total-timesteps must be >= 1"),
-        (["--target-update-rate", "0"], "--target-update-rate must be >= 1"),
-        (["--offline"], "--offline needs --dataset"),
-        (["--offline", "--dataset", "no/such/file.hdf5"], "does not exist"),
-        (["--offline", "--dataset", "nobody/nothing-v0"], "neither a file, a directory, nor a Minari dataset"),
-    ],
-)
-def test_bad_input(in_tmp, capsys, argv, expected):
-    assert_cli_error(td7_sqt.main, argv, capsys, expected)
-
-
-@pytest.mark.parametrize(
-    ("name", "extra", "expected"),
-    [
-        ("missing_key", [], "missing required key(s) ['actions']"),
-        ("lengths", [], "arrays have different lengths"),
-        ("nan", [], "'rewards' holds NaN or inf"),
-        ("good", ["--env-id", "Walker2d-v5"], "observation/action sizes 11/3 do not match Walker2d-v5's 17/6"),
-    ],
-)
-def test_bad_dataset(in_tmp, capsys, bad_datasets, name, extra, expected):
-    assert_cli_error(td7_sqt.main, ["--offline", "--dataset", str(bad_datasets[name]), *extra], capsys, expected)
-
-
-def test_bad_input_from_the_real_command_line(tmp_path):
-    proc = subprocess.run([sys.executable, str(ROOT / "td7_sqt.py"), "--alpha", "-1"], cwd=tmp_path,
-                          capture_output=True, text=True, timeout=120)  # fmt: skip
-    assert proc.returncode == 2
-    assert proc.stderr.strip() == "error: --alpha must be >= 0, got -1.0"
-    assert "Traceback" not in proc.stderr
-    assert not (tmp_path / "runs").exists()
+# --- bad input only TD7 takes ----------------------------------------------------------------
+def test_bad_target_update_rate(in_tmp, capsys):
+    assert_cli_error(td7_sqt.main, ["--target-update-rate", "0"], capsys, "--target-update-rate must be >= 1, got 0")

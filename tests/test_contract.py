@@ -1,0 +1,319 @@
+"""What every script promises, checked on all four: SQT's penalty and schedule, the outputs of an
+online smoke run and of offline runs on D4RL and Minari data, the one-line actor loader,
+determinism, and every bad input (in-process and from a real command line).
+
+Where the scripts legitimately differ, the difference is a field of SCRIPTS, not a branch."""
+
+from __future__ import annotations
+
+import importlib
+import json
+import math
+import subprocess
+import sys
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+import torch
+from conftest import BAD_DATASETS, ROOT, SMOKE, SMOKE_OVERRIDES, assert_cli_error, read_csv, read_scalars
+
+import common
+
+SAC_KEYS = ("losses/ent_coef", "losses/ent_coef_loss", "losses/q_ensemble_mean", "losses/q_ensemble_std")
+TINY_TD7 = dict(hidden_dim=32, zs_dim=32, batch_size=32)
+
+
+@dataclass(frozen=True)
+class Script:
+    name: str
+    algorithm: str
+    # The smoke run (conftest.SMOKE + SMOKE_OVERRIDES): its alpha and where that came from, the
+    # other sources and config args it records, the TensorBoard keys only it logs, whether its
+    # online evaluations carry a D4RL normalized score, and what its model.pt holds.
+    smoke_alpha: float
+    alpha_source: str
+    ckpt_keys: frozenset[str]
+    extra_sources: dict = field(default_factory=dict)
+    config_args: dict = field(default_factory=dict)
+    extra_keys: tuple[str, ...] = ()
+    online_score: bool = True
+    ckpt_values: dict = field(default_factory=dict)
+    # Offline runs: the small sizes they use, the config args they record, whether the saved actor
+    # carries the dataset's state mean (else raw states: mean 0), and the paper's (alpha, t_switch)
+    # for Hopper that a run without --alpha/--t-switch resolves.
+    small: dict = field(default_factory=dict)
+    offline_config_args: dict = field(default_factory=dict)
+    offline_normalizes: bool = True
+    paper_hopper: tuple[float, int] = (0.01, 500_000)
+    # The determinism runs (each script's own, sized to its speed).
+    determinism: dict = field(default_factory=dict)
+
+
+SCRIPTS = {
+    s.name: s
+    for s in [
+        Script(
+            "td3_sqt", "TD3", smoke_alpha=0.3, alpha_source="command line",
+            # TD3 leaves D4RL scores to offline runs.
+            online_score=False,
+            ckpt_keys=frozenset({"qf", "qf_target", "actor_target", "actor_optimizer", "q_optimizer"}),
+            ckpt_values={"num_updates": 1500},  # one update per env step 500..1999
+            determinism=dict(total_timesteps=600, learning_starts=200, t_switch=400, alpha=0.5, eval_freq=300,
+                             eval_episodes=2, batch_size=64),
+        ),
+        Script(
+            "td7_sqt", "TD7", smoke_alpha=0.3, alpha_source="command line",
+            config_args={"use_checkpoints": True},
+            extra_keys=("losses/encoder_loss", "charts/checkpoint_return", "charts/value_min", "charts/value_max"),
+            ckpt_keys=frozenset({"encoder", "fixed_encoder", "fixed_encoder_target", "qf_target", "checkpoint",
+                                 "q_optimizer", "training_steps"}),
+            small=TINY_TD7,
+            # TD7's authors: no checkpoints offline, their lambda 0.1, raw states.
+            offline_config_args={"use_checkpoints": False, "bc_alpha": 0.1, "normalize_states": False},
+            offline_normalizes=False,
+            paper_hopper=(0.01, 100_000),
+            determinism=dict(total_timesteps=900, learning_starts=300, t_switch=500, alpha=0.5, eval_freq=300,
+                             eval_episodes=2, **TINY_TD7),
+        ),
+        Script(
+            "maxmin_sqt", "MaxMin", smoke_alpha=0.01, alpha_source="paper Table 6 (MaxMin, Hopper)",
+            extra_sources={"target_entropy": "REDQ's table"},
+            config_args={"target_entropy": -1.0},  # REDQ's table, Hopper
+            extra_keys=SAC_KEYS,
+            ckpt_keys=frozenset({"qf", "qf_target", "log_ent_coef", "q_optimizer", "num_updates"}),
+            ckpt_values={"num_updates": 1500 * 2},  # steps 500..1999, utd_ratio 2
+            small=dict(batch_size=32),
+            determinism=dict(total_timesteps=400, learning_starts=200, eval_freq=200, eval_episodes=1,
+                             batch_size=16, t_switch=300),
+        ),
+        Script(
+            "redq_sqt", "REDQ", smoke_alpha=0.01, alpha_source="paper Table 6 (REDQ, Hopper)",
+            extra_sources={"target_entropy": "REDQ's table"},
+            config_args={"target_entropy": -1.0},
+            extra_keys=SAC_KEYS,
+            ckpt_keys=frozenset({"qf", "qf_target", "log_ent_coef", "q_optimizer", "num_updates"}),
+            ckpt_values={"num_updates": 1500 * 2},
+            small=dict(batch_size=32, num_q=5, utd_ratio=2),
+            determinism=dict(total_timesteps=400, learning_starts=200, eval_freq=200, eval_episodes=1,
+                             batch_size=16, num_q=4, utd_ratio=2, t_switch=300),
+        ),
+    ]
+}  # fmt: skip
+assert list(SCRIPTS) == list(SMOKE_OVERRIDES)
+
+
+@pytest.fixture(params=list(SCRIPTS), scope="module")
+def script(request) -> Script:
+    return SCRIPTS[request.param]
+
+
+@pytest.fixture(scope="module")
+def algo(script):
+    return importlib.import_module(script.name)
+
+
+def hopper_score(episode_return: float) -> float:
+    """D4RL's normalization with Hopper's reference returns (random -20.272305, expert 3234.3)."""
+    return 100 * (episode_return + 20.272305) / (3234.3 + 20.272305)
+
+
+# --- sqt_penalty and the schedule ------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("next_qs", "alpha", "expected"),
+    [
+        # N = 2: the Bessel-corrected std of two values is |q1 - q2| / sqrt(2): sqrt(2) and 0 here,
+        (torch.tensor([[[1.0], [2.0]], [[3.0], [2.0]]]), 0.5, 0.5 * (math.sqrt(2) + 0) / 2),
+        # and 3 / sqrt(2) and 0 here.
+        (torch.tensor([[[1.0], [2.0]], [[4.0], [2.0]]]), 2.0, 2.0 * (3 / math.sqrt(2) + 0) / 2),
+        # N = 3: std(1, 2, 3) = 1; (0, 0, 6): mean 2, var (4 + 4 + 16) / 2 = 12, std sqrt(12).
+        (torch.tensor([[[1.0], [0.0]], [[2.0], [0.0]], [[3.0], [6.0]]]), 2.0, 2.0 * (1.0 + math.sqrt(12)) / 2),
+        (torch.tensor([[[1.0], [0.0]], [[2.0], [0.0]], [[3.0], [6.0]]]), 0.5, 0.5 * (1.0 + math.sqrt(12)) / 2),
+    ],
+)
+def test_sqt_penalty_hand_values(algo, next_qs, alpha, expected):
+    penalty = algo.sqt_penalty(next_qs, alpha)
+    assert penalty.shape == ()
+    assert penalty.item() == pytest.approx(expected, rel=1e-6)
+
+
+def test_sqt_penalty_has_no_gradient(algo):
+    assert not algo.sqt_penalty(torch.randn(2, 8, 1, requires_grad=True), 1.0).requires_grad
+    qs = torch.tensor([[[1.0], [0.0]], [[2.0], [0.0]], [[3.0], [6.0]]], requires_grad=True)
+    assert not algo.sqt_penalty(qs, 0.5).requires_grad
+
+
+# (step, alpha, t_switch, ramp_steps) -> coefficient
+COEFFICIENTS = [
+    ((999, 0.5, 1000, 0), 0.0),
+    ((1000, 0.5, 1000, 0), 0.5),
+    ((10**6, 0.5, 1000, 0), 0.5),
+    # Ramp: 0 at t_switch, linear, alpha from t_switch + ramp_steps on.
+    ((999, 0.5, 1000, 100), 0.0),
+    ((1000, 0.5, 1000, 100), 0.0),
+    ((1025, 0.5, 1000, 100), 0.125),
+    ((1050, 0.5, 1000, 100), 0.25),
+    ((1100, 0.5, 1000, 100), 0.5),
+    ((5000, 0.5, 1000, 100), 0.5),
+    ((100, 0.5, 100, 10), 0.0),
+    ((105, 0.5, 100, 10), 0.25),
+    ((150, 0.5, 100, 10), 0.5),
+]
+
+
+def test_sqt_coefficient_switch_and_ramp(algo):
+    for call, expected in COEFFICIENTS:
+        # abs=0: the zeros must be exactly 0 (before the switch SQT is off, not nearly off).
+        assert algo.sqt_coefficient(*call) == pytest.approx(expected, abs=0), call
+
+
+# --- the online smoke run --------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def online_run(script, smoke_run) -> dict:
+    return smoke_run(script.name)
+
+
+def test_online_run_writes_every_output(script, online_run):
+    run_dir = online_run["run_dir"]
+    assert run_dir.parent.name == "runs" and run_dir.name.startswith(f"Hopper-v5__{script.name}__1__")
+    assert {"config.json", "evaluations.csv", "model.pt"} <= {p.name for p in run_dir.iterdir()}
+    assert any(p.name.startswith("events.out.tfevents") for p in run_dir.iterdir())
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["algorithm"] == f"{script.algorithm}+SQT"
+    assert config["args"]["alpha"] == script.smoke_alpha and config["args"]["t_switch"] == SMOKE["t_switch"]
+    assert {k: config["args"][k] for k in script.config_args} == script.config_args
+    assert config["sources"] == {"alpha": script.alpha_source, "t_switch": "command line", "env_id": "default",
+                                 **script.extra_sources}  # fmt: skip
+    assert set(config["versions"]) >= {"python", "torch", "gymnasium", "mujoco"}
+    rows = read_csv(run_dir / "evaluations.csv")
+    assert list(rows[0]) == common.EVAL_COLUMNS
+    assert [int(r["step"]) for r in rows] == [0, 1000, 2000]
+    assert len(online_run["evaluations"]) == 3
+    for r in rows:
+        for key in ("return_mean", "return_std", "q_estimate", "mc_return", "wall_time_s"):
+            assert math.isfinite(float(r[key]))
+        if script.online_score:
+            assert float(r["normalized_score"]) == pytest.approx(hopper_score(float(r["return_mean"])), abs=1e-3)
+        else:
+            assert r["normalized_score"] == ""
+    assert all(math.isfinite(v) for v in online_run["metrics"].values())
+    assert online_run["train_sps"] > 0
+
+
+def test_online_run_logs_losses_and_penalty_switch(script, online_run):
+    scalars = read_scalars(online_run["run_dir"])
+    keys = ("charts/episodic_return", "charts/episodic_length", "charts/SPS", "charts/eval_return", "charts/q_bias",
+            "charts/sqt_alpha", "losses/qf1_values", "losses/qf2_values", "losses/qf_loss", "losses/actor_loss",
+            "losses/sqt_std", "losses/sqt_penalty", *script.extra_keys)  # fmt: skip
+    for key in keys:
+        assert key in scalars, key
+    assert ("charts/normalized_score" in scalars) == script.online_score
+    for key, values in scalars.items():
+        assert all(math.isfinite(v) for v in values.values()), key
+    # Logged at step 1000 from updates before env step 1000 (< t_switch), at 2000 from later ones.
+    alpha = script.smoke_alpha
+    assert scalars["losses/sqt_penalty"][1000] == 0.0 and scalars["charts/sqt_alpha"][1000] == 0.0
+    assert scalars["losses/sqt_std"][1000] > 0.0
+    assert scalars["charts/sqt_alpha"][2000] == pytest.approx(alpha)
+    assert scalars["losses/sqt_penalty"][2000] == pytest.approx(alpha * scalars["losses/sqt_std"][2000], rel=1e-5)
+    assert scalars["losses/sqt_penalty"][2000] > 0.0
+    assert online_run["metrics"]["losses/sqt_penalty"] > 0.0
+
+
+def test_saved_model_loads_with_one_line(script, algo, online_run):
+    actor = algo.load_actor(online_run["run_dir"] / "model.pt")
+    action = actor.act(torch.randn(4, 11))
+    assert action.shape == (4, 3) and action.abs().max() <= 1.0
+    ckpt = torch.load(online_run["run_dir"] / "model.pt", weights_only=False)
+    assert script.ckpt_keys <= set(ckpt)
+    assert {k: ckpt[k] for k in script.ckpt_values} == script.ckpt_values
+
+
+# --- offline runs ----------------------------------------------------------------------------
+def offline_run(script, algo, dataset: str, **overrides) -> dict:
+    args = algo.Args(offline=True, dataset=dataset, total_timesteps=200, eval_freq=100, eval_episodes=1,
+                     save_model=True, **script.small, **overrides)  # fmt: skip
+    return algo.train(args)
+
+
+def assert_offline_outputs(script, algo, result, dataset: str, env_source: str, data_source: str) -> None:
+    config = json.loads((result["run_dir"] / "config.json").read_text())
+    assert config["algorithm"] == f"{script.algorithm}+BC+SQT"
+    assert config["args"]["env_id"] == "Hopper-v5" and config["sources"]["env_id"] == env_source
+    assert config["dataset"]["source"] == data_source
+    assert {k: config["args"][k] for k in script.offline_config_args} == script.offline_config_args
+    rows = read_csv(result["run_dir"] / "evaluations.csv")
+    assert [int(r["step"]) for r in rows] == [0, 100, 200]
+    for r in rows:  # normalized with D4RL's Hopper reference returns
+        assert float(r["normalized_score"]) == pytest.approx(hopper_score(float(r["return_mean"])), abs=1e-3)
+    assert all(math.isfinite(v) for v in result["metrics"].values())
+    assert "losses/actor_loss" in result["metrics"]
+    # The saved actor carries the state normalization the run trained with.
+    actor = algo.load_actor(result["run_dir"] / "model.pt")
+    data = common.load_offline_dataset(dataset)
+    expected_mean = data.observations.mean(0) if script.offline_normalizes else np.zeros(11)
+    np.testing.assert_allclose(actor.obs_mean.numpy(), expected_mean, rtol=1e-5, atol=1e-6)
+
+
+def test_offline_run_on_d4rl_file(script, algo, in_tmp, d4rl_hdf5):
+    result = offline_run(script, algo, str(d4rl_hdf5), t_switch=100)
+    assert_offline_outputs(script, algo, result, str(d4rl_hdf5), "D4RL file name", f"D4RL HDF5 file {d4rl_hdf5}")
+    assert result["metrics"]["losses/sqt_penalty"] > 0  # gradient step 199 >= t_switch 100
+
+
+def test_offline_run_on_minari_dataset(script, algo, in_tmp, minari_id):
+    result = offline_run(script, algo, minari_id)
+    assert_offline_outputs(script, algo, result, minari_id, "Minari dataset spec", f"Minari dataset {minari_id}")
+    # The paper's Hopper values (Tables 5 and 6); its t_switch is not reached in 200 steps.
+    assert (result["alpha"], result["t_switch"]) == script.paper_hopper
+    assert result["metrics"]["losses/sqt_penalty"] == 0.0
+
+
+# --- determinism -----------------------------------------------------------------------------
+def test_same_seed_gives_identical_evaluations(script, algo, in_tmp):
+    first = algo.train(algo.Args(**script.determinism))
+    second = algo.train(algo.Args(**script.determinism))
+    returns = [[r["return_mean"] for r in read_csv(res["run_dir"] / "evaluations.csv")] for res in (first, second)]
+    # One evaluation at step 0 and one every eval_freq steps.
+    assert len(returns[0]) == script.determinism["total_timesteps"] // script.determinism["eval_freq"] + 1
+    assert returns[0] == returns[1]
+    assert first["metrics"] == second["metrics"]
+    other = algo.train(algo.Args(**{**script.determinism, "seed": 2}))
+    assert other["metrics"] != first["metrics"]
+
+
+# --- bad input -------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("argv", "expected"),
+    [
+        (["--env-id", "NoSuchEnv-v0"], "unknown environment id 'NoSuchEnv-v0'"),
+        (["--env-id", "CartPole-v1"], "Discrete action space"),
+        (["--alpha", "-0.1"], "--alpha must be >= 0, got -0.1"),
+        (["--alpha", "-1"], "--alpha must be >= 0, got -1.0"),
+        (["--alpha", "nan"], "--alpha must be >= 0, got nan"),
+        (["--t-switch", "-5"], "--t-switch must be >= 0, got -5"),
+        (["--total-timesteps", "0"], "--total-timesteps must be >= 1, got 0"),
+        (["--offline"], "--offline needs --dataset"),
+        (["--dataset", "x.hdf5"], "--dataset is only used with --offline"),
+        (["--offline", "--dataset", "no/such/file.hdf5"], "does not exist"),
+        (["--offline", "--dataset", "missing_medium-v2.hdf5"], "does not exist"),
+        (["--offline", "--dataset", "nobody/nothing-v0"], "neither a file, a directory, nor a Minari dataset"),
+    ],
+)
+def test_bad_input(algo, in_tmp, capsys, argv, expected):
+    assert_cli_error(algo.main, argv, capsys, expected)
+
+
+@pytest.mark.parametrize("name", list(BAD_DATASETS))
+def test_bad_dataset(algo, in_tmp, capsys, bad_datasets, name):
+    extra, expected = BAD_DATASETS[name]
+    assert_cli_error(algo.main, ["--offline", "--dataset", str(bad_datasets[name]), *extra], capsys, expected)
+
+
+def test_bad_input_from_the_real_command_line(script, tmp_path):
+    proc = subprocess.run([sys.executable, str(ROOT / f"{script.name}.py"), "--alpha", "-1"], cwd=tmp_path,
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == ["error: --alpha must be >= 0, got -1.0"]
+    assert "Traceback" not in proc.stderr
+    assert not (tmp_path / "runs").exists()

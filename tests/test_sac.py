@@ -1,0 +1,305 @@
+"""maxmin_sqt.py and redq_sqt.py, the two SAC-based scripts: the batched critic ensemble, the
+tanh-Gaussian actor, entropy tuning, the offline BC term, utd_ratio updates and the target around
+t_switch, on both; then MaxMin's target (min over all critics) and REDQ's (min over a random
+subset), and the bad input only these scripts take. What every script promises is in
+test_contract.py."""
+
+from __future__ import annotations
+
+import importlib
+import math
+
+import pytest
+import torch
+import torch.nn as nn
+from conftest import assert_cli_error
+
+import maxmin_sqt
+import redq_sqt
+
+OBS_DIM, ACT_DIM = 11, 3  # Hopper-v5
+# The ensemble size make_agent uses unless told: MaxMin's 3, and 5 of REDQ's 10 (fast, still > num_min).
+DEFAULT_NUM_Q = {"maxmin_sqt": 3, "redq_sqt": 5}
+
+
+@pytest.fixture(params=list(DEFAULT_NUM_Q), scope="module")
+def algo(request):
+    return importlib.import_module(request.param)
+
+
+def make_agent(algo, num_q: int | None = None, target_entropy: float = -1.0, **kwargs):
+    """The script's agent (maxmin_sqt.MaxMin or redq_sqt.REDQ) for Hopper's sizes, seeded."""
+    torch.manual_seed(0)
+    args = algo.Args(num_q=num_q or DEFAULT_NUM_Q[algo.__name__], **kwargs)
+    agent_class = getattr(algo, algo.ALGORITHM)
+    return agent_class(OBS_DIM, ACT_DIM, -1.0, 1.0, args, torch.device("cpu"), target_entropy)
+
+
+def make_batch(n: int = 32, seed: int = 1) -> tuple[torch.Tensor, ...]:
+    g = torch.Generator().manual_seed(seed)
+    return (
+        torch.randn(n, OBS_DIM, generator=g),
+        torch.rand(n, ACT_DIM, generator=g) * 2 - 1,
+        torch.randn(n, 1, generator=g),
+        torch.randn(n, OBS_DIM, generator=g),
+        (torch.rand(n, 1, generator=g) < 0.25).float(),
+    )
+
+
+def member_mlp(critic, i: int) -> nn.Sequential:
+    """Critic member `i` as an ordinary nn.Linear/ReLU stack with the same weights."""
+    layers: list[nn.Module] = []
+    for layer in critic.layers:
+        linear = nn.Linear(layer.weight.shape[1], layer.weight.shape[2])
+        with torch.no_grad():
+            linear.weight.copy_(layer.weight[i].T)
+            linear.bias.copy_(layer.bias[i, 0])
+        layers += [linear, nn.ReLU()]
+    return nn.Sequential(*layers[:-1])
+
+
+def hand_target(agent, rewards, next_obs, dones, subset, alpha, seed):
+    """The target written out: a' ~ pi(s') from `seed`, each critic as its own MLP in float64, the
+    min over `subset`, the entropy term, and SQT's std over all N critics."""
+    torch.manual_seed(seed)
+    with torch.no_grad():
+        next_actions, next_log_pi, _ = agent.actor.sample(next_obs)
+        x = torch.cat([next_obs, next_actions], dim=-1).double()
+        qs = torch.stack([member_mlp(agent.qf_target, i).double()(x) for i in range(agent.args.num_q)])
+    min_q = qs[int(subset[0])]
+    for i in subset[1:]:
+        min_q = torch.minimum(min_q, qs[int(i)])
+    n = agent.args.num_q
+    hand_std = (((qs - qs.mean(dim=0)) ** 2).sum(dim=0) / (n - 1)).sqrt().mean()  # over all N
+    y = rewards + 0.99 * (1 - dones) * (min_q - agent.ent_coef * next_log_pi) - alpha * hand_std
+    return y, hand_std, min_q, qs
+
+
+# --- the batched critic ensemble -------------------------------------------------------------
+@pytest.mark.parametrize("num_q", [3, 10])
+def test_ensemble_equals_separate_mlps(algo, num_q):
+    torch.manual_seed(0)
+    critic = algo.Critic(OBS_DIM, ACT_DIM, num_q=num_q)
+    mlps = [member_mlp(critic, i) for i in range(num_q)]
+    obs, actions, *_ = make_batch()
+    target = torch.randn(len(obs), 1)
+
+    qs = critic(obs, actions)
+    assert qs.shape == (num_q, len(obs), 1)
+    ((qs - target) ** 2).mean(dim=(1, 2)).sum().backward()
+    for i, mlp in enumerate(mlps):
+        q = mlp(torch.cat([obs, actions], dim=-1))
+        torch.testing.assert_close(qs[i], q, rtol=1e-5, atol=1e-5)
+        ((q - target) ** 2).mean().backward()
+        for layer, linear in zip(critic.layers, mlp[::2], strict=True):
+            torch.testing.assert_close(layer.weight.grad[i], linear.weight.grad.T, rtol=1e-4, atol=1e-6)
+            torch.testing.assert_close(layer.bias.grad[i, 0], linear.bias.grad, rtol=1e-4, atol=1e-6)
+
+    # The gradient with respect to the actions (the actor's path) also matches.
+    a = actions.clone().requires_grad_(True)
+    critic(obs, a).mean(dim=0).sum().backward()
+    a_ref = actions.clone().requires_grad_(True)
+    torch.stack([mlp(torch.cat([obs, a_ref], dim=-1)) for mlp in mlps]).mean(dim=0).sum().backward()
+    torch.testing.assert_close(a.grad, a_ref.grad, rtol=1e-4, atol=1e-6)
+
+
+def test_ensemble_init_matches_nn_linear_per_member(algo):
+    torch.manual_seed(0)
+    num_q = 10
+    critic = algo.Critic(OBS_DIM, ACT_DIM, num_q=num_q)
+    for layer in critic.layers:
+        fan_in, fan_out = layer.weight.shape[1:]
+        # nn.Linear draws weight and bias from U(-1/sqrt(fan_in), 1/sqrt(fan_in)).
+        bound = 1 / math.sqrt(fan_in)
+        assert nn.Linear(fan_in, fan_out).weight.abs().max() <= bound
+        for i in range(num_q):
+            w = layer.weight[i].detach()
+            assert w.abs().max() <= bound
+            # U(-b, b) has std b / sqrt(3); with n draws the relative standard error of the
+            # empirical std is about 0.45 / sqrt(n): 5 standard errors is the tolerance.
+            rel_tol = 5 * 0.45 / math.sqrt(w.numel())
+            assert abs(w.std().item() / (bound / math.sqrt(3)) - 1) < rel_tol
+            assert w.abs().max() > 0.95 * bound  # fills its range: not a smaller (wrong fan-in) bound
+            assert layer.bias[i].abs().max() <= bound
+        b = layer.bias.detach()
+        assert abs(b.std().item() / (bound / math.sqrt(3)) - 1) < 5 * 0.45 / math.sqrt(b.numel())
+        # Independent members, not copies of one draw.
+        assert not torch.equal(layer.weight[0], layer.weight[1])
+
+
+# --- the target around t_switch --------------------------------------------------------------
+def test_target_below_and_from_t_switch(algo):
+    agent = make_agent(algo)
+    _, _, rewards, next_obs, dones = make_batch()
+    alpha, t_switch = 0.5, 100
+
+    def target_at(step: int) -> tuple[torch.Tensor, torch.Tensor]:
+        torch.manual_seed(3)
+        return agent.target(rewards, next_obs, dones, algo.sqt_coefficient(step, alpha, t_switch, 0))
+
+    torch.manual_seed(3)
+    base, std = agent.target(rewards, next_obs, dones, 0.0)
+    assert torch.equal(target_at(t_switch - 1)[0], base)  # plain MaxMin / REDQ, bit for bit
+    y, _ = target_at(t_switch)
+    assert std.item() > 0
+    assert torch.equal(y, base - alpha * std)  # exactly the penalty, the same for every row
+
+
+# --- SAC: tanh-Gaussian actor, entropy tuning, the actor loss, updates -----------------------
+def test_tanh_gaussian_log_prob_against_hand_computation(algo):
+    torch.manual_seed(0)
+    actor = algo.Actor(OBS_DIM, ACT_DIM, -2.0, 2.0)
+    obs = make_batch()[0]
+    torch.manual_seed(9)
+    action, log_prob, mode = actor.sample(obs)
+
+    torch.manual_seed(9)
+    with torch.no_grad():
+        mean, log_std = actor(obs)
+        eps = torch.randn_like(mean)
+    mean, std = mean.double(), log_std.double().exp()
+    u = mean + std * eps.double()
+    gauss = torch.distributions.Normal(mean, std).log_prob(u)
+    hand = (gauss - torch.log(1 - torch.tanh(u) ** 2)).sum(dim=-1, keepdim=True)
+    torch.testing.assert_close(log_prob.double(), hand, rtol=1e-5, atol=1e-4)
+    # Actions are scaled to [-2, 2]; the log-probability is that of tanh(u) (REDQ's convention).
+    torch.testing.assert_close(action.double(), 2 * torch.tanh(u), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(mode.double(), 2 * torch.tanh(mean), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(actor.act(obs), mode)
+    # Log-std is clamped to [-20, 2].
+    with torch.no_grad():
+        actor.fc_logstd.bias.fill_(100.0)
+    assert torch.equal(actor(obs)[1], torch.full_like(log_std, 2.0))
+
+
+@pytest.mark.parametrize("target_entropy, direction", [(50.0, 1), (-50.0, -1)])
+def test_entropy_tuning_moves_ent_coef(algo, target_entropy, direction):
+    agent = make_agent(algo, target_entropy=target_entropy, batch_size=32)
+    assert agent.ent_coef.item() == 1.0  # log_ent_coef starts at 0
+    metrics = agent.update(make_batch(), alpha=0.0)
+    # An unreachable target entropy raises ent_coef (more exploration); a trivial one lowers it.
+    assert direction * (agent.ent_coef.item() - 1.0) > 0
+    assert metrics["losses/ent_coef"].item() == agent.ent_coef.item()
+
+
+def test_fixed_ent_coef_is_not_tuned(algo):
+    agent = make_agent(algo, ent_coef=0.2, batch_size=32)
+    metrics = agent.update(make_batch(), alpha=0.0)
+    assert agent.ent_coef.item() == pytest.approx(0.2)
+    assert "losses/ent_coef_loss" not in metrics
+
+
+@pytest.mark.parametrize("bc_alpha", [0.0, 2.5])
+def test_offline_actor_loss_adds_behavior_cloning(algo, bc_alpha):
+    agent = make_agent(algo, offline=True, dataset="unused", bc_alpha=bc_alpha, batch_size=32)
+    batch = make_batch()
+    obs, actions = batch[:2]
+    with torch.no_grad():  # the actor does not change during the critic updates
+        bc = ((agent.actor.mode(obs) - actions) ** 2).mean().item()
+    actor_loss = agent.update(batch, alpha=0.0)["losses/actor_loss"].item()
+    if bc_alpha == 0.0:  # lambda = 0: the loss is exactly MSE(pi_mean(s), a)
+        assert actor_loss == pytest.approx(bc, rel=1e-6)
+    else:  # lambda * SAC loss, with lambda = 2.5 / mean|Q|, is added to it
+        assert actor_loss != pytest.approx(bc, rel=1e-3)
+
+
+def test_update_runs_utd_ratio_critic_steps_each_with_polyak(algo):
+    # With lr 0 the critics stay put, so each Polyak step shrinks target - critic by (1 - tau).
+    agent = make_agent(algo, batch_size=16, utd_ratio=4, tau=0.1, learning_rate=0.0)
+    with torch.no_grad():
+        for param in agent.qf_target.parameters():
+            param.add_(torch.randn_like(param))
+    gap = [t - q for t, q in zip(agent.qf_target.parameters(), agent.qf.parameters(), strict=True)]
+    metrics = agent.update(make_batch(64), alpha=0.1)
+    assert agent.num_updates == 4
+    for before, t, q in zip(gap, agent.qf_target.parameters(), agent.qf.parameters(), strict=True):
+        torch.testing.assert_close(t - q, before * 0.9**4, rtol=1e-4, atol=1e-6)
+    assert all(torch.isfinite(value) for value in metrics.values())
+    assert not any(value.requires_grad for value in metrics.values())
+
+
+# --- MaxMin: the min over all critics --------------------------------------------------------
+def test_maxmin_target_is_min_over_all_critics_minus_entropy_and_sqt():
+    agent = make_agent(maxmin_sqt, num_q=3)
+    agent.ent_coef = torch.tensor(0.3)
+    _, _, rewards, next_obs, dones = make_batch()
+    torch.manual_seed(5)
+    y, std = agent.target(rewards, next_obs, dones, alpha=0.7)
+    hand_y, hand_std, min_q, qs = hand_target(agent, rewards, next_obs, dones, [0, 1, 2], 0.7, seed=5)
+    assert std.item() == pytest.approx(hand_std.item(), rel=1e-5)
+    torch.testing.assert_close(y.double(), hand_y, rtol=1e-5, atol=1e-5)
+    # The min over all three differs from the min over the first two somewhere in the batch.
+    assert (min_q != torch.minimum(qs[0], qs[1])).any()
+
+
+# --- REDQ: the min over a random subset ------------------------------------------------------
+def test_redq_target_is_min_over_the_given_subset():
+    agent = make_agent(redq_sqt, num_q=5, num_min=2)
+    agent.ent_coef = torch.tensor(0.3)
+    _, _, rewards, next_obs, dones = make_batch()
+    subset = torch.tensor([1, 3])
+    torch.manual_seed(5)
+    y, std = agent.target(rewards, next_obs, dones, alpha=0.7, subset=subset)
+    hand_y, hand_std, min_q, qs = hand_target(agent, rewards, next_obs, dones, [1, 3], 0.7, seed=5)
+    assert std.item() == pytest.approx(hand_std.item(), rel=1e-5)
+    torch.testing.assert_close(y.double(), hand_y, rtol=1e-5, atol=1e-5)
+    # The subset matters: the min over all five critics is lower somewhere in the batch.
+    assert (qs.min(dim=0).values < min_q).any()
+
+
+def test_redq_target_uses_the_sampled_subset():
+    agent = make_agent(redq_sqt, num_q=10, num_min=2)
+    _, _, rewards, next_obs, dones = make_batch()
+    torch.manual_seed(11)
+    y, _ = agent.target(rewards, next_obs, dones, alpha=0.2)
+    # Replay the random stream: first a' ~ pi(s'), then the subset.
+    torch.manual_seed(11)
+    with torch.no_grad():
+        agent.actor.sample(next_obs)
+    subset = torch.randperm(10)[:2].tolist()
+    assert len(set(subset)) == 2
+    hand_y, *_ = hand_target(agent, rewards, next_obs, dones, subset, 0.2, seed=11)
+    torch.testing.assert_close(y.double(), hand_y, rtol=1e-5, atol=1e-5)
+
+
+def test_redq_sample_subset_draws_distinct_uniform_indices():
+    agent = make_agent(redq_sqt, num_q=10, num_min=2)
+    torch.manual_seed(0)
+    draws = torch.stack([agent.sample_subset() for _ in range(2000)])
+    assert draws.shape == (2000, 2)
+    assert (draws[:, 0] != draws[:, 1]).all() and draws.min() >= 0 and draws.max() < 10
+    # Each index is in a subset with probability M / N = 0.2: 400 of 2000 draws, binomial std 17.9.
+    counts = torch.bincount(draws.flatten(), minlength=10)
+    assert ((counts - 400).abs() < 5 * 17.9).all()
+
+
+# --- bad input only these two take -----------------------------------------------------------
+# REDQ checks --num-min against --num-q too: a lone --num-q 1 would trip the default --num-min 2.
+TOO_FEW_CRITICS = {"maxmin_sqt": ["--num-q", "1"], "redq_sqt": ["--num-q", "1", "--num-min", "1"]}
+
+
+def test_bad_num_q(algo, in_tmp, capsys):
+    argv = TOO_FEW_CRITICS[algo.__name__]
+    assert_cli_error(algo.main, argv, capsys, "--num-q must be >= 2 (SQT's std needs two critics), got 1")
+
+
+@pytest.mark.parametrize(
+    "argv, expected",
+    [
+        (["--utd-ratio", "0"], "--utd-ratio must be >= 1, got 0"),
+        (["--ent-coef", "-0.1"], "--ent-coef must be a finite number >= 0, got -0.1"),
+    ],
+)
+def test_bad_sac_input(algo, argv, expected, in_tmp, capsys):
+    assert_cli_error(algo.main, argv, capsys, expected)
+
+
+@pytest.mark.parametrize(
+    "argv, expected",
+    [
+        (["--num-min", "0"], "--num-min must be in [1, --num-q = 10]"),
+        (["--num-q", "3", "--num-min", "4"], "--num-min must be in [1, --num-q = 3]"),
+    ],
+)
+def test_bad_redq_num_min(argv, expected, in_tmp, capsys):
+    assert_cli_error(redq_sqt.main, argv, capsys, expected)
