@@ -310,10 +310,28 @@ def test_bad_dataset(algo, in_tmp, capsys, bad_datasets, name):
     assert_cli_error(algo.main, ["--offline", "--dataset", str(bad_datasets[name]), *extra], capsys, expected)
 
 
-def test_bad_input_from_the_real_command_line(script, tmp_path):
-    proc = subprocess.run([sys.executable, str(ROOT / f"{script.name}.py"), "--alpha", "-1"], cwd=tmp_path,
-                          capture_output=True, text=True, timeout=120)  # fmt: skip
+@pytest.fixture(scope="module", autouse=True)
+def cli_runs(tmp_path_factory):
+    """`python X.py --alpha -1` for all four scripts, started together before this module's first
+    test: each is mostly interpreter start-up and imports, and the tests pin torch to one thread,
+    so they run on the otherwise idle core instead of one after another."""
+    runs = {}
+    for name in SCRIPTS:
+        cwd = tmp_path_factory.mktemp(f"cli_{name}")
+        proc = subprocess.Popen([sys.executable, str(ROOT / f"{name}.py"), "--alpha", "-1"], cwd=cwd,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+        runs[name] = (cwd, proc)
+    yield runs
+    for _, proc in runs.values():
+        if proc.poll() is None:
+            proc.kill()
+        proc.communicate()
+
+
+def test_bad_input_from_the_real_command_line(script, cli_runs):
+    cwd, proc = cli_runs[script.name]
+    _, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 2
-    assert proc.stderr.strip().splitlines() == ["error: --alpha must be >= 0, got -1.0"]
-    assert "Traceback" not in proc.stderr
-    assert not (tmp_path / "runs").exists()
+    assert stderr.strip().splitlines() == ["error: --alpha must be >= 0, got -1.0"]
+    assert "Traceback" not in stderr
+    assert not (cwd / "runs").exists()
