@@ -711,8 +711,9 @@ def train(args: Args) -> dict:
     def run_evaluation(step: int) -> None:
         nonlocal eval_time
         t0 = time.time()
+        score_env_id = env_id if args.offline else None  # D4RL scores are for offline runs
         ev = common.evaluate(
-            eval_env, policy, q_value, args.seed + 100, args.eval_episodes, args.gamma, env_id
+            eval_env, policy, q_value, args.seed + 100, args.eval_episodes, args.gamma, score_env_id
         )
         eval_time += time.time() - t0
         eval_log.write(step, ev, time.time() - start_time)

@@ -29,15 +29,14 @@ class Script:
     name: str
     algorithm: str
     # The smoke run (conftest.SMOKE + SMOKE_OVERRIDES): its alpha and where that came from, the
-    # other sources and config args it records, the TensorBoard keys only it logs, whether its
-    # online evaluations carry a D4RL normalized score, and what its model.pt holds.
+    # other sources and config args it records, the TensorBoard keys only it logs, and what its
+    # model.pt holds.
     smoke_alpha: float
     alpha_source: str
     ckpt_keys: frozenset[str]
     extra_sources: dict = field(default_factory=dict)
     config_args: dict = field(default_factory=dict)
     extra_keys: tuple[str, ...] = ()
-    online_score: bool = True
     ckpt_values: dict = field(default_factory=dict)
     # Offline runs: the small sizes they use, the config args they record, whether the saved actor
     # carries the dataset's state mean (else raw states: mean 0), and the paper's (alpha, t_switch)
@@ -55,8 +54,6 @@ SCRIPTS = {
     for s in [
         Script(
             "td3_sqt", "TD3", smoke_alpha=0.3, alpha_source="command line",
-            # TD3 leaves D4RL scores to offline runs.
-            online_score=False,
             ckpt_keys=frozenset({"qf", "qf_target", "actor_target", "actor_optimizer", "q_optimizer"}),
             ckpt_values={"num_updates": 1500},  # one update per env step 500..1999
             determinism=dict(total_timesteps=600, learning_starts=200, t_switch=400, alpha=0.5, eval_freq=300,
@@ -192,10 +189,7 @@ def test_online_run_writes_every_output(script, online_run):
     for r in rows:
         for key in ("return_mean", "return_std", "q_estimate", "mc_return", "wall_time_s"):
             assert math.isfinite(float(r[key]))
-        if script.online_score:
-            assert float(r["normalized_score"]) == pytest.approx(hopper_score(float(r["return_mean"])), abs=1e-3)
-        else:
-            assert r["normalized_score"] == ""
+        assert r["normalized_score"] == ""  # D4RL scores are for offline runs
     assert all(math.isfinite(v) for v in online_run["metrics"].values())
     assert online_run["train_sps"] > 0
 
@@ -207,7 +201,7 @@ def test_online_run_logs_losses_and_penalty_switch(script, online_run):
             "losses/sqt_std", "losses/sqt_penalty", *script.extra_keys)  # fmt: skip
     for key in keys:
         assert key in scalars, key
-    assert ("charts/normalized_score" in scalars) == script.online_score
+    assert "charts/normalized_score" not in scalars
     for key, values in scalars.items():
         assert all(math.isfinite(v) for v in values.values()), key
     # Logged at step 1000 from updates before env step 1000 (< t_switch), at 2000 from later ones.
