@@ -79,11 +79,11 @@ class Args:
     learning_starts: int = 25_000
     """random-action steps before training starts (online; training starts at the next episode end)"""
     exploration_noise: float = 0.1
-    """std of the Gaussian exploration noise, as a fraction of the action range"""
+    """std of the Gaussian exploration noise, in the agent's [-1, 1] action space (units of max_action)"""
     policy_noise: float = 0.2
-    """std of the target policy smoothing noise, as a fraction of the action range"""
+    """std of the target policy smoothing noise, in the agent's [-1, 1] action space (units of max_action)"""
     noise_clip: float = 0.5
-    """clip of the target policy smoothing noise, as a fraction of the action range"""
+    """clip of the target policy smoothing noise, in the agent's [-1, 1] action space (units of max_action)"""
     policy_frequency: int = 2
     """critic updates per actor update"""
     target_update_rate: int = 250
