@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import copy
 import math
+import os
+import shutil
 import signal
 import sys
 import time
@@ -52,6 +54,8 @@ class Args:
     """if toggled, cuda is used when available"""
     torch_threads: int = 1
     """torch CPU threads; 1 is fastest when several runs share a machine"""
+    compile: bool = False
+    """torch.compile the encoder, critic and actor losses: faster updates after a start-up of ~30 s"""
     track: bool = False
     """if toggled, the run is tracked with Weights and Biases"""
     wandb_project_name: str = "sqt"
@@ -155,6 +159,10 @@ def check_args(args: Args) -> None:
         raise common.ConfigError("--offline needs --dataset (a D4RL HDF5 file or a Minari dataset)")
     if args.dataset is not None and not args.offline:
         raise common.ConfigError("--dataset is only used with --offline")
+    if args.compile and not (args.cuda and torch.cuda.is_available()):
+        cxx = os.environ.get("CXX", "clang++" if sys.platform == "darwin" else "g++")  # what inductor calls
+        if shutil.which(cxx) is None:
+            raise common.ConfigError(f"--compile on the CPU needs a C++ compiler: {cxx} not found (or set CXX)")
     if args.capture_video:
         try:
             import moviepy  # noqa: F401
@@ -492,6 +500,13 @@ class TD7:
         self.running_min = torch.full((), math.inf, device=device)
         self.running_max = torch.full((), -math.inf, device=device)
         self.bc_lambda = args.bc_alpha if args.offline else None
+        if args.compile:
+            # Fuses the elementwise passes around the matmuls (ELU, AvgL1Norm, the losses), forward
+            # and backward; fallback_random keeps eager mode's stream of policy-noise draws.
+            torch._inductor.config.fallback_random = True
+            self.encoder_loss = torch.compile(self.encoder_loss)
+            self.critic_loss = torch.compile(self.critic_loss)
+            self.actor_loss = torch.compile(self.actor_loss)
 
     @torch.no_grad()
     def target(self, rewards, next_obs, dones, alpha: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -508,6 +523,33 @@ class TD7:
         next_q_value = rewards + (1.0 - dones) * self.args.gamma * next_q
         return next_q_value - alpha * sqt_std, sqt_std
 
+    def encoder_loss(self, obs, actions, next_obs) -> torch.Tensor:
+        """SALE's loss: g(f(s), a) regresses onto f(s') of the current encoder."""
+        with torch.no_grad():
+            next_zs = self.encoder.zs(next_obs)
+        return F.mse_loss(self.encoder.zsa(self.encoder.zs(obs), actions), next_zs)
+
+    def critic_loss(self, obs, actions, rewards, next_obs, dones, alpha: float) -> tuple[torch.Tensor, ...]:
+        """LAP Huber loss on the SQT target, with what the rest of the step reuses:
+        (loss, Q (2, B, 1), |td|, target, std[B], fixed zs, fixed encoder's zs term of g)."""
+        next_q_value, sqt_std = self.target(rewards, next_obs, dones, alpha)
+        with torch.no_grad():
+            fixed_zs = self.fixed_encoder.zs(obs)
+            zs_term = self.fixed_encoder.zsa1(fixed_zs)
+            fixed_zsa = self.fixed_encoder.zsa(fixed_zs, actions, zs_term)
+        qs = self.qf(obs, actions, fixed_zsa, fixed_zs)
+        td = (qs - next_q_value).abs()
+        return lap_huber(td, self.args.min_priority), qs, td, next_q_value, sqt_std, fixed_zs, zs_term
+
+    def actor_loss(self, obs, actions, fixed_zs, zs_term) -> torch.Tensor:
+        """-Q(s, pi(s)), the mean of both heads (not Q1 as in TD3); offline plus TD7's BC term."""
+        pi = self.actor(obs, fixed_zs)
+        q_pi = self.qf(obs, pi, self.fixed_encoder.zsa(fixed_zs, pi, zs_term), fixed_zs)
+        actor_loss = -q_pi.mean()
+        if self.bc_lambda is not None:  # offline TD7: lambda * mean|Q| (detached) * BC
+            actor_loss = actor_loss + self.bc_lambda * q_pi.abs().mean().detach() * F.mse_loss(pi, actions)
+        return actor_loss
+
     def update(self, batch: tuple[torch.Tensor, ...], alpha: float) -> dict[str, torch.Tensor]:
         """One TD7 training step: encoder, critic, LAP priorities, every `policy_frequency` steps the
         actor, every `target_update_rate` steps the copies. Returns detached metrics (tensors)."""
@@ -515,25 +557,16 @@ class TD7:
         obs, actions, rewards, next_obs, dones, idx = batch
         self.training_steps += 1
 
-        # SALE: g(f(s), a) regresses onto f(s') of the current encoder.
-        with torch.no_grad():
-            next_zs = self.encoder.zs(next_obs)
-        encoder_loss = F.mse_loss(self.encoder.zsa(self.encoder.zs(obs), actions), next_zs)
+        encoder_loss = self.encoder_loss(obs, actions, next_obs)
         self.encoder_optimizer.zero_grad()
         encoder_loss.backward()
         self.encoder_optimizer.step()
 
-        # Critic: LAP Huber loss on the SQT target.
-        next_q_value, sqt_std = self.target(rewards, next_obs, dones, alpha)
+        qf_loss, qs, td, next_q_value, sqt_std, fixed_zs, zs_term = self.critic_loss(
+            obs, actions, rewards, next_obs, dones, alpha
+        )
         self.running_min = torch.minimum(self.running_min, next_q_value.min())
         self.running_max = torch.maximum(self.running_max, next_q_value.max())
-        with torch.no_grad():
-            fixed_zs = self.fixed_encoder.zs(obs)
-            zs_term = self.fixed_encoder.zsa1(fixed_zs)
-            fixed_zsa = self.fixed_encoder.zsa(fixed_zs, actions, zs_term)
-        qs = self.qf(obs, actions, fixed_zsa, fixed_zs)
-        td = (qs - next_q_value).abs()
-        qf_loss = lap_huber(td, args.min_priority)
         self.q_optimizer.zero_grad()
         qf_loss.backward()
         self.q_optimizer.step()
@@ -550,11 +583,7 @@ class TD7:
         }
 
         if self.training_steps % args.policy_frequency == 0:
-            pi = self.actor(obs, fixed_zs)
-            q_pi = self.qf(obs, pi, self.fixed_encoder.zsa(fixed_zs, pi, zs_term), fixed_zs)
-            actor_loss = -q_pi.mean()  # the mean of both heads, not Q1 as in TD3
-            if self.bc_lambda is not None:  # offline TD7: lambda * mean|Q| (detached) * BC
-                actor_loss = actor_loss + self.bc_lambda * q_pi.abs().mean().detach() * F.mse_loss(pi, actions)
+            actor_loss = self.actor_loss(obs, actions, fixed_zs, zs_term)
             # Gradients for the actor only: the critic's and fixed encoder's would be discarded.
             grads = torch.autograd.grad(actor_loss, self.actor_params)
             for param, grad in zip(self.actor_params, grads, strict=True):

@@ -4,12 +4,14 @@ torch thread, with SQT on (alpha = 0.01 from step 0) and off (--alpha 0).
 
     python benchmarks/throughput.py                       # every script, the default budgets
     python benchmarks/throughput.py --algos td3 --steps 3000
+    python benchmarks/throughput.py --algos td7 --compile  # compiled in a short untimed run first
 
 Run it on an otherwise idle machine: the figures are wall-clock rates.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import os
 import sys
@@ -39,6 +41,8 @@ class Config:
     """torch CPU threads"""
     cuda: bool = False
     """time on the GPU when there is one"""
+    compile: bool = False
+    """run the scripts that have it (td7) with --compile; the others are skipped"""
 
 
 def measure(algo: str, cfg: Config, alpha: float) -> float:
@@ -54,7 +58,10 @@ def measure(algo: str, cfg: Config, alpha: float) -> float:
         eval_episodes=1,
         torch_threads=cfg.torch_threads,
         cuda=cfg.cuda,
+        **({"compile": True} if cfg.compile else {}),
     )
+    if cfg.compile:  # compile in a short run first: the timed run reuses the compiled code
+        module.train(dataclasses.replace(args, total_timesteps=cfg.learning_starts + 300))
     return module.train(args)["train_sps"]
 
 
@@ -65,9 +72,12 @@ def main(cfg: Config) -> None:
         os.chdir(scratch)  # the runs' outputs are not kept
         for algo in cfg.algos:
             try:
-                importlib.import_module(f"{algo}_sqt")
+                module = importlib.import_module(f"{algo}_sqt")
             except ModuleNotFoundError:
                 print(f"| {algo}_sqt.py | (not present) | |")
+                continue
+            if cfg.compile and "compile" not in module.Args.__dataclass_fields__:
+                print(f"| {algo}_sqt.py | (no --compile) | |")
                 continue
             sqt, base = measure(algo, cfg, 0.01), measure(algo, cfg, 0.0)
             print(f"| {algo}_sqt.py | {sqt:.1f} | {base:.1f} |", flush=True)
