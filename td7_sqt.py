@@ -755,6 +755,8 @@ def train(args: Args) -> dict:
 
     def train_steps(n: int, alpha_t: float) -> None:
         nonlocal trained_alpha
+        if args.compile and agent.training_steps == 0 and n:
+            pbar.set_postfix_str("compiling the update", refresh=True)  # a pause, not a hang
         for _ in range(n):
             metrics.update(agent.update(rb.sample(args.batch_size), alpha_t))
         trained_alpha = alpha_t if n else trained_alpha
