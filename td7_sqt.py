@@ -55,7 +55,7 @@ class Args:
     torch_threads: int = 1
     """torch CPU threads; 1 is fastest when several runs share a machine"""
     compile: bool = False
-    """torch.compile the encoder, critic and actor losses: faster updates after a start-up of ~30 s"""
+    """torch.compile the encoder, critic and actor losses: faster updates after ~10-30 s of compiling"""
     track: bool = False
     """if toggled, the run is tracked with Weights and Biases"""
     wandb_project_name: str = "sqt"

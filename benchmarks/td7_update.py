@@ -31,6 +31,7 @@ import tyro
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import td7_sqt  # noqa: E402
+from td7_sqt import avg_l1_norm  # noqa: E402  (the authors' AvgL1Norm, the same function)
 
 
 @dataclass
@@ -49,10 +50,6 @@ class Config:
     """also time td7_sqt with --compile (about half a minute to compile first)"""
     torch_threads: int = 1
     """torch CPU threads"""
-
-
-def avg_l1_norm(x: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
-    return x / x.abs().mean(-1, keepdim=True).clamp(min=eps)
 
 
 class RefActor(nn.Module):
