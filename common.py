@@ -425,17 +425,31 @@ EVAL_COLUMNS = [
 ]
 
 
-def make_run_dir(env_id: str, exp_name: str, seed: int, root: str | Path = "runs") -> Path:
-    """`runs/{env_id}__{exp_name}__{seed}__{unix time}/`, made new (a suffix if that name is taken)."""
-    base = Path(root).resolve() / f"{env_id.replace('/', '_')}__{exp_name}__{seed}__{int(time.time())}"
-    run_dir, n = base, 1
+def check_new_run_dir(run_dir: str | Path) -> None:
+    """`--run-dir` names a directory that is new or empty: a run never writes into another's outputs."""
+    path = Path(run_dir)
+    if path.exists() and not path.is_dir():
+        raise ConfigError(f"--run-dir {run_dir} is a file, not a directory")
+    if path.is_dir() and any(path.iterdir()):
+        raise ConfigError(f"--run-dir {run_dir} already holds files; give a new or empty directory")
+
+
+def make_run_dir(env_id: str, exp_name: str, seed: int, run_dir: str | Path | None = None) -> Path:
+    """`run_dir` if given (made if missing), else `runs/{env_id}__{exp_name}__{seed}__{unix time}/`,
+    made new (a suffix if that name is taken)."""
+    if run_dir is not None:
+        path = Path(run_dir).resolve()
+        path.mkdir(parents=True, exist_ok=True)
+        return path
+    base = Path("runs").resolve() / f"{env_id.replace('/', '_')}__{exp_name}__{seed}__{int(time.time())}"
+    path, n = base, 1
     while True:
         try:
-            run_dir.mkdir(parents=True)
-            return run_dir
+            path.mkdir(parents=True)
+            return path
         except FileExistsError:
             n += 1
-            run_dir = base.with_name(f"{base.name}-{n}")
+            path = base.with_name(f"{base.name}-{n}")
 
 
 def versions() -> dict[str, str]:

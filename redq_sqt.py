@@ -62,6 +62,8 @@ class Args:
     """if toggled, the first episode of each evaluation is recorded to `videos/` (needs moviepy)"""
     save_model: bool = False
     """if toggled, actor and critics are saved to `model.pt` in the run directory at the end"""
+    run_dir: str | None = None
+    """write the run into this new or empty directory; None: runs/{env_id}__{exp_name}__{seed}__{time}/"""
 
     # --- REDQ (SAC base; the authors' hyperparameters) ---
     env_id: str | None = None
@@ -139,6 +141,8 @@ def check_args(args: Args) -> None:
         raise common.ConfigError(f"--ent-coef must be a finite number >= 0, got {args.ent_coef}")
     if args.target_entropy is not None and not math.isfinite(args.target_entropy):
         raise common.ConfigError(f"--target-entropy must be finite, got {args.target_entropy}")
+    if args.run_dir is not None:
+        common.check_new_run_dir(args.run_dir)
     if args.offline and args.dataset is None:
         raise common.ConfigError("--offline needs --dataset (a D4RL HDF5 file or a Minari dataset)")
     if args.dataset is not None and not args.offline:
@@ -478,7 +482,7 @@ def train(args: Args) -> dict:
     else:
         rb = ReplayBuffer(obs_dim, act_dim, min(args.buffer_size, args.total_timesteps), device)
 
-    run_dir = common.make_run_dir(env_id, args.exp_name, args.seed)
+    run_dir = common.make_run_dir(env_id, args.exp_name, args.seed, args.run_dir)
     resolved = {**asdict(args), "env_id": env_id, "alpha": alpha, "t_switch": t_switch,
                 "target_entropy": target_entropy}  # fmt: skip
     common.write_config(run_dir, {

@@ -55,6 +55,8 @@ class Args:
     """if toggled, the first episode of each evaluation is recorded to `videos/` (needs moviepy)"""
     save_model: bool = False
     """if toggled, actor and critics are saved to `model.pt` in the run directory at the end"""
+    run_dir: str | None = None
+    """write the run into this new or empty directory; None: runs/{env_id}__{exp_name}__{seed}__{time}/"""
 
     # --- TD3 (authors' current hyperparameters) ---
     env_id: str | None = None
@@ -122,6 +124,8 @@ def check_args(args: Args) -> None:
             raise common.ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.learning_starts < 0:
         raise common.ConfigError(f"--learning-starts must be >= 0, got {args.learning_starts}")
+    if args.run_dir is not None:
+        common.check_new_run_dir(args.run_dir)
     if args.offline and args.dataset is None:
         raise common.ConfigError("--offline needs --dataset (a D4RL HDF5 file or a Minari dataset)")
     if args.dataset is not None and not args.offline:
@@ -395,7 +399,7 @@ def train(args: Args) -> dict:
     else:
         rb = ReplayBuffer(obs_dim, act_dim, min(args.buffer_size, args.total_timesteps), device)
 
-    run_dir = common.make_run_dir(env_id, args.exp_name, args.seed)
+    run_dir = common.make_run_dir(env_id, args.exp_name, args.seed, args.run_dir)
     resolved = {**asdict(args), "env_id": env_id, "alpha": alpha, "t_switch": t_switch}
     common.write_config(run_dir, {
         "algorithm": ALGORITHM + ("+BC" if args.offline else "") + ("+SQT" if alpha > 0 else ""),

@@ -66,6 +66,8 @@ class Args:
     """if toggled, the first episode of each evaluation is recorded to `videos/` (needs moviepy)"""
     save_model: bool = False
     """if toggled, the evaluated policy and the whole agent are saved to `model.pt` at the end"""
+    run_dir: str | None = None
+    """write the run into this new or empty directory; None: runs/{env_id}__{exp_name}__{seed}__{time}/"""
 
     # --- TD7 (authors' hyperparameters) ---
     env_id: str | None = None
@@ -155,6 +157,8 @@ def check_args(args: Args) -> None:
         raise common.ConfigError(f"--min-priority must be > 0, got {args.min_priority}")
     if not args.lap_alpha >= 0.0:
         raise common.ConfigError(f"--lap-alpha must be >= 0, got {args.lap_alpha}")
+    if args.run_dir is not None:
+        common.check_new_run_dir(args.run_dir)
     if args.offline and args.dataset is None:
         raise common.ConfigError("--offline needs --dataset (a D4RL HDF5 file or a Minari dataset)")
     if args.dataset is not None and not args.offline:
@@ -691,7 +695,7 @@ def train(args: Args) -> dict:
             policy_net.obs_std.copy_(torch.from_numpy(std))
     ckpt = Checkpointer(args.max_eps_when_checkpointing, args.steps_before_checkpointing, args.reset_weight)
 
-    run_dir = common.make_run_dir(env_id, args.exp_name, args.seed)
+    run_dir = common.make_run_dir(env_id, args.exp_name, args.seed, args.run_dir)
     resolved = {**asdict(args), "env_id": env_id, "alpha": alpha, "t_switch": t_switch,
                 "use_checkpoints": use_checkpoints}  # fmt: skip
     common.write_config(run_dir, {

@@ -263,6 +263,27 @@ def test_offline_run_on_minari_dataset(script, algo, in_tmp, minari_id):
     assert result["metrics"]["losses/sqt_penalty"] == 0.0
 
 
+# --- --run-dir -------------------------------------------------------------------------------
+def test_run_dir_flag_puts_the_run_there(script, algo, in_tmp):
+    run_dir = in_tmp / "sweep" / "seed_1"  # parents made as needed
+    result = algo.train(algo.Args(total_timesteps=60, learning_starts=20, eval_freq=30, eval_episodes=1,
+                                  run_dir=str(run_dir), **script.small))  # fmt: skip
+    assert result["run_dir"] == run_dir
+    assert {"config.json", "evaluations.csv"} <= {p.name for p in run_dir.iterdir()}
+    assert [int(r["step"]) for r in read_csv(run_dir / "evaluations.csv")] == [0, 30, 60]
+    assert not (in_tmp / "runs").exists()
+
+
+def test_run_dir_flag_refuses_a_used_directory(algo, in_tmp, capsys):
+    used = in_tmp / "used"
+    used.mkdir()
+    (used / "evaluations.csv").write_text("step\n")
+    assert_cli_error(algo.main, ["--run-dir", str(used)], capsys, f"--run-dir {used} already holds files")
+    assert [p.name for p in used.iterdir()] == ["evaluations.csv"]
+    (in_tmp / "afile").write_text("")
+    assert_cli_error(algo.main, ["--run-dir", "afile"], capsys, "--run-dir afile is a file, not a directory")
+
+
 # --- determinism -----------------------------------------------------------------------------
 def test_same_seed_gives_identical_evaluations(script, algo, in_tmp):
     first = algo.train(algo.Args(**script.determinism))
