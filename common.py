@@ -6,12 +6,14 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 import platform
 import random
 import re
 import sys
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -136,6 +138,8 @@ def make_env(env_id: str, **kwargs: Any) -> gym.Env:
         raise ConfigError(f"unknown environment id {env_id!r} ({err})") from None
     except ImportError as err:
         raise ConfigError(f"environment {env_id!r} cannot be made: {err}") from None
+    except TypeError as err:  # a keyword this version of the environment does not take
+        raise ConfigError(f"environment {env_id!r} rejects the keywords {kwargs}: {err}") from None
     if not isinstance(env.action_space, gym.spaces.Box):
         env.close()
         raise ConfigError(
@@ -153,13 +157,30 @@ def make_env(env_id: str, **kwargs: Any) -> gym.Env:
 
 @dataclass
 class Evaluation:
-    """One row of evaluations.csv."""
+    """One row of evaluations.csv. `q_estimate` and `mc_return` are None when no visited state has a
+    nearly complete Monte Carlo return (see `evaluate`); `bias_states` counts the states they average."""
 
     return_mean: float
     return_std: float
     normalized_score: float | None
-    q_estimate: float
-    mc_return: float
+    q_estimate: float | None
+    mc_return: float | None
+    bias_states: int
+
+
+def complete_return_horizon(gamma: float, tail: float = 0.01) -> int | None:
+    """The smallest H with gamma^H <= tail (459 at gamma 0.99): a Monte Carlo return of H or more
+    rewards misses at most `tail` of the discounted weight. None when gamma is 1 (no horizon does)."""
+    if gamma >= 1.0:
+        return None
+    if gamma <= 0.0:
+        return 1
+    horizon = math.ceil(math.log(tail) / math.log(gamma))
+    while gamma**horizon > tail:  # the logarithms' round-off, either way
+        horizon += 1
+    while horizon > 1 and gamma ** (horizon - 1) <= tail:
+        horizon -= 1
+    return horizon
 
 
 def evaluate(
@@ -172,40 +193,62 @@ def evaluate(
     score_env_id: str | None,
 ) -> Evaluation:
     """Run `episodes` deterministic episodes on `env`, seeded `seed` once per evaluation (TD3's
-    authors re-seed a fresh env with seed + 100 each time).
+    authors re-seed a fresh env with seed + 100 each time). The env is reset exactly `episodes`
+    times, once before each episode, so a video trigger counting resets sees every evaluation's
+    first episode at a multiple of `episodes`.
 
-    `q_value(states)` returns the critic's estimate Q(s, pi(s)) for a batch of raw observations;
-    its mean over the visited states against the mean discounted return actually collected from
-    those states is the TD3 paper's overestimation measurement. Time-limit truncation cuts off the
-    tail of the Monte Carlo return, as in that paper, so compare runs with the same limit.
+    Q-bias: `q_value(states)` returns the critic's estimate Q(s, pi(s)) for a batch of raw
+    observations; its mean against the mean discounted return actually collected from the same
+    states is the TD3 paper's overestimation measurement. The critic bootstraps through time limits
+    (it estimates the infinite-horizon value), so a state t steps before a truncation has a Monte
+    Carlo return cut at t rewards, and averaging every state of a 1,000-step episode would read
+    about +10% of V (at gamma 0.99) for an exact critic. Only states whose return is nearly complete
+    count: every state of an episode that terminated, and states of a truncated episode with at
+    least H rewards to go, gamma^H <= 0.01 (`complete_return_horizon`; H = 459 at gamma 0.99), where
+    the missing tail weighs at most 1% of V. With none, `q_estimate` and `mc_return` are None.
     `score_env_id` names the environment whose D4RL reference returns normalize the score (offline
     runs); None leaves the score empty (online runs).
     """
+    horizon = complete_return_horizon(gamma)
     returns, states, mc_returns = [], [], []
-    obs, _ = env.reset(seed=seed)
-    for _ in range(episodes):
-        rewards, done = [], False
-        while not done:
-            states.append(obs)
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=seed if episode == 0 else None)
+        episode_states, rewards, terminated, truncated = [], [], False, False
+        while not (terminated or truncated):
+            episode_states.append(obs)
             obs, reward, terminated, truncated, _ = env.step(policy(obs))
             rewards.append(float(reward))
-            done = terminated or truncated
         returns.append(sum(rewards))
         mc = np.zeros(len(rewards))
         running = 0.0
         for t in reversed(range(len(rewards))):
             running = rewards[t] + gamma * running
             mc[t] = running
-        mc_returns.append(mc)
-        obs, _ = env.reset()
+        # State t has len(rewards) - t rewards to go; a terminated episode's returns are all complete.
+        needed = 1 if terminated else math.inf if horizon is None else horizon
+        keep = max(0, len(rewards) - needed + 1)
+        states.extend(episode_states[:keep])
+        mc_returns.append(mc[:keep])
     return_mean = float(np.mean(returns))
+    q_estimate = mc_return = None
+    if states:
+        q_estimate = float(np.mean(q_value(np.asarray(states, dtype=np.float32))))
+        mc_return = float(np.mean(np.concatenate(mc_returns)))
     return Evaluation(
         return_mean=return_mean,
         return_std=float(np.std(returns)),
         normalized_score=None if score_env_id is None else d4rl_normalized_score(score_env_id, return_mean),
-        q_estimate=float(np.mean(q_value(np.asarray(states, dtype=np.float32)))),
-        mc_return=float(np.mean(np.concatenate(mc_returns))),
+        q_estimate=q_estimate,
+        mc_return=mc_return,
+        bias_states=len(states),
     )
+
+
+def record_first_episodes(env: gym.Env, video_dir: Path, eval_episodes: int) -> gym.Env:
+    """`--capture-video`: record the first episode of every evaluation. `evaluate` resets the env
+    once per episode, so those are the episodes whose index is a multiple of `eval_episodes`.
+    Rendering needs MuJoCo's OpenGL: `MUJOCO_GL=egl` (GPU) or `MUJOCO_GL=osmesa` on a headless machine."""
+    return gym.wrappers.RecordVideo(env, str(video_dir), episode_trigger=lambda ep: ep % eval_episodes == 0)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -369,6 +412,11 @@ def load_offline_dataset(dataset: str) -> OfflineDataset:
 
 
 D4RL_FILE_FAMILIES = {"hopper": "Hopper", "halfcheetah": "HalfCheetah", "walker2d": "Walker2d", "ant": "Ant"}
+# D4RL's v2 datasets were recorded on the mujoco-py v2/v3 environments; gymnasium's v4 runs the same
+# model files on the new bindings, while v5 changed some (Walker2d-v5's right foot friction 1.9, not
+# 0.9; Ant-v5 always charges the contact cost and pays the healthy reward only when healthy). A D4RL
+# score is only the paper's D4RL score on the dynamics the data came from.
+D4RL_ENV_VERSION = "v4"
 
 
 def make_offline_env(
@@ -376,10 +424,11 @@ def make_offline_env(
 ) -> tuple[gym.Env, str, dict[str, Any], str]:
     """The evaluation env of an offline run: (env, env_id, env_kwargs, where the id came from).
 
-    The id is --env-id, else the Minari dataset's own spec, else the D4RL file name
-    (`hopper_medium-v2.hdf5` -> Hopper-v5). Sizes are checked against the data. D4RL's 111-dim
-    Ant data (zeros past 27) is cut to the 27 dims of Ant-v5 with
-    include_cfrc_ext_in_observation=False.
+    The id is --env-id, else the Minari dataset's own spec (recorded on v5), else the D4RL file
+    name on the v4 environment of its family (`hopper_medium-v2.hdf5` -> Hopper-v4, see
+    D4RL_ENV_VERSION). Sizes are checked against the data. D4RL's 111-dim Ant data (zeros past 27)
+    is cut to the 27 dims of Ant-v4's default observation; on Ant-v5 those 27 dims need
+    include_cfrc_ext_in_observation=False, a keyword v4 does not take.
     """
     env_kwargs: dict[str, Any] = {}
     if env_id is not None:
@@ -390,7 +439,11 @@ def make_offline_env(
         match = re.match(r"(hopper|halfcheetah|walker2d|ant)[_-]", Path(dataset).name.lower())
         if match is None:
             raise ConfigError(f"cannot tell the environment of {dataset}; pass --env-id")
-        env_id, env_source = f"{D4RL_FILE_FAMILIES[match.group(1)]}-v5", "D4RL file name"
+        env_id = f"{D4RL_FILE_FAMILIES[match.group(1)]}-{D4RL_ENV_VERSION}"
+        env_source = f"D4RL file name ({D4RL_ENV_VERSION}: the dynamics D4RL was recorded on)"
+        # A deliberate choice, so gymnasium's "out of date, upgrade to v5" notice for it is noise.
+        warnings.filterwarnings("ignore", message=rf".*The environment {re.escape(env_id)} is out of date",
+                                category=DeprecationWarning)  # fmt: skip
     if env_family(env_id) == "Ant" and data.observations.shape[1] in (D4RL_ANT_OBS_DIM, 27):
         if data.observations.shape[1] == D4RL_ANT_OBS_DIM:
             tail = max(np.abs(data.observations[:, 27:]).max(), np.abs(data.next_observations[:, 27:]).max())
@@ -398,7 +451,8 @@ def make_offline_env(
                 raise ConfigError(f"{data.source}: 111-dim Ant data with non-zero dims past 27")
             data.observations = np.ascontiguousarray(data.observations[:, :27])
             data.next_observations = np.ascontiguousarray(data.next_observations[:, :27])
-        env_kwargs.setdefault("include_cfrc_ext_in_observation", False)
+        if not env_id.endswith("-v4"):  # v5's 27-dim observation; v4's default is already 27
+            env_kwargs.setdefault("include_cfrc_ext_in_observation", False)
     env = make_env(env_id, **env_kwargs)
     sizes = (data.observations.shape[1], data.actions.shape[1])
     env_sizes = (env.observation_space.shape[0], env.action_space.shape[0])
@@ -422,6 +476,7 @@ EVAL_COLUMNS = [
     "q_estimate",
     "mc_return",
     "wall_time_s",
+    "bias_states",  # states behind q_estimate / mc_return (see `evaluate`); last, so old readers keep working
 ]
 
 
@@ -480,16 +535,19 @@ class EvalLog:
         self.file.flush()
 
     def write(self, step: int, ev: Evaluation, wall_time_s: float) -> None:
-        score = "" if ev.normalized_score is None else f"{ev.normalized_score:.4f}"
+        def cell(value: float | None) -> str:
+            return "" if value is None else f"{value:.4f}"
+
         self.writer.writerow(
             [
                 step,
-                f"{ev.return_mean:.4f}",
-                f"{ev.return_std:.4f}",
-                score,
-                f"{ev.q_estimate:.4f}",
-                f"{ev.mc_return:.4f}",
+                cell(ev.return_mean),
+                cell(ev.return_std),
+                cell(ev.normalized_score),
+                cell(ev.q_estimate),
+                cell(ev.mc_return),
                 f"{wall_time_s:.2f}",
+                ev.bias_states,
             ]
         )
         self.file.flush()

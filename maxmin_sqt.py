@@ -21,7 +21,6 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn as nn
@@ -152,6 +151,14 @@ def check_args(args: Args) -> None:
 # ---------------------------------------------------------------------------------------------
 # Networks
 # ---------------------------------------------------------------------------------------------
+def redq_init_(module: nn.Module) -> None:
+    """REDQ's code initializes every nn.Linear, critics and actor alike, with xavier_uniform_ (gain 1)
+    weights and zero biases: the ensemble's initial spread (what SQT's std starts from) is REDQ's."""
+    if isinstance(module, nn.Linear):
+        nn.init.xavier_uniform_(module.weight)
+        nn.init.zeros_(module.bias)
+
+
 class Actor(nn.Module):
     """SAC's tanh-Gaussian policy: a shared 256-256 ReLU trunk, then mean and log-std heads.
 
@@ -166,6 +173,7 @@ class Actor(nn.Module):
         )  # fmt: skip
         self.fc_mean = nn.Linear(256, act_dim)
         self.fc_logstd = nn.Linear(256, act_dim)
+        self.apply(redq_init_)
         low = torch.as_tensor(action_low, dtype=torch.float32).expand(act_dim)
         high = torch.as_tensor(action_high, dtype=torch.float32).expand(act_dim)
         self.register_buffer("action_scale", (high - low) / 2)
@@ -209,17 +217,16 @@ class Actor(nn.Module):
 class VectorizedLinear(nn.Module):
     """`num_q` independent linear layers applied in one batched matmul: (N, B, in) -> (N, B, out).
 
-    Each member is initialized like its own `nn.Linear`: U(-1/sqrt(in), 1/sqrt(in)) for weight and
-    bias (what kaiming_uniform_(a=sqrt(5)) gives with fan_in = in; fed the stacked (N, in, out)
-    weight, kaiming_uniform_ would take the wrong fan-in)."""
+    Initialized as REDQ's code initializes each critic's nn.Linear: xavier_uniform_ weights,
+    U(-b, b) with b = sqrt(6 / (in + out)) from one member's fan-in and fan-out (fed the stacked
+    (N, in, out) weight, xavier_uniform_ would take N * out as the fan-in), and zero biases."""
 
     def __init__(self, in_features: int, out_features: int, num_q: int):
         super().__init__()
         self.weight = nn.Parameter(torch.empty(num_q, in_features, out_features))
-        self.bias = nn.Parameter(torch.empty(num_q, 1, out_features))
-        bound = in_features**-0.5
+        self.bias = nn.Parameter(torch.zeros(num_q, 1, out_features))
+        bound = math.sqrt(6.0 / (in_features + out_features))
         nn.init.uniform_(self.weight, -bound, bound)
-        nn.init.uniform_(self.bias, -bound, bound)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.dim() == 2:  # the same input for every member: a stride-0 view, not a copy
@@ -487,8 +494,7 @@ def train(args: Args) -> dict:
         wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
                    config=resolved, name=run_dir.name, save_code=True)  # fmt: skip
     if args.capture_video:
-        first_of_each_eval = lambda episode: episode % args.eval_episodes == 0  # noqa: E731
-        eval_env = gym.wrappers.RecordVideo(eval_env, str(run_dir / "videos"), first_of_each_eval)
+        eval_env = common.record_first_episodes(eval_env, run_dir / "videos", args.eval_episodes)
     eval_log = common.EvalLog(run_dir / "evaluations.csv")
 
     @torch.no_grad()
@@ -516,7 +522,8 @@ def train(args: Args) -> dict:
         eval_log.write(step, ev, time.time() - start_time)
         evaluations.append({"step": step, **asdict(ev)})
         writer.add_scalar("charts/eval_return", ev.return_mean, step)
-        writer.add_scalar("charts/q_bias", ev.q_estimate - ev.mc_return, step)
+        if ev.q_estimate is not None:  # None: no state with a nearly complete return (common.evaluate)
+            writer.add_scalar("charts/q_bias", ev.q_estimate - ev.mc_return, step)
         if ev.normalized_score is not None:
             writer.add_scalar("charts/normalized_score", ev.normalized_score, step)
         pbar.set_postfix_str(f"eval {ev.return_mean:.1f}", refresh=False)

@@ -22,7 +22,6 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn as nn
@@ -69,7 +68,8 @@ class Args:
     env_id: str | None = None
     """the environment id (default Hopper-v5; offline: the dataset's environment)"""
     total_timesteps: int = 1_000_000
-    """environment steps online; offline, steps of utd_ratio critic updates and one actor update"""
+    """environment steps online, gradient steps offline (with --utd-ratio n offline: steps of n critic
+    updates and one actor update)"""
     learning_rate: float = 3e-4
     """Adam learning rate of actor, critics and entropy coefficient"""
     buffer_size: int = 1_000_000
@@ -86,8 +86,9 @@ class Args:
     """number of critics N"""
     num_min: int = 2
     """size M of the random subset of target critics the target takes the min over, one per update"""
-    utd_ratio: int = 20
-    """critic updates per step (the update-to-data ratio); one actor and entropy update per step"""
+    utd_ratio: int | None = None
+    """critic updates per step (the update-to-data ratio; one actor and entropy update per step);
+    None: 20 online (REDQ's), 1 offline (one gradient step per step, as the other three scripts)"""
     ent_coef: float | None = None
     """SAC's entropy coefficient, fixed; None: tuned automatically from 1 (log_ent_coef = 0)"""
     target_entropy: float | None = None
@@ -128,7 +129,9 @@ def check_args(args: Args) -> None:
         raise common.ConfigError(f"--alpha-ramp-steps must be >= 0, got {args.alpha_ramp_steps}")
     if args.total_timesteps < 1:
         raise common.ConfigError(f"--total-timesteps must be >= 1, got {args.total_timesteps}")
-    for name in ("eval_freq", "eval_episodes", "batch_size", "buffer_size", "utd_ratio"):
+    if args.utd_ratio is not None and args.utd_ratio < 1:
+        raise common.ConfigError(f"--utd-ratio must be >= 1, got {args.utd_ratio}")
+    for name in ("eval_freq", "eval_episodes", "batch_size", "buffer_size"):
         if getattr(args, name) < 1:
             raise common.ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.learning_starts < 0:
@@ -157,6 +160,14 @@ def check_args(args: Args) -> None:
 # ---------------------------------------------------------------------------------------------
 # Networks
 # ---------------------------------------------------------------------------------------------
+def redq_init_(module: nn.Module) -> None:
+    """REDQ's code initializes every nn.Linear, critics and actor alike, with xavier_uniform_ (gain 1)
+    weights and zero biases: the ensemble's initial spread (what SQT's std starts from) is REDQ's."""
+    if isinstance(module, nn.Linear):
+        nn.init.xavier_uniform_(module.weight)
+        nn.init.zeros_(module.bias)
+
+
 class Actor(nn.Module):
     """SAC's tanh-Gaussian policy: a shared 256-256 ReLU trunk, then mean and log-std heads.
 
@@ -171,6 +182,7 @@ class Actor(nn.Module):
         )  # fmt: skip
         self.fc_mean = nn.Linear(256, act_dim)
         self.fc_logstd = nn.Linear(256, act_dim)
+        self.apply(redq_init_)
         low = torch.as_tensor(action_low, dtype=torch.float32).expand(act_dim)
         high = torch.as_tensor(action_high, dtype=torch.float32).expand(act_dim)
         self.register_buffer("action_scale", (high - low) / 2)
@@ -214,17 +226,16 @@ class Actor(nn.Module):
 class VectorizedLinear(nn.Module):
     """`num_q` independent linear layers applied in one batched matmul: (N, B, in) -> (N, B, out).
 
-    Each member is initialized like its own `nn.Linear`: U(-1/sqrt(in), 1/sqrt(in)) for weight and
-    bias (what kaiming_uniform_(a=sqrt(5)) gives with fan_in = in; fed the stacked (N, in, out)
-    weight, kaiming_uniform_ would take the wrong fan-in)."""
+    Initialized as REDQ's code initializes each critic's nn.Linear: xavier_uniform_ weights,
+    U(-b, b) with b = sqrt(6 / (in + out)) from one member's fan-in and fan-out (fed the stacked
+    (N, in, out) weight, xavier_uniform_ would take N * out as the fan-in), and zero biases."""
 
     def __init__(self, in_features: int, out_features: int, num_q: int):
         super().__init__()
         self.weight = nn.Parameter(torch.empty(num_q, in_features, out_features))
-        self.bias = nn.Parameter(torch.empty(num_q, 1, out_features))
-        bound = in_features**-0.5
+        self.bias = nn.Parameter(torch.zeros(num_q, 1, out_features))
+        bound = math.sqrt(6.0 / (in_features + out_features))
         nn.init.uniform_(self.weight, -bound, bound)
-        nn.init.uniform_(self.bias, -bound, bound)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.dim() == 2:  # the same input for every member: a stride-0 view, not a copy
@@ -469,6 +480,14 @@ def train(args: Args) -> dict:
         target_entropy, sources["target_entropy"] = common.target_entropy(env_id, act_dim), "REDQ's table"
     else:
         target_entropy, sources["target_entropy"] = args.target_entropy, "command line"
+    # Offline there is no sample efficiency to buy with 20 critic updates per actor update, and the
+    # paper ran 1e6 offline iterations for every algorithm: one critic update per step, so
+    # --total-timesteps and --t-switch count gradient steps as in the other three scripts.
+    if args.utd_ratio is None:
+        utd_ratio = 1 if args.offline else 20
+        sources["utd_ratio"] = "offline default (one gradient step per step)" if args.offline else "REDQ's default"
+    else:
+        utd_ratio, sources["utd_ratio"] = args.utd_ratio, "command line"
 
     agent = REDQ(obs_dim, act_dim, low, high, args, device, target_entropy)
     if data is not None:
@@ -484,7 +503,7 @@ def train(args: Args) -> dict:
 
     run_dir = common.make_run_dir(env_id, args.exp_name, args.seed, args.run_dir)
     resolved = {**asdict(args), "env_id": env_id, "alpha": alpha, "t_switch": t_switch,
-                "target_entropy": target_entropy}  # fmt: skip
+                "target_entropy": target_entropy, "utd_ratio": utd_ratio}  # fmt: skip
     common.write_config(run_dir, {
         "algorithm": ALGORITHM + ("+BC" if args.offline else "") + ("+SQT" if alpha > 0 else ""),
         "script": Path(__file__).name,
@@ -504,8 +523,7 @@ def train(args: Args) -> dict:
         wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
                    config=resolved, name=run_dir.name, save_code=True)  # fmt: skip
     if args.capture_video:
-        first_of_each_eval = lambda episode: episode % args.eval_episodes == 0  # noqa: E731
-        eval_env = gym.wrappers.RecordVideo(eval_env, str(run_dir / "videos"), first_of_each_eval)
+        eval_env = common.record_first_episodes(eval_env, run_dir / "videos", args.eval_episodes)
     eval_log = common.EvalLog(run_dir / "evaluations.csv")
 
     @torch.no_grad()
@@ -533,7 +551,8 @@ def train(args: Args) -> dict:
         eval_log.write(step, ev, time.time() - start_time)
         evaluations.append({"step": step, **asdict(ev)})
         writer.add_scalar("charts/eval_return", ev.return_mean, step)
-        writer.add_scalar("charts/q_bias", ev.q_estimate - ev.mc_return, step)
+        if ev.q_estimate is not None:  # None: no state with a nearly complete return (common.evaluate)
+            writer.add_scalar("charts/q_bias", ev.q_estimate - ev.mc_return, step)
         if ev.normalized_score is not None:
             writer.add_scalar("charts/normalized_score", ev.normalized_score, step)
         pbar.set_postfix_str(f"eval {ev.return_mean:.1f}", refresh=False)
@@ -570,7 +589,7 @@ def train(args: Args) -> dict:
                 # t_switch counts environment steps (offline: steps of this loop), not critic updates:
                 # all utd_ratio critic updates of one step use that step's coefficient.
                 alpha_t = sqt_coefficient(global_step, alpha, t_switch, args.alpha_ramp_steps)
-                metrics.update(agent.update(rb.sample(args.batch_size * args.utd_ratio), alpha_t))
+                metrics.update(agent.update(rb.sample(args.batch_size * utd_ratio), alpha_t))
 
             step = global_step + 1
             if step % LOG_EVERY == 0:

@@ -25,7 +25,6 @@ from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn as nn
@@ -717,8 +716,7 @@ def train(args: Args) -> dict:
         wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
                    config=resolved, name=run_dir.name, save_code=True)  # fmt: skip
     if args.capture_video:
-        first_of_each_eval = lambda episode: episode % args.eval_episodes == 0  # noqa: E731
-        eval_env = gym.wrappers.RecordVideo(eval_env, str(run_dir / "videos"), first_of_each_eval)
+        eval_env = common.record_first_episodes(eval_env, run_dir / "videos", args.eval_episodes)
     eval_log = common.EvalLog(run_dir / "evaluations.csv")
     evaluated = agent.checkpoint if use_checkpoints else agent.policy  # TD7 evaluates the checkpoint
 
@@ -752,7 +750,8 @@ def train(args: Args) -> dict:
         eval_log.write(step, ev, time.time() - start_time)
         evaluations.append({"step": step, **asdict(ev)})
         writer.add_scalar("charts/eval_return", ev.return_mean, step)
-        writer.add_scalar("charts/q_bias", ev.q_estimate - ev.mc_return, step)
+        if ev.q_estimate is not None:  # None: no state with a nearly complete return (common.evaluate)
+            writer.add_scalar("charts/q_bias", ev.q_estimate - ev.mc_return, step)
         if ev.normalized_score is not None:
             writer.add_scalar("charts/normalized_score", ev.normalized_score, step)
         pbar.set_postfix_str(f"eval {ev.return_mean:.1f}", refresh=False)

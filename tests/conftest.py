@@ -94,7 +94,7 @@ def episodes() -> list[dict[str, np.ndarray]]:
 
 @pytest.fixture(scope="session")
 def d4rl_hdf5(tmp_path_factory, episodes) -> Path:
-    """A tiny `hopper_medium-v2.hdf5` in D4RL's format (the name lets scripts infer Hopper-v5)."""
+    """A tiny `hopper_medium-v2.hdf5` in D4RL's format (the name lets scripts infer Hopper-v4)."""
     return write_d4rl_hdf5(tmp_path_factory.mktemp("d4rl") / "hopper_medium-v2.hdf5", episodes)
 
 
@@ -184,7 +184,7 @@ def smoke_run(tmp_path_factory):
     return run
 
 
-# Malformed offline files (all named hopper_*, so the env is inferred as Hopper-v5), with extra
+# Malformed offline files (all named hopper_*, so the env is inferred as Hopper-v4), with extra
 # command-line arguments and the message each must give.
 BAD_DATASETS = {
     "missing_actions": ([], "missing required key(s) ['actions']"),
@@ -192,7 +192,7 @@ BAD_DATASETS = {
     "short_observations": ([], "arrays have different lengths"),
     "short_rewards": ([], "arrays have different lengths"),
     "nan_reward": ([], "'rewards' holds NaN or inf"),
-    "narrow_observations": ([], "observation/action sizes 5/3 do not match Hopper-v5's 11/3"),
+    "narrow_observations": ([], "observation/action sizes 5/3 do not match Hopper-v4's 11/3"),
     "good": (["--env-id", "Walker2d-v5"], "observation/action sizes 11/3 do not match Walker2d-v5's 17/6"),
 }
 

@@ -86,7 +86,7 @@ SCRIPTS = {
         ),
         Script(
             "redq_sqt", "REDQ", smoke_alpha=0.01, alpha_source="paper Table 6 (REDQ, Hopper)",
-            extra_sources={"target_entropy": "REDQ's table"},
+            extra_sources={"target_entropy": "REDQ's table", "utd_ratio": "command line"},
             config_args={"target_entropy": -1.0},
             extra_keys=SAC_KEYS,
             ckpt_keys=frozenset({"qf", "qf_target", "log_ent_coef", "q_optimizer", "num_updates"}),
@@ -230,10 +230,10 @@ def offline_run(script, algo, dataset: str, **overrides) -> dict:
     return algo.train(args)
 
 
-def assert_offline_outputs(script, algo, result, dataset: str, env_source: str, data_source: str) -> None:
+def assert_offline_outputs(script, algo, result, dataset: str, env_id: str, env_source: str, data_source: str) -> None:
     config = json.loads((result["run_dir"] / "config.json").read_text())
     assert config["algorithm"] == f"{script.algorithm}+BC+SQT"
-    assert config["args"]["env_id"] == "Hopper-v5" and config["sources"]["env_id"] == env_source
+    assert config["args"]["env_id"] == env_id and config["sources"]["env_id"] == env_source
     assert config["dataset"]["source"] == data_source
     assert {k: config["args"][k] for k in script.offline_config_args} == script.offline_config_args
     rows = read_csv(result["run_dir"] / "evaluations.csv")
@@ -251,13 +251,16 @@ def assert_offline_outputs(script, algo, result, dataset: str, env_source: str, 
 
 def test_offline_run_on_d4rl_file(script, algo, in_tmp, d4rl_hdf5):
     result = offline_run(script, algo, str(d4rl_hdf5), t_switch=100)
-    assert_offline_outputs(script, algo, result, str(d4rl_hdf5), "D4RL file name", f"D4RL HDF5 file {d4rl_hdf5}")
+    # D4RL data is evaluated on the v4 environment it was recorded on (common.D4RL_ENV_VERSION).
+    assert_offline_outputs(script, algo, result, str(d4rl_hdf5), "Hopper-v4",
+                           "D4RL file name (v4: the dynamics D4RL was recorded on)", f"D4RL HDF5 file {d4rl_hdf5}")
     assert result["metrics"]["losses/sqt_penalty"] > 0  # gradient step 199 >= t_switch 100
 
 
 def test_offline_run_on_minari_dataset(script, algo, in_tmp, minari_id):
     result = offline_run(script, algo, minari_id)
-    assert_offline_outputs(script, algo, result, minari_id, "Minari dataset spec", f"Minari dataset {minari_id}")
+    assert_offline_outputs(script, algo, result, minari_id, "Hopper-v5", "Minari dataset spec",
+                           f"Minari dataset {minari_id}")
     # The paper's Hopper values (Tables 5 and 6); its t_switch is not reached in 200 steps.
     assert (result["alpha"], result["t_switch"]) == script.paper_hopper
     assert result["metrics"]["losses/sqt_penalty"] == 0.0

@@ -7,6 +7,7 @@ test_contract.py."""
 from __future__ import annotations
 
 import importlib
+import json
 import math
 
 import pytest
@@ -103,28 +104,34 @@ def test_ensemble_equals_separate_mlps(algo, num_q):
     torch.testing.assert_close(a.grad, a_ref.grad, rtol=1e-4, atol=1e-6)
 
 
-def test_ensemble_init_matches_nn_linear_per_member(algo):
+def assert_xavier_uniform(w: torch.Tensor, fan_in: int, fan_out: int) -> None:
+    """w ~ U(-b, b), b = sqrt(6 / (fan_in + fan_out)) (xavier_uniform_, gain 1). U(-b, b) has std
+    b / sqrt(3); with n draws the relative standard error of the empirical std is about
+    0.45 / sqrt(n): 5 standard errors is the tolerance."""
+    bound = math.sqrt(6.0 / (fan_in + fan_out))
+    assert w.abs().max() <= bound
+    assert w.abs().max() > 0.95 * bound  # fills its range: not a smaller (wrong fan) bound
+    assert abs(w.std().item() / (bound / math.sqrt(3)) - 1) < 5 * 0.45 / math.sqrt(w.numel())
+
+
+def test_init_is_redqs_xavier_uniform_per_member_with_zero_biases(algo):
+    """REDQ's code: xavier_uniform_ (gain 1) weights and zero biases in every Linear layer of the
+    critics and the actor; for the ensemble, fan-in and fan-out of one member's layer."""
     torch.manual_seed(0)
     num_q = 10
     critic = algo.Critic(OBS_DIM, ACT_DIM, num_q=num_q)
     for layer in critic.layers:
         fan_in, fan_out = layer.weight.shape[1:]
-        # nn.Linear draws weight and bias from U(-1/sqrt(fan_in), 1/sqrt(fan_in)).
-        bound = 1 / math.sqrt(fan_in)
-        assert nn.Linear(fan_in, fan_out).weight.abs().max() <= bound
         for i in range(num_q):
-            w = layer.weight[i].detach()
-            assert w.abs().max() <= bound
-            # U(-b, b) has std b / sqrt(3); with n draws the relative standard error of the
-            # empirical std is about 0.45 / sqrt(n): 5 standard errors is the tolerance.
-            rel_tol = 5 * 0.45 / math.sqrt(w.numel())
-            assert abs(w.std().item() / (bound / math.sqrt(3)) - 1) < rel_tol
-            assert w.abs().max() > 0.95 * bound  # fills its range: not a smaller (wrong fan-in) bound
-            assert layer.bias[i].abs().max() <= bound
-        b = layer.bias.detach()
-        assert abs(b.std().item() / (bound / math.sqrt(3)) - 1) < 5 * 0.45 / math.sqrt(b.numel())
-        # Independent members, not copies of one draw.
-        assert not torch.equal(layer.weight[0], layer.weight[1])
+            assert_xavier_uniform(layer.weight[i].detach(), fan_in, fan_out)
+        assert torch.equal(layer.bias, torch.zeros_like(layer.bias))
+        assert not torch.equal(layer.weight[0], layer.weight[1])  # independent members, not copies
+    actor = algo.Actor(OBS_DIM, ACT_DIM)
+    linears = [m for m in actor.modules() if isinstance(m, nn.Linear)]
+    assert len(linears) == 4  # trunk 2, mean and log-std heads
+    for linear in linears:
+        assert_xavier_uniform(linear.weight.detach(), linear.in_features, linear.out_features)
+        assert torch.equal(linear.bias, torch.zeros_like(linear.bias))
 
 
 # --- the target around t_switch --------------------------------------------------------------
@@ -292,6 +299,26 @@ def test_bad_num_q(algo, in_tmp, capsys):
 )
 def test_bad_sac_input(algo, argv, expected, in_tmp, capsys):
     assert_cli_error(algo.main, argv, capsys, expected)
+
+
+@pytest.mark.parametrize(
+    ("offline", "utd_ratio", "expected", "source"),
+    [
+        (True, None, 1, "offline default (one gradient step per step)"),
+        (True, 3, 3, "command line"),
+        (False, None, 20, "REDQ's default"),
+    ],
+)
+def test_redq_utd_ratio_is_one_offline_unless_given(in_tmp, d4rl_hdf5, offline, utd_ratio, expected, source):
+    """Offline, a step is one critic and one actor update, as in the other scripts: 30 steps are 30
+    critic updates (not 600), so --total-timesteps and --t-switch count gradient steps."""
+    data = dict(offline=True, dataset=str(d4rl_hdf5)) if offline else dict(learning_starts=30)
+    result = redq_sqt.train(redq_sqt.Args(total_timesteps=30, eval_freq=30, eval_episodes=1, batch_size=16,
+                                          num_q=3, utd_ratio=utd_ratio, save_model=True, **data))  # fmt: skip
+    config = json.loads((result["run_dir"] / "config.json").read_text())
+    assert (config["args"]["utd_ratio"], config["sources"]["utd_ratio"]) == (expected, source)
+    updates = torch.load(result["run_dir"] / "model.pt", weights_only=False)["num_updates"]
+    assert updates == (30 * expected if offline else 0)  # online: all 30 steps are random (learning_starts)
 
 
 @pytest.mark.parametrize(

@@ -6,8 +6,6 @@ from __future__ import annotations
 
 import math
 
-import gymnasium as gym
-import h5py
 import numpy as np
 import pytest
 import torch
@@ -165,28 +163,6 @@ def test_minari_loader_reads_episodes(minari_id, episodes):
 def test_minari_dataset_directory_is_accepted(minari_root, episodes):
     data = common.load_offline_dataset(str(minari_root / "sqttest" / "hopper" / "tiny-v0"))
     assert len(data) == sum(len(ep["actions"]) for ep in episodes)
-
-
-def test_d4rl_ant_111_dims_match_ant_v5(tmp_path):
-    env = gym.make("Ant-v5", include_cfrc_ext_in_observation=False)
-    obs, _ = env.reset(seed=0)
-    rows, acts = [], []
-    for _ in range(20):
-        a = env.action_space.sample()
-        rows.append(obs)
-        acts.append(a)
-        obs, *_ = env.step(a)
-    padded = np.concatenate([np.asarray(rows), np.zeros((20, 84))], axis=1)  # D4RL's 111 dims
-    path = tmp_path / "ant_medium-v2.hdf5"
-    with h5py.File(path, "w") as f:
-        f["observations"], f["actions"] = padded, np.asarray(acts)
-        f["rewards"], f["terminals"], f["timeouts"] = np.zeros(20), np.zeros(20), np.eye(1, 20, 19)[0]
-    data = common.load_offline_dataset(str(path))
-    eval_env, env_id, env_kwargs, source = common.make_offline_env(None, data, str(path))
-    assert (env_id, source) == ("Ant-v5", "D4RL file name")
-    assert env_kwargs == {"include_cfrc_ext_in_observation": False}
-    assert eval_env.observation_space.shape == (27,) and data.observations.shape == (19, 27)
-    np.testing.assert_allclose(data.observations, np.asarray(rows[:19]), rtol=1e-6)
 
 
 # --- a learning check ----------------------------------------------------------------------

@@ -1,0 +1,209 @@
+"""What common.py measures and chooses for every script: the Q-bias over states with a nearly
+complete Monte Carlo return, the v4 environment for D4RL files, environment keywords as bad input,
+and the video trigger of --capture-video."""
+
+from __future__ import annotations
+
+import json
+
+import gymnasium as gym
+import h5py
+import numpy as np
+import pytest
+from conftest import assert_cli_error, read_csv
+
+import common
+import td3_sqt
+
+GAMMA = 0.99
+V = 1.0 / (1.0 - GAMMA)  # the infinite-horizon value of a reward of 1 per step
+
+
+class ConstantRewardEnv(gym.Env):
+    """Reward 1 on every step; the observation is the time step t, so a critic can be exact.
+    `terminate_at`: the step count at which the episode terminates (None: never)."""
+
+    def __init__(self, terminate_at: int | None = None):
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (1,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self.terminate_at = terminate_at
+        self.t = 0
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return np.array([0.0], np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        terminated = self.terminate_at is not None and self.t >= self.terminate_at
+        return np.array([self.t], np.float32), 1.0, terminated, False, {}
+
+
+def zero_policy(obs: np.ndarray) -> np.ndarray:
+    return np.zeros(1, np.float32)
+
+
+def test_complete_return_horizon():
+    assert common.complete_return_horizon(0.99) == 459  # 0.99^459 = 0.00995, 0.99^458 = 0.01005
+    assert 0.99**459 <= 0.01 < 0.99**458
+    assert common.complete_return_horizon(0.9) == 44  # 0.9^44 = 0.0097, 0.9^43 = 0.0108
+    assert common.complete_return_horizon(0.0) == 1
+    assert common.complete_return_horizon(1.0) is None
+
+
+def test_q_bias_of_an_exact_critic_is_near_zero_under_a_time_limit():
+    """A never-terminating env with a 1,000-step limit and a critic returning exactly V = 1/(1-gamma):
+    averaged over every state the cut Monte Carlo returns would read about +10% of V; over the kept
+    states the bias is within 1% of V."""
+    env = gym.wrappers.TimeLimit(ConstantRewardEnv(), max_episode_steps=1000)
+    ev = common.evaluate(env, zero_policy, lambda s: np.full((len(s), 1), V), seed=0, episodes=2,
+                         gamma=GAMMA, score_env_id=None)  # fmt: skip
+    assert ev.return_mean == 1000.0
+    assert ev.bias_states == 2 * (1000 - 459 + 1)  # states with at least 459 rewards to go
+    assert ev.q_estimate == pytest.approx(V)
+    assert abs(ev.q_estimate - ev.mc_return) < 0.01 * V
+    # The old rule, every state of the episode, is what the threshold rules out: +9.9% of V.
+    to_go = 1000 - np.arange(1000)
+    all_states_mc = (1.0 - GAMMA**to_go) / (1.0 - GAMMA)
+    assert V - all_states_mc.mean() > 0.09 * V
+    assert V - all_states_mc.mean() > 0.01 * V  # would fail the assertion above
+
+
+def test_q_bias_of_a_terminating_episode_uses_every_state():
+    """Episodes that terminate have complete returns from every state: all are kept, and an exact
+    critic (the finite-horizon value (1 - gamma^(T - t)) / (1 - gamma)) has zero bias."""
+    env = ConstantRewardEnv(terminate_at=50)
+
+    def exact(states: np.ndarray) -> np.ndarray:
+        return (1.0 - GAMMA ** (50 - states)) / (1.0 - GAMMA)
+
+    ev = common.evaluate(env, zero_policy, exact, seed=0, episodes=3, gamma=GAMMA, score_env_id=None)
+    assert ev.bias_states == 3 * 50
+    assert ev.q_estimate == pytest.approx(ev.mc_return, rel=1e-6)  # float32 states
+    assert ev.mc_return == pytest.approx(np.mean((1.0 - GAMMA ** (50 - np.arange(50))) / (1.0 - GAMMA)))
+
+
+def test_no_complete_return_leaves_the_bias_empty(tmp_path):
+    env = gym.wrappers.TimeLimit(ConstantRewardEnv(), max_episode_steps=100)  # 100 < 459 steps
+    ev = common.evaluate(env, zero_policy, lambda s: np.full((len(s), 1), V), seed=0, episodes=1,
+                         gamma=GAMMA, score_env_id=None)  # fmt: skip
+    assert (ev.q_estimate, ev.mc_return, ev.bias_states) == (None, None, 0)
+    log = common.EvalLog(tmp_path / "evaluations.csv")
+    log.write(0, ev, 1.0)
+    log.close()
+    (row,) = read_csv(tmp_path / "evaluations.csv")
+    assert list(row) == common.EVAL_COLUMNS and common.EVAL_COLUMNS[-1] == "bias_states"
+    assert (row["q_estimate"], row["mc_return"], row["bias_states"]) == ("", "", "0")
+    assert float(row["return_mean"]) == 100.0
+
+
+class RecordingStandIn(gym.Wrapper):
+    """Counts episodes the way gymnasium's RecordVideo does (one per reset, from 0) and keeps, for
+    each episode the trigger picked, how many frames it would hold (the reset's frame + one per
+    step until the next reset)."""
+
+    def __init__(self, env, video_folder, episode_trigger):
+        super().__init__(env)
+        self.trigger, self.episode_id, self.recorded = episode_trigger, -1, {}
+
+    def reset(self, **kwargs):
+        out = self.env.reset(**kwargs)
+        self.episode_id += 1
+        if self.trigger(self.episode_id):
+            self.recorded[self.episode_id] = 1
+        return out
+
+    def step(self, action):
+        out = self.env.step(action)
+        if self.episode_id in self.recorded:
+            self.recorded[self.episode_id] += 1
+        return out
+
+
+def test_capture_video_records_the_first_episode_of_each_evaluation(monkeypatch, tmp_path):
+    monkeypatch.setattr(gym.wrappers, "RecordVideo", RecordingStandIn)
+    env = common.record_first_episodes(ConstantRewardEnv(terminate_at=7), tmp_path, eval_episodes=3)
+    for _ in range(4):  # four evaluations of three episodes
+        common.evaluate(env, zero_policy, lambda s: np.zeros((len(s), 1)), 0, 3, GAMMA, None)
+    assert env.episode_id == 4 * 3 - 1  # one reset per episode, none after the last
+    assert env.recorded == {0: 8, 3: 8, 6: 8, 9: 8}  # every evaluation's first episode, whole
+
+
+# --- D4RL files on the dynamics they were recorded on --------------------------------------------
+def test_d4rl_file_name_gives_the_v4_environment(d4rl_hdf5, recwarn):
+    data = common.load_offline_dataset(str(d4rl_hdf5))
+    env, env_id, env_kwargs, source = common.make_offline_env(None, data, str(d4rl_hdf5))
+    assert (env_id, env_kwargs) == ("Hopper-v4", {})
+    assert source == "D4RL file name (v4: the dynamics D4RL was recorded on)"
+    assert env.spec.id == "Hopper-v4"
+    common.make_env(env_id)  # the scripts' evaluation env: no "out of date" notice either
+    assert not [w for w in recwarn if "out of date" in str(w.message)]
+
+
+def test_explicit_env_id_wins_over_the_file_name(in_tmp, d4rl_hdf5):
+    result = td3_sqt.train(td3_sqt.Args(offline=True, dataset=str(d4rl_hdf5), env_id="Hopper-v5",
+                                        total_timesteps=20, eval_freq=20, eval_episodes=1, batch_size=16))  # fmt: skip
+    config = json.loads((result["run_dir"] / "config.json").read_text())
+    assert (config["args"]["env_id"], config["sources"]["env_id"]) == ("Hopper-v5", "command line")
+
+
+def ant_v4_rows(n: int) -> tuple[np.ndarray, np.ndarray]:
+    env = gym.make("Ant-v4")
+    env.action_space.seed(0)
+    obs, _ = env.reset(seed=0)
+    rows, acts = [], []
+    for _ in range(n):
+        a = env.action_space.sample()
+        rows.append(obs)
+        acts.append(a)
+        obs, *_ = env.step(a)
+    return np.asarray(rows), np.asarray(acts)
+
+
+@pytest.fixture(scope="module")
+def d4rl_ant(tmp_path_factory) -> tuple[str, np.ndarray]:
+    """`ant_medium-v2.hdf5` in D4RL's layout: 111 dims, Ant-v4's 27 (qpos[2:], qvel), then 84 zeros."""
+    rows, acts = ant_v4_rows(40)
+    path = tmp_path_factory.mktemp("ant") / "ant_medium-v2.hdf5"
+    with h5py.File(path, "w") as f:
+        f["observations"], f["actions"] = np.concatenate([rows, np.zeros((40, 84))], axis=1), acts
+        f["rewards"], f["terminals"], f["timeouts"] = np.zeros(40), np.zeros(40), np.eye(1, 40, 39)[0]
+    return str(path), rows
+
+
+def test_d4rl_ant_111_dims_evaluate_on_ant_v4(d4rl_ant):
+    path, rows = d4rl_ant
+    data = common.load_offline_dataset(path)
+    env, env_id, env_kwargs, _ = common.make_offline_env(None, data, path)
+    assert (env_id, env_kwargs) == ("Ant-v4", {})  # v4's default observation is the 27 dims
+    assert env.observation_space.shape == (27,) and data.observations.shape == (39, 27)
+    np.testing.assert_allclose(data.observations, rows[:39], rtol=1e-6)
+    data = common.load_offline_dataset(path)
+    assert common.make_offline_env("Ant-v4", data, path)[1:3] == ("Ant-v4", {})  # crashed with v5's keyword
+    # On Ant-v5 the same 27 dims need v5's keyword.
+    data = common.load_offline_dataset(path)
+    env, env_id, env_kwargs, _ = common.make_offline_env("Ant-v5", data, path)
+    assert env_kwargs == {"include_cfrc_ext_in_observation": False} and env.observation_space.shape == (27,)
+
+
+def test_d4rl_ant_trains_and_evaluates_on_ant_v4(in_tmp, d4rl_ant):
+    result = td3_sqt.train(td3_sqt.Args(offline=True, dataset=d4rl_ant[0], total_timesteps=20, eval_freq=20,
+                                        eval_episodes=1, batch_size=16))  # fmt: skip
+    config = json.loads((result["run_dir"] / "config.json").read_text())
+    assert config["args"]["env_id"] == "Ant-v4" and config["env_kwargs"] == {}
+    assert [int(r["step"]) for r in read_csv(result["run_dir"] / "evaluations.csv")] == [0, 20]
+
+
+def test_an_environment_keyword_it_rejects_is_bad_input():
+    with pytest.raises(common.ConfigError, match="environment 'Hopper-v4' rejects the keywords"):
+        common.make_env("Hopper-v4", include_cfrc_ext_in_observation=False)
+
+
+def test_a_rejected_keyword_from_the_command_line_is_the_one_line_error(in_tmp, capsys, d4rl_hdf5, monkeypatch):
+    """A Minari spec or a data shape that asks for a keyword the chosen env does not take: today's
+    D4RL Ant data with --env-id Ant-v4 took v5's keyword and crashed with a TypeError."""
+    original = common.make_env
+    monkeypatch.setattr(common, "make_env", lambda env_id, **kw: original(env_id, **kw, bogus_keyword=1))
+    assert_cli_error(td3_sqt.main, ["--offline", "--dataset", str(d4rl_hdf5)], capsys,
+                     "environment 'Hopper-v4' rejects the keywords {'bogus_keyword': 1}")  # fmt: skip
