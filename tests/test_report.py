@@ -1,0 +1,406 @@
+"""tools/report.py on run directories the tests write themselves, with every number computed by hand.
+
+The grid: TD3 on Hopper-v5 (base finals 100, 110, 120; +SQT 130, 140, 150), TD3 on HalfCheetah-v5
+(base 200, 240; +SQT 180, 200) and TD3+BC on a D4RL Hopper file (normalized base 50, 60; +SQT 55, 65).
+Each run evaluates at steps 1000, 2000, 3000 with scores final - 40, final - 20, final, so the
+last 2 evaluations average to final - 10.
+"""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import json
+import math
+import struct
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+spec = importlib.util.spec_from_file_location("report", ROOT / "tools" / "report.py")
+report = importlib.util.module_from_spec(spec)
+sys.modules["report"] = report  # dataclasses look their module up here
+spec.loader.exec_module(report)
+
+STEPS = [1000, 2000, 3000]
+REPS = 200  # bootstrap resamples: enough to exercise the code, fast in CI
+
+
+def write_run(root: Path, name: str, final: float, *, seed: int, alpha: float = 0.0, env_id: str = "Hopper-v5",
+              offline: bool = False, steps: list[int] = STEPS, total: int | None = None,
+              q: list[str] | None = None, mc: list[str] | None = None, bias_states: bool = False,
+              **settings: object) -> Path:  # fmt: skip
+    """A run directory as the scripts write it; scores final - 40, final - 20, final (last 3)."""
+    run = root / name
+    run.mkdir(parents=True)
+    args = {
+        "exp_name": "td3_sqt", "seed": seed, "torch_threads": 1, "cuda": True, "run_dir": str(run),
+        "env_id": env_id, "total_timesteps": steps[-1] if total is None else total, "learning_rate": 3e-4,
+        "alpha": alpha, "t_switch": 2000, "alpha_ramp_steps": 0, "offline": offline,
+        "dataset": "/data/hopper_medium-v2.hdf5" if offline else None, "eval_freq": 1000, "eval_episodes": 10,
+    } | settings  # fmt: skip
+    algorithm = "TD3" + ("+BC" if offline else "") + ("+SQT" if alpha > 0 else "")
+    config = {"algorithm": algorithm, "script": "td3_sqt.py", "args": args, "sources": {}, "env_kwargs": {},
+              "dataset": None, "device": "cpu", "versions": {}}  # fmt: skip
+    (run / "config.json").write_text(json.dumps(config))
+    scores = [final - 20 * (len(steps) - 1 - i) for i in range(len(steps))]
+    header = ["step", "return_mean", "return_std", "normalized_score", "q_estimate", "mc_return", "wall_time_s"]
+    with open(run / "evaluations.csv", "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(header + (["bias_states"] if bias_states else []))
+        for i, (step, score) in enumerate(zip(steps, scores, strict=True)):
+            ret, norm = (30 * score, f"{score:.4f}") if offline else (score, "")
+            q_i = q[i] if q else f"{score + 5:.4f}"
+            mc_i = mc[i] if mc else f"{score:.4f}"
+            row = [step, f"{ret:.4f}", "0.0", norm, q_i, mc_i, "1.0"]
+            writer.writerow(row + ([0 if q_i == "" else 100] if bias_states else []))
+    return run
+
+
+@pytest.fixture
+def grid(tmp_path: Path) -> Path:
+    runs = tmp_path / "runs"
+    for seed, (base, sqt) in enumerate([(100, 130), (110, 140), (120, 150)], start=1):
+        write_run(runs, f"hopper/base/{seed}", base, seed=seed)
+        write_run(runs, f"hopper/sqt/{seed}", sqt, seed=seed, alpha=0.01)
+    for seed, (base, sqt) in enumerate([(200, 180), (240, 200)], start=1):
+        write_run(runs, f"cheetah/base/{seed}", base, seed=seed, env_id="HalfCheetah-v5")
+        write_run(runs, f"cheetah/sqt/{seed}", sqt, seed=seed, env_id="HalfCheetah-v5", alpha=1.0)
+    for seed, (base, sqt) in enumerate([(50, 55), (60, 65)], start=1):
+        write_run(runs, f"d4rl/base/{seed}", base, seed=seed, offline=True)
+        write_run(runs, f"d4rl/sqt/{seed}", sqt, seed=seed, offline=True, alpha=1.0)
+    return runs
+
+
+def run_report(runs: Path, out: Path, *flags: str) -> dict:
+    return report.report(report.tyro.cli(report.Args, args=[str(runs), "--out", str(out),
+                                                            "--bootstrap-reps", str(REPS), *flags]))  # fmt: skip
+
+
+def md_rows(out: Path) -> list[str]:
+    return [line for line in (out / "tables.md").read_text().splitlines() if line.startswith("| ")]
+
+
+def csv_rows(out: Path) -> dict[str, dict[str, str]]:
+    with open(out / "tables.csv") as f:
+        return {row["environment"]: row for row in csv.DictReader(f)}
+
+
+def test_table_cells_equal_hand_computation(grid: Path, tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    run_report(grid, out)
+    assert md_rows(out) == [
+        "| Environment | TD3 | TD3+SQT | Improv. |",
+        "| --- | ---: | ---: | ---: |",
+        # std([200, 240], ddof=1) = sqrt(800) = 28.28; (190 - 220) / 220 = -13.64%
+        "| HalfCheetah (MuJoCo) | **220.0** ± 28.3 (n=2) | 190.0 ± 14.1 (n=2) | -13.6% |",
+        # std([100, 110, 120], ddof=1) = 10; (140 - 110) / 110 = +27.27%
+        "| Hopper (MuJoCo) | 110.0 ± 10.0 (n=3) | **140.0** ± 10.0 (n=3) | **+27.3%** |",
+        # std([50, 60], ddof=1) = 7.07; (60 - 55) / 55 = +9.09%
+        "| Hopper (D4RL) | 55.0 ± 7.1 (n=2) | **60.0** ± 7.1 (n=2) | **+9.1%** |",
+        # (300/11 - 150/11 + 100/11) / 3 = 250/33 = 7.5758%
+        "| Average (3 rows) |  |  | **+7.58%** |",
+    ]
+    text = (out / "tables.md").read_text()
+    assert "std with ddof=1" in text and "final score is its last evaluation" in text
+    rows = csv_rows(out)
+    cheetah = rows["HalfCheetah (MuJoCo)"]
+    assert float(cheetah["base_mean"]) == 220.0 and float(cheetah["sqt_mean"]) == 190.0
+    assert float(cheetah["base_std"]) == pytest.approx(math.sqrt(800), rel=1e-12)
+    assert float(cheetah["improv_pct"]) == pytest.approx(-300 / 22, rel=1e-12)
+    assert cheetah["better"] == "base" and cheetah["base_n"] == "2" and cheetah["setting"] == "online"
+    assert float(rows["Hopper (MuJoCo)"]["improv_pct"]) == pytest.approx(300 / 11, rel=1e-12)
+    assert rows["Hopper (D4RL)"]["score"] == "D4RL normalized score"
+    assert float(rows["Average"]["improv_pct"]) == pytest.approx(250 / 33, rel=1e-12)
+    assert rows["Average"]["rows_averaged"] == "3"
+
+
+def test_final_window_averages_the_last_k_evaluations(grid: Path, tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    run_report(grid, out, "--final-window", "2")
+    rows = csv_rows(out)
+    # every final score drops by 10: HalfCheetah 210 vs 180 (-14.29%), Hopper 100 vs 130 (+30%)
+    assert float(rows["HalfCheetah (MuJoCo)"]["base_mean"]) == 210.0
+    assert float(rows["HalfCheetah (MuJoCo)"]["improv_pct"]) == pytest.approx(-100 * 30 / 210, rel=1e-12)
+    assert float(rows["Hopper (MuJoCo)"]["improv_pct"]) == pytest.approx(30.0, rel=1e-12)
+    assert float(rows["Hopper (D4RL)"]["sqt_mean"]) == 50.0
+    # the std is unchanged: the same offset for every seed
+    assert float(rows["Hopper (MuJoCo)"]["base_std"]) == pytest.approx(10.0, rel=1e-12)
+    assert rows["Hopper (MuJoCo)"]["final_window"] == "2"
+    assert "the mean of its last 2 evaluations" in (out / "tables.md").read_text()
+
+
+def test_unfinished_runs_are_left_out_and_warned(grid: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    write_run(grid, "hopper/base/4", 1000, seed=4, steps=[1000, 2000], total=3000)  # stopped at 2000
+    out = tmp_path / "out"
+    summary = run_report(grid, out)
+    err = capsys.readouterr().err
+    assert "unfinished (step 2000 of 3000); left out" in err and "hopper/base/4" in err
+    assert csv_rows(out)["Hopper (MuJoCo)"]["base_n"] == "3"
+    assert any("unfinished" in line for line in summary["warnings"])
+    # included, its last evaluation (1000) counts: base (100 + 110 + 120 + 1000) / 4 = 332.5
+    run_report(grid, out, "--include-unfinished")
+    assert "used (--include-unfinished)" in capsys.readouterr().err
+    row = csv_rows(out)["Hopper (MuJoCo)"]
+    assert row["base_n"] == "4" and float(row["base_mean"]) == 332.5
+    assert "Includes unfinished runs" in (out / "tables.md").read_text()
+
+
+def test_cells_with_one_seed_are_warned(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    write_run(tmp_path / "runs", "a", 100, seed=1)
+    write_run(tmp_path / "runs", "b", 120, seed=1, alpha=0.5)
+    run_report(tmp_path / "runs", tmp_path / "out")
+    assert "TD3 on Hopper (MuJoCo) has 1 seed" in capsys.readouterr().err
+    assert md_rows(tmp_path / "out")[2] == "| Hopper (MuJoCo) | 100.0 ± — (n=1) | **120.0** ± — (n=1) | **+20.0%** |"
+
+
+def expect_error(capsys: pytest.CaptureFixture, argv: list[str]) -> str:
+    with pytest.raises(SystemExit) as exc:
+        report.main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("error: ")
+    return err
+
+
+def test_cells_that_disagree_are_the_one_line_error(grid: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    write_run(grid, "hopper/sqt/4", 160, seed=4, alpha=0.01, steps=[1000, 2000, 4000])
+    err = expect_error(capsys, [str(grid), "--out", str(tmp_path / "out")])
+    assert "runs of TD3+SQT on Hopper (MuJoCo) disagree on total_timesteps: 3000" in err and "4000" in err
+    assert not (tmp_path / "out").exists()  # nothing written
+
+
+def test_settings_that_may_differ_between_seeds(tmp_path: Path) -> None:
+    runs = tmp_path / "runs"
+    write_run(runs, "a", 100, seed=1, torch_threads=1, cuda=True, exp_name="x", checkpoint_freq=0)
+    write_run(runs, "b", 110, seed=2, torch_threads=4, cuda=False, exp_name="y", checkpoint_freq=500)
+    # base runs: alpha = 0 makes the SQT schedule inert, so it may differ too
+    write_run(runs, "c", 120, seed=3, t_switch=500_000)
+    run_report(runs, tmp_path / "out")
+    assert csv_rows(tmp_path / "out")["Hopper (MuJoCo)"]["base_n"] == "3"
+
+
+def test_sqt_runs_must_agree_on_the_schedule(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    runs = tmp_path / "runs"
+    write_run(runs, "a", 100, seed=1, alpha=0.1)
+    write_run(runs, "b", 110, seed=2, alpha=0.1, t_switch=500)
+    assert "disagree on t_switch: 2000" in expect_error(capsys, [str(runs), "--out", str(tmp_path / "out")])
+
+
+def test_base_and_sqt_differing_beyond_alpha_is_a_warning(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    runs = tmp_path / "runs"
+    write_run(runs, "a", 100, seed=1, learning_rate=1e-3)
+    write_run(runs, "b", 110, seed=1, alpha=0.1)
+    run_report(runs, tmp_path / "out")
+    assert "base and +SQT runs differ in learning_rate" in capsys.readouterr().err
+
+
+def bad_config(run: Path) -> None:
+    (run / "config.json").write_text("{not json")
+
+
+def missing_column(run: Path) -> None:
+    (run / "evaluations.csv").write_text("step,return_mean\n1000,5.0\n")
+
+
+def not_a_number(run: Path) -> None:
+    (run / "evaluations.csv").write_text(
+        "step,return_mean,return_std,normalized_score,q_estimate,mc_return,wall_time_s\n1000,abc,0,,1,1,1\n"
+    )
+
+
+def ragged_row(run: Path) -> None:
+    with open(run / "evaluations.csv", "a") as f:
+        f.write("4000,5.0\n")
+
+
+def no_alpha(run: Path) -> None:
+    config = json.loads((run / "config.json").read_text())
+    del config["args"]["alpha"]
+    (run / "config.json").write_text(json.dumps(config))
+
+
+@pytest.mark.parametrize(
+    ("damage", "message"),
+    [
+        (bad_config, "config.json: malformed config.json"),
+        (no_alpha, "config.json: malformed config.json (args.alpha is None)"),
+        (missing_column, "evaluations.csv: malformed evaluations.csv (missing column(s) normalized_score, q_estimate"),
+        (not_a_number, "evaluations.csv: malformed evaluations.csv (line 2: return_mean is 'abc')"),
+        (ragged_row, "malformed evaluations.csv (line 5 has 2 fields, the header 7)"),
+    ],
+)
+def test_malformed_run_files_are_named(tmp_path: Path, capsys: pytest.CaptureFixture, damage, message: str) -> None:
+    run = write_run(tmp_path / "runs", "x/1", 100, seed=1)
+    damage(run)
+    err = expect_error(capsys, [str(tmp_path / "runs"), "--out", str(tmp_path / "out")])
+    assert message in err and str(run.resolve()) in err
+
+
+def test_other_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    (tmp_path / "empty").mkdir()
+    assert "no run directories" in expect_error(capsys, [str(tmp_path / "empty"), "--out", str(tmp_path / "o")])
+    assert "does not exist" in expect_error(capsys, [str(tmp_path / "nowhere"), "--out", str(tmp_path / "o")])
+    runs = tmp_path / "runs"
+    write_run(runs, "a", 100, seed=1)
+    (tmp_path / "file").write_text("")
+    assert "--out" in expect_error(capsys, [str(runs), "--out", str(tmp_path / "file")])
+    assert "--final-window must be >= 1" in expect_error(capsys, [str(runs), "--final-window", "0"])
+    write_run(runs, "copy", 100, seed=1)
+    assert "repeat seed 1" in expect_error(capsys, [str(runs), "--out", str(tmp_path / "o")])
+    assert not (tmp_path / "o").exists()
+
+
+def test_bias_states_column_and_empty_q_cells(tmp_path: Path) -> None:
+    """Issue 8's evaluations.csv: a last column bias_states, and empty Q cells where no state
+    qualified; such rows are skipped in the Q-bias curve, not read as 0."""
+    runs = tmp_path / "runs"
+    old = write_run(runs, "old", 100, seed=1, q=["15", "12", "14"], mc=["10", "10", "10"])
+    new = write_run(runs, "new", 100, seed=2, q=["", "16", "12"], mc=["", "10", "10"], bias_states=True)
+    runs_ = [report.load_run(old.resolve()), report.load_run(new.resolve())]
+    curve = report.seed_curve(runs_, "q_bias")
+    assert list(curve.index) == STEPS
+    assert list(curve["mean"]) == [5.0, 4.0, 3.0]  # (5), (2 + 6) / 2, (4 + 2) / 2
+    assert list(curve["n"]) == [1, 2, 2]
+    assert curve["std"].iloc[0] == 0.0 and curve["std"].iloc[1] == pytest.approx(math.sqrt(8), rel=1e-12)
+    out = tmp_path / "out"
+    summary = run_report(runs, out)
+    qbias = next(fig for fig in summary["figures"] if fig["path"].name == "qbias_TD3.png")
+    assert qbias["panels"] == ["Hopper (MuJoCo)"]
+
+
+def png_size(path: Path) -> tuple[int, int]:
+    data = path.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    return struct.unpack(">II", data[16:24])
+
+
+def test_figures_one_panel_per_environment(grid: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / "out"
+    summary = run_report(grid, out)
+    figures = {fig["path"].name: fig for fig in summary["figures"]}
+    assert set(figures) == {"curves_TD3.png", "qbias_TD3.png", "aggregates.png"}
+    panels = ["HalfCheetah (MuJoCo)", "Hopper (MuJoCo)", "Hopper (D4RL)"]
+    for name in ("curves_TD3.png", "qbias_TD3.png"):
+        assert figures[name]["panels"] == panels
+        # 3 panels: 3 columns of 4.0 in, one row of 3.2 in plus a 1.0 in header, at 100 dpi
+        assert figures[name]["size"] == (1200, 420) == png_size(out / name)
+    assert png_size(out / "aggregates.png") == figures["aggregates.png"]["size"]
+    stdout = capsys.readouterr().out
+    assert "table TD3: 3 rows, 14 runs" in stdout and f"figure {out / 'curves_TD3.png'}" in stdout
+
+
+def test_curve_panels_plot_the_seed_means_and_mark_t_switch(grid: Path) -> None:
+    runs = [report.load_run(path) for path in report.find_run_dirs([str(grid)])]
+    rows = report.build_rows(runs, include_unfinished=False, warn=[])
+    fig = report.plot_rows("TD3", rows, "score")
+    hopper = fig.axes[1]
+    assert hopper.get_xlabel() == "environment steps" and hopper.get_ylabel() == "episode return"
+    assert fig.axes[2].get_xlabel() == "gradient steps" and fig.axes[2].get_ylabel() == "D4RL normalized score"
+    base, sqt, switch = hopper.lines
+    assert list(base.get_ydata()) == [70.0, 90.0, 110.0] and list(sqt.get_ydata()) == [100.0, 120.0, 140.0]
+    assert base.get_color() == report.BASE_COLOR and sqt.get_color() == report.SQT_COLOR
+    assert list(switch.get_xdata()) == [2000, 2000]
+    assert "t_switch 2000" in hopper.get_title()
+    legend = [text.get_text() for text in fig.legends[0].get_texts()]
+    assert legend[:2] == ["TD3", "TD3+SQT"]
+
+
+def test_aggregates_when_sqt_wins_every_run() -> None:
+    base = [np.array([1.0, 1.1, 0.9]), np.array([0.5, 0.6])]
+    sqt = [np.array([1.2, 1.3, 1.25]), np.array([0.7, 0.8])]
+    values = report.bootstrap_aggregates(base, sqt, reps=REPS, seed=0)
+    assert values["p_improvement"] == (1.0, 1.0, 1.0)  # every resample still has +SQT ahead
+
+
+def test_aggregates_when_scores_are_identical() -> None:
+    scores = [np.array([1.0, 1.1, 0.9, 1.3]), np.array([0.5, 0.6, 0.55, 0.4])]
+    values = report.bootstrap_aggregates(scores, [s.copy() for s in scores], reps=REPS, seed=0)
+    assert values["iqm_ratio"][0] == 1.0 and values["iqm_base"][0] == values["iqm_sqt"][0]
+    assert values["p_improvement"][0] == 0.5
+    low, high = values["p_improvement"][1:]
+    assert low < 0.5 < high
+
+
+def test_aggregate_p_matches_rliable_on_every_resample() -> None:
+    """The bootstrap's weighted-pairs P equals rliable's probability_of_improvement on the same resample."""
+    rng = np.random.default_rng(1)
+    x, y = rng.normal(size=4), rng.normal(size=3)
+    ix, iy = np.array([3, 3, 0, 1]), np.array([2, 0, 0])
+    weights_x, weights_y = np.bincount(ix, minlength=4), np.bincount(iy, minlength=3)
+    wins = (x[:, None] > y[None, :]) + 0.5 * (x[:, None] == y[None, :])
+    ours = weights_x @ wins @ weights_y / 12
+    assert ours == pytest.approx(report.metrics.probability_of_improvement(x[ix][:, None], y[iy][:, None]))
+
+
+def test_aggregates_normalize_online_by_the_base_mean_and_d4rl_by_100(grid: Path, tmp_path: Path) -> None:
+    summary = run_report(grid, tmp_path / "out")
+    by_group = {a.group: a for a in summary["aggregates"]}
+    assert set(by_group) == {"online", "offline", "all"}
+    online = by_group["online"]
+    # +SQT normalized: HalfCheetah 180/220, 200/220; Hopper 130/110, 140/110, 150/110. IQM of 5 values
+    # trims 1 from each end: (200/220 + 130/110 + 140/110) / 3.
+    assert online.values["iqm_sqt"][0] == pytest.approx((200 / 220 + 130 / 110 + 140 / 110) / 3, rel=1e-12)
+    # P: Hopper 1 (every +SQT run beats every base run), HalfCheetah: 180 < 200, 240; 200 = 200, < 240: 0.5/4
+    assert online.values["p_improvement"][0] == pytest.approx((1 + 0.5 / 4) / 2, rel=1e-12)
+    offline = by_group["offline"]
+    assert offline.values["iqm_base"][0] == pytest.approx(0.55, rel=1e-12)  # (50 + 60) / 2 / 100
+    text = (tmp_path / "out" / "aggregates.md").read_text()
+    assert "| TD3 (online) | 2: HalfCheetah (MuJoCo), Hopper (MuJoCo) | 5 / 5 |" in text
+
+
+def test_paper_columns(grid: Path, tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    run_report(grid, out, "--paper")
+    rows = md_rows(out)
+    assert rows[0] == "| Environment | TD3 | TD3+SQT | Improv. | Paper TD3 | Paper TD3+SQT | Paper Improv. |"
+    assert rows[3].endswith("| 3,376.5 ± 74.7 | 2,885.4 ± 255.6 | -15% |")  # Table 1, Hopper (MuJoCo)
+    assert rows[4].endswith("| 75.1 ± 2.6 | 70.3 ± 1.1 | -6.4% |")  # Table 1, Hopper (D4RL)
+    assert rows[5].endswith("| -5.80% |")  # the paper's Improv. of these rows: (4 - 15 - 6.4) / 3
+    assert "its own over all its rows is +1.15%" in (out / "tables.md").read_text()
+    paper = csv_rows(out)["HalfCheetah (MuJoCo)"]
+    assert float(paper["paper_base_mean"]) == 12086.7 and paper["paper_table"] == "1"
+
+
+def test_paper_data_is_the_papers_tables() -> None:
+    """Each table's published average Improv. is the mean of its rows' printed Improv.: a row lost or
+    mistyped in the transcription breaks it."""
+    paper = report.load_paper()
+    rows = paper[paper.environment != "Average"]
+    assert rows.groupby("table").size().to_dict() == {1: 11, 2: 11, 3: 11, 4: 10}  # Table 4 has no online Ant
+    for table, average in {1: 1.15, 2: 5.59, 3: -1.39, 4: -1.62}.items():
+        assert round(rows[rows.table == table].improv_pct.mean(), 2) == average
+        assert paper[(paper.table == table) & (paper.environment == "Average")].improv_pct.item() == average
+    assert set(rows.environment) <= {f"{f} (MuJoCo)" for f in report.ONLINE_ORDER} | {
+        f"{f} (D4RL)" for f in report.OFFLINE_ORDER
+    }
+
+
+@pytest.mark.parametrize(
+    ("offline", "d4rl", "dataset", "name"),
+    [
+        (False, False, None, "Hopper (MuJoCo)"),
+        (True, True, "/d/hopper_medium-v2.hdf5", "Hopper (D4RL)"),
+        (True, True, "mujoco/hopper/medium-v0", "Hopper (D4RL)"),
+        (True, True, "/d/hopper_medium_replay-v2.hdf5", "Hopper (D4RL medium-replay)"),
+        (True, False, "/d/swimmer_expert.hdf5", "Hopper (offline expert, return)"),
+    ],
+)
+def test_row_names(offline: bool, d4rl: bool, dataset: str | None, name: str) -> None:
+    assert report.row_name("Hopper", offline, d4rl, dataset) == name
+    assert report.row_name("Pendulum", False, False, None) == "Pendulum (online)"
+
+
+def test_command_line(grid: Path, tmp_path: Path) -> None:
+    cmd = [sys.executable, str(ROOT / "tools" / "report.py"), str(grid), "--out", str(tmp_path / "out"),
+           "--bootstrap-reps", "50"]  # fmt: skip
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.splitlines()[0].startswith("table TD3: 3 rows, 14 runs ->")
+    (tmp_path / "file").write_text("")
+    done = subprocess.run(cmd[:3] + ["--out", str(tmp_path / "file")], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and done.stderr == f"error: --out {tmp_path / 'file'} is a file, not a directory\n"
