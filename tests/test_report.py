@@ -341,6 +341,7 @@ def test_aggregates_normalize_online_by_the_base_mean_and_d4rl_by_100(grid: Path
     summary = run_report(grid, tmp_path / "out")
     by_group = {a.group: a for a in summary["aggregates"]}
     assert set(by_group) == {"online", "offline", "all"}
+    assert set(by_group["all"].values) == {"p_improvement"}  # no IQM across two normalizations
     online = by_group["online"]
     # +SQT normalized: HalfCheetah 180/220, 200/220; Hopper 130/110, 140/110, 150/110. IQM of 5 values
     # trims 1 from each end: (200/220 + 130/110 + 140/110) / 3.
@@ -351,6 +352,7 @@ def test_aggregates_normalize_online_by_the_base_mean_and_d4rl_by_100(grid: Path
     assert offline.values["iqm_base"][0] == pytest.approx(0.55, rel=1e-12)  # (50 + 60) / 2 / 100
     text = (tmp_path / "out" / "aggregates.md").read_text()
     assert "| TD3 (online) | 2: HalfCheetah (MuJoCo), Hopper (MuJoCo) | 5 / 5 |" in text
+    assert "| TD3 (all) | 3: HalfCheetah (MuJoCo), Hopper (MuJoCo), Hopper (D4RL) | 7 / 7 | — (mixed scales) |" in text
 
 
 def test_paper_columns(grid: Path, tmp_path: Path) -> None:
@@ -388,6 +390,7 @@ def test_paper_data_is_the_papers_tables() -> None:
         (True, True, "mujoco/hopper/medium-v0", "Hopper (D4RL)"),
         (True, True, "/d/hopper_medium_replay-v2.hdf5", "Hopper (D4RL medium-replay)"),
         (True, False, "/d/swimmer_expert.hdf5", "Hopper (offline expert, return)"),
+        (True, True, "/d/my_data.hdf5", "Hopper (D4RL my_data)"),  # never guessed to be the paper's medium
     ],
 )
 def test_row_names(offline: bool, d4rl: bool, dataset: str | None, name: str) -> None:

@@ -22,7 +22,7 @@ import re
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import matplotlib
 
@@ -83,7 +83,7 @@ class ReportError(Exception):
 
 @dataclass
 class Args:
-    runs: tyro.conf.Positional[list[str]]
+    runs: Annotated[list[str], tyro.conf.Positional, tyro.conf.arg(metavar="RUNS...")]
     """run directories, or folders searched (recursively) for directories holding a config.json"""
     out: str = "report"
     """the folder the tables and figures are written into (made if missing)"""
@@ -154,11 +154,12 @@ def row_name(family: str, offline: bool, d4rl: bool, dataset: str | None) -> str
     """The table row of a run, spelled like the paper's rows so --paper lines up."""
     if not offline:
         return f"{family} (MuJoCo)" if family in MUJOCO_FAMILIES else f"{family} (online)"
-    quality = DATASET_QUALITY.search(Path(dataset or "").name.lower() or (dataset or "").lower())
-    quality = quality.group(1).replace("_", "-") if quality else None
+    name = Path(dataset or "data").name.lower()
+    match = DATASET_QUALITY.search(name)
+    quality = match.group(1).replace("_", "-") if match else Path(name).stem  # no quality: the file's name
     if not d4rl:
-        return f"{family} (offline {quality or Path(dataset or 'data').stem}, return)"
-    return f"{family} (D4RL)" if quality in (None, "medium") else f"{family} (D4RL {quality})"
+        return f"{family} (offline {quality}, return)"
+    return f"{family} (D4RL)" if quality == "medium" else f"{family} (D4RL {quality})"
 
 
 def _malformed(path: Path, why: str) -> ReportError:
@@ -680,12 +681,18 @@ def compute_aggregates(rows: list[Row], args: Args, warn: list[str]) -> list[Agg
             base = [scores[0] for _, scores in members]
             sqt = [scores[1] for _, scores in members]
             values = bootstrap_aggregates(base, sqt, args.bootstrap_reps, args.bootstrap_seed)
+            if group == "all":
+                # online and D4RL scores are normalized differently, so an IQM across both mixes two
+                # scales; P(improvement) compares within each task and stays meaningful.
+                values = {"p_improvement": values["p_improvement"]}
             out.append(Aggregate(algorithm, group, [row.env for row, _ in members],
                                  sum(map(len, base)), sum(map(len, sqt)), values))  # fmt: skip
     return out
 
 
-def _interval(value: tuple[float, float, float]) -> str:
+def _interval(value: tuple[float, float, float] | None) -> str:
+    if value is None:
+        return "— (mixed scales)"
     point, low, high = value
     return f"{point:.3f} [{low:.3f}, {high:.3f}]"
 
@@ -701,7 +708,7 @@ def aggregates_markdown(aggregates: list[Aggregate], args: Args) -> str:
         v = a.values
         lines.append(
             f"| {a.algorithm} ({a.group}) | {len(a.tasks)}: {', '.join(a.tasks)} | {a.base_runs} / {a.sqt_runs} | "
-            f"{_interval(v['iqm_base'])} | {_interval(v['iqm_sqt'])} | {_interval(v['iqm_ratio'])} | "
+            f"{_interval(v.get('iqm_base'))} | {_interval(v.get('iqm_sqt'))} | {_interval(v.get('iqm_ratio'))} | "
             f"{_interval(v['p_improvement'])} |"
         )
     window = final_score_definition(args.final_window)
@@ -729,14 +736,14 @@ def plot_aggregates(aggregates: list[Aggregate]) -> Figure:
     fig.suptitle("IQM of normalized final scores and P(+SQT > base), 95% stratified bootstrap CIs")
     iqm_ax, p_ax = fig.subplots(1, 2, sharey=True, width_ratios=[1.4, 1])
     y = np.arange(n)[::-1]
+    has_iqm = np.array(["iqm_base" in a.values for a in aggregates])
     for offset, key, color in ((0.15, "iqm_base", BASE_COLOR), (-0.15, "iqm_sqt", SQT_COLOR)):
-        point = np.array([a.values[key][0] for a in aggregates])
-        low = np.array([a.values[key][1] for a in aggregates])
-        high = np.array([a.values[key][2] for a in aggregates])
-        iqm_ax.errorbar(point, y + offset, xerr=[point - low, high - point], fmt="o", color=color, capsize=3)
-    point = np.array([a.values["p_improvement"][0] for a in aggregates])
-    low = np.array([a.values["p_improvement"][1] for a in aggregates])
-    high = np.array([a.values["p_improvement"][2] for a in aggregates])
+        point, low, high = np.array([a.values[key] for a in aggregates if key in a.values]).T
+        iqm_ax.errorbar(point, y[has_iqm] + offset, xerr=[point - low, high - point], fmt="o", color=color, capsize=3)
+    for row_y in y[~has_iqm]:
+        iqm_ax.text(0.5, row_y, "(no IQM across mixed scales)", transform=iqm_ax.get_yaxis_transform(),
+                    ha="center", va="center", color="0.4")  # fmt: skip
+    point, low, high = np.array([a.values["p_improvement"] for a in aggregates]).T
     p_ax.errorbar(point, y, xerr=[point - low, high - point], fmt="s", color="0.2", capsize=3)
     p_ax.axvline(0.5, color="0.6", ls="--", lw=1)
     p_ax.set_xlim(0, 1)
@@ -756,6 +763,8 @@ def plot_aggregates(aggregates: list[Aggregate]) -> Figure:
 # The command
 # ---------------------------------------------------------------------------------------------
 def check_args(args: Args) -> Path:
+    if not args.runs:
+        raise ReportError("give the run directories, or folders that hold them: python tools/report.py runs/")
     if args.final_window < 1:
         raise ReportError(f"--final-window must be >= 1, got {args.final_window}")
     if args.bootstrap_reps < 1:
