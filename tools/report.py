@@ -454,20 +454,22 @@ def table_markdown(algorithm: str, records: list[dict[str, Any]], args: Args, pa
                           "—" if not printed else printed if printed.endswith("%") else f"{printed}%"]  # fmt: skip
         lines.append("| " + " | ".join(cells) + " |")
     window = final_score_definition(args.final_window)
-    offline = any(r.get("setting") == "offline" for r in records)
+    offline_scores = {r["score"] for r in records if r.get("setting") == "offline"}
+    offline = {"D4RL normalized score": "the D4RL normalized score", "return": "the return"}
     caption = (
         f"{base} vs {sqt}. A run's final score is {window} (online: the evaluation return, averaged over "
         "its evaluation episodes"
-        + (f"; offline rows, {algorithm}+BC: the D4RL normalized score" if offline else "")
+        + (f"; offline rows, {algorithm}+BC: " + " or ".join(offline[k] for k in sorted(offline_scores))
+           if offline_scores else "")
         + f"). Cells: mean ± std over seeds (std with ddof={STD_DDOF}, the sample std), n = seeds. "
         "Bold: the better mean, and a positive Improv. = (SQT − base) / |base|. "
         "Last row: the mean of the rows' Improv., as the paper averages."
     )
     if args.include_unfinished:
         caption += " Includes unfinished runs (--include-unfinished): their last evaluations so far."
+    number = PAPER_TABLE_NUMBER.get(algorithm)
     if paper is not None:
         published = paper[(paper.algorithm == algorithm) & (paper.environment == "Average")]
-        number = PAPER_TABLE_NUMBER.get(algorithm)
         if number is not None and len(published):
             caption += (
                 f" Paper columns: the paper's Table {number} (5 seeds, 1e6 steps); its Average is over the rows "
@@ -475,7 +477,6 @@ def table_markdown(algorithm: str, records: list[dict[str, Any]], args: Args, pa
             )
         else:
             caption += f" The paper has no table for {algorithm}."
-    number = PAPER_TABLE_NUMBER.get(algorithm)
     heading = f"## {algorithm} (the paper's Table {number})" if number else f"## {algorithm}"
     return f"{heading}\n\n" + "\n".join(lines) + f"\n\n{caption}\n"
 
@@ -618,6 +619,12 @@ def _p_improvement(sqt: list[np.ndarray], base: list[np.ndarray]) -> float:
     return float(np.mean(per_task))
 
 
+def _counts(draws: np.ndarray) -> np.ndarray:
+    """(reps, n) indices drawn from range(n) -> (reps, n) how often each index was drawn."""
+    reps, n = draws.shape
+    return np.bincount((draws + n * np.arange(reps)[:, None]).ravel(), minlength=reps * n).reshape(reps, n)
+
+
 def bootstrap_aggregates(
     base: list[np.ndarray], sqt: list[np.ndarray], reps: int, seed: int
 ) -> dict[str, tuple[float, float, float]]:
@@ -633,9 +640,7 @@ def bootstrap_aggregates(
     for x, y, ix, iy in zip(sqt, base, draws[1], draws[0], strict=True):
         # P(x > y) of a resample: the original pairs' wins (1, ties 1/2) weighted by how often each run was drawn.
         wins = (x[:, None] > y[None, :]) + 0.5 * (x[:, None] == y[None, :])
-        wx = np.stack([np.bincount(row, minlength=len(x)) for row in ix])
-        wy = np.stack([np.bincount(row, minlength=len(y)) for row in iy])
-        p += np.einsum("ri,ij,rj->r", wx, wins, wy) / (len(x) * len(y))
+        p += np.einsum("ri,ij,rj->r", _counts(ix), wins, _counts(iy)) / (len(x) * len(y))
     p /= len(base)
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = iqm[1] / iqm[0]
