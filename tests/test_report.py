@@ -12,13 +12,13 @@ import csv
 import importlib.util
 import json
 import math
-import struct
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from PIL import Image
 
 ROOT = Path(__file__).resolve().parents[1]
 spec = importlib.util.spec_from_file_location("report", ROOT / "tools" / "report.py")
@@ -136,15 +136,18 @@ def test_final_window_averages_the_last_k_evaluations(grid: Path, tmp_path: Path
 
 def test_unfinished_runs_are_left_out_and_warned(grid: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     write_run(grid, "hopper/base/4", 1000, seed=4, steps=[1000, 2000], total=3000)  # stopped at 2000
+    (write_run(grid, "hopper/base/5", 0, seed=5) / "evaluations.csv").unlink()  # stopped before evaluating
     out = tmp_path / "out"
     summary = run_report(grid, out)
     err = capsys.readouterr().err
-    assert "unfinished (step 2000 of 3000); left out" in err and "hopper/base/4" in err
+    assert "unfinished (evaluated up to step 2000 of 3000); left out" in err and "hopper/base/4" in err
+    assert "hopper/base/5: unfinished (no evaluation yet); left out" in err
     assert csv_rows(out)["Hopper (MuJoCo)"]["base_n"] == "3"
     assert any("unfinished" in line for line in summary["warnings"])
     # included, its last evaluation (1000) counts: base (100 + 110 + 120 + 1000) / 4 = 332.5
     run_report(grid, out, "--include-unfinished")
-    assert "used (--include-unfinished)" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "used (--include-unfinished)" in err and "(no evaluation yet); left out" in err
     row = csv_rows(out)["Hopper (MuJoCo)"]
     assert row["base_n"] == "4" and float(row["base_mean"]) == 332.5
     assert "Includes unfinished runs" in (out / "tables.md").read_text()
@@ -274,9 +277,10 @@ def test_bias_states_column_and_empty_q_cells(tmp_path: Path) -> None:
 
 
 def png_size(path: Path) -> tuple[int, int]:
-    data = path.read_bytes()
-    assert data[:8] == b"\x89PNG\r\n\x1a\n"
-    return struct.unpack(">II", data[16:24])
+    with Image.open(path) as image:
+        assert image.format == "PNG"
+        image.load()  # decodes every pixel: a truncated or corrupt file fails here
+        return image.size
 
 
 def test_figures_one_panel_per_environment(grid: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:

@@ -323,9 +323,12 @@ def sort_key(row: Row) -> tuple:
 def build_rows(runs: list[Run], include_unfinished: bool, warn: list[str]) -> list[Row]:
     unfinished = [run for run in runs if not run.finished]
     for run in unfinished[:MAX_LISTED_WARNINGS]:
-        where = f"step {run.steps[-1]}" if len(run.steps) else "no evaluation yet"
-        fate = "used (--include-unfinished)" if include_unfinished and len(run.steps) else "left out"
-        warn.append(f"{run.path}: unfinished ({where} of {run.total_timesteps}); {fate}")
+        if len(run.steps):
+            where = f"evaluated up to step {run.steps[-1]} of {run.total_timesteps}"
+            fate = "used (--include-unfinished)" if include_unfinished else "left out"
+        else:
+            where, fate = "no evaluation yet", "left out"
+        warn.append(f"{run.path}: unfinished ({where}); {fate}")
     if len(unfinished) > MAX_LISTED_WARNINGS:
         warn.append(f"... and {len(unfinished) - MAX_LISTED_WARNINGS} more unfinished runs")
     used = [run for run in runs if run.finished or (include_unfinished and len(run.steps))]
