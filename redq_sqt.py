@@ -502,7 +502,7 @@ def train(args: Args) -> dict:
         rb = ReplayBuffer(obs_dim, act_dim, min(args.buffer_size, args.total_timesteps), device)
 
     run_dir = common.make_run_dir(env_id, args.exp_name, args.seed, args.run_dir)
-    resolved = {**asdict(args), "env_id": env_id, "alpha": alpha, "t_switch": t_switch,
+    resolved = {**asdict(args), "run_dir": str(run_dir), "env_id": env_id, "alpha": alpha, "t_switch": t_switch,
                 "target_entropy": target_entropy, "utd_ratio": utd_ratio}  # fmt: skip
     common.write_config(run_dir, {
         "algorithm": ALGORITHM + ("+BC" if args.offline else "") + ("+SQT" if alpha > 0 else ""),

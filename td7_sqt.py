@@ -695,7 +695,7 @@ def train(args: Args) -> dict:
     ckpt = Checkpointer(args.max_eps_when_checkpointing, args.steps_before_checkpointing, args.reset_weight)
 
     run_dir = common.make_run_dir(env_id, args.exp_name, args.seed, args.run_dir)
-    resolved = {**asdict(args), "env_id": env_id, "alpha": alpha, "t_switch": t_switch,
+    resolved = {**asdict(args), "run_dir": str(run_dir), "env_id": env_id, "alpha": alpha, "t_switch": t_switch,
                 "use_checkpoints": use_checkpoints}  # fmt: skip
     common.write_config(run_dir, {
         "algorithm": ALGORITHM + ("+BC" if args.offline else "") + ("+SQT" if alpha > 0 else ""),

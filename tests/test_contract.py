@@ -270,8 +270,10 @@ def test_offline_run_on_minari_dataset(script, algo, in_tmp, minari_id):
 def test_run_dir_flag_puts_the_run_there(script, algo, in_tmp):
     run_dir = in_tmp / "sweep" / "seed_1"  # parents made as needed
     result = algo.train(algo.Args(total_timesteps=60, learning_starts=20, eval_freq=30, eval_episodes=1,
-                                  run_dir=str(run_dir), **script.small))  # fmt: skip
+                                  run_dir="sweep/seed_1", **script.small))  # fmt: skip
     assert result["run_dir"] == run_dir
+    # config.json records where the run is, not the relative path it was given as.
+    assert json.loads((run_dir / "config.json").read_text())["args"]["run_dir"] == str(run_dir)
     assert {"config.json", "evaluations.csv"} <= {p.name for p in run_dir.iterdir()}
     assert [int(r["step"]) for r in read_csv(run_dir / "evaluations.csv")] == [0, 30, 60]
     assert not (in_tmp / "runs").exists()
