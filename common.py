@@ -1,18 +1,26 @@
-"""What the four SQT scripts truly share: environments, evaluation, offline data, seeding and the
-paper's Appendix tables. Nothing algorithm-specific lives here; each `*_sqt.py` reads top to bottom
-with this file as its only companion."""
+"""What the four SQT scripts truly share: environments, evaluation, offline data, seeding, the
+paper's Appendix tables, and the run infrastructure (flag ranges, atomic checkpoints, --resume,
+signals, the stop on divergence). Nothing algorithm-specific lives here; each `*_sqt.py` reads top
+to bottom with this file as its only companion."""
 
 from __future__ import annotations
 
+import contextlib
+import copy
 import csv
+import dataclasses
+import hashlib
 import json
+import math
 import os
 import platform
 import random
 import re
+import signal
 import sys
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -33,6 +41,65 @@ def fail(err: ConfigError) -> None:
     """Report a ConfigError the way every script does: one line on stderr, exit code 2."""
     print(f"error: {err}", file=sys.stderr)
     raise SystemExit(2)
+
+
+# ---------------------------------------------------------------------------------------------
+# Valid values of numeric flags: each script's ARG_RANGES names one Range per numeric Args field
+# (tests/test_contract.py walks them all, so a new flag without a range fails CI).
+# ---------------------------------------------------------------------------------------------
+def _number(x: float) -> str:
+    return str(int(x)) if float(x).is_integer() else str(x)
+
+
+@dataclass(frozen=True)
+class Range:
+    """The valid values of a numeric flag: `low <= x <= high` (either end open, or None for none),
+    and finite. `why` is said in the error."""
+
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False
+    high_open: bool = False
+    why: str | None = None
+
+    def __contains__(self, value: float) -> bool:
+        # Written as `not (x >= low)` so that NaN, which compares False, is outside every range.
+        if self.low is not None and not (value > self.low if self.low_open else value >= self.low):
+            return False
+        if self.high is not None and not (value < self.high if self.high_open else value <= self.high):
+            return False
+        return math.isfinite(value)
+
+    def describe(self, value: float) -> str:
+        if self.low is not None and self.high is not None:
+            left, right = "(" if self.low_open else "[", ")" if self.high_open else "]"
+            text = f"in {left}{_number(self.low)}, {_number(self.high)}{right}"
+        elif self.low is not None:
+            text = f"{'>' if self.low_open else '>='} {_number(self.low)}"
+        elif self.high is not None:
+            text = f"{'<' if self.high_open else '<='} {_number(self.high)}"
+        else:
+            text = "finite"
+        if math.isinf(value) and text != "finite":
+            text = f"finite and {text}"
+        return text + (f" ({self.why})" if self.why else "")
+
+
+SEED_RANGE = Range(0, 2**32 - 1, why="numpy's seed range")  # np.random.seed takes no more
+
+
+def flag(name: str) -> str:
+    """The command-line flag of an Args field: `total_timesteps` -> `--total-timesteps`."""
+    return "--" + name.replace("_", "-")
+
+
+def check_ranges(args: Any, ranges: dict[str, Range]) -> None:
+    """Every numeric field of `args` inside its Range; None (the paper's value, automatic tuning)
+    is resolved later and not checked here."""
+    for name, valid in ranges.items():
+        value = getattr(args, name)
+        if value is not None and value not in valid:
+            raise ConfigError(f"{flag(name)} must be {valid.describe(value)}, got {value}")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -465,7 +532,7 @@ def versions() -> dict[str, str]:
 
 
 def write_config(run_dir: Path, config: dict[str, Any]) -> None:
-    with open(run_dir / "config.json", "w") as f:
+    with atomic_open(run_dir / "config.json", "w") as f:
         json.dump({**config, "versions": versions()}, f, indent=2, default=str)
 
 
@@ -473,10 +540,11 @@ class EvalLog:
     """evaluations.csv, one row per evaluation, flushed as it is written so an interrupted run
     keeps every evaluation it made."""
 
-    def __init__(self, path: Path):
-        self.file = open(path, "w", newline="")
+    def __init__(self, path: Path, append: bool = False):
+        self.file = open(path, "a" if append else "w", newline="")  # append: a resumed run goes on
         self.writer = csv.writer(self.file)
-        self.writer.writerow(EVAL_COLUMNS)
+        if not append:
+            self.writer.writerow(EVAL_COLUMNS)
         self.file.flush()
 
     def write(self, step: int, ev: Evaluation, wall_time_s: float) -> None:
@@ -496,3 +564,397 @@ class EvalLog:
 
     def close(self) -> None:
         self.file.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# Long runs: checkpoint.pt, --resume, SIGTERM / Ctrl-C, the stop on divergence (docs/long-runs.md)
+# ---------------------------------------------------------------------------------------------
+CHECKPOINT = "checkpoint.pt"
+CHECKPOINT_FORMAT = "sqt checkpoint"
+CHECKPOINT_VERSION = 1
+
+
+@contextlib.contextmanager
+def atomic_open(path: Path, mode: str = "wb") -> Iterator[Any]:
+    """A file that replaces `path` only once written whole: a temporary file beside it, fsync'd,
+    renamed over `path` (atomic on POSIX), then the directory fsync'd so the rename itself
+    survives a crash. A kill at any moment leaves the previous `path` intact."""
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        with open(tmp, mode) as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    os.replace(tmp, path)
+    fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def filled(x: torch.Tensor, n: int) -> torch.Tensor:
+    """The first `n` rows of a buffer tensor, as a tensor that torch.save writes alone: a view
+    would write its whole storage (the empty part of the buffer too). No copy when full on CPU."""
+    return x if n == len(x) and x.device.type == "cpu" else x[:n].to("cpu", copy=True)
+
+
+def rng_state(generators: dict[str, np.random.Generator]) -> dict[str, Any]:
+    """Every random stream a run draws from besides its environment's: python's, numpy's global
+    one, the script's numpy `generators`, torch's CPU generator and the CUDA ones in use."""
+    np_state = np.random.get_state(legacy=False)
+    np_state["state"]["key"] = np_state["state"]["key"].astype(np.int64).tolist()
+    return {
+        "python": random.getstate(),
+        "numpy": np_state,
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else [],
+        "generators": {name: g.bit_generator.state for name, g in generators.items()},
+    }
+
+
+def set_rng_state(state: dict[str, Any], generators: dict[str, np.random.Generator]) -> None:
+    random.setstate(state["python"])
+    np_state = state["numpy"]
+    np_state["state"]["key"] = np.asarray(np_state["state"]["key"], dtype=np.uint32)
+    np.random.set_state(np_state)
+    torch.set_rng_state(state["torch"])
+    if state["cuda"]:
+        torch.cuda.set_rng_state_all(state["cuda"])
+    for name, g in generators.items():
+        g.bit_generator.state = state["generators"][name]
+
+
+class ReplayableEpisode(gym.Wrapper):
+    """The training environment, keeping what recreates the episode in progress: how it was reset
+    (the seed, or the env's RNG state just before) and the actions taken since.
+
+    `load_state_dict` replays that on a freshly made env, which puts any deterministic environment
+    back exactly where it was (physics, time limit, RNG) without knowing its internals. Restoring
+    MuJoCo's integration state instead is exact for Hopper but not for Humanoid, whose reward
+    reads body positions MuJoCo derived before the last substep. Cost: one list append per step;
+    on resume, replaying at most one episode."""
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        self.reset_seed = seed
+        self.reset_rng = None if seed is not None else self.env.unwrapped.np_random.bit_generator.state
+        self.actions: list[np.ndarray] = []
+        out = self.env.reset(seed=seed, options=options)
+        self.obs = out[0]
+        return out
+
+    def step(self, action):
+        self.actions.append(action)
+        out = self.env.step(action)
+        self.obs = out[0]
+        return out
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "reset_seed": self.reset_seed,
+            "reset_rng": self.reset_rng,
+            # Each action as it was passed, dtype included: a reward may depend on it (Hopper's
+            # control cost squares a float32 action in float32).
+            "actions": [torch.from_numpy(np.asarray(a)) for a in self.actions],
+            "np_random": self.env.unwrapped.np_random.bit_generator.state,
+            "action_space": self.action_space.np_random.bit_generator.state,
+            "obs": torch.from_numpy(np.asarray(self.obs)),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> np.ndarray:
+        """Replay the saved episode; returns its current observation."""
+        if state["reset_seed"] is None:
+            self.env.unwrapped.np_random.bit_generator.state = state["reset_rng"]
+        self.reset(seed=state["reset_seed"])
+        for action in state["actions"]:
+            self.step(action.numpy())
+        self.env.unwrapped.np_random.bit_generator.state = state["np_random"]
+        self.action_space.np_random.bit_generator.state = state["action_space"]
+        if not np.array_equal(self.obs, state["obs"].numpy()):
+            print("warning: replaying the episode in progress gave another observation (is the environment "
+                  "deterministic?); the run goes on from the replayed state, not bit for bit", file=sys.stderr)
+        return self.obs
+
+
+class Interrupted(Exception):
+    """SIGTERM or SIGINT arrived: the run stopped at the end of a step, after writing its
+    checkpoint (when checkpoints are on). The scripts exit with 128 + signum: 143, 130."""
+
+    def __init__(self, signum: int, step: int, run_dir: Path, script: str, checkpointed: bool):
+        self.signum = signum
+        name = signal.Signals(signum).name
+        if checkpointed:
+            text = (f"interrupted by {name} at step {step}: checkpoint written; continue with "
+                    f"`python {script} --resume {run_dir}`")  # fmt: skip
+        else:
+            text = f"interrupted by {name} at step {step} (--checkpoint-freq 0: no checkpoint); the outputs are kept"
+        super().__init__(text)
+
+
+class Diverged(Exception):
+    """A loss, a target or a parameter became NaN or inf. The scripts exit 3."""
+
+
+class StopSignals:
+    """SIGTERM (a cluster's preemption) and SIGINT (Ctrl-C) only record the signal: the loop looks
+    at `signum` once per step, at its end, where the state is whole, and stops there with a
+    checkpoint. A second Ctrl-C stops at once, without one. Outside the main thread (signals
+    cannot be caught there) it does nothing."""
+
+    def __init__(self) -> None:
+        self.signum = 0
+        self.previous: dict[int, Any] = {}
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.signum and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.signum = signum
+
+    def __enter__(self) -> StopSignals:
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                self.previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        for sig, handler in self.previous.items():
+            signal.signal(sig, handler)
+
+
+def _nonfinite(tree: Any, prefix: str = "") -> list[tuple[str, torch.Tensor]]:
+    """(name, is-finite flag) of every floating tensor in nested dicts and lists."""
+    if isinstance(tree, torch.Tensor):
+        return [(prefix, torch.isfinite(tree).all())] if tree.is_floating_point() else []
+    items = tree.items() if isinstance(tree, dict) else enumerate(tree) if isinstance(tree, list | tuple) else ()
+    return [pair for key, value in items for pair in _nonfinite(value, f"{prefix}.{key}" if prefix else str(key))]
+
+
+class DivergenceGuard:
+    """The stop on NaN or inf. `observe` keeps, on the device, whether each metric an update
+    returned (its losses, Q values and target statistics) has stayed finite: a stack and an
+    `isfinite`, no host sync. `check` reads that where the scripts sync anyway, every LOG_EVERY
+    steps and before each checkpoint (there with every parameter and optimizer state too), so a
+    NaN is caught within LOG_EVERY steps and never reaches a checkpoint."""
+
+    def __init__(self, step: int, checkpoint_step: int | None):
+        self.flags: dict[tuple[str, ...], torch.Tensor] = {}
+        self.checked_step = step
+        self.checkpoint_step = checkpoint_step
+
+    def observe(self, metrics: dict[str, torch.Tensor]) -> None:
+        keys = tuple(metrics)
+        finite = torch.stack(tuple(metrics.values())).isfinite()
+        seen = self.flags.get(keys)
+        self.flags[keys] = finite if seen is None else seen & finite
+
+    def check(self, step: int, tensors: Any = None) -> None:
+        """Raise Diverged naming what went non-finite since the last check."""
+        bad = [key for keys, ok in self.flags.items() for key, f in zip(keys, ok.tolist(), strict=True) if not f]
+        if tensors is not None:
+            named = _nonfinite(tensors)
+            if named and not torch.stack([ok for _, ok in named]).all():
+                bad += [name for name, ok in named if not ok]
+        if bad:
+            names = ", ".join(dict.fromkeys(bad[:4])) + (f" and {len(bad) - 4} more" if len(bad) > 4 else "")
+            kept = "no checkpoint" if self.checkpoint_step is None else f"the checkpoint of step {self.checkpoint_step}"
+            raise Diverged(f"{names} became NaN or inf between steps {self.checked_step + 1} and {step}; "
+                           f"stopped at step {step}, keeping {kept} and every output written so far")  # fmt: skip
+        self.checked_step = step
+
+
+def next_checkpoint_step(step: int, checkpoint_freq: int, total_timesteps: int) -> int:
+    """The step of the next checkpoint after `step`: every checkpoint_freq steps and at the end
+    (so a finished run can be extended); -1 (never) when checkpoints are off."""
+    if checkpoint_freq == 0:
+        return -1
+    return min((step // checkpoint_freq + 1) * checkpoint_freq, total_timesteps)
+
+
+def save_checkpoint(run_dir: Path, script: str, step: int, args: dict[str, Any], state: dict[str, Any]) -> None:
+    """checkpoint.pt: `state` (what the script needs to continue) in an envelope naming the format,
+    the script and the run's settings, so that --resume can tell a foreign file. Atomic."""
+    with atomic_open(run_dir / CHECKPOINT) as f:
+        torch.save({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "script": script, "step": step,
+                    "args": args, **state}, f)  # fmt: skip
+
+
+def dataset_fingerprint(data: OfflineDataset) -> str:
+    """A hash of an offline dataset's arrays: a resumed run must train on the same data."""
+    h = hashlib.blake2b(digest_size=16)
+    for x in (data.observations, data.actions, data.rewards, data.next_observations, data.terminals):
+        h.update(np.ascontiguousarray(x).view(np.uint8))
+    return h.hexdigest()
+
+
+def _flag_value(argv: Sequence[str], name: str) -> str | None:
+    for i, arg in enumerate(argv):
+        if arg == name and i + 1 < len(argv):
+            return argv[i + 1]
+        if arg.startswith(name + "="):
+            return arg[len(name) + 1 :]
+    return None
+
+
+def read_run_config(run_dir: str | Path, script: str) -> dict[str, Any]:
+    path = Path(run_dir) / "config.json"
+    if not Path(run_dir).is_dir():
+        raise ConfigError(f"--resume {run_dir}: no such directory")
+    try:
+        config = json.loads(path.read_text())
+        config["args"], config["script"]  # noqa: B018 -- both must be there
+    except FileNotFoundError:
+        raise ConfigError(f"--resume {run_dir}: no config.json there, not a run directory") from None
+    except (ValueError, KeyError, TypeError):
+        raise ConfigError(f"--resume {run_dir}: config.json is not a run's config") from None
+    if config["script"] != script:
+        raise ConfigError(f"--resume {run_dir}: the run was made by {config['script']}, not {script}")
+    return config
+
+
+def resume_args(args_cls: type, run_dir: str | Path, script: str, **changes: Any) -> Any:
+    """The settings of the run in `run_dir` (its config.json) as an `args_cls`, with `changes`
+    (only total_timesteps may change) and resume=run_dir: what `train` takes to continue it.
+    Settings newer than the run take their defaults."""
+    stored = read_run_config(run_dir, script)["args"]
+    names = {f.name for f in dataclasses.fields(args_cls)}
+    unknown = sorted(set(stored) - names)
+    if unknown:
+        raise ConfigError(f"--resume {run_dir}: config.json has settings this {script} does not know: {unknown}")
+    return args_cls(**{**stored, **changes, "resume": str(run_dir)})
+
+
+def resume_default(args_cls: type, argv: Sequence[str], script: str) -> Any:
+    """tyro's `default`: with `--resume DIR` in argv the run's settings, so that the flags then given
+    are exactly those that change them; else `args_cls()`."""
+    run_dir = _flag_value(argv, "--resume")
+    return args_cls() if run_dir is None else resume_args(args_cls, run_dir, script)
+
+
+@dataclass
+class Resumed:
+    """A checked --resume: the run's directory, config and checkpoint, and what is to be kept of
+    its evaluations.csv."""
+
+    run_dir: Path
+    config: dict[str, Any]
+    state: dict[str, Any]
+    eval_lines: list[str]
+    dropped_rows: int
+
+    @property
+    def step(self) -> int:
+        return self.state["step"]
+
+
+def open_resume(args: Any, script: str) -> Resumed:
+    """Everything --resume reads, checked before anything is changed: the run's config.json, the
+    flags given with --resume against it, its checkpoint.pt (readable, an sqt checkpoint, of this
+    script and this run) and its evaluations.csv. Any problem is a ConfigError."""
+    run_dir = Path(args.resume)
+    config = read_run_config(run_dir, script)
+    stored = config["args"]
+    for f in dataclasses.fields(args):
+        value, before = getattr(args, f.name), stored.get(f.name, f.default)
+        if f.name == "resume" or value == before:
+            continue
+        if f.name == "run_dir" and value is not None and Path(value).resolve() == run_dir.resolve():
+            continue
+        if f.name == "total_timesteps" and value > before:
+            continue  # extending the run
+        if f.name == "total_timesteps":
+            raise ConfigError(f"--total-timesteps {value}: with --resume it can only be raised (the run's is {before})")
+        raise ConfigError(f"{flag(f.name)} {value} contradicts the run's {f.name} = {before} (config.json of "
+                          f"{run_dir}); only --total-timesteps can change with --resume")  # fmt: skip
+
+    path = run_dir / CHECKPOINT
+    if not path.is_file():
+        raise ConfigError(f"--resume {run_dir}: no {CHECKPOINT} there (run with --checkpoint-freq > 0 to write one)")
+    try:
+        # weights_only: a checkpoint holds only tensors and plain values, so loading runs no code;
+        # mmap: the buffer is read into place from the file, not copied into memory first.
+        state = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    except Exception as err:  # a truncated zip, a pickle of other objects, any other file
+        reason = (str(err).strip().splitlines() or [type(err).__name__])[0][:160]
+        raise ConfigError(f"--resume {run_dir}: {CHECKPOINT} is not a readable checkpoint ({reason})") from None
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        raise ConfigError(f"--resume {run_dir}: {CHECKPOINT} is not an sqt checkpoint")
+    if state.get("version") != CHECKPOINT_VERSION:
+        raise ConfigError(f"--resume {run_dir}: {CHECKPOINT} has format version {state.get('version')}, "
+                          f"this script reads {CHECKPOINT_VERSION}")  # fmt: skip
+    if state["script"] != script:
+        raise ConfigError(f"--resume {run_dir}: {CHECKPOINT} was written by {state['script']}, not {script}")
+    # Only the buffer stays mapped from the file, until copied into place; the rest is cloned, so
+    # that nothing keeps the old file mapped (and on disk) once the run writes its next checkpoint.
+    state = {key: value if key == "buffer" else copy.deepcopy(value) for key, value in state.items()}
+    for name, value in state["args"].items():
+        if name not in ("total_timesteps", "resume") and stored.get(name) != value:
+            raise ConfigError(f"--resume {run_dir}: {CHECKPOINT} is of another run ({name} = {value}, "
+                              f"config.json says {stored.get(name)})")  # fmt: skip
+
+    # evaluations.csv: the rows up to the checkpoint's step stay, those written after it go.
+    try:
+        lines = (run_dir / "evaluations.csv").read_text().splitlines(keepends=True)
+    except FileNotFoundError:
+        raise ConfigError(f"--resume {run_dir}: evaluations.csv is missing") from None
+    header = next(csv.reader(lines[:1]), None)
+    if header != EVAL_COLUMNS:
+        raise ConfigError(f"--resume {run_dir}: evaluations.csv has columns {header}, this script's are {EVAL_COLUMNS}")
+    if lines[-1:] and not lines[-1].endswith("\n"):
+        lines = lines[:-1]  # a row cut off by the kill: written after the checkpoint
+    try:
+        rows = [(int(line.split(",", 1)[0]), line) for line in lines[1:]]
+    except ValueError:
+        raise ConfigError(f"--resume {run_dir}: evaluations.csv has a row whose step is not a number") from None
+    kept = [line for step, line in rows if step <= state["step"]]
+    steps = [step for step, _ in rows if step <= state["step"]]
+    expected = [e["step"] for e in state["log"]["evaluations"]]
+    if steps != expected:
+        raise ConfigError(f"--resume {run_dir}: evaluations.csv has rows at steps {steps[-3:]}..., "
+                          f"{CHECKPOINT} expects {expected[-3:]}...")  # fmt: skip
+    return Resumed(run_dir, config, state, lines[:1] + kept, len(lines) - 1 - len(kept))
+
+
+def continue_run(resumed: Resumed, total_timesteps: int) -> None:
+    """What --resume changes, once every check has passed: evaluations.csv drops the rows written
+    after the checkpoint (they are written again), and a raised --total-timesteps goes into
+    config.json with a record of the extension (a run is finished when evaluations.csv's last
+    row is at config.json's total_timesteps; tools/ rely on that)."""
+    if resumed.dropped_rows:
+        with atomic_open(resumed.run_dir / "evaluations.csv", "w") as f:
+            f.writelines(resumed.eval_lines)
+    before = resumed.config["args"]["total_timesteps"]
+    if total_timesteps != before:
+        config = resumed.config
+        config["args"]["total_timesteps"] = total_timesteps
+        config.setdefault("extensions", []).append(
+            {"from_total_timesteps": before, "to_total_timesteps": total_timesteps, "at_step": resumed.step,
+             "time": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+        )  # fmt: skip
+        with atomic_open(resumed.run_dir / "config.json", "w") as f:
+            json.dump(config, f, indent=2, default=str)
+
+
+def finished_run(resumed: Resumed) -> dict[str, Any]:
+    """--resume of a finished run without a larger --total-timesteps: nothing to do, nothing changed."""
+    print(f"{resumed.run_dir} is finished (step {resumed.step}); raise --total-timesteps to extend it",
+          file=sys.stderr)  # fmt: skip
+    args = resumed.config["args"]
+    return {"run_dir": resumed.run_dir, "evaluations": resumed.state["log"]["evaluations"],
+            "metrics": {key: value.item() for key, value in resumed.state["loop"]["metrics"].items()},
+            "alpha": args["alpha"], "t_switch": args["t_switch"], "train_sps": None}  # fmt: skip
+
+
+@contextlib.contextmanager
+def loading_checkpoint(resumed: Resumed, dataset: str | None) -> Iterator[None]:
+    """Loading a checkpoint into the agent, `dataset` the fingerprint of the offline data (None
+    online): a mismatch is the one-line error, not a traceback."""
+    if resumed.state["dataset"] != dataset:
+        raise ConfigError(f"--resume {resumed.run_dir}: the dataset is not the one the run trained on")
+    try:
+        yield
+    except (KeyError, RuntimeError, ValueError, IndexError) as err:
+        reason = (str(err).strip().splitlines() or [type(err).__name__])[0][:160]
+        raise ConfigError(f"--resume {resumed.run_dir}: {CHECKPOINT} does not fit this run ({reason})") from None

@@ -9,6 +9,7 @@ with a TD3+BC-style behavior-cloning term (Fujimoto & Gu, 2021) in the actor los
 Online:      python maxmin_sqt.py --env-id Hopper-v5         (alpha, t_switch from the paper's tables)
 Plain MaxMin: python maxmin_sqt.py --env-id Hopper-v5 --alpha 0
 Offline:     python maxmin_sqt.py --offline --dataset hopper_medium-v2.hdf5
+Resume:      python maxmin_sqt.py --resume runs/<run>        (exactly where it stopped; docs/long-runs.md)
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from tqdm import tqdm
 import common
 
 ALGORITHM = "MaxMin"
+SCRIPT = Path(__file__).name
 LOG_EVERY = 1000  # steps between loss/SPS logs; each log calls .item(), a GPU sync
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # SAC's log-std clamp, as in REDQ's code
 LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
@@ -63,6 +65,10 @@ class Args:
     """if toggled, actor and critics are saved to `model.pt` in the run directory at the end"""
     run_dir: str | None = None
     """write the run into this new or empty directory; None: runs/{env_id}__{exp_name}__{seed}__{time}/"""
+    checkpoint_freq: int = 10_000
+    """steps between full-state checkpoints (checkpoint.pt, also at the end and on SIGTERM/Ctrl-C); 0: none"""
+    resume: str | None = None
+    """continue the run in this directory from its checkpoint.pt, exactly, with its config.json's settings"""
 
     # --- MaxMin (SAC base with N critics; the continuous form of REDQ's authors) ---
     env_id: str | None = None
@@ -115,28 +121,37 @@ class Args:
     """deterministic episodes per evaluation"""
 
 
+# The valid values of every numeric flag (a test walks all numeric fields of Args: a new one needs
+# its entry here).
+Range = common.Range
+ARG_RANGES = {
+    "seed": common.SEED_RANGE,
+    "torch_threads": Range(1),
+    "checkpoint_freq": Range(0),
+    "total_timesteps": Range(1),
+    "learning_rate": Range(0, low_open=True),
+    "buffer_size": Range(1),
+    "gamma": Range(0, 1),
+    "tau": Range(0, 1, low_open=True),
+    "batch_size": Range(1),
+    "learning_starts": Range(0),
+    "num_q": Range(2, why="SQT's std needs two critics"),
+    "utd_ratio": Range(1),
+    "ent_coef": Range(0),
+    "target_entropy": Range(),
+    "alpha": Range(0),
+    "t_switch": Range(0),
+    "alpha_ramp_steps": Range(0),
+    "bc_alpha": Range(0),
+    "eval_freq": Range(1),
+    "eval_episodes": Range(1),
+}
+
+
 def check_args(args: Args) -> None:
     """Bad input that needs no environment or dataset to see."""
-    if args.alpha is not None and not args.alpha >= 0.0:  # `not >=` also rejects NaN
-        raise common.ConfigError(f"--alpha must be >= 0, got {args.alpha}")
-    if args.t_switch is not None and args.t_switch < 0:
-        raise common.ConfigError(f"--t-switch must be >= 0, got {args.t_switch}")
-    if args.alpha_ramp_steps < 0:
-        raise common.ConfigError(f"--alpha-ramp-steps must be >= 0, got {args.alpha_ramp_steps}")
-    if args.total_timesteps < 1:
-        raise common.ConfigError(f"--total-timesteps must be >= 1, got {args.total_timesteps}")
-    for name in ("eval_freq", "eval_episodes", "batch_size", "buffer_size", "utd_ratio"):
-        if getattr(args, name) < 1:
-            raise common.ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    if args.learning_starts < 0:
-        raise common.ConfigError(f"--learning-starts must be >= 0, got {args.learning_starts}")
-    if args.num_q < 2:
-        raise common.ConfigError(f"--num-q must be >= 2 (SQT's std needs two critics), got {args.num_q}")
-    if args.ent_coef is not None and not (args.ent_coef >= 0.0 and math.isfinite(args.ent_coef)):
-        raise common.ConfigError(f"--ent-coef must be a finite number >= 0, got {args.ent_coef}")
-    if args.target_entropy is not None and not math.isfinite(args.target_entropy):
-        raise common.ConfigError(f"--target-entropy must be finite, got {args.target_entropy}")
-    if args.run_dir is not None:
+    common.check_ranges(args, ARG_RANGES)
+    if args.run_dir is not None and args.resume is None:
         common.check_new_run_dir(args.run_dir)
     if args.offline and args.dataset is None:
         raise common.ConfigError("--offline needs --dataset (a D4RL HDF5 file or a Minari dataset)")
@@ -276,6 +291,21 @@ class ReplayBuffer:
         idx = torch.randint(0, self.size, (batch_size,), device=self.obs.device)
         return self.obs[idx], self.actions[idx], self.rewards[idx], self.next_obs[idx], self.dones[idx]
 
+    FIELDS = ("obs", "actions", "rewards", "next_obs", "dones")
+
+    def state_dict(self) -> dict:
+        """The filled part only, with the write position."""
+        fields = {name: common.filled(getattr(self, name), self.size) for name in self.FIELDS}
+        return {"capacity": self.capacity, "size": self.size, "ptr": self.ptr, **fields}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.size = state["size"]
+        for name in self.FIELDS:
+            getattr(self, name)[: self.size] = state[name]
+        # A larger capacity (min(buffer_size, total_timesteps) of an extended run) means the buffer
+        # never wrapped: it goes on after its last transition.
+        self.ptr = state["ptr"] if state["capacity"] == self.capacity else self.size
+
     @classmethod
     def from_dataset(cls, data: common.OfflineDataset, device: torch.device) -> ReplayBuffer:
         rb = cls(data.observations.shape[1], data.actions.shape[1], len(data), device)
@@ -409,6 +439,15 @@ class MaxMin:
             "num_updates": self.num_updates,
         }
 
+    def load_state_dict(self, state: dict) -> None:
+        for name in ("actor", "qf", "qf_target", "actor_optimizer", "q_optimizer", "ent_coef_optimizer"):
+            getattr(self, name).load_state_dict(state[name])
+        with torch.no_grad():
+            self.log_ent_coef.copy_(state["log_ent_coef"])
+        if self.autotune:
+            self.ent_coef = self.log_ent_coef.detach().exp()
+        self.num_updates = state["num_updates"]
+
 
 @torch.no_grad()
 def polyak_update(target: nn.Module, source: nn.Module, tau: float) -> None:
@@ -428,12 +467,16 @@ def load_actor(path: str | Path) -> Actor:
 # The run
 # ---------------------------------------------------------------------------------------------
 def train(args: Args) -> dict:
-    """Train MaxMin+SQT (or MaxMin+BC+SQT with --offline); returns the run's directory and results."""
+    """Train MaxMin+SQT (or MaxMin+BC+SQT with --offline); returns the run's directory and results.
+    With `args.resume` (see common.resume_args), continue that run from its checkpoint."""
     check_args(args)
+    resumed = common.open_resume(args, SCRIPT) if args.resume else None
+    if resumed is not None and resumed.step == args.total_timesteps:
+        return common.finished_run(resumed)
     common.seed_everything(args.seed, args.torch_deterministic, args.torch_threads)
     device = common.pick_device(args.cuda)
 
-    # Every bad input is found here, before the run directory exists.
+    # Every bad input is found here, before the run directory exists (resuming: is changed).
     data = None
     if args.offline:
         data = common.load_offline_dataset(args.dataset)
@@ -441,7 +484,7 @@ def train(args: Args) -> dict:
     else:
         env_id, env_kwargs = args.env_id or "Hopper-v5", {}
         env_source = "command line" if args.env_id else "default"
-        env = common.make_env(env_id)
+        env = common.ReplayableEpisode(common.make_env(env_id))
     eval_env = common.make_env(
         env_id, **env_kwargs, **({"render_mode": "rgb_array"} if args.capture_video else {})
     )
@@ -454,7 +497,9 @@ def train(args: Args) -> dict:
         target_entropy, sources["target_entropy"] = args.target_entropy, "command line"
 
     agent = MaxMin(obs_dim, act_dim, low, high, args, device, target_entropy)
+    fingerprint = None
     if data is not None:
+        fingerprint = common.dataset_fingerprint(data)
         if args.normalize_states:  # TD3+BC: per-dimension mean and std + 1e-3 of the dataset's states
             mean, std = data.observations.mean(0), data.observations.std(0) + 1e-3
             data.observations = (data.observations - mean) / std
@@ -464,23 +509,34 @@ def train(args: Args) -> dict:
         rb = ReplayBuffer.from_dataset(data, device)
     else:
         rb = ReplayBuffer(obs_dim, act_dim, min(args.buffer_size, args.total_timesteps), device)
+    if resumed is not None:
+        with common.loading_checkpoint(resumed, fingerprint):
+            agent.load_state_dict(resumed.state["agent"])
+            if data is None:  # offline, the buffer is the dataset
+                rb.load_state_dict(resumed.state.pop("buffer"))
 
-    run_dir = common.make_run_dir(env_id, args.exp_name, args.seed, args.run_dir)
     resolved = {**asdict(args), "env_id": env_id, "alpha": alpha, "t_switch": t_switch,
                 "target_entropy": target_entropy}  # fmt: skip
-    common.write_config(run_dir, {
-        "algorithm": ALGORITHM + ("+BC" if args.offline else "") + ("+SQT" if alpha > 0 else ""),
-        "script": Path(__file__).name,
-        "args": resolved,
-        "sources": {**sources, "env_id": env_source},
-        "env_kwargs": env_kwargs,
-        "dataset": None if data is None else {"source": data.source, "transitions": len(data)},
-        "device": str(device),
-    })  # fmt: skip
-    writer = SummaryWriter(str(run_dir))
-    writer.add_text(
-        "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in resolved.items())
-    )
+    if resumed is None:
+        run_dir = common.make_run_dir(env_id, args.exp_name, args.seed, args.run_dir)
+        common.write_config(run_dir, {
+            "algorithm": ALGORITHM + ("+BC" if args.offline else "") + ("+SQT" if alpha > 0 else ""),
+            "script": SCRIPT,
+            "args": resolved,
+            "sources": {**sources, "env_id": env_source},
+            "env_kwargs": env_kwargs,
+            "dataset": None if data is None else {"source": data.source, "transitions": len(data)},
+            "device": str(device),
+        })  # fmt: skip
+    else:
+        run_dir = resumed.run_dir
+        common.continue_run(resumed, args.total_timesteps)
+    # Resuming, TensorBoard drops what the run logged after its checkpoint (steps > the checkpoint's).
+    writer = SummaryWriter(str(run_dir), purge_step=None if resumed is None else resumed.step + 1)
+    if resumed is None:
+        writer.add_text(
+            "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in resolved.items())
+        )
     if args.track:
         import wandb
 
@@ -489,7 +545,7 @@ def train(args: Args) -> dict:
     if args.capture_video:
         first_of_each_eval = lambda episode: episode % args.eval_episodes == 0  # noqa: E731
         eval_env = gym.wrappers.RecordVideo(eval_env, str(run_dir / "videos"), first_of_each_eval)
-    eval_log = common.EvalLog(run_dir / "evaluations.csv")
+    eval_log = common.EvalLog(run_dir / "evaluations.csv", append=resumed is not None)
 
     @torch.no_grad()
     def policy(obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
@@ -521,53 +577,96 @@ def train(args: Args) -> dict:
             writer.add_scalar("charts/normalized_score", ev.normalized_score, step)
         pbar.set_postfix_str(f"eval {ev.return_mean:.1f}", refresh=False)
 
+    def save_run_checkpoint(step: int) -> None:
+        """checkpoint.pt: everything the loop below needs to go on from `step` exactly."""
+        guard.check(step, agent.state_dict())  # never a checkpoint of a diverged state
+        common.save_checkpoint(run_dir, SCRIPT, step, resolved, {
+            "agent": agent.state_dict(),
+            "buffer": None if args.offline else rb.state_dict(),
+            "dataset": fingerprint,
+            "loop": {"episode": None if args.offline else env.state_dict(), "episode_return": episode_return,
+                     "episode_length": episode_length, "metrics": metrics},
+            "rng": common.rng_state({}),
+            "log": {"evaluations": evaluations, "elapsed_s": time.time() - start_time, "eval_time_s": eval_time},
+        })  # fmt: skip
+        guard.checkpoint_step = step
+
     obs, _ = env.reset(seed=args.seed)
     env.action_space.seed(args.seed)
     episode_return, episode_length, metrics = 0.0, 0, {}
     learning_starts = 0 if args.offline else args.learning_starts
-    pbar = tqdm(range(args.total_timesteps), desc=f"{ALGORITHM} {env_id}", dynamic_ncols=True,
+    start_step = 0
+    if resumed is not None:
+        loop, log = resumed.state["loop"], resumed.state["log"]
+        if not args.offline:
+            obs = env.load_state_dict(loop["episode"])
+        episode_return, episode_length, metrics = loop["episode_return"], loop["episode_length"], loop["metrics"]
+        evaluations, eval_time, start_time = log["evaluations"], log["eval_time_s"], time.time() - log["elapsed_s"]
+        common.set_rng_state(resumed.state["rng"], {})
+        start_step = resumed.step
+    guard = common.DivergenceGuard(start_step, None if resumed is None else start_step)
+    next_checkpoint = common.next_checkpoint_step(start_step, args.checkpoint_freq, args.total_timesteps)
+    pbar = tqdm(range(start_step, args.total_timesteps), desc=f"{ALGORITHM} {env_id}", initial=start_step,
+                total=args.total_timesteps, dynamic_ncols=True,
                 mininterval=1.0 if sys.stderr.isatty() else 30.0)  # fmt: skip
+    save_model = args.save_model
     try:
-        run_evaluation(0)
-        for global_step in pbar:
-            if not args.offline:
-                if global_step < args.learning_starts:
-                    action = env.action_space.sample()
-                else:
-                    action = policy(obs, deterministic=False)
-                next_obs, reward, terminated, truncated, _ = env.step(action)
-                # A time limit is not a termination: bootstrap through it, from the true final state.
-                rb.add(obs, action, reward, next_obs, terminated)
-                obs = next_obs
-                episode_return += float(reward)
-                episode_length += 1
-                if terminated or truncated:
-                    writer.add_scalar("charts/episodic_return", episode_return, global_step + 1)
-                    writer.add_scalar("charts/episodic_length", episode_length, global_step + 1)
-                    obs, _ = env.reset()
-                    episode_return, episode_length = 0.0, 0
+        with common.StopSignals() as stop:
+            if resumed is None:
+                run_evaluation(0)
+            for global_step in pbar:
+                if not args.offline:
+                    if global_step < args.learning_starts:
+                        action = env.action_space.sample()
+                    else:
+                        action = policy(obs, deterministic=False)
+                    next_obs, reward, terminated, truncated, _ = env.step(action)
+                    # A time limit is not a termination: bootstrap through it, from the true final state.
+                    rb.add(obs, action, reward, next_obs, terminated)
+                    obs = next_obs
+                    episode_return += float(reward)
+                    episode_length += 1
+                    if terminated or truncated:
+                        writer.add_scalar("charts/episodic_return", episode_return, global_step + 1)
+                        writer.add_scalar("charts/episodic_length", episode_length, global_step + 1)
+                        obs, _ = env.reset()
+                        episode_return, episode_length = 0.0, 0
 
-            if global_step >= learning_starts:
-                if train_start is None:
-                    train_start = (time.time(), eval_time)
-                # t_switch counts environment steps (offline: steps of this loop), not critic updates:
-                # all utd_ratio critic updates of one step use that step's coefficient.
-                alpha_t = sqt_coefficient(global_step, alpha, t_switch, args.alpha_ramp_steps)
-                metrics.update(agent.update(rb.sample(args.batch_size * args.utd_ratio), alpha_t))
+                if global_step >= learning_starts:
+                    if train_start is None:
+                        train_start = (time.time(), eval_time)
+                    # t_switch counts environment steps (offline: steps of this loop), not critic updates:
+                    # all utd_ratio critic updates of one step use that step's coefficient.
+                    alpha_t = sqt_coefficient(global_step, alpha, t_switch, args.alpha_ramp_steps)
+                    step_metrics = agent.update(rb.sample(args.batch_size * args.utd_ratio), alpha_t)
+                    guard.observe(step_metrics)
+                    metrics.update(step_metrics)
 
-            step = global_step + 1
-            if step % LOG_EVERY == 0:
-                sps = step / (time.time() - start_time)
-                writer.add_scalar("charts/SPS", sps, step)
-                if metrics:
-                    writer.add_scalar("charts/sqt_alpha", alpha_t, step)
-                    for key, value in metrics.items():
-                        writer.add_scalar(key, value.item(), step)
-            if step % args.eval_freq == 0 or step == args.total_timesteps:
-                run_evaluation(step)
+                step = global_step + 1
+                if step % LOG_EVERY == 0:
+                    guard.check(step)
+                    sps = step / (time.time() - start_time)
+                    writer.add_scalar("charts/SPS", sps, step)
+                    if metrics:
+                        writer.add_scalar("charts/sqt_alpha", alpha_t, step)
+                        for key, value in metrics.items():
+                            writer.add_scalar(key, value.item(), step)
+                if step % args.eval_freq == 0 or step == args.total_timesteps:
+                    run_evaluation(step)
+                # The one per-step cost of checkpoints and signals: this comparison.
+                if step == next_checkpoint or stop.signum:
+                    if args.checkpoint_freq:
+                        save_run_checkpoint(step)
+                        next_checkpoint = common.next_checkpoint_step(step, args.checkpoint_freq, args.total_timesteps)
+                    if stop.signum:
+                        raise common.Interrupted(stop.signum, step, run_dir, SCRIPT, args.checkpoint_freq > 0)
+            guard.check(args.total_timesteps)
+    except common.Diverged:
+        save_model = False
+        raise
     finally:
         pbar.close()
-        if args.save_model:
+        if save_model:
             torch.save({**agent.state_dict(), "obs_dim": obs_dim, "act_dim": act_dim, "args": resolved},
                        run_dir / "model.pt")  # fmt: skip
         eval_log.close()
@@ -579,7 +678,7 @@ def train(args: Args) -> dict:
 
     train_sps = None
     if train_start is not None:
-        trained = args.total_timesteps - learning_starts
+        trained = args.total_timesteps - max(learning_starts, start_step)
         train_sps = trained / (time.time() - train_start[0] - (eval_time - train_start[1]) + 1e-9)
     return {
         "run_dir": run_dir,
@@ -592,13 +691,21 @@ def train(args: Args) -> dict:
 
 
 def main(argv: list[str] | None = None) -> None:
-    args = tyro.cli(Args, args=argv)
-    # A kill (a cluster's preemption) unwinds like Ctrl-C, so `train`'s finally flushes and saves.
+    argv = sys.argv[1:] if argv is None else argv
+    # Until the loop takes over SIGTERM (stopping at the end of a step, with a checkpoint), a kill
+    # unwinds like Ctrl-C.
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     try:
-        train(args)
+        # With --resume the run's config.json gives the defaults: a flag given is then a change.
+        train(tyro.cli(Args, args=argv, default=common.resume_default(Args, argv, SCRIPT)))
     except common.ConfigError as err:
         common.fail(err)
+    except common.Interrupted as stop:
+        print(stop, file=sys.stderr)
+        raise SystemExit(128 + stop.signum) from None
+    except common.Diverged as err:
+        print(f"diverged: {err}", file=sys.stderr)
+        raise SystemExit(3) from None
     except KeyboardInterrupt:
         print("interrupted: the outputs written so far are kept", file=sys.stderr)
         raise SystemExit(130) from None
