@@ -758,7 +758,8 @@ class DivergenceGuard:
             if named and not torch.stack([ok for _, ok in named]).all():
                 bad += [name for name, ok in named if not ok]
         if bad:
-            names = ", ".join(dict.fromkeys(bad[:4])) + (f" and {len(bad) - 4} more" if len(bad) > 4 else "")
+            bad = list(dict.fromkeys(bad))  # a metric can be in several key sets (TD3's actor step)
+            names = ", ".join(bad[:4]) + (f" and {len(bad) - 4} more" if len(bad) > 4 else "")
             kept = "no checkpoint" if self.checkpoint_step is None else f"the checkpoint of step {self.checkpoint_step}"
             raise Diverged(f"{names} became NaN or inf between steps {self.checked_step + 1} and {step}; "
                            f"stopped at step {step}, keeping {kept} and every output written so far")  # fmt: skip
@@ -787,6 +788,12 @@ def dataset_fingerprint(data: OfflineDataset) -> str:
     for x in (data.observations, data.actions, data.rewards, data.next_observations, data.terminals):
         h.update(np.ascontiguousarray(x).view(np.uint8))
     return h.hexdigest()
+
+
+def _reason(err: BaseException) -> str:
+    """An exception's first sentence, for a one-line error (torch's load errors run to paragraphs)."""
+    text = (str(err).strip().splitlines() or [""])[0].split(". ")[0]
+    return text[:150] or type(err).__name__
 
 
 def _flag_value(argv: Sequence[str], name: str) -> str | None:
@@ -877,8 +884,7 @@ def open_resume(args: Any, script: str) -> Resumed:
         # mmap: the buffer is read into place from the file, not copied into memory first.
         state = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
     except Exception as err:  # a truncated zip, a pickle of other objects, any other file
-        reason = (str(err).strip().splitlines() or [type(err).__name__])[0][:160]
-        raise ConfigError(f"--resume {run_dir}: {CHECKPOINT} is not a readable checkpoint ({reason})") from None
+        raise ConfigError(f"--resume {run_dir}: {CHECKPOINT} is not a readable checkpoint ({_reason(err)})") from None
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
         raise ConfigError(f"--resume {run_dir}: {CHECKPOINT} is not an sqt checkpoint")
     if state.get("version") != CHECKPOINT_VERSION:
@@ -956,5 +962,4 @@ def loading_checkpoint(resumed: Resumed, dataset: str | None) -> Iterator[None]:
     try:
         yield
     except (KeyError, RuntimeError, ValueError, IndexError) as err:
-        reason = (str(err).strip().splitlines() or [type(err).__name__])[0][:160]
-        raise ConfigError(f"--resume {resumed.run_dir}: {CHECKPOINT} does not fit this run ({reason})") from None
+        raise ConfigError(f"--resume {resumed.run_dir}: {CHECKPOINT} does not fit this run ({_reason(err)})") from None

@@ -139,7 +139,7 @@ ARG_RANGES = {
     "batch_size": Range(1),
     "learning_starts": Range(0),
     "num_q": Range(2, why="SQT's std needs two critics"),
-    "num_min": Range(1),  # and <= num_q, checked first
+    "num_min": Range(1),  # and <= num_q
     "utd_ratio": Range(1),
     "ent_coef": Range(0),
     "target_entropy": Range(),
@@ -154,9 +154,9 @@ ARG_RANGES = {
 
 def check_args(args: Args) -> None:
     """Bad input that needs no environment or dataset to see."""
-    if not 1 <= args.num_min <= args.num_q:
-        raise common.ConfigError(f"--num-min must be in [1, --num-q = {args.num_q}], got {args.num_min}")
     common.check_ranges(args, ARG_RANGES)
+    if args.num_min > args.num_q:
+        raise common.ConfigError(f"--num-min must be in [1, --num-q = {args.num_q}], got {args.num_min}")
     if args.run_dir is not None and args.resume is None:
         common.check_new_run_dir(args.run_dir)
     if args.offline and args.dataset is None:

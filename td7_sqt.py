@@ -10,6 +10,7 @@ the running min/max that set the next [lo, hi] track this final target.
 Online:   python td7_sqt.py --env-id Hopper-v5            (alpha, t_switch from the paper's tables)
 Plain TD7: python td7_sqt.py --env-id Hopper-v5 --alpha 0
 Offline:  python td7_sqt.py --offline --dataset hopper_medium-v2.hdf5
+Resume:   python td7_sqt.py --resume runs/<run>        (exactly where it stopped; docs/long-runs.md)
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ from tqdm import tqdm
 import common
 
 ALGORITHM = "TD7"
+SCRIPT = Path(__file__).name
 LOG_EVERY = 1000  # steps between loss/SPS logs; each log calls .item(), a GPU sync
 SUM_TREE_BRANCHING = 128  # 3 levels for 1e6 transitions: a sample or update is ~10 tensor ops per level
 
@@ -68,6 +70,11 @@ class Args:
     """if toggled, the evaluated policy and the whole agent are saved to `model.pt` at the end"""
     run_dir: str | None = None
     """write the run into this new or empty directory; None: runs/{env_id}__{exp_name}__{seed}__{time}/"""
+    checkpoint_freq: int = 10_000
+    """steps between full-state run checkpoints (checkpoint.pt, for --resume; not TD7's policy checkpoints),
+    also at the end and on SIGTERM/Ctrl-C; 0: none"""
+    resume: str | None = None
+    """continue the run in this directory from its checkpoint.pt, exactly, with its config.json's settings"""
 
     # --- TD7 (authors' hyperparameters) ---
     env_id: str | None = None
@@ -136,28 +143,44 @@ class Args:
     """deterministic episodes per evaluation"""
 
 
+# The valid values of every numeric flag (a test walks all numeric fields of Args: a new one needs
+# its entry here).
+Range = common.Range
+ARG_RANGES = {
+    "seed": common.SEED_RANGE,
+    "torch_threads": Range(1),
+    "checkpoint_freq": Range(0),
+    "total_timesteps": Range(1),
+    "learning_rate": Range(0, low_open=True),
+    "buffer_size": Range(1),
+    "gamma": Range(0, 1),
+    "batch_size": Range(1),
+    "learning_starts": Range(0),
+    "exploration_noise": Range(0),
+    "policy_noise": Range(0),
+    "noise_clip": Range(0),
+    "policy_frequency": Range(1),
+    "target_update_rate": Range(1),
+    "lap_alpha": Range(0),
+    "min_priority": Range(0, low_open=True),
+    "zs_dim": Range(1),
+    "hidden_dim": Range(1),
+    "max_eps_when_checkpointing": Range(1),
+    "steps_before_checkpointing": Range(0),
+    "reset_weight": Range(0, 1),
+    "alpha": Range(0),
+    "t_switch": Range(0),
+    "alpha_ramp_steps": Range(0),
+    "bc_alpha": Range(0),
+    "eval_freq": Range(1),
+    "eval_episodes": Range(1),
+}
+
+
 def check_args(args: Args) -> None:
     """Bad input that needs no environment or dataset to see."""
-    if args.alpha is not None and not args.alpha >= 0.0:  # `not >=` also rejects NaN
-        raise common.ConfigError(f"--alpha must be >= 0, got {args.alpha}")
-    if args.t_switch is not None and args.t_switch < 0:
-        raise common.ConfigError(f"--t-switch must be >= 0, got {args.t_switch}")
-    if args.alpha_ramp_steps < 0:
-        raise common.ConfigError(f"--alpha-ramp-steps must be >= 0, got {args.alpha_ramp_steps}")
-    if args.total_timesteps < 1:
-        raise common.ConfigError(f"--total-timesteps must be >= 1, got {args.total_timesteps}")
-    for name in ("eval_freq", "eval_episodes", "batch_size", "buffer_size", "policy_frequency",
-                 "target_update_rate", "zs_dim", "hidden_dim", "max_eps_when_checkpointing"):  # fmt: skip
-        if getattr(args, name) < 1:
-            raise common.ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    for name in ("learning_starts", "steps_before_checkpointing"):
-        if getattr(args, name) < 0:
-            raise common.ConfigError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
-    if not args.min_priority > 0.0:
-        raise common.ConfigError(f"--min-priority must be > 0, got {args.min_priority}")
-    if not args.lap_alpha >= 0.0:
-        raise common.ConfigError(f"--lap-alpha must be >= 0, got {args.lap_alpha}")
-    if args.run_dir is not None:
+    common.check_ranges(args, ARG_RANGES)
+    if args.run_dir is not None and args.resume is None:
         common.check_new_run_dir(args.run_dir)
     if args.offline and args.dataset is None:
         raise common.ConfigError("--offline needs --dataset (a D4RL HDF5 file or a Minari dataset)")
@@ -380,6 +403,33 @@ class LAPBuffer:
 
     def reset_max_priority(self) -> None:
         self.max_priority = self.priority.max()
+
+    FIELDS = ("obs", "actions", "rewards", "next_obs", "dones")
+
+    def state_dict(self, transitions: bool = True) -> dict:
+        """The filled part with the write position, its priorities (the tree's upper levels, small,
+        as they are) and the max priority; without `transitions` (offline: the dataset) only these."""
+        fields = {name: common.filled(getattr(self, name), self.size) for name in self.FIELDS} if transitions else {}
+        return {"capacity": self.capacity, "size": self.size, "ptr": self.ptr, **fields,
+                "priority": common.filled(self.tree.leaves, self.size),
+                "tree": [level.cpu() for level in self.tree.levels[:-1]],
+                "max_priority": self.max_priority}  # fmt: skip
+
+    def load_state_dict(self, state: dict) -> None:
+        self.size = n = state["size"]
+        for name in self.FIELDS:
+            if name in state:
+                getattr(self, name)[:n] = state[name]
+        # A larger capacity (min(buffer_size, total_timesteps) of an extended run) means the buffer
+        # never wrapped: it goes on after its last transition.
+        self.ptr = state["ptr"] if state["capacity"] == self.capacity else n
+        self.tree.leaves[:n] = state["priority"]
+        if [len(level) for level in state["tree"]] == [len(level) for level in self.tree.levels[:-1]]:
+            for level, saved in zip(self.tree.levels, state["tree"], strict=False):
+                level.copy_(saved)
+        else:  # a deeper tree (an extended run): its sums, from the leaves
+            self.tree.update(torch.arange(n, device=self.obs.device), self.tree.leaves[:n].clone())
+        self.max_priority = state["max_priority"].to(self.obs.device)
 
     @classmethod
     def from_dataset(cls, data: common.OfflineDataset, actions: np.ndarray, device: torch.device) -> LAPBuffer:
@@ -633,6 +683,14 @@ class TD7:
             "value_clip": [self.value_min, self.value_max, self.running_min, self.running_max],
         }
 
+    def load_state_dict(self, state: dict) -> None:
+        for name in ("encoder", "fixed_encoder", "fixed_encoder_target", "actor", "actor_target", "qf", "qf_target",
+                     "checkpoint", "encoder_optimizer", "actor_optimizer", "q_optimizer"):  # fmt: skip
+            getattr(self, name).load_state_dict(state[name])
+        self.training_steps = state["training_steps"]
+        device = self.value_min.device
+        self.value_min, self.value_max, self.running_min, self.running_max = (v.to(device) for v in state["value_clip"])
+
 
 @torch.no_grad()
 def hard_update(target: nn.Module, source: nn.Module) -> None:
@@ -654,12 +712,16 @@ def load_actor(path: str | Path) -> Policy:
 # The run
 # ---------------------------------------------------------------------------------------------
 def train(args: Args) -> dict:
-    """Train TD7+SQT (or offline TD7+SQT with --offline); returns the run's directory and results."""
+    """Train TD7+SQT (or offline TD7+SQT with --offline); returns the run's directory and results.
+    With `args.resume` (see common.resume_args), continue that run from its checkpoint."""
     check_args(args)
+    resumed = common.open_resume(args, SCRIPT) if args.resume else None
+    if resumed is not None and resumed.step == args.total_timesteps:
+        return common.finished_run(resumed)
     common.seed_everything(args.seed, args.torch_deterministic, args.torch_threads)
     device = common.pick_device(args.cuda)
 
-    # Every bad input is found here, before the run directory exists.
+    # Every bad input is found here, before the run directory exists (resuming: is changed).
     data = None
     if args.offline:
         data = common.load_offline_dataset(args.dataset)
@@ -667,7 +729,7 @@ def train(args: Args) -> dict:
     else:
         env_id, env_kwargs = args.env_id or "Hopper-v5", {}
         env_source = "command line" if args.env_id else "default"
-        env = common.make_env(env_id)
+        env = common.ReplayableEpisode(common.make_env(env_id))
     eval_env = common.make_env(
         env_id, **env_kwargs, **({"render_mode": "rgb_array"} if args.capture_video else {})
     )
@@ -678,7 +740,9 @@ def train(args: Args) -> dict:
     action_scale, action_bias = (high - low) / 2, (high + low) / 2
     use_checkpoints = args.use_checkpoints and not args.offline  # TD7's authors: none offline
 
+    fingerprint = None
     if data is not None:
+        fingerprint = common.dataset_fingerprint(data)
         mean, std = np.zeros(obs_dim, np.float32), np.ones(obs_dim, np.float32)
         if args.normalize_states:  # off by default: TD7's authors train on raw states
             mean, std = data.observations.mean(0), data.observations.std(0) + 1e-3
@@ -694,23 +758,33 @@ def train(args: Args) -> dict:
             policy_net.obs_mean.copy_(torch.from_numpy(mean))
             policy_net.obs_std.copy_(torch.from_numpy(std))
     ckpt = Checkpointer(args.max_eps_when_checkpointing, args.steps_before_checkpointing, args.reset_weight)
+    if resumed is not None:
+        with common.loading_checkpoint(resumed, fingerprint):
+            agent.load_state_dict(resumed.state["agent"])
+            rb.load_state_dict(resumed.state.pop("buffer"))
 
-    run_dir = common.make_run_dir(env_id, args.exp_name, args.seed, args.run_dir)
     resolved = {**asdict(args), "env_id": env_id, "alpha": alpha, "t_switch": t_switch,
                 "use_checkpoints": use_checkpoints}  # fmt: skip
-    common.write_config(run_dir, {
-        "algorithm": ALGORITHM + ("+BC" if args.offline else "") + ("+SQT" if alpha > 0 else ""),
-        "script": Path(__file__).name,
-        "args": resolved,
-        "sources": {**sources, "env_id": env_source},
-        "env_kwargs": env_kwargs,
-        "dataset": None if data is None else {"source": data.source, "transitions": len(data)},
-        "device": str(device),
-    })  # fmt: skip
-    writer = SummaryWriter(str(run_dir))
-    writer.add_text(
-        "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in resolved.items())
-    )
+    if resumed is None:
+        run_dir = common.make_run_dir(env_id, args.exp_name, args.seed, args.run_dir)
+        common.write_config(run_dir, {
+            "algorithm": ALGORITHM + ("+BC" if args.offline else "") + ("+SQT" if alpha > 0 else ""),
+            "script": SCRIPT,
+            "args": resolved,
+            "sources": {**sources, "env_id": env_source},
+            "env_kwargs": env_kwargs,
+            "dataset": None if data is None else {"source": data.source, "transitions": len(data)},
+            "device": str(device),
+        })  # fmt: skip
+    else:
+        run_dir = resumed.run_dir
+        common.continue_run(resumed, args.total_timesteps)
+    # Resuming, TensorBoard drops what the run logged after its checkpoint (steps > the checkpoint's).
+    writer = SummaryWriter(str(run_dir), purge_step=None if resumed is None else resumed.step + 1)
+    if resumed is None:
+        writer.add_text(
+            "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in resolved.items())
+        )
     if args.track:
         import wandb
 
@@ -719,7 +793,7 @@ def train(args: Args) -> dict:
     if args.capture_video:
         first_of_each_eval = lambda episode: episode % args.eval_episodes == 0  # noqa: E731
         eval_env = gym.wrappers.RecordVideo(eval_env, str(run_dir / "videos"), first_of_each_eval)
-    eval_log = common.EvalLog(run_dir / "evaluations.csv")
+    eval_log = common.EvalLog(run_dir / "evaluations.csv", append=resumed is not None)
     evaluated = agent.checkpoint if use_checkpoints else agent.policy  # TD7 evaluates the checkpoint
 
     @torch.no_grad()
@@ -758,74 +832,145 @@ def train(args: Args) -> dict:
         pbar.set_postfix_str(f"eval {ev.return_mean:.1f}", refresh=False)
 
     def train_steps(n: int, alpha_t: float) -> None:
-        nonlocal trained_alpha
+        """n training steps, unless a signal cuts them short: a burst can be 20,000 updates (minutes,
+        longer than a cluster's grace period before SIGKILL), so its rest is then left for resume."""
+        nonlocal trained_alpha, burst_left, burst_alpha
         if args.compile and agent.training_steps == 0 and n:
             pbar.set_postfix_str("compiling the update", refresh=True)  # a pause, not a hang
-        for _ in range(n):
-            metrics.update(agent.update(rb.sample(args.batch_size), alpha_t))
-        trained_alpha = alpha_t if n else trained_alpha
+        for i in range(n):
+            if stop.signum:
+                burst_left, burst_alpha = n - i, alpha_t
+                return
+            step_metrics = agent.update(rb.sample(args.batch_size), alpha_t)
+            guard.observe(step_metrics)
+            metrics.update(step_metrics)
+            trained_alpha = alpha_t
+        burst_left = 0
+
+    def end_step(step: int) -> None:
+        """What closes a step: logs, the evaluation, the checkpoint when one is due or a signal came."""
+        nonlocal next_checkpoint
+        if step % LOG_EVERY == 0:
+            guard.check(step)
+            sps = step / (time.time() - start_time)
+            writer.add_scalar("charts/SPS", sps, step)
+            if metrics:
+                writer.add_scalar("charts/sqt_alpha", trained_alpha, step)
+                for key, value in metrics.items():
+                    writer.add_scalar(key, value.item(), step)
+        if step % args.eval_freq == 0 or step == args.total_timesteps:
+            run_evaluation(step)
+        # The one per-step cost of checkpoints and signals: this comparison.
+        if step == next_checkpoint or stop.signum:
+            stop_or_checkpoint(step)
+            next_checkpoint = common.next_checkpoint_step(step, args.checkpoint_freq, args.total_timesteps)
+
+    def stop_or_checkpoint(step: int) -> None:
+        if args.checkpoint_freq:
+            save_run_checkpoint(step)
+        if stop.signum:
+            raise common.Interrupted(stop.signum, step, run_dir, SCRIPT, args.checkpoint_freq > 0)
+
+    def save_run_checkpoint(step: int) -> None:
+        """checkpoint.pt: everything the loop below needs to go on from `step` exactly. With a burst
+        cut short, the step's end (the rest of the burst, logs, evaluation) is still to come."""
+        # Never a checkpoint of a diverged state; the value clip's running bounds start at +-inf.
+        guard.check(step, {k: v for k, v in agent.state_dict().items() if k != "value_clip"})
+        common.save_checkpoint(run_dir, SCRIPT, step, resolved, {
+            "agent": agent.state_dict(),
+            "buffer": rb.state_dict(transitions=not args.offline),
+            "dataset": fingerprint,
+            "loop": {"episode": None if args.offline else env.state_dict(), "episode_return": episode_return,
+                     "episode_length": episode_length, "metrics": metrics, "allow_train": allow_train,
+                     "trained_alpha": trained_alpha, "checkpointer": dict(vars(ckpt)),
+                     "burst": [burst_left, burst_alpha]},
+            "rng": common.rng_state({"exploration": rng}),
+            "log": {"evaluations": evaluations, "elapsed_s": time.time() - start_time, "eval_time_s": eval_time},
+        })  # fmt: skip
+        guard.checkpoint_step = step
 
     rng = np.random.default_rng(args.seed)
     obs, _ = env.reset(seed=args.seed)
     env.action_space.seed(args.seed)
     episode_return, episode_length, metrics = 0.0, 0, {}
     trained_alpha = 0.0  # the alpha of the latest update, the one its logged metrics used
+    burst_left, burst_alpha = 0, 0.0  # training steps a signal cut off, and their alpha
     # TD7 acts randomly until the first episode end after learning_starts, then trains.
     allow_train = args.offline
-    pbar = tqdm(range(args.total_timesteps), desc=f"{ALGORITHM} {env_id}", dynamic_ncols=True,
+    start_step = 0
+    if resumed is not None:
+        loop, log = resumed.state["loop"], resumed.state["log"]
+        if not args.offline:
+            obs = env.load_state_dict(loop["episode"])
+        episode_return, episode_length, metrics = loop["episode_return"], loop["episode_length"], loop["metrics"]
+        allow_train, trained_alpha, burst_left, burst_alpha = loop["allow_train"], loop["trained_alpha"], *loop["burst"]
+        vars(ckpt).update(loop["checkpointer"])
+        evaluations, eval_time, start_time = log["evaluations"], log["eval_time_s"], time.time() - log["elapsed_s"]
+        common.set_rng_state(resumed.state["rng"], {"exploration": rng})
+        start_step = resumed.step
+    guard = common.DivergenceGuard(start_step, None if resumed is None else start_step)
+    next_checkpoint = common.next_checkpoint_step(start_step, args.checkpoint_freq, args.total_timesteps)
+    pbar = tqdm(range(start_step, args.total_timesteps), desc=f"{ALGORITHM} {env_id}", initial=start_step,
+                total=args.total_timesteps, dynamic_ncols=True,
                 mininterval=1.0 if sys.stderr.isatty() else 30.0)  # fmt: skip
+    save_model = args.save_model
     try:
-        run_evaluation(0)
-        for global_step in pbar:
-            if train_start is None and (args.offline or global_step >= args.learning_starts):
-                train_start = (time.time(), eval_time)
-            # SQT's clock: environment steps online (with checkpoints, the count when a burst
-            # starts), gradient steps offline (the same count there).
-            alpha_t = sqt_coefficient(global_step, alpha, t_switch, args.alpha_ramp_steps)
-            if args.offline:
-                train_steps(1, alpha_t)
-            else:
-                if allow_train:
-                    action = explore(obs)
-                    env_action = action * action_scale + action_bias
-                else:
-                    env_action = env.action_space.sample()
-                    action = (env_action - action_bias) / action_scale
-                next_obs, reward, terminated, truncated, _ = env.step(env_action)
-                # A time limit is not a termination: bootstrap through it, from the true final state.
-                rb.add(obs, action, reward, next_obs, terminated)
-                obs = next_obs
-                episode_return += float(reward)
-                episode_length += 1
-                if allow_train and not use_checkpoints:
+        with common.StopSignals() as stop:
+            if resumed is None:
+                run_evaluation(0)
+            elif burst_left:  # the burst a signal cut short, then the end of its step
+                train_steps(burst_left, burst_alpha)
+                if burst_left:
+                    stop_or_checkpoint(start_step)
+                end_step(start_step)
+            for global_step in pbar:
+                if train_start is None and (args.offline or global_step >= args.learning_starts):
+                    train_start = (time.time(), eval_time)
+                # SQT's clock: environment steps online (with checkpoints, the count when a burst
+                # starts), gradient steps offline (the same count there).
+                alpha_t = sqt_coefficient(global_step, alpha, t_switch, args.alpha_ramp_steps)
+                if args.offline:
                     train_steps(1, alpha_t)
-                if terminated or truncated:
-                    writer.add_scalar("charts/episodic_return", episode_return, global_step + 1)
-                    writer.add_scalar("charts/episodic_length", episode_length, global_step + 1)
-                    if allow_train and use_checkpoints:
-                        save, updates = ckpt.end_episode(episode_length, episode_return, agent.training_steps)
-                        if save:
-                            agent.save_checkpoint()
-                            writer.add_scalar("charts/checkpoint_return", ckpt.best_min_return, global_step + 1)
-                        train_steps(updates, alpha_t)
-                    if global_step >= args.learning_starts:
-                        allow_train = True
-                    obs, _ = env.reset()
-                    episode_return, episode_length = 0.0, 0
+                else:
+                    if allow_train:
+                        action = explore(obs)
+                        env_action = action * action_scale + action_bias
+                    else:
+                        env_action = env.action_space.sample()
+                        action = (env_action - action_bias) / action_scale
+                    next_obs, reward, terminated, truncated, _ = env.step(env_action)
+                    # A time limit is not a termination: bootstrap through it, from the true final state.
+                    rb.add(obs, action, reward, next_obs, terminated)
+                    obs = next_obs
+                    episode_return += float(reward)
+                    episode_length += 1
+                    if allow_train and not use_checkpoints:
+                        train_steps(1, alpha_t)
+                    if terminated or truncated:
+                        writer.add_scalar("charts/episodic_return", episode_return, global_step + 1)
+                        writer.add_scalar("charts/episodic_length", episode_length, global_step + 1)
+                        if allow_train and use_checkpoints:
+                            save, updates = ckpt.end_episode(episode_length, episode_return, agent.training_steps)
+                            if save:
+                                agent.save_checkpoint()
+                                writer.add_scalar("charts/checkpoint_return", ckpt.best_min_return, global_step + 1)
+                            train_steps(updates, alpha_t)
+                        if global_step >= args.learning_starts:
+                            allow_train = True
+                        obs, _ = env.reset()
+                        episode_return, episode_length = 0.0, 0
 
-            step = global_step + 1
-            if step % LOG_EVERY == 0:
-                sps = step / (time.time() - start_time)
-                writer.add_scalar("charts/SPS", sps, step)
-                if metrics:
-                    writer.add_scalar("charts/sqt_alpha", trained_alpha, step)
-                    for key, value in metrics.items():
-                        writer.add_scalar(key, value.item(), step)
-            if step % args.eval_freq == 0 or step == args.total_timesteps:
-                run_evaluation(step)
+                step = global_step + 1
+                if burst_left:  # a signal cut the burst: its rest, and this step's end, come on resume
+                    stop_or_checkpoint(step)
+                end_step(step)
+            guard.check(args.total_timesteps)
+    except common.Diverged:
+        save_model = False
+        raise
     finally:
         pbar.close()
-        if args.save_model:
+        if save_model:
             torch.save({**agent.state_dict(), "policy": evaluated.state_dict(), "obs_dim": obs_dim,
                         "act_dim": act_dim, "zs_dim": args.zs_dim, "hidden_dim": args.hidden_dim,
                         "args": resolved}, run_dir / "model.pt")  # fmt: skip
@@ -838,7 +983,7 @@ def train(args: Args) -> dict:
 
     train_sps = None
     if train_start is not None:
-        trained = args.total_timesteps - (0 if args.offline else args.learning_starts)
+        trained = args.total_timesteps - max(0 if args.offline else args.learning_starts, start_step)
         train_sps = trained / (time.time() - train_start[0] - (eval_time - train_start[1]) + 1e-9)
     return {
         "run_dir": run_dir,
@@ -851,13 +996,21 @@ def train(args: Args) -> dict:
 
 
 def main(argv: list[str] | None = None) -> None:
-    args = tyro.cli(Args, args=argv)
-    # A kill (a cluster's preemption) unwinds like Ctrl-C, so `train`'s finally flushes and saves.
+    argv = sys.argv[1:] if argv is None else argv
+    # Until the loop takes over SIGTERM (stopping at the end of a step, with a checkpoint), a kill
+    # unwinds like Ctrl-C.
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     try:
-        train(args)
+        # With --resume the run's config.json gives the defaults: a flag given is then a change.
+        train(tyro.cli(Args, args=argv, default=common.resume_default(Args, argv, SCRIPT)))
     except common.ConfigError as err:
         common.fail(err)
+    except common.Interrupted as stop:
+        print(stop, file=sys.stderr)
+        raise SystemExit(128 + stop.signum) from None
+    except common.Diverged as err:
+        print(f"diverged: {err}", file=sys.stderr)
+        raise SystemExit(3) from None
     except KeyboardInterrupt:
         print("interrupted: the outputs written so far are kept", file=sys.stderr)
         raise SystemExit(130) from None

@@ -287,7 +287,7 @@ def test_bad_num_q(algo, in_tmp, capsys):
     "argv, expected",
     [
         (["--utd-ratio", "0"], "--utd-ratio must be >= 1, got 0"),
-        (["--ent-coef", "-0.1"], "--ent-coef must be a finite number >= 0, got -0.1"),
+        (["--ent-coef", "-0.1"], "--ent-coef must be >= 0, got -0.1"),
     ],
 )
 def test_bad_sac_input(algo, argv, expected, in_tmp, capsys):
@@ -297,7 +297,7 @@ def test_bad_sac_input(algo, argv, expected, in_tmp, capsys):
 @pytest.mark.parametrize(
     "argv, expected",
     [
-        (["--num-min", "0"], "--num-min must be in [1, --num-q = 10]"),
+        (["--num-min", "0"], "--num-min must be >= 1, got 0"),
         (["--num-q", "3", "--num-min", "4"], "--num-min must be in [1, --num-q = 3]"),
     ],
 )

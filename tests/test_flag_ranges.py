@@ -1,0 +1,98 @@
+"""Every numeric flag of every script has its valid range checked before anything starts: the
+walk below covers each numeric field of each Args, so a flag added without an ARG_RANGES entry, or
+with an entry its check_args does not enforce, fails here."""
+
+from __future__ import annotations
+
+import importlib
+import math
+import types
+import typing
+
+import numpy as np
+import pytest
+from conftest import SCRIPTS, assert_cli_error
+
+import common
+
+
+def numeric_fields(args_cls) -> dict[str, type]:
+    """name -> int or float, for every field typed int, float, or either or None (bool is not numeric)."""
+    out = {}
+    for name, hint in typing.get_type_hints(args_cls).items():
+        kinds = set(typing.get_args(hint)) if isinstance(hint, types.UnionType) else {hint}
+        kinds.discard(type(None))
+        if kinds in ({int}, {float}):
+            out[name] = kinds.pop()
+    return out
+
+
+def just_outside(valid: common.Range, kind: type) -> list:
+    """The nearest values outside the range (one ulp for floats), and the non-finite ones."""
+    step = (lambda x, d: x + d) if kind is int else (lambda x, d: float(np.nextafter(x, d * math.inf)))
+    out = []
+    if valid.low is not None:
+        out.append(kind(valid.low) if valid.low_open else step(kind(valid.low), -1))
+    if valid.high is not None:
+        out.append(kind(valid.high) if valid.high_open else step(kind(valid.high), 1))
+    return out + ([math.nan, math.inf, -math.inf] if kind is float else [])
+
+
+def just_inside(valid: common.Range, kind: type) -> list:
+    step = (lambda x, d: x + d) if kind is int else (lambda x, d: float(np.nextafter(x, d * math.inf)))
+    out = []
+    if valid.low is not None:
+        out.append(step(kind(valid.low), 1) if valid.low_open else kind(valid.low))
+    if valid.high is not None:
+        out.append(step(kind(valid.high), -1) if valid.high_open else kind(valid.high))
+    return out or [kind(0)]
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_every_numeric_flag_has_its_range_checked(name):
+    algo = importlib.import_module(name)
+    fields = numeric_fields(algo.Args)
+    assert set(fields) == set(algo.ARG_RANGES), "numeric Args fields without an ARG_RANGES entry, or the reverse"
+    for field, kind in fields.items():
+        valid = algo.ARG_RANGES[field]
+        for value in just_outside(valid, kind):
+            with pytest.raises(common.ConfigError, match=f"^{common.flag(field)} must be "):
+                algo.check_args(algo.Args(**{field: value}))
+        for value in just_inside(valid, kind):
+            algo.check_args(algo.Args(**{field: value}))
+
+
+def test_the_ranges_are_the_published_ones():
+    """Discount in [0, 1], Polyak in (0, 1], learning rates > 0, noises and clips >= 0, seeds in
+    numpy's range, counts >= 1: the parts of the walk above that a typo could get wrong."""
+    for name in SCRIPTS:
+        ranges = importlib.import_module(name).ARG_RANGES
+        assert ranges["gamma"] == common.Range(0, 1)
+        assert ranges["learning_rate"] == common.Range(0, low_open=True)
+        assert ranges["seed"] == common.Range(0, 2**32 - 1, why="numpy's seed range")
+        assert ranges["torch_threads"] == ranges["total_timesteps"] == ranges["batch_size"] == common.Range(1)
+        assert ranges.get("tau", common.Range(0, 1, low_open=True)) == common.Range(0, 1, low_open=True)
+        for noise in ("exploration_noise", "policy_noise", "noise_clip", "alpha"):
+            assert ranges.get(noise, common.Range(0)) == common.Range(0)
+
+
+# The issue's examples, from the command line: each was accepted or ended in a traceback.
+@pytest.mark.parametrize(
+    ("argv", "expected", "scripts"),
+    [
+        (["--gamma", "1.5"], "--gamma must be in [0, 1], got 1.5", SCRIPTS),
+        (["--tau", "2"], "--tau must be in (0, 1], got 2.0", ["td3_sqt", "maxmin_sqt", "redq_sqt"]),
+        (["--policy-noise", "-0.1"], "--policy-noise must be >= 0, got -0.1", ["td3_sqt", "td7_sqt"]),
+        (["--learning-rate", "-1"], "--learning-rate must be > 0, got -1.0", SCRIPTS),
+        (["--seed", "-1"], "--seed must be in [0, 4294967295] (numpy's seed range), got -1", SCRIPTS),
+        (["--torch-threads", "0"], "--torch-threads must be >= 1, got 0", SCRIPTS),
+        (["--checkpoint-freq", "-1"], "--checkpoint-freq must be >= 0, got -1", SCRIPTS),
+        (["--alpha", "inf"], "--alpha must be finite and >= 0, got inf", SCRIPTS),
+        (["--reset-weight", "1.5"], "--reset-weight must be in [0, 1], got 1.5", ["td7_sqt"]),
+        (["--min-priority", "0"], "--min-priority must be > 0, got 0.0", ["td7_sqt"]),
+        (["--target-entropy", "nan"], "--target-entropy must be finite, got nan", ["maxmin_sqt", "redq_sqt"]),
+    ],
+)
+def test_out_of_range_flags_from_the_command_line(argv, expected, scripts, in_tmp, capsys):
+    for name in scripts:
+        assert_cli_error(importlib.import_module(name).main, argv, capsys, expected)

@@ -1,0 +1,422 @@
+"""Long runs, on all four scripts: a run interrupted at T/2 and resumed is the straight run bit for
+bit (its evaluations.csv but for wall time, and its final checkpoint: networks, optimizers, buffer,
+every random stream), whether the interruption is a crash after a periodic checkpoint, a real
+SIGTERM to a subprocess, or Ctrl-C; a finished run extends to a larger --total-timesteps as if run
+straight; bad --resume inputs are the one-line error with nothing changed; a NaN stops the run
+with exit 3 and the last good checkpoint.
+
+The environment is Hopper-v5 behind tests/sqt_test_envs.py, whose hooks pause, signal, crash or
+return a NaN at a chosen step. The schedules put T/2 inside an episode, after learning_starts and
+before t_switch (the switch comes after it), and for TD7 between two episodes of a three-episode
+policy assessment; `test_the_midpoint_is_where_the_issue_asks` checks that on the checkpoint."""
+
+from __future__ import annotations
+
+import csv
+import importlib
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import pytest
+import torch
+from conftest import ROOT, SCRIPTS, read_scalars
+
+import common
+
+ENV_ID = "sqt_test_envs:HookedHopper-v0"
+# Per script: T and a schedule for T/2 as above (eval_freq divides T/2, so an extended run
+# evaluates at the same steps as a straight one).
+EXACT = {
+    "td3_sqt": dict(total_timesteps=600, learning_starts=200, t_switch=400, alpha=0.5, batch_size=64),
+    "td7_sqt": dict(total_timesteps=500, learning_starts=100, t_switch=350, alpha=0.5, hidden_dim=32, zs_dim=32,
+                    batch_size=32, steps_before_checkpointing=20, max_eps_when_checkpointing=3, reset_weight=0.0),
+    "maxmin_sqt": dict(total_timesteps=400, learning_starts=120, t_switch=300, batch_size=16, utd_ratio=2),
+    "redq_sqt": dict(total_timesteps=400, learning_starts=100, t_switch=300, batch_size=16, num_q=4, utd_ratio=2),
+}  # fmt: skip
+COMMON = dict(env_id=ENV_ID, eval_freq=50, eval_episodes=1)
+# What may differ between a straight and a resumed run's checkpoints: wall-clock time, and the
+# settings that do not change results (the directory, the checkpoint schedule, --resume itself).
+UNEQUAL = {"elapsed_s", "eval_time_s", "run_dir", "checkpoint_freq", "resume"}
+
+
+def settings(name: str, **changes) -> dict:
+    return {**COMMON, **EXACT[name], **changes}
+
+
+def half(name: str) -> int:
+    return EXACT[name]["total_timesteps"] // 2
+
+
+def as_argv(kwargs: dict) -> list[str]:
+    return [arg for key, value in kwargs.items() for arg in (common.flag(key), str(value))]
+
+
+def hook(monkeypatch, spec: str) -> None:
+    monkeypatch.setenv("SQT_TEST_HOOK", spec)
+
+
+def eval_rows(run_dir: Path) -> list[dict[str, str]]:
+    with open(run_dir / "evaluations.csv") as f:
+        return [{k: v for k, v in row.items() if k != "wall_time_s"} for row in csv.DictReader(f)]
+
+
+def load(run_dir: Path) -> dict:
+    return torch.load(run_dir / common.CHECKPOINT, weights_only=True)
+
+
+def assert_same_state(a, b, path: str = "checkpoint") -> None:
+    """Equal, tensors bit for bit (torch.equal, same dtype), but for the UNEQUAL keys."""
+    if isinstance(a, torch.Tensor):
+        assert isinstance(b, torch.Tensor) and a.dtype == b.dtype and torch.equal(a, b), path
+    elif isinstance(a, dict):
+        assert set(a) == set(b), path
+        for key in a:
+            if key not in UNEQUAL:
+                assert_same_state(a[key], b[key], f"{path}.{key}")
+    elif isinstance(a, list | tuple):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            assert_same_state(x, y, f"{path}[{i}]")
+    else:
+        assert a == b or (a != a and b != b), (path, a, b)  # NaN == NaN here
+
+
+def assert_same_run(run_dir: Path, straight: Path) -> None:
+    assert eval_rows(run_dir) == eval_rows(straight)
+    assert_same_state(load(run_dir), load(straight))
+
+
+@pytest.fixture(params=SCRIPTS, scope="module")
+def name(request) -> str:
+    return request.param
+
+
+@pytest.fixture(scope="module")
+def algo(name):
+    return importlib.import_module(name)
+
+
+@pytest.fixture(scope="module")
+def straight_runs(tmp_path_factory):
+    """`straight_runs(name)`: the run dir of script `name`'s straight run to T, one checkpoint at
+    the end, made once per module."""
+    made = {}
+
+    def run(name: str) -> Path:
+        if name not in made:
+            run_dir = tmp_path_factory.mktemp("straight") / name
+            module = importlib.import_module(name)
+            module.train(module.Args(**settings(name, checkpoint_freq=EXACT[name]["total_timesteps"]),
+                                     run_dir=str(run_dir)))  # fmt: skip
+            made[name] = run_dir
+        return made[name]
+
+    return run
+
+
+# --- a real SIGTERM to a subprocess, then `python X.py --resume DIR` ------------------------------
+def sigterm_then_resume(name: str, folder: Path) -> dict:
+    """Start the script, SIGTERM it while its env is paused at step T/2, then resume it to the end."""
+    run_dir, out = folder / "run", {}
+    env = {**os.environ, "PYTHONPATH": str(ROOT / "tests"), "SQT_TEST_HOOK": f"pause:{half(name)}:{folder}"}
+    script = str(ROOT / f"{name}.py")
+    argv = as_argv(settings(name, checkpoint_freq=EXACT[name]["total_timesteps"])) + ["--run-dir", str(run_dir)]
+    proc = subprocess.Popen([sys.executable, script, *argv], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)  # fmt: skip
+    try:
+        while not (folder / "paused").exists() and proc.poll() is None:
+            threading.Event().wait(0.02)
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+        (folder / "signalled").touch()
+        _, out["stop_stderr"] = proc.communicate(timeout=300)
+        out["stop_rc"] = proc.returncode
+        out["stopped"] = load(run_dir) if (run_dir / common.CHECKPOINT).exists() else None
+        env.pop("SQT_TEST_HOOK")
+        done = subprocess.run([sys.executable, script, "--resume", str(run_dir)], env=env, capture_output=True,
+                              text=True, timeout=300)  # fmt: skip
+        out["resume_rc"], out["resume_stderr"] = done.returncode, done.stderr
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    out["run_dir"] = run_dir
+    return out
+
+
+@pytest.fixture(scope="module", autouse=True)
+def sigterm_runs(tmp_path_factory):
+    """The four scripts' SIGTERM-and-resume subprocesses, started together in threads before this
+    module's first test: they run mostly on the core the in-process tests leave idle."""
+    results, threads = {}, []
+    for script in SCRIPTS:
+        folder = tmp_path_factory.mktemp(f"sigterm_{script}")
+
+        def work(script=script, folder=folder):
+            results[script] = sigterm_then_resume(script, folder)
+
+        threads.append(threading.Thread(target=work))
+        threads[-1].start()
+    yield lambda script: (threads[SCRIPTS.index(script)].join(), results[script])[1]
+    for thread in threads:
+        thread.join()
+
+
+def test_sigterm_to_a_subprocess_then_resume_is_the_straight_run(name, sigterm_runs, straight_runs):
+    out = sigterm_runs(name)
+    assert out["stop_rc"] == 143, out["stop_stderr"]
+    assert out["stop_stderr"].strip().splitlines()[-1] == (
+        f"interrupted by SIGTERM at step {half(name)}: checkpoint written; continue with "
+        f"`python {name}.py --resume {out['run_dir']}`"
+    )
+    assert out["stopped"]["step"] == half(name)  # the step the signal came in, not a periodic one
+    assert out["resume_rc"] == 0, out["resume_stderr"]
+    straight = straight_runs(name)
+    assert_same_run(out["run_dir"], straight)
+    # TensorBoard goes on from the checkpoint: every episode and evaluation logged once, as straight.
+    scalars, expected = read_scalars(out["run_dir"]), read_scalars(straight)
+    for tag in ("charts/episodic_return", "charts/eval_return", "charts/q_bias"):
+        assert scalars[tag] == expected[tag], tag
+
+
+def test_the_midpoint_is_where_the_issue_asks(name, sigterm_runs):
+    state = sigterm_runs(name)["stopped"]
+    loop, args = state["loop"], state["args"]
+    assert args["learning_starts"] < state["step"] < args["t_switch"] < args["total_timesteps"]
+    assert loop["episode_length"] > 0 and len(loop["episode"]["actions"]) == loop["episode_length"]
+    if name == "td7_sqt":  # inside a policy assessment of 3 episodes, with some already played
+        assessing = loop["checkpointer"]
+        assert loop["allow_train"] and assessing["max_eps_before_update"] == 3
+        assert 0 < assessing["eps_since_update"] < 3
+
+
+# --- in-process: a crash after a periodic checkpoint, an extension, Ctrl-C ------------------------
+def test_crash_after_a_periodic_checkpoint_then_resume_is_the_straight_run(name, algo, tmp_path, monkeypatch,
+                                                                           straight_runs):  # fmt: skip
+    run_dir, t = tmp_path / "run", half(name)
+    hook(monkeypatch, f"crash:{t + 75}")  # after the evaluation at T/2 + 50, which resuming drops
+    with pytest.raises(RuntimeError, match="crash"):
+        algo.train(algo.Args(**settings(name, checkpoint_freq=t), run_dir=str(run_dir)))
+    assert load(run_dir)["step"] == t
+    assert int(eval_rows(run_dir)[-1]["step"]) == t + 50
+    result = algo.train(common.resume_args(algo.Args, run_dir, f"{name}.py"))
+    straight = straight_runs(name)
+    assert_same_run(run_dir, straight)
+    assert [e["step"] for e in result["evaluations"]] == [int(r["step"]) for r in eval_rows(straight)]
+    # TensorBoard purged what the crashed run logged after its checkpoint (the evaluation at T/2 + 50).
+    assert read_scalars(run_dir)["charts/eval_return"] == read_scalars(straight)["charts/eval_return"]
+
+
+def test_extending_a_finished_run_is_the_straight_run(name, algo, tmp_path, straight_runs):
+    run_dir, total = tmp_path / "run", EXACT[name]["total_timesteps"]
+    algo.train(algo.Args(**settings(name, total_timesteps=total // 2, checkpoint_freq=total), run_dir=str(run_dir)))
+    assert int(eval_rows(run_dir)[-1]["step"]) == total // 2  # finished: last row at its total
+    algo.train(common.resume_args(algo.Args, run_dir, f"{name}.py", total_timesteps=total))
+    assert_same_run(run_dir, straight_runs(name))
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["args"]["total_timesteps"] == total  # finished again, by the tools' definition
+    assert [(e["from_total_timesteps"], e["to_total_timesteps"], e["at_step"]) for e in config["extensions"]] == [
+        (total // 2, total, total // 2)
+    ]
+
+
+def test_ctrl_c_writes_a_checkpoint_exits_130_and_resumes_exactly(tmp_path, monkeypatch, capsys, straight_runs):
+    td3_sqt = importlib.import_module("td3_sqt")
+    run_dir = tmp_path / "run"
+    hook(monkeypatch, "signal:333:SIGINT")
+    with pytest.raises(SystemExit) as exc:
+        td3_sqt.main([*as_argv(settings("td3_sqt")), "--run-dir", str(run_dir)])
+    assert exc.value.code == 130
+    assert capsys.readouterr().err.strip().splitlines()[-1].startswith("interrupted by SIGINT at step 333: ")
+    assert load(run_dir)["step"] == 333
+    td3_sqt.main(["--resume", str(run_dir)])
+    assert_same_run(run_dir, straight_runs("td3_sqt"))
+
+
+def test_td7_sigterm_inside_a_training_burst_resumes_exactly(tmp_path, monkeypatch, straight_runs):
+    """TD7 trains in bursts at episode ends (up to 20,000 updates): a signal stops inside one, and
+    resuming runs the rest of the burst before the step's logs and evaluation."""
+    td7_sqt = importlib.import_module("td7_sqt")
+    run_dir, update, calls = tmp_path / "run", td7_sqt.TD7.update, []
+
+    def update_then_signal(self, batch, alpha):
+        calls.append(1)
+        if len(calls) == 205:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return update(self, batch, alpha)
+
+    monkeypatch.setattr(td7_sqt.TD7, "update", update_then_signal)
+    with pytest.raises(common.Interrupted):
+        td7_sqt.train(td7_sqt.Args(**settings("td7_sqt"), run_dir=str(run_dir)))
+    monkeypatch.setattr(td7_sqt.TD7, "update", update)
+    state = load(run_dir)
+    burst_left, _ = state["loop"]["burst"]
+    assert state["agent"]["training_steps"] == 205 and burst_left > 0  # stopped inside the burst
+    td7_sqt.train(common.resume_args(td7_sqt.Args, run_dir, "td7_sqt.py"))
+    assert_same_run(run_dir, straight_runs("td7_sqt"))
+
+
+def test_resuming_a_finished_run_changes_nothing(algo, name, tmp_path, capsys, straight_runs):
+    run_dir = tmp_path / "run"
+    shutil.copytree(straight_runs(name), run_dir)
+    before = snapshot(run_dir)
+    algo.main(["--resume", str(run_dir)])
+    assert f"{run_dir} is finished (step {EXACT[name]['total_timesteps']})" in capsys.readouterr().err
+    assert snapshot(run_dir) == before
+
+
+# --- the stop on NaN / inf -------------------------------------------------------------------------
+def test_nan_stops_with_exit_3_keeping_the_last_good_checkpoint(name, algo, tmp_path, monkeypatch, capsys):
+    run_dir, t = tmp_path / "run", half(name)
+    hook(monkeypatch, f"nan:{t + 10}")  # a NaN reward: the target, the critic loss, then every weight
+    with pytest.raises(SystemExit) as exc:
+        algo.main([*as_argv(settings(name, checkpoint_freq=50)), "--run-dir", str(run_dir)])
+    assert exc.value.code == 3
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines[-1].startswith("diverged: ") and "losses/qf_loss" in lines[-1], lines[-1]
+    # The first check after the NaN is the checkpoint due at T/2 + 50: none is written from there.
+    assert f"became NaN or inf between steps {t + 1} and {t + 50}; stopped at step {t + 50}, " in lines[-1]
+    assert f"keeping the checkpoint of step {t} and every output written so far" in lines[-1]
+    state = load(run_dir)
+    assert state["step"] == t
+    assert all(torch.isfinite(p).all() for p in state["agent"]["qf"].values())
+    assert int(eval_rows(run_dir)[-1]["step"]) == t + 50  # the outputs so far are kept
+    assert not (run_dir / "model.pt").exists()  # nor is a model saved from a diverged state
+
+
+# --- bad --resume input: the one-line error, exit 2, nothing in the directory changed -------------
+def snapshot(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def small_runs(tmp_path_factory):
+    """`small_runs(name, **changes)`: a 60-step run with a checkpoint at its end, a fresh copy each call."""
+    made = {}
+
+    def run(name: str, **changes) -> Path:
+        key = (name, tuple(sorted(changes.items())))
+        if key not in made:
+            made[key] = tmp_path_factory.mktemp("small") / name
+            module = importlib.import_module(name)
+            small = dict(total_timesteps=60, learning_starts=20, eval_freq=30, eval_episodes=1, checkpoint_freq=30,
+                         **{k: v for k, v in EXACT[name].items() if k not in ("total_timesteps", "learning_starts")})
+            module.train(module.Args(**{**small, **changes}, run_dir=str(made[key])))  # fmt: skip
+        copy = Path(str(made[key]) + f"_copy{len(list(made[key].parent.iterdir()))}")
+        shutil.copytree(made[key], copy)
+        return copy
+
+    return run
+
+
+def assert_resume_error(main, run_dir: Path, capsys, expected: str, *flags: str) -> None:
+    before = snapshot(run_dir) if run_dir.exists() else None
+    capsys.readouterr()  # what making the run printed
+    with pytest.raises(SystemExit) as exc:
+        main(["--resume", str(run_dir), *flags])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("error: ") and "Traceback" not in err, err
+    assert expected in err, err
+    if before is not None:
+        assert snapshot(run_dir) == before
+
+
+def test_resume_errors_wired_into_every_script(algo, name, tmp_path, capsys, small_runs):
+    assert_resume_error(algo.main, tmp_path / "nothing", capsys, f"--resume {tmp_path / 'nothing'}: no such directory")
+    run_dir = small_runs(name)
+    path = run_dir / common.CHECKPOINT
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])  # cut short, as by a full disk
+    assert_resume_error(algo.main, run_dir, capsys, "checkpoint.pt is not a readable checkpoint")
+
+
+@pytest.mark.parametrize(
+    "spoil, expected",
+    [
+        (lambda d: (d / "checkpoint.pt").unlink(), "no checkpoint.pt there (run with --checkpoint-freq > 0"),
+        (lambda d: (d / "checkpoint.pt").write_bytes(os.urandom(1000)), "checkpoint.pt is not a readable checkpoint"),
+        (lambda d: (d / "checkpoint.pt").write_bytes(b""), "checkpoint.pt is not a readable checkpoint"),
+        # A torch file of something else: the saved model, a pickle of an object.
+        (lambda d: shutil.copy(d / "model.pt", d / "checkpoint.pt"), "checkpoint.pt is not an sqt checkpoint"),
+        (lambda d: torch.save(Path("x"), d / "checkpoint.pt"), "checkpoint.pt is not a readable checkpoint"),
+        (lambda d: (d / "config.json").unlink(), "no config.json there, not a run directory"),
+        (lambda d: (d / "config.json").write_text("{"), "config.json is not a run's config"),
+        (lambda d: (d / "evaluations.csv").write_text("step\n0\n"), "evaluations.csv has columns ['step']"),
+    ],
+)  # fmt: skip
+def test_resume_of_a_broken_run_directory(tmp_path, capsys, small_runs, spoil, expected):
+    td3_sqt = importlib.import_module("td3_sqt")
+    run_dir = small_runs("td3_sqt", save_model=True)
+    spoil(run_dir)
+    assert_resume_error(td3_sqt.main, run_dir, capsys, expected)
+
+
+def test_resume_of_another_scripts_run_or_checkpoint(capsys, small_runs):
+    td3_sqt, td7_sqt = importlib.import_module("td3_sqt"), importlib.import_module("td7_sqt")
+    td3_run = small_runs("td3_sqt")
+    assert_resume_error(td7_sqt.main, td3_run, capsys, "the run was made by td3_sqt.py, not td7_sqt.py")
+    td7_run = small_runs("td7_sqt")
+    shutil.copy(td3_run / "checkpoint.pt", td7_run / "checkpoint.pt")
+    assert_resume_error(td7_sqt.main, td7_run, capsys, "checkpoint.pt was written by td3_sqt.py, not td7_sqt.py")
+    other_seed = small_runs("td3_sqt", seed=2)
+    shutil.copy(other_seed / "checkpoint.pt", td3_run / "checkpoint.pt")
+    assert_resume_error(td3_sqt.main, td3_run, capsys, "checkpoint.pt is of another run (seed = 2, config.json says 1)")
+
+
+@pytest.mark.parametrize(
+    "flags, expected",
+    [
+        (["--gamma", "0.5"], "--gamma 0.5 contradicts the run's gamma = 0.99 (config.json of "),
+        # A flag given with the dataclass default still contradicts the run's own value.
+        (["--batch-size", "256"], "--batch-size 256 contradicts the run's batch_size = 64"),
+        (["--checkpoint-freq", "10"], "--checkpoint-freq 10 contradicts the run's checkpoint_freq = 30"),
+        (["--total-timesteps", "59"], "--total-timesteps 59: with --resume it can only be raised (the run's is 60)"),
+        (["--run-dir", "elsewhere"], "--run-dir elsewhere contradicts the run's run_dir = "),
+        (["--gamma", "2"], "--gamma must be in [0, 1], got 2.0"),  # and the ranges still hold
+    ],
+)
+def test_resume_with_a_contradicting_flag(tmp_path, capsys, small_runs, flags, expected):
+    td3_sqt = importlib.import_module("td3_sqt")
+    assert_resume_error(td3_sqt.main, small_runs("td3_sqt"), capsys, expected, *flags)
+
+
+def test_resume_with_flags_that_agree_and_a_larger_total(tmp_path, capsys, small_runs):
+    td3_sqt = importlib.import_module("td3_sqt")
+    run_dir = small_runs("td3_sqt")
+    td3_sqt.main(["--resume", str(run_dir), "--gamma", "0.99", "--run-dir", str(run_dir), "--total-timesteps", "90"])
+    assert [int(r["step"]) for r in eval_rows(run_dir)] == [0, 30, 60, 90]
+    assert load(run_dir)["step"] == 90
+
+
+def test_checkpoint_writes_are_atomic(tmp_path, monkeypatch):
+    """A kill while checkpoint.pt is written (here: torch.save failing half-way) leaves the previous
+    one whole and no temporary file behind."""
+    common.save_checkpoint(tmp_path, "td3_sqt.py", 10, {}, {"x": torch.ones(3)})
+    before = (tmp_path / common.CHECKPOINT).read_bytes()
+
+    def half_written(obj, f):
+        f.write(b"PK\x03\x04 half a zip")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(torch, "save", half_written)
+    with pytest.raises(KeyboardInterrupt):
+        common.save_checkpoint(tmp_path, "td3_sqt.py", 20, {}, {"x": torch.zeros(3)})
+    assert (tmp_path / common.CHECKPOINT).read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == [common.CHECKPOINT]
+
+
+def test_buffer_checkpoint_holds_only_the_filled_part():
+    td3_sqt = importlib.import_module("td3_sqt")
+    rb = td3_sqt.ReplayBuffer(11, 3, 1000, torch.device("cpu"))
+    for i in range(10):
+        rb.add([float(i)] * 11, [0.0] * 3, 1.0, [0.0] * 11, False)
+    state = rb.state_dict()
+    assert state["obs"].shape == (10, 11) and state["obs"].untyped_storage().nbytes() == 10 * 11 * 4
+    again = td3_sqt.ReplayBuffer(11, 3, 1000, torch.device("cpu"))
+    again.load_state_dict(state)
+    assert (again.size, again.ptr) == (10, 10) and torch.equal(again.obs, rb.obs)
