@@ -65,6 +65,8 @@ class Args:
     """if toggled, actor and critics are saved to `model.pt` in the run directory at the end"""
     run_dir: str | None = None
     """write the run into this new or empty directory; None: runs/{env_id}__{exp_name}__{seed}__{time}/"""
+    # 10,000 steps: ~3 min of MaxMin on Hopper; a checkpoint of 1e6 Hopper transitions writes in ~0.6 s, < 1%
+    # of that (docs/long-runs.md). Humanoid-sized ones (2.9 GB, ~13 s): raise it ~5x.
     checkpoint_freq: int = 10_000
     """steps between full-state checkpoints (checkpoint.pt, also at the end and on SIGTERM/Ctrl-C); 0: none"""
     resume: str | None = None
@@ -530,7 +532,7 @@ def train(args: Args) -> dict:
         })  # fmt: skip
     else:
         run_dir = resumed.run_dir
-        common.continue_run(resumed, args.total_timesteps)
+        common.continue_run(resumed, args.total_timesteps, device)
     # Resuming, TensorBoard drops what the run logged after its checkpoint (steps > the checkpoint's).
     writer = SummaryWriter(str(run_dir), purge_step=None if resumed is None else resumed.step + 1)
     if resumed is None:

@@ -420,3 +420,47 @@ def test_buffer_checkpoint_holds_only_the_filled_part():
     again = td3_sqt.ReplayBuffer(11, 3, 1000, torch.device("cpu"))
     again.load_state_dict(state)
     assert (again.size, again.ptr) == (10, 10) and torch.equal(again.obs, rb.obs)
+
+
+def test_divergence_guard_names_what_went_non_finite_and_when():
+    guard = common.DivergenceGuard(step=1000, checkpoint_step=1000)
+    finite = {"losses/qf_loss": torch.tensor(1.0), "losses/sqt_std": torch.tensor(0.5)}
+    for _ in range(3):
+        guard.observe(finite)
+    guard.check(2000, {"qf": {"w": torch.ones(3)}})  # all finite: no stop
+    guard.observe({"losses/qf_loss": torch.tensor(float("inf")), "losses/sqt_std": torch.tensor(0.5)})
+    guard.observe(finite)  # a later finite value does not hide it
+    with pytest.raises(common.Diverged) as err:
+        guard.check(3000, {"qf": {"w": torch.tensor([1.0, float("nan")])}, "steps": torch.tensor(3)})
+    assert str(err.value) == (
+        "losses/qf_loss, qf.w became NaN or inf between steps 2001 and 3000; stopped at step 3000, "
+        "keeping the checkpoint of step 1000 and every output written so far"
+    )
+
+
+# --- offline: the buffer is the dataset, read again; TD7's priorities are in the checkpoint --------
+OFFLINE_SMALL = {"td3_sqt": {}, "td7_sqt": dict(hidden_dim=32, zs_dim=32, batch_size=32),
+                 "maxmin_sqt": dict(batch_size=32), "redq_sqt": dict(batch_size=32, num_q=4, utd_ratio=2)}  # fmt: skip
+
+
+def test_offline_run_extended_is_the_straight_run(name, algo, tmp_path, d4rl_hdf5):
+    offline = dict(offline=True, dataset=str(d4rl_hdf5), t_switch=100, eval_freq=50, eval_episodes=1,
+                   checkpoint_freq=200, **OFFLINE_SMALL[name])  # fmt: skip
+    straight, extended = tmp_path / "straight", tmp_path / "extended"
+    algo.train(algo.Args(**offline, total_timesteps=200, run_dir=str(straight)))
+    algo.train(algo.Args(**offline, total_timesteps=100, run_dir=str(extended)))
+    algo.train(common.resume_args(algo.Args, extended, f"{name}.py", total_timesteps=200))
+    assert_same_run(extended, straight)
+
+
+def test_offline_resume_on_other_data_is_refused(tmp_path, capsys, episodes):
+    from conftest import write_d4rl_hdf5
+
+    td3_sqt = importlib.import_module("td3_sqt")
+    dataset, run_dir = tmp_path / "hopper_medium-v2.hdf5", tmp_path / "run"
+    write_d4rl_hdf5(dataset, episodes)
+    td3_sqt.train(td3_sqt.Args(offline=True, dataset=str(dataset), total_timesteps=40, eval_freq=20, eval_episodes=1,
+                               checkpoint_freq=20, run_dir=str(run_dir)))  # fmt: skip
+    write_d4rl_hdf5(dataset, episodes[1:])  # the same file name, other transitions
+    assert_resume_error(td3_sqt.main, run_dir, capsys, "the dataset is not the one the run trained on",
+                        "--total-timesteps", "60")  # fmt: skip
