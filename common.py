@@ -713,15 +713,17 @@ class StopSignals:
             raise KeyboardInterrupt
         self.signum = signum
 
-    def __enter__(self) -> StopSignals:
+    def install(self) -> StopSignals:
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGTERM, signal.SIGINT):
                 self.previous[sig] = signal.signal(sig, self._handle)
         return self
 
-    def __exit__(self, *exc: Any) -> None:
+    def restore(self) -> None:
+        """The handlers from before `install`."""
         for sig, handler in self.previous.items():
             signal.signal(sig, handler)
+        self.previous = {}
 
 
 def _nonfinite(tree: Any, prefix: str = "") -> list[tuple[str, torch.Tensor]]:
@@ -736,9 +738,10 @@ class DivergenceGuard:
     """The stop on NaN or inf. `observe` adds, on the device, each metric an update returned (its
     losses, Q values and target statistics) into a float64 running sum: NaN and inf carry through a
     sum, and finite float32 values cannot reach float64's overflow. Two tensor ops, no host sync
-    (~9 us on a CPU, well under 1% of any update). `check` reads the sums where the scripts sync
-    anyway, every LOG_EVERY steps and before each checkpoint (there with every parameter and
-    optimizer state too), so a NaN is caught within LOG_EVERY steps and never reaches a checkpoint."""
+    (~7-9 us on a CPU, under 0.1% of a TD3 update). `check` reads the sums where the scripts sync
+    anyway: every LOG_EVERY steps, before each evaluation, and before each checkpoint (there with
+    every parameter and optimizer state too). A NaN is so caught within LOG_EVERY steps, and never
+    reaches an evaluation or a checkpoint."""
 
     def __init__(self, step: int, checkpoint_step: int | None):
         self.sums: dict[tuple[str, ...], torch.Tensor] = {}

@@ -583,6 +583,7 @@ def train(args: Args) -> dict:
 
     def run_evaluation(step: int) -> None:
         nonlocal eval_time
+        guard.check(step)  # no evaluation of a diverged state
         t0 = time.time()
         score_env_id = env_id if args.offline else None  # D4RL scores are for offline runs
         ev = common.evaluate(
@@ -630,61 +631,62 @@ def train(args: Args) -> dict:
                 total=args.total_timesteps, dynamic_ncols=True,
                 mininterval=1.0 if sys.stderr.isatty() else 30.0)  # fmt: skip
     save_model = args.save_model
+    stop = common.StopSignals().install()  # SIGTERM, Ctrl-C: a checkpoint at the end of the step, then exit
     try:
-        with common.StopSignals() as stop:
-            if resumed is None:
-                run_evaluation(0)
-            for global_step in pbar:
-                if not args.offline:
-                    if global_step < args.learning_starts:
-                        action = env.action_space.sample()
-                    else:
-                        action = policy(obs, deterministic=False)
-                    next_obs, reward, terminated, truncated, _ = env.step(action)
-                    # A time limit is not a termination: bootstrap through it, from the true final state.
-                    rb.add(obs, action, reward, next_obs, terminated)
-                    obs = next_obs
-                    episode_return += float(reward)
-                    episode_length += 1
-                    if terminated or truncated:
-                        writer.add_scalar("charts/episodic_return", episode_return, global_step + 1)
-                        writer.add_scalar("charts/episodic_length", episode_length, global_step + 1)
-                        obs, _ = env.reset()
-                        episode_return, episode_length = 0.0, 0
+        if resumed is None:
+            run_evaluation(0)
+        for global_step in pbar:
+            if not args.offline:
+                if global_step < args.learning_starts:
+                    action = env.action_space.sample()
+                else:
+                    action = policy(obs, deterministic=False)
+                next_obs, reward, terminated, truncated, _ = env.step(action)
+                # A time limit is not a termination: bootstrap through it, from the true final state.
+                rb.add(obs, action, reward, next_obs, terminated)
+                obs = next_obs
+                episode_return += float(reward)
+                episode_length += 1
+                if terminated or truncated:
+                    writer.add_scalar("charts/episodic_return", episode_return, global_step + 1)
+                    writer.add_scalar("charts/episodic_length", episode_length, global_step + 1)
+                    obs, _ = env.reset()
+                    episode_return, episode_length = 0.0, 0
 
-                if global_step >= learning_starts:
-                    if train_start is None:
-                        train_start = (time.time(), eval_time)
-                    # t_switch counts environment steps (offline: steps of this loop), not critic updates:
-                    # all utd_ratio critic updates of one step use that step's coefficient.
-                    alpha_t = sqt_coefficient(global_step, alpha, t_switch, args.alpha_ramp_steps)
-                    step_metrics = agent.update(rb.sample(args.batch_size * args.utd_ratio), alpha_t)
-                    guard.observe(step_metrics)
-                    metrics.update(step_metrics)
+            if global_step >= learning_starts:
+                if train_start is None:
+                    train_start = (time.time(), eval_time)
+                # t_switch counts environment steps (offline: steps of this loop), not critic updates:
+                # all utd_ratio critic updates of one step use that step's coefficient.
+                alpha_t = sqt_coefficient(global_step, alpha, t_switch, args.alpha_ramp_steps)
+                step_metrics = agent.update(rb.sample(args.batch_size * args.utd_ratio), alpha_t)
+                guard.observe(step_metrics)
+                metrics.update(step_metrics)
 
-                step = global_step + 1
-                if step % LOG_EVERY == 0:
-                    guard.check(step)
-                    sps = step / (time.time() - start_time)
-                    writer.add_scalar("charts/SPS", sps, step)
-                    if metrics:
-                        writer.add_scalar("charts/sqt_alpha", alpha_t, step)
-                        for key, value in metrics.items():
-                            writer.add_scalar(key, value.item(), step)
-                if step % args.eval_freq == 0 or step == args.total_timesteps:
-                    run_evaluation(step)
-                # The one per-step cost of checkpoints and signals: this comparison.
-                if step == next_checkpoint or stop.signum:
-                    if args.checkpoint_freq:
-                        save_run_checkpoint(step)
-                        next_checkpoint = common.next_checkpoint_step(step, args.checkpoint_freq, args.total_timesteps)
-                    if stop.signum:
-                        raise common.Interrupted(stop.signum, step, run_dir, SCRIPT, args.checkpoint_freq > 0)
-            guard.check(args.total_timesteps)
+            step = global_step + 1
+            if step % LOG_EVERY == 0:
+                guard.check(step)
+                sps = step / (time.time() - start_time)
+                writer.add_scalar("charts/SPS", sps, step)
+                if metrics:
+                    writer.add_scalar("charts/sqt_alpha", alpha_t, step)
+                    for key, value in metrics.items():
+                        writer.add_scalar(key, value.item(), step)
+            if step % args.eval_freq == 0 or step == args.total_timesteps:
+                run_evaluation(step)
+            # The one per-step cost of checkpoints and signals: this comparison.
+            if step == next_checkpoint or stop.signum:
+                if args.checkpoint_freq:
+                    save_run_checkpoint(step)
+                    next_checkpoint = common.next_checkpoint_step(step, args.checkpoint_freq, args.total_timesteps)
+                if stop.signum:
+                    raise common.Interrupted(stop.signum, step, run_dir, SCRIPT, args.checkpoint_freq > 0)
+        guard.check(args.total_timesteps)
     except common.Diverged:
         save_model = False
         raise
     finally:
+        stop.restore()
         pbar.close()
         if save_model:
             torch.save({**agent.state_dict(), "obs_dim": obs_dim, "act_dim": act_dim, "args": resolved},

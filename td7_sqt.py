@@ -819,6 +819,7 @@ def train(args: Args) -> dict:
 
     def run_evaluation(step: int) -> None:
         nonlocal eval_time
+        guard.check(step)  # no evaluation of a diverged state
         t0 = time.time()
         score_env_id = env_id if args.offline else None  # D4RL scores are for offline runs
         ev = common.evaluate(
@@ -916,61 +917,62 @@ def train(args: Args) -> dict:
                 total=args.total_timesteps, dynamic_ncols=True,
                 mininterval=1.0 if sys.stderr.isatty() else 30.0)  # fmt: skip
     save_model = args.save_model
+    stop = common.StopSignals().install()  # SIGTERM, Ctrl-C: a checkpoint at the end of the step, then exit
     try:
-        with common.StopSignals() as stop:
-            if resumed is None:
-                run_evaluation(0)
-            elif burst_left:  # the burst a signal cut short, then the end of its step
-                train_steps(burst_left, burst_alpha)
-                if burst_left:
-                    stop_or_checkpoint(start_step)
-                end_step(start_step)
-            for global_step in pbar:
-                if train_start is None and (args.offline or global_step >= args.learning_starts):
-                    train_start = (time.time(), eval_time)
-                # SQT's clock: environment steps online (with checkpoints, the count when a burst
-                # starts), gradient steps offline (the same count there).
-                alpha_t = sqt_coefficient(global_step, alpha, t_switch, args.alpha_ramp_steps)
-                if args.offline:
-                    train_steps(1, alpha_t)
+        if resumed is None:
+            run_evaluation(0)
+        elif burst_left:  # the burst a signal cut short, then the end of its step
+            train_steps(burst_left, burst_alpha)
+            if burst_left:
+                stop_or_checkpoint(start_step)
+            end_step(start_step)
+        for global_step in pbar:
+            if train_start is None and (args.offline or global_step >= args.learning_starts):
+                train_start = (time.time(), eval_time)
+            # SQT's clock: environment steps online (with checkpoints, the count when a burst
+            # starts), gradient steps offline (the same count there).
+            alpha_t = sqt_coefficient(global_step, alpha, t_switch, args.alpha_ramp_steps)
+            if args.offline:
+                train_steps(1, alpha_t)
+            else:
+                if allow_train:
+                    action = explore(obs)
+                    env_action = action * action_scale + action_bias
                 else:
-                    if allow_train:
-                        action = explore(obs)
-                        env_action = action * action_scale + action_bias
-                    else:
-                        env_action = env.action_space.sample()
-                        action = (env_action - action_bias) / action_scale
-                    next_obs, reward, terminated, truncated, _ = env.step(env_action)
-                    # A time limit is not a termination: bootstrap through it, from the true final state.
-                    rb.add(obs, action, reward, next_obs, terminated)
-                    obs = next_obs
-                    episode_return += float(reward)
-                    episode_length += 1
-                    if allow_train and not use_checkpoints:
-                        train_steps(1, alpha_t)
-                    if terminated or truncated:
-                        writer.add_scalar("charts/episodic_return", episode_return, global_step + 1)
-                        writer.add_scalar("charts/episodic_length", episode_length, global_step + 1)
-                        if allow_train and use_checkpoints:
-                            save, updates = ckpt.end_episode(episode_length, episode_return, agent.training_steps)
-                            if save:
-                                agent.save_checkpoint()
-                                writer.add_scalar("charts/checkpoint_return", ckpt.best_min_return, global_step + 1)
-                            train_steps(updates, alpha_t)
-                        if global_step >= args.learning_starts:
-                            allow_train = True
-                        obs, _ = env.reset()
-                        episode_return, episode_length = 0.0, 0
+                    env_action = env.action_space.sample()
+                    action = (env_action - action_bias) / action_scale
+                next_obs, reward, terminated, truncated, _ = env.step(env_action)
+                # A time limit is not a termination: bootstrap through it, from the true final state.
+                rb.add(obs, action, reward, next_obs, terminated)
+                obs = next_obs
+                episode_return += float(reward)
+                episode_length += 1
+                if allow_train and not use_checkpoints:
+                    train_steps(1, alpha_t)
+                if terminated or truncated:
+                    writer.add_scalar("charts/episodic_return", episode_return, global_step + 1)
+                    writer.add_scalar("charts/episodic_length", episode_length, global_step + 1)
+                    if allow_train and use_checkpoints:
+                        save, updates = ckpt.end_episode(episode_length, episode_return, agent.training_steps)
+                        if save:
+                            agent.save_checkpoint()
+                            writer.add_scalar("charts/checkpoint_return", ckpt.best_min_return, global_step + 1)
+                        train_steps(updates, alpha_t)
+                    if global_step >= args.learning_starts:
+                        allow_train = True
+                    obs, _ = env.reset()
+                    episode_return, episode_length = 0.0, 0
 
-                step = global_step + 1
-                if burst_left:  # a signal cut the burst: its rest, and this step's end, come on resume
-                    stop_or_checkpoint(step)
-                end_step(step)
-            guard.check(args.total_timesteps)
+            step = global_step + 1
+            if burst_left:  # a signal cut the burst: its rest, and this step's end, come on resume
+                stop_or_checkpoint(step)
+            end_step(step)
+        guard.check(args.total_timesteps)
     except common.Diverged:
         save_model = False
         raise
     finally:
+        stop.restore()
         pbar.close()
         if save_model:
             torch.save({**agent.state_dict(), "policy": evaluated.state_dict(), "obs_dim": obs_dim,

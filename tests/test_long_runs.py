@@ -271,21 +271,22 @@ def test_resuming_a_finished_run_changes_nothing(algo, name, tmp_path, capsys, s
 
 
 # --- the stop on NaN / inf -------------------------------------------------------------------------
-def test_nan_stops_with_exit_3_keeping_the_last_good_checkpoint(name, algo, tmp_path, monkeypatch, capsys):
-    run_dir, t = tmp_path / "run", half(name)
+def test_nan_stops_with_exit_3_keeping_the_last_good_checkpoint(name, algo, in_tmp, monkeypatch, capsys):
+    run_dir, t = in_tmp / "run", half(name)  # in_tmp: MuJoCo logs the NaN actions to the working directory
     hook(monkeypatch, f"nan:{t + 10}")  # a NaN reward: the target, the critic loss, then every weight
     with pytest.raises(SystemExit) as exc:
         algo.main([*as_argv(settings(name, checkpoint_freq=50)), "--run-dir", str(run_dir)])
     assert exc.value.code == 3
     lines = capsys.readouterr().err.strip().splitlines()
     assert lines[-1].startswith("diverged: ") and "losses/qf_loss" in lines[-1], lines[-1]
-    # The first check after the NaN is the checkpoint due at T/2 + 50: none is written from there.
+    # The first check after the NaN is at T/2 + 50, before that step's evaluation and checkpoint:
+    # neither is made from there.
     assert f"became NaN or inf between steps {t + 1} and {t + 50}; stopped at step {t + 50}, " in lines[-1]
     assert f"keeping the checkpoint of step {t} and every output written so far" in lines[-1]
     state = load(run_dir)
     assert state["step"] == t
     assert all(torch.isfinite(p).all() for p in state["agent"]["qf"].values())
-    assert int(eval_rows(run_dir)[-1]["step"]) == t + 50  # the outputs so far are kept
+    assert int(eval_rows(run_dir)[-1]["step"]) == t  # the outputs so far are kept
     assert not (run_dir / "model.pt").exists()  # nor is a model saved from a diverged state
 
 
