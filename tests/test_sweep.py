@@ -1,0 +1,398 @@
+"""tools/sweep.py: the grids it expands (the paper's Tables 1-4 exactly, any grid, pass-through
+arguments), a real sweep on a local Ray of 2 CPUs (outputs, sweep.json, a second run that starts
+nothing, a damaged run repeated alone, a failing run retried and reported, Ctrl-C), and every bad
+input (one line, exit 2, nothing started)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import shlex
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from conftest import ROOT, read_csv
+
+SPEC = importlib.util.spec_from_file_location("sweep", ROOT / "tools" / "sweep.py")
+sweep = importlib.util.module_from_spec(SPEC)
+sys.modules["sweep"] = sweep
+SPEC.loader.exec_module(sweep)
+
+# The paper's Tables 1-4, written out again here from PAPER.md: (algorithm, MuJoCo task) rows...
+TABLE_ONLINE = {
+    script: ["Humanoid", "Walker2d", "Ant", "HalfCheetah", "Hopper", "HumanoidStandup", "Swimmer"]
+    for script in ("td3", "td7", "maxmin")
+} | {"redq": ["Humanoid", "Walker2d", "HalfCheetah", "Hopper", "HumanoidStandup", "Swimmer"]}  # Table 4: no Ant
+# ... and the D4RL "medium" rows, the same four for every algorithm.
+TABLE_OFFLINE = ["walker2d", "ant", "halfcheetah", "hopper"]
+SCRIPT_FILES = {"td3": "td3_sqt.py", "td7": "td7_sqt.py", "maxmin": "maxmin_sqt.py", "redq": "redq_sqt.py"}
+
+# Runs of 200 steps, evaluated at 0, 100 and 200, SQT on from step 150: flags both TD3 and MaxMin take.
+TINY = ["--learning-starts", "100", "--t-switch", "150", "--eval-freq", "100", "--eval-episodes", "1",
+        "--batch-size", "32"]  # fmt: skip
+
+
+def dry_run(capsys, argv: list[str]) -> list[tuple[str, str, list[str]]]:
+    """`--dry-run` as (action, run name, command after `python`), one per run, and its summary line checked."""
+    assert sweep.main(["--dry-run", *argv]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    runs = []
+    for line in lines[:-1]:
+        action, name, *rest = line.split(maxsplit=2)
+        command = shlex.split(rest[0]) if rest else []
+        assert command[:1] == (["python"] if action != "done" else [])
+        runs.append((action, name, command[1:]))
+    assert lines[-1].startswith(f"{len(runs)} runs in ")
+    return runs
+
+
+def fresh_command(script: str, flags: list[str], seed: int, alpha: str, extra: list[str], run_dir: Path) -> list[str]:
+    alpha_flag = [] if alpha == "paper" else ["--alpha", alpha]
+    return [SCRIPT_FILES[script], *flags, "--seed", str(seed), *alpha_flag, "--torch-threads", "1", *extra,
+            "--run-dir", str(run_dir)]  # fmt: skip
+
+
+# --- grids -----------------------------------------------------------------------------------
+def test_paper_online_preset_is_tables_1_to_4(capsys, tmp_path):
+    runs = dry_run(capsys, ["--preset", "paper-online", "--out", str(tmp_path)])
+    expected = {}
+    for script, families in TABLE_ONLINE.items():
+        for family in families:
+            env_id = f"{family}-v5"
+            for alpha in ("paper", "0"):
+                for seed in (1, 2, 3, 4, 5):
+                    name = f"{script}/{env_id}/alpha_{alpha}/seed_{seed}"
+                    expected[name] = fresh_command(script, ["--env-id", env_id], seed, alpha,
+                                                   ["--total-timesteps", "1000000"], tmp_path / name)  # fmt: skip
+    assert len(expected) == 27 * 2 * 5
+    assert {name: command for _, name, command in runs} == expected
+    assert len(runs) == len(expected) and {action for action, _, _ in runs} == {"new"}
+
+
+def test_paper_offline_preset_on_d4rl_files_and_minari_ids(capsys, tmp_path, monkeypatch):
+    d4rl = tmp_path / "d4rl"
+    d4rl.mkdir()
+    for family in TABLE_OFFLINE:  # only their existence is checked before a sweep starts
+        (d4rl / f"{family}_medium-v2.hdf5").write_bytes(b"")
+    runs = dry_run(capsys, ["--preset", "paper-offline", "--d4rl-dir", str(d4rl), "--out", str(tmp_path / "o")])
+    expected = {}
+    for script in SCRIPT_FILES:
+        for family in TABLE_OFFLINE:
+            for alpha in ("paper", "0"):
+                for seed in (1, 2, 3, 4, 5):
+                    name = f"{script}/{family}_medium-v2/alpha_{alpha}/seed_{seed}"
+                    flags = ["--offline", "--dataset", str(d4rl / f"{family}_medium-v2.hdf5")]
+                    expected[name] = fresh_command(script, flags, seed, alpha, ["--total-timesteps", "1000000"],
+                                                   tmp_path / "o" / name)  # fmt: skip
+    assert len(expected) == 16 * 2 * 5
+    assert {name: command for _, name, command in runs} == expected
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    for family in TABLE_OFFLINE:
+        (tmp_path / "minari" / "mujoco" / family / "medium-v0" / "data").mkdir(parents=True)
+    runs = dry_run(capsys, ["--preset", "paper-offline", "--minari", "--seeds", "7", "--out", str(tmp_path / "m")])
+    names = {(script, family, alpha): f"{script}/mujoco_{family}_medium-v0/alpha_{alpha}/seed_7"
+             for script in SCRIPT_FILES for family in TABLE_OFFLINE for alpha in ("paper", "0")}  # fmt: skip
+    assert {name: command for _, name, command in runs} == {
+        name: fresh_command(script, ["--offline", "--dataset", f"mujoco/{family}/medium-v0"], 7, alpha,
+                            ["--total-timesteps", "1000000"], tmp_path / "m" / name)
+        for (script, family, alpha), name in names.items()
+    }  # fmt: skip
+
+
+def test_any_grid_alphas_seeds_and_pass_through_land_in_the_commands(capsys, tmp_path, d4rl_hdf5):
+    extra = ["--total-timesteps", "300", "--eval-freq", "100"]
+    runs = dry_run(capsys, ["--scripts", "td3", "redq_sqt.py", "--env-ids", "Walker2d-v5",
+                            "--datasets", str(d4rl_hdf5), "--alphas", "paper", "0", "0.50", "--seeds", "4", "3",
+                            "--out", str(tmp_path), "--", *extra])  # fmt: skip
+    settings = {"Walker2d-v5": ["--env-id", "Walker2d-v5"],
+                "hopper_medium-v2": ["--offline", "--dataset", str(d4rl_hdf5)]}  # fmt: skip
+    # Settings outermost, then scripts, alphas (0.50 spelled 0.5) and seeds in the order given.
+    assert runs == [
+        ("new", f"{script}/{setting}/alpha_{alpha}/seed_{seed}",
+         fresh_command(script, flags, seed, alpha, extra, tmp_path / f"{script}/{setting}/alpha_{alpha}/seed_{seed}"))
+        for setting, flags in settings.items() for script in ("td3", "redq") for alpha in ("paper", "0", "0.5")
+        for seed in (4, 3)
+    ]  # fmt: skip
+
+
+def test_preset_narrowed_and_its_arguments_overridden(capsys, tmp_path):
+    runs = dry_run(capsys, ["--preset", "paper-online", "--scripts", "redq", "td7", "--env-ids", "Ant-v5",
+                            "Hopper-v5", "--seeds", "1", "--out", str(tmp_path), "--", "--total-timesteps", "5000",
+                            "--cuda"])  # fmt: skip
+    # REDQ has no Ant row (Table 4). The tables' order of settings; the scripts in the order given.
+    assert [name for _, name, _ in runs] == [
+        "td7/Ant-v5/alpha_paper/seed_1", "td7/Ant-v5/alpha_0/seed_1",
+        "redq/Hopper-v5/alpha_paper/seed_1", "redq/Hopper-v5/alpha_0/seed_1",
+        "td7/Hopper-v5/alpha_paper/seed_1", "td7/Hopper-v5/alpha_0/seed_1",
+    ]  # fmt: skip
+    for _, _, command in runs:  # the user's --total-timesteps replaces the preset's
+        assert command[command.index("--torch-threads") + 2 : command.index("--run-dir")] == [
+            "--total-timesteps", "5000", "--cuda"]  # fmt: skip
+
+    runs = dry_run(capsys, ["--preset", "smoke", "--out", str(tmp_path / "s")])
+    assert len(runs) == 4 * 2 * 2
+    redq = next(command for _, name, command in runs if name == "redq/Hopper-v5/alpha_0/seed_2")
+    assert redq == fresh_command("redq", ["--env-id", "Hopper-v5"], 2, "0",
+                                 ["--total-timesteps", "300", "--learning-starts", "100", "--t-switch", "200",
+                                  "--eval-freq", "100", "--eval-episodes", "1", "--batch-size", "32", "--num-q", "5",
+                                  "--utd-ratio", "2"], tmp_path / "s" / "redq/Hopper-v5/alpha_0/seed_2")  # fmt: skip
+
+
+def test_run_status_reads_what_the_scripts_write(tmp_path):
+    run = sweep.Run("td3", sweep.Setting("Hopper-v5", "Hopper-v5"), "0", 1, ("--total-timesteps", "200"))
+    assert sweep.plan(run, sweep.read_status(tmp_path / "missing")) == "new"
+    (tmp_path / "config.json").write_text(json.dumps({"args": {"total_timesteps": 200}}))
+    csv = tmp_path / "evaluations.csv"
+    csv.write_text("step,return_mean\n0,1.0\n100,2.0\n200,3.0\n")
+    assert sweep.plan(run, sweep.read_status(tmp_path)) == "done"
+    csv.write_text("step,return_mean\n0,1.0\n100,2.0\n200,3")  # a row cut by a kill is no row
+    assert sweep.read_status(tmp_path).last_step == 100
+    assert sweep.plan(run, sweep.read_status(tmp_path)) == "restart"
+    (tmp_path / "checkpoint.pt").write_bytes(b"")
+    assert sweep.plan(run, sweep.read_status(tmp_path)) == "resume"
+    status = sweep.read_status(tmp_path)
+    assert sweep.command(run, tmp_path, "resume", status) == ["td3_sqt.py", "--resume", str(tmp_path)]
+    longer = sweep.Run("td3", run.setting, "0", 1, ("--total-timesteps", "400"))
+    csv.write_text("step,return_mean\n0,1.0\n100,2.0\n200,3.0\n")
+    assert sweep.plan(longer, sweep.read_status(tmp_path)) == "resume"  # finished at 200, now extended to 400
+    assert sweep.command(longer, tmp_path, "resume", status)[-2:] == ["--total-timesteps", "400"]
+
+
+# --- bad input -------------------------------------------------------------------------------
+def closed_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+BAD_INPUT = [
+    (["--scripts", "td4"], "unknown script 'td4' (choose from td3, td7, maxmin, redq)"),
+    (["--env-ids", "NoSuchEnv-v0"], "unknown environment id 'NoSuchEnv-v0'"),
+    (["--env-ids", "Hopper-v5", "Hopper-v5"], "--env-ids lists Hopper-v5 twice"),
+    (["--datasets", "no/such/hopper_medium-v2.hdf5"], "dataset file no/such/hopper_medium-v2.hdf5 does not exist"),
+    (["--datasets", "nobody/nothing-v0"], "'nobody/nothing-v0' is neither a file, a directory, nor a Minari dataset"),
+    (["--preset", "paper-offline"], "--preset paper-offline needs --d4rl-dir DIR (D4RL files) or --minari"),
+    (["--preset", "paper-offline", "--d4rl-dir", "."], "walker2d_medium-v2.hdf5 does not exist"),
+    (["--preset", "smoke", "--minari"], "--d4rl-dir and --minari choose the datasets of --preset paper-offline"),
+    (["--preset", "paper-online", "--env-ids", "Pusher-v5"], "Pusher-v5 is not in --preset paper-online"),
+    (["--preset", "paper"], "unknown preset 'paper' (choose from paper-online, paper-offline, smoke)"),
+    (["--env-ids", "Hopper-v5", "--seeds", "1", "2", "1"], "--seeds lists 1 twice"),
+    (["--env-ids", "Hopper-v5", "--seeds", "-1"], "--seeds must be in [0, 2**32), got -1"),
+    (["--env-ids", "Hopper-v5", "--alphas", "0", "0.0"], "--alphas lists 0 twice"),
+    (["--env-ids", "Hopper-v5", "--alphas", "paper", "-1"], "--alphas takes `paper` or numbers >= 0, got '-1'"),
+    (["--env-ids", "Hopper-v5", "--alphas", "nan"], "--alphas takes `paper` or numbers >= 0, got 'nan'"),
+    (["--env-ids", "Hopper-v5", "--retries", "-1"], "--retries must be >= 0, got -1"),
+    (["--env-ids", "Hopper-v5", "--max-parallel", "0"], "--max-parallel must be >= 1, got 0"),
+    (["--env-ids", "Hopper-v5", "--gpus-per-run", "1.5"], "--gpus-per-run above 1 must be a whole number"),
+    (["--env-ids", "Hopper-v5", "--", "--seed", "3"], "--seed after -- : the sweep sets it for each run (--seeds)"),
+    (["--env-ids", "Hopper-v5", "--", "--run_dir=x"], "--run-dir after -- : the sweep sets it for each run"),
+    ([], "nothing to run: give --preset, or --env-ids and/or --datasets"),
+    (["--env-ids", "Hopper-v5", "--address", "127.0.0.1:{port}"],
+     "cannot reach a Ray cluster at 127.0.0.1:{port}: connection refused"),
+    (["--env-ids", "Hopper-v5", "--address", "nowhere"], "--address must be auto, host:port or ray://host:port"),
+]  # fmt: skip
+
+
+def assert_one_line_error(err: str, expected: str) -> None:
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: ") and expected in lines[0], err
+
+
+@pytest.mark.parametrize(("argv", "expected"), BAD_INPUT)
+def test_bad_input(capsys, tmp_path, monkeypatch, argv, expected):
+    monkeypatch.chdir(tmp_path)
+    port = closed_port()
+    argv = [a.format(port=port) for a in argv]
+    assert sweep.main(["--out", str(tmp_path / "out"), *argv]) == 2
+    assert_one_line_error(capsys.readouterr().err, expected.format(port=port))
+    assert not (tmp_path / "out").exists()
+
+
+def test_bad_input_from_the_real_command_line(tmp_path):
+    port = closed_port()
+    proc = subprocess.run([sys.executable, str(ROOT / "tools" / "sweep.py"), "--preset", "smoke", "--address",
+                           f"127.0.0.1:{port}", "--out", str(tmp_path / "out")],
+                          capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert proc.stderr.splitlines() == [f"error: cannot reach a Ray cluster at 127.0.0.1:{port}: connection refused"]
+    assert not (tmp_path / "out").exists()
+
+
+# --- real sweeps on a local Ray ------------------------------------------------------------
+@pytest.fixture(scope="module")
+def local_ray():
+    """One local Ray of 2 CPUs, on loopback, for every in-process sweep of this file (a start costs
+    seconds); the sweep uses a Ray that is already up."""
+    os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")  # bind to 127.0.0.1
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    import logging
+
+    import ray
+
+    ray.init(address="local", num_cpus=2, include_dashboard=False, logging_level=logging.ERROR, log_to_driver=False)
+    yield ray
+    ray.shutdown()
+
+
+def test_gpus_per_run_without_a_gpu(local_ray, capsys, tmp_path):
+    assert sweep.main(["--env-ids", "Hopper-v5", "--gpus-per-run", "0.5", "--out", str(tmp_path / "out")]) == 2
+    assert_one_line_error(capsys.readouterr().err, "--gpus-per-run 0.5, but the Ray cluster has no GPU")
+    assert not (tmp_path / "out").exists()
+
+
+def grid_argv(out: Path, *extra: str) -> list[str]:
+    return ["--scripts", "td3", "maxmin", "--env-ids", "Hopper-v5", "--alphas", "paper", "0", "--seeds", "1", "2",
+            "--max-parallel", "2", "--out", str(out), "--", "--total-timesteps", "200", *TINY, *extra]  # fmt: skip
+
+
+NAMES = [f"{s}/Hopper-v5/alpha_{a}/seed_{seed}" for s in ("td3", "maxmin") for a in ("paper", "0") for seed in (1, 2)]
+
+
+def snapshot(root: Path) -> dict[str, tuple[int, int]]:
+    """Every file under `root` but sweep.json: (size, modification time)."""
+    files = (p for p in root.rglob("*") if p.is_file() and p.name != "sweep.json")
+    return {str(p.relative_to(root)): (p.stat().st_size, p.stat().st_mtime_ns) for p in files}
+
+
+def runs_touched(before: dict, after: dict) -> set[str]:
+    """The runs whose directory or log differs between two snapshots."""
+    changed = {k for k in before.keys() | after.keys() if before.get(k) != after.get(k)}
+    return {"/".join(k.removeprefix("logs/").removesuffix(".log").split("/")[:4]) for k in changed}
+
+
+@pytest.fixture(scope="module")
+def first_sweep(local_ray, tmp_path_factory):
+    """2 scripts x 2 seeds x {paper, 0}, 200 steps each, on the 2-CPU Ray: exit code and output."""
+    out = tmp_path_factory.mktemp("sweep") / "out"
+    return out, sweep.main(grid_argv(out))
+
+
+def test_sweep_makes_every_run_with_complete_outputs(first_sweep):
+    out, code = first_sweep
+    assert code == 0
+    record = json.loads((out / "sweep.json").read_text())
+    assert record["status"] == "done" and record["summary"]["done"] == 8
+    assert record["grid"]["alphas"] == ["paper", "0"] and record["grid"]["seeds"] == [1, 2]
+    assert sorted(record["runs"]) == sorted(NAMES)
+    for name in NAMES:
+        entry = record["runs"][name]
+        assert (entry["state"], entry["attempts"], entry["exit_code"], entry["action"]) == ("done", 1, 0, "new")
+        run_dir = out / name
+        assert entry["dir"] == name and entry["log"] == f"logs/{name}.log"
+        assert [int(r["step"]) for r in read_csv(run_dir / "evaluations.csv")] == [0, 100, 200]
+        config = json.loads((run_dir / "config.json").read_text())
+        script, _, alpha, seed = name.split("/")
+        # alpha "paper": the script's own Table 6 value (Hopper 0.01); "0": the base algorithm.
+        assert config["args"]["alpha"] == (0.01 if alpha == "alpha_paper" else 0.0)
+        assert config["args"]["seed"] == int(seed.removeprefix("seed_")) and config["args"]["total_timesteps"] == 200
+        assert config["args"]["torch_threads"] == 1 and config["args"]["t_switch"] == 150
+        assert config["script"] == SCRIPT_FILES[script]
+        assert any(p.name.startswith("events.out.tfevents") for p in run_dir.iterdir())
+        log = (out / entry["log"]).read_text()
+        assert log.startswith("=== attempt 1 (new) on ") and f"\n=== {entry['command']}\n" in log
+        assert log.rstrip().split("\n")[-1].startswith("=== exit code 0 after ")
+
+
+def test_the_same_command_again_starts_nothing(first_sweep, capsys):
+    out, _ = first_sweep
+    before = snapshot(out)
+    capsys.readouterr()
+    assert sweep.main(grid_argv(out)) == 0
+    assert "8 runs (8 already done)" in capsys.readouterr().out
+    assert snapshot(out) == before
+    assert {e["attempts"] for e in json.loads((out / "sweep.json").read_text())["runs"].values()} == {1}
+
+
+def test_a_damaged_run_is_repeated_alone(first_sweep, tmp_path, capsys):
+    out = tmp_path / "out"
+    shutil.copytree(first_sweep[0], out)
+    damaged = "maxmin/Hopper-v5/alpha_0/seed_2"
+    csv = out / damaged / "evaluations.csv"
+    csv.write_text("".join(csv.read_text().splitlines(keepends=True)[:-1]))  # its last row lost
+    before = snapshot(out)
+    assert [(a, n) for a, n, _ in dry_run(capsys, grid_argv(out)) if a != "done"] == [("restart", damaged)]
+    assert sweep.main(grid_argv(out)) == 0
+    assert runs_touched(before, snapshot(out)) == {damaged}
+    assert [int(r["step"]) for r in read_csv(csv)] == [0, 100, 200]
+    entry = json.loads((out / "sweep.json").read_text())["runs"][damaged]
+    assert (entry["state"], entry["attempts"], entry["action"]) == ("done", 2, "restart")
+    assert (out / entry["log"]).read_text().count("=== attempt ") == 2
+
+
+def test_rerun_with_other_arguments_is_refused(first_sweep, capsys):
+    out, _ = first_sweep
+    assert sweep.main(["--dry-run", *grid_argv(out, "--gamma", "0.9")]) == 2
+    assert_one_line_error(capsys.readouterr().err, "was run with other arguments")
+
+
+def test_a_failing_run_is_retried_and_reported(local_ray, tmp_path, capsys):
+    # --num-q exists in maxmin_sqt.py, not in td3_sqt.py: td3's run fails at its command line (exit 2).
+    out = tmp_path / "out"
+    argv = ["--scripts", "td3", "maxmin", "--env-ids", "Hopper-v5", "--alphas", "0", "--seeds", "1",
+            "--out", str(out), "--", "--total-timesteps", "200", *TINY, "--num-q", "2"]  # fmt: skip
+    assert sweep.main(argv) == 1
+    stdout = capsys.readouterr().out
+    record = json.loads((out / "sweep.json").read_text())
+    td3, maxmin = record["runs"]["td3/Hopper-v5/alpha_0/seed_1"], record["runs"]["maxmin/Hopper-v5/alpha_0/seed_1"]
+    assert (td3["state"], td3["attempts"], td3["exit_code"], td3["error"]) == ("failed", 2, 2, "exit code 2")
+    assert (maxmin["state"], maxmin["attempts"], maxmin["exit_code"]) == ("done", 1, 0)
+    assert record["status"] == "failed" and record["summary"]["failed"] == 1 and record["summary"]["done"] == 1
+    log = out / td3["log"]
+    assert f"  failed: td3/Hopper-v5/alpha_0/seed_1 (exit code 2, 2 attempts), log: {log}" in stdout.splitlines()
+    assert log.read_text().count("=== exit code 2 ") == 2 and "--num-q" in log.read_text()
+    assert not (out / "td3").exists()  # the script stopped before making its run directory
+    assert [int(r["step"]) for r in read_csv(out / "maxmin/Hopper-v5/alpha_0/seed_1/evaluations.csv")] == [0, 100, 200]
+
+
+def sqt_processes(marker: str) -> list[int]:
+    """Processes whose command line mentions `marker` (this test's output directory)."""
+    pids = []
+    for proc in Path("/proc").iterdir():
+        try:
+            if proc.name.isdigit() and marker in (proc / "cmdline").read_bytes().decode(errors="replace"):
+                pids.append(int(proc.name))
+        except OSError:
+            pass
+    return pids
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_ctrl_c_stops_the_runs_cleanly_and_the_same_command_continues(local_ray, tmp_path, capsys):
+    out = tmp_path / "out"
+    argv = ["--scripts", "td3", "--env-ids", "Hopper-v5", "--alphas", "0", "--seeds", "1", "2", "--out", str(out),
+            "--", "--total-timesteps", "1000", *TINY]  # fmt: skip
+    # Its own process group, as a terminal's foreground job: Ctrl-C is SIGINT to the whole group.
+    proc = subprocess.Popen([sys.executable, str(ROOT / "tools" / "sweep.py"), *argv], cwd=tmp_path,
+                            start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)  # fmt: skip
+    csvs = [out / f"td3/Hopper-v5/alpha_0/seed_{s}/evaluations.csv" for s in (1, 2)]
+    deadline = time.time() + 120
+    while not all(c.exists() and c.read_text().count("\n") >= 2 for c in csvs) and time.time() < deadline:
+        time.sleep(0.2)  # both runs evaluated at step 0 and are training
+    os.killpg(proc.pid, signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=180)
+    assert proc.returncode == 130, stderr
+    assert "stopping 2 running runs" in stdout and "interrupted: run the same command again" in stderr
+    assert sqt_processes(str(out)) == []  # no run left behind
+    record = json.loads((out / "sweep.json").read_text())
+    assert record["status"] == "interrupted" and record["summary"]["interrupted"] == 2
+    for entry in record["runs"].values():
+        assert (entry["state"], entry["exit_code"]) == ("interrupted", 143)  # SIGTERM'd: they checkpoint
+        assert (out / entry["log"]).read_text().rstrip().split("\n")[-1].startswith("=== exit code 143 ")
+        assert entry["last_step"] is not None and entry["last_step"] < 1000
+    resumable = [(c.parent / "checkpoint.pt").exists() for c in csvs]
+    assert sweep.main(argv) == 0
+    record = json.loads((out / "sweep.json").read_text())
+    for csv, resumed in zip(csvs, resumable, strict=True):
+        entry = record["runs"][f"td3/Hopper-v5/alpha_0/{csv.parent.name}"]
+        assert (entry["state"], entry["attempts"], entry["action"]) == ("done", 2, "resume" if resumed else "restart")
+        steps = [int(r["step"]) for r in read_csv(csv)]
+        assert steps == list(range(0, 1001, 100))
