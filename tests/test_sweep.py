@@ -166,6 +166,17 @@ def test_run_status_reads_what_the_scripts_write(tmp_path):
     assert sweep.command(longer, tmp_path, "resume", status)[-2:] == ["--total-timesteps", "400"]
 
 
+def test_eta_weighs_runs_by_their_scripts_speed():
+    eta = sweep.Eta()
+    assert eta.left([("td3", 1000, 0.0)], 2) == "eta ?"
+    eta.add("td3", 1000, 10.0, 1000)  # 0.01 s a step
+    eta.add("redq", 100, 100.0, None)  # 1 s a step
+    # (10 + (10 - 4) + 8) s of work on 2 slots; a td3 run of unknown length is as long as the finished one.
+    assert eta.left([("td3", 1000, 0.0), ("td3", None, 4.0), ("redq", 8, 0.0)], 2) == "eta 0:00:12"
+    assert eta.left([("redq", 50, 0.0), ("td7", 10, 0.0)], 2) == "eta > 0:00:50"  # td7's speed unknown yet
+    assert eta.left([("redq", 7200, 0.0), ("td3", 100, 0.0)], 4) == "eta 2:00:00"  # the longest run bounds it
+
+
 # --- bad input -------------------------------------------------------------------------------
 def closed_port() -> int:
     with socket.socket() as s:

@@ -624,6 +624,40 @@ def connect(args: Args, grid: Grid) -> tuple[Any, bool, dict]:
 # ---------------------------------------------------------------------------------------------
 # The sweep
 # ---------------------------------------------------------------------------------------------
+class Eta:
+    """Time left, from the wall time per step of the runs this sweep finished, per script: a REDQ
+    step costs about a hundred TD3 steps, so a count of runs would mislead on the paper's grids."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+        self.steps: dict[str, int] = {}
+        self.totals: dict[str, int] = {}  # a finished run's length, for runs that do not say theirs
+
+    def add(self, script: str, steps: int, seconds: float | None, total: int | None) -> None:
+        if steps > 0 and seconds:
+            self.seconds[script] = self.seconds.get(script, 0.0) + seconds
+            self.steps[script] = self.steps.get(script, 0) + steps
+        if total:
+            self.totals[script] = total
+
+    def left(self, work: list[tuple[str, int | None, float]], parallel: int) -> str:
+        """`work`: (script, steps still to run or None when unknown, seconds it has run already).
+        The work shared by `parallel` slots, but never less than the longest run left."""
+        seconds, longest, unknown = 0.0, 0.0, False
+        for script, steps, running_s in work:
+            steps = self.totals.get(script) if steps is None else steps
+            if script not in self.steps or steps is None:
+                unknown = True
+                continue
+            left = max(0.0, steps * self.seconds[script] / self.steps[script] - running_s)
+            seconds, longest = seconds + left, max(longest, left)
+        if unknown and not seconds:
+            return "eta ?"
+        m, sec = divmod(int(max(seconds / parallel, longest)), 60)
+        h, m = divmod(m, 60)
+        return f"eta {'> ' if unknown else ''}{h}:{m:02d}:{sec:02d}"
+
+
 def print_plan(grid: Grid) -> None:
     actions = {}
     for run in grid.runs:
@@ -674,18 +708,25 @@ def execute(args: Args, grid: Grid, argv: list[str], previous: dict) -> int:
     env = {} if args.gpus_per_run > 0 else {"CUDA_VISIBLE_DEVICES": ""}
     env.update({k: os.environ[k] for k in ("MINARI_DATASETS_PATH",) if k in os.environ})
     tries = {run.name: 0 for run in todo}
-    inflight: dict[Any, tuple[Run, str]] = {}
+    inflight: dict[Any, tuple[Run, str, int | None, int, float]] = {}  # run, action, steps, first step, start
     counts = {"done": len(grid.runs) - len(todo), "failed": 0}
     start = time.time()
     print(f"sweep: {len(grid.runs)} runs ({counts['done']} already done) in {grid.out}; "
           f"{capacity} at once on {'a local Ray' if local else args.address} "
           f"({resources['CPU']:g} CPUs, {resources['GPU']:g} GPUs)", flush=True)  # fmt: skip
     tty = sys.stderr.isatty()
-    bar = tqdm(total=len(grid.runs), initial=counts["done"], unit="run", desc="sweep", smoothing=0,
-               dynamic_ncols=True, mininterval=1.0 if tty else 60.0)  # fmt: skip
+    # tqdm's own ETA counts runs; ours (in the postfix) weighs them by their scripts' speed.
+    bar = tqdm(total=len(grid.runs), initial=counts["done"], unit="run", desc="sweep", dynamic_ncols=True,
+               mininterval=1.0 if tty else 60.0,
+               bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]")  # fmt: skip
+    eta = Eta()
 
     def postfix() -> None:
-        bar.set_postfix_str(f"running {len(inflight)}, failed {counts['failed']}", refresh=False)
+        t = time.time()
+        work = [(run.script, run.requested_steps(), 0.0) for run in todo]
+        work += [(run.script, steps, t - started) for run, _, steps, _, started in inflight.values()]
+        bar.set_postfix_str(f"running {len(inflight)}, failed {counts['failed']}, {eta.left(work, capacity)}",
+                            refresh=False)  # fmt: skip
 
     def submit(run: Run) -> None:
         run_dir = grid.out / run.name
@@ -701,10 +742,12 @@ def execute(args: Args, grid: Grid, argv: list[str], previous: dict) -> int:
         header = f"attempt {entry['attempts']} ({action})"
         ref = task.remote(argv_run, str(ROOT) if local else None, str(grid.out / "logs" / f"{run.name}.log"),
                           env, header)  # fmt: skip
-        inflight[ref] = (run, action)
+        first_step = (status.last_step or 0) if action == "resume" else 0
+        total = run.requested_steps() or (status.total_steps if action == "resume" else None)
+        inflight[ref] = (run, action, None if total is None else total - first_step, first_step, time.time())
 
     def finish(ref: Any, stopping: bool) -> None:
-        run, action = inflight.pop(ref)
+        run, action, _, first_step, started = inflight.pop(ref)
         try:
             result = ray.get(ref)
         except Exception as err:  # the worker or its node died, or the task was cancelled before it ran
@@ -715,6 +758,7 @@ def execute(args: Args, grid: Grid, argv: list[str], previous: dict) -> int:
                   "total_timesteps": status.total_steps}  # fmt: skip
         log = grid.out / "logs" / f"{run.name}.log"
         if status.finished(run.requested_steps()):
+            eta.add(run.script, (status.last_step or 0) - first_step, time.time() - started, status.total_steps)
             record.set_run(run, state="done", error=None, **fields)
             counts["done"] += 1
             bar.update(1)
@@ -775,7 +819,7 @@ def execute(args: Args, grid: Grid, argv: list[str], previous: dict) -> int:
                     ray.cancel(ref, force=True)
     finally:
         for ref in list(inflight):  # killed, still going, or the sweep itself failed: the driver's exit ends them
-            run, _ = inflight.pop(ref)
+            run = inflight.pop(ref)[0]
             record.set_run(run, state="interrupted", ended=now(), last_step=read_status(grid.out / run.name).last_step)
         signal.signal(signal.SIGTERM, old_sigterm)
         bar.close()
