@@ -32,8 +32,10 @@ sys.path.insert(0, str(ROOT / "tools"))
 import sweep  # noqa: E402
 import throughput  # noqa: E402
 
-# Timed steps per run: about 10 seconds each at the README's rates (REDQ makes 20 updates a step).
-STEPS = {"td3": 1000, "td7": 300, "maxmin": 500, "redq": 40}
+# Timed steps per run: about 10 seconds each at the README's rates (REDQ makes 20 updates a step), but
+# TD7 trains in bursts at episode ends (its checkpoints), so its window holds two whole 1000-step
+# episodes of the tasks that rarely terminate (HalfCheetah, Swimmer, HumanoidStandup, Ant).
+STEPS = {"td3": 1000, "td7": 2000, "maxmin": 500, "redq": 40}
 # The README's Speed table (Hopper-v5, SQT on, one thread, idle 2-core Xeon, 2026-12-14): mid-range.
 README_HOPPER_SPS = {"td3": 125.0, "td7": 25.0, "maxmin": 52.6, "redq": 1.4}
 # D4RL files' observation / action sizes (Ant: 111 dims, zeros past 27, as D4RL stores it).

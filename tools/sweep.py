@@ -763,7 +763,8 @@ def execute(args: Args, grid: Grid, argv: list[str], previous: dict) -> int:
             counts["done"] += 1
             bar.update(1)
         elif result["exit_code"] is None and stopping and not status.files:  # cancelled before it started
-            record.set_run(run, state="pending", **fields)
+            entry = record.set_run(run, state="pending", **fields)
+            entry["attempts"] -= 1
         elif stopping or result["interrupted"]:
             record.set_run(run, state="interrupted", error=None, **fields)
         else:
@@ -818,9 +819,10 @@ def execute(args: Args, grid: Grid, argv: list[str], previous: dict) -> int:
                 for ref in inflight:
                     ray.cancel(ref, force=True)
     finally:
-        for ref in list(inflight):  # killed, still going, or the sweep itself failed: the driver's exit ends them
-            run = inflight.pop(ref)[0]
-            record.set_run(run, state="interrupted", ended=now(), last_step=read_status(grid.out / run.name).last_step)
+        for run in grid.runs:  # killed, still going, or the sweep itself failed: the driver's exit ends them
+            if record.data["runs"][run.name]["state"] == "running":
+                status = read_status(grid.out / run.name)
+                record.set_run(run, state="interrupted", ended=now(), last_step=status.last_step)
         signal.signal(signal.SIGTERM, old_sigterm)
         bar.close()
         states = {s: 0 for s in STATES}
