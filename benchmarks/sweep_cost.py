@@ -35,7 +35,10 @@ import throughput  # noqa: E402
 # Timed steps per run: about 10 seconds each at the README's rates (REDQ makes 20 updates a step), but
 # TD7 trains in bursts at episode ends (its checkpoints), so its window holds two whole 1000-step
 # episodes of the tasks that rarely terminate (HalfCheetah, Swimmer, HumanoidStandup, Ant).
-STEPS = {"td3": 1000, "td7": 2000, "maxmin": 500, "redq": 40}
+STEPS = {"td3": 1000, "td7": 2001, "maxmin": 500, "redq": 40}
+# TD7 allows training at the first episode end at or past learning_starts: 999 makes that the end of the
+# first 1000-step episode, and 999 + 2001 steps end the third, so both timed episodes train.
+LEARNING_STARTS = {"td7": 999}
 # The README's Speed table (Hopper-v5, SQT on, one thread, idle 2-core Xeon, 2026-12-14): mid-range.
 README_HOPPER_SPS = {"td3": 125.0, "td7": 25.0, "maxmin": 52.6, "redq": 1.4}
 # D4RL files' observation / action sizes (Ant: 111 dims, zeros past 27, as D4RL stores it).
@@ -80,7 +83,8 @@ def main(cfg: Config) -> None:
     with tempfile.TemporaryDirectory() as scratch:
         os.chdir(scratch)  # the runs' outputs are not kept
         for script in cfg.scripts:
-            bench = throughput.Config(steps=STEPS[script], learning_starts=cfg.learning_starts)
+            starts = LEARNING_STARTS.get(script, cfg.learning_starts)
+            bench = throughput.Config(steps=STEPS[script], learning_starts=starts)
             first = throughput.measure(script, bench, 0.01)
             rates = {env: throughput.measure(script, throughput.Config(**{**vars(bench), "env_id": env}), 0.01)
                      for env in sweep.PAPER_ONLINE[script] if env != "Hopper-v5"}  # fmt: skip

@@ -1,9 +1,11 @@
 """What tools/sweep.py costs over a shell loop: the wall time of a grid run by the sweep (a local
 Ray started and stopped, one task per run, sweep.json, logs) against the same commands launched by
-`xargs -P N` with the same parallelism, alternated so both see the same machine.
+`xargs -P N` with the same parallelism, in rounds of loop-sweep then sweep-loop so both see the same
+machine on average. The sweep's own time splits into the runs' phase (its "in N s") and the rest:
+importing Ray, starting and stopping the local Ray.
 
-    python benchmarks/sweep_overhead.py                    # the smoke preset (16 runs), 2 at once, 2 rounds
-    python benchmarks/sweep_overhead.py --scripts td3 --rounds 3
+    python benchmarks/sweep_overhead.py                    # the smoke preset (16 runs), 2 at once, 4 rounds
+    python benchmarks/sweep_overhead.py --scripts td3 --rounds 2
 
 Run it on an otherwise idle machine: the figures are wall-clock times.
 """
@@ -11,7 +13,9 @@ Run it on an otherwise idle machine: the figures are wall-clock times.
 from __future__ import annotations
 
 import importlib.util
+import re
 import shlex
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -24,6 +28,7 @@ import tyro
 ROOT = Path(__file__).resolve().parents[1]
 SPEC = importlib.util.spec_from_file_location("sweep", ROOT / "tools" / "sweep.py")
 sweep = importlib.util.module_from_spec(SPEC)
+sys.modules["sweep"] = sweep
 SPEC.loader.exec_module(sweep)
 
 
@@ -35,8 +40,8 @@ class Config:
     """only these scripts of the preset"""
     parallel: int = 2
     """runs at once, for both (this machine's cores)"""
-    rounds: int = 2
-    """shell loop, sweep, shell loop, sweep, ..."""
+    rounds: int = 4
+    """rounds of one shell loop and one sweep (alternating which goes first)"""
 
 
 def sweep_argv(cfg: Config, out: Path) -> list[str]:
@@ -60,25 +65,36 @@ def shell_loop(cfg: Config, out: Path) -> float:
     return time.time() - start
 
 
-def with_sweep(cfg: Config, out: Path) -> float:
+def with_sweep(cfg: Config, out: Path) -> tuple[float, float]:
+    """(wall time, the runs' phase as the sweep reports it)."""
     start = time.time()
-    subprocess.run([sys.executable, str(ROOT / "tools" / "sweep.py"), *sweep_argv(cfg, out)], check=True,
-                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
-    return time.time() - start
+    proc = subprocess.run([sys.executable, str(ROOT / "tools" / "sweep.py"), *sweep_argv(cfg, out)], check=True,
+                          capture_output=True, text=True)  # fmt: skip
+    wall = time.time() - start
+    phase = re.search(r", in (\d+) s; record", proc.stdout)
+    return wall, float(phase.group(1)) if phase else float("nan")
 
 
 def main(cfg: Config) -> None:
-    loops, sweeps = [], []
+    loops, sweeps, phases = [], [], []
     with tempfile.TemporaryDirectory() as scratch:
         for r in range(cfg.rounds):
-            loops.append(shell_loop(cfg, Path(scratch) / f"loop{r}"))
-            sweeps.append(with_sweep(cfg, Path(scratch) / f"sweep{r}"))
-            print(f"round {r + 1}: shell loop {loops[-1]:.1f} s, sweep {sweeps[-1]:.1f} s "
-                  f"(+{sweeps[-1] - loops[-1]:.1f} s, {sweeps[-1] / loops[-1]:.2f}x)", flush=True)  # fmt: skip
-    n = len(sweep.expand(*sweep.parse(sweep_argv(cfg, Path(scratch)))).runs)
-    loop, swept = sum(loops) / len(loops), sum(sweeps) / len(sweeps)
-    print(f"{n} runs, {cfg.parallel} at once: shell loop {loop:.1f} s, sweep {swept:.1f} s on average: "
-          f"+{swept - loop:.1f} s ({swept / loop:.2f}x), {(swept - loop) / n:.2f} s per run")
+            for which in (("loop", "sweep") if r % 2 == 0 else ("sweep", "loop")):
+                if which == "loop":
+                    loops.append(shell_loop(cfg, Path(scratch) / f"loop{r}"))
+                else:
+                    wall, phase = with_sweep(cfg, Path(scratch) / f"sweep{r}")
+                    sweeps.append(wall)
+                    phases.append(phase)
+            print(f"round {r + 1}: shell loop {loops[-1]:.1f} s, sweep {sweeps[-1]:.1f} s (runs {phases[-1]:.0f} s), "
+                  f"difference {sweeps[-1] - loops[-1]:+.1f} s", flush=True)  # fmt: skip
+        n = len(sweep.expand(*sweep.parse(sweep_argv(cfg, Path(scratch)))).runs)
+    diff = statistics.median(s - lo for s, lo in zip(sweeps, loops, strict=True))
+    fixed = statistics.median(s - p for s, p in zip(sweeps, phases, strict=True))
+    print(f"{n} runs, {cfg.parallel} at once, {cfg.rounds} rounds: shell loop {min(loops):.1f}-{max(loops):.1f} s, "
+          f"sweep {min(sweeps):.1f}-{max(sweeps):.1f} s; median difference {diff:+.1f} s "
+          f"({diff / statistics.median(loops):+.0%} of the loop's median); the sweep outside its runs' phase "
+          f"(Ray import, start, stop) {fixed:.1f} s (median)")  # fmt: skip
 
 
 if __name__ == "__main__":
