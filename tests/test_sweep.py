@@ -158,6 +158,7 @@ def test_run_status_reads_what_the_scripts_write(tmp_path):
     assert sweep.plan(run, sweep.read_status(tmp_path)) == "restart"
     (tmp_path / "checkpoint.pt").write_bytes(b"")
     assert sweep.plan(run, sweep.read_status(tmp_path)) == "resume"
+    assert sweep.plan(run, sweep.read_status(tmp_path), resumable=False) == "restart"  # the script refused it
     status = sweep.read_status(tmp_path)
     assert sweep.command(run, tmp_path, "resume", status) == ["td3_sqt.py", "--resume", str(tmp_path)]
     longer = sweep.Run("td3", run.setting, "0", 1, ("--total-timesteps", "400"))
@@ -329,13 +330,19 @@ def test_a_damaged_run_is_repeated_alone(first_sweep, tmp_path, capsys):
     csv = out / damaged / "evaluations.csv"
     csv.write_text("".join(csv.read_text().splitlines(keepends=True)[:-1]))  # its last row lost
     before = snapshot(out)
-    assert [(a, n) for a, n, _ in dry_run(capsys, grid_argv(out)) if a != "done"] == [("restart", damaged)]
-    assert sweep.main(grid_argv(out)) == 0
+    # The run's final checkpoint is there, so the sweep tries --resume first; the script refuses it
+    # (its evaluations.csv no longer matches the checkpoint: exit 2, nothing changed), and the run
+    # starts again from step 0, without using up a retry (there are none here).
+    assert [(a, n) for a, n, _ in dry_run(capsys, grid_argv(out)) if a != "done"] == [("resume", damaged)]
+    assert sweep.main(["--retries", "0", *grid_argv(out)]) == 0
     assert runs_touched(before, snapshot(out)) == {damaged}
     assert [int(r["step"]) for r in read_csv(csv)] == [0, 100, 200]
     entry = json.loads((out / "sweep.json").read_text())["runs"][damaged]
-    assert (entry["state"], entry["attempts"], entry["action"]) == ("done", 2, "restart")
-    assert (out / entry["log"]).read_text().count("=== attempt ") == 2
+    assert (entry["state"], entry["attempts"], entry["action"], entry["exit_code"]) == ("done", 3, "restart", 0)
+    log = (out / entry["log"]).read_text()
+    assert [line.split(" on ")[0] for line in log.splitlines() if line.startswith("=== attempt ")] == [
+        "=== attempt 1 (new)", "=== attempt 2 (resume)", "=== attempt 3 (restart)"]  # fmt: skip
+    assert "=== exit code 2 " in log and "evaluations.csv has rows at steps" in log
 
 
 def test_rerun_with_other_arguments_is_refused(first_sweep, capsys):
@@ -399,11 +406,11 @@ def test_ctrl_c_stops_the_runs_cleanly_and_the_same_command_continues(local_ray,
         assert (entry["state"], entry["exit_code"]) == ("interrupted", 143)  # SIGTERM'd: they checkpoint
         assert (out / entry["log"]).read_text().rstrip().split("\n")[-1].startswith("=== exit code 143 ")
         assert entry["last_step"] is not None and entry["last_step"] < 1000
-    resumable = [(c.parent / "checkpoint.pt").exists() for c in csvs]
+        assert (out / entry["dir"] / "checkpoint.pt").is_file()  # written on the SIGTERM
+    assert [a for a, _, _ in dry_run(capsys, argv)] == ["resume", "resume"]
     assert sweep.main(argv) == 0
     record = json.loads((out / "sweep.json").read_text())
-    for csv, resumed in zip(csvs, resumable, strict=True):
+    for csv in csvs:
         entry = record["runs"][f"td3/Hopper-v5/alpha_0/{csv.parent.name}"]
-        assert (entry["state"], entry["attempts"], entry["action"]) == ("done", 2, "resume" if resumed else "restart")
-        steps = [int(r["step"]) for r in read_csv(csv)]
-        assert steps == list(range(0, 1001, 100))
+        assert (entry["state"], entry["attempts"], entry["action"]) == ("done", 2, "resume")
+        assert [int(r["step"]) for r in read_csv(csv)] == list(range(0, 1001, 100))  # no row repeated or lost

@@ -395,12 +395,12 @@ def read_status(run_dir: Path) -> RunStatus:
     return RunStatus(files, last_step, total, (run_dir / "checkpoint.pt").is_file())
 
 
-def plan(run: Run, status: RunStatus) -> str:
+def plan(run: Run, status: RunStatus, resumable: bool = True) -> str:
     """done, new (nothing there), resume (a checkpoint to continue from) or restart (outputs but no
-    checkpoint: removed and started again from step 0)."""
+    checkpoint, or one the script refused to resume: removed and started again from step 0)."""
     if status.finished(run.requested_steps()):
         return "done"
-    if status.checkpoint:
+    if status.checkpoint and resumable:
         return "resume"
     return "restart" if status.files else "new"
 
@@ -708,6 +708,7 @@ def execute(args: Args, grid: Grid, argv: list[str], previous: dict) -> int:
     env = {} if args.gpus_per_run > 0 else {"CUDA_VISIBLE_DEVICES": ""}
     env.update({k: os.environ[k] for k in ("MINARI_DATASETS_PATH",) if k in os.environ})
     tries = {run.name: 0 for run in todo}
+    refused: set[str] = set()  # runs whose --resume the script refused (exit 2): restarted once instead
     inflight: dict[Any, tuple[Run, str, int | None, int, float]] = {}  # run, action, steps, first step, start
     counts = {"done": len(grid.runs) - len(todo), "failed": 0}
     start = time.time()
@@ -731,7 +732,7 @@ def execute(args: Args, grid: Grid, argv: list[str], previous: dict) -> int:
     def submit(run: Run) -> None:
         run_dir = grid.out / run.name
         status = read_status(run_dir)
-        action = plan(run, status)
+        action = plan(run, status, resumable=run.name not in refused)
         if action == "restart":
             shutil.rmtree(run_dir)
         tries[run.name] += 1
@@ -774,7 +775,15 @@ def execute(args: Args, grid: Grid, argv: list[str], previous: dict) -> int:
                     error += " (is --out on a filesystem every node shares?)"
             else:
                 error = result.get("error") or f"exit code {result['exit_code']}"
-            if tries[run.name] <= args.retries:
+            if action == "resume" and result["exit_code"] in (0, 2) and run.name not in refused:
+                # The checkpoint does not fit the directory (its evaluations.csv lost rows, say): the
+                # script changed nothing, and only a fresh start can finish the run. Not a retry.
+                refused.add(run.name)
+                tries[run.name] -= 1
+                record.set_run(run, state="pending", error=f"--resume refused ({error}); restarting", **fields)
+                todo.appendleft(run)
+                bar.write(f"restart  {run.name}: its --resume was refused ({error}), log: {log}")
+            elif tries[run.name] <= args.retries:
                 record.set_run(run, state="pending", error=error, **fields)
                 todo.append(run)
                 bar.write(f"failed   {run.name} ({error}); trying again, log: {log}")
