@@ -4,7 +4,7 @@ Hopper-v5 timed in the same invocation (before and after, averaged), and the cor
 preset at 1e6 steps a run, from this invocation's rates and from reference Hopper-v5 rates scaled
 by the ratios (the README's Speed table, measured on an idle machine).
 
-    python benchmarks/sweep_cost.py                  # all four scripts; ~15 minutes on one core
+    python benchmarks/sweep_cost.py                  # all four scripts; ~45 minutes on one core
     python benchmarks/sweep_cost.py --scripts td3 td7
 
 Offline rates are timed on random datasets of each D4RL file's sizes (a gradient step's cost does
