@@ -10,6 +10,7 @@ import os
 import platform
 import random
 import re
+import shutil
 import sys
 import time
 from collections.abc import Callable
@@ -111,8 +112,16 @@ def target_entropy(env_id: str, act_dim: int) -> float:
 # Seeding and devices
 # ---------------------------------------------------------------------------------------------
 def seed_everything(seed: int, torch_deterministic: bool = True, torch_threads: int = 1) -> None:
-    """Seed python, numpy and torch, and pin torch's CPU threads (one thread is fastest on a
-    shared machine: two OpenMP threads ran 15x slower than one when another process was busy)."""
+    """Seed python, numpy and torch, flush denormal floats to zero, and pin torch's CPU threads (one
+    thread is fastest on a shared machine: two OpenMP threads ran 15x slower than one when another
+    process was busy).
+
+    Denormals: Adam's first moment of a weight behind a dead ReLU unit decays through float32's
+    denormal range (below 1.2e-38), where x86 CPUs take microcode assists on every operation; in a
+    long TD7 run they made the actor's Adam step several times slower. Flushed to zero they move
+    no weight (lr * 1e-38 / eps is below any weight's resolution): the same parameters, faster.
+    Set before the thread pool starts, so its threads inherit it."""
+    torch.set_flush_denormal(True)
     random.seed(seed)
     np.random.seed(seed)
     torch.manual_seed(seed)
@@ -122,6 +131,21 @@ def seed_everything(seed: int, torch_deterministic: bool = True, torch_threads: 
 
 def pick_device(cuda: bool) -> torch.device:
     return torch.device("cuda" if cuda and torch.cuda.is_available() else "cpu")
+
+
+def check_speed_flags(compile_: bool, bf16: bool, cuda_graphs: bool, cuda: bool) -> None:
+    """--compile, --bf16 and --cuda-graphs as far as they can be checked before a run: what each
+    needs of this machine (a C++ compiler for inductor on the CPU, bfloat16 on the GPU, a GPU for
+    CUDA graphs)."""
+    on_gpu = cuda and torch.cuda.is_available()
+    if compile_ and not on_gpu:
+        cxx = os.environ.get("CXX", "clang++" if sys.platform == "darwin" else "g++")  # what inductor calls
+        if shutil.which(cxx) is None:
+            raise ConfigError(f"--compile on the CPU needs a C++ compiler: {cxx} not found (or set CXX)")
+    if bf16 and on_gpu and not torch.cuda.is_bf16_supported():
+        raise ConfigError(f"--bf16: this GPU ({torch.cuda.get_device_name()}) has no bfloat16 support")
+    if cuda_graphs and not (compile_ and on_gpu):
+        raise ConfigError("--cuda-graphs needs --compile and a CUDA device (it replays the compiled update)")
 
 
 # ---------------------------------------------------------------------------------------------

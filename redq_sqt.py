@@ -52,6 +52,12 @@ class Args:
     """if toggled, cuda is used when available"""
     torch_threads: int = 1
     """torch CPU threads; 1 is fastest when several runs share a machine"""
+    compile: bool = False
+    """torch.compile the critic and actor losses (forward and backward): the same computation, after ~30 s compiling"""
+    bf16: bool = False
+    """bfloat16 matmuls in the updates (autocast; float32 weights, output layers, targets, losses): other numerics"""
+    cuda_graphs: bool = False
+    """with --compile on CUDA, replay the compiled losses as CUDA graphs (reduce-overhead; untested, no GPU here)"""
     track: bool = False
     """if toggled, the run is tracked with Weights and Biases"""
     wandb_project_name: str = "sqt"
@@ -147,6 +153,7 @@ def check_args(args: Args) -> None:
         raise common.ConfigError("--offline needs --dataset (a D4RL HDF5 file or a Minari dataset)")
     if args.dataset is not None and not args.offline:
         raise common.ConfigError("--dataset is only used with --offline")
+    common.check_speed_flags(args.compile, args.bf16, args.cuda_graphs, args.cuda)
     if args.capture_video:
         try:
             import moviepy  # noqa: F401
@@ -181,7 +188,7 @@ class Actor(nn.Module):
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean and log-std of the Gaussian before the tanh."""
         h = self.trunk(obs)
-        return self.fc_mean(h), self.fc_logstd(h).clamp(LOG_STD_MIN, LOG_STD_MAX)
+        return float32_layer(self.fc_mean, h), float32_layer(self.fc_logstd, h).clamp(LOG_STD_MIN, LOG_STD_MAX)
 
     def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """A reparameterized action a ~ pi(.|s), its log-probability (B, 1), and the deterministic
@@ -211,6 +218,15 @@ class Actor(nn.Module):
         return self.mode(obs) if deterministic else self.sample(obs)[0]
 
 
+def float32_layer(layer: nn.Module, x: torch.Tensor, *args) -> torch.Tensor:
+    """`layer(x, *args)`, in float32 also inside --bf16's autocast: the output layers (Q values, the
+    policy's mean and log-std) are a sliver of the FLOPs and need more than bfloat16's 8 bits."""
+    if not torch.is_autocast_enabled(x.device.type):
+        return layer(x, *args)
+    with torch.autocast(x.device.type, enabled=False):
+        return layer(x.float(), *args)
+
+
 class VectorizedLinear(nn.Module):
     """`num_q` independent linear layers applied in one batched matmul: (N, B, in) -> (N, B, out).
 
@@ -226,10 +242,13 @@ class VectorizedLinear(nn.Module):
         nn.init.uniform_(self.weight, -bound, bound)
         nn.init.uniform_(self.bias, -bound, bound)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, members: torch.Tensor | None = None) -> torch.Tensor:
+        weight, bias = self.weight, self.bias
+        if members is not None:  # only these members (REDQ's target subset while alpha is 0)
+            weight, bias = weight[members], bias[members]
         if x.dim() == 2:  # the same input for every member: a stride-0 view, not a copy
-            x = x.expand(len(self.weight), *x.shape)
-        return torch.baddbmm(self.bias, x, self.weight)
+            x = x.expand(len(weight), *x.shape)
+        return torch.baddbmm(bias, x, weight)
 
 
 class Critic(nn.Module):
@@ -244,13 +263,11 @@ class Critic(nn.Module):
              VectorizedLinear(256, 1, num_q)]
         )  # fmt: skip
 
-    def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+    def forward(self, obs: torch.Tensor, act: torch.Tensor, members: torch.Tensor | None = None) -> torch.Tensor:
         x = torch.cat([obs, act], dim=-1)
-        for i, layer in enumerate(self.layers):
-            x = layer(x)
-            if i < len(self.layers) - 1:
-                x = F.relu(x)
-        return x
+        for layer in self.layers[:-1]:
+            x = F.relu(layer(x, members))
+        return float32_layer(self.layers[-1], x, members)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -337,8 +354,16 @@ class REDQ:
         else:
             self.ent_coef = torch.tensor(args.ent_coef, device=device)
         self.num_updates = 0  # critic updates
+        self.qf_params, self.qf_target_params = list(self.qf.parameters()), list(self.qf_target.parameters())
         self.device = torch.device(device)
         self.bc_alpha = args.bc_alpha if args.offline else None
+        if args.compile:
+            # Fuses the elementwise passes around the matmuls (bias, ReLU, tanh-Gaussian, the
+            # losses), forward and backward; fallback_random keeps eager mode's random draws.
+            torch._inductor.config.fallback_random = True
+            mode = "reduce-overhead" if args.cuda_graphs else None
+            self.critic_loss = torch.compile(self.critic_loss, mode=mode)
+            self.actor_loss = torch.compile(self.actor_loss, mode=mode)
 
     def sample_subset(self) -> torch.Tensor:
         """REDQ's M distinct critic indices, drawn uniformly for each update."""
@@ -346,39 +371,68 @@ class REDQ:
 
     @torch.no_grad()
     def target(
-        self, rewards, next_obs, dones, alpha: float, subset: torch.Tensor | None = None
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+        self, rewards, next_obs, dones, alpha: float, subset: torch.Tensor | None = None, need_std: bool = True
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The SQT target (eq. 11) and std[B], on REDQ's soft target: the min over the target
         critics in `subset` (default: a fresh `sample_subset()`, one for the whole batch) at
-        a' ~ pi(s'), minus the entropy term."""
+        a' ~ pi(s'), minus the entropy term. With alpha 0 and `need_std` False only the subset's
+        target critics run (REDQ's own cost) and std[B] is None."""
         next_actions, next_log_pi, _ = self.actor.sample(next_obs)
         if subset is None:
             subset = self.sample_subset()
-        # All N target critics in one call: the std is over all of them (REFERENCE decision), the
-        # min over the subset only, as REDQ does.
-        next_qs = self.qf_target(next_obs, next_actions)  # (N, B, 1)
-        sqt_std = sqt_penalty(next_qs, 1.0)  # std[B]; the penalty is alpha times it
-        min_q = next_qs[subset].min(dim=0).values - self.ent_coef * next_log_pi
+        if alpha > 0 or need_std:
+            # All N target critics in one call: the std is over all of them (REFERENCE decision),
+            # the min over the subset only, as REDQ does.
+            next_qs = self.qf_target(next_obs, next_actions)  # (N, B, 1)
+            sqt_std = sqt_penalty(next_qs, 1.0)  # std[B]; the penalty is alpha times it
+            subset_qs = next_qs[subset]
+        else:
+            subset_qs, sqt_std = self.qf_target(next_obs, next_actions, members=subset), None  # (M, B, 1)
+        min_q = subset_qs.min(dim=0).values - self.ent_coef * next_log_pi
         next_q_value = rewards + (1.0 - dones) * self.args.gamma * min_q
-        return next_q_value - alpha * sqt_std, sqt_std
+        return next_q_value if sqt_std is None else next_q_value - alpha * sqt_std, sqt_std
+
+    def critic_loss(self, obs, actions, rewards, next_obs, dones, alpha: float,
+                    need_std: bool = True) -> tuple[torch.Tensor, ...]:  # fmt: skip
+        """The critics' MSE to the SQT target, summed over the critics: (loss, Q (N, B, 1), std[B]).
+        With --bf16 the networks' hidden layers run in bfloat16; target and loss stay float32."""
+        with torch.autocast(obs.device.type, torch.bfloat16, enabled=self.args.bf16):
+            next_q_value, sqt_std = self.target(rewards, next_obs, dones, alpha, need_std=need_std)
+            qs = self.qf(obs, actions)
+        return ((qs - next_q_value) ** 2).mean(dim=(1, 2)).sum(), qs, sqt_std
+
+    def actor_loss(self, obs, actions) -> tuple[torch.Tensor, ...]:
+        """SAC's actor loss on the mean of the N critics (as REDQ's code), offline in TD3+BC's form:
+        (loss, log pi(a~|s), Q_i(s, a~) (N, B, 1))."""
+        with torch.autocast(obs.device.type, torch.bfloat16, enabled=self.args.bf16):
+            pi, log_pi, pi_mode = self.actor.sample(obs)
+            q_pi = self.qf(obs, pi)  # (N, B, 1)
+        q_pi_mean = q_pi.mean(dim=0)
+        actor_loss = (self.ent_coef * log_pi - q_pi_mean).mean()
+        if self.bc_alpha is not None:  # TD3+BC's form: lambda = bc_alpha / mean|Q| (detached), plus BC
+            lmbda = self.bc_alpha / q_pi_mean.abs().mean().detach()
+            actor_loss = lmbda * actor_loss + F.mse_loss(pi_mode, actions)
+        return actor_loss, log_pi, q_pi
 
     def update(self, batch: tuple[torch.Tensor, ...], alpha: float) -> dict[str, torch.Tensor]:
         """`utd_ratio` critic steps, each on its own `batch_size` slice of `batch` and each followed
         by the Polyak update, then one actor step and one entropy step on the last slice. Returns
         detached metrics (tensors: no GPU sync here)."""
+        if self.args.cuda_graphs:
+            torch.compiler.cudagraph_mark_step_begin()  # the previous step's graph outputs are consumed
         # One sample of utd_ratio * batch_size rows, cut into slices: the same i.i.d. uniform
         # minibatches as utd_ratio separate samples, in one indexing call.
-        for obs, actions, rewards, next_obs, dones in zip(
-            *(x.split(self.args.batch_size) for x in batch), strict=True
-        ):
+        slices = list(zip(*(x.split(self.args.batch_size) for x in batch), strict=True))
+        for i, (obs, actions, rewards, next_obs, dones) in enumerate(slices):
             self.num_updates += 1
-            next_q_value, sqt_std = self.target(rewards, next_obs, dones, alpha)
-            qs = self.qf(obs, actions)
-            qf_loss = ((qs - next_q_value) ** 2).mean(dim=(1, 2)).sum()  # MSE summed over the critics
+            # While alpha is 0 only the last update (whose metrics are kept) evaluates all N target
+            # critics for std[B]; the others need only the subset's.
+            need_std = i == len(slices) - 1
+            qf_loss, qs, sqt_std = self.critic_loss(obs, actions, rewards, next_obs, dones, alpha, need_std)
             self.q_optimizer.zero_grad()
             qf_loss.backward()
             self.q_optimizer.step()
-            polyak_update(self.qf_target, self.qf, self.args.tau)
+            polyak_update(self.qf_target_params, self.qf_params, self.args.tau)
         metrics = {
             "losses/qf1_values": qs[0].mean().detach(),
             "losses/qf2_values": qs[1].mean().detach(),
@@ -389,13 +443,7 @@ class REDQ:
 
         # The actor's gradient needs no critic weight gradients: freezing the critic skips them.
         self.qf.requires_grad_(False)
-        pi, log_pi, pi_mode = self.actor.sample(obs)
-        q_pi = self.qf(obs, pi)  # (N, B, 1)
-        q_pi_mean = q_pi.mean(dim=0)  # REDQ's actor follows the mean of all N critics
-        actor_loss = (self.ent_coef * log_pi - q_pi_mean).mean()
-        if self.bc_alpha is not None:  # TD3+BC's form: lambda = bc_alpha / mean|Q| (detached), plus BC
-            lmbda = self.bc_alpha / q_pi_mean.abs().mean().detach()
-            actor_loss = lmbda * actor_loss + F.mse_loss(pi_mode, actions)
+        actor_loss, log_pi, q_pi = self.actor_loss(obs, actions)
         self.actor_optimizer.zero_grad()
         actor_loss.backward()
         self.actor_optimizer.step()
@@ -412,6 +460,8 @@ class REDQ:
             self.ent_coef = self.log_ent_coef.detach().exp()
             metrics["losses/ent_coef_loss"] = ent_coef_loss.detach()
         metrics["losses/ent_coef"] = self.ent_coef
+        if self.args.cuda_graphs:  # a graph's outputs are overwritten by its next replay
+            metrics = {key: value.clone() for key, value in metrics.items()}
         return metrics
 
     def state_dict(self) -> dict:
@@ -428,9 +478,9 @@ class REDQ:
 
 
 @torch.no_grad()
-def polyak_update(target: nn.Module, source: nn.Module, tau: float) -> None:
-    for target_param, param in zip(target.parameters(), source.parameters(), strict=True):
-        target_param.lerp_(param, tau)
+def polyak_update(target_params: list[torch.Tensor], params: list[torch.Tensor], tau: float) -> None:
+    """target <- target + tau * (param - target), for all parameters in one call."""
+    torch._foreach_lerp_(target_params, params, tau)
 
 
 def load_actor(path: str | Path) -> Actor:

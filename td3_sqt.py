@@ -45,6 +45,12 @@ class Args:
     """if toggled, cuda is used when available"""
     torch_threads: int = 1
     """torch CPU threads; 1 is fastest when several runs share a machine"""
+    compile: bool = False
+    """torch.compile the critic and actor losses (forward and backward): the same computation, after ~30 s compiling"""
+    bf16: bool = False
+    """bfloat16 matmuls in the updates (autocast; float32 weights, output layers, targets, losses): other numerics"""
+    cuda_graphs: bool = False
+    """with --compile on CUDA, replay the compiled losses as CUDA graphs (reduce-overhead; untested, no GPU here)"""
     track: bool = False
     """if toggled, the run is tracked with Weights and Biases"""
     wandb_project_name: str = "sqt"
@@ -130,6 +136,7 @@ def check_args(args: Args) -> None:
         raise common.ConfigError("--offline needs --dataset (a D4RL HDF5 file or a Minari dataset)")
     if args.dataset is not None and not args.offline:
         raise common.ConfigError("--dataset is only used with --offline")
+    common.check_speed_flags(args.compile, args.bf16, args.cuda_graphs, args.cuda)
     if args.capture_video:
         try:
             import moviepy  # noqa: F401
@@ -161,10 +168,22 @@ class Actor(nn.Module):
         self.register_buffer("obs_std", torch.ones(obs_dim))
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.net(obs) * self.action_scale + self.action_bias
+        x = obs
+        for i, layer in enumerate(self.net):
+            x = float32_layer(layer, x) if i == len(self.net) - 2 else layer(x)  # the output layer
+        return x * self.action_scale + self.action_bias
 
     def act(self, raw_obs: torch.Tensor) -> torch.Tensor:
         return self((raw_obs - self.obs_mean) / self.obs_std)
+
+
+def float32_layer(layer: nn.Module, x: torch.Tensor, *args) -> torch.Tensor:
+    """`layer(x, *args)`, in float32 also inside --bf16's autocast: the output layers (Q values,
+    actions) are a sliver of the FLOPs and need more than bfloat16's 8 significant bits."""
+    if not torch.is_autocast_enabled(x.device.type):
+        return layer(x, *args)
+    with torch.autocast(x.device.type, enabled=False):
+        return layer(x.float(), *args)
 
 
 class VectorizedLinear(nn.Module):
@@ -182,8 +201,10 @@ class VectorizedLinear(nn.Module):
         nn.init.uniform_(self.weight, -bound, bound)
         nn.init.uniform_(self.bias, -bound, bound)
 
-    def forward(self, x: torch.Tensor, members: slice = slice(None)) -> torch.Tensor:
-        weight, bias = self.weight[members], self.bias[members]
+    def forward(self, x: torch.Tensor, members: slice | None = None) -> torch.Tensor:
+        weight, bias = self.weight, self.bias
+        if members is not None:  # (not weight[:] for all: its backward would zero-fill and copy the gradient)
+            weight, bias = weight[members], bias[members]
         if x.dim() == 2:  # the same input for every member: a stride-0 view, not a copy
             x = x.expand(len(weight), *x.shape)
         return torch.baddbmm(bias, x, weight)
@@ -201,13 +222,11 @@ class Critic(nn.Module):
              VectorizedLinear(256, 1, num_q)]
         )  # fmt: skip
 
-    def forward(self, obs: torch.Tensor, act: torch.Tensor, members: slice = slice(None)) -> torch.Tensor:
+    def forward(self, obs: torch.Tensor, act: torch.Tensor, members: slice | None = None) -> torch.Tensor:
         x = torch.cat([obs, act], dim=-1)
-        for i, layer in enumerate(self.layers):
-            x = layer(x, members)
-            if i < len(self.layers) - 1:
-                x = F.relu(x)
-        return x
+        for layer in self.layers[:-1]:
+            x = F.relu(layer(x, members))
+        return float32_layer(self.layers[-1], x, members)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -286,6 +305,15 @@ class TD3:
         self.action_high = torch.as_tensor(action_high, dtype=torch.float32, device=device)
         self.num_updates = 0
         self.bc_alpha = args.bc_alpha if args.offline else None
+        self.actor_params, self.qf_params = list(self.actor.parameters()), list(self.qf.parameters())
+        self.target_params = list(self.actor_target.parameters()) + list(self.qf_target.parameters())
+        if args.compile:
+            # Fuses the elementwise passes around the matmuls (bias, ReLU, the losses), forward and
+            # backward; fallback_random keeps eager mode's stream of policy-noise draws.
+            torch._inductor.config.fallback_random = True
+            mode = "reduce-overhead" if args.cuda_graphs else None
+            self.critic_loss = torch.compile(self.critic_loss, mode=mode)
+            self.actor_loss = torch.compile(self.actor_loss, mode=mode)
 
     @torch.no_grad()
     def target(self, rewards, next_obs, dones, alpha: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -299,14 +327,32 @@ class TD3:
         next_q_value = rewards + (1.0 - dones) * self.args.gamma * next_qs.min(dim=0).values
         return next_q_value - alpha * sqt_std, sqt_std
 
+    def critic_loss(self, obs, actions, rewards, next_obs, dones, alpha: float) -> tuple[torch.Tensor, ...]:
+        """The critics' MSE to the SQT target, summed over the critics: (loss, Q (2, B, 1), std[B]).
+        With --bf16 the networks' hidden layers run in bfloat16; target and loss stay float32."""
+        with torch.autocast(obs.device.type, torch.bfloat16, enabled=self.args.bf16):
+            next_q_value, sqt_std = self.target(rewards, next_obs, dones, alpha)
+            qs = self.qf(obs, actions)
+        return ((qs - next_q_value) ** 2).mean(dim=(1, 2)).sum(), qs, sqt_std
+
+    def actor_loss(self, obs, actions) -> torch.Tensor:
+        """-Q1(s, pi(s)); offline, TD3+BC's lambda * that plus behavior cloning."""
+        with torch.autocast(obs.device.type, torch.bfloat16, enabled=self.args.bf16):
+            pi = self.actor(obs)
+            q1_pi = self.qf(obs, pi, members=slice(0, 1))
+        if self.bc_alpha is None:
+            return -q1_pi.mean()
+        lmbda = self.bc_alpha / q1_pi.abs().mean().detach()  # TD3+BC: lambda = bc_alpha / mean|Q|
+        return -lmbda * q1_pi.mean() + F.mse_loss(pi, actions)
+
     def update(self, batch: tuple[torch.Tensor, ...], alpha: float) -> dict[str, torch.Tensor]:
         """One critic step, and every `policy_frequency` steps one actor step and the Polyak
         updates. Returns detached metrics (tensors: no GPU sync here)."""
         obs, actions, rewards, next_obs, dones = batch
         self.num_updates += 1
-        next_q_value, sqt_std = self.target(rewards, next_obs, dones, alpha)
-        qs = self.qf(obs, actions)
-        qf_loss = ((qs - next_q_value) ** 2).mean(dim=(1, 2)).sum()  # MSE summed over the critics
+        if self.args.cuda_graphs:
+            torch.compiler.cudagraph_mark_step_begin()  # the previous step's graph outputs are consumed
+        qf_loss, qs, sqt_std = self.critic_loss(obs, actions, rewards, next_obs, dones, alpha)
         self.q_optimizer.zero_grad()
         qf_loss.backward()
         self.q_optimizer.step()
@@ -320,20 +366,15 @@ class TD3:
         if self.num_updates % self.args.policy_frequency == 0:
             # The actor's gradient needs no critic weight gradients: freezing the critic skips them.
             self.qf.requires_grad_(False)
-            pi = self.actor(obs)
-            q1_pi = self.qf(obs, pi, members=slice(0, 1))
-            if self.bc_alpha is None:
-                actor_loss = -q1_pi.mean()
-            else:  # TD3+BC: lambda = bc_alpha / mean|Q| (detached), plus behavior cloning
-                lmbda = self.bc_alpha / q1_pi.abs().mean().detach()
-                actor_loss = -lmbda * q1_pi.mean() + F.mse_loss(pi, actions)
+            actor_loss = self.actor_loss(obs, actions)
             self.actor_optimizer.zero_grad()
             actor_loss.backward()
             self.actor_optimizer.step()
             self.qf.requires_grad_(True)
-            polyak_update(self.actor_target, self.actor, self.args.tau)
-            polyak_update(self.qf_target, self.qf, self.args.tau)
+            polyak_update(self.target_params, self.actor_params + self.qf_params, self.args.tau)
             metrics["losses/actor_loss"] = actor_loss.detach()
+        if self.args.cuda_graphs:  # a graph's outputs are overwritten by its next replay
+            metrics = {key: value.clone() for key, value in metrics.items()}
         return metrics
 
     def state_dict(self) -> dict:
@@ -349,9 +390,9 @@ class TD3:
 
 
 @torch.no_grad()
-def polyak_update(target: nn.Module, source: nn.Module, tau: float) -> None:
-    for target_param, param in zip(target.parameters(), source.parameters(), strict=True):
-        target_param.lerp_(param, tau)
+def polyak_update(target_params: list[torch.Tensor], params: list[torch.Tensor], tau: float) -> None:
+    """target <- target + tau * (param - target), for all parameters in one call."""
+    torch._foreach_lerp_(target_params, params, tau)
 
 
 def load_actor(path: str | Path) -> Actor:

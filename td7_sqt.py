@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import copy
 import math
-import os
-import shutil
 import signal
 import sys
 import time
@@ -55,7 +53,11 @@ class Args:
     torch_threads: int = 1
     """torch CPU threads; 1 is fastest when several runs share a machine"""
     compile: bool = False
-    """torch.compile the encoder, critic and actor losses: faster updates after ~10-30 s of compiling"""
+    """torch.compile the encoder, critic and actor losses: the same computation, after ~10-30 s of compiling"""
+    bf16: bool = False
+    """bfloat16 matmuls in the updates (autocast; float32 weights, output layers, targets, losses): other numerics"""
+    cuda_graphs: bool = False
+    """with --compile on CUDA, replay the compiled losses as CUDA graphs (reduce-overhead; untested, no GPU here)"""
     track: bool = False
     """if toggled, the run is tracked with Weights and Biases"""
     wandb_project_name: str = "sqt"
@@ -163,10 +165,7 @@ def check_args(args: Args) -> None:
         raise common.ConfigError("--offline needs --dataset (a D4RL HDF5 file or a Minari dataset)")
     if args.dataset is not None and not args.offline:
         raise common.ConfigError("--dataset is only used with --offline")
-    if args.compile and not (args.cuda and torch.cuda.is_available()):
-        cxx = os.environ.get("CXX", "clang++" if sys.platform == "darwin" else "g++")  # what inductor calls
-        if shutil.which(cxx) is None:
-            raise common.ConfigError(f"--compile on the CPU needs a C++ compiler: {cxx} not found (or set CXX)")
+    common.check_speed_flags(args.compile, args.bf16, args.cuda_graphs, args.cuda)
     if args.capture_video:
         try:
             import moviepy  # noqa: F401
@@ -177,6 +176,15 @@ def check_args(args: Args) -> None:
 # ---------------------------------------------------------------------------------------------
 # Networks (TD7 paper, Appendix: SALE encoders, critic and actor)
 # ---------------------------------------------------------------------------------------------
+def float32_layer(layer: nn.Module, x: torch.Tensor, *args) -> torch.Tensor:
+    """`layer(x, *args)`, in float32 also inside --bf16's autocast: the output layers (Q values,
+    actions) are a sliver of the FLOPs and need more than bfloat16's 8 significant bits."""
+    if not torch.is_autocast_enabled(x.device.type):
+        return layer(x, *args)
+    with torch.autocast(x.device.type, enabled=False):
+        return layer(x.float(), *args)
+
+
 def avg_l1_norm(x: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
     """TD7's AvgL1Norm: x divided by the mean of |x| over its last dimension (floored at eps)."""
     return x / x.abs().mean(-1, keepdim=True).clamp(min=eps)
@@ -251,7 +259,7 @@ class Actor(nn.Module):
 
     def forward(self, obs: torch.Tensor, zs: torch.Tensor) -> torch.Tensor:
         x = F.relu(self.l1(avg_l1_norm(self.l0(obs)), zs))
-        return torch.tanh(self.l3(F.relu(self.l2(x))))
+        return torch.tanh(float32_layer(self.l3, F.relu(self.l2(x))))
 
 
 class Critic(nn.Module):
@@ -267,7 +275,7 @@ class Critic(nn.Module):
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor, zsa: torch.Tensor, zs: torch.Tensor) -> torch.Tensor:
         x = F.elu(self.q1(avg_l1_norm(self.q0(obs, act)), zsa, zs))
-        return self.q3(F.elu(self.q2(x)))
+        return float32_layer(self.q3, F.elu(self.q2(x)))
 
 
 class Policy(nn.Module):
@@ -495,7 +503,6 @@ class TD7:
         self.encoder_optimizer = torch.optim.Adam(self.encoder.parameters(), lr=lr, fused=True)
         self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=lr, fused=True)
         self.q_optimizer = torch.optim.Adam(self.qf.parameters(), lr=lr, fused=True)
-        self.actor_params = list(self.actor.parameters())
         self.training_steps = 0
         # Value clipping: [value_min, value_max] in use, starting at [0, 0], refreshed every
         # target_update_rate steps from the running min/max of all targets computed so far.
@@ -508,9 +515,10 @@ class TD7:
             # Fuses the elementwise passes around the matmuls (ELU, AvgL1Norm, the losses), forward
             # and backward; fallback_random keeps eager mode's stream of policy-noise draws.
             torch._inductor.config.fallback_random = True
-            self.encoder_loss = torch.compile(self.encoder_loss)
-            self.critic_loss = torch.compile(self.critic_loss)
-            self.actor_loss = torch.compile(self.actor_loss)
+            mode = "reduce-overhead" if args.cuda_graphs else None
+            self.encoder_loss = torch.compile(self.encoder_loss, mode=mode)
+            self.critic_loss = torch.compile(self.critic_loss, mode=mode)
+            self.actor_loss = torch.compile(self.actor_loss, mode=mode)
 
     @torch.no_grad()
     def target(self, rewards, next_obs, dones, alpha: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -528,27 +536,32 @@ class TD7:
         return next_q_value - alpha * sqt_std, sqt_std
 
     def encoder_loss(self, obs, actions, next_obs) -> torch.Tensor:
-        """SALE's loss: g(f(s), a) regresses onto f(s') of the current encoder."""
-        with torch.no_grad():
-            next_zs = self.encoder.zs(next_obs)
-        return F.mse_loss(self.encoder.zsa(self.encoder.zs(obs), actions), next_zs)
+        """SALE's loss: g(f(s), a) regresses onto f(s') of the current encoder. With --bf16 the
+        networks run in bfloat16 (output layers aside, see float32_layer); losses stay float32."""
+        with torch.autocast(obs.device.type, torch.bfloat16, enabled=self.args.bf16):
+            with torch.no_grad():
+                next_zs = self.encoder.zs(next_obs)
+            zsa = self.encoder.zsa(self.encoder.zs(obs), actions)
+        return F.mse_loss(zsa.float(), next_zs.float())
 
     def critic_loss(self, obs, actions, rewards, next_obs, dones, alpha: float) -> tuple[torch.Tensor, ...]:
         """LAP Huber loss on the SQT target, with what the rest of the step reuses:
         (loss, Q (2, B, 1), |td|, target, std[B], fixed zs, fixed encoder's zs term of g)."""
-        next_q_value, sqt_std = self.target(rewards, next_obs, dones, alpha)
-        with torch.no_grad():
-            fixed_zs = self.fixed_encoder.zs(obs)
-            zs_term = self.fixed_encoder.zsa1(fixed_zs)
-            fixed_zsa = self.fixed_encoder.zsa(fixed_zs, actions, zs_term)
-        qs = self.qf(obs, actions, fixed_zsa, fixed_zs)
+        with torch.autocast(obs.device.type, torch.bfloat16, enabled=self.args.bf16):
+            next_q_value, sqt_std = self.target(rewards, next_obs, dones, alpha)
+            with torch.no_grad():
+                fixed_zs = self.fixed_encoder.zs(obs)
+                zs_term = self.fixed_encoder.zsa1(fixed_zs)
+                fixed_zsa = self.fixed_encoder.zsa(fixed_zs, actions, zs_term)
+            qs = self.qf(obs, actions, fixed_zsa, fixed_zs)
         td = (qs - next_q_value).abs()
         return lap_huber(td, self.args.min_priority), qs, td, next_q_value, sqt_std, fixed_zs, zs_term
 
     def actor_loss(self, obs, actions, fixed_zs, zs_term) -> torch.Tensor:
         """-Q(s, pi(s)), the mean of both heads (not Q1 as in TD3); offline plus TD7's BC term."""
-        pi = self.actor(obs, fixed_zs)
-        q_pi = self.qf(obs, pi, self.fixed_encoder.zsa(fixed_zs, pi, zs_term), fixed_zs)
+        with torch.autocast(obs.device.type, torch.bfloat16, enabled=self.args.bf16):
+            pi = self.actor(obs, fixed_zs)
+            q_pi = self.qf(obs, pi, self.fixed_encoder.zsa(fixed_zs, pi, zs_term), fixed_zs)
         actor_loss = -q_pi.mean()
         if self.bc_lambda is not None:  # offline TD7: lambda * mean|Q| (detached) * BC
             actor_loss = actor_loss + self.bc_lambda * q_pi.abs().mean().detach() * F.mse_loss(pi, actions)
@@ -560,6 +573,8 @@ class TD7:
         args = self.args
         obs, actions, rewards, next_obs, dones, idx = batch
         self.training_steps += 1
+        if args.cuda_graphs:
+            torch.compiler.cudagraph_mark_step_begin()  # the previous step's graph outputs are consumed
 
         encoder_loss = self.encoder_loss(obs, actions, next_obs)
         self.encoder_optimizer.zero_grad()
@@ -587,12 +602,14 @@ class TD7:
         }
 
         if self.training_steps % args.policy_frequency == 0:
+            # Gradients for the actor only: freezing the critic skips its weight gradients (the
+            # fixed encoder is frozen for good).
+            self.qf.requires_grad_(False)
             actor_loss = self.actor_loss(obs, actions, fixed_zs, zs_term)
-            # Gradients for the actor only: the critic's and fixed encoder's would be discarded.
-            grads = torch.autograd.grad(actor_loss, self.actor_params)
-            for param, grad in zip(self.actor_params, grads, strict=True):
-                param.grad = grad
+            self.actor_optimizer.zero_grad()
+            actor_loss.backward()
             self.actor_optimizer.step()
+            self.qf.requires_grad_(True)
             metrics["losses/actor_loss"] = actor_loss.detach()
 
         if self.training_steps % args.target_update_rate == 0:
@@ -604,6 +621,8 @@ class TD7:
             hard_update(self.fixed_encoder, self.encoder)
             self.rb.reset_max_priority()
             self.value_min, self.value_max = self.running_min, self.running_max
+        if args.cuda_graphs:  # a graph's outputs are overwritten by its next replay
+            metrics = {key: value.clone() for key, value in metrics.items()}
         return metrics
 
     def save_checkpoint(self) -> None:

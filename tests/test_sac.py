@@ -262,6 +262,27 @@ def test_redq_target_uses_the_sampled_subset():
     torch.testing.assert_close(y.double(), hand_y, rtol=1e-5, atol=1e-5)
 
 
+def test_redq_target_without_std_evaluates_only_the_subset():
+    """While alpha is 0 the updates that keep no metrics run only the subset's target critics:
+    the same target, bit for bit (each member's matmul is its own), and no std[B]."""
+    agent = make_agent(redq_sqt, num_q=5, num_min=2)
+    _, _, rewards, next_obs, dones = make_batch()
+    subset = torch.tensor([4, 1])
+    results = []
+    for need_std in (True, False):
+        torch.manual_seed(7)
+        results.append(agent.target(rewards, next_obs, dones, 0.0, subset, need_std=need_std))
+    (full, std), (lean, no_std) = results
+    assert torch.equal(lean, full)
+    assert std is not None and no_std is None
+    calls = []
+    hook = agent.qf_target.layers[1].register_forward_hook(lambda mod, inp, out: calls.append(out.shape[0]))
+    agent.target(rewards, next_obs, dones, 0.0, subset, need_std=False)
+    agent.target(rewards, next_obs, dones, 0.3, subset, need_std=False)  # SQT on: all N, whatever asked
+    hook.remove()
+    assert calls == [2, 5]
+
+
 def test_redq_sample_subset_draws_distinct_uniform_indices():
     agent = make_agent(redq_sqt, num_q=10, num_min=2)
     torch.manual_seed(0)

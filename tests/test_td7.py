@@ -333,33 +333,3 @@ def test_online_run_without_checkpoints(in_tmp, capsys):
 # --- bad input only TD7 takes ----------------------------------------------------------------
 def test_bad_target_update_rate(in_tmp, capsys):
     assert_cli_error(td7_sqt.main, ["--target-update-rate", "0"], capsys, "--target-update-rate must be >= 1, got 0")
-
-
-def test_compile_needs_a_cpu_compiler(in_tmp, capsys, monkeypatch):
-    monkeypatch.setattr(td7_sqt.shutil, "which", lambda name: None)
-    monkeypatch.delenv("CXX", raising=False)
-    assert_cli_error(td7_sqt.main, ["--compile", "--no-cuda"], capsys, "--compile on the CPU needs a C++ compiler")
-
-
-# --- --compile -------------------------------------------------------------------------------
-def test_compiled_update_matches_eager():
-    """--compile changes how the update runs, not what it computes: the same parameters, targets,
-    clip bounds and priorities as eager mode up to float rounding, through a 250-step boundary
-    and a change of alpha (the one recompilation), with the same policy-noise draws."""
-    agents, metrics = [], []
-    for compile_ in (False, True):
-        rb = random_buffer()
-        agent = tiny_agent(rb, compile=compile_)
-        torch.manual_seed(1)
-        for step in range(260):
-            m = agent.update(rb.sample(16), 0.0 if step < 100 else 0.5)
-        agents.append((agent, rb))
-        metrics.append({k: v.item() for k, v in m.items()})
-    (eager, eager_rb), (compiled, compiled_rb) = agents
-    assert metrics[1] == pytest.approx(metrics[0], rel=1e-4, abs=1e-5)
-    assert metrics[0]["losses/sqt_penalty"] > 0
-    for name in ("encoder", "fixed_encoder", "fixed_encoder_target", "actor", "actor_target", "qf", "qf_target"):
-        for (key, a), b in zip(getattr(eager, name).state_dict().items(),
-                               getattr(compiled, name).state_dict().values(), strict=True):  # fmt: skip
-            assert torch.allclose(a, b, rtol=1e-4, atol=1e-5), (name, key)
-    assert torch.allclose(eager_rb.priority, compiled_rb.priority, rtol=1e-4)

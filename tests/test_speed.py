@@ -1,0 +1,192 @@
+"""The speed flags change how an update runs, not what it computes: --compile (and the CUDA-graph
+path of --cuda-graphs, as far as a CPU runs it) gives eager mode's parameters up to float
+rounding, flushing denormal floats to zero changes no parameter, and --bf16 (which does change
+numerics, on purpose) keeps weights, output layers, targets and losses in float32. Checked on all
+four scripts with tiny networks; no timing here (that is benchmarks/)."""
+
+from __future__ import annotations
+
+import copy
+import importlib
+
+import numpy as np
+import pytest
+import torch
+from conftest import assert_cli_error
+
+import common
+
+OBS_DIM, ACT_DIM = 5, 2
+# Small sizes per script, and the agent's networks and buffers to compare.
+TINY = {
+    "td3_sqt": dict(batch_size=16),
+    "td7_sqt": dict(hidden_dim=16, zs_dim=8, batch_size=16),
+    "maxmin_sqt": dict(batch_size=16, utd_ratio=2),
+    "redq_sqt": dict(batch_size=16, num_q=4, utd_ratio=2),
+}
+NETWORKS = {
+    "td3_sqt": ("actor", "actor_target", "qf", "qf_target"),
+    "td7_sqt": ("encoder", "fixed_encoder", "fixed_encoder_target", "actor", "actor_target", "qf", "qf_target"),
+    "maxmin_sqt": ("actor", "qf", "qf_target"),
+    "redq_sqt": ("actor", "qf", "qf_target"),
+}
+
+
+@pytest.fixture(params=list(TINY), scope="module")
+def algo(request):
+    return importlib.import_module(request.param)
+
+
+def make_agent(algo, **overrides):
+    """The script's agent at TINY sizes, seeded, with a buffer of 300 random transitions."""
+    name = algo.__name__
+    args = algo.Args(**{**TINY[name], **overrides})
+    device = torch.device("cpu")
+    rng = np.random.default_rng(0)
+    rb = (algo.LAPBuffer if name == "td7_sqt" else algo.ReplayBuffer)(OBS_DIM, ACT_DIM, 300, device)
+    for _ in range(300):
+        rb.add(rng.normal(size=OBS_DIM), rng.uniform(-1, 1, ACT_DIM), rng.normal(), rng.normal(size=OBS_DIM),
+               rng.random() < 0.1)  # fmt: skip
+    torch.manual_seed(0)
+    low, high = -np.ones(ACT_DIM), np.ones(ACT_DIM)
+    if name == "td7_sqt":
+        agent = algo.TD7(OBS_DIM, ACT_DIM, low, high, rb, args, device)
+    elif name == "td3_sqt":
+        agent = algo.TD3(OBS_DIM, ACT_DIM, low, high, args, device)
+    else:
+        agent = getattr(algo, algo.ALGORITHM)(OBS_DIM, ACT_DIM, low, high, args, device, -1.0)
+    return agent, rb
+
+
+def train(agent, rb, updates: int, switch_at: int = 100) -> dict[str, float]:
+    """`updates` updates from a fixed seed, alpha 0 and then 0.5 (SQT on: the one recompilation
+    where compiled). Returns the last update's metrics."""
+    torch.manual_seed(1)
+    rows = agent.args.batch_size * getattr(agent.args, "utd_ratio", 1)
+    for step in range(updates):
+        metrics = agent.update(rb.sample(rows), 0.0 if step < switch_at else 0.5)
+    return {key: value.item() for key, value in metrics.items()}
+
+
+def assert_same_networks(algo, a, b, rtol: float, atol: float) -> None:
+    for name in NETWORKS[algo.__name__]:
+        for (key, x), y in zip(getattr(a, name).state_dict().items(), getattr(b, name).state_dict().values(),
+                               strict=True):  # fmt: skip
+            assert torch.allclose(x, y, rtol=rtol, atol=atol), (name, key, (x - y).abs().max())
+
+
+# --- --compile -------------------------------------------------------------------------------
+def sync(dst, src) -> None:
+    """Give `dst` everything of `src` an update reads: networks, Adam states, tensors (clip bounds,
+    ent_coef), counters, and TD7's LAP priorities."""
+    for key, value in vars(src).items():
+        if isinstance(value, torch.nn.Module):
+            getattr(dst, key).load_state_dict(value.state_dict())
+        elif isinstance(value, torch.optim.Optimizer):  # a copy: load_state_dict would share the moments
+            getattr(dst, key).load_state_dict(copy.deepcopy(value.state_dict()))
+        elif isinstance(value, torch.Tensor) and value.requires_grad:  # a leaf its optimizer holds
+            with torch.no_grad():
+                getattr(dst, key).copy_(value)
+        elif isinstance(value, torch.Tensor):
+            setattr(dst, key, value.clone())
+        elif isinstance(value, int):
+            setattr(dst, key, value)
+    if hasattr(src, "rb"):
+        for d, s in zip(dst.rb.tree.levels, src.rb.tree.levels, strict=True):
+            d.copy_(s)
+        dst.rb.max_priority = src.rb.max_priority.clone()
+
+
+def test_compiled_update_matches_eager(algo):
+    """Each of 260 updates (TD7: through a 250-step copy; all: a change of alpha, the one
+    recompilation) computes what eager mode computes from the same state, with eager mode's
+    random draws (policy noise, SAC's actions, REDQ's subsets: fallback_random): the same
+    parameters and metrics up to float rounding. The compiled agent is given eager's state after
+    each update, as Adam would otherwise grow float rounding in near-zero gradients into
+    lr-sized steps over a few hundred updates."""
+    (eager, rb), (compiled, _) = make_agent(algo), make_agent(algo, compile=True)
+    rows = eager.args.batch_size * getattr(eager.args, "utd_ratio", 1)
+    torch.manual_seed(1)
+    for step in range(260):
+        alpha = 0.0 if step < 100 else 0.5
+        batch, rng = rb.sample(rows), torch.get_rng_state()
+        expected = {key: value.item() for key, value in eager.update(batch, alpha).items()}
+        torch.set_rng_state(rng)
+        got = {key: value.item() for key, value in compiled.update(batch, alpha).items()}
+        assert got == pytest.approx(expected, rel=1e-5, abs=1e-6), step
+        assert_same_networks(algo, eager, compiled, rtol=1e-5, atol=1e-6)
+        if algo.__name__ == "td7_sqt":
+            assert torch.allclose(eager.rb.priority, compiled.rb.priority, rtol=1e-5), step
+        sync(compiled, eager)
+    assert expected["losses/sqt_penalty"] > 0
+
+
+def test_cuda_graph_path_matches_eager_on_the_cpu():
+    """--cuda-graphs' code path (torch.compile's reduce-overhead mode, step marks, metrics copied
+    out of the graph's memory) as far as a CPU runs it: the graphs themselves are GPU-only, so
+    inductor skips them here and the rest must still compute what eager mode does."""
+    td3 = importlib.import_module("td3_sqt")
+    (eager, eager_rb), (graphs, graphs_rb) = make_agent(td3), make_agent(td3, compile=True, cuda_graphs=True)
+    expected, got = train(eager, eager_rb, 120), train(graphs, graphs_rb, 120)
+    assert got == pytest.approx(expected, rel=1e-4, abs=1e-5)
+    assert_same_networks(td3, eager, graphs, rtol=1e-4, atol=1e-5)
+
+
+def test_speed_flags_need_what_they_use(algo, in_tmp, capsys, monkeypatch):
+    assert_cli_error(algo.main, ["--cuda-graphs", "--no-cuda"], capsys, "--cuda-graphs needs --compile and a CUDA")
+    monkeypatch.setattr(common.shutil, "which", lambda name: None)
+    monkeypatch.delenv("CXX", raising=False)
+    assert_cli_error(algo.main, ["--compile", "--no-cuda"], capsys, "--compile on the CPU needs a C++ compiler")
+
+
+# --- denormal floats -------------------------------------------------------------------------
+SMALLEST_DENORMAL = torch.tensor(1, dtype=torch.int32).view(torch.float32)  # 1.4e-45, a 0-dim tensor
+
+
+def test_seed_everything_flushes_denormals():
+    try:
+        common.seed_everything(1)
+        assert (SMALLEST_DENORMAL * 2).item() == 0.0  # flushed
+        torch.set_flush_denormal(False)
+        assert (SMALLEST_DENORMAL * 2).item() > 0.0  # gradual underflow, the IEEE default
+    finally:
+        torch.set_flush_denormal(True)
+
+
+def test_flushing_denormals_changes_no_parameter(algo):
+    """Adam's first moment of a weight behind a dead ReLU decays through the denormal range (what
+    slowed TD7 in long runs); flushed to zero, it moves the weight by less than lr * 1e-38 / eps
+    = 4e-34, far below a float32 weight's resolution. Here every first moment starts denormal:
+    the parameters after 30 updates are bit for bit those of gradual underflow."""
+    results = []
+    try:
+        for flush in (False, True):
+            torch.set_flush_denormal(flush)
+            agent, rb = make_agent(algo)
+            train(agent, rb, 2, switch_at=0)  # creates Adam's moments
+            moments = [s["exp_avg"] for opt in vars(agent).values() if isinstance(opt, torch.optim.Adam)
+                       for s in opt.state.values()]  # fmt: skip
+            for m in moments:
+                m.copy_(torch.where(torch.rand_like(m) < 0.5, SMALLEST_DENORMAL * 1000, m))
+            train(agent, rb, 30, switch_at=0)
+            results.append(agent)
+    finally:
+        torch.set_flush_denormal(True)
+    assert_same_networks(algo, results[0], results[1], rtol=0.0, atol=0.0)
+
+
+# --- --bf16 ----------------------------------------------------------------------------------
+def test_bf16_keeps_float32_where_it_matters(algo):
+    """bfloat16 matmuls in the hidden layers (the loss moves: numerics change, on purpose), while
+    weights, Adam states, output layers, targets and losses stay float32, close to float32's."""
+    (fp32, rb32), (bf16, rb16) = make_agent(algo), make_agent(algo, bf16=True)
+    m32, m16 = train(fp32, rb32, 20, switch_at=10), train(bf16, rb16, 20, switch_at=10)
+    assert m16["losses/qf_loss"] != m32["losses/qf_loss"]
+    assert m16["losses/qf_loss"] == pytest.approx(m32["losses/qf_loss"], rel=0.1)
+    for name in NETWORKS[algo.__name__]:
+        assert all(p.dtype == torch.float32 for p in getattr(bf16, name).state_dict().values()), name
+    for opt in (v for v in vars(bf16).values() if isinstance(v, torch.optim.Adam)):
+        assert all(s["exp_avg"].dtype == torch.float32 for s in opt.state.values())
+    obs, actions, rewards, next_obs, dones = rb16.sample(16)[:5]
+    outputs = bf16.critic_loss(obs, actions, rewards, next_obs, dones, 0.5)
+    assert all(t.dtype == torch.float32 for t in outputs[:3])  # loss, Q values, then target or std[B]
