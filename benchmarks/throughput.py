@@ -58,9 +58,9 @@ ALGOS = list(BLOCK_STEPS)
 class Config:
     algos: list[str] = field(default_factory=lambda: list(ALGOS))
     """which scripts to time: td3, td7, maxmin, redq"""
-    variants: list[str] = field(default_factory=lambda: ["eager", "alpha0", "compile", "bf16"])
+    variants: list[str] = field(default_factory=lambda: ["eager", "alpha0", "compile", "bf16", "bf16_compile"])
     """script variants timed beside the reference: eager (the default), alpha0 (--alpha 0), compile
-    (--compile), bf16 (--bf16 --compile); those a script lacks are skipped"""
+    (--compile), bf16 (--bf16), bf16_compile (--bf16 --compile); those a script lacks are skipped"""
     starts: list[str] = field(default_factory=lambda: ["fresh", "state"])
     """fresh (a new agent) and/or state (runs/bench_state/<algo>/state_final.pt)"""
     pairs: int = 5
@@ -94,10 +94,11 @@ class Runner:
     and trains n steps and returns the CPU seconds they took (time.process_time: with one thread the
     same as wall time on an idle core; on a shared one it leaves out the time others held it)."""
 
-    def __init__(self, env_id: str, act, train_step, seed: int):
+    def __init__(self, env_id: str, act, train_step, seed: int, flush_denormal: bool):
         self.env = common.make_env(env_id)
         self.obs, _ = self.env.reset(seed=seed)
         self.act, self.train_step = act, train_step
+        self.flush_denormal = flush_denormal  # the scripts flush (common.seed_everything), the authors' code does not
 
     def one_step(self) -> None:
         action = self.act(self.obs)
@@ -108,6 +109,7 @@ class Runner:
             self.obs, _ = self.env.reset()
 
     def block(self, n: int) -> float:
+        torch.set_flush_denormal(self.flush_denormal)
         t0 = time.process_time()
         for _ in range(n):
             self.one_step()
@@ -156,7 +158,7 @@ def script_runner(algo: str, module, agent, rb, args, env_id: str, seed: int) ->
             rb.add(obs, action, reward, next_obs, terminated)
             agent.update(rb.sample(args.batch_size * args.utd_ratio), alpha)
 
-    return Runner(env_id, act, train_step, seed)
+    return Runner(env_id, act, train_step, seed, flush_denormal=True)
 
 
 def reference_for(algo: str, agent, rb, args, obs_dim: int, act_dim: int, capacity: int):
@@ -211,14 +213,14 @@ VARIANT_ARGS = {
     "eager": {"alpha": 0.01},
     "alpha0": {"alpha": 0.0},
     "compile": {"alpha": 0.01, "compile": True},
-    "bf16": {"alpha": 0.01, "compile": True, "bf16": True},
+    "bf16": {"alpha": 0.01, "bf16": True},
+    "bf16_compile": {"alpha": 0.01, "bf16": True, "compile": True},
 }
 
 
 def flops_per_step(runner: Runner, steps: int) -> float:
     with FlopCounterMode(display=False) as counter:
-        for _ in range(steps):
-            runner.one_step()
+        runner.block(steps)
     return counter.get_total_flops() / steps
 
 
@@ -236,7 +238,7 @@ def time_algo(algo: str, start: str, cfg: Config) -> list[str]:
         if variant == "eager":
             ref = reference_for(algo, agent, rb, args, rb.obs.shape[1], rb.actions.shape[1],
                                 rb.capacity + 200_000)  # fmt: skip
-            runners["reference"] = Runner(cfg.env_id, ref.act, ref.step, seed=1)
+            runners["reference"] = Runner(cfg.env_id, ref.act, ref.step, seed=1, flush_denormal=False)
             # FLOPs of one step (TD3/TD7: two, for the actor step every second update), on a copy
             counted = script_runner(algo, module, copy.deepcopy(agent), copy.deepcopy(rb), args, cfg.env_id, 1)
             flops = flops_per_step(counted, 1 if algo in ("maxmin", "redq") else 2)
@@ -244,7 +246,7 @@ def time_algo(algo: str, start: str, cfg: Config) -> list[str]:
     order = ["eager", "reference", *[v for v in runners if v not in ("eager", "reference")]]
     for name in order:  # warm-up (and compilation), not timed
         t0 = time.perf_counter()
-        runners[name].block(max(2, n // 4) if name not in ("compile", "bf16") else max(4, n // 2))
+        runners[name].block(max(2, n // 4) if "compile" not in name else max(4, n // 2))
         print(f"  {algo}/{start} {name}: warm-up {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
     rates: dict[str, list[float]] = {name: [] for name in order}
     gflops = [sgemm_gflops()]

@@ -1,0 +1,87 @@
+"""Does --bf16 learn like float32? Short td3_sqt.py runs, the same seeds both ways, on Pendulum-v1
+and Hopper-v5: the return of the last evaluations and the Q bias (critic estimate minus the
+discounted return actually collected) at the end, per seed and on average.
+
+    nice -n 10 python benchmarks/bf16_parity.py                 # 3 seeds, ~1 hour on one core
+    python benchmarks/bf16_parity.py --envs Pendulum-v1 --seeds 1 2
+
+SQT is on from early in the run (t_switch below), so the penalty's std is computed under bf16 too.
+Runs go to runs/bf16_parity/ (kept: evaluations.csv of each run); the table is printed at the end.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import shutil
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import tyro
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import td3_sqt  # noqa: E402
+
+# Per environment: steps, random steps first, evaluation interval, SQT's alpha and t_switch.
+SETTINGS = {
+    "Pendulum-v1": dict(total_timesteps=15_000, learning_starts=1_000, eval_freq=1_000, alpha=1.0, t_switch=2_000),
+    "Hopper-v5": dict(total_timesteps=60_000, learning_starts=5_000, eval_freq=5_000, alpha=0.01, t_switch=10_000),
+}
+
+
+@dataclass
+class Config:
+    envs: list[str] = field(default_factory=lambda: list(SETTINGS))
+    """environments (keys of SETTINGS)"""
+    seeds: list[int] = field(default_factory=lambda: [1, 2, 3])
+    """seeds, each run once in float32 and once with --bf16"""
+    compile: bool = False
+    """run both with --compile"""
+    out: Path = ROOT / "runs" / "bf16_parity"
+    """where the runs go"""
+
+
+def last_evaluations(run_dir: Path, n: int = 3) -> tuple[float, float]:
+    """(mean return of the last n evaluations, Q bias of the last one)."""
+    with open(run_dir / "evaluations.csv") as f:
+        rows = list(csv.DictReader(f))
+    returns = [float(r["return_mean"]) for r in rows[-n:]]
+    last = rows[-1]
+    return float(np.mean(returns)), float(last["q_estimate"]) - float(last["mc_return"])
+
+
+def main(cfg: Config) -> None:
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    results: dict[tuple[str, bool], list[tuple[int, float, float, float]]] = {}
+    for env_id in cfg.envs:
+        for seed in cfg.seeds:
+            for bf16 in (False, True):
+                run_dir = cfg.out / f"{env_id}__{'bf16' if bf16 else 'fp32'}__{seed}"
+                if not (run_dir / "done").exists():  # finished runs are reused: the script can resume a sweep
+                    shutil.rmtree(run_dir, ignore_errors=True)
+                    args = td3_sqt.Args(env_id=env_id, seed=seed, bf16=bf16, compile=cfg.compile, run_dir=str(run_dir),
+                                        **SETTINGS[env_id])  # fmt: skip
+                    out = td3_sqt.train(args)
+                    (run_dir / "done").write_text(f"{out['train_sps']}\n")
+                sps = float((run_dir / "done").read_text())
+                ret, bias = last_evaluations(run_dir)
+                results.setdefault((env_id, bf16), []).append((seed, ret, bias, sps))
+                print(f"{env_id} seed {seed} {'bf16' if bf16 else 'fp32'}: return (last 3 evals) {ret:.1f}, "
+                      f"q_bias {bias:.2f}, train {sps:.0f} steps/s", flush=True)  # fmt: skip
+    print(f"\nload: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    print("| environment (steps) | precision | return, last 3 evaluations, per seed | mean | q_bias at the end, "
+          "per seed | mean |")  # fmt: skip
+    print("|---|---|---|---|---|---|")
+    for (env_id, bf16), rows in results.items():
+        rets, biases = [r[1] for r in rows], [r[2] for r in rows]
+        print(f"| {env_id} ({SETTINGS[env_id]['total_timesteps']:,}) | {'bf16' if bf16 else 'fp32'} | "
+              f"{', '.join(f'{x:.0f}' for x in rets)} | {np.mean(rets):.0f} | "
+              f"{', '.join(f'{x:.1f}' for x in biases)} | {np.mean(biases):.1f} |")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Config))
