@@ -2,7 +2,7 @@
 and Hopper-v5: the return of the last evaluations and the Q bias (critic estimate minus the
 discounted return actually collected) at the end, per seed and on average.
 
-    nice -n 10 python benchmarks/bf16_parity.py                 # 3 seeds, ~1 hour on one core
+    nice -n 10 python benchmarks/bf16_parity.py                 # 3 seeds, ~40 minutes on one core
     python benchmarks/bf16_parity.py --envs Pendulum-v1 --seeds 1 2
 
 SQT is on from early in the run (t_switch below), so the penalty's std is computed under bf16 too.
@@ -29,7 +29,7 @@ import td3_sqt  # noqa: E402
 # Per environment: steps, random steps first, evaluation interval, SQT's alpha and t_switch.
 SETTINGS = {
     "Pendulum-v1": dict(total_timesteps=15_000, learning_starts=1_000, eval_freq=1_000, alpha=1.0, t_switch=2_000),
-    "Hopper-v5": dict(total_timesteps=60_000, learning_starts=5_000, eval_freq=5_000, alpha=0.01, t_switch=10_000),
+    "Hopper-v5": dict(total_timesteps=40_000, learning_starts=5_000, eval_freq=5_000, alpha=0.01, t_switch=10_000),
 }
 
 

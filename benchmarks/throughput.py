@@ -82,10 +82,10 @@ def sgemm_gflops(reps: int = 300) -> float:
     a, b = torch.randn(256, 256), torch.randn(256, 256)
     best = 0.0
     for _ in range(5):
-        t0 = time.perf_counter()
+        t0 = time.process_time()  # CPU time, as the blocks
         for _ in range(reps):
             torch.mm(a, b)
-        best = max(best, 2 * 256**3 * reps / (time.perf_counter() - t0) / 1e9)
+        best = max(best, 2 * 256**3 * reps / (time.process_time() - t0) / 1e9)
     return best
 
 
@@ -262,7 +262,9 @@ def time_algo(algo: str, start: str, cfg: Config) -> list[str]:
         ratio = r / ref_rates
         label = {"eager": f"{algo}_sqt.py", "reference": "reference"}.get(name, f"{algo}_sqt.py {name}")
         roof = "" if name == "reference" or flops is None else f"{100 * np.median(r) * flops / (peak * 1e9):.0f}%"
-        ratio_txt = "1" if name == "reference" else f"{np.median(ratio):.2f}x ({ratio.min():.2f}-{ratio.max():.2f})"
+        ratio_txt = f"{np.median(ratio):.2f}x ({ratio.min():.2f}-{ratio.max():.2f})"
+        if name in ("reference", "alpha0"):  # the reference runs SQT: alpha0 is compared in the overhead row
+            ratio_txt = "1" if name == "reference" else "(see SQT overhead)"
         rows.append(f"| {label} | {start} | {np.median(r):.1f} ({r.min():.1f}-{r.max():.1f}) | {ratio_txt} | {roof} |")
     if "alpha0" in rates:
         overhead = np.array(rates["alpha0"]) / np.array(rates["eager"]) - 1
