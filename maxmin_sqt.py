@@ -52,9 +52,9 @@ class Args:
     torch_threads: int = 1
     """torch CPU threads; 1 is fastest when several runs share a machine"""
     compile: bool = False
-    """torch.compile the critic and actor losses (forward and backward): the same computation, after ~30 s compiling"""
+    """torch.compile the critic and actor losses: the same computation; on a CPU not faster for MaxMin (docs)"""
     bf16: bool = False
-    """bfloat16 matmuls in the updates (autocast; float32 weights, output layers, targets, losses): other numerics"""
+    """bfloat16 matmuls in the updates (float32 weights, outputs, targets, losses): other numerics; 1.4x on AMX"""
     cuda_graphs: bool = False
     """with --compile on CUDA, replay the compiled losses as CUDA graphs (reduce-overhead; untested, no GPU here)"""
     track: bool = False
