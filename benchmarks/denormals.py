@@ -53,6 +53,7 @@ def main(cfg: Config) -> None:
     for name in names:
         _, slow, slow_rb, args = run_state.load_state(directory / name, **overrides)
         _, fast, fast_rb, _ = run_state.load_state(directory / name, **overrides)
+        updates = getattr(slow, "training_steps", getattr(slow, "num_updates", 0))  # at the snapshot
         # Gradients as the last update left them (the snapshot has none): one update each way first.
         torch.set_flush_denormal(False)
         slow.update(slow_rb.sample(args.batch_size * getattr(args, "utd_ratio", 1)), 0.01)
@@ -68,7 +69,6 @@ def main(cfg: Config) -> None:
                 times[flush].append((time.process_time() - t0) / cfg.block * 1e3)
         torch.set_flush_denormal(False)
         ratio = np.array(times[False]) / np.array(times[True])
-        updates = getattr(slow, "training_steps", getattr(slow, "num_updates", 0))
         print(f"| {name} | {updates} | " + " / ".join(f"{shares[k]:.2%}" for k in shares)
               + f" | {np.median(times[False]):.1f} | {np.median(times[True]):.1f} "
               f"| {np.median(ratio):.2f}x ({ratio.min():.2f}-{ratio.max():.2f}) |", flush=True)  # fmt: skip
