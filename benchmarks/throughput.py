@@ -16,7 +16,7 @@ its measured steps/s, over the single-thread sgemm rate of this core (256x256x25
 matmuls, measured in the same run before each script): the share of the time the work could take
 at the core's peak.
 
-    python benchmarks/throughput.py                          # the docs' table (about 25 minutes)
+    python benchmarks/throughput.py                          # docs/speed.md's tables (about an hour)
     python benchmarks/throughput.py --algos td3 --pairs 3 --starts fresh
     python benchmarks/throughput.py --algos td7 --variants eager compile
 
