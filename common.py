@@ -418,9 +418,7 @@ def _load_d4rl_hdf5(path: Path) -> OfflineDataset:
             if missing:
                 raise ConfigError(f"dataset {path}: missing required key(s) {missing}")
             if "next_observations" not in keys and "timeouts" not in keys:
-                raise ConfigError(
-                    f"dataset {path}: needs 'timeouts' (or 'next_observations') to find episode ends"
-                )
+                raise ConfigError(f"dataset {path}: needs 'timeouts' (or 'next_observations') to find episode ends")
             names = required + [k for k in ("timeouts", "next_observations") if k in keys]
             data = _checked({key: f[key][()] for key in names}, str(path))
     except OSError as err:
@@ -755,8 +753,11 @@ class ReplayableEpisode(gym.Wrapper):
         self.env.unwrapped.np_random.bit_generator.state = state["np_random"]
         self.action_space.np_random.bit_generator.state = state["action_space"]
         if not np.array_equal(self.obs, state["obs"].numpy()):
-            print("warning: replaying the episode in progress gave another observation (is the environment "
-                  "deterministic?); the run goes on from the replayed state, not bit for bit", file=sys.stderr)
+            print(
+                "warning: replaying the episode in progress gave another observation (is the environment "
+                "deterministic?); the run goes on from the replayed state, not bit for bit",
+                file=sys.stderr,
+            )
         return self.obs
 
 

@@ -467,9 +467,7 @@ def train(args: Args) -> dict:
         env_id, env_kwargs = args.env_id or "Hopper-v5", {}
         env_source = "command line" if args.env_id else "default"
         env = common.ReplayableEpisode(common.make_env(env_id))
-    eval_env = common.make_env(
-        env_id, **env_kwargs, **({"render_mode": "rgb_array"} if args.capture_video else {})
-    )
+    eval_env = common.make_env(env_id, **env_kwargs, **({"render_mode": "rgb_array"} if args.capture_video else {}))
     alpha, t_switch, sources = common.resolve_sqt(ALGORITHM, env_id, args.alpha, args.t_switch)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     low, high = env.action_space.low, env.action_space.high
@@ -540,9 +538,7 @@ def train(args: Args) -> dict:
         guard.check(step)  # no evaluation of a diverged state
         t0 = time.time()
         score_env_id = env_id if args.offline else None  # D4RL scores are for offline runs
-        ev = common.evaluate(
-            eval_env, policy, q_value, args.seed + 100, args.eval_episodes, args.gamma, score_env_id
-        )
+        ev = common.evaluate(eval_env, policy, q_value, args.seed + 100, args.eval_episodes, args.gamma, score_env_id)
         eval_time += time.time() - t0
         eval_log.write(step, ev, time.time() - start_time)
         evaluations.append({"step": step, **asdict(ev)})

@@ -130,6 +130,7 @@ def per_step_overhead(cfg: Config) -> None:
             e.reset(seed=0)
             for action in actions:  # 20 random steps: no Hopper episode ends sooner
                 e.step(action)
+
         return run
 
     def block(fn, calls=20) -> float:
@@ -144,11 +145,15 @@ def per_step_overhead(cfg: Config) -> None:
         for key, fn in pieces.items():
             best[key] = min(best[key], block(fn))
     per_step = {"env": best["env"] / 20, "wrapped": best["wrapped"] / 20}  # 20 steps (and a reset) a call
-    print(f"TD3 update {1e3 * best['update']:.2f} ms, guard.observe {1e6 * best['observe']:.1f} us "
-          f"({100 * best['observe'] / best['update']:.2f}% of the update)")
+    print(
+        f"TD3 update {1e3 * best['update']:.2f} ms, guard.observe {1e6 * best['observe']:.1f} us "
+        f"({100 * best['observe'] / best['update']:.2f}% of the update)"
+    )
     extra = per_step["wrapped"] - per_step["env"]
-    print(f"env.step {1e6 * per_step['env']:.1f} us, through ReplayableEpisode {1e6 * per_step['wrapped']:.1f} us "
-          f"(+{1e6 * extra:.1f} us a step, {100 * extra / best['update']:.2f}% of an update)")
+    print(
+        f"env.step {1e6 * per_step['env']:.1f} us, through ReplayableEpisode {1e6 * per_step['wrapped']:.1f} us "
+        f"(+{1e6 * extra:.1f} us a step, {100 * extra / best['update']:.2f}% of an update)"
+    )
 
 
 def main(cfg: Config) -> None:
@@ -156,8 +161,10 @@ def main(cfg: Config) -> None:
     env = gym.make(cfg.env_id)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     env.close()
-    print(f"{cfg.env_id}: obs {obs_dim}, act {act_dim}, {cfg.transitions:,} transitions "
-          f"({cfg.transitions * (2 * obs_dim + act_dim + 2) * 4 / 1e6:.0f} MB of buffer)")
+    print(
+        f"{cfg.env_id}: obs {obs_dim}, act {act_dim}, {cfg.transitions:,} transitions "
+        f"({cfg.transitions * (2 * obs_dim + act_dim + 2) * 4 / 1e6:.0f} MB of buffer)"
+    )
     with tempfile.TemporaryDirectory(dir=cfg.folder) as folder:
         for name in cfg.algos:
             checkpoint_cost(name, obs_dim, act_dim, cfg, Path(folder))

@@ -48,8 +48,9 @@ class LoopCritic(nn.Module):
     def __init__(self, obs_dim: int, act_dim: int, num_q: int):
         super().__init__()
         self.members = nn.ModuleList(
-            nn.Sequential(nn.Linear(obs_dim + act_dim, 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU(),
-                          nn.Linear(256, 1))  # fmt: skip
+            nn.Sequential(
+                nn.Linear(obs_dim + act_dim, 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU(), nn.Linear(256, 1)
+            )  # fmt: skip
             for _ in range(num_q)
         )
 

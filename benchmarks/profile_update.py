@@ -122,8 +122,10 @@ def main(cfg: Config) -> None:
     mm = split["matmul kernels"]
     if mm:
         floor = flops / peak / 1e6
-        print(f"matmul kernels at {flops / mm / 1e6:.0f} GFLOP/s; this core's sgemm (256^3, hot): {peak:.0f} GFLOP/s; "
-              f"all FLOPs at that rate: {floor:.2f} ms = {100 * floor / total:.0f}% of the step")
+        print(
+            f"matmul kernels at {flops / mm / 1e6:.0f} GFLOP/s; this core's sgemm (256^3, hot): {peak:.0f} GFLOP/s; "
+            f"all FLOPs at that rate: {floor:.2f} ms = {100 * floor / total:.0f}% of the step"
+        )
 
 
 if __name__ == "__main__":

@@ -203,8 +203,13 @@ def main(cfg: Config) -> None:
             self._block_cpu += time.process_time() - c0
             self._calls += 1
             if self._calls % 1000 == 0:  # per-update times in ms: the block's seconds over its 1,000 updates
-                row = [self._calls, round(time.perf_counter() - t_start, 1), round(time.process_time(), 1),
-                       round(self._block_time, 3), round(self._block_cpu, 3)]
+                row = [
+                    self._calls,
+                    round(time.perf_counter() - t_start, 1),
+                    round(time.process_time(), 1),
+                    round(self._block_time, 3),
+                    round(self._block_cpu, 3),
+                ]
                 if self._calls % cfg.snapshot_every == 0:
                     groups = float_groups(self)
                     row += [f"{denormal_share(groups[k]):.3e}" for k in groups]

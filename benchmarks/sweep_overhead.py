@@ -79,7 +79,7 @@ def main(cfg: Config) -> None:
     loops, sweeps, phases = [], [], []
     with tempfile.TemporaryDirectory() as scratch:
         for r in range(cfg.rounds):
-            for which in (("loop", "sweep") if r % 2 == 0 else ("sweep", "loop")):
+            for which in ("loop", "sweep") if r % 2 == 0 else ("sweep", "loop"):
                 if which == "loop":
                     loops.append(shell_loop(cfg, Path(scratch) / f"loop{r}"))
                 else:

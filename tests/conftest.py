@@ -112,9 +112,7 @@ def minari_root(tmp_path_factory, episodes) -> Path:
     old = os.environ.get("MINARI_DATASETS_PATH")
     os.environ["MINARI_DATASETS_PATH"] = str(root)
     try:
-        buffers = [
-            EpisodeBuffer(id=i, **{key: ep[key] for key in ep}) for i, ep in enumerate(episodes)
-        ]
+        buffers = [EpisodeBuffer(id=i, **{key: ep[key] for key in ep}) for i, ep in enumerate(episodes)]
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # minari warns about missing author/description metadata
             minari.create_dataset_from_buffers(MINARI_ID, buffers, env="Hopper-v5", algorithm_name="random")

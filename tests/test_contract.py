@@ -252,15 +252,23 @@ def assert_offline_outputs(script, algo, result, dataset: str, env_id: str, env_
 def test_offline_run_on_d4rl_file(script, algo, in_tmp, d4rl_hdf5):
     result = offline_run(script, algo, str(d4rl_hdf5), t_switch=100)
     # D4RL data is evaluated on the v4 environment it was recorded on (common.D4RL_ENV_VERSION).
-    assert_offline_outputs(script, algo, result, str(d4rl_hdf5), "Hopper-v4",
-                           "D4RL file name (v4: the dynamics D4RL was recorded on)", f"D4RL HDF5 file {d4rl_hdf5}")
+    assert_offline_outputs(
+        script,
+        algo,
+        result,
+        str(d4rl_hdf5),
+        "Hopper-v4",
+        "D4RL file name (v4: the dynamics D4RL was recorded on)",
+        f"D4RL HDF5 file {d4rl_hdf5}",
+    )
     assert result["metrics"]["losses/sqt_penalty"] > 0  # gradient step 199 >= t_switch 100
 
 
 def test_offline_run_on_minari_dataset(script, algo, in_tmp, minari_id):
     result = offline_run(script, algo, minari_id)
-    assert_offline_outputs(script, algo, result, minari_id, "Hopper-v5", "Minari dataset spec",
-                           f"Minari dataset {minari_id}")
+    assert_offline_outputs(
+        script, algo, result, minari_id, "Hopper-v5", "Minari dataset spec", f"Minari dataset {minari_id}"
+    )
     # The paper's Hopper values (Tables 5 and 6); its t_switch is not reached in 200 steps.
     assert (result["alpha"], result["t_switch"]) == script.paper_hopper
     assert result["metrics"]["losses/sqt_penalty"] == 0.0

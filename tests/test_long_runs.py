@@ -305,8 +305,14 @@ def small_runs(tmp_path_factory):
         if key not in made:
             made[key] = tmp_path_factory.mktemp("small") / name
             module = importlib.import_module(name)
-            small = dict(total_timesteps=60, learning_starts=20, eval_freq=30, eval_episodes=1, checkpoint_freq=30,
-                         **{k: v for k, v in EXACT[name].items() if k not in ("total_timesteps", "learning_starts")})
+            small = dict(
+                total_timesteps=60,
+                learning_starts=20,
+                eval_freq=30,
+                eval_episodes=1,
+                checkpoint_freq=30,
+                **{k: v for k, v in EXACT[name].items() if k not in ("total_timesteps", "learning_starts")},
+            )
             module.train(module.Args(**{**small, **changes}, run_dir=str(made[key])))  # fmt: skip
         copy = Path(str(made[key]) + f"_copy{len(list(made[key].parent.iterdir()))}")
         shutil.copytree(made[key], copy)

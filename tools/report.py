@@ -47,9 +47,7 @@ PAPER_TABLE_NUMBER = {"TD3": 1, "TD7": 2, "MaxMin": 3, "REDQ": 4}
 # The paper's row order: Tables 1-4 list these online, then Walker2d, Ant, HalfCheetah, Hopper offline.
 ONLINE_ORDER = ("Humanoid", "Walker2d", "Ant", "HalfCheetah", "Hopper", "HumanoidStandup", "Swimmer")
 OFFLINE_ORDER = ("Walker2d", "Ant", "HalfCheetah", "Hopper")
-MUJOCO_FAMILIES = frozenset(
-    ONLINE_ORDER + ("InvertedPendulum", "InvertedDoublePendulum", "Pusher", "Reacher")
-)
+MUJOCO_FAMILIES = frozenset(ONLINE_ORDER + ("InvertedPendulum", "InvertedDoublePendulum", "Pusher", "Reacher"))
 # Offline families whose evaluations carry a D4RL normalized score (common.D4RL_REF_SCORES); used
 # only to name a run that has not evaluated yet, otherwise the file itself says.
 D4RL_FAMILIES = frozenset(("Hopper", "HalfCheetah", "Walker2d", "Ant"))
@@ -411,7 +409,7 @@ def table_records(rows: list[Row], window: int, paper: pd.DataFrame | None) -> l
         average = dict(algorithm=algorithm, environment="Average", rows_averaged=len(improvs),
                        improv_pct=float(np.mean(improvs)) if improvs else math.nan)  # fmt: skip
         if published is not None:
-            shown = [r["paper_improv_pct"] for r in records[-len(mine):] if not math.isnan(r["paper_improv_pct"])]
+            shown = [r["paper_improv_pct"] for r in records[-len(mine) :] if not math.isnan(r["paper_improv_pct"])]
             average["paper_improv_pct"] = float(np.mean(shown)) if shown else math.nan
         records.append(average)
     return records
@@ -462,8 +460,11 @@ def table_markdown(algorithm: str, records: list[dict[str, Any]], args: Args, pa
     caption = (
         f"{base} vs {sqt}. A run's final score is {window} (online: the evaluation return, averaged over "
         "its evaluation episodes"
-        + (f"; offline rows, {algorithm}+BC: " + " or ".join(offline[k] for k in sorted(offline_scores))
-           if offline_scores else "")
+        + (
+            f"; offline rows, {algorithm}+BC: " + " or ".join(offline[k] for k in sorted(offline_scores))
+            if offline_scores
+            else ""
+        )
         + f"). Cells: mean ± std over seeds (std with ddof={STD_DDOF}, the sample std), n = seeds. "
         "Bold: the better mean, and a positive Improv. = (SQT − base) / |base|. "
         "Last row: the mean of the rows' Improv., as the paper averages."
@@ -575,7 +576,7 @@ def plot_rows(algorithm: str, rows: list[Row], quantity: str) -> Figure:
         ax.grid(alpha=0.3)
         if not plotted:
             ax.text(0.5, 0.5, "no data (no state qualified)", transform=ax.transAxes, ha="center", color="0.4")
-    for ax in axes[len(rows):]:
+    for ax in axes[len(rows) :]:
         ax.set_visible(False)
     handles = [Line2D([], [], color=BASE_COLOR, lw=1.5), Line2D([], [], color=SQT_COLOR, lw=1.5),
                Patch(color="0.5", alpha=0.3), Line2D([], [], color="0.35", ls="--", lw=1)]  # fmt: skip

@@ -479,9 +479,15 @@ class Record:
             "updated": None,
             "status": "running",
             "out": str(grid.out),
-            "grid": {"preset": grid.preset, "scripts": grid.scripts, "settings": grid.settings,
-                     "alphas": grid.alphas, "seeds": grid.seeds, "pass_through": grid.extra,
-                     "runs": len(grid.runs)},  # fmt: skip
+            "grid": {
+                "preset": grid.preset,
+                "scripts": grid.scripts,
+                "settings": grid.settings,
+                "alphas": grid.alphas,
+                "seeds": grid.seeds,
+                "pass_through": grid.extra,
+                "runs": len(grid.runs),
+            },  # fmt: skip
             "ray": None,
             "summary": None,
             # Runs of earlier invocations that this grid leaves out keep their record.
@@ -543,8 +549,12 @@ def run_task(argv: list[str], cwd: str | None, log: str, env: dict[str, str], he
                 proc.kill()
                 code = proc.wait()
         log_file.write(f"=== exit code {code} after {time.time() - start:.1f} s\n")
-    return {"exit_code": code, "interrupted": interrupted, "node": socket.gethostname(),
-            "wall_s": round(time.time() - start, 1)}
+    return {
+        "exit_code": code,
+        "interrupted": interrupted,
+        "node": socket.gethostname(),
+        "wall_s": round(time.time() - start, 1),
+    }
 
 
 # ---------------------------------------------------------------------------------------------
