@@ -180,21 +180,32 @@ def target_entropy(env_id: str, act_dim: int) -> float:
 # Seeding and devices
 # ---------------------------------------------------------------------------------------------
 def seed_everything(seed: int, torch_deterministic: bool = True, torch_threads: int = 1) -> None:
-    """Seed python, numpy and torch, flush denormal floats to zero, and pin torch's CPU threads (one
-    thread is fastest on a shared machine: two OpenMP threads ran 15x slower than one when another
-    process was busy).
-
-    Denormals: Adam's first moment of a weight behind a dead ReLU unit decays through float32's
-    denormal range (below 1.2e-38), where x86 CPUs take microcode assists on every operation; in a
-    long TD7 run they made the actor's Adam step several times slower. Flushed to zero they move
-    no weight (lr * 1e-38 / eps is below any weight's resolution): the same parameters, faster.
-    Set before the thread pool starts, so its threads inherit it."""
-    torch.set_flush_denormal(True)
+    """Seed python, numpy and torch, and pin torch's CPU threads (one thread is fastest on a shared
+    machine: two OpenMP threads ran 15x slower than one when another process was busy)."""
     random.seed(seed)
     np.random.seed(seed)
     torch.manual_seed(seed)
     torch.set_num_threads(torch_threads)
     torch.backends.cudnn.deterministic = torch_deterministic
+
+
+@contextlib.contextmanager
+def denormals_flushed() -> Iterator[None]:
+    """Flush denormal floats to zero inside, gradual underflow (the IEEE default) again after.
+
+    Why: Adam's first moment of a weight behind a dead ReLU unit decays through float32's denormal
+    range (below 1.2e-38), where x86 CPUs take microcode assists on every operation; in a long TD7
+    run they made the actor's Adam step several times slower. Flushed to zero, a moment moves its
+    weight by less than lr * 1.2e-38 / eps = 4e-34 per update: the same weights up to that, faster.
+    Why only here: the flag is the CPU thread's floating-point mode, not torch's. Left on, it would
+    change every float of the process, Python's and MuJoCo's too (`5e-324 > 0` reads False), so the
+    scripts wrap only their network updates in it. It covers the calling thread, which does all of
+    an update at the default --torch-threads 1 (on a GPU the update does not run on the CPU)."""
+    torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        torch.set_flush_denormal(False)
 
 
 def pick_device(cuda: bool) -> torch.device:

@@ -721,7 +721,8 @@ def train(args: Args) -> dict:
                 # t_switch counts environment steps (offline: steps of this loop), not critic updates:
                 # all utd_ratio critic updates of one step use that step's coefficient.
                 alpha_t = sqt_coefficient(global_step, alpha, t_switch, args.alpha_ramp_steps)
-                step_metrics = agent.update(rb.sample(args.batch_size * utd_ratio), alpha_t)
+                with common.denormals_flushed():  # faster in long runs, the same weights: see there
+                    step_metrics = agent.update(rb.sample(args.batch_size * utd_ratio), alpha_t)
                 guard.observe(step_metrics)
                 metrics.update(step_metrics)
 

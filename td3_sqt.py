@@ -611,7 +611,8 @@ def train(args: Args) -> dict:
                 if train_start is None:
                     train_start = (time.time(), eval_time)
                 alpha_t = sqt_coefficient(global_step, alpha, t_switch, args.alpha_ramp_steps)
-                step_metrics = agent.update(rb.sample(args.batch_size), alpha_t)
+                with common.denormals_flushed():  # faster in long runs, the same weights: see there
+                    step_metrics = agent.update(rb.sample(args.batch_size), alpha_t)
                 guard.observe(step_metrics)
                 metrics.update(step_metrics)
 

@@ -857,7 +857,8 @@ def train(args: Args) -> dict:
             if stop.signum:
                 burst_left, burst_alpha = n - i, alpha_t
                 return
-            step_metrics = agent.update(rb.sample(args.batch_size), alpha_t)
+            with common.denormals_flushed():  # faster in long runs, the same weights: see there
+                step_metrics = agent.update(rb.sample(args.batch_size), alpha_t)
             guard.observe(step_metrics)
             metrics.update(step_metrics)
             trained_alpha = alpha_t

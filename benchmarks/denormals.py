@@ -1,7 +1,8 @@
 """What denormal floats cost a long run: for each snapshot benchmarks/run_state.py saved, the share
 of denormal values in the agent's parameters, gradients and Adam moments, and the time of an update
 with gradual underflow (the IEEE default, torch's default) against one with denormals flushed to
-zero (what `common.seed_everything` sets), alternating blocks of updates from the same state.
+zero (what `common.denormals_flushed` sets around the scripts' updates), alternating blocks of
+updates from the same state.
 
     python benchmarks/denormals.py --algo td7                 # every snapshot of runs/bench_state/td7
     python benchmarks/denormals.py --algo td7 --snapshots state_0010000.pt state_final.pt --rounds 7

@@ -51,7 +51,7 @@ class Config:
     bf16: bool = False
     """profile the script with --bf16"""
     flush_denormal: bool = True
-    """flush denormals to zero, as the scripts do"""
+    """flush denormals to zero, as the scripts do around their updates"""
     steps: int = 20
     """training steps timed (REDQ: fewer suffice)"""
 

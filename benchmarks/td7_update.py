@@ -82,7 +82,7 @@ def ours(cfg: Config, compile_: bool):
 def main(cfg: Config) -> None:
     torch.set_num_threads(cfg.torch_threads)
     torch.manual_seed(0)
-    torch.set_flush_denormal(True)  # as the scripts do (common.seed_everything); fresh networks have none anyway
+    torch.set_flush_denormal(True)  # as the scripts' updates run; fresh networks have none anyway
     variants = {"reference (authors' structure)": reference(cfg).train, "td7_sqt": ours(cfg, False)}
     if cfg.compile:
         variants["td7_sqt --compile"] = ours(cfg, True)

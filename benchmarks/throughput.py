@@ -94,11 +94,10 @@ class Runner:
     and trains n steps and returns the CPU seconds they took (time.process_time: with one thread the
     same as wall time on an idle core; on a shared one it leaves out the time others held it)."""
 
-    def __init__(self, env_id: str, act, train_step, seed: int, flush_denormal: bool):
+    def __init__(self, env_id: str, act, train_step, seed: int):
         self.env = common.make_env(env_id)
         self.obs, _ = self.env.reset(seed=seed)
         self.act, self.train_step = act, train_step
-        self.flush_denormal = flush_denormal  # the scripts flush (common.seed_everything), the authors' code does not
 
     def one_step(self) -> None:
         action = self.act(self.obs)
@@ -109,7 +108,6 @@ class Runner:
             self.obs, _ = self.env.reset()
 
     def block(self, n: int) -> float:
-        torch.set_flush_denormal(self.flush_denormal)
         t0 = time.process_time()
         for _ in range(n):
             self.one_step()
@@ -133,7 +131,8 @@ def script_runner(algo: str, module, agent, rb, args, env_id: str, seed: int) ->
 
         def train_step(obs, action, reward, next_obs, terminated):
             rb.add(obs, action, reward, next_obs, terminated)
-            agent.update(rb.sample(args.batch_size), alpha)
+            with common.denormals_flushed():  # as the scripts' loops do; the authors' code does not
+                agent.update(rb.sample(args.batch_size), alpha)
 
     elif algo == "td7":
         policy = agent.policy
@@ -146,7 +145,8 @@ def script_runner(algo: str, module, agent, rb, args, env_id: str, seed: int) ->
 
         def train_step(obs, action, reward, next_obs, terminated):
             rb.add(obs, action, reward, next_obs, terminated)
-            agent.update(rb.sample(args.batch_size), alpha)
+            with common.denormals_flushed():  # as the scripts' loops do; the authors' code does not
+                agent.update(rb.sample(args.batch_size), alpha)
 
     else:
 
@@ -156,9 +156,10 @@ def script_runner(algo: str, module, agent, rb, args, env_id: str, seed: int) ->
 
         def train_step(obs, action, reward, next_obs, terminated):
             rb.add(obs, action, reward, next_obs, terminated)
-            agent.update(rb.sample(args.batch_size * args.utd_ratio), alpha)
+            with common.denormals_flushed():  # as the scripts' loops do; the authors' code does not
+                agent.update(rb.sample(args.batch_size * args.utd_ratio), alpha)
 
-    return Runner(env_id, act, train_step, seed, flush_denormal=True)
+    return Runner(env_id, act, train_step, seed)
 
 
 def reference_for(algo: str, agent, rb, args, obs_dim: int, act_dim: int, capacity: int):
@@ -240,7 +241,7 @@ def time_algo(algo: str, start: str, cfg: Config) -> list[str]:
         if variant == "eager":
             ref = reference_for(algo, agent, rb, args, rb.obs.shape[1], rb.actions.shape[1],
                                 rb.capacity + 200_000)  # fmt: skip
-            runners["reference"] = Runner(cfg.env_id, ref.act, ref.step, seed=1, flush_denormal=False)
+            runners["reference"] = Runner(cfg.env_id, ref.act, ref.step, seed=1)
             # FLOPs of one step (TD3/TD7: two, for the actor step every second update), on a copy
             counted = script_runner(algo, module, copy.deepcopy(agent), copy.deepcopy(rb), args, cfg.env_id, 1)
             flops = flops_per_step(counted, 1 if algo in ("maxmin", "redq") else 2)

@@ -1,8 +1,8 @@
 """The speed flags change how an update runs, not what it computes: --compile (and the CUDA-graph
 path of --cuda-graphs, as far as a CPU runs it) gives eager mode's parameters up to float
-rounding, flushing denormal floats to zero changes no parameter, and --bf16 (which does change
-numerics, on purpose) keeps weights, output layers, targets and losses in float32. Checked on all
-four scripts with tiny networks; no timing here (that is benchmarks/)."""
+rounding, flushing denormal floats to zero (around updates only) moves no weight measurably, and
+--bf16 (which does change numerics, on purpose) keeps weights, output layers, targets and losses
+in float32. Checked on all four scripts with tiny networks; no timing here (that is benchmarks/)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,8 @@ import importlib
 import numpy as np
 import pytest
 import torch
-from conftest import assert_cli_error
+from conftest import SMOKE, SMOKE_OVERRIDES, assert_cli_error
+from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 
 import common
 
@@ -143,21 +144,52 @@ def test_speed_flags_need_what_they_use(algo, in_tmp, capsys, monkeypatch):
 SMALLEST_DENORMAL = torch.tensor(1, dtype=torch.int32).view(torch.float32)  # 1.4e-45, a 0-dim tensor
 
 
-def test_seed_everything_flushes_denormals():
-    try:
-        common.seed_everything(1)
-        assert (SMALLEST_DENORMAL * 2).item() == 0.0  # flushed
-        torch.set_flush_denormal(False)
-        assert (SMALLEST_DENORMAL * 2).item() > 0.0  # gradual underflow, the IEEE default
-    finally:
-        torch.set_flush_denormal(True)
+def flushed() -> bool:
+    return (SMALLEST_DENORMAL * 2).item() == 0.0  # 2.8e-45 under gradual underflow, the IEEE default
 
 
-def test_flushing_denormals_changes_no_parameter(algo):
+def test_denormals_are_flushed_only_inside_the_context():
+    assert not flushed() and 5e-324 > 0.0
+    with common.denormals_flushed():
+        assert flushed()
+        assert not 5e-324 > 0.0  # the mode is the thread's: Python's floats are flushed too
+    assert not flushed() and 5e-324 > 0.0
+    with pytest.raises(RuntimeError), common.denormals_flushed():
+        raise RuntimeError
+    assert not flushed()
+
+
+def test_a_run_flushes_its_updates_and_nothing_else(algo, monkeypatch, tmp_path):
+    """Every update of a run is flushed; the environment, evaluation and Python around them, and
+    the process after the run, are not."""
+    agent_cls = {"td3_sqt": "TD3", "td7_sqt": "TD7"}.get(algo.__name__) or algo.ALGORITHM
+    update, modes = getattr(algo, agent_cls).update, []
+
+    def recording_update(self, *args, **kwargs):
+        modes.append(flushed())
+        return update(self, *args, **kwargs)
+
+    monkeypatch.setattr(getattr(algo, agent_cls), "update", recording_update)
+    simulate, env_modes = MujocoEnv.do_simulation, []  # every MuJoCo environment's physics step
+
+    def recording_simulation(self, *args, **kwargs):
+        env_modes.append(flushed())
+        return simulate(self, *args, **kwargs)
+
+    monkeypatch.setattr(MujocoEnv, "do_simulation", recording_simulation)
+    monkeypatch.chdir(tmp_path)
+    algo.train(algo.Args(**{**SMOKE, **SMOKE_OVERRIDES[algo.__name__], "total_timesteps": 600, "learning_starts": 500}))
+    assert modes and all(modes)  # TD7 trains in bursts at episode ends: fewer than 100 by step 600
+    assert env_modes and not any(env_modes)
+    assert not flushed() and 5e-324 > 0.0
+
+
+def test_flushing_denormals_moves_weights_by_less_than_the_bound(algo):
     """Adam's first moment of a weight behind a dead ReLU decays through the denormal range (what
-    slowed TD7 in long runs); flushed to zero, it moves the weight by less than lr * 1e-38 / eps
-    = 4e-34, far below a float32 weight's resolution. Here every first moment starts denormal:
-    the parameters after 30 updates are bit for bit those of gradual underflow."""
+    slowed TD7 in long runs). Flushed to zero, a moment m moves its weight by lr * m / (sqrt(v) +
+    eps) < lr * 1.2e-38 / eps less per update. Here every first moment starts denormal, with half
+    of each tensor's entries: after 30 updates no parameter is further than 30 times that bound
+    from gradual underflow's (most are bit for bit equal; a weight near zero shows the difference)."""
     results = []
     try:
         for flush in (False, True):
@@ -171,8 +203,9 @@ def test_flushing_denormals_changes_no_parameter(algo):
             train(agent, rb, 30, switch_at=0)
             results.append(agent)
     finally:
-        torch.set_flush_denormal(True)
-    assert_same_networks(algo, results[0], results[1], rtol=0.0, atol=0.0)
+        torch.set_flush_denormal(False)
+    bound = 30 * agent.args.learning_rate * torch.finfo(torch.float32).tiny / 1e-8  # Adam's eps: 1e-8
+    assert_same_networks(algo, results[0], results[1], rtol=0.0, atol=bound)
 
 
 # --- --bf16 ----------------------------------------------------------------------------------
