@@ -584,7 +584,7 @@ class REDQReference:
                                    lambda t, i=i: t[i], lambda t, i=i: t[i])  # fmt: skip
         with torch.no_grad():
             self.log_alpha.copy_(agent.log_ent_coef.detach().reshape(1))
-        self.ent_alpha = math.exp(float(agent.log_ent_coef))
+        self.ent_alpha = math.exp(agent.log_ent_coef.item())
         n = rb.size
         self.obs1_buf[:n], self.obs2_buf[:n] = rb.obs[:n].numpy(), rb.next_obs[:n].numpy()
         self.acts_buf[:n], self.rews_buf[:n] = rb.actions[:n].numpy(), rb.rewards[:n, 0].numpy()

@@ -178,10 +178,10 @@ def reference_for(algo: str, agent, rb, args, obs_dim: int, act_dim: int, capaci
 
 def build_start(algo: str, start: str, cfg: Config, overrides: dict):
     """(module, agent, rb, args) of the start, the Args replaced by `overrides`."""
+    if algo == "redq":  # REDQ's online 20 (the script resolves its default None so); its state is built at 1
+        overrides = {"utd_ratio": 20, **overrides}
     if start == "state":
         path = cfg.state_dir / algo / "state_final.pt"
-        if algo == "redq":  # its state is built at utd_ratio 1 (run_state.py); timed at REDQ's 20
-            overrides = {"utd_ratio": 20, **overrides}
         module, agent, rb, args = run_state.load_state(path, **overrides)
         return module, agent, rb, args
     module = importlib.import_module(f"{algo}_sqt")
