@@ -386,13 +386,17 @@ def sqt_processes(marker: str) -> list[int]:
 def test_ctrl_c_stops_the_runs_cleanly_and_the_same_command_continues(local_ray, tmp_path, capsys):
     out = tmp_path / "out"
     argv = ["--scripts", "td3", "--env-ids", "Hopper-v5", "--alphas", "0", "--seeds", "1", "2", "--out", str(out),
-            "--", "--total-timesteps", "3000", *TINY]  # fmt: skip
-    # 3,000 steps: long enough that the runs are still going when the Ctrl-C comes on a loaded machine
-    # (at 1,000, with another process busy on both cores, both had once ended first).
-    # Its own process group, as a terminal's foreground job: Ctrl-C is SIGINT to the whole group.
-    proc = subprocess.Popen([sys.executable, str(ROOT / "tools" / "sweep.py"), *argv], cwd=tmp_path,
-                            start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)  # fmt: skip
+            "--", "--total-timesteps", "1000", *TINY]  # fmt: skip
+    # Its own process group, as a terminal's foreground job: Ctrl-C is SIGINT to the whole group. A
+    # handled SIGINT here resets to the default in the child: were this pytest started in the
+    # background (`pytest &` ignores SIGINT), the sweep would inherit the ignoring and never see it.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        proc = subprocess.Popen([sys.executable, str(ROOT / "tools" / "sweep.py"), *argv], cwd=tmp_path,
+                                start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True)  # fmt: skip
+    finally:
+        signal.signal(signal.SIGINT, previous)
     csvs = [out / f"td3/Hopper-v5/alpha_0/seed_{s}/evaluations.csv" for s in (1, 2)]
     deadline = time.time() + 120
     while not all(c.exists() and c.read_text().count("\n") >= 2 for c in csvs) and time.time() < deadline:
@@ -407,7 +411,7 @@ def test_ctrl_c_stops_the_runs_cleanly_and_the_same_command_continues(local_ray,
     for entry in record["runs"].values():
         assert (entry["state"], entry["exit_code"]) == ("interrupted", 143)  # SIGTERM'd: they checkpoint
         assert (out / entry["log"]).read_text().rstrip().split("\n")[-1].startswith("=== exit code 143 ")
-        assert entry["last_step"] is not None and entry["last_step"] < 3000
+        assert entry["last_step"] is not None and entry["last_step"] < 1000
         assert (out / entry["dir"] / "checkpoint.pt").is_file()  # written on the SIGTERM
     assert [a for a, _, _ in dry_run(capsys, argv)] == ["resume", "resume"]
     assert sweep.main(argv) == 0
@@ -415,4 +419,4 @@ def test_ctrl_c_stops_the_runs_cleanly_and_the_same_command_continues(local_ray,
     for csv in csvs:
         entry = record["runs"][f"td3/Hopper-v5/alpha_0/{csv.parent.name}"]
         assert (entry["state"], entry["attempts"], entry["action"]) == ("done", 2, "resume")
-        assert [int(r["step"]) for r in read_csv(csv)] == list(range(0, 3001, 100))  # no row repeated or lost
+        assert [int(r["step"]) for r in read_csv(csv)] == list(range(0, 1001, 100))  # no row repeated or lost
