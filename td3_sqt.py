@@ -23,6 +23,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
+from torch.optim.adam import adam as functional_adam  # what Adam.step calls; --compile calls it directly
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
@@ -47,7 +48,7 @@ class Args:
     torch_threads: int = 1
     """torch CPU threads; 1 is fastest when several runs share a machine"""
     compile: bool = False
-    """torch.compile the critic and actor losses: the same computation; on a CPU not faster for TD3 (docs/speed.md)"""
+    """torch.compile each whole step (loss, gradients, Adam, Polyak): the same computation to float round-off; XXX"""
     bf16: bool = False
     """bfloat16 matmuls in the updates (float32 weights, outputs, targets, losses): other numerics; 1.1x on AMX"""
     cuda_graphs: bool = False
@@ -345,12 +346,16 @@ class TD3:
         self.actor_params, self.qf_params = list(self.actor.parameters()), list(self.qf.parameters())
         self.target_params = list(self.actor_target.parameters()) + list(self.qf_target.parameters())
         if args.compile:
-            # Fuses the elementwise passes around the matmuls (bias, ReLU, the losses), forward and
-            # backward; fallback_random keeps eager mode's stream of policy-noise draws.
+            # Each whole step is one graph (critic_step, actor_step): with only the losses compiled,
+            # Adam, Polyak and zero_grad stayed eager, with ~31% of a TD3 update in Python and
+            # dispatch, and it was no faster than eager. trace_autograd_ops: the graph holds the
+            # backward (torch.autograd.grad); fallback_random: eager mode's stream of policy-noise
+            # draws; cpp_wrapper: the CPU kernels are called from C++, not from Python.
             torch._inductor.config.fallback_random = True
-            mode = "reduce-overhead" if args.cuda_graphs else None
-            self.critic_loss = torch.compile(self.critic_loss, mode=mode)
-            self.actor_loss = torch.compile(self.actor_loss, mode=mode)
+            torch._dynamo.config.trace_autograd_ops = True
+            options = {"triton.cudagraphs": args.cuda_graphs, "cpp_wrapper": torch.device(device).type == "cpu"}
+            self.critic_step = torch.compile(self.critic_step, options=options)
+            self.actor_step = torch.compile(self.actor_step, options=options)
 
     @torch.no_grad()
     def target(self, rewards, next_obs, dones, alpha: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -382,6 +387,22 @@ class TD3:
         lmbda = self.bc_alpha / q1_pi.abs().mean().detach()  # TD3+BC: lambda = bc_alpha / mean|Q|
         return -lmbda * q1_pi.mean() + F.mse_loss(pi, actions)
 
+    # --compile's two steps: `update`'s eager code, written so that each compiles to one graph.
+    # torch.compile breaks the graph at Optimizer.step (on purpose), at fused Adam (compiler-
+    # disabled), at zero_grad and at requires_grad_; so the gradients come from torch.autograd.grad
+    # (the actor's of the actor's parameters only: what freezing the critic gives in eager mode), and
+    # Adam is its functional form, on the optimizer's own state and hyperparameters (adam_step).
+    def critic_step(self, obs, actions, rewards, next_obs, dones, alpha: float, state) -> tuple[torch.Tensor, ...]:
+        qf_loss, qs, sqt_std = self.critic_loss(obs, actions, rewards, next_obs, dones, alpha)
+        adam_step(self.q_optimizer, torch.autograd.grad(qf_loss, self.qf_params), state)
+        return qf_loss.detach(), qs.detach(), sqt_std
+
+    def actor_step(self, obs, actions, state) -> torch.Tensor:
+        actor_loss = self.actor_loss(obs, actions)
+        adam_step(self.actor_optimizer, torch.autograd.grad(actor_loss, self.actor_params), state)
+        polyak_update(self.target_params, self.actor_params + self.qf_params, self.args.tau)
+        return actor_loss.detach()
+
     def update(self, batch: tuple[torch.Tensor, ...], alpha: float) -> dict[str, torch.Tensor]:
         """One critic step, and every `policy_frequency` steps one actor step and the Polyak
         updates. Returns detached metrics (tensors: no GPU sync here)."""
@@ -389,10 +410,14 @@ class TD3:
         self.num_updates += 1
         if self.args.cuda_graphs:
             torch.compiler.cudagraph_mark_step_begin()  # the previous step's graph outputs are consumed
-        qf_loss, qs, sqt_std = self.critic_loss(obs, actions, rewards, next_obs, dones, alpha)
-        self.q_optimizer.zero_grad()
-        qf_loss.backward()
-        self.q_optimizer.step()
+        if self.args.compile:
+            qf_loss, qs, sqt_std = self.critic_step(obs, actions, rewards, next_obs, dones, alpha,
+                                                    adam_state(self.q_optimizer))  # fmt: skip
+        else:
+            qf_loss, qs, sqt_std = self.critic_loss(obs, actions, rewards, next_obs, dones, alpha)
+            self.q_optimizer.zero_grad()
+            qf_loss.backward()
+            self.q_optimizer.step()
         metrics = {
             "losses/qf1_values": qs[0].mean().detach(),
             "losses/qf2_values": qs[1].mean().detach(),
@@ -401,14 +426,17 @@ class TD3:
             "losses/sqt_penalty": alpha * sqt_std,
         }
         if self.num_updates % self.args.policy_frequency == 0:
-            # The actor's gradient needs no critic weight gradients: freezing the critic skips them.
-            self.qf.requires_grad_(False)
-            actor_loss = self.actor_loss(obs, actions)
-            self.actor_optimizer.zero_grad()
-            actor_loss.backward()
-            self.actor_optimizer.step()
-            self.qf.requires_grad_(True)
-            polyak_update(self.target_params, self.actor_params + self.qf_params, self.args.tau)
+            if self.args.compile:
+                actor_loss = self.actor_step(obs, actions, adam_state(self.actor_optimizer))
+            else:
+                # The actor's gradient needs no critic weight gradients: freezing the critic skips them.
+                self.qf.requires_grad_(False)
+                actor_loss = self.actor_loss(obs, actions)
+                self.actor_optimizer.zero_grad()
+                actor_loss.backward()
+                self.actor_optimizer.step()
+                self.qf.requires_grad_(True)
+                polyak_update(self.target_params, self.actor_params + self.qf_params, self.args.tau)
             metrics["losses/actor_loss"] = actor_loss.detach()
         if self.args.cuda_graphs:  # a graph's outputs are overwritten by its next replay
             metrics = {key: value.clone() for key, value in metrics.items()}
@@ -435,6 +463,33 @@ class TD3:
 def polyak_update(target_params: list[torch.Tensor], params: list[torch.Tensor], tau: float) -> None:
     """target <- target + tau * (param - target), for all parameters in one call."""
     torch._foreach_lerp_(target_params, params, tau)
+
+
+def adam_state(optimizer: torch.optim.Adam) -> tuple[list[torch.Tensor], ...]:
+    """The optimizer's exp_avg, exp_avg_sq and step tensors, created as Adam creates them before its
+    first step. Read at every update: load_state_dict (--resume) replaces them."""
+    params = optimizer.param_groups[0]["params"]
+    for p in params:
+        if not optimizer.state[p]:
+            optimizer.state[p] = {"step": torch.zeros((), device=p.device), "exp_avg": torch.zeros_like(p),
+                                  "exp_avg_sq": torch.zeros_like(p)}  # fmt: skip
+    return tuple([optimizer.state[p][key] for p in params] for key in ("exp_avg", "exp_avg_sq", "step"))
+
+
+@torch.no_grad()
+def adam_step(optimizer: torch.optim.Adam, grads: tuple[torch.Tensor, ...], state) -> None:
+    """`optimizer.step()` with these gradients, traceable: torch.optim.adam.adam, the function
+    Adam.step calls, with the optimizer's hyperparameters and state (it stays their owner, for
+    checkpoints). foreach: list kernels inductor fuses (the fused kernel is compiler-disabled);
+    capturable: the bias corrections from the step tensor, not from its .item() (a graph break)."""
+    group = optimizer.param_groups[0]
+    exp_avgs, exp_avg_sqs, steps = state
+    functional_adam(
+        group["params"], list(grads), exp_avgs, exp_avg_sqs, [], steps, foreach=True, capturable=True,
+        amsgrad=group["amsgrad"], beta1=group["betas"][0], beta2=group["betas"][1], lr=group["lr"],
+        weight_decay=group["weight_decay"], eps=group["eps"], maximize=group["maximize"],
+        decoupled_weight_decay=group["decoupled_weight_decay"],
+    )  # fmt: skip
 
 
 def load_actor(path: str | Path) -> Actor:
