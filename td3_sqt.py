@@ -392,14 +392,14 @@ class TD3:
     # disabled), at zero_grad and at requires_grad_; so the gradients come from torch.autograd.grad
     # (the actor's of the actor's parameters only: what freezing the critic gives in eager mode), and
     # Adam is its functional form, on the optimizer's own state and hyperparameters (adam_step).
-    def critic_step(self, obs, actions, rewards, next_obs, dones, alpha: float, state) -> tuple[torch.Tensor, ...]:
+    def critic_step(self, obs, actions, rewards, next_obs, dones, alpha: float, adam: dict) -> tuple[torch.Tensor, ...]:
         qf_loss, qs, sqt_std = self.critic_loss(obs, actions, rewards, next_obs, dones, alpha)
-        adam_step(self.q_optimizer, torch.autograd.grad(qf_loss, self.qf_params), state)
+        adam_step(torch.autograd.grad(qf_loss, self.qf_params), adam)
         return qf_loss.detach(), qs.detach(), sqt_std
 
-    def actor_step(self, obs, actions, state) -> torch.Tensor:
+    def actor_step(self, obs, actions, adam: dict) -> torch.Tensor:
         actor_loss = self.actor_loss(obs, actions)
-        adam_step(self.actor_optimizer, torch.autograd.grad(actor_loss, self.actor_params), state)
+        adam_step(torch.autograd.grad(actor_loss, self.actor_params), adam)
         polyak_update(self.target_params, self.actor_params + self.qf_params, self.args.tau)
         return actor_loss.detach()
 
@@ -465,30 +465,33 @@ def polyak_update(target_params: list[torch.Tensor], params: list[torch.Tensor],
     torch._foreach_lerp_(target_params, params, tau)
 
 
-def adam_state(optimizer: torch.optim.Adam) -> tuple[list[torch.Tensor], ...]:
-    """The optimizer's exp_avg, exp_avg_sq and step tensors, created as Adam creates them before its
-    first step. Read at every update: load_state_dict (--resume) replaces them."""
-    params = optimizer.param_groups[0]["params"]
+def adam_state(optimizer: torch.optim.Adam) -> dict:
+    """What `optimizer.step()` reads, for adam_step: its parameters, its state (exp_avg, exp_avg_sq
+    and step, created as Adam creates them before its first step) and its hyperparameters. Read
+    at every update, outside the graph: load_state_dict (--resume) replaces the state tensors, and
+    a graph that read the optimizer object would be tied to that one object (a guard on its id)."""
+    group = optimizer.param_groups[0]
+    params = group["params"]
     for p in params:
         if not optimizer.state[p]:
             optimizer.state[p] = {"step": torch.zeros((), device=p.device), "exp_avg": torch.zeros_like(p),
                                   "exp_avg_sq": torch.zeros_like(p)}  # fmt: skip
-    return tuple([optimizer.state[p][key] for p in params] for key in ("exp_avg", "exp_avg_sq", "step"))
+    state = {key: [optimizer.state[p][key] for p in params] for key in ("exp_avg", "exp_avg_sq", "step")}
+    hyper = {key: group[key] for key in ("lr", "eps", "weight_decay", "amsgrad", "maximize", "decoupled_weight_decay")}
+    return {"params": params, **state, "beta1": group["betas"][0], "beta2": group["betas"][1], **hyper}
 
 
 @torch.no_grad()
-def adam_step(optimizer: torch.optim.Adam, grads: tuple[torch.Tensor, ...], state) -> None:
+def adam_step(grads: tuple[torch.Tensor, ...], adam: dict) -> None:
     """`optimizer.step()` with these gradients, traceable: torch.optim.adam.adam, the function
-    Adam.step calls, with the optimizer's hyperparameters and state (it stays their owner, for
-    checkpoints). foreach: list kernels inductor fuses (the fused kernel is compiler-disabled);
-    capturable: the bias corrections from the step tensor, not from its .item() (a graph break)."""
-    group = optimizer.param_groups[0]
-    exp_avgs, exp_avg_sqs, steps = state
+    Adam.step calls, on the optimizer's parameters, state and hyperparameters (adam_state: it
+    stays their owner, for checkpoints). foreach: list kernels inductor fuses (the fused kernel
+    is compiler-disabled); capturable: bias corrections from the step tensor, not its .item()."""
     functional_adam(
-        group["params"], list(grads), exp_avgs, exp_avg_sqs, [], steps, foreach=True, capturable=True,
-        amsgrad=group["amsgrad"], beta1=group["betas"][0], beta2=group["betas"][1], lr=group["lr"],
-        weight_decay=group["weight_decay"], eps=group["eps"], maximize=group["maximize"],
-        decoupled_weight_decay=group["decoupled_weight_decay"],
+        adam["params"], list(grads), adam["exp_avg"], adam["exp_avg_sq"], [], adam["step"], foreach=True,
+        capturable=True, amsgrad=adam["amsgrad"], beta1=adam["beta1"], beta2=adam["beta2"], lr=adam["lr"],
+        weight_decay=adam["weight_decay"], eps=adam["eps"], maximize=adam["maximize"],
+        decoupled_weight_decay=adam["decoupled_weight_decay"],
     )  # fmt: skip
 
 
