@@ -48,11 +48,12 @@ class Args:
     torch_threads: int = 1
     """torch CPU threads; 1 is fastest when several runs share a machine"""
     compile: bool = False
-    """torch.compile each whole step (loss, gradients, Adam, Polyak): the same computation to float round-off; XXX"""
+    """torch.compile each whole step (loss, gradients, Adam, Polyak) into one graph: eager's update to float
+    round-off, not bit for bit; 1.3x eager for TD3 on a CPU (docs/speed.md)"""
     bf16: bool = False
     """bfloat16 matmuls in the updates (float32 weights, outputs, targets, losses): other numerics; 1.1x on AMX"""
     cuda_graphs: bool = False
-    """with --compile on CUDA, replay the compiled losses as CUDA graphs (reduce-overhead; untested, no GPU here)"""
+    """with --compile on CUDA, replay the compiled steps as CUDA graphs (reduce-overhead; untested, no GPU here)"""
     track: bool = False
     """if toggled, the run is tracked with Weights and Biases"""
     wandb_project_name: str = "sqt"
