@@ -393,12 +393,12 @@ class TD3:
     # disabled), at zero_grad and at requires_grad_; so the gradients come from torch.autograd.grad
     # (the actor's of the actor's parameters only: what freezing the critic gives in eager mode), and
     # Adam is its functional form, on the optimizer's own state and hyperparameters (adam_step).
-    def critic_step(self, obs, actions, rewards, next_obs, dones, alpha: float, adam: dict) -> tuple[torch.Tensor, ...]:
+    def critic_step(self, obs, actions, rewards, next_obs, dones, alpha: float, adam) -> tuple[torch.Tensor, ...]:
         qf_loss, qs, sqt_std = self.critic_loss(obs, actions, rewards, next_obs, dones, alpha)
         adam_step(torch.autograd.grad(qf_loss, self.qf_params), adam)
         return qf_loss.detach(), qs.detach(), sqt_std
 
-    def actor_step(self, obs, actions, adam: dict) -> torch.Tensor:
+    def actor_step(self, obs, actions, adam) -> torch.Tensor:
         actor_loss = self.actor_loss(obs, actions)
         adam_step(torch.autograd.grad(actor_loss, self.actor_params), adam)
         polyak_update(self.target_params, self.actor_params + self.qf_params, self.args.tau)
@@ -466,34 +466,29 @@ def polyak_update(target_params: list[torch.Tensor], params: list[torch.Tensor],
     torch._foreach_lerp_(target_params, params, tau)
 
 
-def adam_state(optimizer: torch.optim.Adam) -> dict:
-    """What `optimizer.step()` reads, for adam_step: its parameters, its state (exp_avg, exp_avg_sq
-    and step, created as Adam creates them before its first step) and its hyperparameters. Read
-    at every update, outside the graph: load_state_dict (--resume) replaces the state tensors, and
-    a graph that read the optimizer object would be tied to that one object (a guard on its id)."""
+def adam_state(optimizer: torch.optim.Adam) -> tuple[list[list[torch.Tensor]], dict]:
+    """What `optimizer.step()` reads, for adam_step: parameters, state tensors (exp_avg, exp_avg_sq
+    and step, created as Adam creates them before its first step) and hyperparameters. Read at
+    every update, outside the graph: load_state_dict (--resume) replaces the state tensors, and a
+    graph that read the optimizer object would be tied to that one object (a guard on its id)."""
     group = optimizer.param_groups[0]
-    params = group["params"]
-    for p in params:
+    for p in group["params"]:
         if not optimizer.state[p]:
             optimizer.state[p] = {"step": torch.zeros((), device=p.device), "exp_avg": torch.zeros_like(p),
                                   "exp_avg_sq": torch.zeros_like(p)}  # fmt: skip
-    state = {key: [optimizer.state[p][key] for p in params] for key in ("exp_avg", "exp_avg_sq", "step")}
+    tensors = [[optimizer.state[p][key] for p in group["params"]] for key in ("exp_avg", "exp_avg_sq", "step")]
     hyper = {key: group[key] for key in ("lr", "eps", "weight_decay", "amsgrad", "maximize", "decoupled_weight_decay")}
-    return {"params": params, **state, "beta1": group["betas"][0], "beta2": group["betas"][1], **hyper}
+    return [group["params"], *tensors], {**hyper, "beta1": group["betas"][0], "beta2": group["betas"][1]}
 
 
 @torch.no_grad()
-def adam_step(grads: tuple[torch.Tensor, ...], adam: dict) -> None:
+def adam_step(grads: tuple[torch.Tensor, ...], adam: tuple[list[list[torch.Tensor]], dict]) -> None:
     """`optimizer.step()` with these gradients, traceable: torch.optim.adam.adam, the function
     Adam.step calls, on the optimizer's parameters, state and hyperparameters (adam_state: it
     stays their owner, for checkpoints). foreach: list kernels inductor fuses (the fused kernel
     is compiler-disabled); capturable: bias corrections from the step tensor, not its .item()."""
-    functional_adam(
-        adam["params"], list(grads), adam["exp_avg"], adam["exp_avg_sq"], [], adam["step"], foreach=True,
-        capturable=True, amsgrad=adam["amsgrad"], beta1=adam["beta1"], beta2=adam["beta2"], lr=adam["lr"],
-        weight_decay=adam["weight_decay"], eps=adam["eps"], maximize=adam["maximize"],
-        decoupled_weight_decay=adam["decoupled_weight_decay"],
-    )  # fmt: skip
+    (params, exp_avgs, exp_avg_sqs, steps), hyper = adam
+    functional_adam(params, list(grads), exp_avgs, exp_avg_sqs, [], steps, foreach=True, capturable=True, **hyper)
 
 
 def load_actor(path: str | Path) -> Actor:
