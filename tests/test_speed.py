@@ -98,14 +98,15 @@ def sync(dst, src) -> None:
         dst.rb.max_priority = src.rb.max_priority.clone()
 
 
-@pytest.mark.parametrize("algo", ["td7_sqt", "maxmin_sqt", "redq_sqt"], indirect=True)
+@pytest.mark.parametrize("algo", ["td7_sqt", "redq_sqt"], indirect=True)
 def test_compiled_update_matches_eager(algo):
     """Each of 260 updates (TD7: through a 250-step copy; all: a change of alpha, the one
     recompilation) computes what eager mode computes from the same state, with eager mode's
     random draws (policy noise, SAC's actions, REDQ's subsets: fallback_random): the same
     parameters and metrics up to float rounding. The compiled agent is given eager's state after
     each update, as Adam would otherwise grow float rounding in near-zero gradients into
-    lr-sized steps over a few hundred updates. (TD3 compiles its whole step: tests below.)"""
+    lr-sized steps over a few hundred updates. (TD3 and MaxMin compile their whole steps: tests
+    below.)"""
     (eager, rb), (compiled, _) = make_agent(algo), make_agent(algo, compile=True)
     rows = eager.args.batch_size * getattr(eager.args, "utd_ratio", 1)
     torch.manual_seed(1)
@@ -123,30 +124,40 @@ def test_compiled_update_matches_eager(algo):
     assert expected["losses/sqt_penalty"] > 0
 
 
-# TD3's --compile is its whole step (loss, torch.autograd.grad, the functional Adam, Polyak) in two
-# graphs, where eager mode calls fused Adam: two Adam kernels that round differently, on
+# TD3's and MaxMin's --compile is their whole step (loss, torch.autograd.grad, the functional Adam,
+# Polyak; MaxMin's actor step with the entropy step) in two graphs, where eager mode calls fused Adam: two Adam kernels that round differently, on
 # gradients that inductor's fused passes round differently. The step itself is float round-off
 # apart, with one exception: Adam divides a gradient by sqrt(v) + eps (1e-8), so where a gradient is
 # as small as its own round-off, round-off decides its entry's step (up to ~lr, Adam's largest).
 ULPS = 2  # the new parameter p - step is rounded once in each mode
 BULK = 1e-4  # of lr: the step of all but a few entries, the gradient's round-off through Adam
 OUTLIERS = 1e-3  # the share of entries allowed beyond BULK: gradients Adam divides by ~eps (seen: 0.03%)
-WORST = 1e-2  # of lr: the worst entry (seen: 0.3% here, 0.7% at Hopper's sizes)
+WORST = 1e-2  # of lr: the worst entry (TD3 seen: 0.3% here, 0.7% at Hopper's sizes; MaxMin: XXX)
+WHOLE_STEP = ["td3_sqt", "maxmin_sqt"]
+
+
+def trained_tensors(agent) -> dict[str, dict[str, torch.Tensor]]:
+    """What an update trains: the networks' tensors and MaxMin's log entropy coefficient."""
+    tensors = {name: getattr(agent, name).state_dict() for name in NETWORKS[type(agent).__module__]}
+    if hasattr(agent, "log_ent_coef"):
+        tensors["log_ent_coef"] = {"": agent.log_ent_coef.detach()}
+    return tensors
 
 
 def assert_same_step(before: dict, eager, compiled) -> None:
-    """`compiled` made eager's step from the same state `before` (its networks' tensors): each
+    """`compiled` made eager's step from the same state `before` (its trained tensors): each
     entry within ULPS float32 ulps plus WORST * lr, all but OUTLIERS of them within BULK * lr, and
     Adam's moments (the optimizers' own state) alike."""
     lr, eps, excess = eager.args.learning_rate, torch.finfo(torch.float32).eps, []
-    for name in NETWORKS["td3_sqt"]:
-        for key, x in getattr(eager, name).state_dict().items():
-            y, b = getattr(compiled, name).state_dict()[key], before[name][key]
+    ours = trained_tensors(compiled)
+    for name, tensors in trained_tensors(eager).items():
+        for key, x in tensors.items():
+            y, b = ours[name][key], before[name][key]
             excess.append(((x - y).abs() - ULPS * eps * torch.maximum(x.abs(), b.abs())).flatten() / lr)
     excess = torch.cat(excess)
     assert excess.max() <= WORST, excess.max()
     assert (excess > BULK).float().mean() <= OUTLIERS, (excess > BULK).float().mean()
-    for opt in ("q_optimizer", "actor_optimizer"):
+    for opt in (key for key, value in vars(eager).items() if isinstance(value, torch.optim.Adam)):
         ours, theirs = getattr(compiled, opt).state, getattr(eager, opt).state
         assert len(ours) == len(theirs)  # the compiled step updates the optimizers' own state
         for p, q in zip(getattr(compiled, opt).param_groups[0]["params"], getattr(eager, opt).param_groups[0]["params"],
@@ -158,18 +169,18 @@ def assert_same_step(before: dict, eager, compiled) -> None:
                     assert torch.allclose(ours[p][key], m, rtol=1e-4, atol=1e-4 * m.abs().max()), (opt, key)
 
 
-def assert_compiled_steps_match_eager(compiled, updates: int, switch_at: int) -> None:
+def assert_compiled_steps_match_eager(algo, compiled, updates: int, switch_at: int) -> None:
     """Along eager mode's trajectory, at each of `updates` states, `compiled` is given eager's
     state (networks and optimizers, through load_state_dict as --resume does) and makes the same
     update (batch, random draws): its metrics to float round-off, its step as assert_same_step."""
-    td3 = importlib.import_module("td3_sqt")
-    eager, rb = make_agent(td3)
+    eager, rb = make_agent(algo)
+    rows = eager.args.batch_size * getattr(eager.args, "utd_ratio", 1)
     torch.manual_seed(1)
     for step in range(updates):
         alpha = 0.0 if step < switch_at else 0.5
         sync(compiled, eager)
-        before = {name: copy.deepcopy(getattr(eager, name).state_dict()) for name in NETWORKS["td3_sqt"]}
-        batch, rng = rb.sample(eager.args.batch_size), torch.get_rng_state()
+        before = copy.deepcopy(trained_tensors(eager))
+        batch, rng = rb.sample(rows), torch.get_rng_state()
         expected = {key: value.item() for key, value in eager.update(batch, alpha).items()}
         torch.set_rng_state(rng)
         got = {key: value.item() for key, value in compiled.update(batch, alpha).items()}
@@ -178,23 +189,25 @@ def assert_compiled_steps_match_eager(compiled, updates: int, switch_at: int) ->
     assert "losses/actor_loss" in got and got["losses/sqt_penalty"] > 0
 
 
-def test_td3_compiled_step_matches_eager_from_the_same_state():
-    """Every update of 152 from eager's states (after 0, 1, ..., 151 updates): critic steps,
-    actor steps (every second), the change of alpha at 100 (the one recompilation)."""
-    td3 = importlib.import_module("td3_sqt")
-    assert_compiled_steps_match_eager(make_agent(td3, compile=True)[0], 152, switch_at=100)
+@pytest.mark.parametrize("algo", WHOLE_STEP, indirect=True)
+def test_compiled_step_matches_eager_from_the_same_state(algo):
+    """Every update of 152 from eager's states (after 0, 1, ..., 151 updates): critic steps (MaxMin:
+    2 per update, each with its Polyak update), actor steps (TD3: every second; MaxMin: every
+    update, with the entropy step), the change of alpha at 100 (the one recompilation)."""
+    assert_compiled_steps_match_eager(algo, make_agent(algo, compile=True)[0], 152, switch_at=100)
 
 
-def test_td3_compiled_run_stays_close_to_eager():
+@pytest.mark.parametrize("algo", WHOLE_STEP, indirect=True)
+def test_compiled_run_stays_close_to_eager(algo):
     """20 updates each on its own from the same start (alpha 0.5 from the 10th): round-off grows
-    along a trajectory (an eager run started 1 ulp off is ~4e-6 of the distance moved apart after
-    20 updates at Hopper's sizes), so the parameters agree to 1e-3 of the distance eager moved
-    them, the metrics to 1e-4; a wrong Adam hyperparameter or other noise draws are ~1e-2 apart."""
-    td3 = importlib.import_module("td3_sqt")
-    (eager, rb_e), (compiled, rb_c) = make_agent(td3), make_agent(td3, compile=True)
+    along a trajectory (an eager TD3 run started 1 ulp off is ~4e-6 of the distance moved apart
+    after 20 updates at Hopper's sizes), so the parameters agree to 1e-3 of the distance eager
+    moved them, the metrics to 1e-4; a wrong Adam hyperparameter or other noise draws are ~1e-2
+    apart."""
+    (eager, rb_e), (compiled, rb_c) = make_agent(algo), make_agent(algo, compile=True)
 
     def flat(agent) -> torch.Tensor:
-        return torch.cat([t.flatten() for name in NETWORKS["td3_sqt"] for t in getattr(agent, name).parameters()])
+        return torch.cat([t.flatten() for tensors in trained_tensors(agent).values() for t in tensors.values()])
 
     start = flat(eager)
     expected, got = train(eager, rb_e, 20, switch_at=10), train(compiled, rb_c, 20, switch_at=10)
@@ -202,12 +215,12 @@ def test_td3_compiled_run_stays_close_to_eager():
     assert (flat(compiled) - flat(eager)).norm() <= 1e-3 * (flat(eager) - start).norm()
 
 
-def test_cuda_graph_path_matches_eager_on_the_cpu():
+@pytest.mark.parametrize("algo", WHOLE_STEP, indirect=True)
+def test_cuda_graph_path_matches_eager_on_the_cpu(algo):
     """--cuda-graphs' code path (inductor's CUDA-graph option, step marks, metrics copied out of
     the graph's memory) as far as a CPU runs it: the graphs themselves are GPU-only, so inductor
     skips them here and the rest must still make eager mode's steps."""
-    td3 = importlib.import_module("td3_sqt")
-    assert_compiled_steps_match_eager(make_agent(td3, compile=True, cuda_graphs=True)[0], 12, switch_at=6)
+    assert_compiled_steps_match_eager(algo, make_agent(algo, compile=True, cuda_graphs=True)[0], 12, switch_at=6)
 
 
 def test_speed_flags_need_what_they_use(algo, in_tmp, capsys, monkeypatch):
