@@ -212,19 +212,20 @@ def test_crash_after_a_periodic_checkpoint_then_resume_is_the_straight_run(name,
     assert read_scalars(run_dir)["charts/eval_return"] == read_scalars(straight)["charts/eval_return"]
 
 
-def test_compiled_td3_crash_then_resume_is_the_straight_compiled_run(tmp_path, monkeypatch):
-    """TD3's --compile steps Adam on the optimizers' own state, read afresh at each update, so a
-    resumed run steps the moments and step counts its checkpoint loaded (load_state_dict makes new
-    tensors): crashed after its checkpoint at T/2 and resumed, it is the straight --compile run bit
-    for bit (the same compiled kernels, in one process, from the same state)."""
-    td3_sqt = importlib.import_module("td3_sqt")
-    run_dir, straight, t = tmp_path / "run", tmp_path / "straight", half("td3_sqt")
-    td3_sqt.train(td3_sqt.Args(**settings("td3_sqt", checkpoint_freq=2 * t, compile=True), run_dir=str(straight)))
+@pytest.mark.parametrize("script", ["td3_sqt", "maxmin_sqt"])
+def test_compiled_crash_then_resume_is_the_straight_compiled_run(script, tmp_path, monkeypatch):
+    """TD3's and MaxMin's --compile step Adam on the optimizers' own state, read afresh at each
+    update, so a resumed run steps the moments and step counts its checkpoint loaded
+    (load_state_dict makes new tensors): crashed after its checkpoint at T/2 and resumed, it is the
+    straight --compile run bit for bit (the same compiled kernels, in one process, from the same state)."""
+    module = importlib.import_module(script)
+    run_dir, straight, t = tmp_path / "run", tmp_path / "straight", half(script)
+    module.train(module.Args(**settings(script, checkpoint_freq=2 * t, compile=True), run_dir=str(straight)))
     hook(monkeypatch, f"crash:{t + 75}")
     with pytest.raises(RuntimeError, match="crash"):
-        td3_sqt.train(td3_sqt.Args(**settings("td3_sqt", checkpoint_freq=t, compile=True), run_dir=str(run_dir)))
+        module.train(module.Args(**settings(script, checkpoint_freq=t, compile=True), run_dir=str(run_dir)))
     assert load(run_dir)["step"] == t
-    td3_sqt.train(common.resume_args(td3_sqt.Args, run_dir, "td3_sqt.py"))
+    module.train(common.resume_args(module.Args, run_dir, f"{script}.py"))
     assert load(run_dir)["agent"]["q_optimizer"]["state"][0]["step"] == load(straight)["agent"]["num_updates"]
     assert_same_run(run_dir, straight)
 
