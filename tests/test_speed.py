@@ -125,14 +125,15 @@ def test_compiled_update_matches_eager(algo):
 
 
 # TD3's and MaxMin's --compile is their whole step (loss, torch.autograd.grad, the functional Adam,
-# Polyak; MaxMin's actor step with the entropy step) in two graphs, where eager mode calls fused Adam: two Adam kernels that round differently, on
-# gradients that inductor's fused passes round differently. The step itself is float round-off
-# apart, with one exception: Adam divides a gradient by sqrt(v) + eps (1e-8), so where a gradient is
-# as small as its own round-off, round-off decides its entry's step (up to ~lr, Adam's largest).
+# Polyak; MaxMin's actor step with its entropy step) in two graphs, where eager mode calls fused
+# Adam: two Adam kernels that round differently, on gradients that inductor's fused passes round
+# differently. The step itself is float round-off apart, with one exception: Adam divides a
+# gradient by sqrt(v) + eps (1e-8), so where a gradient is as small as its own round-off,
+# round-off decides its entry's step (up to ~lr, Adam's largest).
 ULPS = 2  # the new parameter p - step is rounded once in each mode
 BULK = 1e-4  # of lr: the step of all but a few entries, the gradient's round-off through Adam
-OUTLIERS = 1e-3  # the share of entries allowed beyond BULK: gradients Adam divides by ~eps (seen: 0.03%)
-WORST = 1e-2  # of lr: the worst entry (TD3 seen: 0.3% here, 0.7% at Hopper's sizes; MaxMin: XXX)
+OUTLIERS = 1e-3  # the share of entries beyond BULK: gradients Adam divides by ~eps (seen: 0.03%; MaxMin 2e-4%)
+WORST = 1e-2  # of lr: the worst entry (seen: TD3 0.3% here, 0.7% at Hopper's sizes; MaxMin 0.12% here)
 WHOLE_STEP = ["td3_sqt", "maxmin_sqt"]
 
 
