@@ -1,0 +1,102 @@
+"""Time one MaxMin update (a critic step with its Polyak update, an actor step, an entropy step),
+eager against --compile (each whole step one compiled graph), back to back in one process:
+alternating blocks of updates, CPU time (time.process_time: other processes' use of a shared core
+is not counted), the median and range over rounds of ms per update, and the median of the
+per-round ratios.
+
+Before timing it reports what compiling costs: the wall time of the first two updates at alpha 0,
+of the first two after alpha changes (the one recompilation: alpha becomes dynamic), and the
+graphs compiled. With inductor's disk cache warm that is seconds; for the cold figure give it an
+empty cache:
+
+    python benchmarks/maxmin_update.py                    # Hopper-v5 sizes, batch 256, 1 thread
+    TORCHINDUCTOR_CACHE_DIR=$(mktemp -d) python benchmarks/maxmin_update.py --rounds 3
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import tyro
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import maxmin_sqt  # noqa: E402
+
+
+@dataclass
+class Config:
+    obs_dim: int = 11
+    """Hopper-v5's observation size"""
+    act_dim: int = 3
+    """Hopper-v5's action size"""
+    buffer: int = 5000
+    """random transitions stored"""
+    rounds: int = 7
+    """timed rounds (one block per variant each)"""
+    block_updates: int = 100
+    """updates per block"""
+    bf16: bool = False
+    """time both with --bf16"""
+    torch_threads: int = 1
+    """torch CPU threads"""
+
+
+def make(cfg: Config, compile_: bool):
+    rng = np.random.default_rng(0)
+    rb = maxmin_sqt.ReplayBuffer(cfg.obs_dim, cfg.act_dim, cfg.buffer, torch.device("cpu"))
+    for _ in range(cfg.buffer):
+        rb.add(rng.normal(size=cfg.obs_dim), rng.uniform(-1, 1, cfg.act_dim), rng.normal(),
+               rng.normal(size=cfg.obs_dim), rng.random() < 0.05)  # fmt: skip
+    args = maxmin_sqt.Args(compile=compile_, bf16=cfg.bf16, alpha=0.01)
+    agent = maxmin_sqt.MaxMin(cfg.obs_dim, cfg.act_dim, -np.ones(cfg.act_dim), np.ones(cfg.act_dim), args,
+                              torch.device("cpu"), -float(cfg.act_dim))  # fmt: skip
+    return agent, rb
+
+
+def main(cfg: Config) -> None:
+    torch.set_num_threads(cfg.torch_threads)
+    torch.manual_seed(0)
+    variants = {"eager": make(cfg, False), "--compile": make(cfg, True)}
+    agent, rb = variants["--compile"]
+    with maxmin_sqt.common.denormals_flushed():
+        for alpha in (0.0, 0.01):
+            t0 = time.perf_counter()
+            for _ in range(2):
+                agent.update(rb.sample(agent.args.batch_size), alpha)
+            print(f"--compile: first two updates at alpha {alpha}: {time.perf_counter() - t0:.1f} s", flush=True)
+    graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
+    print(f"--compile: {graphs} graphs compiled (critic step at alpha 0 and with alpha dynamic, actor step)")
+    times: dict[str, list[float]] = {name: [] for name in variants}
+    with maxmin_sqt.common.denormals_flushed():  # as the scripts' updates run
+        for agent, rb in variants.values():  # warm-up, not timed
+            for _ in range(cfg.block_updates // 4):
+                agent.update(rb.sample(agent.args.batch_size), 0.01)
+        for _ in range(cfg.rounds):
+            for name, (agent, rb) in variants.items():
+                t0 = time.process_time()
+                for _ in range(cfg.block_updates):
+                    agent.update(rb.sample(agent.args.batch_size), 0.01)
+                times[name].append((time.process_time() - t0) / cfg.block_updates * 1e3)
+    ratios = np.array(times["eager"]) / np.array(times["--compile"])
+    load = " ".join(f"{x:.2f}" for x in os.getloadavg())
+    print(f"load {load}; torch {torch.__version__}, {cfg.torch_threads} thread(s), {cfg.rounds} rounds of "
+          f"{cfg.block_updates} updates{', --bf16' if cfg.bf16 else ''}")  # fmt: skip
+    print("| variant | CPU ms/update, median (range) | eager / variant, median of rounds (range) |")
+    print("|---|---|---|")
+    for name, ts in times.items():
+        r = ratios if name != "eager" else np.ones(1)
+        print(
+            f"| {name} | {np.median(ts):.2f} ({min(ts):.2f}-{max(ts):.2f}) | "
+            f"{np.median(r):.2f}x ({r.min():.2f}-{r.max():.2f}) |"
+        )
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Config))
