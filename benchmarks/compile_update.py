@@ -1,24 +1,29 @@
-"""Time one TD3 update (critic step, actor step and Polyak every 2nd), eager against --compile
-(each whole step one compiled graph), back to back in one process: alternating blocks of
-updates, CPU time (time.process_time: other processes' use of a shared core is not counted), the
-median and range over rounds of ms per update, and the median of the per-round ratios.
+"""Time one update of a script whose --compile compiles each whole step into one graph (TD3: a
+critic step, and an actor step with Polyak every 2nd; MaxMin: a critic step with its Polyak
+update, an actor step and an entropy step), eager against --compile, back to back in one process:
+alternating blocks of updates, CPU time (time.process_time: other processes' use of a shared core
+is not counted), the median and range over rounds of ms per update, and the median of the
+per-round ratios.
 
 Before timing it reports what compiling costs: the wall time of the first two updates at alpha 0,
 of the first two after alpha changes (the one recompilation: alpha becomes dynamic), and the
 graphs compiled. With inductor's disk cache warm that is seconds; for the cold figure give it an
 empty cache:
 
-    python benchmarks/td3_update.py                       # Hopper-v5 sizes, batch 256, 1 thread
-    TORCHINDUCTOR_CACHE_DIR=$(mktemp -d) python benchmarks/td3_update.py --rounds 3
+    python benchmarks/compile_update.py --algo td3         # Hopper-v5 sizes, batch 256, 1 thread
+    python benchmarks/compile_update.py --algo maxmin --block-updates 100
+    TORCHINDUCTOR_CACHE_DIR=$(mktemp -d) python benchmarks/compile_update.py --algo td3 --rounds 3
 """
 
 from __future__ import annotations
 
+import importlib
 import os
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -26,11 +31,13 @@ import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import td3_sqt  # noqa: E402
+import common  # noqa: E402
 
 
 @dataclass
 class Config:
+    algo: Literal["td3", "maxmin"] = "td3"
+    """the script timed"""
     obs_dim: int = 11
     """Hopper-v5's observation size"""
     act_dim: int = 3
@@ -48,14 +55,18 @@ class Config:
 
 
 def make(cfg: Config, compile_: bool):
+    module = importlib.import_module(f"{cfg.algo}_sqt")
     rng = np.random.default_rng(0)
-    rb = td3_sqt.ReplayBuffer(cfg.obs_dim, cfg.act_dim, cfg.buffer, torch.device("cpu"))
+    rb = module.ReplayBuffer(cfg.obs_dim, cfg.act_dim, cfg.buffer, torch.device("cpu"))
     for _ in range(cfg.buffer):
         rb.add(rng.normal(size=cfg.obs_dim), rng.uniform(-1, 1, cfg.act_dim), rng.normal(),
                rng.normal(size=cfg.obs_dim), rng.random() < 0.05)  # fmt: skip
-    args = td3_sqt.Args(compile=compile_, bf16=cfg.bf16, alpha=0.01)
-    agent = td3_sqt.TD3(cfg.obs_dim, cfg.act_dim, -np.ones(cfg.act_dim), np.ones(cfg.act_dim), args,
-                        torch.device("cpu"))  # fmt: skip
+    args = module.Args(compile=compile_, bf16=cfg.bf16, alpha=0.01)
+    low, high, device = -np.ones(cfg.act_dim), np.ones(cfg.act_dim), torch.device("cpu")
+    if cfg.algo == "td3":
+        agent = module.TD3(cfg.obs_dim, cfg.act_dim, low, high, args, device)
+    else:  # SAC's target entropy -act_dim
+        agent = module.MaxMin(cfg.obs_dim, cfg.act_dim, low, high, args, device, -float(cfg.act_dim))
     return agent, rb
 
 
@@ -64,7 +75,7 @@ def main(cfg: Config) -> None:
     torch.manual_seed(0)
     variants = {"eager": make(cfg, False), "--compile": make(cfg, True)}
     agent, rb = variants["--compile"]
-    with td3_sqt.common.denormals_flushed():
+    with common.denormals_flushed():
         for alpha in (0.0, 0.01):
             t0 = time.perf_counter()
             for _ in range(2):
@@ -73,7 +84,7 @@ def main(cfg: Config) -> None:
     graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
     print(f"--compile: {graphs} graphs compiled (critic step at alpha 0 and with alpha dynamic, actor step)")
     times: dict[str, list[float]] = {name: [] for name in variants}
-    with td3_sqt.common.denormals_flushed():  # as the scripts' updates run
+    with common.denormals_flushed():  # as the scripts' updates run
         for agent, rb in variants.values():  # warm-up, not timed
             for _ in range(cfg.block_updates // 4):
                 agent.update(rb.sample(agent.args.batch_size), 0.01)
@@ -85,8 +96,8 @@ def main(cfg: Config) -> None:
                 times[name].append((time.process_time() - t0) / cfg.block_updates * 1e3)
     ratios = np.array(times["eager"]) / np.array(times["--compile"])
     load = " ".join(f"{x:.2f}" for x in os.getloadavg())
-    print(f"load {load}; torch {torch.__version__}, {cfg.torch_threads} thread(s), {cfg.rounds} rounds of "
-          f"{cfg.block_updates} updates{', --bf16' if cfg.bf16 else ''}")  # fmt: skip
+    print(f"{cfg.algo}_sqt.py; load {load}; torch {torch.__version__}, {cfg.torch_threads} thread(s), "
+          f"{cfg.rounds} rounds of {cfg.block_updates} updates{', --bf16' if cfg.bf16 else ''}")  # fmt: skip
     print("| variant | CPU ms/update, median (range) | eager / variant, median of rounds (range) |")
     print("|---|---|---|")
     for name, ts in times.items():
