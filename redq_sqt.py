@@ -28,6 +28,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
+from torch.optim.adam import adam as functional_adam  # what Adam.step calls; --compile calls it directly
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
@@ -54,11 +55,12 @@ class Args:
     torch_threads: int = 1
     """torch CPU threads; 1 is fastest when several runs share a machine"""
     compile: bool = False
-    """torch.compile the critic and actor losses: the same computation, ~1.1x on a CPU after ~30 s compiling"""
+    """torch.compile each whole step (loss, gradients, Adam, Polyak; the actor's with the entropy step) into one
+    graph: eager's update to float round-off, not bit for bit; XXX eager for REDQ on a CPU (docs/speed.md)"""
     bf16: bool = False
     """bfloat16 matmuls in the updates (float32 weights, outputs, targets, losses): other numerics; 1.8x on AMX"""
     cuda_graphs: bool = False
-    """with --compile on CUDA, replay the compiled losses as CUDA graphs (reduce-overhead; untested, no GPU here)"""
+    """with --compile on CUDA, replay the compiled steps as CUDA graphs (reduce-overhead; untested, no GPU here)"""
     track: bool = False
     """if toggled, the run is tracked with Weights and Biases"""
     wandb_project_name: str = "sqt"
@@ -397,15 +399,20 @@ class REDQ:
             self.ent_coef = torch.tensor(args.ent_coef, device=device)
         self.num_updates = 0  # critic updates
         self.qf_params, self.qf_target_params = list(self.qf.parameters()), list(self.qf_target.parameters())
+        self.actor_params = list(self.actor.parameters())
         self.device = torch.device(device)
         self.bc_alpha = args.bc_alpha if args.offline else None
         if args.compile:
-            # Fuses the elementwise passes around the matmuls (bias, ReLU, tanh-Gaussian, the
-            # losses), forward and backward; fallback_random keeps eager mode's random draws.
+            # Each whole step is one graph (critic_step, actor_step): with only the losses compiled,
+            # Adam, Polyak, zero_grad and autograd's engine stayed eager. trace_autograd_ops: the
+            # graph holds the backward (torch.autograd.grad); fallback_random: eager mode's stream
+            # of SAC's action draws and REDQ's subsets; cpp_wrapper: the CPU kernels are called
+            # from C++, not from Python.
             torch._inductor.config.fallback_random = True
-            mode = "reduce-overhead" if args.cuda_graphs else None
-            self.critic_loss = torch.compile(self.critic_loss, mode=mode)
-            self.actor_loss = torch.compile(self.actor_loss, mode=mode)
+            torch._dynamo.config.trace_autograd_ops = True
+            options = {"triton.cudagraphs": args.cuda_graphs, "cpp_wrapper": torch.device(device).type == "cpu"}
+            self.critic_step = torch.compile(self.critic_step, options=options)
+            self.actor_step = torch.compile(self.actor_step, options=options)
 
     def sample_subset(self) -> torch.Tensor:
         """REDQ's M distinct critic indices, drawn uniformly for each update."""
@@ -456,6 +463,36 @@ class REDQ:
             actor_loss = lmbda * actor_loss + F.mse_loss(pi_mode, actions)
         return actor_loss, log_pi, q_pi
 
+    def ent_coef_loss(self, log_pi: torch.Tensor) -> torch.Tensor:
+        """SAC's temperature loss: raises ent_coef while the policy's entropy -log pi is below the target."""
+        return -(self.log_ent_coef * (log_pi.detach() + self.target_entropy)).mean()
+
+    # --compile's two steps: `update`'s eager code, written so that each compiles to one graph.
+    # torch.compile breaks the graph at Optimizer.step (on purpose), at fused Adam (compiler-
+    # disabled), at zero_grad and at requires_grad_; so the gradients come from torch.autograd.grad
+    # (the actor's of the actor's parameters only: what freezing the critic gives in eager mode), and
+    # Adam is its functional form, on the optimizer's own state and hyperparameters (adam_step).
+    # need_std is a Python bool the graph is specialized on: while alpha is 0 the critic step is two
+    # graphs, the subset-only one and the last update's with all N target critics.
+    def critic_step(self, obs, actions, rewards, next_obs, dones, alpha: float, need_std: bool,
+                    adam) -> tuple[torch.Tensor, ...]:  # fmt: skip
+        qf_loss, qs, sqt_std = self.critic_loss(obs, actions, rewards, next_obs, dones, alpha, need_std)
+        adam_step(torch.autograd.grad(qf_loss, self.qf_params), adam)
+        polyak_update(self.qf_target_params, self.qf_params, self.args.tau)
+        return qf_loss.detach(), qs.detach(), sqt_std
+
+    def actor_step(self, obs, actions, adam, ent_coef_adam) -> tuple[torch.Tensor, ...]:
+        """The actor step and, when tuned, the entropy step (on the same log pi, from before the
+        actor's update, as in eager mode): (actor loss, log pi, Q_i(s, a~), entropy loss or None)."""
+        actor_loss, log_pi, q_pi = self.actor_loss(obs, actions)
+        adam_step(torch.autograd.grad(actor_loss, self.actor_params), adam)
+        ent_coef_loss = None
+        if ent_coef_adam is not None:
+            ent_coef_loss = self.ent_coef_loss(log_pi)
+            adam_step(torch.autograd.grad(ent_coef_loss, [self.log_ent_coef]), ent_coef_adam)
+            ent_coef_loss = ent_coef_loss.detach()
+        return actor_loss.detach(), log_pi.detach(), q_pi.detach(), ent_coef_loss
+
     def update(self, batch: tuple[torch.Tensor, ...], alpha: float) -> dict[str, torch.Tensor]:
         """`utd_ratio` critic steps, each on its own `batch_size` slice of `batch` and each followed
         by the Polyak update, then one actor step and one entropy step on the last slice. Returns
@@ -470,11 +507,15 @@ class REDQ:
             # While alpha is 0 only the last update (whose metrics are kept) evaluates all N target
             # critics for std[B]; the others need only the subset's.
             need_std = i == len(slices) - 1
-            qf_loss, qs, sqt_std = self.critic_loss(obs, actions, rewards, next_obs, dones, alpha, need_std)
-            self.q_optimizer.zero_grad()
-            qf_loss.backward()
-            self.q_optimizer.step()
-            polyak_update(self.qf_target_params, self.qf_params, self.args.tau)
+            if self.args.compile:
+                qf_loss, qs, sqt_std = self.critic_step(obs, actions, rewards, next_obs, dones, alpha, need_std,
+                                                        adam_state(self.q_optimizer))  # fmt: skip
+            else:
+                qf_loss, qs, sqt_std = self.critic_loss(obs, actions, rewards, next_obs, dones, alpha, need_std)
+                self.q_optimizer.zero_grad()
+                qf_loss.backward()
+                self.q_optimizer.step()
+                polyak_update(self.qf_target_params, self.qf_params, self.args.tau)
         metrics = {
             "losses/qf1_values": qs[0].mean().detach(),
             "losses/qf2_values": qs[1].mean().detach(),
@@ -483,22 +524,28 @@ class REDQ:
             "losses/sqt_penalty": alpha * sqt_std,
         }
 
-        # The actor's gradient needs no critic weight gradients: freezing the critic skips them.
-        self.qf.requires_grad_(False)
-        actor_loss, log_pi, q_pi = self.actor_loss(obs, actions)
-        self.actor_optimizer.zero_grad()
-        actor_loss.backward()
-        self.actor_optimizer.step()
-        self.qf.requires_grad_(True)
+        if self.args.compile:
+            ent_coef_adam = adam_state(self.ent_coef_optimizer) if self.autotune else None
+            actor_loss, log_pi, q_pi, ent_coef_loss = self.actor_step(obs, actions, adam_state(self.actor_optimizer),
+                                                                      ent_coef_adam)  # fmt: skip
+        else:
+            # The actor's gradient needs no critic weight gradients: freezing the critic skips them.
+            self.qf.requires_grad_(False)
+            actor_loss, log_pi, q_pi = self.actor_loss(obs, actions)
+            self.actor_optimizer.zero_grad()
+            actor_loss.backward()
+            self.actor_optimizer.step()
+            self.qf.requires_grad_(True)
         metrics["losses/actor_loss"] = actor_loss.detach()
         metrics["losses/q_ensemble_mean"] = q_pi.mean().detach()
         metrics["losses/q_ensemble_std"] = q_pi.std(dim=0).mean().detach()
 
         if self.autotune:  # raise ent_coef while the policy's entropy -log pi is below the target
-            ent_coef_loss = -(self.log_ent_coef * (log_pi.detach() + self.target_entropy)).mean()
-            self.ent_coef_optimizer.zero_grad()
-            ent_coef_loss.backward()
-            self.ent_coef_optimizer.step()
+            if not self.args.compile:
+                ent_coef_loss = self.ent_coef_loss(log_pi)
+                self.ent_coef_optimizer.zero_grad()
+                ent_coef_loss.backward()
+                self.ent_coef_optimizer.step()
             self.ent_coef = self.log_ent_coef.detach().exp()
             metrics["losses/ent_coef_loss"] = ent_coef_loss.detach()
         metrics["losses/ent_coef"] = self.ent_coef
@@ -532,6 +579,31 @@ class REDQ:
 def polyak_update(target_params: list[torch.Tensor], params: list[torch.Tensor], tau: float) -> None:
     """target <- target + tau * (param - target), for all parameters in one call."""
     torch._foreach_lerp_(target_params, params, tau)
+
+
+def adam_state(optimizer: torch.optim.Adam) -> tuple[list[list[torch.Tensor]], dict]:
+    """What `optimizer.step()` reads, for adam_step: parameters, state tensors (exp_avg, exp_avg_sq
+    and step, created as Adam creates them before its first step) and hyperparameters. Read at
+    every update, outside the graph: load_state_dict (--resume) replaces the state tensors, and a
+    graph that read the optimizer object would be tied to that one object (a guard on its id)."""
+    group = optimizer.param_groups[0]
+    for p in group["params"]:
+        if not optimizer.state[p]:
+            optimizer.state[p] = {"step": torch.zeros((), device=p.device), "exp_avg": torch.zeros_like(p),
+                                  "exp_avg_sq": torch.zeros_like(p)}  # fmt: skip
+    tensors = [[optimizer.state[p][key] for p in group["params"]] for key in ("exp_avg", "exp_avg_sq", "step")]
+    hyper = {key: group[key] for key in ("lr", "eps", "weight_decay", "amsgrad", "maximize", "decoupled_weight_decay")}
+    return [group["params"], *tensors], {**hyper, "beta1": group["betas"][0], "beta2": group["betas"][1]}
+
+
+@torch.no_grad()
+def adam_step(grads: tuple[torch.Tensor, ...], adam: tuple[list[list[torch.Tensor]], dict]) -> None:
+    """`optimizer.step()` with these gradients, traceable: torch.optim.adam.adam, the function
+    Adam.step calls, on the optimizer's parameters, state and hyperparameters (adam_state: it
+    stays their owner, for checkpoints). foreach: list kernels inductor fuses (the fused kernel
+    is compiler-disabled); capturable: bias corrections from the step tensor, not its .item()."""
+    (params, exp_avgs, exp_avg_sqs, steps), hyper = adam
+    functional_adam(params, list(grads), exp_avgs, exp_avg_sqs, [], steps, foreach=True, capturable=True, **hyper)
 
 
 def load_actor(path: str | Path) -> Actor:
