@@ -1,17 +1,19 @@
 """Time one update of a script whose --compile compiles each whole step into one graph (TD3: a
 critic step, and an actor step with Polyak every 2nd; MaxMin: a critic step with its Polyak
-update, an actor step and an entropy step), eager against --compile, back to back in one process:
+update, an actor step and an entropy step; REDQ: the same with 20 critic steps, --utd-ratio),
+eager against --compile, back to back in one process:
 alternating blocks of updates, CPU time (time.process_time: other processes' use of a shared core
 is not counted), the median and range over rounds of ms per update, and the median of the
 per-round ratios.
 
 Before timing it reports what compiling costs: the wall time of the first two updates at alpha 0,
 of the first two after alpha changes (the one recompilation: alpha becomes dynamic), and the
-graphs compiled. With inductor's disk cache warm that is seconds; for the cold figure give it an
-empty cache:
+graphs compiled (REDQ: one more, its alpha-0 critic step on the subset's target critics only).
+With inductor's disk cache warm that is seconds; for the cold figure give it an empty cache:
 
     python benchmarks/compile_update.py --algo td3         # Hopper-v5 sizes, batch 256, 1 thread
     python benchmarks/compile_update.py --algo maxmin --block-updates 100
+    python benchmarks/compile_update.py --algo redq --block-updates 10     # 10 critics, 20 critic steps
     TORCHINDUCTOR_CACHE_DIR=$(mktemp -d) python benchmarks/compile_update.py --algo td3 --rounds 3
 """
 
@@ -36,7 +38,7 @@ import common  # noqa: E402
 
 @dataclass
 class Config:
-    algo: Literal["td3", "maxmin"] = "td3"
+    algo: Literal["td3", "maxmin", "redq"] = "td3"
     """the script timed"""
     obs_dim: int = 11
     """Hopper-v5's observation size"""
@@ -52,6 +54,8 @@ class Config:
     """time both with --bf16"""
     torch_threads: int = 1
     """torch CPU threads"""
+    utd_ratio: int = 20
+    """REDQ's critic steps per update (its online default); TD3 and MaxMin make one"""
 
 
 def make(cfg: Config, compile_: bool):
@@ -61,13 +65,20 @@ def make(cfg: Config, compile_: bool):
     for _ in range(cfg.buffer):
         rb.add(rng.normal(size=cfg.obs_dim), rng.uniform(-1, 1, cfg.act_dim), rng.normal(),
                rng.normal(size=cfg.obs_dim), rng.random() < 0.05)  # fmt: skip
-    args = module.Args(compile=compile_, bf16=cfg.bf16, alpha=0.01)
+    extra = {"utd_ratio": cfg.utd_ratio} if cfg.algo == "redq" else {}
+    args = module.Args(compile=compile_, bf16=cfg.bf16, alpha=0.01, **extra)
     low, high, device = -np.ones(cfg.act_dim), np.ones(cfg.act_dim), torch.device("cpu")
     if cfg.algo == "td3":
         agent = module.TD3(cfg.obs_dim, cfg.act_dim, low, high, args, device)
     else:  # SAC's target entropy -act_dim
-        agent = module.MaxMin(cfg.obs_dim, cfg.act_dim, low, high, args, device, -float(cfg.act_dim))
+        agent_cls = getattr(module, module.ALGORITHM)  # MaxMin, REDQ
+        agent = agent_cls(cfg.obs_dim, cfg.act_dim, low, high, args, device, -float(cfg.act_dim))
     return agent, rb
+
+
+def rows(agent) -> int:
+    """The rows one update samples: one minibatch per critic step."""
+    return agent.args.batch_size * getattr(agent.args, "utd_ratio", 1)
 
 
 def main(cfg: Config) -> None:
@@ -79,25 +90,27 @@ def main(cfg: Config) -> None:
         for alpha in (0.0, 0.01):
             t0 = time.perf_counter()
             for _ in range(2):
-                agent.update(rb.sample(agent.args.batch_size), alpha)
+                agent.update(rb.sample(rows(agent)), alpha)
             print(f"--compile: first two updates at alpha {alpha}: {time.perf_counter() - t0:.1f} s", flush=True)
     graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
-    print(f"--compile: {graphs} graphs compiled (critic step at alpha 0 and with alpha dynamic, actor step)")
+    subset = " (alpha 0: subset-only and all-N)" if cfg.algo == "redq" else ""
+    print(f"--compile: {graphs} graphs compiled (critic step at alpha 0{subset} and with alpha dynamic, actor step)")
     times: dict[str, list[float]] = {name: [] for name in variants}
     with common.denormals_flushed():  # as the scripts' updates run
         for agent, rb in variants.values():  # warm-up, not timed
             for _ in range(cfg.block_updates // 4):
-                agent.update(rb.sample(agent.args.batch_size), 0.01)
+                agent.update(rb.sample(rows(agent)), 0.01)
         for _ in range(cfg.rounds):
             for name, (agent, rb) in variants.items():
                 t0 = time.process_time()
                 for _ in range(cfg.block_updates):
-                    agent.update(rb.sample(agent.args.batch_size), 0.01)
+                    agent.update(rb.sample(rows(agent)), 0.01)
                 times[name].append((time.process_time() - t0) / cfg.block_updates * 1e3)
     ratios = np.array(times["eager"]) / np.array(times["--compile"])
     load = " ".join(f"{x:.2f}" for x in os.getloadavg())
     print(f"{cfg.algo}_sqt.py; load {load}; torch {torch.__version__}, {cfg.torch_threads} thread(s), "
-          f"{cfg.rounds} rounds of {cfg.block_updates} updates{', --bf16' if cfg.bf16 else ''}")  # fmt: skip
+          f"{cfg.rounds} rounds of {cfg.block_updates} updates of {getattr(variants['eager'][0].args, 'utd_ratio', 1)} "
+          f"critic step(s){', --bf16' if cfg.bf16 else ''}")  # fmt: skip
     print("| variant | CPU ms/update, median (range) | eager / variant, median of rounds (range) |")
     print("|---|---|---|")
     for name, ts in times.items():

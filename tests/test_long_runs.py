@@ -212,9 +212,9 @@ def test_crash_after_a_periodic_checkpoint_then_resume_is_the_straight_run(name,
     assert read_scalars(run_dir)["charts/eval_return"] == read_scalars(straight)["charts/eval_return"]
 
 
-@pytest.mark.parametrize("script", ["td3_sqt", "maxmin_sqt"])
+@pytest.mark.parametrize("script", ["td3_sqt", "maxmin_sqt", "redq_sqt"])
 def test_compiled_crash_then_resume_is_the_straight_compiled_run(script, tmp_path, monkeypatch):
-    """TD3's and MaxMin's --compile step Adam on the optimizers' own state, read afresh at each
+    """TD3's, MaxMin's and REDQ's --compile step Adam on the optimizers' own state, read afresh at each
     update, so a resumed run steps the moments and step counts its checkpoint loaded
     (load_state_dict makes new tensors): crashed after its checkpoint at T/2 and resumed, it is the
     straight --compile run bit for bit (the same compiled kernels, in one process, from the same state)."""

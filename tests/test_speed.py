@@ -98,15 +98,14 @@ def sync(dst, src) -> None:
         dst.rb.max_priority = src.rb.max_priority.clone()
 
 
-@pytest.mark.parametrize("algo", ["td7_sqt", "redq_sqt"], indirect=True)
+@pytest.mark.parametrize("algo", ["td7_sqt"], indirect=True)
 def test_compiled_update_matches_eager(algo):
-    """Each of 260 updates (TD7: through a 250-step copy; all: a change of alpha, the one
+    """Each of 260 updates (through a 250-step copy and a change of alpha, the one
     recompilation) computes what eager mode computes from the same state, with eager mode's
-    random draws (policy noise, SAC's actions, REDQ's subsets: fallback_random): the same
-    parameters and metrics up to float rounding. The compiled agent is given eager's state after
-    each update, as Adam would otherwise grow float rounding in near-zero gradients into
-    lr-sized steps over a few hundred updates. (TD3 and MaxMin compile their whole steps: tests
-    below.)"""
+    random draws (policy noise: fallback_random): the same parameters and metrics up to float
+    rounding. The compiled agent is given eager's state after each update, as Adam would
+    otherwise grow float rounding in near-zero gradients into lr-sized steps over a few hundred
+    updates. (TD3, MaxMin and REDQ compile their whole steps: tests below.)"""
     (eager, rb), (compiled, _) = make_agent(algo), make_agent(algo, compile=True)
     rows = eager.args.batch_size * getattr(eager.args, "utd_ratio", 1)
     torch.manual_seed(1)
@@ -124,8 +123,9 @@ def test_compiled_update_matches_eager(algo):
     assert expected["losses/sqt_penalty"] > 0
 
 
-# TD3's and MaxMin's --compile is their whole step (loss, torch.autograd.grad, the functional Adam,
-# Polyak; MaxMin's actor step with its entropy step) in two graphs, where eager mode calls fused
+# TD3's, MaxMin's and REDQ's --compile is their whole step (loss, torch.autograd.grad, the functional
+# Adam, Polyak; SAC's actor step with its entropy step) in two graphs (REDQ: its critic step in two
+# while alpha is 0, the subset-only one and the last update's with all N critics), where eager mode calls fused
 # Adam: two Adam kernels that round differently, on gradients that inductor's fused passes round
 # differently. The step itself is float round-off apart, with one exception: Adam divides a
 # gradient by sqrt(v) + eps (1e-8), so where a gradient is as small as its own round-off,
@@ -134,11 +134,11 @@ ULPS = 2  # the new parameter p - step is rounded once in each mode
 BULK = 1e-4  # of lr: the step of all but a few entries, the gradient's round-off through Adam
 OUTLIERS = 1e-3  # the share of entries beyond BULK: gradients Adam divides by ~eps (seen: 0.03%; MaxMin 2e-4%)
 WORST = 1e-2  # of lr: the worst entry (seen: TD3 0.3% here, 0.7% at Hopper's sizes; MaxMin 0.12% here)
-WHOLE_STEP = ["td3_sqt", "maxmin_sqt"]
+WHOLE_STEP = ["td3_sqt", "maxmin_sqt", "redq_sqt"]
 
 
 def trained_tensors(agent) -> dict[str, dict[str, torch.Tensor]]:
-    """What an update trains: the networks' tensors and MaxMin's log entropy coefficient."""
+    """What an update trains: the networks' tensors and SAC's (MaxMin's, REDQ's) log entropy coefficient."""
     tensors = {name: getattr(agent, name).state_dict() for name in NETWORKS[type(agent).__module__]}
     if hasattr(agent, "log_ent_coef"):
         tensors["log_ent_coef"] = {"": agent.log_ent_coef.detach()}
@@ -192,9 +192,11 @@ def assert_compiled_steps_match_eager(algo, compiled, updates: int, switch_at: i
 
 @pytest.mark.parametrize("algo", WHOLE_STEP, indirect=True)
 def test_compiled_step_matches_eager_from_the_same_state(algo):
-    """Every update of 152 from eager's states (after 0, 1, ..., 151 updates): critic steps (MaxMin:
-    2 per update, each with its Polyak update), actor steps (TD3: every second; MaxMin: every
-    update, with the entropy step), the change of alpha at 100 (the one recompilation)."""
+    """Every update of 152 from eager's states (after 0, 1, ..., 151 updates): critic steps (MaxMin,
+    REDQ: 2 per update, each with its Polyak update; REDQ's first on the subset's target critics
+    only while alpha is 0), actor steps (TD3: every second; MaxMin, REDQ: every update, with the
+    entropy step), the change of alpha at 100 (the one recompilation), with eager mode's random
+    draws (fallback_random: policy noise, SAC's actions, REDQ's subsets)."""
     assert_compiled_steps_match_eager(algo, make_agent(algo, compile=True)[0], 152, switch_at=100)
 
 
