@@ -93,7 +93,7 @@ def main(cfg: Config) -> None:
                 agent.update(rb.sample(rows(agent)), alpha)
             print(f"--compile: first two updates at alpha {alpha}: {time.perf_counter() - t0:.1f} s", flush=True)
     graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
-    subset = " (alpha 0: subset-only and all-N)" if cfg.algo == "redq" else ""
+    subset = ", subset-only and all-N," if cfg.algo == "redq" else ""
     print(f"--compile: {graphs} graphs compiled (critic step at alpha 0{subset} and with alpha dynamic, actor step)")
     times: dict[str, list[float]] = {name: [] for name in variants}
     with common.denormals_flushed():  # as the scripts' updates run
