@@ -56,7 +56,7 @@ class Args:
     """torch CPU threads; 1 is fastest when several runs share a machine"""
     compile: bool = False
     """torch.compile each whole step (loss, gradients, Adam, Polyak; the actor's with the entropy step) into one
-    graph: eager's update to float round-off, not bit for bit; XXX eager for REDQ on a CPU (docs/speed.md)"""
+    graph: eager's update to float round-off, not bit for bit; 1.15-1.3x eager for REDQ on a CPU (docs/speed.md)"""
     bf16: bool = False
     """bfloat16 matmuls in the updates (float32 weights, outputs, targets, losses): other numerics; 1.8x on AMX"""
     cuda_graphs: bool = False
