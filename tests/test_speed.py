@@ -223,6 +223,10 @@ def test_cuda_graph_path_matches_eager_on_the_cpu(algo):
     """--cuda-graphs' code path (inductor's CUDA-graph option, step marks, metrics copied out of
     the graph's memory) as far as a CPU runs it: the graphs themselves are GPU-only, so inductor
     skips them here and the rest must still make eager mode's steps."""
+    # Other options are other cache entries of the same steps: with those of the tests before (other
+    # shapes in tests/test_long_runs.py) REDQ's critic step would pass dynamo's recompile limit (8)
+    # and run eagerly, where capturable Adam refuses the CPU.
+    torch._dynamo.reset()
     assert_compiled_steps_match_eager(algo, make_agent(algo, compile=True, cuda_graphs=True)[0], 12, switch_at=6)
 
 
