@@ -41,6 +41,18 @@ def _copy_linear(dst: nn.Linear, weight: torch.Tensor, bias: torch.Tensor) -> No
         dst.bias.copy_(bias.reshape(-1))
 
 
+def _copy_same_linear(dst: nn.Linear, src: nn.Linear, dst_opt, src_opt) -> None:
+    """An nn.Linear of the script's (same layout) into the reference's, with its Adam state when
+    both optimizers are given."""
+    with torch.no_grad():
+        dst.weight.copy_(src.weight)
+        dst.bias.copy_(src.bias)
+    if dst_opt is not None:
+        for pd, ps in ((dst.weight, src.weight), (dst.bias, src.bias)):
+            if ps in src_opt.state:
+                dst_opt.state[pd] = {k: v.clone() for k, v in src_opt.state[ps].items()}
+
+
 def _copy_adam(dst_opt: torch.optim.Optimizer, dst: nn.Linear, src_opt: torch.optim.Optimizer,
                weight: torch.Tensor, bias: torch.Tensor, w_view=None, b_view=None) -> None:  # fmt: skip
     """Adam's moments of our `weight`/`bias` (sliced by w_view/b_view) onto `dst`'s parameters."""
@@ -185,13 +197,7 @@ class TD3Reference:
                  (self.actor_target, agent.actor_target, None, None)]  # fmt: skip
         for dst, src, dst_opt, src_opt in pairs:
             for d, s in zip((dst.l1, dst.l2, dst.l3), [m for m in src.net if isinstance(m, nn.Linear)], strict=True):
-                with torch.no_grad():
-                    d.weight.copy_(s.weight)
-                    d.bias.copy_(s.bias)
-                if dst_opt is not None:
-                    for pd, ps in ((d.weight, s.weight), (d.bias, s.bias)):
-                        if ps in src_opt.state:
-                            dst_opt.state[pd] = {k: v.clone() for k, v in src_opt.state[ps].items()}
+                _copy_same_linear(d, s, dst_opt, src_opt)
         for dst, src, dst_opt, src_opt in ((self.critic, agent.qf, self.critic_optimizer, agent.q_optimizer),
                                            (self.critic_target, agent.qf_target, None, None)):  # fmt: skip
             heads = ((dst.l1, dst.l2, dst.l3), (dst.l4, dst.l5, dst.l6))
@@ -379,26 +385,17 @@ class TD7Reference:
                                            **{k: pick(bias_state[k]).reshape(-1).clone()
                                               for k in ("exp_avg", "exp_avg_sq")}}  # fmt: skip
 
-        def copy_linear(dst: nn.Linear, src: nn.Linear, dst_opt, src_opt) -> None:
-            with torch.no_grad():
-                dst.weight.copy_(src.weight)
-                dst.bias.copy_(src.bias)
-            if dst_opt is not None:
-                for pd, ps in ((dst.weight, src.weight), (dst.bias, src.bias)):
-                    if ps in src_opt.state:
-                        dst_opt.state[pd] = {k: v.clone() for k, v in src_opt.state[ps].items()}
-
         encoders = ((self.encoder, agent.encoder, self.encoder_optimizer, agent.encoder_optimizer),
                     (self.fixed_encoder, agent.fixed_encoder, None, None),
                     (self.fixed_encoder_target, agent.fixed_encoder_target, None, None))  # fmt: skip
         for dst, src, dst_opt, src_opt in encoders:
             for name in ("zs1", "zs2", "zs3", "zsa2", "zsa3"):
-                copy_linear(getattr(dst, name), getattr(src, name), dst_opt, src_opt)
+                _copy_same_linear(getattr(dst, name), getattr(src, name), dst_opt, src_opt)
             copy_parts(dst.zsa1, src.zsa1, dst_opt, src_opt)
         for dst, src, dst_opt, src_opt in ((self.actor, agent.actor, self.actor_optimizer, agent.actor_optimizer),
                                            (self.actor_target, agent.actor_target, None, None)):  # fmt: skip
             for name in ("l0", "l2", "l3"):
-                copy_linear(getattr(dst, name), getattr(src, name), dst_opt, src_opt)
+                _copy_same_linear(getattr(dst, name), getattr(src, name), dst_opt, src_opt)
             copy_parts(dst.l1, src.l1, dst_opt, src_opt)
         for dst, src, dst_opt, src_opt in ((self.critic, agent.qf, self.critic_optimizer, agent.q_optimizer),
                                            (self.critic_target, agent.qf_target, None, None)):  # fmt: skip
