@@ -29,6 +29,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
+from torch.optim.adam import adam as functional_adam  # what Adam.step calls; --compile calls it directly
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
@@ -54,11 +55,12 @@ class Args:
     torch_threads: int = 1
     """torch CPU threads; 1 is fastest when several runs share a machine"""
     compile: bool = False
-    """torch.compile the encoder, critic and actor losses: the same computation, ~1.25x on a CPU, ~30 s to compile"""
+    """torch.compile each whole step (encoder, critic, actor: loss, gradients, Adam) into one graph: eager's update
+    to float round-off, not bit for bit (docs/speed.md)"""
     bf16: bool = False
     """bfloat16 matmuls in the updates (float32 weights, outputs, targets, losses): other numerics; 1.3x on AMX"""
     cuda_graphs: bool = False
-    """with --compile on CUDA, replay the compiled losses as CUDA graphs (reduce-overhead; untested, no GPU here)"""
+    """with --compile on CUDA, replay the compiled steps as CUDA graphs (reduce-overhead; untested, no GPU here)"""
     track: bool = False
     """if toggled, the run is tracked with Weights and Biases"""
     wandb_project_name: str = "sqt"
@@ -562,14 +564,20 @@ class TD7:
         self.running_min = torch.full((), math.inf, device=device)
         self.running_max = torch.full((), -math.inf, device=device)
         self.bc_lambda = args.bc_alpha if args.offline else None
+        self.encoder_params = list(self.encoder.parameters())
+        self.actor_params, self.qf_params = list(self.actor.parameters()), list(self.qf.parameters())
         if args.compile:
-            # Fuses the elementwise passes around the matmuls (ELU, AvgL1Norm, the losses), forward
-            # and backward; fallback_random keeps eager mode's stream of policy-noise draws.
+            # Each whole step is one graph (encoder_step, critic_step, actor_step): with only the
+            # losses compiled, Adam, zero_grad and autograd's engine stayed eager around them.
+            # trace_autograd_ops: the graph holds the backward (torch.autograd.grad);
+            # fallback_random: eager mode's stream of policy-noise draws; cpp_wrapper: the CPU
+            # kernels are called from C++, not from Python.
             torch._inductor.config.fallback_random = True
-            mode = "reduce-overhead" if args.cuda_graphs else None
-            self.encoder_loss = torch.compile(self.encoder_loss, mode=mode)
-            self.critic_loss = torch.compile(self.critic_loss, mode=mode)
-            self.actor_loss = torch.compile(self.actor_loss, mode=mode)
+            torch._dynamo.config.trace_autograd_ops = True
+            options = {"triton.cudagraphs": args.cuda_graphs, "cpp_wrapper": torch.device(device).type == "cpu"}
+            self.encoder_step = torch.compile(self.encoder_step, options=options)
+            self.critic_step = torch.compile(self.critic_step, options=options)
+            self.actor_step = torch.compile(self.actor_step, options=options)
 
     @torch.no_grad()
     def target(self, rewards, next_obs, dones, alpha: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -618,6 +626,32 @@ class TD7:
             actor_loss = actor_loss + self.bc_lambda * q_pi.abs().mean().detach() * F.mse_loss(pi, actions)
         return actor_loss
 
+    # --compile's three steps: `update`'s eager code, written so that each compiles to one graph.
+    # torch.compile breaks the graph at Optimizer.step (on purpose), at fused Adam (compiler-
+    # disabled), at zero_grad and at requires_grad_; so the gradients come from torch.autograd.grad
+    # (the actor's of the actor's parameters only: what freezing the critic gives in eager mode), and
+    # Adam is its functional form, on the optimizer's own state and hyperparameters (adam_step).
+    def encoder_step(self, obs, actions, next_obs, adam) -> torch.Tensor:
+        encoder_loss = self.encoder_loss(obs, actions, next_obs)
+        adam_step(torch.autograd.grad(encoder_loss, self.encoder_params), adam)
+        return encoder_loss.detach()
+
+    def critic_step(self, obs, actions, rewards, next_obs, dones, alpha: float, adam) -> tuple[torch.Tensor, ...]:
+        """The critic's step, with the running target range and the LAP priorities it sets."""
+        qf_loss, qs, td, next_q_value, sqt_std, fixed_zs, zs_term = self.critic_loss(
+            obs, actions, rewards, next_obs, dones, alpha
+        )
+        adam_step(torch.autograd.grad(qf_loss, self.qf_params), adam)
+        running_min = torch.minimum(self.running_min, next_q_value.min())
+        running_max = torch.maximum(self.running_max, next_q_value.max())
+        priority = lap_priority(td, self.args.min_priority, self.args.lap_alpha)
+        return qf_loss.detach(), qs.detach(), sqt_std, fixed_zs, zs_term, running_min, running_max, priority
+
+    def actor_step(self, obs, actions, fixed_zs, zs_term, adam) -> torch.Tensor:
+        actor_loss = self.actor_loss(obs, actions, fixed_zs, zs_term)
+        adam_step(torch.autograd.grad(actor_loss, self.actor_params), adam)
+        return actor_loss.detach()
+
     def update(self, batch: tuple[torch.Tensor, ...], alpha: float) -> dict[str, torch.Tensor]:
         """One TD7 training step: encoder, critic, LAP priorities, every `policy_frequency` steps the
         actor, every `target_update_rate` steps the copies. Returns detached metrics (tensors)."""
@@ -627,20 +661,27 @@ class TD7:
         if args.cuda_graphs:
             torch.compiler.cudagraph_mark_step_begin()  # the previous step's graph outputs are consumed
 
-        encoder_loss = self.encoder_loss(obs, actions, next_obs)
-        self.encoder_optimizer.zero_grad()
-        encoder_loss.backward()
-        self.encoder_optimizer.step()
+        if args.compile:
+            encoder_loss = self.encoder_step(obs, actions, next_obs, adam_state(self.encoder_optimizer))
+            qf_loss, qs, sqt_std, fixed_zs, zs_term, self.running_min, self.running_max, priority = self.critic_step(
+                obs, actions, rewards, next_obs, dones, alpha, adam_state(self.q_optimizer)
+            )
+        else:
+            encoder_loss = self.encoder_loss(obs, actions, next_obs)
+            self.encoder_optimizer.zero_grad()
+            encoder_loss.backward()
+            self.encoder_optimizer.step()
 
-        qf_loss, qs, td, next_q_value, sqt_std, fixed_zs, zs_term = self.critic_loss(
-            obs, actions, rewards, next_obs, dones, alpha
-        )
-        self.running_min = torch.minimum(self.running_min, next_q_value.min())
-        self.running_max = torch.maximum(self.running_max, next_q_value.max())
-        self.q_optimizer.zero_grad()
-        qf_loss.backward()
-        self.q_optimizer.step()
-        self.rb.update_priority(idx, lap_priority(td, args.min_priority, args.lap_alpha))
+            qf_loss, qs, td, next_q_value, sqt_std, fixed_zs, zs_term = self.critic_loss(
+                obs, actions, rewards, next_obs, dones, alpha
+            )
+            self.running_min = torch.minimum(self.running_min, next_q_value.min())
+            self.running_max = torch.maximum(self.running_max, next_q_value.max())
+            self.q_optimizer.zero_grad()
+            qf_loss.backward()
+            self.q_optimizer.step()
+            priority = lap_priority(td, args.min_priority, args.lap_alpha)
+        self.rb.update_priority(idx, priority)
         metrics = {
             "losses/qf1_values": qs[0].mean().detach(),
             "losses/qf2_values": qs[1].mean().detach(),
@@ -653,14 +694,17 @@ class TD7:
         }
 
         if self.training_steps % args.policy_frequency == 0:
-            # Gradients for the actor only: freezing the critic skips its weight gradients (the
-            # fixed encoder is frozen for good).
-            self.qf.requires_grad_(False)
-            actor_loss = self.actor_loss(obs, actions, fixed_zs, zs_term)
-            self.actor_optimizer.zero_grad()
-            actor_loss.backward()
-            self.actor_optimizer.step()
-            self.qf.requires_grad_(True)
+            if args.compile:
+                actor_loss = self.actor_step(obs, actions, fixed_zs, zs_term, adam_state(self.actor_optimizer))
+            else:
+                # Gradients for the actor only: freezing the critic skips its weight gradients (the
+                # fixed encoder is frozen for good).
+                self.qf.requires_grad_(False)
+                actor_loss = self.actor_loss(obs, actions, fixed_zs, zs_term)
+                self.actor_optimizer.zero_grad()
+                actor_loss.backward()
+                self.actor_optimizer.step()
+                self.qf.requires_grad_(True)
             metrics["losses/actor_loss"] = actor_loss.detach()
 
         if self.training_steps % args.target_update_rate == 0:
@@ -671,7 +715,8 @@ class TD7:
             hard_update(self.fixed_encoder_target, self.fixed_encoder)
             hard_update(self.fixed_encoder, self.encoder)
             self.rb.reset_max_priority()
-            self.value_min, self.value_max = self.running_min, self.running_max
+            # Copies, not aliases: a compiled critic step would recompile for inputs that share memory.
+            self.value_min, self.value_max = self.running_min.clone(), self.running_max.clone()
         if args.cuda_graphs:  # a graph's outputs are overwritten by its next replay
             metrics = {key: value.clone() for key, value in metrics.items()}
         return metrics
@@ -714,7 +759,32 @@ class TD7:
 
 @torch.no_grad()
 def hard_update(target: nn.Module, source: nn.Module) -> None:
-    target.load_state_dict(source.state_dict())
+    target.load_state_dict(source.state_dict())  # in place: the compiled steps keep reading the same tensors
+
+
+def adam_state(optimizer: torch.optim.Adam) -> tuple[list[list[torch.Tensor]], dict]:
+    """What `optimizer.step()` reads, for adam_step: parameters, state tensors (exp_avg, exp_avg_sq
+    and step, created as Adam creates them before its first step) and hyperparameters. Read at
+    every update, outside the graph: load_state_dict (--resume) replaces the state tensors, and a
+    graph that read the optimizer object would be tied to that one object (a guard on its id)."""
+    group = optimizer.param_groups[0]
+    for p in group["params"]:
+        if not optimizer.state[p]:
+            optimizer.state[p] = {"step": torch.zeros((), device=p.device), "exp_avg": torch.zeros_like(p),
+                                  "exp_avg_sq": torch.zeros_like(p)}  # fmt: skip
+    tensors = [[optimizer.state[p][key] for p in group["params"]] for key in ("exp_avg", "exp_avg_sq", "step")]
+    hyper = {key: group[key] for key in ("lr", "eps", "weight_decay", "amsgrad", "maximize", "decoupled_weight_decay")}
+    return [group["params"], *tensors], {**hyper, "beta1": group["betas"][0], "beta2": group["betas"][1]}
+
+
+@torch.no_grad()
+def adam_step(grads: tuple[torch.Tensor, ...], adam: tuple[list[list[torch.Tensor]], dict]) -> None:
+    """`optimizer.step()` with these gradients, traceable: torch.optim.adam.adam, the function
+    Adam.step calls, on the optimizer's parameters, state and hyperparameters (adam_state: it
+    stays their owner, for checkpoints). foreach: list kernels inductor fuses (the fused kernel
+    is compiler-disabled); capturable: bias corrections from the step tensor, not its .item()."""
+    (params, exp_avgs, exp_avg_sqs, steps), hyper = adam
+    functional_adam(params, list(grads), exp_avgs, exp_avg_sqs, [], steps, foreach=True, capturable=True, **hyper)
 
 
 def load_actor(path: str | Path) -> Policy:

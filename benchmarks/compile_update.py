@@ -1,6 +1,7 @@
 """Time one update of a script whose --compile compiles each whole step into one graph (TD3: a
-critic step, and an actor step with Polyak every 2nd; MaxMin: a critic step with its Polyak
-update, an actor step and an entropy step; REDQ: the same with 20 critic steps, --utd-ratio),
+critic step, and an actor step with Polyak every 2nd; TD7: an encoder step, a critic step with its
+LAP priorities, an actor step every 2nd; MaxMin: a critic step with its Polyak update, an actor
+step and an entropy step; REDQ: the same with 20 critic steps, --utd-ratio),
 eager against --compile, back to back in one process:
 alternating blocks of updates, CPU time (time.process_time: other processes' use of a shared core
 is not counted), the median and range over rounds of ms per update, and the median of the
@@ -12,6 +13,7 @@ graphs compiled (REDQ: one more, its alpha-0 critic step on the subset's target 
 With inductor's disk cache warm that is seconds; for the cold figure give it an empty cache:
 
     python benchmarks/compile_update.py --algo td3         # Hopper-v5 sizes, batch 256, 1 thread
+    python benchmarks/compile_update.py --algo td7 --block-updates 40
     python benchmarks/compile_update.py --algo maxmin --block-updates 100
     python benchmarks/compile_update.py --algo redq --block-updates 10     # 10 critics, 20 critic steps
     TORCHINDUCTOR_CACHE_DIR=$(mktemp -d) python benchmarks/compile_update.py --algo td3 --rounds 3
@@ -38,7 +40,7 @@ import common  # noqa: E402
 
 @dataclass
 class Config:
-    algo: Literal["td3", "maxmin", "redq"] = "td3"
+    algo: Literal["td3", "td7", "maxmin", "redq"] = "td3"
     """the script timed"""
     obs_dim: int = 11
     """Hopper-v5's observation size"""
@@ -61,7 +63,8 @@ class Config:
 def make(cfg: Config, compile_: bool):
     module = importlib.import_module(f"{cfg.algo}_sqt")
     rng = np.random.default_rng(0)
-    rb = module.ReplayBuffer(cfg.obs_dim, cfg.act_dim, cfg.buffer, torch.device("cpu"))
+    rb = getattr(module, "LAPBuffer" if cfg.algo == "td7" else "ReplayBuffer")(cfg.obs_dim, cfg.act_dim, cfg.buffer,
+                                                                              torch.device("cpu"))  # fmt: skip
     for _ in range(cfg.buffer):
         rb.add(rng.normal(size=cfg.obs_dim), rng.uniform(-1, 1, cfg.act_dim), rng.normal(),
                rng.normal(size=cfg.obs_dim), rng.random() < 0.05)  # fmt: skip
@@ -70,6 +73,8 @@ def make(cfg: Config, compile_: bool):
     low, high, device = -np.ones(cfg.act_dim), np.ones(cfg.act_dim), torch.device("cpu")
     if cfg.algo == "td3":
         agent = module.TD3(cfg.obs_dim, cfg.act_dim, low, high, args, device)
+    elif cfg.algo == "td7":
+        agent = module.TD7(cfg.obs_dim, cfg.act_dim, low, high, rb, args, device)
     else:  # SAC's target entropy -act_dim
         agent_cls = getattr(module, module.ALGORITHM)  # MaxMin, REDQ
         agent = agent_cls(cfg.obs_dim, cfg.act_dim, low, high, args, device, -float(cfg.act_dim))
@@ -94,7 +99,9 @@ def main(cfg: Config) -> None:
             print(f"--compile: first two updates at alpha {alpha}: {time.perf_counter() - t0:.1f} s", flush=True)
     graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
     subset = ", subset-only and all-N," if cfg.algo == "redq" else ""
-    print(f"--compile: {graphs} graphs compiled (critic step at alpha 0{subset} and with alpha dynamic, actor step)")
+    encoder = "encoder step, " if cfg.algo == "td7" else ""
+    print(f"--compile: {graphs} graphs compiled ({encoder}critic step at alpha 0{subset} and with alpha dynamic, "
+          "actor step)")  # fmt: skip
     times: dict[str, list[float]] = {name: [] for name in variants}
     with common.denormals_flushed():  # as the scripts' updates run
         for agent, rb in variants.values():  # warm-up, not timed

@@ -212,9 +212,9 @@ def test_crash_after_a_periodic_checkpoint_then_resume_is_the_straight_run(name,
     assert read_scalars(run_dir)["charts/eval_return"] == read_scalars(straight)["charts/eval_return"]
 
 
-@pytest.mark.parametrize("script", ["td3_sqt", "maxmin_sqt", "redq_sqt"])
+@pytest.mark.parametrize("script", ["td3_sqt", "td7_sqt", "maxmin_sqt", "redq_sqt"])
 def test_compiled_crash_then_resume_is_the_straight_compiled_run(script, tmp_path, monkeypatch):
-    """TD3's, MaxMin's and REDQ's --compile step Adam on the optimizers' own state, read afresh at each
+    """--compile steps Adam on the optimizers' own state, read afresh at each
     update, so a resumed run steps the moments and step counts its checkpoint loaded
     (load_state_dict makes new tensors): crashed after its checkpoint at T/2 and resumed, it is the
     straight --compile run bit for bit (the same compiled kernels, in one process, from the same state)."""
@@ -230,7 +230,9 @@ def test_compiled_crash_then_resume_is_the_straight_compiled_run(script, tmp_pat
         module.train(module.Args(**settings(script, checkpoint_freq=t, compile=True), run_dir=str(run_dir)))
     assert load(run_dir)["step"] == t
     module.train(common.resume_args(module.Args, run_dir, f"{script}.py"))
-    assert load(run_dir)["agent"]["q_optimizer"]["state"][0]["step"] == load(straight)["agent"]["num_updates"]
+    agent = load(straight)["agent"]
+    updates = agent["training_steps"] if script == "td7_sqt" else agent["num_updates"]
+    assert load(run_dir)["agent"]["q_optimizer"]["state"][0]["step"] == updates
     assert_same_run(run_dir, straight)
 
 

@@ -21,7 +21,7 @@ OBS_DIM, ACT_DIM = 5, 2
 # Small sizes per script, and the agent's networks and buffers to compare.
 TINY = {
     "td3_sqt": dict(batch_size=16),
-    "td7_sqt": dict(hidden_dim=16, zs_dim=8, batch_size=16),
+    "td7_sqt": dict(hidden_dim=16, zs_dim=8, batch_size=16, target_update_rate=40),  # copies within 152 updates
     "maxmin_sqt": dict(batch_size=16, utd_ratio=2),
     "redq_sqt": dict(batch_size=16, num_q=4, utd_ratio=2),
 }
@@ -98,34 +98,10 @@ def sync(dst, src) -> None:
         dst.rb.max_priority = src.rb.max_priority.clone()
 
 
-@pytest.mark.parametrize("algo", ["td7_sqt"], indirect=True)
-def test_compiled_update_matches_eager(algo):
-    """Each of 260 updates (through a 250-step copy and a change of alpha, the one
-    recompilation) computes what eager mode computes from the same state, with eager mode's
-    random draws (policy noise: fallback_random): the same parameters and metrics up to float
-    rounding. The compiled agent is given eager's state after each update, as Adam would
-    otherwise grow float rounding in near-zero gradients into lr-sized steps over a few hundred
-    updates. (TD3, MaxMin and REDQ compile their whole steps: tests below.)"""
-    (eager, rb), (compiled, _) = make_agent(algo), make_agent(algo, compile=True)
-    rows = eager.args.batch_size * getattr(eager.args, "utd_ratio", 1)
-    torch.manual_seed(1)
-    for step in range(260):
-        alpha = 0.0 if step < 100 else 0.5
-        batch, rng = rb.sample(rows), torch.get_rng_state()
-        expected = {key: value.item() for key, value in eager.update(batch, alpha).items()}
-        torch.set_rng_state(rng)
-        got = {key: value.item() for key, value in compiled.update(batch, alpha).items()}
-        assert got == pytest.approx(expected, rel=1e-5, abs=1e-6), step
-        assert_same_networks(algo, eager, compiled, rtol=1e-5, atol=1e-6)
-        if algo.__name__ == "td7_sqt":
-            assert torch.allclose(eager.rb.priority, compiled.rb.priority, rtol=1e-5), step
-        sync(compiled, eager)
-    assert expected["losses/sqt_penalty"] > 0
-
-
-# TD3's, MaxMin's and REDQ's --compile is their whole step (loss, torch.autograd.grad, the functional
-# Adam, Polyak; SAC's actor step with its entropy step) in two graphs (REDQ: its critic step in two
-# while alpha is 0, the subset-only one and the last update's with all N critics), where eager mode calls fused
+# --compile is the whole step (loss, torch.autograd.grad, the functional Adam, Polyak; SAC's actor
+# step with its entropy step; TD7's encoder step, target range and LAP priorities) in two graphs
+# (TD7: three; REDQ: its critic step in two while alpha is 0, the subset-only one and the last
+# update's with all N critics), where eager mode calls fused
 # Adam: two Adam kernels that round differently, on gradients that inductor's fused passes round
 # differently. The step itself is float round-off apart, with one exception: Adam divides a
 # gradient by sqrt(v) + eps (1e-8), so where a gradient is as small as its own round-off,
@@ -134,7 +110,7 @@ ULPS = 2  # the new parameter p - step is rounded once in each mode
 BULK = 1e-4  # of lr: the step of all but a few entries, the gradient's round-off through Adam
 OUTLIERS = 1e-3  # the share of entries beyond BULK: gradients Adam divides by ~eps (seen: 0.03%; MaxMin 2e-4%)
 WORST = 1e-2  # of lr: the worst entry (seen: TD3 0.3% here, 0.7% at Hopper's sizes; MaxMin 0.12% here)
-WHOLE_STEP = ["td3_sqt", "maxmin_sqt", "redq_sqt"]
+WHOLE_STEP = ["td3_sqt", "td7_sqt", "maxmin_sqt", "redq_sqt"]
 
 
 def trained_tensors(agent) -> dict[str, dict[str, torch.Tensor]]:
@@ -187,6 +163,9 @@ def assert_compiled_steps_match_eager(algo, compiled, updates: int, switch_at: i
         got = {key: value.item() for key, value in compiled.update(batch, alpha).items()}
         assert got == pytest.approx(expected, rel=1e-5, abs=1e-6), step
         assert_same_step(before, eager, compiled)
+        if hasattr(eager, "rb"):  # TD7's LAP priorities (the compiled agent writes them into its own buffer)
+            assert torch.allclose(compiled.rb.priority, eager.rb.priority, rtol=1e-5), step
+            assert torch.allclose(compiled.rb.max_priority, eager.rb.max_priority, rtol=1e-5), step
     assert "losses/actor_loss" in got and got["losses/sqt_penalty"] > 0
 
 
