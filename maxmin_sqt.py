@@ -565,9 +565,14 @@ def adam_step(grads: tuple[torch.Tensor, ...], adam: tuple[list[list[torch.Tenso
     """`optimizer.step()` with these gradients, traceable: torch.optim.adam.adam, the function
     Adam.step calls, on the optimizer's parameters, state and hyperparameters (adam_state: it
     stays their owner, for checkpoints). foreach: list kernels inductor fuses (the fused kernel
-    is compiler-disabled); capturable: bias corrections from the step tensor, not its .item()."""
+    is compiler-disabled); capturable where compiled: bias corrections from the step tensor, not
+    its .item(). Where dynamo runs a step eagerly instead (TORCH_COMPILE_DISABLE=1, past its
+    recompile limit, under a dispatch mode such as FlopCounterMode), eager Adam on a CPU refuses
+    capturable, and the same step is Adam's usual foreach step."""
     (params, exp_avgs, exp_avg_sqs, steps), hyper = adam
-    functional_adam(params, list(grads), exp_avgs, exp_avg_sqs, [], steps, foreach=True, capturable=True, **hyper)
+    capturable = torch.compiler.is_compiling() or params[0].device.type != "cpu"
+    functional_adam(params, list(grads), exp_avgs, exp_avg_sqs, [], steps, foreach=True, capturable=capturable,
+                    **hyper)  # fmt: skip
 
 
 def load_actor(path: str | Path) -> Actor:

@@ -10,7 +10,10 @@ against this core's sgemm rate, measured in the same run.
 
 The total is CPU time without the profiler; the split is the profiler's per-operator self times as
 shares of the profiled step (its own overhead lands in "rest", so read the split as approximate).
-The matmul rate is the FLOPs over that scaled matmul time.
+The matmul rate is the FLOPs over that scaled matmul time. With --compile, inductor's C++ kernels
+are recorded too (its cpp.enable_kernel_profile): the fused kernels, the matmuls the compiled
+code calls (aoti_torch_cpu_*mm*), and the compiled code's own entry (dynamo's guards and cache
+lookup, the wrapper around each graph) each get a row.
 """
 
 from __future__ import annotations
@@ -34,6 +37,8 @@ import run_state  # noqa: E402
 import throughput  # noqa: E402
 
 MATMULS = {"aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm"}
+COMPILED_MATMULS = {f"aoti_torch_cpu_{op}_out" for op in ("mm", "addmm", "bmm", "baddbmm")}  # --compile's calls
+COMPILED_ENTRY = ("TorchDynamo Cache Lookup", "Torch-Compiled Region", "## Call CompiledFxGraph", "AOTDispatcher")
 OPTIMIZER = {"aten::_fused_adam_", "aten::lerp_", "aten::_foreach_lerp_", "Optimizer.step#Adam.step",
              "Optimizer.zero_grad#Adam.zero_grad"}  # fmt: skip
 
@@ -62,6 +67,7 @@ def main(cfg: Config) -> None:
     overrides = {"alpha": 0.01, "torch_threads": 1}
     if cfg.compile:
         overrides["compile"] = True
+        torch._inductor.config.cpp.enable_kernel_profile = True  # else the compiled kernels are one opaque call
     if cfg.bf16:
         overrides["bf16"] = True
     if cfg.start == "state":
@@ -98,12 +104,14 @@ def main(cfg: Config) -> None:
     split: dict[str, float] = defaultdict(float)
     for event in prof.key_averages():
         ms = event.self_cpu_time_total / steps / 1e3 * scale
-        if event.key in MATMULS:
+        if event.key in MATMULS or event.key in COMPILED_MATMULS:
             split["matmul kernels"] += ms
-        elif event.key in OPTIMIZER:
+        elif event.key in OPTIMIZER or "cpp_fused__foreach" in event.key:  # inductor's fused Adam and Polyak
             split["optimizer (Adam, Polyak, zero_grad)"] += ms
-        elif event.key.startswith("## Call CompiledFxGraph"):
-            split["compiled (fused) kernels"] += ms
+        elif "cpp_fused" in event.key:
+            split["compiled fused kernels (elementwise, reductions)"] += ms
+        elif event.key.startswith(COMPILED_ENTRY):
+            split["compiled code's entry (guards, graph wrappers)"] += ms
         elif event.key.startswith("aten::"):
             split["other kernels (elementwise, reductions, copies)"] += ms
     profiled = sum(split.values())
