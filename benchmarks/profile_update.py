@@ -89,10 +89,6 @@ def main(cfg: Config) -> None:
             step()
         totals.append((time.process_time() - t0) / steps * 1e3)
     total = float(np.median(totals))
-    with FlopCounterMode(display=False) as counter:
-        for _ in range(2):
-            step()
-    flops = counter.get_total_flops() / 2
     t0 = time.perf_counter()
     with profile(activities=[ProfilerActivity.CPU]) as prof:
         for _ in range(steps):
@@ -115,6 +111,12 @@ def main(cfg: Config) -> None:
         elif event.key.startswith("aten::"):
             split["other kernels (elementwise, reductions, copies)"] += ms
     profiled = sum(split.values())
+    # After the profile: under a dispatch mode dynamo runs a compiled step eagerly (adam_step), and
+    # a mode left on the way changes which compiled code runs next.
+    with FlopCounterMode(display=False) as counter:
+        for _ in range(2):
+            step()
+    flops = counter.get_total_flops() / 2
     peak = throughput.sgemm_gflops()
     variant = " ".join(f"--{k}" for k in ("compile", "bf16") if getattr(cfg, k)) or "eager"
     print(f"load: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
