@@ -36,6 +36,7 @@ import common
 ALGORITHM = "MaxMin"
 SCRIPT = Path(__file__).name
 LOG_EVERY = 1000  # steps between loss/SPS logs; each log calls .item(), a GPU sync
+RECOMPILE_LIMIT = 64  # --compile: compiled variants of each step in one process, ~60 configurations (the agent)
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # SAC's log-std clamp, as in REDQ's code
 LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
 
@@ -399,8 +400,16 @@ class MaxMin:
             torch._inductor.config.fallback_random = True
             torch._dynamo.config.trace_autograd_ops = True
             options = {"triton.cudagraphs": args.cuda_graphs, "cpp_wrapper": torch.device(device).type == "cpu"}
-            self.critic_step = torch.compile(self.critic_step, options=options)
-            self.actor_step = torch.compile(self.actor_step, options=options)
+            # A step's compiled variants (dynamo's cache entries) are shared by all agents of the process:
+            # the critic step has 2 for the first configuration (alpha 0, then alpha dynamic) and 1 more for
+            # each other network size or option set and the first change of the batch size or of a float
+            # hyperparameter (then dynamic). Past dynamo's default limit of 8 (a notebook or sweep building
+            # several configurations in one process) it would run the step eagerly, where capturable Adam
+            # refuses the CPU. Ours, RECOMPILE_LIMIT, holds ~60 configurations; fullgraph makes passing it
+            # an error (as it makes a graph break one).
+            limit = max(RECOMPILE_LIMIT, torch._dynamo.config.recompile_limit)  # or a higher one dynamo was given
+            self.critic_step = torch.compile(self.critic_step, fullgraph=True, recompile_limit=limit, options=options)
+            self.actor_step = torch.compile(self.actor_step, fullgraph=True, recompile_limit=limit, options=options)
 
     @torch.no_grad()
     def target(self, rewards, next_obs, dones, alpha: float) -> tuple[torch.Tensor, torch.Tensor]:

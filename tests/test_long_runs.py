@@ -219,10 +219,6 @@ def test_compiled_crash_then_resume_is_the_straight_compiled_run(script, tmp_pat
     (load_state_dict makes new tensors): crashed after its checkpoint at T/2 and resumed, it is the
     straight --compile run bit for bit (the same compiled kernels, in one process, from the same state)."""
     module = importlib.import_module(script)
-    # The compiled steps of the tests before (test_speed.py: other shapes, --cuda-graphs' options) are
-    # cache entries of the same functions; past dynamo's recompile limit (8; REDQ's critic step has
-    # 3 per shape and options) a step would run eagerly, and eager capturable Adam refuses the CPU.
-    torch._dynamo.reset()
     run_dir, straight, t = tmp_path / "run", tmp_path / "straight", half(script)
     module.train(module.Args(**settings(script, checkpoint_freq=2 * t, compile=True), run_dir=str(straight)))
     hook(monkeypatch, f"crash:{t + 75}")

@@ -38,24 +38,24 @@ def algo(request):
     return importlib.import_module(request.param)
 
 
-def make_agent(algo, **overrides):
+def make_agent(algo, obs_dim: int = OBS_DIM, **overrides):
     """The script's agent at TINY sizes, seeded, with a buffer of 300 random transitions."""
     name = algo.__name__
     args = algo.Args(**{**TINY[name], **overrides})
     device = torch.device("cpu")
     rng = np.random.default_rng(0)
-    rb = (algo.LAPBuffer if name == "td7_sqt" else algo.ReplayBuffer)(OBS_DIM, ACT_DIM, 300, device)
+    rb = (algo.LAPBuffer if name == "td7_sqt" else algo.ReplayBuffer)(obs_dim, ACT_DIM, 300, device)
     for _ in range(300):
-        rb.add(rng.normal(size=OBS_DIM), rng.uniform(-1, 1, ACT_DIM), rng.normal(), rng.normal(size=OBS_DIM),
+        rb.add(rng.normal(size=obs_dim), rng.uniform(-1, 1, ACT_DIM), rng.normal(), rng.normal(size=obs_dim),
                rng.random() < 0.1)  # fmt: skip
     torch.manual_seed(0)
     low, high = -np.ones(ACT_DIM), np.ones(ACT_DIM)
     if name == "td7_sqt":
-        agent = algo.TD7(OBS_DIM, ACT_DIM, low, high, rb, args, device)
+        agent = algo.TD7(obs_dim, ACT_DIM, low, high, rb, args, device)
     elif name == "td3_sqt":
-        agent = algo.TD3(OBS_DIM, ACT_DIM, low, high, args, device)
+        agent = algo.TD3(obs_dim, ACT_DIM, low, high, args, device)
     else:
-        agent = getattr(algo, algo.ALGORITHM)(OBS_DIM, ACT_DIM, low, high, args, device, -1.0)
+        agent = getattr(algo, algo.ALGORITHM)(obs_dim, ACT_DIM, low, high, args, device, -1.0)
     return agent, rb
 
 
@@ -223,11 +223,38 @@ def test_cuda_graph_path_matches_eager_on_the_cpu(algo):
     """--cuda-graphs' code path (inductor's CUDA-graph option, step marks, metrics copied out of
     the graph's memory) as far as a CPU runs it: the graphs themselves are GPU-only, so inductor
     skips them here and the rest must still make eager mode's steps."""
-    # Other options are other cache entries of the same steps: with those of the tests before (other
-    # shapes in tests/test_long_runs.py) REDQ's critic step would pass dynamo's recompile limit (8)
-    # and run eagerly, where capturable Adam refuses the CPU.
-    torch._dynamo.reset()
     assert_compiled_steps_match_eager(algo, make_agent(algo, compile=True, cuda_graphs=True)[0], 12, switch_at=6)
+
+
+# The steps' compiled variants (dynamo's cache entries) are shared by all agents of a process, so a
+# process building agents of several sizes (a notebook, a sweep over environments) adds up: REDQ's
+# critic step has 3 per network size. Past dynamo's own recompile limit (8) a step used to run
+# eagerly, where capturable Adam refuses the CPU (an AssertionError); the steps carry their own
+# limit (RECOMPILE_LIMIT), and past it the run stops with dynamo's error. The tests lower the limits
+# to 1 so that a few compiles pass them (at 8, REDQ needs three sizes: nine compiles), and use
+# observation sizes no other test compiles, so that their compiles happen whatever ran before.
+@pytest.mark.parametrize("algo", WHOLE_STEP, indirect=True)
+@torch._dynamo.config.patch(recompile_limit=1)
+def test_compiled_steps_are_not_bound_by_dynamo_s_recompile_limit(algo):
+    """An agent of a new size, in a process that has filled dynamo's recompile limit, compiles all
+    its steps (TD3, MaxMin: 2 critic variants, REDQ: 3) and makes eager's updates, as
+    test_compiled_run_stays_close_to_eager (through the change of alpha)."""
+    (eager, rb_e), (compiled, rb_c) = make_agent(algo, obs_dim=6), make_agent(algo, obs_dim=6, compile=True)
+    expected, got = train(eager, rb_e, 4, switch_at=2), train(compiled, rb_c, 4, switch_at=2)
+    assert got == pytest.approx(expected, rel=1e-4)
+    assert got["losses/sqt_penalty"] > 0
+
+
+@pytest.mark.parametrize("algo", WHOLE_STEP, indirect=True)
+@torch._dynamo.config.patch(recompile_limit=1)
+def test_past_the_steps_recompile_limit_is_an_error_not_eager_mode(algo, monkeypatch):
+    """Past the steps' own limit the update raises dynamo's error naming the limit: no eager step."""
+    monkeypatch.setattr(algo, "RECOMPILE_LIMIT", 1)
+    compiled, rb = make_agent(algo, obs_dim=7, compile=True)
+    with pytest.raises(torch._dynamo.exc.FailOnRecompileLimitHit) as error:
+        train(compiled, rb, 4, switch_at=2)
+    assert "recompile limit exceeded" in str(error.value.__cause__)
+    assert "currently set to 1" in str(error.value.__cause__)
 
 
 def test_speed_flags_need_what_they_use(algo, in_tmp, capsys, monkeypatch):
