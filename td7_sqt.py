@@ -39,6 +39,7 @@ ALGORITHM = "TD7"
 SCRIPT = Path(__file__).name
 LOG_EVERY = 1000  # steps between loss/SPS logs; each log calls .item(), a GPU sync
 SUM_TREE_BRANCHING = 128  # 3 levels for 1e6 transitions: a sample or update is ~10 tensor ops per level
+RECOMPILE_LIMIT = 64  # --compile: compiled variants of each step in one process, ~60 configurations (the agent)
 
 
 @dataclass
@@ -575,9 +576,14 @@ class TD7:
             torch._inductor.config.fallback_random = True
             torch._dynamo.config.trace_autograd_ops = True
             options = {"triton.cudagraphs": args.cuda_graphs, "cpp_wrapper": torch.device(device).type == "cpu"}
-            self.encoder_step = torch.compile(self.encoder_step, options=options)
-            self.critic_step = torch.compile(self.critic_step, options=options)
-            self.actor_step = torch.compile(self.actor_step, options=options)
+            # A step's compiled variants (dynamo's cache entries) are shared by all agents of the process,
+            # one or two per network size and option set: past dynamo's default limit of 8 (a notebook or
+            # sweep building several in one process) it would run a step eagerly. Ours holds ~60;
+            # fullgraph makes passing it an error (as it makes a graph break one).
+            limit = max(RECOMPILE_LIMIT, torch._dynamo.config.recompile_limit)  # or a higher one dynamo was given
+            for step in ("encoder_step", "critic_step", "actor_step"):
+                setattr(self, step, torch.compile(getattr(self, step), fullgraph=True, recompile_limit=limit,
+                                                  options=options))  # fmt: skip
 
     @torch.no_grad()
     def target(self, rewards, next_obs, dones, alpha: float) -> tuple[torch.Tensor, torch.Tensor]:

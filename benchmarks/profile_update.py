@@ -111,9 +111,9 @@ def main(cfg: Config) -> None:
         elif event.key.startswith("aten::"):
             split["other kernels (elementwise, reductions, copies)"] += ms
     profiled = sum(split.values())
-    # After the profile: under a dispatch mode dynamo runs a compiled step eagerly (adam_step), and
-    # a mode left on the way changes which compiled code runs next.
-    with FlopCounterMode(display=False) as counter:
+    # The same FLOPs counted eagerly: dynamo does not compile under a dispatch mode such as
+    # FlopCounterMode (the compiled steps, fullgraph, would raise).
+    with torch.compiler.set_stance("force_eager"), FlopCounterMode(display=False) as counter:
         for _ in range(2):
             step()
     flops = counter.get_total_flops() / 2

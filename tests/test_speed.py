@@ -205,6 +205,15 @@ def test_cuda_graph_path_matches_eager_on_the_cpu(algo):
     assert_compiled_steps_match_eager(algo, make_agent(algo, compile=True, cuda_graphs=True)[0], 12, switch_at=6)
 
 
+@pytest.mark.parametrize("algo", WHOLE_STEP, indirect=True)
+def test_a_compiled_step_that_dynamo_runs_eagerly_is_the_same_step(algo):
+    """Where dynamo runs a compiled step eagerly (TORCH_COMPILE_DISABLE=1, the stance force_eager),
+    adam_step is Adam's foreach step: capturable is for compiled code and GPUs only, as eager
+    capturable Adam refuses a CPU (an AssertionError before)."""
+    with torch.compiler.set_stance("force_eager"):
+        assert_compiled_steps_match_eager(algo, make_agent(algo, compile=True)[0], 12, switch_at=6)
+
+
 # The steps' compiled variants (dynamo's cache entries) are shared by all agents of a process, so a
 # process building agents of several sizes (a notebook, a sweep over environments) adds up: REDQ's
 # critic step has 3 per network size. Past dynamo's own recompile limit (8) a step used to run
