@@ -474,7 +474,8 @@ class MaxMin:
         """`utd_ratio` critic steps, each on its own `batch_size` slice of `batch` and each followed
         by the Polyak update, then one actor step and one entropy step on the last slice. Returns
         detached metrics (tensors: no GPU sync here)."""
-        if self.args.cuda_graphs:
+        static = self.args.cuda_graphs  # adam_state: the optimizers' tensors marked static for CUDA graphs
+        if static:
             torch.compiler.cudagraph_mark_step_begin()  # the previous step's graph outputs are consumed
         # One sample of utd_ratio * batch_size rows, cut into slices: the same i.i.d. uniform
         # minibatches as utd_ratio separate samples, in one indexing call.
@@ -482,7 +483,7 @@ class MaxMin:
             self.num_updates += 1
             if self.args.compile:
                 qf_loss, qs, sqt_std = self.critic_step(obs, actions, rewards, next_obs, dones, alpha,
-                                                        adam_state(self.q_optimizer))  # fmt: skip
+                                                        adam_state(self.q_optimizer, static))  # fmt: skip
             else:
                 qf_loss, qs, sqt_std = self.critic_loss(obs, actions, rewards, next_obs, dones, alpha)
                 self.q_optimizer.zero_grad()
@@ -498,9 +499,9 @@ class MaxMin:
         }
 
         if self.args.compile:
-            ent_coef_adam = adam_state(self.ent_coef_optimizer) if self.autotune else None
-            actor_loss, log_pi, q_pi, ent_coef_loss = self.actor_step(obs, actions, adam_state(self.actor_optimizer),
-                                                                      ent_coef_adam)  # fmt: skip
+            actor_adam = adam_state(self.actor_optimizer, static)
+            ent_coef_adam = adam_state(self.ent_coef_optimizer, static) if self.autotune else None
+            actor_loss, log_pi, q_pi, ent_coef_loss = self.actor_step(obs, actions, actor_adam, ent_coef_adam)
         else:
             # The actor's gradient needs no critic weight gradients: freezing the critic skips them.
             self.qf.requires_grad_(False)
@@ -554,17 +555,23 @@ def polyak_update(target_params: list[torch.Tensor], params: list[torch.Tensor],
     torch._foreach_lerp_(target_params, params, tau)
 
 
-def adam_state(optimizer: torch.optim.Adam) -> tuple[list[list[torch.Tensor]], dict]:
+def adam_state(optimizer: torch.optim.Adam, static: bool = False) -> tuple[list[list[torch.Tensor]], dict]:
     """What `optimizer.step()` reads, for adam_step: parameters, state tensors (exp_avg, exp_avg_sq
     and step, created as Adam creates them before its first step) and hyperparameters. Read at
     every update, outside the graph: load_state_dict (--resume) replaces the state tensors, and a
-    graph that read the optimizer object would be tied to that one object (a guard on its id)."""
+    graph that read the optimizer object would be tied to that one object (a guard on its id).
+    `static` (--cuda-graphs): CUDA-graph trees replay a graph that updates its inputs in place only
+    where those are static; parameters already are, the moments, step counts and SAC's log entropy
+    coefficient are marked (else inductor skips the graphs: "mutated inputs")."""
     group = optimizer.param_groups[0]
     for p in group["params"]:
         if not optimizer.state[p]:
             optimizer.state[p] = {"step": torch.zeros((), device=p.device), "exp_avg": torch.zeros_like(p),
                                   "exp_avg_sq": torch.zeros_like(p)}  # fmt: skip
     tensors = [[optimizer.state[p][key] for p in group["params"]] for key in ("exp_avg", "exp_avg_sq", "step")]
+    if static:
+        for tensor in (t for ts in (group["params"], *tensors) for t in ts):
+            torch._dynamo.mark_static_address(tensor)
     hyper = {key: group[key] for key in ("lr", "eps", "weight_decay", "amsgrad", "maximize", "decoupled_weight_decay")}
     return [group["params"], *tensors], {**hyper, "beta1": group["betas"][0], "beta2": group["betas"][1]}
 

@@ -422,7 +422,7 @@ class TD3:
             torch.compiler.cudagraph_mark_step_begin()  # the previous step's graph outputs are consumed
         if self.args.compile:
             qf_loss, qs, sqt_std = self.critic_step(obs, actions, rewards, next_obs, dones, alpha,
-                                                    adam_state(self.q_optimizer))  # fmt: skip
+                                                    adam_state(self.q_optimizer, self.args.cuda_graphs))  # fmt: skip
         else:
             qf_loss, qs, sqt_std = self.critic_loss(obs, actions, rewards, next_obs, dones, alpha)
             self.q_optimizer.zero_grad()
@@ -437,7 +437,7 @@ class TD3:
         }
         if self.num_updates % self.args.policy_frequency == 0:
             if self.args.compile:
-                actor_loss = self.actor_step(obs, actions, adam_state(self.actor_optimizer))
+                actor_loss = self.actor_step(obs, actions, adam_state(self.actor_optimizer, self.args.cuda_graphs))
             else:
                 # The actor's gradient needs no critic weight gradients: freezing the critic skips them.
                 self.qf.requires_grad_(False)
@@ -475,17 +475,23 @@ def polyak_update(target_params: list[torch.Tensor], params: list[torch.Tensor],
     torch._foreach_lerp_(target_params, params, tau)
 
 
-def adam_state(optimizer: torch.optim.Adam) -> tuple[list[list[torch.Tensor]], dict]:
+def adam_state(optimizer: torch.optim.Adam, static: bool = False) -> tuple[list[list[torch.Tensor]], dict]:
     """What `optimizer.step()` reads, for adam_step: parameters, state tensors (exp_avg, exp_avg_sq
     and step, created as Adam creates them before its first step) and hyperparameters. Read at
     every update, outside the graph: load_state_dict (--resume) replaces the state tensors, and a
-    graph that read the optimizer object would be tied to that one object (a guard on its id)."""
+    graph that read the optimizer object would be tied to that one object (a guard on its id).
+    `static` (--cuda-graphs): CUDA-graph trees replay a graph that updates its inputs in place only
+    where those are static; parameters already are, the moments, step counts and SAC's log entropy
+    coefficient are marked (else inductor skips the graphs: "mutated inputs")."""
     group = optimizer.param_groups[0]
     for p in group["params"]:
         if not optimizer.state[p]:
             optimizer.state[p] = {"step": torch.zeros((), device=p.device), "exp_avg": torch.zeros_like(p),
                                   "exp_avg_sq": torch.zeros_like(p)}  # fmt: skip
     tensors = [[optimizer.state[p][key] for p in group["params"]] for key in ("exp_avg", "exp_avg_sq", "step")]
+    if static:
+        for tensor in (t for ts in (group["params"], *tensors) for t in ts):
+            torch._dynamo.mark_static_address(tensor)
     hyper = {key: group[key] for key in ("lr", "eps", "weight_decay", "amsgrad", "maximize", "decoupled_weight_decay")}
     return [group["params"], *tensors], {**hyper, "beta1": group["betas"][0], "beta2": group["betas"][1]}
 

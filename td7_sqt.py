@@ -668,9 +668,11 @@ class TD7:
             torch.compiler.cudagraph_mark_step_begin()  # the previous step's graph outputs are consumed
 
         if args.compile:
-            encoder_loss = self.encoder_step(obs, actions, next_obs, adam_state(self.encoder_optimizer))
+            encoder_loss = self.encoder_step(
+                obs, actions, next_obs, adam_state(self.encoder_optimizer, self.args.cuda_graphs)
+            )
             qf_loss, qs, sqt_std, fixed_zs, zs_term, self.running_min, self.running_max, priority = self.critic_step(
-                obs, actions, rewards, next_obs, dones, alpha, adam_state(self.q_optimizer)
+                obs, actions, rewards, next_obs, dones, alpha, adam_state(self.q_optimizer, self.args.cuda_graphs)
             )
         else:
             encoder_loss = self.encoder_loss(obs, actions, next_obs)
@@ -701,7 +703,9 @@ class TD7:
 
         if self.training_steps % args.policy_frequency == 0:
             if args.compile:
-                actor_loss = self.actor_step(obs, actions, fixed_zs, zs_term, adam_state(self.actor_optimizer))
+                actor_loss = self.actor_step(
+                    obs, actions, fixed_zs, zs_term, adam_state(self.actor_optimizer, self.args.cuda_graphs)
+                )
             else:
                 # Gradients for the actor only: freezing the critic skips its weight gradients (the
                 # fixed encoder is frozen for good).
@@ -768,17 +772,23 @@ def hard_update(target: nn.Module, source: nn.Module) -> None:
     target.load_state_dict(source.state_dict())  # in place: the compiled steps keep reading the same tensors
 
 
-def adam_state(optimizer: torch.optim.Adam) -> tuple[list[list[torch.Tensor]], dict]:
+def adam_state(optimizer: torch.optim.Adam, static: bool = False) -> tuple[list[list[torch.Tensor]], dict]:
     """What `optimizer.step()` reads, for adam_step: parameters, state tensors (exp_avg, exp_avg_sq
     and step, created as Adam creates them before its first step) and hyperparameters. Read at
     every update, outside the graph: load_state_dict (--resume) replaces the state tensors, and a
-    graph that read the optimizer object would be tied to that one object (a guard on its id)."""
+    graph that read the optimizer object would be tied to that one object (a guard on its id).
+    `static` (--cuda-graphs): CUDA-graph trees replay a graph that updates its inputs in place only
+    where those are static; parameters already are, the moments, step counts and SAC's log entropy
+    coefficient are marked (else inductor skips the graphs: "mutated inputs")."""
     group = optimizer.param_groups[0]
     for p in group["params"]:
         if not optimizer.state[p]:
             optimizer.state[p] = {"step": torch.zeros((), device=p.device), "exp_avg": torch.zeros_like(p),
                                   "exp_avg_sq": torch.zeros_like(p)}  # fmt: skip
     tensors = [[optimizer.state[p][key] for p in group["params"]] for key in ("exp_avg", "exp_avg_sq", "step")]
+    if static:
+        for tensor in (t for ts in (group["params"], *tensors) for t in ts):
+            torch._dynamo.mark_static_address(tensor)
     hyper = {key: group[key] for key in ("lr", "eps", "weight_decay", "amsgrad", "maximize", "decoupled_weight_decay")}
     return [group["params"], *tensors], {**hyper, "beta1": group["betas"][0], "beta2": group["betas"][1]}
 

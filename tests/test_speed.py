@@ -206,6 +206,28 @@ def test_cuda_graph_path_matches_eager_on_the_cpu(algo):
 
 
 @pytest.mark.parametrize("algo", WHOLE_STEP, indirect=True)
+def test_cuda_graph_steps_update_only_static_inputs_in_place(algo, monkeypatch):
+    """CUDA-graph trees replay a graph that updates its inputs in place only where those are
+    static, else inductor skips the graphs ("mutated inputs") and --cuda-graphs does nothing.
+    Inductor's own check, run here as on a GPU (its CPU-device and C++-wrapper reasons set aside,
+    the check made at compile time): every graph of the steps passes, as adam_state marks the
+    moments, step counts and SAC's log entropy coefficient static (without: 18-39 inputs fail)."""
+    import torch._inductor.cudagraph_utils as cudagraph_utils
+
+    verdicts, check = [], cudagraph_utils.check_for_mutation_ignore_cuda_graph_managed_tensor
+    monkeypatch.setattr(cudagraph_utils, "check_for_mutation_ignore_cuda_graph_managed_tensor",
+                        lambda *args: verdicts.append(check(*args)) or verdicts[-1])  # fmt: skip
+    monkeypatch.setattr(cudagraph_utils, "check_lowering_disable_cudagraph", lambda device_nodes: None)
+    compile_ = torch.compile
+    without_cpp_wrapper = lambda fn, options, **kw: compile_(fn, options={**options, "cpp_wrapper": False}, **kw)  # noqa: E731
+    monkeypatch.setattr(torch, "compile", without_cpp_wrapper)
+    with torch._inductor.config.patch({"triton.cudagraph_support_input_mutation": False, "fx_graph_cache": False}):
+        agent, rb = make_agent(algo, obs_dim=9, compile=True, cuda_graphs=True)  # a size no other test compiles
+        train(agent, rb, 4, switch_at=2)
+    assert len(verdicts) >= 3 and verdicts == [None] * len(verdicts), verdicts
+
+
+@pytest.mark.parametrize("algo", WHOLE_STEP, indirect=True)
 def test_a_compiled_step_that_dynamo_runs_eagerly_is_the_same_step(algo):
     """Where dynamo runs a compiled step eagerly (TORCH_COMPILE_DISABLE=1, the stance force_eager),
     adam_step is Adam's foreach step: capturable is for compiled code and GPUs only, as eager
