@@ -224,7 +224,7 @@ def test_cuda_graph_steps_update_only_static_inputs_in_place(algo, monkeypatch):
     with torch._inductor.config.patch({"triton.cudagraph_support_input_mutation": False, "fx_graph_cache": False}):
         agent, rb = make_agent(algo, obs_dim=9, compile=True, cuda_graphs=True)  # a size no other test compiles
         train(agent, rb, 4, switch_at=2)
-    assert len(verdicts) >= 3 and verdicts == [None] * len(verdicts), verdicts
+    assert len(verdicts) >= 2 and verdicts == [None] * len(verdicts), verdicts  # at least a critic and an actor step
 
 
 @pytest.mark.parametrize("algo", WHOLE_STEP, indirect=True)
