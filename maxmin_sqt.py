@@ -36,6 +36,7 @@ import common
 ALGORITHM = "MaxMin"
 SCRIPT = Path(__file__).name
 LOG_EVERY = 1000  # steps between loss/SPS logs; each log calls .item(), a GPU sync
+RECOMPILE_LIMIT = 64  # --compile: compiled variants of each step in one process, ~60 configurations (the agent)
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # SAC's log-std clamp, as in REDQ's code
 LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
 
@@ -399,8 +400,16 @@ class MaxMin:
             torch._inductor.config.fallback_random = True
             torch._dynamo.config.trace_autograd_ops = True
             options = {"triton.cudagraphs": args.cuda_graphs, "cpp_wrapper": torch.device(device).type == "cpu"}
-            self.critic_step = torch.compile(self.critic_step, options=options)
-            self.actor_step = torch.compile(self.actor_step, options=options)
+            # A step's compiled variants (dynamo's cache entries) are shared by all agents of the process:
+            # the critic step has 2 for the first configuration (alpha 0, then alpha dynamic) and 1 more for
+            # each other network size or option set and the first change of the batch size or of a float
+            # hyperparameter (then dynamic). Past dynamo's default limit of 8 (a notebook or sweep building
+            # several configurations in one process) it would run the step eagerly, where capturable Adam
+            # refuses the CPU. Ours, RECOMPILE_LIMIT, holds ~60 configurations; fullgraph makes passing it
+            # an error (as it makes a graph break one).
+            limit = max(RECOMPILE_LIMIT, torch._dynamo.config.recompile_limit)  # or a higher one dynamo was given
+            self.critic_step = torch.compile(self.critic_step, fullgraph=True, recompile_limit=limit, options=options)
+            self.actor_step = torch.compile(self.actor_step, fullgraph=True, recompile_limit=limit, options=options)
 
     @torch.no_grad()
     def target(self, rewards, next_obs, dones, alpha: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -465,7 +474,8 @@ class MaxMin:
         """`utd_ratio` critic steps, each on its own `batch_size` slice of `batch` and each followed
         by the Polyak update, then one actor step and one entropy step on the last slice. Returns
         detached metrics (tensors: no GPU sync here)."""
-        if self.args.cuda_graphs:
+        static = self.args.cuda_graphs  # adam_state: the optimizers' tensors marked static for CUDA graphs
+        if static:
             torch.compiler.cudagraph_mark_step_begin()  # the previous step's graph outputs are consumed
         # One sample of utd_ratio * batch_size rows, cut into slices: the same i.i.d. uniform
         # minibatches as utd_ratio separate samples, in one indexing call.
@@ -473,7 +483,7 @@ class MaxMin:
             self.num_updates += 1
             if self.args.compile:
                 qf_loss, qs, sqt_std = self.critic_step(obs, actions, rewards, next_obs, dones, alpha,
-                                                        adam_state(self.q_optimizer))  # fmt: skip
+                                                        adam_state(self.q_optimizer, static))  # fmt: skip
             else:
                 qf_loss, qs, sqt_std = self.critic_loss(obs, actions, rewards, next_obs, dones, alpha)
                 self.q_optimizer.zero_grad()
@@ -489,9 +499,9 @@ class MaxMin:
         }
 
         if self.args.compile:
-            ent_coef_adam = adam_state(self.ent_coef_optimizer) if self.autotune else None
-            actor_loss, log_pi, q_pi, ent_coef_loss = self.actor_step(obs, actions, adam_state(self.actor_optimizer),
-                                                                      ent_coef_adam)  # fmt: skip
+            actor_adam = adam_state(self.actor_optimizer, static)
+            ent_coef_adam = adam_state(self.ent_coef_optimizer, static) if self.autotune else None
+            actor_loss, log_pi, q_pi, ent_coef_loss = self.actor_step(obs, actions, actor_adam, ent_coef_adam)
         else:
             # The actor's gradient needs no critic weight gradients: freezing the critic skips them.
             self.qf.requires_grad_(False)
@@ -545,17 +555,23 @@ def polyak_update(target_params: list[torch.Tensor], params: list[torch.Tensor],
     torch._foreach_lerp_(target_params, params, tau)
 
 
-def adam_state(optimizer: torch.optim.Adam) -> tuple[list[list[torch.Tensor]], dict]:
+def adam_state(optimizer: torch.optim.Adam, static: bool = False) -> tuple[list[list[torch.Tensor]], dict]:
     """What `optimizer.step()` reads, for adam_step: parameters, state tensors (exp_avg, exp_avg_sq
     and step, created as Adam creates them before its first step) and hyperparameters. Read at
     every update, outside the graph: load_state_dict (--resume) replaces the state tensors, and a
-    graph that read the optimizer object would be tied to that one object (a guard on its id)."""
+    graph that read the optimizer object would be tied to that one object (a guard on its id).
+    `static` (--cuda-graphs): CUDA-graph trees replay a graph that updates its inputs in place only
+    where those are static; parameters already are, the moments, step counts and SAC's log entropy
+    coefficient are marked (else inductor skips the graphs: "mutated inputs")."""
     group = optimizer.param_groups[0]
     for p in group["params"]:
         if not optimizer.state[p]:
             optimizer.state[p] = {"step": torch.zeros((), device=p.device), "exp_avg": torch.zeros_like(p),
                                   "exp_avg_sq": torch.zeros_like(p)}  # fmt: skip
     tensors = [[optimizer.state[p][key] for p in group["params"]] for key in ("exp_avg", "exp_avg_sq", "step")]
+    if static:
+        for tensor in (t for ts in (group["params"], *tensors) for t in ts):
+            torch._dynamo.mark_static_address(tensor)
     hyper = {key: group[key] for key in ("lr", "eps", "weight_decay", "amsgrad", "maximize", "decoupled_weight_decay")}
     return [group["params"], *tensors], {**hyper, "beta1": group["betas"][0], "beta2": group["betas"][1]}
 
@@ -565,9 +581,14 @@ def adam_step(grads: tuple[torch.Tensor, ...], adam: tuple[list[list[torch.Tenso
     """`optimizer.step()` with these gradients, traceable: torch.optim.adam.adam, the function
     Adam.step calls, on the optimizer's parameters, state and hyperparameters (adam_state: it
     stays their owner, for checkpoints). foreach: list kernels inductor fuses (the fused kernel
-    is compiler-disabled); capturable: bias corrections from the step tensor, not its .item()."""
+    is compiler-disabled); capturable where compiled: bias corrections from the step tensor, not
+    its .item(). Where dynamo runs a step eagerly instead (TORCH_COMPILE_DISABLE=1, past its
+    recompile limit, under a dispatch mode such as FlopCounterMode), eager Adam on a CPU refuses
+    capturable, and the same step is Adam's usual foreach step."""
     (params, exp_avgs, exp_avg_sqs, steps), hyper = adam
-    functional_adam(params, list(grads), exp_avgs, exp_avg_sqs, [], steps, foreach=True, capturable=True, **hyper)
+    capturable = torch.compiler.is_compiling() or params[0].device.type != "cpu"
+    functional_adam(params, list(grads), exp_avgs, exp_avg_sqs, [], steps, foreach=True, capturable=capturable,
+                    **hyper)  # fmt: skip
 
 
 def load_actor(path: str | Path) -> Actor:

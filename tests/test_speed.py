@@ -21,7 +21,7 @@ OBS_DIM, ACT_DIM = 5, 2
 # Small sizes per script, and the agent's networks and buffers to compare.
 TINY = {
     "td3_sqt": dict(batch_size=16),
-    "td7_sqt": dict(hidden_dim=16, zs_dim=8, batch_size=16),
+    "td7_sqt": dict(hidden_dim=16, zs_dim=8, batch_size=16, target_update_rate=40),  # copies within 152 updates
     "maxmin_sqt": dict(batch_size=16, utd_ratio=2),
     "redq_sqt": dict(batch_size=16, num_q=4, utd_ratio=2),
 }
@@ -38,24 +38,24 @@ def algo(request):
     return importlib.import_module(request.param)
 
 
-def make_agent(algo, **overrides):
+def make_agent(algo, obs_dim: int = OBS_DIM, **overrides):
     """The script's agent at TINY sizes, seeded, with a buffer of 300 random transitions."""
     name = algo.__name__
     args = algo.Args(**{**TINY[name], **overrides})
     device = torch.device("cpu")
     rng = np.random.default_rng(0)
-    rb = (algo.LAPBuffer if name == "td7_sqt" else algo.ReplayBuffer)(OBS_DIM, ACT_DIM, 300, device)
+    rb = (algo.LAPBuffer if name == "td7_sqt" else algo.ReplayBuffer)(obs_dim, ACT_DIM, 300, device)
     for _ in range(300):
-        rb.add(rng.normal(size=OBS_DIM), rng.uniform(-1, 1, ACT_DIM), rng.normal(), rng.normal(size=OBS_DIM),
+        rb.add(rng.normal(size=obs_dim), rng.uniform(-1, 1, ACT_DIM), rng.normal(), rng.normal(size=obs_dim),
                rng.random() < 0.1)  # fmt: skip
     torch.manual_seed(0)
     low, high = -np.ones(ACT_DIM), np.ones(ACT_DIM)
     if name == "td7_sqt":
-        agent = algo.TD7(OBS_DIM, ACT_DIM, low, high, rb, args, device)
+        agent = algo.TD7(obs_dim, ACT_DIM, low, high, rb, args, device)
     elif name == "td3_sqt":
-        agent = algo.TD3(OBS_DIM, ACT_DIM, low, high, args, device)
+        agent = algo.TD3(obs_dim, ACT_DIM, low, high, args, device)
     else:
-        agent = getattr(algo, algo.ALGORITHM)(OBS_DIM, ACT_DIM, low, high, args, device, -1.0)
+        agent = getattr(algo, algo.ALGORITHM)(obs_dim, ACT_DIM, low, high, args, device, -1.0)
     return agent, rb
 
 
@@ -98,34 +98,10 @@ def sync(dst, src) -> None:
         dst.rb.max_priority = src.rb.max_priority.clone()
 
 
-@pytest.mark.parametrize("algo", ["td7_sqt"], indirect=True)
-def test_compiled_update_matches_eager(algo):
-    """Each of 260 updates (through a 250-step copy and a change of alpha, the one
-    recompilation) computes what eager mode computes from the same state, with eager mode's
-    random draws (policy noise: fallback_random): the same parameters and metrics up to float
-    rounding. The compiled agent is given eager's state after each update, as Adam would
-    otherwise grow float rounding in near-zero gradients into lr-sized steps over a few hundred
-    updates. (TD3, MaxMin and REDQ compile their whole steps: tests below.)"""
-    (eager, rb), (compiled, _) = make_agent(algo), make_agent(algo, compile=True)
-    rows = eager.args.batch_size * getattr(eager.args, "utd_ratio", 1)
-    torch.manual_seed(1)
-    for step in range(260):
-        alpha = 0.0 if step < 100 else 0.5
-        batch, rng = rb.sample(rows), torch.get_rng_state()
-        expected = {key: value.item() for key, value in eager.update(batch, alpha).items()}
-        torch.set_rng_state(rng)
-        got = {key: value.item() for key, value in compiled.update(batch, alpha).items()}
-        assert got == pytest.approx(expected, rel=1e-5, abs=1e-6), step
-        assert_same_networks(algo, eager, compiled, rtol=1e-5, atol=1e-6)
-        if algo.__name__ == "td7_sqt":
-            assert torch.allclose(eager.rb.priority, compiled.rb.priority, rtol=1e-5), step
-        sync(compiled, eager)
-    assert expected["losses/sqt_penalty"] > 0
-
-
-# TD3's, MaxMin's and REDQ's --compile is their whole step (loss, torch.autograd.grad, the functional
-# Adam, Polyak; SAC's actor step with its entropy step) in two graphs (REDQ: its critic step in two
-# while alpha is 0, the subset-only one and the last update's with all N critics), where eager mode calls fused
+# --compile is the whole step (loss, torch.autograd.grad, the functional Adam, Polyak; SAC's actor
+# step with its entropy step; TD7's encoder step, target range and LAP priorities) in two graphs
+# (TD7: three; REDQ: its critic step in two while alpha is 0, the subset-only one and the last
+# update's with all N critics), where eager mode calls fused
 # Adam: two Adam kernels that round differently, on gradients that inductor's fused passes round
 # differently. The step itself is float round-off apart, with one exception: Adam divides a
 # gradient by sqrt(v) + eps (1e-8), so where a gradient is as small as its own round-off,
@@ -134,7 +110,7 @@ ULPS = 2  # the new parameter p - step is rounded once in each mode
 BULK = 1e-4  # of lr: the step of all but a few entries, the gradient's round-off through Adam
 OUTLIERS = 1e-3  # the share of entries beyond BULK: gradients Adam divides by ~eps (seen: 0.03%; MaxMin 2e-4%)
 WORST = 1e-2  # of lr: the worst entry (seen: TD3 0.3% here, 0.7% at Hopper's sizes; MaxMin 0.12% here)
-WHOLE_STEP = ["td3_sqt", "maxmin_sqt", "redq_sqt"]
+WHOLE_STEP = ["td3_sqt", "td7_sqt", "maxmin_sqt", "redq_sqt"]
 
 
 def trained_tensors(agent) -> dict[str, dict[str, torch.Tensor]]:
@@ -187,6 +163,9 @@ def assert_compiled_steps_match_eager(algo, compiled, updates: int, switch_at: i
         got = {key: value.item() for key, value in compiled.update(batch, alpha).items()}
         assert got == pytest.approx(expected, rel=1e-5, abs=1e-6), step
         assert_same_step(before, eager, compiled)
+        if hasattr(eager, "rb"):  # TD7's LAP priorities (the compiled agent writes them into its own buffer)
+            assert torch.allclose(compiled.rb.priority, eager.rb.priority, rtol=1e-5), step
+            assert torch.allclose(compiled.rb.max_priority, eager.rb.max_priority, rtol=1e-5), step
     assert "losses/actor_loss" in got and got["losses/sqt_penalty"] > 0
 
 
@@ -223,11 +202,69 @@ def test_cuda_graph_path_matches_eager_on_the_cpu(algo):
     """--cuda-graphs' code path (inductor's CUDA-graph option, step marks, metrics copied out of
     the graph's memory) as far as a CPU runs it: the graphs themselves are GPU-only, so inductor
     skips them here and the rest must still make eager mode's steps."""
-    # Other options are other cache entries of the same steps: with those of the tests before (other
-    # shapes in tests/test_long_runs.py) REDQ's critic step would pass dynamo's recompile limit (8)
-    # and run eagerly, where capturable Adam refuses the CPU.
-    torch._dynamo.reset()
     assert_compiled_steps_match_eager(algo, make_agent(algo, compile=True, cuda_graphs=True)[0], 12, switch_at=6)
+
+
+@pytest.mark.parametrize("algo", WHOLE_STEP, indirect=True)
+def test_cuda_graph_steps_update_only_static_inputs_in_place(algo, monkeypatch):
+    """CUDA-graph trees replay a graph that updates its inputs in place only where those are
+    static, else inductor skips the graphs ("mutated inputs") and --cuda-graphs does nothing.
+    Inductor's own check, run here as on a GPU (its CPU-device and C++-wrapper reasons set aside,
+    the check made at compile time): every graph of the steps passes, as adam_state marks the
+    moments, step counts and SAC's log entropy coefficient static (without: 18-39 inputs fail)."""
+    import torch._inductor.cudagraph_utils as cudagraph_utils
+
+    verdicts, check = [], cudagraph_utils.check_for_mutation_ignore_cuda_graph_managed_tensor
+    monkeypatch.setattr(cudagraph_utils, "check_for_mutation_ignore_cuda_graph_managed_tensor",
+                        lambda *args: verdicts.append(check(*args)) or verdicts[-1])  # fmt: skip
+    monkeypatch.setattr(cudagraph_utils, "check_lowering_disable_cudagraph", lambda device_nodes: None)
+    compile_ = torch.compile
+    without_cpp_wrapper = lambda fn, options, **kw: compile_(fn, options={**options, "cpp_wrapper": False}, **kw)  # noqa: E731
+    monkeypatch.setattr(torch, "compile", without_cpp_wrapper)
+    with torch._inductor.config.patch({"triton.cudagraph_support_input_mutation": False, "fx_graph_cache": False}):
+        agent, rb = make_agent(algo, obs_dim=9, compile=True, cuda_graphs=True)  # a size no other test compiles
+        train(agent, rb, 4, switch_at=2)
+    assert len(verdicts) >= 2 and verdicts == [None] * len(verdicts), verdicts  # at least a critic and an actor step
+
+
+@pytest.mark.parametrize("algo", WHOLE_STEP, indirect=True)
+def test_a_compiled_step_that_dynamo_runs_eagerly_is_the_same_step(algo):
+    """Where dynamo runs a compiled step eagerly (TORCH_COMPILE_DISABLE=1, the stance force_eager),
+    adam_step is Adam's foreach step: capturable is for compiled code and GPUs only, as eager
+    capturable Adam refuses a CPU (an AssertionError before)."""
+    with torch.compiler.set_stance("force_eager"):
+        assert_compiled_steps_match_eager(algo, make_agent(algo, compile=True)[0], 12, switch_at=6)
+
+
+# The steps' compiled variants (dynamo's cache entries) are shared by all agents of a process, so a
+# process building agents of several sizes (a notebook, a sweep over environments) adds up: REDQ's
+# critic step has 3 per network size. Past dynamo's own recompile limit (8) a step used to run
+# eagerly, where capturable Adam refuses the CPU (an AssertionError); the steps carry their own
+# limit (RECOMPILE_LIMIT), and past it the run stops with dynamo's error. The tests lower the limits
+# to 1 so that a few compiles pass them (at 8, REDQ needs three sizes: nine compiles), and use
+# observation sizes no other test compiles, so that their compiles happen whatever ran before.
+@pytest.mark.parametrize("algo", WHOLE_STEP, indirect=True)
+@torch._dynamo.config.patch(recompile_limit=1)
+def test_compiled_steps_are_not_bound_by_dynamo_s_recompile_limit(algo):
+    """An agent of a new size, in a process that has filled dynamo's recompile limit, compiles all
+    its steps (TD3, MaxMin: 2 critic variants, REDQ: 3) and makes eager's updates, as
+    test_compiled_run_stays_close_to_eager (through the change of alpha)."""
+    (eager, rb_e), (compiled, rb_c) = make_agent(algo, obs_dim=6), make_agent(algo, obs_dim=6, compile=True)
+    expected, got = train(eager, rb_e, 4, switch_at=2), train(compiled, rb_c, 4, switch_at=2)
+    assert got == pytest.approx(expected, rel=1e-4)
+    assert got["losses/sqt_penalty"] > 0
+
+
+@pytest.mark.parametrize("algo", WHOLE_STEP, indirect=True)
+@torch._dynamo.config.patch(recompile_limit=1)
+def test_past_the_steps_recompile_limit_is_an_error_not_eager_mode(algo, monkeypatch):
+    """Past the steps' own limit the update raises dynamo's error naming the limit: no eager step."""
+    monkeypatch.setattr(algo, "RECOMPILE_LIMIT", 1)
+    compiled, rb = make_agent(algo, obs_dim=7, compile=True)
+    with pytest.raises(torch._dynamo.exc.FailOnRecompileLimitHit) as error:
+        train(compiled, rb, 4, switch_at=2)
+    assert "recompile limit exceeded" in str(error.value.__cause__)
+    assert "currently set to 1" in str(error.value.__cause__)
 
 
 def test_speed_flags_need_what_they_use(algo, in_tmp, capsys, monkeypatch):
