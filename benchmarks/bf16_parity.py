@@ -1,9 +1,11 @@
-"""Does --bf16 learn like float32? Short td3_sqt.py runs, the same seeds both ways, on Pendulum-v1
-and Hopper-v5: the return of the last evaluations and the Q bias (critic estimate minus the
-discounted return actually collected) at the end, per seed and on average.
+"""Does --bf16 learn like float32? Short runs of one script (td3_sqt.py unless --script), the same
+seeds both ways, on Pendulum-v1 and Hopper-v5: the return of the last evaluations and the Q bias
+(critic estimate minus the discounted return actually collected) at the end, per seed and on
+average.
 
-    nice -n 10 python benchmarks/bf16_parity.py                 # 3 seeds, ~40 minutes on one core
+    nice -n 10 python benchmarks/bf16_parity.py                 # TD3, 3 seeds, ~40 minutes on one core
     python benchmarks/bf16_parity.py --envs Pendulum-v1 --seeds 1 2
+    nice -n 10 python benchmarks/bf16_parity.py --script maxmin --envs Pendulum-v1 --compile
 
 SQT is on from early in the run (t_switch below), so the penalty's std is computed under bf16 too.
 Runs go to runs/bf16_parity/ (kept: evaluations.csv of each run); the table is printed at the end.
@@ -12,19 +14,19 @@ Runs go to runs/bf16_parity/ (kept: evaluations.csv of each run); the table is p
 from __future__ import annotations
 
 import csv
+import importlib
 import os
 import shutil
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import tyro
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-
-import td3_sqt  # noqa: E402
 
 # Per environment: steps, random steps first, evaluation interval, SQT's alpha and t_switch.
 SETTINGS = {
@@ -35,6 +37,8 @@ SETTINGS = {
 
 @dataclass
 class Config:
+    script: Literal["td3", "td7", "maxmin", "redq"] = "td3"
+    """the script run (its own defaults otherwise: TD7 trains in its checkpoint bursts, REDQ at 20 updates per step)"""
     envs: list[str] = field(default_factory=lambda: list(SETTINGS))
     """environments (keys of SETTINGS)"""
     seeds: list[int] = field(default_factory=lambda: [1, 2, 3])
@@ -42,7 +46,7 @@ class Config:
     compile: bool = False
     """run both with --compile"""
     out: Path = ROOT / "runs" / "bf16_parity"
-    """where the runs go"""
+    """where the runs go (TD3's directly, the others' in a folder per script)"""
 
 
 def last_evaluations(run_dir: Path, n: int = 3) -> tuple[float, float]:
@@ -55,24 +59,26 @@ def last_evaluations(run_dir: Path, n: int = 3) -> tuple[float, float]:
 
 
 def main(cfg: Config) -> None:
-    cfg.out.mkdir(parents=True, exist_ok=True)
+    module = importlib.import_module(f"{cfg.script}_sqt")
+    out = cfg.out if cfg.script == "td3" else cfg.out / cfg.script  # TD3's runs where they always were
+    out.mkdir(parents=True, exist_ok=True)
     results: dict[tuple[str, bool], list[tuple[int, float, float, float]]] = {}
     for env_id in cfg.envs:
         for seed in cfg.seeds:
             for bf16 in (False, True):
-                run_dir = cfg.out / f"{env_id}__{'bf16' if bf16 else 'fp32'}__{seed}"
+                run_dir = out / f"{env_id}__{'bf16' if bf16 else 'fp32'}__{seed}"
                 if not (run_dir / "done").exists():  # finished runs are reused: the script can resume a sweep
                     shutil.rmtree(run_dir, ignore_errors=True)
-                    args = td3_sqt.Args(env_id=env_id, seed=seed, bf16=bf16, compile=cfg.compile, run_dir=str(run_dir),
-                                        **SETTINGS[env_id])  # fmt: skip
-                    out = td3_sqt.train(args)
-                    (run_dir / "done").write_text(f"{out['train_sps']}\n")
+                    args = module.Args(env_id=env_id, seed=seed, bf16=bf16, compile=cfg.compile, run_dir=str(run_dir),
+                                       **SETTINGS[env_id])  # fmt: skip
+                    (run_dir / "done").write_text(f"{module.train(args)['train_sps']}\n")
                 sps = float((run_dir / "done").read_text())
                 ret, bias = last_evaluations(run_dir)
                 results.setdefault((env_id, bf16), []).append((seed, ret, bias, sps))
                 print(f"{env_id} seed {seed} {'bf16' if bf16 else 'fp32'}: return (last 3 evals) {ret:.1f}, "
                       f"q_bias {bias:.2f}, train {sps:.0f} steps/s", flush=True)  # fmt: skip
-    print(f"\nload: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    print(f"\n{cfg.script}_sqt.py{' --compile' if cfg.compile else ''}; load: "
+          f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}")  # fmt: skip
     print("| environment (steps) | precision | return, last 3 evaluations, per seed | mean | q_bias at the end, "
           "per seed | mean |")  # fmt: skip
     print("|---|---|---|---|---|---|")
