@@ -581,9 +581,9 @@ class TD7:
             # sweep building several in one process) it would run a step eagerly. Ours holds ~60;
             # fullgraph makes passing it an error (as it makes a graph break one).
             limit = max(RECOMPILE_LIMIT, torch._dynamo.config.recompile_limit)  # or a higher one dynamo was given
-            for step in ("encoder_step", "critic_step", "actor_step"):
-                setattr(self, step, torch.compile(getattr(self, step), fullgraph=True, recompile_limit=limit,
-                                                  options=options))  # fmt: skip
+            self.encoder_step = torch.compile(self.encoder_step, fullgraph=True, recompile_limit=limit, options=options)
+            self.critic_step = torch.compile(self.critic_step, fullgraph=True, recompile_limit=limit, options=options)
+            self.actor_step = torch.compile(self.actor_step, fullgraph=True, recompile_limit=limit, options=options)
 
     @torch.no_grad()
     def target(self, rewards, next_obs, dones, alpha: float) -> tuple[torch.Tensor, torch.Tensor]:
