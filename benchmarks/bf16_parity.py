@@ -54,8 +54,10 @@ def last_evaluations(run_dir: Path, n: int = 3) -> tuple[float, float]:
     with open(run_dir / "evaluations.csv") as f:
         rows = list(csv.DictReader(f))
     returns = [float(r["return_mean"]) for r in rows[-n:]]
-    last = rows[-1]
-    return float(np.mean(returns)), float(last["q_estimate"]) - float(last["mc_return"])
+    q, mc = rows[-1]["q_estimate"], rows[-1]["mc_return"]
+    # Empty where no state had a nearly complete return (common.evaluate): Pendulum's 200-step
+    # episodes are shorter than the discount's horizon.
+    return float(np.mean(returns)), float(q) - float(mc) if q and mc else float("nan")
 
 
 def main(cfg: Config) -> None:
