@@ -416,8 +416,8 @@ class REDQ:
             # the critic step has 3 per configuration (alpha 0 subset-only and all-N, then alpha dynamic):
             # for each network size or option set and at the first change of the batch size or of a float
             # hyperparameter (then dynamic). Past dynamo's default limit of 8 (a notebook or sweep building
-            # several configurations in one process) it would run the step eagerly, where capturable Adam
-            # refuses the CPU. Ours, RECOMPILE_LIMIT, holds ~20 configurations; fullgraph makes passing it
+            # several configurations in one process) it would run the step eagerly, slowly and
+            # unannounced. Ours, RECOMPILE_LIMIT, holds ~20 configurations; fullgraph makes passing it
             # an error (as it makes a graph break one).
             limit = max(RECOMPILE_LIMIT, torch._dynamo.config.recompile_limit)  # or a higher one dynamo was given
             self.critic_step = torch.compile(self.critic_step, fullgraph=True, recompile_limit=limit, options=options)
@@ -618,9 +618,8 @@ def adam_step(grads: tuple[torch.Tensor, ...], adam: tuple[list[list[torch.Tenso
     Adam.step calls, on the optimizer's parameters, state and hyperparameters (adam_state: it
     stays their owner, for checkpoints). foreach: list kernels inductor fuses (the fused kernel
     is compiler-disabled); capturable where compiled: bias corrections from the step tensor, not
-    its .item(). Where dynamo runs a step eagerly instead (TORCH_COMPILE_DISABLE=1, past its
-    recompile limit, under a dispatch mode such as FlopCounterMode), eager Adam on a CPU refuses
-    capturable, and the same step is Adam's usual foreach step."""
+    its .item(). Where a compiled step runs eagerly instead (TORCH_COMPILE_DISABLE=1, the stance
+    force_eager), eager Adam on a CPU refuses capturable, and the same step is Adam's foreach step."""
     (params, exp_avgs, exp_avg_sqs, steps), hyper = adam
     capturable = torch.compiler.is_compiling() or params[0].device.type != "cpu"
     functional_adam(params, list(grads), exp_avgs, exp_avg_sqs, [], steps, foreach=True, capturable=capturable,

@@ -778,8 +778,8 @@ def adam_state(optimizer: torch.optim.Adam, static: bool = False) -> tuple[list[
     every update, outside the graph: load_state_dict (--resume) replaces the state tensors, and a
     graph that read the optimizer object would be tied to that one object (a guard on its id).
     `static` (--cuda-graphs): CUDA-graph trees replay a graph that updates its inputs in place only
-    where those are static; parameters already are, the moments, step counts and SAC's log entropy
-    coefficient are marked (else inductor skips the graphs: "mutated inputs")."""
+    where those are static; parameters already are, the moments and step counts are marked (else
+    inductor skips the graphs: "mutated inputs")."""
     group = optimizer.param_groups[0]
     for p in group["params"]:
         if not optimizer.state[p]:
@@ -799,9 +799,8 @@ def adam_step(grads: tuple[torch.Tensor, ...], adam: tuple[list[list[torch.Tenso
     Adam.step calls, on the optimizer's parameters, state and hyperparameters (adam_state: it
     stays their owner, for checkpoints). foreach: list kernels inductor fuses (the fused kernel
     is compiler-disabled); capturable where compiled: bias corrections from the step tensor, not
-    its .item(). Where dynamo runs a step eagerly instead (TORCH_COMPILE_DISABLE=1, past its
-    recompile limit, under a dispatch mode such as FlopCounterMode), eager Adam on a CPU refuses
-    capturable, and the same step is Adam's usual foreach step."""
+    its .item(). Where a compiled step runs eagerly instead (TORCH_COMPILE_DISABLE=1, the stance
+    force_eager), eager Adam on a CPU refuses capturable, and the same step is Adam's foreach step."""
     (params, exp_avgs, exp_avg_sqs, steps), hyper = adam
     capturable = torch.compiler.is_compiling() or params[0].device.type != "cpu"
     functional_adam(params, list(grads), exp_avgs, exp_avg_sqs, [], steps, foreach=True, capturable=capturable,
