@@ -418,11 +418,12 @@ class TD3:
         updates. Returns detached metrics (tensors: no GPU sync here)."""
         obs, actions, rewards, next_obs, dones = batch
         self.num_updates += 1
-        if self.args.cuda_graphs:
+        static = self.args.cuda_graphs  # adam_state: the optimizers' tensors marked static for CUDA graphs
+        if static:
             torch.compiler.cudagraph_mark_step_begin()  # the previous step's graph outputs are consumed
         if self.args.compile:
             qf_loss, qs, sqt_std = self.critic_step(obs, actions, rewards, next_obs, dones, alpha,
-                                                    adam_state(self.q_optimizer, self.args.cuda_graphs))  # fmt: skip
+                                                    adam_state(self.q_optimizer, static))  # fmt: skip
         else:
             qf_loss, qs, sqt_std = self.critic_loss(obs, actions, rewards, next_obs, dones, alpha)
             self.q_optimizer.zero_grad()
@@ -437,7 +438,7 @@ class TD3:
         }
         if self.num_updates % self.args.policy_frequency == 0:
             if self.args.compile:
-                actor_loss = self.actor_step(obs, actions, adam_state(self.actor_optimizer, self.args.cuda_graphs))
+                actor_loss = self.actor_step(obs, actions, adam_state(self.actor_optimizer, static))
             else:
                 # The actor's gradient needs no critic weight gradients: freezing the critic skips them.
                 self.qf.requires_grad_(False)

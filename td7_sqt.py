@@ -664,15 +664,14 @@ class TD7:
         args = self.args
         obs, actions, rewards, next_obs, dones, idx = batch
         self.training_steps += 1
-        if args.cuda_graphs:
+        static = args.cuda_graphs  # adam_state: the optimizers' tensors marked static for CUDA graphs
+        if static:
             torch.compiler.cudagraph_mark_step_begin()  # the previous step's graph outputs are consumed
 
         if args.compile:
-            encoder_loss = self.encoder_step(
-                obs, actions, next_obs, adam_state(self.encoder_optimizer, self.args.cuda_graphs)
-            )
+            encoder_loss = self.encoder_step(obs, actions, next_obs, adam_state(self.encoder_optimizer, static))
             qf_loss, qs, sqt_std, fixed_zs, zs_term, self.running_min, self.running_max, priority = self.critic_step(
-                obs, actions, rewards, next_obs, dones, alpha, adam_state(self.q_optimizer, self.args.cuda_graphs)
+                obs, actions, rewards, next_obs, dones, alpha, adam_state(self.q_optimizer, static)
             )
         else:
             encoder_loss = self.encoder_loss(obs, actions, next_obs)
@@ -703,9 +702,7 @@ class TD7:
 
         if self.training_steps % args.policy_frequency == 0:
             if args.compile:
-                actor_loss = self.actor_step(
-                    obs, actions, fixed_zs, zs_term, adam_state(self.actor_optimizer, self.args.cuda_graphs)
-                )
+                actor_loss = self.actor_step(obs, actions, fixed_zs, zs_term, adam_state(self.actor_optimizer, static))
             else:
                 # Gradients for the actor only: freezing the critic skips its weight gradients (the
                 # fixed encoder is frozen for good).
