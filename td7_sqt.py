@@ -244,12 +244,10 @@ class PartsLinear(nn.Module):
         offset = 0 if partial is None else len(self.weights) - len(parts)
         for i, x in enumerate(parts):
             w = self.weights[offset + i]
-            product = torch.bmm(x.expand(len(w), *x.shape) if x.dim() == 2 else x, w) if w.dim() == 3 else x @ w
-            # The sum after the matmul, not baddbmm/addmm: compiled, the adds fuse into the activation
-            # that follows, where baddbmm first copies the bias (or partial sum) into its output for
-            # the GEMM to read back; eager, the same values bit for bit. In the product's dtype, --bf16's
-            # activations stay bfloat16, as baddbmm's.
-            out = out.to(product.dtype) + product
+            if w.dim() == 3:
+                out = torch.baddbmm(out, x.expand(len(w), *x.shape) if x.dim() == 2 else x, w)
+            else:
+                out = torch.addmm(out, x, w)
         return out
 
 
