@@ -343,6 +343,25 @@ def test_flushing_denormals_moves_weights_by_less_than_the_bound(algo):
 
 
 # --- --bf16 ----------------------------------------------------------------------------------
+@pytest.mark.parametrize("script", ["td3_sqt", "maxmin_sqt", "redq_sqt"])
+def test_vectorized_linear_adds_its_bias_after_the_matmul_in_its_dtype(script):
+    """Each member computes x @ W_i + b_i (the bias added after bmm, for --compile to fuse it into
+    the activation); under --bf16's autocast the output stays bfloat16, as baddbmm's did, not
+    promoted to float32 by the float32 bias."""
+    module = importlib.import_module(script)
+    torch.manual_seed(0)
+    layer = module.VectorizedLinear(5, 4, 3)
+    with torch.no_grad():
+        layer.bias.normal_()  # MaxMin's and REDQ's start at zero
+    x = torch.randn(7, 5)
+    expected = torch.stack([x @ layer.weight[i] + layer.bias[i] for i in range(3)])
+    torch.testing.assert_close(layer(x), expected, rtol=0.0, atol=1e-6)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = layer(x)
+    assert out.dtype == torch.bfloat16
+    torch.testing.assert_close(out.float(), expected, rtol=0.02, atol=0.05)
+
+
 def test_bf16_keeps_float32_where_it_matters(algo):
     """bfloat16 matmuls in the hidden layers (the loss moves: numerics change, on purpose), while
     weights, Adam states, output layers, targets and losses stay float32, close to float32's."""
