@@ -6,6 +6,10 @@ average.
     nice -n 10 python benchmarks/bf16_parity.py                 # TD3, 3 seeds, ~40 minutes on one core
     python benchmarks/bf16_parity.py --envs Pendulum-v1 --seeds 1 2
     nice -n 10 python benchmarks/bf16_parity.py --script maxmin --envs Pendulum-v1 --compile
+    # REDQ, shorter runs, the two precisions on the two cores, then the table:
+    a="--script redq --envs Pendulum-v1 --compile --total-timesteps 5000"
+    python benchmarks/bf16_parity.py $a --precisions fp32 & python benchmarks/bf16_parity.py $a --precisions bf16; wait
+    python benchmarks/bf16_parity.py $a
 
 SQT is on from early in the run (t_switch below), so the penalty's std is computed under bf16 too.
 Runs go to runs/bf16_parity/ (kept: evaluations.csv of each run); the table is printed at the end.
@@ -45,6 +49,12 @@ class Config:
     """seeds, each run once in float32 and once with --bf16"""
     compile: bool = False
     """run both with --compile"""
+    total_timesteps: int | None = None
+    """steps per run instead of SETTINGS' (REDQ: 5,000 on Pendulum, ~25 min with --compile); such
+    runs get their own directories"""
+    precisions: list[Literal["fp32", "bf16"]] = field(default_factory=lambda: ["fp32", "bf16"])
+    """the runs this invocation makes: two invocations, one per core, can split them; a third with
+    both prints the table from the finished runs"""
     out: Path = ROOT / "runs" / "bf16_parity"
     """where the runs go (TD3's directly, the others' in a folder per script)"""
 
@@ -67,12 +77,16 @@ def main(cfg: Config) -> None:
     results: dict[tuple[str, bool], list[tuple[int, float, float, float]]] = {}
     for env_id in cfg.envs:
         for seed in cfg.seeds:
-            for bf16 in (False, True):
-                run_dir = out / f"{env_id}__{'bf16' if bf16 else 'fp32'}__{seed}"
+            for bf16 in (precision == "bf16" for precision in cfg.precisions):
+                settings, suffix = SETTINGS[env_id], ""
+                if cfg.total_timesteps:
+                    settings = {**settings, "total_timesteps": cfg.total_timesteps}
+                    suffix = f"__{cfg.total_timesteps}steps"
+                run_dir = out / f"{env_id}__{'bf16' if bf16 else 'fp32'}__{seed}{suffix}"
                 if not (run_dir / "done").exists():  # finished runs are reused: the script can resume a sweep
                     shutil.rmtree(run_dir, ignore_errors=True)
                     args = module.Args(env_id=env_id, seed=seed, bf16=bf16, compile=cfg.compile, run_dir=str(run_dir),
-                                       **SETTINGS[env_id])  # fmt: skip
+                                       **settings)  # fmt: skip
                     (run_dir / "done").write_text(f"{module.train(args)['train_sps']}\n")
                 sps = float((run_dir / "done").read_text())
                 ret, bias = last_evaluations(run_dir)
@@ -86,7 +100,8 @@ def main(cfg: Config) -> None:
     print("|---|---|---|---|---|---|")
     for (env_id, bf16), rows in results.items():
         rets, biases = [r[1] for r in rows], [r[2] for r in rows]
-        print(f"| {env_id} ({SETTINGS[env_id]['total_timesteps']:,}) | {'bf16' if bf16 else 'fp32'} | "
+        steps = cfg.total_timesteps or SETTINGS[env_id]["total_timesteps"]
+        print(f"| {env_id} ({steps:,}) | {'bf16' if bf16 else 'fp32'} | "
               f"{', '.join(f'{x:.0f}' for x in rets)} | {np.mean(rets):.0f} | "
               f"{', '.join(f'{x:.1f}' for x in biases)} | {np.mean(biases):.1f} |")  # fmt: skip
 
