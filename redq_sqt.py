@@ -28,7 +28,6 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
-from torch.optim.adam import adam as functional_adam  # what Adam.step calls; --compile calls it directly
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
@@ -485,7 +484,7 @@ class REDQ:
     # torch.compile breaks the graph at Optimizer.step (on purpose), at fused Adam (compiler-
     # disabled), at zero_grad and at requires_grad_; so the gradients come from torch.autograd.grad
     # (the actor's of the actor's parameters only: what freezing the critic gives in eager mode), and
-    # Adam is its functional form, on the optimizer's own state and hyperparameters (adam_step).
+    # Adam is adam_step, Adam written out, on the optimizer's own state and hyperparameters.
     # need_std is a Python bool the graph is specialized on: while alpha is 0 the critic step is two
     # graphs, the subset-only one and the last update's with all N target critics.
     def critic_step(self, obs, actions, rewards, next_obs, dones, alpha: float, need_std: bool,
@@ -605,6 +604,8 @@ def adam_state(optimizer: torch.optim.Adam, static: bool = False) -> tuple[list[
     where those are static; parameters already are, the moments, step counts and SAC's log entropy
     coefficient are marked (else inductor skips the graphs: "mutated inputs")."""
     group = optimizer.param_groups[0]
+    if group["weight_decay"] or group["amsgrad"] or group["maximize"]:
+        raise ValueError("adam_step is Adam without weight decay, amsgrad or maximize (the agent's optimizers)")
     for p in group["params"]:
         if not optimizer.state[p]:
             optimizer.state[p] = {"step": torch.zeros((), device=p.device), "exp_avg": torch.zeros_like(p),
@@ -613,22 +614,32 @@ def adam_state(optimizer: torch.optim.Adam, static: bool = False) -> tuple[list[
     if static:
         for tensor in (t for ts in (group["params"], *tensors) for t in ts):
             torch._dynamo.mark_static_address(tensor)
-    hyper = {key: group[key] for key in ("lr", "eps", "weight_decay", "amsgrad", "maximize", "decoupled_weight_decay")}
-    return [group["params"], *tensors], {**hyper, "beta1": group["betas"][0], "beta2": group["betas"][1]}
+    return [group["params"], *tensors], {"lr": group["lr"], "betas": group["betas"], "eps": group["eps"]}
 
 
 @torch.no_grad()
 def adam_step(grads: tuple[torch.Tensor, ...], adam: tuple[list[list[torch.Tensor]], dict]) -> None:
-    """`optimizer.step()` with these gradients, traceable: torch.optim.adam.adam, the function
-    Adam.step calls, on the optimizer's parameters, state and hyperparameters (adam_state: it
-    stays their owner, for checkpoints). foreach: list kernels inductor fuses (the fused kernel
-    is compiler-disabled); capturable where compiled: bias corrections from the step tensor, not
-    its .item(). Where a compiled step runs eagerly instead (TORCH_COMPILE_DISABLE=1, the stance
-    force_eager), eager Adam on a CPU refuses capturable, and the same step is Adam's foreach step."""
+    """`optimizer.step()` with these gradients, traceable: Adam (Kingma & Ba, 2015, Algorithm 1,
+    as torch.optim.Adam computes it) on the optimizer's own parameters and state (adam_state: it
+    stays their owner, for checkpoints), in foreach kernels inductor fuses. Written out rather than
+    calling torch.optim.adam.adam: there each parameter has its own bias corrections (beta ** step
+    of its step tensor), which inductor computes again in every 16-float vector of the fused kernel
+    (powf: 1.7% of a TD3 update); the group's parameters step together, so here they are computed
+    once, as exp(step * log(beta)): inductor stores a reused exp in a buffer, where it inlines a
+    reused pow (compiled TD3 update 1.03x). Equal to torch's Adam: tests/test_speed.py."""
     (params, exp_avgs, exp_avg_sqs, steps), hyper = adam
-    capturable = torch.compiler.is_compiling() or params[0].device.type != "cpu"
-    functional_adam(params, list(grads), exp_avgs, exp_avg_sqs, [], steps, foreach=True, capturable=capturable,
-                    **hyper)  # fmt: skip
+    (beta1, beta2), eps = hyper["betas"], hyper["eps"]
+    torch._foreach_add_(steps, 1)
+    step = steps[0]
+    step_size = -hyper["lr"] / (1 - torch.exp(step * math.log(beta1)))
+    bias_correction2_sqrt = (1 - torch.exp(step * math.log(beta2))).sqrt()
+    torch._foreach_lerp_(exp_avgs, grads, 1 - beta1)
+    torch._foreach_mul_(exp_avg_sqs, beta2)
+    torch._foreach_addcmul_(exp_avg_sqs, grads, grads, value=1 - beta2)
+    denom = torch._foreach_div(torch._foreach_sqrt(exp_avg_sqs), bias_correction2_sqrt)
+    torch._foreach_add_(denom, eps)
+    torch._foreach_div_(denom, step_size)
+    torch._foreach_addcdiv_(params, exp_avgs, denom)
 
 
 def load_actor(path: str | Path) -> Actor:
