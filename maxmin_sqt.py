@@ -583,14 +583,15 @@ def adam_state(optimizer: torch.optim.Adam, static: bool = False) -> tuple[list[
 
 @torch.no_grad()
 def adam_step(grads: tuple[torch.Tensor, ...], adam: tuple[list[list[torch.Tensor]], dict]) -> None:
-    """`optimizer.step()` with these gradients, traceable: Adam (Kingma & Ba, 2015, Algorithm 1,
-    as torch.optim.Adam computes it) on the optimizer's own parameters and state (adam_state: it
-    stays their owner, for checkpoints), in foreach kernels inductor fuses. Written out rather than
-    calling torch.optim.adam.adam: there each parameter has its own bias corrections (beta ** step
-    of its step tensor), which inductor computes again in every 16-float vector of the fused kernel
-    (powf: 1.7% of a TD3 update); the group's parameters step together, so here they are computed
-    once, as exp(step * log(beta)): inductor stores a reused exp in a buffer, where it inlines a
-    reused pow (compiled TD3 update 1.03x). Equal to torch's Adam: tests/test_speed.py."""
+    """`optimizer.step()` with these gradients, traceable: Adam (Kingma & Ba, 2015, Algorithm 1, as
+    torch.optim.Adam computes it) on the optimizer's own parameters and state (adam_state: it stays
+    their owner, for checkpoints), in foreach ops inductor fuses. Written out rather than calling
+    torch.optim.adam.adam: there each parameter has its own bias corrections (beta ** step of its
+    own step tensor), which inductor computes again for every 16-float vector of its fused kernels
+    (powf: 1.7% of a TD3 update). The group's parameters step together, so here they are computed
+    once, as exp(step * log(beta)): inductor keeps a reused exp in a buffer, where it inlines a
+    reused pow (a compiled update from a real run's state: 1.03x). Equal to torch's Adam to float32
+    round-off: tests/test_speed.py."""
     (params, exp_avgs, exp_avg_sqs, steps), hyper = adam
     (beta1, beta2), eps = hyper["betas"], hyper["eps"]
     torch._foreach_add_(steps, 1)

@@ -98,7 +98,7 @@ def sync(dst, src) -> None:
         dst.rb.max_priority = src.rb.max_priority.clone()
 
 
-# --compile is the whole step (loss, torch.autograd.grad, the functional Adam, Polyak; SAC's actor
+# --compile is the whole step (loss, torch.autograd.grad, adam_step, Polyak; SAC's actor
 # step with its entropy step; TD7's encoder step, target range and LAP priorities) in two graphs
 # (TD7: three; REDQ: its critic step in two while alpha is 0, the subset-only one and the last
 # update's with all N critics), where eager mode calls fused
@@ -259,8 +259,8 @@ def test_cuda_graph_steps_update_only_static_inputs_in_place(algo, monkeypatch):
 @pytest.mark.parametrize("algo", WHOLE_STEP, indirect=True)
 def test_a_compiled_step_that_dynamo_runs_eagerly_is_the_same_step(algo):
     """Where dynamo runs a compiled step eagerly (TORCH_COMPILE_DISABLE=1, the stance force_eager),
-    adam_step is Adam's foreach step: capturable is for compiled code and GPUs only, as eager
-    capturable Adam refuses a CPU (an AssertionError before)."""
+    it is the same step, adam_step included (torch's capturable Adam, which the steps called
+    before, refused a CPU when run eagerly: an AssertionError)."""
     with torch.compiler.set_stance("force_eager"):
         assert_compiled_steps_match_eager(algo, make_agent(algo, compile=True)[0], 12, switch_at=6)
 
