@@ -198,6 +198,16 @@ def test_adam_step_is_torch_s_adam(script, compiled):
         assert optimizer.state[q]["step"] == torch_adam.state[p]["step"] == 1000
 
 
+@pytest.mark.parametrize("script", WHOLE_STEP)
+@pytest.mark.parametrize("option", [{"weight_decay": 0.01}, {"amsgrad": True}, {"maximize": True}])
+def test_adam_step_refuses_what_it_does_not_compute(script, option):
+    """adam_step is Adam's default form (the agents' optimizers): an optimizer with weight decay,
+    amsgrad or maximize is an error, not a step that ignores them."""
+    module = importlib.import_module(script)
+    with pytest.raises(ValueError, match="weight decay, amsgrad or maximize"):
+        module.adam_state(torch.optim.Adam([torch.zeros(3, requires_grad=True)], **option))
+
+
 @pytest.mark.parametrize("algo", WHOLE_STEP, indirect=True)
 def test_compiled_step_matches_eager_from_the_same_state(algo):
     """Every update of 152 from eager's states (after 0, 1, ..., 151 updates): critic steps (MaxMin,
