@@ -98,7 +98,7 @@ def sync(dst, src) -> None:
         dst.rb.max_priority = src.rb.max_priority.clone()
 
 
-# --compile is the whole step (loss, torch.autograd.grad, the functional Adam, Polyak; SAC's actor
+# --compile is the whole step (loss, torch.autograd.grad, adam_step, Polyak; SAC's actor
 # step with its entropy step; TD7's encoder step, target range and LAP priorities) in two graphs
 # (TD7: three; REDQ: its critic step in two while alpha is 0, the subset-only one and the last
 # update's with all N critics), where eager mode calls fused
@@ -169,6 +169,45 @@ def assert_compiled_steps_match_eager(algo, compiled, updates: int, switch_at: i
     assert "losses/actor_loss" in got and got["losses/sqt_penalty"] > 0
 
 
+@pytest.mark.parametrize("script", WHOLE_STEP)
+@pytest.mark.parametrize("compiled", [False, True], ids=["eager", "compiled"])
+def test_adam_step_is_torch_s_adam(script, compiled):
+    """adam_step, the compiled steps' Adam written out (its bias corrections computed once per
+    group, as exp(step * log(beta))), makes torch.optim.Adam's steps (fused, as eager mode's):
+    1,000 steps with non-default hyperparameters, on gradients of 1 to 1e-9 (where eps matters),
+    every parameter and moment within a few float32 ulps; the step counts are the optimizer's."""
+    module = importlib.import_module(script)
+    torch.manual_seed(0)
+    theirs = [torch.randn(8, 16), torch.randn(16), torch.randn(3)]
+    ours = [p.clone() for p in theirs]
+    hyper = dict(lr=3e-3, betas=(0.8, 0.99), eps=1e-7)
+    torch_adam = torch.optim.Adam([p.requires_grad_() for p in theirs], fused=True, **hyper)
+    optimizer = torch.optim.Adam([p.requires_grad_() for p in ours], fused=True, **hyper)
+    step = torch.compile(module.adam_step, fullgraph=True) if compiled else module.adam_step
+    scales = torch.tensor([1.0, 1e-3, 1e-9])  # the third parameter's gradients are below eps
+    for i in range(1000):
+        grads = [torch.randn_like(p) * scales[k] * (1 + i % 7) for k, p in enumerate(theirs)]
+        for p, g in zip(theirs, grads, strict=True):
+            p.grad = g.clone()
+        torch_adam.step()
+        step(tuple(grads), module.adam_state(optimizer))
+    for p, q in zip(theirs, ours, strict=True):
+        torch.testing.assert_close(q, p, rtol=1e-6, atol=1e-6)
+        for key in ("exp_avg", "exp_avg_sq"):
+            torch.testing.assert_close(optimizer.state[q][key], torch_adam.state[p][key], rtol=1e-5, atol=0.0)
+        assert optimizer.state[q]["step"] == torch_adam.state[p]["step"] == 1000
+
+
+@pytest.mark.parametrize("script", WHOLE_STEP)
+@pytest.mark.parametrize("option", [{"weight_decay": 0.01}, {"amsgrad": True}, {"maximize": True}])
+def test_adam_step_refuses_what_it_does_not_compute(script, option):
+    """adam_step is Adam's default form (the agents' optimizers): an optimizer with weight decay,
+    amsgrad or maximize is an error, not a step that ignores them."""
+    module = importlib.import_module(script)
+    with pytest.raises(ValueError, match="weight decay, amsgrad or maximize"):
+        module.adam_state(torch.optim.Adam([torch.zeros(3, requires_grad=True)], **option))
+
+
 @pytest.mark.parametrize("algo", WHOLE_STEP, indirect=True)
 def test_compiled_step_matches_eager_from_the_same_state(algo):
     """Every update of 152 from eager's states (after 0, 1, ..., 151 updates): critic steps (MaxMin,
@@ -230,8 +269,8 @@ def test_cuda_graph_steps_update_only_static_inputs_in_place(algo, monkeypatch):
 @pytest.mark.parametrize("algo", WHOLE_STEP, indirect=True)
 def test_a_compiled_step_that_dynamo_runs_eagerly_is_the_same_step(algo):
     """Where dynamo runs a compiled step eagerly (TORCH_COMPILE_DISABLE=1, the stance force_eager),
-    adam_step is Adam's foreach step: capturable is for compiled code and GPUs only, as eager
-    capturable Adam refuses a CPU (an AssertionError before)."""
+    it is the same step, adam_step included (torch's capturable Adam, which the steps called
+    before, refused a CPU when run eagerly: an AssertionError)."""
     with torch.compiler.set_stance("force_eager"):
         assert_compiled_steps_match_eager(algo, make_agent(algo, compile=True)[0], 12, switch_at=6)
 
@@ -239,7 +278,7 @@ def test_a_compiled_step_that_dynamo_runs_eagerly_is_the_same_step(algo):
 # The steps' compiled variants (dynamo's cache entries) are shared by all agents of a process, so a
 # process building agents of several sizes (a notebook, a sweep over environments) adds up: REDQ's
 # critic step has 3 per network size. Past dynamo's own recompile limit (8) a step used to run
-# eagerly, where capturable Adam refuses the CPU (an AssertionError); the steps carry their own
+# eagerly, where the capturable Adam it called refused the CPU (an AssertionError); the steps carry their own
 # limit (RECOMPILE_LIMIT), and past it the run stops with dynamo's error. The tests lower the limits
 # to 1 so that a few compiles pass them (at 8, REDQ needs three sizes: nine compiles), and use
 # observation sizes no other test compiles, so that their compiles happen whatever ran before.
