@@ -278,10 +278,11 @@ def test_a_compiled_step_that_dynamo_runs_eagerly_is_the_same_step(algo):
 # The steps' compiled variants (dynamo's cache entries) are shared by all agents of a process, so a
 # process building agents of several sizes (a notebook, a sweep over environments) adds up: REDQ's
 # critic step has 3 per network size. Past dynamo's own recompile limit (8) a step used to run
-# eagerly, where the capturable Adam it called refused the CPU (an AssertionError); the steps carry their own
-# limit (RECOMPILE_LIMIT), and past it the run stops with dynamo's error. The tests lower the limits
-# to 1 so that a few compiles pass them (at 8, REDQ needs three sizes: nine compiles), and use
-# observation sizes no other test compiles, so that their compiles happen whatever ran before.
+# eagerly, where the capturable Adam it then called refused the CPU (an AssertionError); the steps
+# carry their own limit (RECOMPILE_LIMIT), and past it the run stops with dynamo's error. The tests
+# lower the limits to 1 so that a few compiles pass them (at 8, REDQ needs three sizes: nine
+# compiles), and use observation sizes no other test compiles, so that their compiles happen
+# whatever ran before.
 @pytest.mark.parametrize("algo", WHOLE_STEP, indirect=True)
 @torch._dynamo.config.patch(recompile_limit=1)
 def test_compiled_steps_are_not_bound_by_dynamo_s_recompile_limit(algo):
