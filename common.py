@@ -1,7 +1,22 @@
-"""What the four SQT scripts truly share: environments, evaluation, offline data, seeding, the
-paper's Appendix tables, and the run infrastructure (flag ranges, atomic checkpoints, --resume,
-signals, the stop on divergence). Nothing algorithm-specific lives here; each `*_sqt.py` reads top
-to bottom with this file as its only companion."""
+"""What the four SQT scripts share, and nothing algorithm-specific: each `*_sqt.py` reads top to
+bottom with this file as its only companion. Sections, in the order a run uses them:
+
+1. Bad input and the generic flags: ConfigError, Range, RunArgs (seed, device, speed, logging,
+   outputs, checkpoints, evaluation) and `check_args`.
+2. The paper's Appendix tables (alpha, t_switch) and SAC's target entropy.
+3. Seeding and devices.
+4. Environments and evaluation: `make_env`, the training env's `ReplayableEpisode`, `evaluate`
+   (return, Q-bias on states with a nearly complete return), videos.
+5. D4RL scores and offline datasets (D4RL HDF5 files, Minari datasets).
+6. The run: `Run`, a script's train() around its algorithm (checks and --resume, run directory,
+   logs, evaluation and checkpoint schedules, the divergence guard, signals, the result).
+7. The run directory and its outputs (config.json, evaluations.csv).
+8. Checkpoints and --resume (atomic writes, random streams, reading a run back).
+9. Signals and the stop on divergence.
+10. Speed: the denormal flush, the speed flags' checks, `float32_layer` (--bf16), Adam written out
+    (`adam_state`, `adam_step`, `minimize`) and `Step`, which --compile and --cuda-graphs wrap.
+11. The command line: `main`.
+"""
 
 from __future__ import annotations
 
@@ -34,6 +49,11 @@ import torch
 ALGORITHMS = ("TD3", "TD7", "MaxMin", "REDQ")
 
 
+# ---------------------------------------------------------------------------------------------
+# Bad input: one line on stderr, exit 2. Valid values of numeric flags: each script's ARG_RANGES
+# names one Range per numeric Args field (tests/test_flag_ranges.py walks them all, so a new flag
+# without a range fails CI).
+# ---------------------------------------------------------------------------------------------
 class ConfigError(Exception):
     """Bad input from the user. The scripts print it as one line on stderr and exit 2, before any
     run directory exists."""
@@ -45,10 +65,6 @@ def fail(err: ConfigError) -> None:
     raise SystemExit(2)
 
 
-# ---------------------------------------------------------------------------------------------
-# Valid values of numeric flags: each script's ARG_RANGES names one Range per numeric Args field
-# (tests/test_contract.py walks them all, so a new flag without a range fails CI).
-# ---------------------------------------------------------------------------------------------
 def _number(x: float) -> str:
     return str(int(x)) if float(x).is_integer() else str(x)
 
@@ -102,6 +118,83 @@ def check_ranges(args: Any, ranges: dict[str, Range]) -> None:
         value = getattr(args, name)
         if value is not None and value not in valid:
             raise ConfigError(f"{flag(name)} must be {valid.describe(value)}, got {value}")
+
+
+# ---------------------------------------------------------------------------------------------
+# The flags every script shares, and the checks made before anything starts
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class RunArgs:
+    """The generic flags: seeding, device, speed, tracking, outputs, checkpoints and evaluation.
+    Each script's `Args(RunArgs)` adds its algorithm's hyperparameters, SQT's and offline's (and
+    sets its own `exp_name`, and where it needs another, a default of these)."""
+
+    exp_name: str = "sqt"
+    """the name of this experiment, part of the run directory's name"""
+    seed: int = 1
+    """seed of the experiment"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = True
+    """if toggled, cuda is used when available"""
+    torch_threads: int = 1
+    """torch CPU threads; 1 is fastest when several runs share a machine"""
+    compile: bool = False
+    """torch.compile each whole step of the update (loss, gradients, Adam, target update) into one graph: eager's
+    update to float round-off, not bit for bit (docs/speed.md)"""
+    bf16: bool = False
+    """bfloat16 matmuls in the updates (float32 weights, outputs, targets, losses): other numerics (docs/speed.md)"""
+    cuda_graphs: bool = False
+    """with --compile on CUDA, replay the compiled steps as CUDA graphs (reduce-overhead; untested, no GPU here)"""
+    track: bool = False
+    """if toggled, the run is tracked with Weights and Biases"""
+    wandb_project_name: str = "sqt"
+    """the wandb project name"""
+    wandb_entity: str | None = None
+    """the wandb entity (team)"""
+    capture_video: bool = False
+    """if toggled, the first episode of each evaluation is recorded to `videos/` (needs moviepy)"""
+    save_model: bool = False
+    """if toggled, actor and critics are saved to `model.pt` in the run directory at the end"""
+    run_dir: str | None = None
+    """write the run into this new or empty directory; None: runs/{env_id}__{exp_name}__{seed}__{time}/"""
+    # A checkpoint of 1e6 Hopper transitions costs under 1% of the steps between two at this default
+    # (docs/long-runs.md); Humanoid-sized ones take ~20x longer to write: raise it there.
+    checkpoint_freq: int = 10_000
+    """steps between full-state checkpoints (checkpoint.pt, also at the end and on SIGTERM/Ctrl-C); 0: none"""
+    resume: str | None = None
+    """continue the run in this directory from its checkpoint.pt, exactly, with its config.json's settings"""
+    eval_freq: int = 5000
+    """steps between evaluations (and one at step 0)"""
+    eval_episodes: int = 10
+    """deterministic episodes per evaluation"""
+
+
+RUN_RANGES = {
+    "seed": SEED_RANGE,
+    "torch_threads": Range(1),
+    "checkpoint_freq": Range(0),
+    "eval_freq": Range(1),
+    "eval_episodes": Range(1),
+}
+
+
+def check_args(args: Any, ranges: dict[str, Range]) -> None:
+    """Bad input that needs no environment or dataset to see: `ranges` (a script's ARG_RANGES: one
+    Range per numeric flag, RUN_RANGES among them) and the generic flags' rules."""
+    check_ranges(args, ranges)
+    if args.run_dir is not None and args.resume is None:
+        check_new_run_dir(args.run_dir)
+    if args.offline and args.dataset is None:
+        raise ConfigError("--offline needs --dataset (a D4RL HDF5 file or a Minari dataset)")
+    if args.dataset is not None and not args.offline:
+        raise ConfigError("--dataset is only used with --offline")
+    check_speed_flags(args.compile, args.bf16, args.cuda_graphs, args.cuda)
+    if args.capture_video:
+        try:
+            import moviepy  # noqa: F401
+        except ImportError:
+            raise ConfigError("--capture-video needs moviepy: pip install moviepy") from None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -189,42 +282,8 @@ def seed_everything(seed: int, torch_deterministic: bool = True, torch_threads: 
     torch.backends.cudnn.deterministic = torch_deterministic
 
 
-@contextlib.contextmanager
-def denormals_flushed() -> Iterator[None]:
-    """Flush denormal floats to zero inside, gradual underflow (the IEEE default) again after.
-
-    Why: Adam's first moment of a weight behind a dead ReLU unit decays through float32's denormal
-    range (below 1.2e-38), where x86 CPUs take microcode assists on every operation; in a long TD7
-    run they made the actor's Adam step several times slower. Flushed to zero, a moment moves its
-    weight by less than lr * 1.2e-38 / eps = 4e-34 per update: the same weights up to that, faster.
-    Why only here: the flag is the CPU thread's floating-point mode, not torch's. Left on, it would
-    change every float of the process, Python's and MuJoCo's too (`5e-324 > 0` reads False), so the
-    scripts wrap only their network updates in it. It covers the calling thread, which does all of
-    an update at the default --torch-threads 1 (on a GPU the update does not run on the CPU)."""
-    torch.set_flush_denormal(True)
-    try:
-        yield
-    finally:
-        torch.set_flush_denormal(False)
-
-
 def pick_device(cuda: bool) -> torch.device:
     return torch.device("cuda" if cuda and torch.cuda.is_available() else "cpu")
-
-
-def check_speed_flags(compile_: bool, bf16: bool, cuda_graphs: bool, cuda: bool) -> None:
-    """--compile, --bf16 and --cuda-graphs as far as they can be checked before a run: what each
-    needs of this machine (a C++ compiler for inductor on the CPU, bfloat16 on the GPU, a GPU for
-    CUDA graphs)."""
-    on_gpu = cuda and torch.cuda.is_available()
-    if compile_ and not on_gpu:
-        cxx = os.environ.get("CXX", "clang++" if sys.platform == "darwin" else "g++")  # what inductor calls
-        if shutil.which(cxx) is None:
-            raise ConfigError(f"--compile on the CPU needs a C++ compiler: {cxx} not found (or set CXX)")
-    if bf16 and on_gpu and not torch.cuda.is_bf16_supported():
-        raise ConfigError(f"--bf16: this GPU ({torch.cuda.get_device_name()}) has no bfloat16 support")
-    if cuda_graphs and not (compile_ and on_gpu):
-        raise ConfigError("--cuda-graphs needs --compile and a CUDA device (it replays the compiled update)")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -350,6 +409,64 @@ def record_first_episodes(env: gym.Env, video_dir: Path, eval_episodes: int) -> 
     once per episode, so those are the episodes whose index is a multiple of `eval_episodes`.
     Rendering needs MuJoCo's OpenGL: `MUJOCO_GL=egl` (GPU) or `MUJOCO_GL=osmesa` on a headless machine."""
     return gym.wrappers.RecordVideo(env, str(video_dir), episode_trigger=lambda ep: ep % eval_episodes == 0)
+
+
+class ReplayableEpisode(gym.Wrapper):
+    """The training environment, keeping what recreates the episode in progress: how it was reset
+    (the seed, or the env's RNG state just before) and the actions taken since; and the episode's
+    return and length so far, for the logs (and TD7's policy checkpoints).
+
+    `load_state_dict` replays that on a freshly made env, which puts any deterministic environment
+    back exactly where it was (physics, time limit, RNG) without knowing its internals. Restoring
+    MuJoCo's integration state instead is exact for Hopper but not for Humanoid, whose reward
+    reads body positions MuJoCo derived before the last substep. Cost: one list append per step;
+    on resume, replaying at most one episode."""
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        self.reset_seed = seed
+        self.reset_rng = None if seed is not None else self.env.unwrapped.np_random.bit_generator.state
+        self.actions: list[np.ndarray] = []
+        self.episode_return, self.episode_length = 0.0, 0
+        out = self.env.reset(seed=seed, options=options)
+        self.obs = out[0]
+        return out
+
+    def step(self, action):
+        self.actions.append(action)
+        out = self.env.step(action)
+        self.obs = out[0]
+        self.episode_return += float(out[1])
+        self.episode_length += 1
+        return out
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "reset_seed": self.reset_seed,
+            "reset_rng": self.reset_rng,
+            # Each action as it was passed, dtype included: a reward may depend on it (Hopper's
+            # control cost squares a float32 action in float32).
+            "actions": [torch.from_numpy(np.asarray(a)) for a in self.actions],
+            "np_random": self.env.unwrapped.np_random.bit_generator.state,
+            "action_space": self.action_space.np_random.bit_generator.state,
+            "obs": torch.from_numpy(np.asarray(self.obs)),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> np.ndarray:
+        """Replay the saved episode; returns its current observation."""
+        if state["reset_seed"] is None:
+            self.env.unwrapped.np_random.bit_generator.state = state["reset_rng"]
+        self.reset(seed=state["reset_seed"])
+        for action in state["actions"]:
+            self.step(action.numpy())
+        self.env.unwrapped.np_random.bit_generator.state = state["np_random"]
+        self.action_space.np_random.bit_generator.state = state["action_space"]
+        if not np.array_equal(self.obs, state["obs"].numpy()):
+            print(
+                "warning: replaying the episode in progress gave another observation (is the environment "
+                "deterministic?); the run goes on from the replayed state, not bit for bit",
+                file=sys.stderr,
+            )
+        return self.obs
 
 
 # ---------------------------------------------------------------------------------------------
@@ -565,6 +682,314 @@ def make_offline_env(
 
 
 # ---------------------------------------------------------------------------------------------
+# The run: what every script's train() does around its algorithm, in one object
+# ---------------------------------------------------------------------------------------------
+DEFAULT_ENV_ID = "Hopper-v5"
+LOG_EVERY = 1000  # steps between loss/SPS logs; each log calls .item(), a GPU sync
+
+
+class Run:
+    """A run's lifecycle: checks and --resume, seeding and device, environments or dataset, the run
+    directory and config.json, TensorBoard / W&B / videos / evaluations.csv, the progress bar,
+    the evaluation and checkpoint schedules, the divergence guard, SIGTERM and Ctrl-C, clean-up and
+    the result. A script's train() hands it only what the script alone knows, and reads:
+
+        run = common.Run(args, ALGORITHM, SCRIPT, ARG_RANGES)  # checks, --resume, seeds; envs or dataset
+        if run.finished:                                      # --resume of a finished run: nothing to do
+            return run.result()
+        ...                                                   # the agent, its buffer, policy(), q_value()
+        obs = run.start(agent, buffer, policy, q_value, ...)  # outputs opened; --resume: every state back
+        with run:                                             # signals; everything closed however it ends
+            for global_step in run.steps():                   # progress bar; a new run evaluates step 0
+                ...                                           # act, env.step, rb.add; at an episode's end
+                run.end_episode(global_step + 1)              #   its return and length to TensorBoard
+                run.observe(agent.update(batch, alpha), alpha)  # metrics for the logs and the guard
+                run.end_step(global_step + 1)                 # logs, evaluation, checkpoint, signals
+        return run.result()
+
+    After __init__: `env` (online: the training env, a ReplayableEpisode; offline: the dataset's
+    env, for its spaces), `eval_env`, `data` (the OfflineDataset, None online), `device`, `env_id`,
+    `alpha` and `t_switch` (resolved: the command line's or the paper's), `learning_starts` (0
+    offline), `resumed` (the checked Resumed, or None). `resolve` and `resolved` add a script's own
+    resolved settings to config.json before `start`. After `start`: `run_dir`, `writer`
+    (TensorBoard), `start_step`, `metrics` (the latest update's), `stopping` (a signal came)."""
+
+    def __init__(self, args: Any, algorithm: str, script: str, ranges: dict[str, Range],
+                 check: Callable[[Any], None] | None = None):  # fmt: skip
+        """`ranges`: the script's ARG_RANGES; `check(args)`: its own checks beyond them."""
+        check_args(args, ranges)
+        if check is not None:
+            check(args)
+        self.args, self.algorithm, self.script = args, algorithm, script
+        self.resumed = open_resume(args, script) if args.resume else None
+        self.finished = self.resumed is not None and self.resumed.step == args.total_timesteps
+        if self.finished:
+            return
+        seed_everything(args.seed, args.torch_deterministic, args.torch_threads)
+        self.device = pick_device(args.cuda)
+        # Every bad input is found here, before the run directory exists (resuming: is changed).
+        self.data, self.fingerprint = None, None
+        if args.offline:
+            self.data = load_offline_dataset(args.dataset)
+            self.fingerprint = dataset_fingerprint(self.data)
+            self.env, self.env_id, self.env_kwargs, env_source = make_offline_env(args.env_id, self.data, args.dataset)
+        else:
+            self.env_id, self.env_kwargs = args.env_id or DEFAULT_ENV_ID, {}
+            env_source = "command line" if args.env_id else "default"
+            self.env = ReplayableEpisode(make_env(self.env_id))
+        render = {"render_mode": "rgb_array"} if args.capture_video else {}
+        self.eval_env = make_env(self.env_id, **self.env_kwargs, **render)
+        self.alpha, self.t_switch, self.sources = resolve_sqt(algorithm, self.env_id, args.alpha, args.t_switch)
+        self.env_source = env_source
+        self.resolved: dict[str, Any] = {"env_id": self.env_id, "alpha": self.alpha, "t_switch": self.t_switch}
+        self.learning_starts = 0 if args.offline else args.learning_starts
+
+    def resolve(self, name: str, default: Any, source: str) -> Any:
+        """A flag whose None means a value the run works out (SAC's target entropy, REDQ's
+        utd_ratio): the command line's, else `default`, recorded in config.json with its source."""
+        given = getattr(self.args, name)
+        value, self.sources[name] = (default, source) if given is None else (given, "command line")
+        self.resolved[name] = value
+        return value
+
+    def start(self, agent: Any, buffer: Any, policy: Callable[[np.ndarray], np.ndarray],
+              q_value: Callable[[np.ndarray], np.ndarray], *, rngs: dict[str, np.random.Generator] | None = None,
+              model: Callable[[], dict[str, Any]] | None = None,
+              loop_state: Callable[[], dict[str, Any]] | None = None) -> np.ndarray | None:  # fmt: skip
+        """Open the run's outputs and, on --resume, put every state back; returns the observation
+        the loop acts on first (None offline).
+
+        `agent` and `buffer` have `state_dict`/`load_state_dict` (buffer None: the dataset is the
+        buffer, nothing to save). `policy(obs)` and `q_value(states)` are what `evaluate` calls;
+        `rngs` the script's own numpy generators; `model()` what model.pt holds (--save-model);
+        `loop_state()` what the script's loop adds to the checkpoint (read back from
+        `resumed.state["loop"]`)."""
+        args, resumed = self.args, self.resumed
+        self.agent, self.buffer, self.policy, self.q_value = agent, buffer, policy, q_value
+        self.rngs, self.model, self.loop_state = rngs or {}, model, loop_state or dict
+        if resumed is not None:
+            with loading_checkpoint(resumed, self.fingerprint):
+                agent.load_state_dict(resumed.state["agent"])
+                if buffer is not None:
+                    buffer.load_state_dict(resumed.state.pop("buffer"))  # popped: the file's mapping goes
+        self.run_dir = resumed.run_dir if resumed else make_run_dir(self.env_id, args.exp_name, args.seed, args.run_dir)
+        self.settings = {**dataclasses.asdict(args), "run_dir": str(self.run_dir), **self.resolved}
+        self._open_outputs()
+        obs, _ = self.env.reset(seed=args.seed)
+        self.env.action_space.seed(args.seed)
+        self.metrics: dict[str, torch.Tensor] = {}
+        self.trained_alpha = 0.0  # the alpha of the latest update, the one its logged metrics used
+        self.evaluations: list[dict[str, Any]] = []
+        self.eval_time, self.train_start, self.start_time, self.start_step = 0.0, None, time.time(), 0
+        if resumed is not None:
+            obs = self._restore(resumed.state)
+        self.guard = DivergenceGuard(self.start_step, None if resumed is None else self.start_step)
+        self.next_checkpoint = next_checkpoint_step(self.start_step, args.checkpoint_freq, args.total_timesteps)
+        return None if args.offline else obs
+
+    def _open_outputs(self) -> None:
+        args, resumed, run_dir = self.args, self.resumed, self.run_dir
+        if resumed is None:
+            data = self.data
+            write_config(run_dir, {
+                "algorithm": self.algorithm + ("+BC" if args.offline else "") + ("+SQT" if self.alpha > 0 else ""),
+                "script": self.script,
+                "args": self.settings,
+                "sources": {**self.sources, "env_id": self.env_source},
+                "env_kwargs": self.env_kwargs,
+                "dataset": None if data is None else {"source": data.source, "transitions": len(data)},
+                "device": str(self.device),
+            })  # fmt: skip
+        else:
+            continue_run(resumed, args.total_timesteps, self.device)
+        from torch.utils.tensorboard import SummaryWriter
+
+        # Resuming, TensorBoard drops what the run logged after its checkpoint (steps > the checkpoint's).
+        self.writer = SummaryWriter(str(run_dir), purge_step=None if resumed is None else resumed.step + 1)
+        if resumed is None:
+            table = "\n".join(f"|{k}|{v}|" for k, v in self.settings.items())
+            self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
+        if args.track:
+            import wandb
+
+            wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
+                       config=self.settings, name=run_dir.name, save_code=True)  # fmt: skip
+        if args.capture_video:
+            self.eval_env = record_first_episodes(self.eval_env, run_dir / "videos", args.eval_episodes)
+        self.eval_log = EvalLog(run_dir / "evaluations.csv", append=resumed is not None)
+
+    def _restore(self, state: dict[str, Any]) -> np.ndarray | None:
+        """The loop's state at the checkpoint: the episode in progress (replayed), the latest
+        metrics, the evaluations so far, the clocks and every random stream."""
+        loop, log, obs = state["loop"], state["log"], None
+        if not self.args.offline:
+            obs = self.env.load_state_dict(loop["episode"])
+            self.env.episode_return, self.env.episode_length = loop["episode_return"], loop["episode_length"]
+        self.metrics = loop["metrics"]
+        self.trained_alpha = loop.get("trained_alpha", 0.0)  # checkpoints before it: set by the next update
+        self.evaluations, self.eval_time = log["evaluations"], log["eval_time_s"]
+        self.start_time = time.time() - log["elapsed_s"]
+        set_rng_state(state["rng"], self.rngs)
+        self.start_step = state["step"]
+        return obs
+
+    def __enter__(self) -> Run:
+        from tqdm import tqdm
+
+        args = self.args
+        self.pbar = tqdm(range(self.start_step, args.total_timesteps), desc=f"{self.algorithm} {self.env_id}",
+                         initial=self.start_step, total=args.total_timesteps, dynamic_ncols=True,
+                         mininterval=1.0 if sys.stderr.isatty() else 30.0)  # fmt: skip
+        self.signals = StopSignals().install()  # SIGTERM, Ctrl-C: a checkpoint at the end of the step, then exit
+        return self
+
+    def __exit__(self, exc_type: type | None, exc: BaseException | None, tb: Any) -> None:
+        """However the run ends: the signal handlers back, model.pt (unless it diverged), every
+        output and environment closed."""
+        self.signals.restore()
+        self.pbar.close()
+        if self.args.save_model and self.model is not None and not isinstance(exc, Diverged):
+            torch.save({**self.model(), "args": self.settings}, self.run_dir / "model.pt")
+        self.eval_log.close()
+        self.writer.close()
+        self.env.close()
+        self.eval_env.close()
+        if self.args.track:
+            import wandb
+
+            wandb.finish()
+
+    def steps(self) -> Iterator[int]:
+        """The steps still to run (`global_step`, from the checkpoint's on --resume) under the
+        progress bar; a new run is first evaluated at step 0."""
+        if self.resumed is None:
+            self.evaluate(0)
+        for global_step in self.pbar:
+            if self.train_start is None and global_step >= self.learning_starts:
+                self.train_start = (time.time(), self.eval_time)
+            yield global_step
+        self.guard.check(self.args.total_timesteps)
+
+    def end_episode(self, step: int) -> None:
+        """The training episode ended at `step` (the count of steps done): its return and length."""
+        self.writer.add_scalar("charts/episodic_return", self.env.episode_return, step)
+        self.writer.add_scalar("charts/episodic_length", self.env.episode_length, step)
+
+    def observe(self, metrics: dict[str, torch.Tensor], alpha: float) -> None:
+        """One update's metrics (detached tensors: no host sync here), made with SQT coefficient
+        `alpha`: summed by the divergence guard, the latest kept for the logs."""
+        self.guard.observe(metrics)
+        self.metrics.update(metrics)
+        self.trained_alpha = alpha
+
+    @property
+    def stopping(self) -> bool:
+        """A SIGTERM or Ctrl-C came: the run stops at the end of this step (or with `interrupt`)."""
+        return bool(self.signals.signum)
+
+    def status(self, text: str) -> None:
+        """A note in the progress bar, shown at once (e.g. a pause that is not a hang)."""
+        self.pbar.set_postfix_str(text, refresh=True)
+
+    def end_step(self, step: int) -> None:
+        """What closes a step (`step`: the count of steps done): the logs every LOG_EVERY steps, the
+        evaluation every eval_freq steps and at the end, the stop when a signal came (with its
+        checkpoint), and the checkpoint every checkpoint_freq steps and at the end."""
+        args = self.args
+        if step % LOG_EVERY == 0:
+            self.guard.check(step)
+            self.writer.add_scalar("charts/SPS", step / (time.time() - self.start_time), step)
+            if self.metrics:
+                self.writer.add_scalar("charts/sqt_alpha", self.trained_alpha, step)
+                for key, value in self.metrics.items():
+                    self.writer.add_scalar(key, value.item(), step)
+        if step % args.eval_freq == 0 or step == args.total_timesteps:
+            self.evaluate(step)
+        # The one per-step cost of checkpoints and signals: these comparisons.
+        if self.signals.signum:
+            self.interrupt(step)
+        if step == self.next_checkpoint:
+            self.save_checkpoint(step)
+            self.next_checkpoint = next_checkpoint_step(step, args.checkpoint_freq, args.total_timesteps)
+
+    def interrupt(self, step: int) -> None:
+        """Stop for the signal that came, at `step`: its checkpoint (when checkpoints are on), then
+        Interrupted. Inside a step (TD7's bursts) the checkpoint holds what the step still owes."""
+        if self.args.checkpoint_freq:
+            self.save_checkpoint(step)
+        raise Interrupted(self.signals.signum, step, self.run_dir, self.script, self.args.checkpoint_freq > 0)
+
+    def evaluate(self, step: int) -> None:
+        """`common.evaluate` of the policy at `step`, into evaluations.csv, TensorBoard and the bar."""
+        args = self.args
+        self.guard.check(step)  # no evaluation of a diverged state
+        t0 = time.time()
+        score_env_id = self.env_id if args.offline else None  # D4RL scores are for offline runs
+        ev = evaluate(self.eval_env, self.policy, self.q_value, args.seed + 100, args.eval_episodes, args.gamma,
+                      score_env_id)  # fmt: skip
+        self.eval_time += time.time() - t0
+        self.eval_log.write(step, ev, time.time() - self.start_time)
+        self.evaluations.append({"step": step, **dataclasses.asdict(ev)})
+        self.writer.add_scalar("charts/eval_return", ev.return_mean, step)
+        if ev.q_estimate is not None:  # None: no state with a nearly complete return (`evaluate`)
+            self.writer.add_scalar("charts/q_bias", ev.q_estimate - ev.mc_return, step)
+        if ev.normalized_score is not None:
+            self.writer.add_scalar("charts/normalized_score", ev.normalized_score, step)
+        self.pbar.set_postfix_str(f"eval {ev.return_mean:.1f}", refresh=False)
+
+    def save_checkpoint(self, step: int) -> None:
+        """checkpoint.pt: everything the loop needs to go on from `step` exactly."""
+        args = self.args
+        self.guard.check(step, trained_state(self.agent))  # never a checkpoint of a diverged state
+        online = not args.offline
+        save_checkpoint(self.run_dir, self.script, step, self.settings, {
+            "agent": self.agent.state_dict(),
+            "buffer": None if self.buffer is None else self.buffer.state_dict(),
+            "dataset": self.fingerprint,
+            "loop": {"episode": self.env.state_dict() if online else None,
+                     "episode_return": self.env.episode_return if online else 0.0,
+                     "episode_length": self.env.episode_length if online else 0,
+                     "metrics": self.metrics, "trained_alpha": self.trained_alpha, **self.loop_state()},
+            "rng": rng_state(self.rngs),
+            "log": {"evaluations": self.evaluations, "elapsed_s": time.time() - self.start_time,
+                    "eval_time_s": self.eval_time},
+        })  # fmt: skip
+        self.guard.checkpoint_step = step
+
+    def result(self) -> dict[str, Any]:
+        """The run's directory, evaluations, last metrics, resolved alpha and t_switch, and the
+        training phase's steps per second (evaluations not counted; None without training)."""
+        if self.finished:
+            return finished_run(self.resumed)
+        train_sps = None
+        if self.train_start is not None:
+            trained = self.args.total_timesteps - max(self.learning_starts, self.start_step)
+            seconds = time.time() - self.train_start[0] - (self.eval_time - self.train_start[1])
+            train_sps = trained / (seconds + 1e-9)
+        return {
+            "run_dir": self.run_dir,
+            "evaluations": self.evaluations,
+            "metrics": {key: value.item() for key, value in self.metrics.items()},
+            "alpha": self.alpha,
+            "t_switch": self.t_switch,
+            "train_sps": train_sps,
+        }
+
+
+def trained_state(agent: Any) -> dict[str, Any]:
+    """What the divergence guard checks before a checkpoint: the agent's networks, optimizers and
+    trained tensors (SAC's log entropy coefficient). Untrained tensors may be infinite on purpose
+    (TD7's running target bounds start at -inf and +inf)."""
+    state: dict[str, Any] = {}
+    for name, value in vars(agent).items():
+        if isinstance(value, torch.nn.Module | torch.optim.Optimizer):
+            state[name] = value.state_dict()
+        elif isinstance(value, torch.Tensor) and value.requires_grad:
+            state[name] = value
+    return state
+
+
+# ---------------------------------------------------------------------------------------------
 # Run directory and outputs
 # ---------------------------------------------------------------------------------------------
 EVAL_COLUMNS = [
@@ -657,7 +1082,7 @@ class EvalLog:
 
 
 # ---------------------------------------------------------------------------------------------
-# Long runs: checkpoint.pt, --resume, SIGTERM / Ctrl-C, the stop on divergence (docs/long-runs.md)
+# Checkpoints and --resume (docs/long-runs.md)
 # ---------------------------------------------------------------------------------------------
 CHECKPOINT = "checkpoint.pt"
 CHECKPOINT_FORMAT = "sqt checkpoint"
@@ -716,155 +1141,6 @@ def set_rng_state(state: dict[str, Any], generators: dict[str, np.random.Generat
         torch.cuda.set_rng_state_all(state["cuda"])
     for name, g in generators.items():
         g.bit_generator.state = state["generators"][name]
-
-
-class ReplayableEpisode(gym.Wrapper):
-    """The training environment, keeping what recreates the episode in progress: how it was reset
-    (the seed, or the env's RNG state just before) and the actions taken since.
-
-    `load_state_dict` replays that on a freshly made env, which puts any deterministic environment
-    back exactly where it was (physics, time limit, RNG) without knowing its internals. Restoring
-    MuJoCo's integration state instead is exact for Hopper but not for Humanoid, whose reward
-    reads body positions MuJoCo derived before the last substep. Cost: one list append per step;
-    on resume, replaying at most one episode."""
-
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        self.reset_seed = seed
-        self.reset_rng = None if seed is not None else self.env.unwrapped.np_random.bit_generator.state
-        self.actions: list[np.ndarray] = []
-        out = self.env.reset(seed=seed, options=options)
-        self.obs = out[0]
-        return out
-
-    def step(self, action):
-        self.actions.append(action)
-        out = self.env.step(action)
-        self.obs = out[0]
-        return out
-
-    def state_dict(self) -> dict[str, Any]:
-        return {
-            "reset_seed": self.reset_seed,
-            "reset_rng": self.reset_rng,
-            # Each action as it was passed, dtype included: a reward may depend on it (Hopper's
-            # control cost squares a float32 action in float32).
-            "actions": [torch.from_numpy(np.asarray(a)) for a in self.actions],
-            "np_random": self.env.unwrapped.np_random.bit_generator.state,
-            "action_space": self.action_space.np_random.bit_generator.state,
-            "obs": torch.from_numpy(np.asarray(self.obs)),
-        }
-
-    def load_state_dict(self, state: dict[str, Any]) -> np.ndarray:
-        """Replay the saved episode; returns its current observation."""
-        if state["reset_seed"] is None:
-            self.env.unwrapped.np_random.bit_generator.state = state["reset_rng"]
-        self.reset(seed=state["reset_seed"])
-        for action in state["actions"]:
-            self.step(action.numpy())
-        self.env.unwrapped.np_random.bit_generator.state = state["np_random"]
-        self.action_space.np_random.bit_generator.state = state["action_space"]
-        if not np.array_equal(self.obs, state["obs"].numpy()):
-            print(
-                "warning: replaying the episode in progress gave another observation (is the environment "
-                "deterministic?); the run goes on from the replayed state, not bit for bit",
-                file=sys.stderr,
-            )
-        return self.obs
-
-
-class Interrupted(Exception):
-    """SIGTERM or SIGINT arrived: the run stopped at the end of a step, after writing its
-    checkpoint (when checkpoints are on). The scripts exit with 128 + signum: 143, 130."""
-
-    def __init__(self, signum: int, step: int, run_dir: Path, script: str, checkpointed: bool):
-        self.signum = signum
-        name = signal.Signals(signum).name
-        if checkpointed:
-            text = (f"interrupted by {name} at step {step}: checkpoint written; continue with "
-                    f"`python {script} --resume {run_dir}`")  # fmt: skip
-        else:
-            text = f"interrupted by {name} at step {step} (--checkpoint-freq 0: no checkpoint); the outputs are kept"
-        super().__init__(text)
-
-
-class Diverged(Exception):
-    """A loss, a target or a parameter became NaN or inf. The scripts exit 3."""
-
-
-class StopSignals:
-    """SIGTERM (a cluster's preemption) and SIGINT (Ctrl-C) only record the signal: the loop looks
-    at `signum` once per step, at its end, where the state is whole, and stops there with a
-    checkpoint. A second Ctrl-C stops at once, without one. Outside the main thread (signals
-    cannot be caught there) it does nothing."""
-
-    def __init__(self) -> None:
-        self.signum = 0
-        self.previous: dict[int, Any] = {}
-
-    def _handle(self, signum: int, frame: Any) -> None:
-        if self.signum and signum == signal.SIGINT:
-            raise KeyboardInterrupt
-        self.signum = signum
-
-    def install(self) -> StopSignals:
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGTERM, signal.SIGINT):
-                self.previous[sig] = signal.signal(sig, self._handle)
-        return self
-
-    def restore(self) -> None:
-        """The handlers from before `install`."""
-        for sig, handler in self.previous.items():
-            signal.signal(sig, handler)
-        self.previous = {}
-
-
-def _nonfinite(tree: Any, prefix: str = "") -> list[tuple[str, torch.Tensor]]:
-    """(name, is-finite flag) of every floating tensor in nested dicts and lists."""
-    if isinstance(tree, torch.Tensor):
-        return [(prefix, torch.isfinite(tree).all())] if tree.is_floating_point() else []
-    items = tree.items() if isinstance(tree, dict) else enumerate(tree) if isinstance(tree, list | tuple) else ()
-    return [pair for key, value in items for pair in _nonfinite(value, f"{prefix}.{key}" if prefix else str(key))]
-
-
-class DivergenceGuard:
-    """The stop on NaN or inf. `observe` adds, on the device, each metric an update returned (its
-    losses, Q values and target statistics) into a float64 running sum: NaN and inf carry through a
-    sum, and finite float32 values cannot reach float64's overflow. Two tensor ops, no host sync
-    (~7-9 us on a CPU, under 0.1% of a TD3 update). `check` reads the sums where the scripts sync
-    anyway: every LOG_EVERY steps, before each evaluation, and before each checkpoint (there with
-    every parameter and optimizer state too). A NaN is so caught within LOG_EVERY steps, and never
-    reaches an evaluation or a checkpoint."""
-
-    def __init__(self, step: int, checkpoint_step: int | None):
-        self.sums: dict[tuple[str, ...], torch.Tensor] = {}
-        self.checked_step = step
-        self.checkpoint_step = checkpoint_step
-
-    def observe(self, metrics: dict[str, torch.Tensor]) -> None:
-        keys = tuple(metrics)
-        values = torch.stack(tuple(metrics.values()))
-        total = self.sums.get(keys)
-        if total is None:
-            self.sums[keys] = values.double()
-        else:
-            total.add_(values)
-
-    def check(self, step: int, tensors: Any = None) -> None:
-        """Raise Diverged naming what went non-finite since the last check."""
-        bad = [key for keys, total in self.sums.items()
-               for key, ok in zip(keys, total.isfinite().tolist(), strict=True) if not ok]  # fmt: skip
-        if tensors is not None:
-            named = _nonfinite(tensors)
-            if named and not torch.stack([ok for _, ok in named]).all():
-                bad += [name for name, ok in named if not ok]
-        if bad:
-            bad = list(dict.fromkeys(bad))  # a metric can be in several key sets (TD3's actor step)
-            names = ", ".join(bad[:4]) + (f" and {len(bad) - 4} more" if len(bad) > 4 else "")
-            kept = "no checkpoint" if self.checkpoint_step is None else f"the checkpoint of step {self.checkpoint_step}"
-            raise Diverged(f"{names} became NaN or inf between steps {self.checked_step + 1} and {step}; "
-                           f"stopped at step {step}, keeping {kept} and every output written so far")  # fmt: skip
-        self.checked_step = step
 
 
 def next_checkpoint_step(step: int, checkpoint_freq: int, total_timesteps: int) -> int:
@@ -1067,3 +1343,296 @@ def loading_checkpoint(resumed: Resumed, dataset: str | None) -> Iterator[None]:
         yield
     except (KeyError, RuntimeError, ValueError, IndexError) as err:
         raise ConfigError(f"--resume {resumed.run_dir}: {CHECKPOINT} does not fit this run ({_reason(err)})") from None
+
+
+# ---------------------------------------------------------------------------------------------
+# Signals and the stop on divergence
+# ---------------------------------------------------------------------------------------------
+class Interrupted(Exception):
+    """SIGTERM or SIGINT arrived: the run stopped at the end of a step, after writing its
+    checkpoint (when checkpoints are on). The scripts exit with 128 + signum: 143, 130."""
+
+    def __init__(self, signum: int, step: int, run_dir: Path, script: str, checkpointed: bool):
+        self.signum = signum
+        name = signal.Signals(signum).name
+        if checkpointed:
+            text = (f"interrupted by {name} at step {step}: checkpoint written; continue with "
+                    f"`python {script} --resume {run_dir}`")  # fmt: skip
+        else:
+            text = f"interrupted by {name} at step {step} (--checkpoint-freq 0: no checkpoint); the outputs are kept"
+        super().__init__(text)
+
+
+class Diverged(Exception):
+    """A loss, a target or a parameter became NaN or inf. The scripts exit 3."""
+
+
+class StopSignals:
+    """SIGTERM (a cluster's preemption) and SIGINT (Ctrl-C) only record the signal: the loop looks
+    at `signum` once per step, at its end, where the state is whole, and stops there with a
+    checkpoint. A second Ctrl-C stops at once, without one. Outside the main thread (signals
+    cannot be caught there) it does nothing."""
+
+    def __init__(self) -> None:
+        self.signum = 0
+        self.previous: dict[int, Any] = {}
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.signum and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.signum = signum
+
+    def install(self) -> StopSignals:
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                self.previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def restore(self) -> None:
+        """The handlers from before `install`."""
+        for sig, handler in self.previous.items():
+            signal.signal(sig, handler)
+        self.previous = {}
+
+
+def _nonfinite(tree: Any, prefix: str = "") -> list[tuple[str, torch.Tensor]]:
+    """(name, is-finite flag) of every floating tensor in nested dicts and lists."""
+    if isinstance(tree, torch.Tensor):
+        return [(prefix, torch.isfinite(tree).all())] if tree.is_floating_point() else []
+    items = tree.items() if isinstance(tree, dict) else enumerate(tree) if isinstance(tree, list | tuple) else ()
+    return [pair for key, value in items for pair in _nonfinite(value, f"{prefix}.{key}" if prefix else str(key))]
+
+
+class DivergenceGuard:
+    """The stop on NaN or inf. `observe` adds, on the device, each metric an update returned (its
+    losses, Q values and target statistics) into a float64 running sum: NaN and inf carry through a
+    sum, and finite float32 values cannot reach float64's overflow. Two tensor ops, no host sync
+    (~7-9 us on a CPU, under 0.1% of a TD3 update). `check` reads the sums where the scripts sync
+    anyway: every LOG_EVERY steps, before each evaluation, and before each checkpoint (there with
+    every parameter and optimizer state too). A NaN is so caught within LOG_EVERY steps, and never
+    reaches an evaluation or a checkpoint."""
+
+    def __init__(self, step: int, checkpoint_step: int | None):
+        self.sums: dict[tuple[str, ...], torch.Tensor] = {}
+        self.checked_step = step
+        self.checkpoint_step = checkpoint_step
+
+    def observe(self, metrics: dict[str, torch.Tensor]) -> None:
+        keys = tuple(metrics)
+        values = torch.stack(tuple(metrics.values()))
+        total = self.sums.get(keys)
+        if total is None:
+            self.sums[keys] = values.double()
+        else:
+            total.add_(values)
+
+    def check(self, step: int, tensors: Any = None) -> None:
+        """Raise Diverged naming what went non-finite since the last check."""
+        bad = [key for keys, total in self.sums.items()
+               for key, ok in zip(keys, total.isfinite().tolist(), strict=True) if not ok]  # fmt: skip
+        if tensors is not None:
+            named = _nonfinite(tensors)
+            if named and not torch.stack([ok for _, ok in named]).all():
+                bad += [name for name, ok in named if not ok]
+        if bad:
+            bad = list(dict.fromkeys(bad))  # a metric can be in several key sets (TD3's actor step)
+            names = ", ".join(bad[:4]) + (f" and {len(bad) - 4} more" if len(bad) > 4 else "")
+            kept = "no checkpoint" if self.checkpoint_step is None else f"the checkpoint of step {self.checkpoint_step}"
+            raise Diverged(f"{names} became NaN or inf between steps {self.checked_step + 1} and {step}; "
+                           f"stopped at step {step}, keeping {kept} and every output written so far")  # fmt: skip
+        self.checked_step = step
+
+
+# ---------------------------------------------------------------------------------------------
+# Speed: what --compile, --cuda-graphs and --bf16 add around the steps eager mode runs
+# (LeanRL's rule: speed wraps, never forks; measurements in docs/speed.md)
+# ---------------------------------------------------------------------------------------------
+# --compile: compiled variants of each step in one process. A step's variants (dynamo's cache
+# entries) are shared by all agents of the process: a critic step has 2-3 per configuration (alpha 0,
+# then alpha dynamic; REDQ's alpha-0 subset-only graph) and 1 more at the first change of the batch
+# size or of a float hyperparameter. Past dynamo's default limit of 8 (a notebook or sweep building
+# several configurations in one process) it would run the step eagerly, slowly and unannounced; 64
+# holds ~20-60 configurations, and fullgraph makes passing it an error (as it makes a graph break one).
+RECOMPILE_LIMIT = 64
+
+
+@contextlib.contextmanager
+def denormals_flushed() -> Iterator[None]:
+    """Flush denormal floats to zero inside, gradual underflow (the IEEE default) again after.
+
+    Why: Adam's first moment of a weight behind a dead ReLU unit decays through float32's denormal
+    range (below 1.2e-38), where x86 CPUs take microcode assists on every operation; in a long TD7
+    run they made the actor's Adam step several times slower. Flushed to zero, a moment moves its
+    weight by less than lr * 1.2e-38 / eps = 4e-34 per update: the same weights up to that, faster.
+    Why only here: the flag is the CPU thread's floating-point mode, not torch's. Left on, it would
+    change every float of the process, Python's and MuJoCo's too (`5e-324 > 0` reads False), so the
+    scripts wrap only their network updates in it. It covers the calling thread, which does all of
+    an update at the default --torch-threads 1 (on a GPU the update does not run on the CPU)."""
+    torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        torch.set_flush_denormal(False)
+
+
+def check_speed_flags(compile_: bool, bf16: bool, cuda_graphs: bool, cuda: bool) -> None:
+    """--compile, --bf16 and --cuda-graphs as far as they can be checked before a run: what each
+    needs of this machine (a C++ compiler for inductor on the CPU, bfloat16 on the GPU, a GPU for
+    CUDA graphs)."""
+    on_gpu = cuda and torch.cuda.is_available()
+    if compile_ and not on_gpu:
+        cxx = os.environ.get("CXX", "clang++" if sys.platform == "darwin" else "g++")  # what inductor calls
+        if shutil.which(cxx) is None:
+            raise ConfigError(f"--compile on the CPU needs a C++ compiler: {cxx} not found (or set CXX)")
+    if bf16 and on_gpu and not torch.cuda.is_bf16_supported():
+        raise ConfigError(f"--bf16: this GPU ({torch.cuda.get_device_name()}) has no bfloat16 support")
+    if cuda_graphs and not (compile_ and on_gpu):
+        raise ConfigError("--cuda-graphs needs --compile and a CUDA device (it replays the compiled update)")
+
+
+def float32_layer(layer: torch.nn.Module, x: torch.Tensor, *args: Any) -> torch.Tensor:
+    """`layer(x, *args)`, in float32 also inside --bf16's autocast: the output layers (Q values,
+    actions, the policy's mean and log-std) are a sliver of the FLOPs and need more than
+    bfloat16's 8 significant bits."""
+    if not torch.is_autocast_enabled(x.device.type):
+        return layer(x, *args)
+    with torch.autocast(x.device.type, enabled=False):
+        return layer(x.float(), *args)
+
+
+AdamState = tuple[list[list[torch.Tensor]], dict[str, Any]]
+
+
+def adam_state(optimizer: torch.optim.Adam, static: bool = False) -> AdamState:
+    """What `optimizer.step()` reads, for adam_step: parameters, state tensors (exp_avg, exp_avg_sq
+    and step, created as Adam creates them before its first step) and hyperparameters. Read at
+    every update, outside the graph: load_state_dict (--resume) replaces the state tensors, and a
+    graph that read the optimizer object would be tied to that one object (a guard on its id).
+    `static` (--cuda-graphs): CUDA-graph trees replay a graph that updates its inputs in place only
+    where those are static; parameters already are, the moments, step counts and SAC's log entropy
+    coefficient are marked (else inductor skips the graphs: "mutated inputs")."""
+    group = optimizer.param_groups[0]
+    if group["weight_decay"] or group["amsgrad"] or group["maximize"]:
+        raise ValueError("adam_step is Adam without weight decay, amsgrad or maximize (the agent's optimizers)")
+    for p in group["params"]:
+        if not optimizer.state[p]:
+            optimizer.state[p] = {"step": torch.zeros((), device=p.device), "exp_avg": torch.zeros_like(p),
+                                  "exp_avg_sq": torch.zeros_like(p)}  # fmt: skip
+    tensors = [[optimizer.state[p][key] for p in group["params"]] for key in ("exp_avg", "exp_avg_sq", "step")]
+    if static:
+        for tensor in (t for ts in (group["params"], *tensors) for t in ts):
+            torch._dynamo.mark_static_address(tensor)
+    return [group["params"], *tensors], {"lr": group["lr"], "betas": group["betas"], "eps": group["eps"]}
+
+
+@torch.no_grad()
+def adam_step(grads: Sequence[torch.Tensor], adam: AdamState) -> None:
+    """`optimizer.step()` with these gradients, traceable: Adam (Kingma & Ba, 2015, Algorithm 1, as
+    torch.optim.Adam computes it) on the optimizer's own parameters and state (adam_state: it stays
+    their owner, for checkpoints), in foreach ops inductor fuses. Written out rather than calling
+    torch.optim.adam.adam: there each parameter has its own bias corrections (beta ** step of its
+    own step tensor), which inductor computes again for every 16-float vector of its fused kernels.
+    The group's parameters step together, so here they are computed once, as exp(step * log(beta)):
+    inductor keeps a reused exp in a buffer, where it inlines a reused pow. Equal to torch's Adam
+    to float32 round-off: tests/test_speed.py."""
+    (params, exp_avgs, exp_avg_sqs, steps), hyper = adam
+    (beta1, beta2), eps = hyper["betas"], hyper["eps"]
+    torch._foreach_add_(steps, 1)
+    step = steps[0]
+    step_size = -hyper["lr"] / (1 - torch.exp(step * math.log(beta1)))
+    bias_correction2_sqrt = (1 - torch.exp(step * math.log(beta2))).sqrt()
+    torch._foreach_lerp_(exp_avgs, grads, 1 - beta1)
+    torch._foreach_mul_(exp_avg_sqs, beta2)
+    torch._foreach_addcmul_(exp_avg_sqs, grads, grads, value=1 - beta2)
+    denom = torch._foreach_div(torch._foreach_sqrt(exp_avg_sqs), bias_correction2_sqrt)
+    torch._foreach_add_(denom, eps)
+    torch._foreach_div_(denom, step_size)
+    torch._foreach_addcdiv_(params, exp_avgs, denom)
+
+
+def minimize(loss: torch.Tensor, optimizer: torch.optim.Adam | AdamState) -> None:
+    """One Adam step on `loss` for the optimizer's parameters only (the gradients of no other
+    tensor are computed: what freezing the rest would give), inside a Step's function. Eager,
+    `optimizer` is the torch optimizer and this is its fused Adam; compiled, it is the optimizer's
+    adam_state and this is torch.autograd.grad and adam_step, inside the graph (torch.compile
+    breaks a graph at Optimizer.step, at fused Adam, at zero_grad and at requires_grad_)."""
+    if isinstance(optimizer, torch.optim.Optimizer):
+        optimizer.zero_grad()
+        loss.backward(inputs=optimizer.param_groups[0]["params"])
+        optimizer.step()
+    else:
+        adam_step(torch.autograd.grad(loss, optimizer[0][0]), optimizer)
+
+
+class Step:
+    """One optimizer step of an agent, written once as `fn(*inputs, *optimizers)` (the loss, then
+    `minimize` per optimizer, then e.g. the Polyak update), and what the speed flags wrap around it.
+
+    Eager, `fn` runs as written with the torch optimizers. --compile runs it as one graph, the
+    optimizers passed as their adam_state (read at every call, outside the graph). --cuda-graphs
+    marks each call a new CUDA-graph step and copies its outputs out of the graphs' memory, which
+    the next replay overwrites."""
+
+    def __init__(self, fn: Callable[..., Any], optimizers: Sequence[torch.optim.Adam], args: Any):
+        self.fn, self.optimizers, self.cuda_graphs = fn, list(optimizers), args.cuda_graphs
+        self.compiled = None
+        if args.compile:
+            device = self.optimizers[0].param_groups[0]["params"][0].device
+            self.compiled = compile_step(fn, args.cuda_graphs, device)
+
+    def __call__(self, *inputs: Any) -> Any:
+        if self.compiled is None:
+            return self.fn(*inputs, *self.optimizers)
+        adams = [adam_state(optimizer, self.cuda_graphs) for optimizer in self.optimizers]
+        if not self.cuda_graphs:
+            return self.compiled(*inputs, *adams)
+        torch.compiler.cudagraph_mark_step_begin()  # the previous step's graph outputs are consumed
+        return _copied(self.compiled(*inputs, *adams))
+
+
+def compile_step(fn: Callable[..., Any], cuda_graphs: bool, device: torch.device) -> Callable[..., Any]:
+    """`fn` compiled whole (fullgraph: a graph break is an error, not a slow step).
+
+    trace_autograd_ops: the graph holds the backward (torch.autograd.grad); fallback_random: eager
+    mode's stream of random draws (policy noise, SAC's actions, REDQ's subsets); cpp_wrapper: the
+    CPU kernels are called from C++, not from Python. Compiling only the losses, with Adam, Polyak
+    and autograd's engine left eager around them, was no faster than eager (docs/speed.md)."""
+    torch._inductor.config.fallback_random = True
+    torch._dynamo.config.trace_autograd_ops = True
+    options = {"triton.cudagraphs": cuda_graphs, "cpp_wrapper": device.type == "cpu"}
+    limit = max(RECOMPILE_LIMIT, torch._dynamo.config.recompile_limit)  # or a higher one dynamo was given
+    return torch.compile(fn, fullgraph=True, recompile_limit=limit, options=options)
+
+
+def _copied(out: Any) -> Any:
+    if isinstance(out, torch.Tensor):
+        return out.clone()
+    return tuple(_copied(x) for x in out) if isinstance(out, tuple) else out
+
+
+# ---------------------------------------------------------------------------------------------
+# The command line
+# ---------------------------------------------------------------------------------------------
+def main(train: Callable[[Any], dict[str, Any]], args_cls: type, script: str, argv: Sequence[str] | None) -> None:
+    """A script's `main`: its Args from the command line (with --resume, the run's settings as the
+    defaults, so that a flag given is a change), then `train`. Each way a run ends early is one line
+    on stderr and an exit code: 2 bad input, 3 diverged, 128 + the signal's number when stopped."""
+    import tyro
+
+    argv = sys.argv[1:] if argv is None else list(argv)
+    # Until the run takes over SIGTERM (stopping at the end of a step, with a checkpoint), a kill
+    # unwinds like Ctrl-C.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
+    try:
+        train(tyro.cli(args_cls, args=argv, default=resume_default(args_cls, argv, script)))
+    except ConfigError as err:
+        fail(err)
+    except Interrupted as stop:
+        print(stop, file=sys.stderr)
+        raise SystemExit(128 + stop.signum) from None
+    except Diverged as err:
+        print(f"diverged: {err}", file=sys.stderr)
+        raise SystemExit(3) from None
+    except KeyboardInterrupt:
+        print("interrupted: the outputs written so far are kept", file=sys.stderr)
+        raise SystemExit(130) from None

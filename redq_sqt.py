@@ -17,68 +17,32 @@ from __future__ import annotations
 
 import copy
 import math
-import signal
-import sys
-import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-import tyro
-from torch.utils.tensorboard import SummaryWriter
-from tqdm import tqdm
 
 import common
 
 ALGORITHM = "REDQ"
 SCRIPT = Path(__file__).name
-LOG_EVERY = 1000  # steps between loss/SPS logs; each log calls .item(), a GPU sync
-RECOMPILE_LIMIT = 64  # --compile: compiled variants of each step in one process, ~20 configurations (the agent)
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # SAC's log-std clamp, as in REDQ's code
 LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
 
 
 @dataclass
-class Args:
-    # --- generic (CleanRL) ---
+class Args(common.RunArgs):
+    """REDQ's flags; the generic ones (seed, device, speed, logging, checkpoints, evaluation) are
+    common.RunArgs'."""
+
     exp_name: str = "redq_sqt"
     """the name of this experiment, part of the run directory's name"""
-    seed: int = 1
-    """seed of the experiment"""
-    torch_deterministic: bool = True
-    """if toggled, `torch.backends.cudnn.deterministic=True`"""
-    cuda: bool = True
-    """if toggled, cuda is used when available"""
-    torch_threads: int = 1
-    """torch CPU threads; 1 is fastest when several runs share a machine"""
-    compile: bool = False
-    """torch.compile each whole step (loss, gradients, Adam, Polyak; the actor's with the entropy step) into one
-    graph: eager's update to float round-off, not bit for bit; 1.15-1.3x eager for REDQ on a CPU (docs/speed.md)"""
-    bf16: bool = False
-    """bfloat16 matmuls in the updates (float32 weights, outputs, targets, losses): other numerics; 1.8x on AMX"""
-    cuda_graphs: bool = False
-    """with --compile on CUDA, replay the compiled steps as CUDA graphs (reduce-overhead; untested, no GPU here)"""
-    track: bool = False
-    """if toggled, the run is tracked with Weights and Biases"""
-    wandb_project_name: str = "sqt"
-    """the wandb project name"""
-    wandb_entity: str | None = None
-    """the wandb entity (team)"""
-    capture_video: bool = False
-    """if toggled, the first episode of each evaluation is recorded to `videos/` (needs moviepy)"""
-    save_model: bool = False
-    """if toggled, actor and critics are saved to `model.pt` in the run directory at the end"""
-    run_dir: str | None = None
-    """write the run into this new or empty directory; None: runs/{env_id}__{exp_name}__{seed}__{time}/"""
-    # 1,000 steps: ~12 min of REDQ on Hopper; a checkpoint of 1e6 Hopper transitions writes in ~0.6 s, < 1%
-    # of that (docs/long-runs.md). Humanoid-sized ones (2.9 GB, ~13 s): raise it ~5x.
+    # A REDQ step is 20 updates: a checkpoint every 1,000 steps still costs under 1% (docs/long-runs.md).
     checkpoint_freq: int = 1_000
     """steps between full-state checkpoints (checkpoint.pt, also at the end and on SIGTERM/Ctrl-C); 0: none"""
-    resume: str | None = None
-    """continue the run in this directory from its checkpoint.pt, exactly, with its config.json's settings"""
 
     # --- REDQ (SAC base; the authors' hyperparameters) ---
     env_id: str | None = None
@@ -128,20 +92,12 @@ class Args:
     normalize_states: bool = True
     """normalize states by the dataset's mean and std (offline)"""
 
-    # --- evaluation ---
-    eval_freq: int = 5000
-    """steps between evaluations (and one at step 0)"""
-    eval_episodes: int = 10
-    """deterministic episodes per evaluation"""
 
-
-# The valid values of every numeric flag (a test walks all numeric fields of Args: a new one needs
-# its entry here).
+# The valid values of every numeric flag (tests/test_flag_ranges.py walks all numeric fields of
+# Args: a new one needs its entry here).
 Range = common.Range
 ARG_RANGES = {
-    "seed": common.SEED_RANGE,
-    "torch_threads": Range(1),
-    "checkpoint_freq": Range(0),
+    **common.RUN_RANGES,
     "total_timesteps": Range(1),
     "learning_rate": Range(0, low_open=True),
     "buffer_size": Range(1),
@@ -158,28 +114,13 @@ ARG_RANGES = {
     "t_switch": Range(0),
     "alpha_ramp_steps": Range(0),
     "bc_alpha": Range(0),
-    "eval_freq": Range(1),
-    "eval_episodes": Range(1),
 }
 
 
-def check_args(args: Args) -> None:
-    """Bad input that needs no environment or dataset to see."""
-    common.check_ranges(args, ARG_RANGES)
+def check_subset(args: Args) -> None:
+    """REDQ's subset is drawn from the ensemble (common.Run checks the ranges first)."""
     if args.num_min > args.num_q:
         raise common.ConfigError(f"--num-min must be in [1, --num-q = {args.num_q}], got {args.num_min}")
-    if args.run_dir is not None and args.resume is None:
-        common.check_new_run_dir(args.run_dir)
-    if args.offline and args.dataset is None:
-        raise common.ConfigError("--offline needs --dataset (a D4RL HDF5 file or a Minari dataset)")
-    if args.dataset is not None and not args.offline:
-        raise common.ConfigError("--dataset is only used with --offline")
-    common.check_speed_flags(args.compile, args.bf16, args.cuda_graphs, args.cuda)
-    if args.capture_video:
-        try:
-            import moviepy  # noqa: F401
-        except ImportError:
-            raise common.ConfigError("--capture-video needs moviepy: pip install moviepy") from None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -218,7 +159,9 @@ class Actor(nn.Module):
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean and log-std of the Gaussian before the tanh."""
         h = self.trunk(obs)
-        return float32_layer(self.fc_mean, h), float32_layer(self.fc_logstd, h).clamp(LOG_STD_MIN, LOG_STD_MAX)
+        return common.float32_layer(self.fc_mean, h), common.float32_layer(self.fc_logstd, h).clamp(
+            LOG_STD_MIN, LOG_STD_MAX
+        )
 
     def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """A reparameterized action a ~ pi(.|s), its log-probability (B, 1), and the deterministic
@@ -248,15 +191,6 @@ class Actor(nn.Module):
         return self.mode(obs) if deterministic else self.sample(obs)[0]
 
 
-def float32_layer(layer: nn.Module, x: torch.Tensor, *args) -> torch.Tensor:
-    """`layer(x, *args)`, in float32 also inside --bf16's autocast: the output layers (Q values, the
-    policy's mean and log-std) are a sliver of the FLOPs and need more than bfloat16's 8 bits."""
-    if not torch.is_autocast_enabled(x.device.type):
-        return layer(x, *args)
-    with torch.autocast(x.device.type, enabled=False):
-        return layer(x.float(), *args)
-
-
 class VectorizedLinear(nn.Module):
     """`num_q` independent linear layers applied in one batched matmul: (N, B, in) -> (N, B, out).
 
@@ -278,9 +212,8 @@ class VectorizedLinear(nn.Module):
         if x.dim() == 2:  # the same input for every member: a stride-0 view, not a copy
             x = x.expand(len(weight), *x.shape)
         # bmm, then the bias: compiled, the add fuses into the ReLU that follows, where baddbmm first
-        # copies the broadcast bias into its output for the GEMM to read back (--compile: 1.09x per
-        # update); eager, the same values bit for bit. The bias in the product's dtype keeps --bf16's
-        # activations in bfloat16, as baddbmm's.
+        # copies the broadcast bias into its output for the GEMM to read back (docs/speed.md); eager,
+        # the same values. The bias in the product's dtype keeps --bf16's activations in bfloat16.
         out = torch.bmm(x, weight)
         return out + bias.to(out.dtype)
 
@@ -301,7 +234,7 @@ class Critic(nn.Module):
         x = torch.cat([obs, act], dim=-1)
         for layer in self.layers[:-1]:
             x = F.relu(layer(x, members))
-        return float32_layer(self.layers[-1], x, members)
+        return common.float32_layer(self.layers[-1], x, members)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -407,25 +340,10 @@ class REDQ:
         self.actor_params = list(self.actor.parameters())
         self.device = torch.device(device)
         self.bc_alpha = args.bc_alpha if args.offline else None
-        if args.compile:
-            # Each whole step is one graph (critic_step, actor_step): with only the losses compiled,
-            # Adam, Polyak, zero_grad and autograd's engine stayed eager. trace_autograd_ops: the
-            # graph holds the backward (torch.autograd.grad); fallback_random: eager mode's stream
-            # of SAC's action draws and REDQ's subsets; cpp_wrapper: the CPU kernels are called
-            # from C++, not from Python.
-            torch._inductor.config.fallback_random = True
-            torch._dynamo.config.trace_autograd_ops = True
-            options = {"triton.cudagraphs": args.cuda_graphs, "cpp_wrapper": torch.device(device).type == "cpu"}
-            # A step's compiled variants (dynamo's cache entries) are shared by all agents of the process:
-            # the critic step has 3 per configuration (alpha 0 subset-only and all-N, then alpha dynamic):
-            # for each network size or option set and at the first change of the batch size or of a float
-            # hyperparameter (then dynamic). Past dynamo's default limit of 8 (a notebook or sweep building
-            # several configurations in one process) it would run the step eagerly, slowly and
-            # unannounced. Ours, RECOMPILE_LIMIT, holds ~20 configurations; fullgraph makes passing it
-            # an error (as it makes a graph break one).
-            limit = max(RECOMPILE_LIMIT, torch._dynamo.config.recompile_limit)  # or a higher one dynamo was given
-            self.critic_step = torch.compile(self.critic_step, fullgraph=True, recompile_limit=limit, options=options)
-            self.actor_step = torch.compile(self.actor_step, fullgraph=True, recompile_limit=limit, options=options)
+        # Each optimizer step is one function; --compile and --cuda-graphs wrap it (common.Step).
+        self.critic_step = common.Step(self.critic_step, [self.q_optimizer], args)
+        entropy_optimizers = [self.ent_coef_optimizer] if self.autotune else []
+        self.actor_step = common.Step(self.actor_step, [self.actor_optimizer, *entropy_optimizers], args)
 
     def sample_subset(self) -> torch.Tensor:
         """REDQ's M distinct critic indices, drawn uniformly for each update."""
@@ -480,29 +398,25 @@ class REDQ:
         """SAC's temperature loss: raises ent_coef while the policy's entropy -log pi is below the target."""
         return -(self.log_ent_coef * (log_pi.detach() + self.target_entropy)).mean()
 
-    # --compile's two steps: `update`'s eager code, written so that each compiles to one graph.
-    # torch.compile breaks the graph at Optimizer.step (on purpose), at fused Adam (compiler-
-    # disabled), at zero_grad and at requires_grad_; so the gradients come from torch.autograd.grad
-    # (the actor's of the actor's parameters only: what freezing the critic gives in eager mode), and
-    # Adam is adam_step, Adam written out, on the optimizer's own state and hyperparameters.
-    # need_std is a Python bool the graph is specialized on: while alpha is 0 the critic step is two
-    # graphs, the subset-only one and the last update's with all N target critics.
-    def critic_step(self, obs, actions, rewards, next_obs, dones, alpha: float, need_std: bool,
-                    adam) -> tuple[torch.Tensor, ...]:  # fmt: skip
+    # The two optimizer steps. `common.minimize` is an Adam step on the given optimizer's parameters
+    # only: the actor's step computes no critic weight gradients. need_std is a Python bool a
+    # compiled step is specialized on: while alpha is 0 the critic step is two graphs, the
+    # subset-only one and the last update's with all N target critics.
+    def critic_step(self, obs, actions, rewards, next_obs, dones, alpha: float, need_std: bool, q_optimizer) -> tuple:
         qf_loss, qs, sqt_std = self.critic_loss(obs, actions, rewards, next_obs, dones, alpha, need_std)
-        adam_step(torch.autograd.grad(qf_loss, self.qf_params), adam)
+        common.minimize(qf_loss, q_optimizer)
         polyak_update(self.qf_target_params, self.qf_params, self.args.tau)
         return qf_loss.detach(), qs.detach(), sqt_std
 
-    def actor_step(self, obs, actions, adam, ent_coef_adam) -> tuple[torch.Tensor, ...]:
-        """The actor step and, when tuned, the entropy step (on the same log pi, from before the
-        actor's update, as in eager mode): (actor loss, log pi, Q_i(s, a~), entropy loss or None)."""
+    def actor_step(self, obs, actions, actor_optimizer, ent_coef_optimizer=None) -> tuple:
+        """The actor step and, when tuned, the entropy step (on the log pi from before the actor's
+        update): (actor loss, log pi, Q_i(s, a~), entropy loss or None)."""
         actor_loss, log_pi, q_pi = self.actor_loss(obs, actions)
-        adam_step(torch.autograd.grad(actor_loss, self.actor_params), adam)
+        common.minimize(actor_loss, actor_optimizer)
         ent_coef_loss = None
-        if ent_coef_adam is not None:
+        if ent_coef_optimizer is not None:  # raise ent_coef while the policy's entropy is below the target
             ent_coef_loss = self.ent_coef_loss(log_pi)
-            adam_step(torch.autograd.grad(ent_coef_loss, [self.log_ent_coef]), ent_coef_adam)
+            common.minimize(ent_coef_loss, ent_coef_optimizer)
             ent_coef_loss = ent_coef_loss.detach()
         return actor_loss.detach(), log_pi.detach(), q_pi.detach(), ent_coef_loss
 
@@ -510,9 +424,6 @@ class REDQ:
         """`utd_ratio` critic steps, each on its own `batch_size` slice of `batch` and each followed
         by the Polyak update, then one actor step and one entropy step on the last slice. Returns
         detached metrics (tensors: no GPU sync here)."""
-        static = self.args.cuda_graphs  # adam_state: the optimizers' tensors marked static for CUDA graphs
-        if static:
-            torch.compiler.cudagraph_mark_step_begin()  # the previous step's graph outputs are consumed
         # One sample of utd_ratio * batch_size rows, cut into slices: the same i.i.d. uniform
         # minibatches as utd_ratio separate samples, in one indexing call.
         slices = list(zip(*(x.split(self.args.batch_size) for x in batch), strict=True))
@@ -521,50 +432,22 @@ class REDQ:
             # While alpha is 0 only the last update (whose metrics are kept) evaluates all N target
             # critics for std[B]; the others need only the subset's.
             need_std = i == len(slices) - 1
-            if self.args.compile:
-                qf_loss, qs, sqt_std = self.critic_step(obs, actions, rewards, next_obs, dones, alpha, need_std,
-                                                        adam_state(self.q_optimizer, static))  # fmt: skip
-            else:
-                qf_loss, qs, sqt_std = self.critic_loss(obs, actions, rewards, next_obs, dones, alpha, need_std)
-                self.q_optimizer.zero_grad()
-                qf_loss.backward()
-                self.q_optimizer.step()
-                polyak_update(self.qf_target_params, self.qf_params, self.args.tau)
+            qf_loss, qs, sqt_std = self.critic_step(obs, actions, rewards, next_obs, dones, alpha, need_std)
+        actor_loss, log_pi, q_pi, ent_coef_loss = self.actor_step(obs, actions)
         metrics = {
-            "losses/qf1_values": qs[0].mean().detach(),
-            "losses/qf2_values": qs[1].mean().detach(),
-            "losses/qf_loss": qf_loss.detach(),
+            "losses/qf1_values": qs[0].mean(),
+            "losses/qf2_values": qs[1].mean(),
+            "losses/qf_loss": qf_loss,
             "losses/sqt_std": sqt_std,
             "losses/sqt_penalty": alpha * sqt_std,
+            "losses/actor_loss": actor_loss,
+            "losses/q_ensemble_mean": q_pi.mean(),
+            "losses/q_ensemble_std": q_pi.std(dim=0).mean(),
         }
-
-        if self.args.compile:
-            actor_adam = adam_state(self.actor_optimizer, static)
-            ent_coef_adam = adam_state(self.ent_coef_optimizer, static) if self.autotune else None
-            actor_loss, log_pi, q_pi, ent_coef_loss = self.actor_step(obs, actions, actor_adam, ent_coef_adam)
-        else:
-            # The actor's gradient needs no critic weight gradients: freezing the critic skips them.
-            self.qf.requires_grad_(False)
-            actor_loss, log_pi, q_pi = self.actor_loss(obs, actions)
-            self.actor_optimizer.zero_grad()
-            actor_loss.backward()
-            self.actor_optimizer.step()
-            self.qf.requires_grad_(True)
-        metrics["losses/actor_loss"] = actor_loss.detach()
-        metrics["losses/q_ensemble_mean"] = q_pi.mean().detach()
-        metrics["losses/q_ensemble_std"] = q_pi.std(dim=0).mean().detach()
-
-        if self.autotune:  # raise ent_coef while the policy's entropy -log pi is below the target
-            if not self.args.compile:
-                ent_coef_loss = self.ent_coef_loss(log_pi)
-                self.ent_coef_optimizer.zero_grad()
-                ent_coef_loss.backward()
-                self.ent_coef_optimizer.step()
+        if self.autotune:
             self.ent_coef = self.log_ent_coef.detach().exp()
-            metrics["losses/ent_coef_loss"] = ent_coef_loss.detach()
+            metrics["losses/ent_coef_loss"] = ent_coef_loss
         metrics["losses/ent_coef"] = self.ent_coef
-        if self.args.cuda_graphs:  # a graph's outputs are overwritten by its next replay
-            metrics = {key: value.clone() for key, value in metrics.items()}
         return metrics
 
     def state_dict(self) -> dict:
@@ -595,54 +478,6 @@ def polyak_update(target_params: list[torch.Tensor], params: list[torch.Tensor],
     torch._foreach_lerp_(target_params, params, tau)
 
 
-def adam_state(optimizer: torch.optim.Adam, static: bool = False) -> tuple[list[list[torch.Tensor]], dict]:
-    """What `optimizer.step()` reads, for adam_step: parameters, state tensors (exp_avg, exp_avg_sq
-    and step, created as Adam creates them before its first step) and hyperparameters. Read at
-    every update, outside the graph: load_state_dict (--resume) replaces the state tensors, and a
-    graph that read the optimizer object would be tied to that one object (a guard on its id).
-    `static` (--cuda-graphs): CUDA-graph trees replay a graph that updates its inputs in place only
-    where those are static; parameters already are, the moments, step counts and SAC's log entropy
-    coefficient are marked (else inductor skips the graphs: "mutated inputs")."""
-    group = optimizer.param_groups[0]
-    if group["weight_decay"] or group["amsgrad"] or group["maximize"]:
-        raise ValueError("adam_step is Adam without weight decay, amsgrad or maximize (the agent's optimizers)")
-    for p in group["params"]:
-        if not optimizer.state[p]:
-            optimizer.state[p] = {"step": torch.zeros((), device=p.device), "exp_avg": torch.zeros_like(p),
-                                  "exp_avg_sq": torch.zeros_like(p)}  # fmt: skip
-    tensors = [[optimizer.state[p][key] for p in group["params"]] for key in ("exp_avg", "exp_avg_sq", "step")]
-    if static:
-        for tensor in (t for ts in (group["params"], *tensors) for t in ts):
-            torch._dynamo.mark_static_address(tensor)
-    return [group["params"], *tensors], {"lr": group["lr"], "betas": group["betas"], "eps": group["eps"]}
-
-
-@torch.no_grad()
-def adam_step(grads: tuple[torch.Tensor, ...], adam: tuple[list[list[torch.Tensor]], dict]) -> None:
-    """`optimizer.step()` with these gradients, traceable: Adam (Kingma & Ba, 2015, Algorithm 1, as
-    torch.optim.Adam computes it) on the optimizer's own parameters and state (adam_state: it stays
-    their owner, for checkpoints), in foreach ops inductor fuses. Written out rather than calling
-    torch.optim.adam.adam: there each parameter has its own bias corrections (beta ** step of its
-    own step tensor), which inductor computes again for every 16-float vector of its fused kernels
-    (powf: 1.7% of a TD3 update). The group's parameters step together, so here they are computed
-    once, as exp(step * log(beta)): inductor keeps a reused exp in a buffer, where it inlines a
-    reused pow (a compiled update from a real run's state: 1.02x). Equal to torch's Adam to float32
-    round-off: tests/test_speed.py."""
-    (params, exp_avgs, exp_avg_sqs, steps), hyper = adam
-    (beta1, beta2), eps = hyper["betas"], hyper["eps"]
-    torch._foreach_add_(steps, 1)
-    step = steps[0]
-    step_size = -hyper["lr"] / (1 - torch.exp(step * math.log(beta1)))
-    bias_correction2_sqrt = (1 - torch.exp(step * math.log(beta2))).sqrt()
-    torch._foreach_lerp_(exp_avgs, grads, 1 - beta1)
-    torch._foreach_mul_(exp_avg_sqs, beta2)
-    torch._foreach_addcmul_(exp_avg_sqs, grads, grads, value=1 - beta2)
-    denom = torch._foreach_div(torch._foreach_sqrt(exp_avg_sqs), bias_correction2_sqrt)
-    torch._foreach_add_(denom, eps)
-    torch._foreach_div_(denom, step_size)
-    torch._foreach_addcdiv_(params, exp_avgs, denom)
-
-
 def load_actor(path: str | Path) -> Actor:
     """`actor = redq_sqt.load_actor("runs/<run>/model.pt")`, then `actor.act(obs)` on raw observations."""
     ckpt = torch.load(path, map_location="cpu", weights_only=False)
@@ -657,43 +492,24 @@ def load_actor(path: str | Path) -> Actor:
 def train(args: Args) -> dict:
     """Train REDQ+SQT (or REDQ+BC+SQT with --offline); returns the run's directory and results.
     With `args.resume` (see common.resume_args), continue that run from its checkpoint."""
-    check_args(args)
-    resumed = common.open_resume(args, SCRIPT) if args.resume else None
-    if resumed is not None and resumed.step == args.total_timesteps:
-        return common.finished_run(resumed)
-    common.seed_everything(args.seed, args.torch_deterministic, args.torch_threads)
-    device = common.pick_device(args.cuda)
-
-    # Every bad input is found here, before the run directory exists (resuming: is changed).
-    data = None
-    if args.offline:
-        data = common.load_offline_dataset(args.dataset)
-        env, env_id, env_kwargs, env_source = common.make_offline_env(args.env_id, data, args.dataset)
-    else:
-        env_id, env_kwargs = args.env_id or "Hopper-v5", {}
-        env_source = "command line" if args.env_id else "default"
-        env = common.ReplayableEpisode(common.make_env(env_id))
-    eval_env = common.make_env(env_id, **env_kwargs, **({"render_mode": "rgb_array"} if args.capture_video else {}))
-    alpha, t_switch, sources = common.resolve_sqt(ALGORITHM, env_id, args.alpha, args.t_switch)
+    run = common.Run(args, ALGORITHM, SCRIPT, ARG_RANGES, check_subset)  # checks, --resume, seeds, env or dataset
+    if run.finished:
+        return run.result()
+    env, data, device, alpha, t_switch = run.env, run.data, run.device, run.alpha, run.t_switch
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     low, high = env.action_space.low, env.action_space.high
-    if args.target_entropy is None:
-        target_entropy, sources["target_entropy"] = common.target_entropy(env_id, act_dim), "REDQ's table"
-    else:
-        target_entropy, sources["target_entropy"] = args.target_entropy, "command line"
+    target_entropy = run.resolve("target_entropy", common.target_entropy(run.env_id, act_dim), "REDQ's table")
     # Offline there is no sample efficiency to buy with 20 critic updates per actor update, and the
     # paper ran 1e6 offline iterations for every algorithm: one critic update per step, so
     # --total-timesteps and --t-switch count gradient steps as in the other three scripts.
-    if args.utd_ratio is None:
-        utd_ratio = 1 if args.offline else 20
-        sources["utd_ratio"] = "offline default (one gradient step per step)" if args.offline else "REDQ's default"
+    if args.offline:
+        utd_ratio = run.resolve("utd_ratio", 1, "offline default (one gradient step per step)")
     else:
-        utd_ratio, sources["utd_ratio"] = args.utd_ratio, "command line"
-
+        utd_ratio = run.resolve("utd_ratio", 20, "REDQ's default")
     agent = REDQ(obs_dim, act_dim, low, high, args, device, target_entropy)
-    fingerprint = None
-    if data is not None:
-        fingerprint = common.dataset_fingerprint(data)
+    if data is None:
+        rb = ReplayBuffer(obs_dim, act_dim, min(args.buffer_size, args.total_timesteps), device)
+    else:
         if args.normalize_states:  # TD3+BC: per-dimension mean and std + 1e-3 of the dataset's states
             mean, std = data.observations.mean(0), data.observations.std(0) + 1e-3
             data.observations = (data.observations - mean) / std
@@ -701,43 +517,6 @@ def train(args: Args) -> dict:
             agent.actor.obs_mean.copy_(torch.from_numpy(mean))
             agent.actor.obs_std.copy_(torch.from_numpy(std))
         rb = ReplayBuffer.from_dataset(data, device)
-    else:
-        rb = ReplayBuffer(obs_dim, act_dim, min(args.buffer_size, args.total_timesteps), device)
-    if resumed is not None:
-        with common.loading_checkpoint(resumed, fingerprint):
-            agent.load_state_dict(resumed.state["agent"])
-            if data is None:  # offline, the buffer is the dataset
-                rb.load_state_dict(resumed.state.pop("buffer"))
-
-    run_dir = resumed.run_dir if resumed else common.make_run_dir(env_id, args.exp_name, args.seed, args.run_dir)
-    resolved = {**asdict(args), "run_dir": str(run_dir), "env_id": env_id, "alpha": alpha, "t_switch": t_switch,
-                "target_entropy": target_entropy, "utd_ratio": utd_ratio}  # fmt: skip
-    if resumed is None:
-        common.write_config(run_dir, {
-            "algorithm": ALGORITHM + ("+BC" if args.offline else "") + ("+SQT" if alpha > 0 else ""),
-            "script": SCRIPT,
-            "args": resolved,
-            "sources": {**sources, "env_id": env_source},
-            "env_kwargs": env_kwargs,
-            "dataset": None if data is None else {"source": data.source, "transitions": len(data)},
-            "device": str(device),
-        })  # fmt: skip
-    else:
-        common.continue_run(resumed, args.total_timesteps, device)
-    # Resuming, TensorBoard drops what the run logged after its checkpoint (steps > the checkpoint's).
-    writer = SummaryWriter(str(run_dir), purge_step=None if resumed is None else resumed.step + 1)
-    if resumed is None:
-        writer.add_text(
-            "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in resolved.items())
-        )
-    if args.track:
-        import wandb
-
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
-                   config=resolved, name=run_dir.name, save_code=True)  # fmt: skip
-    if args.capture_video:
-        eval_env = common.record_first_episodes(eval_env, run_dir / "videos", args.eval_episodes)
-    eval_log = common.EvalLog(run_dir / "evaluations.csv", append=resumed is not None)
 
     @torch.no_grad()
     def policy(obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
@@ -750,63 +529,10 @@ def train(args: Args) -> dict:
         s = (torch.as_tensor(states, device=device) - actor.obs_mean) / actor.obs_std
         return agent.qf(s, actor.mode(s)).mean(dim=0).cpu().numpy()  # mean over the critics
 
-    start_time = time.time()
-    eval_time, train_start, evaluations = 0.0, None, []
-
-    def run_evaluation(step: int) -> None:
-        nonlocal eval_time
-        guard.check(step)  # no evaluation of a diverged state
-        t0 = time.time()
-        score_env_id = env_id if args.offline else None  # D4RL scores are for offline runs
-        ev = common.evaluate(eval_env, policy, q_value, args.seed + 100, args.eval_episodes, args.gamma, score_env_id)
-        eval_time += time.time() - t0
-        eval_log.write(step, ev, time.time() - start_time)
-        evaluations.append({"step": step, **asdict(ev)})
-        writer.add_scalar("charts/eval_return", ev.return_mean, step)
-        if ev.q_estimate is not None:  # None: no state with a nearly complete return (common.evaluate)
-            writer.add_scalar("charts/q_bias", ev.q_estimate - ev.mc_return, step)
-        if ev.normalized_score is not None:
-            writer.add_scalar("charts/normalized_score", ev.normalized_score, step)
-        pbar.set_postfix_str(f"eval {ev.return_mean:.1f}", refresh=False)
-
-    def save_run_checkpoint(step: int) -> None:
-        """checkpoint.pt: everything the loop below needs to go on from `step` exactly."""
-        guard.check(step, agent.state_dict())  # never a checkpoint of a diverged state
-        common.save_checkpoint(run_dir, SCRIPT, step, resolved, {
-            "agent": agent.state_dict(),
-            "buffer": None if args.offline else rb.state_dict(),
-            "dataset": fingerprint,
-            "loop": {"episode": None if args.offline else env.state_dict(), "episode_return": episode_return,
-                     "episode_length": episode_length, "metrics": metrics},
-            "rng": common.rng_state({}),
-            "log": {"evaluations": evaluations, "elapsed_s": time.time() - start_time, "eval_time_s": eval_time},
-        })  # fmt: skip
-        guard.checkpoint_step = step
-
-    obs, _ = env.reset(seed=args.seed)
-    env.action_space.seed(args.seed)
-    episode_return, episode_length, metrics = 0.0, 0, {}
-    learning_starts = 0 if args.offline else args.learning_starts
-    start_step = 0
-    if resumed is not None:
-        loop, log = resumed.state["loop"], resumed.state["log"]
-        if not args.offline:
-            obs = env.load_state_dict(loop["episode"])
-        episode_return, episode_length, metrics = loop["episode_return"], loop["episode_length"], loop["metrics"]
-        evaluations, eval_time, start_time = log["evaluations"], log["eval_time_s"], time.time() - log["elapsed_s"]
-        common.set_rng_state(resumed.state["rng"], {})
-        start_step = resumed.step
-    guard = common.DivergenceGuard(start_step, None if resumed is None else start_step)
-    next_checkpoint = common.next_checkpoint_step(start_step, args.checkpoint_freq, args.total_timesteps)
-    pbar = tqdm(range(start_step, args.total_timesteps), desc=f"{ALGORITHM} {env_id}", initial=start_step,
-                total=args.total_timesteps, dynamic_ncols=True,
-                mininterval=1.0 if sys.stderr.isatty() else 30.0)  # fmt: skip
-    save_model = args.save_model
-    stop = common.StopSignals().install()  # SIGTERM, Ctrl-C: a checkpoint at the end of the step, then exit
-    try:
-        if resumed is None:
-            run_evaluation(0)
-        for global_step in pbar:
+    obs = run.start(agent, None if args.offline else rb, policy, q_value,
+                    model=lambda: {**agent.state_dict(), "obs_dim": obs_dim, "act_dim": act_dim})  # fmt: skip
+    with run:
+        for global_step in run.steps():
             if not args.offline:
                 if global_step < args.learning_starts:
                     action = env.action_space.sample()
@@ -816,93 +542,22 @@ def train(args: Args) -> dict:
                 # A time limit is not a termination: bootstrap through it, from the true final state.
                 rb.add(obs, action, reward, next_obs, terminated)
                 obs = next_obs
-                episode_return += float(reward)
-                episode_length += 1
                 if terminated or truncated:
-                    writer.add_scalar("charts/episodic_return", episode_return, global_step + 1)
-                    writer.add_scalar("charts/episodic_length", episode_length, global_step + 1)
+                    run.end_episode(global_step + 1)
                     obs, _ = env.reset()
-                    episode_return, episode_length = 0.0, 0
 
-            if global_step >= learning_starts:
-                if train_start is None:
-                    train_start = (time.time(), eval_time)
+            if global_step >= run.learning_starts:
                 # t_switch counts environment steps (offline: steps of this loop), not critic updates:
                 # all utd_ratio critic updates of one step use that step's coefficient.
                 alpha_t = sqt_coefficient(global_step, alpha, t_switch, args.alpha_ramp_steps)
-                with common.denormals_flushed():  # faster in long runs, the same weights: see there
-                    step_metrics = agent.update(rb.sample(args.batch_size * utd_ratio), alpha_t)
-                guard.observe(step_metrics)
-                metrics.update(step_metrics)
-
-            step = global_step + 1
-            if step % LOG_EVERY == 0:
-                guard.check(step)
-                sps = step / (time.time() - start_time)
-                writer.add_scalar("charts/SPS", sps, step)
-                if metrics:
-                    writer.add_scalar("charts/sqt_alpha", alpha_t, step)
-                    for key, value in metrics.items():
-                        writer.add_scalar(key, value.item(), step)
-            if step % args.eval_freq == 0 or step == args.total_timesteps:
-                run_evaluation(step)
-            # The one per-step cost of checkpoints and signals: this comparison.
-            if step == next_checkpoint or stop.signum:
-                if args.checkpoint_freq:
-                    save_run_checkpoint(step)
-                    next_checkpoint = common.next_checkpoint_step(step, args.checkpoint_freq, args.total_timesteps)
-                if stop.signum:
-                    raise common.Interrupted(stop.signum, step, run_dir, SCRIPT, args.checkpoint_freq > 0)
-        guard.check(args.total_timesteps)
-    except common.Diverged:
-        save_model = False
-        raise
-    finally:
-        stop.restore()
-        pbar.close()
-        if save_model:
-            torch.save({**agent.state_dict(), "obs_dim": obs_dim, "act_dim": act_dim, "args": resolved},
-                       run_dir / "model.pt")  # fmt: skip
-        eval_log.close()
-        writer.close()
-        env.close()
-        eval_env.close()
-        if args.track:
-            wandb.finish()
-
-    train_sps = None
-    if train_start is not None:
-        trained = args.total_timesteps - max(learning_starts, start_step)
-        train_sps = trained / (time.time() - train_start[0] - (eval_time - train_start[1]) + 1e-9)
-    return {
-        "run_dir": run_dir,
-        "evaluations": evaluations,
-        "metrics": {key: value.item() for key, value in metrics.items()},
-        "alpha": alpha,
-        "t_switch": t_switch,
-        "train_sps": train_sps,
-    }
+                with common.denormals_flushed():  # faster late in a run, the same weights: see there
+                    run.observe(agent.update(rb.sample(args.batch_size * utd_ratio), alpha_t), alpha_t)
+            run.end_step(global_step + 1)
+    return run.result()
 
 
 def main(argv: list[str] | None = None) -> None:
-    argv = sys.argv[1:] if argv is None else argv
-    # Until the loop takes over SIGTERM (stopping at the end of a step, with a checkpoint), a kill
-    # unwinds like Ctrl-C.
-    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
-    try:
-        # With --resume the run's config.json gives the defaults: a flag given is then a change.
-        train(tyro.cli(Args, args=argv, default=common.resume_default(Args, argv, SCRIPT)))
-    except common.ConfigError as err:
-        common.fail(err)
-    except common.Interrupted as stop:
-        print(stop, file=sys.stderr)
-        raise SystemExit(128 + stop.signum) from None
-    except common.Diverged as err:
-        print(f"diverged: {err}", file=sys.stderr)
-        raise SystemExit(3) from None
-    except KeyboardInterrupt:
-        print("interrupted: the outputs written so far are kept", file=sys.stderr)
-        raise SystemExit(130) from None
+    common.main(train, Args, SCRIPT, argv)
 
 
 if __name__ == "__main__":

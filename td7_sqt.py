@@ -17,69 +17,35 @@ from __future__ import annotations
 
 import copy
 import math
-import signal
-import sys
-import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-import tyro
-from torch.utils.tensorboard import SummaryWriter
-from tqdm import tqdm
 
 import common
 
 ALGORITHM = "TD7"
 SCRIPT = Path(__file__).name
-LOG_EVERY = 1000  # steps between loss/SPS logs; each log calls .item(), a GPU sync
 SUM_TREE_BRANCHING = 128  # 3 levels for 1e6 transitions: a sample or update is ~10 tensor ops per level
-RECOMPILE_LIMIT = 64  # --compile: compiled variants of each step in one process, ~60 configurations (the agent)
 
 
 @dataclass
-class Args:
-    # --- generic (CleanRL) ---
+class Args(common.RunArgs):
+    """TD7's flags; the generic ones (seed, device, speed, logging, checkpoints, evaluation) are
+    common.RunArgs'."""
+
     exp_name: str = "td7_sqt"
     """the name of this experiment, part of the run directory's name"""
-    seed: int = 1
-    """seed of the experiment"""
-    torch_deterministic: bool = True
-    """if toggled, `torch.backends.cudnn.deterministic=True`"""
-    cuda: bool = True
-    """if toggled, cuda is used when available"""
-    torch_threads: int = 1
-    """torch CPU threads; 1 is fastest when several runs share a machine"""
-    compile: bool = False
-    """torch.compile each whole step (encoder, critic, actor: loss, gradients, Adam) into one graph: eager's update
-    to float round-off, not bit for bit (docs/speed.md)"""
-    bf16: bool = False
-    """bfloat16 matmuls in the updates (float32 weights, outputs, targets, losses): other numerics; 1.3x on AMX"""
-    cuda_graphs: bool = False
-    """with --compile on CUDA, replay the compiled steps as CUDA graphs (reduce-overhead; untested, no GPU here)"""
-    track: bool = False
-    """if toggled, the run is tracked with Weights and Biases"""
-    wandb_project_name: str = "sqt"
-    """the wandb project name"""
-    wandb_entity: str | None = None
-    """the wandb entity (team)"""
-    capture_video: bool = False
-    """if toggled, the first episode of each evaluation is recorded to `videos/` (needs moviepy)"""
     save_model: bool = False
     """if toggled, the evaluated policy and the whole agent are saved to `model.pt` at the end"""
-    run_dir: str | None = None
-    """write the run into this new or empty directory; None: runs/{env_id}__{exp_name}__{seed}__{time}/"""
-    # 5,000 steps: ~3 min of TD7 on Hopper; a checkpoint of 1e6 Hopper transitions writes in ~0.6 s, < 1%
-    # of that (docs/long-runs.md). Humanoid-sized ones (2.9 GB, ~13 s): raise it ~5x.
+    # TD7's steps are slower than TD3's: a checkpoint every 5,000 still costs under 1% (docs/long-runs.md).
     checkpoint_freq: int = 5_000
     """steps between full-state run checkpoints (checkpoint.pt, for --resume; not TD7's policy checkpoints),
     also at the end and on SIGTERM/Ctrl-C; 0: none"""
-    resume: str | None = None
-    """continue the run in this directory from its checkpoint.pt, exactly, with its config.json's settings"""
 
     # --- TD7 (authors' hyperparameters) ---
     env_id: str | None = None
@@ -141,20 +107,12 @@ class Args:
     normalize_states: bool = False
     """normalize states by the dataset's mean and std (offline; TD7's authors do not)"""
 
-    # --- evaluation ---
-    eval_freq: int = 5000
-    """steps between evaluations (and one at step 0)"""
-    eval_episodes: int = 10
-    """deterministic episodes per evaluation"""
 
-
-# The valid values of every numeric flag (a test walks all numeric fields of Args: a new one needs
-# its entry here).
+# The valid values of every numeric flag (tests/test_flag_ranges.py walks all numeric fields of
+# Args: a new one needs its entry here).
 Range = common.Range
 ARG_RANGES = {
-    "seed": common.SEED_RANGE,
-    "torch_threads": Range(1),
-    "checkpoint_freq": Range(0),
+    **common.RUN_RANGES,
     "total_timesteps": Range(1),
     "learning_rate": Range(0, low_open=True),
     "buffer_size": Range(1),
@@ -177,40 +135,12 @@ ARG_RANGES = {
     "t_switch": Range(0),
     "alpha_ramp_steps": Range(0),
     "bc_alpha": Range(0),
-    "eval_freq": Range(1),
-    "eval_episodes": Range(1),
 }
-
-
-def check_args(args: Args) -> None:
-    """Bad input that needs no environment or dataset to see."""
-    common.check_ranges(args, ARG_RANGES)
-    if args.run_dir is not None and args.resume is None:
-        common.check_new_run_dir(args.run_dir)
-    if args.offline and args.dataset is None:
-        raise common.ConfigError("--offline needs --dataset (a D4RL HDF5 file or a Minari dataset)")
-    if args.dataset is not None and not args.offline:
-        raise common.ConfigError("--dataset is only used with --offline")
-    common.check_speed_flags(args.compile, args.bf16, args.cuda_graphs, args.cuda)
-    if args.capture_video:
-        try:
-            import moviepy  # noqa: F401
-        except ImportError:
-            raise common.ConfigError("--capture-video needs moviepy: pip install moviepy") from None
 
 
 # ---------------------------------------------------------------------------------------------
 # Networks (TD7 paper, Appendix: SALE encoders, critic and actor)
 # ---------------------------------------------------------------------------------------------
-def float32_layer(layer: nn.Module, x: torch.Tensor, *args) -> torch.Tensor:
-    """`layer(x, *args)`, in float32 also inside --bf16's autocast: the output layers (Q values,
-    actions) are a sliver of the FLOPs and need more than bfloat16's 8 significant bits."""
-    if not torch.is_autocast_enabled(x.device.type):
-        return layer(x, *args)
-    with torch.autocast(x.device.type, enabled=False):
-        return layer(x.float(), *args)
-
-
 def avg_l1_norm(x: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
     """TD7's AvgL1Norm: x divided by the mean of |x| over its last dimension (floored at eps)."""
     return x / x.abs().mean(-1, keepdim=True).clamp(min=eps)
@@ -285,7 +215,7 @@ class Actor(nn.Module):
 
     def forward(self, obs: torch.Tensor, zs: torch.Tensor) -> torch.Tensor:
         x = F.relu(self.l1(avg_l1_norm(self.l0(obs)), zs))
-        return torch.tanh(float32_layer(self.l3, F.relu(self.l2(x))))
+        return torch.tanh(common.float32_layer(self.l3, F.relu(self.l2(x))))
 
 
 class Critic(nn.Module):
@@ -301,7 +231,7 @@ class Critic(nn.Module):
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor, zsa: torch.Tensor, zs: torch.Tensor) -> torch.Tensor:
         x = F.elu(self.q1(avg_l1_norm(self.q0(obs, act)), zsa, zs))
-        return float32_layer(self.q3, F.elu(self.q2(x)))
+        return common.float32_layer(self.q3, F.elu(self.q2(x)))
 
 
 class Policy(nn.Module):
@@ -384,6 +314,7 @@ class LAPBuffer:
         self.dones = torch.zeros((capacity, 1), device=device)
         self.tree = SumTree(capacity, device)
         self.max_priority = torch.ones((), device=device)  # a tensor: no .item() sync per step
+        self.dataset = False  # from_dataset: the transitions are an offline dataset's, read again on resume
 
     @property
     def priority(self) -> torch.Tensor:
@@ -417,10 +348,10 @@ class LAPBuffer:
 
     FIELDS = ("obs", "actions", "rewards", "next_obs", "dones")
 
-    def state_dict(self, transitions: bool = True) -> dict:
+    def state_dict(self) -> dict:
         """The filled part with the write position, its priorities (the tree's upper levels, small,
-        as they are) and the max priority; without `transitions` (offline: the dataset) only these."""
-        fields = {name: common.filled(getattr(self, name), self.size) for name in self.FIELDS} if transitions else {}
+        as they are) and the max priority; of a dataset's buffer (offline) only these."""
+        fields = {} if self.dataset else {name: common.filled(getattr(self, name), self.size) for name in self.FIELDS}
         return {"capacity": self.capacity, "size": self.size, "ptr": self.ptr, **fields,
                 "priority": common.filled(self.tree.leaves, self.size),
                 "tree": [level.cpu() for level in self.tree.levels[:-1]],
@@ -451,7 +382,7 @@ class LAPBuffer:
         rb.rewards.copy_(torch.from_numpy(data.rewards)[:, None])
         rb.next_obs.copy_(torch.from_numpy(data.next_observations))
         rb.dones.copy_(torch.from_numpy(data.terminals)[:, None])
-        rb.size = len(data)
+        rb.size, rb.dataset = len(data), True
         rb.tree.update(torch.arange(rb.size, device=device), torch.ones(rb.size, device=device))
         return rb
 
@@ -566,23 +497,10 @@ class TD7:
         self.bc_lambda = args.bc_alpha if args.offline else None
         self.encoder_params = list(self.encoder.parameters())
         self.actor_params, self.qf_params = list(self.actor.parameters()), list(self.qf.parameters())
-        if args.compile:
-            # Each whole step is one graph (encoder_step, critic_step, actor_step): with only the
-            # losses compiled, Adam, zero_grad and autograd's engine stayed eager around them.
-            # trace_autograd_ops: the graph holds the backward (torch.autograd.grad);
-            # fallback_random: eager mode's stream of policy-noise draws; cpp_wrapper: the CPU
-            # kernels are called from C++, not from Python.
-            torch._inductor.config.fallback_random = True
-            torch._dynamo.config.trace_autograd_ops = True
-            options = {"triton.cudagraphs": args.cuda_graphs, "cpp_wrapper": torch.device(device).type == "cpu"}
-            # A step's compiled variants (dynamo's cache entries) are shared by all agents of the process,
-            # one or two per network size and option set: past dynamo's default limit of 8 (a notebook or
-            # sweep building several in one process) it would run a step eagerly. Ours holds ~60;
-            # fullgraph makes passing it an error (as it makes a graph break one).
-            limit = max(RECOMPILE_LIMIT, torch._dynamo.config.recompile_limit)  # or a higher one dynamo was given
-            self.encoder_step = torch.compile(self.encoder_step, fullgraph=True, recompile_limit=limit, options=options)
-            self.critic_step = torch.compile(self.critic_step, fullgraph=True, recompile_limit=limit, options=options)
-            self.actor_step = torch.compile(self.actor_step, fullgraph=True, recompile_limit=limit, options=options)
+        # Each optimizer step is one function; --compile and --cuda-graphs wrap it (common.Step).
+        self.encoder_step = common.Step(self.encoder_step, [self.encoder_optimizer], args)
+        self.critic_step = common.Step(self.critic_step, [self.q_optimizer], args)
+        self.actor_step = common.Step(self.actor_step, [self.actor_optimizer], args)
 
     @torch.no_grad()
     def target(self, rewards, next_obs, dones, alpha: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -631,30 +549,27 @@ class TD7:
             actor_loss = actor_loss + self.bc_lambda * q_pi.abs().mean().detach() * F.mse_loss(pi, actions)
         return actor_loss
 
-    # --compile's three steps: `update`'s eager code, written so that each compiles to one graph.
-    # torch.compile breaks the graph at Optimizer.step (on purpose), at fused Adam (compiler-
-    # disabled), at zero_grad and at requires_grad_; so the gradients come from torch.autograd.grad
-    # (the actor's of the actor's parameters only: what freezing the critic gives in eager mode), and
-    # Adam is adam_step, Adam written out, on the optimizer's own state and hyperparameters.
-    def encoder_step(self, obs, actions, next_obs, adam) -> torch.Tensor:
+    # The three optimizer steps. `common.minimize` is an Adam step on the given optimizer's parameters
+    # only: the actor's step computes no critic weight gradients (the fixed encoder is frozen for good).
+    def encoder_step(self, obs, actions, next_obs, encoder_optimizer) -> torch.Tensor:
         encoder_loss = self.encoder_loss(obs, actions, next_obs)
-        adam_step(torch.autograd.grad(encoder_loss, self.encoder_params), adam)
+        common.minimize(encoder_loss, encoder_optimizer)
         return encoder_loss.detach()
 
-    def critic_step(self, obs, actions, rewards, next_obs, dones, alpha: float, adam) -> tuple[torch.Tensor, ...]:
+    def critic_step(self, obs, actions, rewards, next_obs, dones, alpha: float, q_optimizer) -> tuple:
         """The critic's step, with the running target range and the LAP priorities it sets."""
         qf_loss, qs, td, next_q_value, sqt_std, fixed_zs, zs_term = self.critic_loss(
             obs, actions, rewards, next_obs, dones, alpha
         )
-        adam_step(torch.autograd.grad(qf_loss, self.qf_params), adam)
+        common.minimize(qf_loss, q_optimizer)
         running_min = torch.minimum(self.running_min, next_q_value.min())
         running_max = torch.maximum(self.running_max, next_q_value.max())
         priority = lap_priority(td, self.args.min_priority, self.args.lap_alpha)
         return qf_loss.detach(), qs.detach(), sqt_std, fixed_zs, zs_term, running_min, running_max, priority
 
-    def actor_step(self, obs, actions, fixed_zs, zs_term, adam) -> torch.Tensor:
+    def actor_step(self, obs, actions, fixed_zs, zs_term, actor_optimizer) -> torch.Tensor:
         actor_loss = self.actor_loss(obs, actions, fixed_zs, zs_term)
-        adam_step(torch.autograd.grad(actor_loss, self.actor_params), adam)
+        common.minimize(actor_loss, actor_optimizer)
         return actor_loss.detach()
 
     def update(self, batch: tuple[torch.Tensor, ...], alpha: float) -> dict[str, torch.Tensor]:
@@ -663,56 +578,23 @@ class TD7:
         args = self.args
         obs, actions, rewards, next_obs, dones, idx = batch
         self.training_steps += 1
-        static = args.cuda_graphs  # adam_state: the optimizers' tensors marked static for CUDA graphs
-        if static:
-            torch.compiler.cudagraph_mark_step_begin()  # the previous step's graph outputs are consumed
-
-        if args.compile:
-            encoder_loss = self.encoder_step(obs, actions, next_obs, adam_state(self.encoder_optimizer, static))
-            qf_loss, qs, sqt_std, fixed_zs, zs_term, self.running_min, self.running_max, priority = self.critic_step(
-                obs, actions, rewards, next_obs, dones, alpha, adam_state(self.q_optimizer, static)
-            )
-        else:
-            encoder_loss = self.encoder_loss(obs, actions, next_obs)
-            self.encoder_optimizer.zero_grad()
-            encoder_loss.backward()
-            self.encoder_optimizer.step()
-
-            qf_loss, qs, td, next_q_value, sqt_std, fixed_zs, zs_term = self.critic_loss(
-                obs, actions, rewards, next_obs, dones, alpha
-            )
-            self.running_min = torch.minimum(self.running_min, next_q_value.min())
-            self.running_max = torch.maximum(self.running_max, next_q_value.max())
-            self.q_optimizer.zero_grad()
-            qf_loss.backward()
-            self.q_optimizer.step()
-            priority = lap_priority(td, args.min_priority, args.lap_alpha)
+        encoder_loss = self.encoder_step(obs, actions, next_obs)
+        qf_loss, qs, sqt_std, fixed_zs, zs_term, self.running_min, self.running_max, priority = self.critic_step(
+            obs, actions, rewards, next_obs, dones, alpha
+        )
         self.rb.update_priority(idx, priority)
         metrics = {
-            "losses/qf1_values": qs[0].mean().detach(),
-            "losses/qf2_values": qs[1].mean().detach(),
-            "losses/qf_loss": qf_loss.detach(),
-            "losses/encoder_loss": encoder_loss.detach(),
+            "losses/qf1_values": qs[0].mean(),
+            "losses/qf2_values": qs[1].mean(),
+            "losses/qf_loss": qf_loss,
+            "losses/encoder_loss": encoder_loss,
             "losses/sqt_std": sqt_std,
             "losses/sqt_penalty": alpha * sqt_std,
             "charts/value_min": self.value_min,
             "charts/value_max": self.value_max,
         }
-
         if self.training_steps % args.policy_frequency == 0:
-            if args.compile:
-                actor_loss = self.actor_step(obs, actions, fixed_zs, zs_term, adam_state(self.actor_optimizer, static))
-            else:
-                # Gradients for the actor only: freezing the critic skips its weight gradients (the
-                # fixed encoder is frozen for good).
-                self.qf.requires_grad_(False)
-                actor_loss = self.actor_loss(obs, actions, fixed_zs, zs_term)
-                self.actor_optimizer.zero_grad()
-                actor_loss.backward()
-                self.actor_optimizer.step()
-                self.qf.requires_grad_(True)
-            metrics["losses/actor_loss"] = actor_loss.detach()
-
+            metrics["losses/actor_loss"] = self.actor_step(obs, actions, fixed_zs, zs_term)
         if self.training_steps % args.target_update_rate == 0:
             # Hard copies, in TD7's order: the fixed target takes the old fixed encoder before the
             # fixed encoder takes the current one.
@@ -723,8 +605,6 @@ class TD7:
             self.rb.reset_max_priority()
             # Copies, not aliases: a compiled critic step would recompile for inputs that share memory.
             self.value_min, self.value_max = self.running_min.clone(), self.running_max.clone()
-        if args.cuda_graphs:  # a graph's outputs are overwritten by its next replay
-            metrics = {key: value.clone() for key, value in metrics.items()}
         return metrics
 
     def save_checkpoint(self) -> None:
@@ -768,54 +648,6 @@ def hard_update(target: nn.Module, source: nn.Module) -> None:
     target.load_state_dict(source.state_dict())  # in place: the compiled steps keep reading the same tensors
 
 
-def adam_state(optimizer: torch.optim.Adam, static: bool = False) -> tuple[list[list[torch.Tensor]], dict]:
-    """What `optimizer.step()` reads, for adam_step: parameters, state tensors (exp_avg, exp_avg_sq
-    and step, created as Adam creates them before its first step) and hyperparameters. Read at
-    every update, outside the graph: load_state_dict (--resume) replaces the state tensors, and a
-    graph that read the optimizer object would be tied to that one object (a guard on its id).
-    `static` (--cuda-graphs): CUDA-graph trees replay a graph that updates its inputs in place only
-    where those are static; parameters already are, the moments and step counts are marked (else
-    inductor skips the graphs: "mutated inputs")."""
-    group = optimizer.param_groups[0]
-    if group["weight_decay"] or group["amsgrad"] or group["maximize"]:
-        raise ValueError("adam_step is Adam without weight decay, amsgrad or maximize (the agent's optimizers)")
-    for p in group["params"]:
-        if not optimizer.state[p]:
-            optimizer.state[p] = {"step": torch.zeros((), device=p.device), "exp_avg": torch.zeros_like(p),
-                                  "exp_avg_sq": torch.zeros_like(p)}  # fmt: skip
-    tensors = [[optimizer.state[p][key] for p in group["params"]] for key in ("exp_avg", "exp_avg_sq", "step")]
-    if static:
-        for tensor in (t for ts in (group["params"], *tensors) for t in ts):
-            torch._dynamo.mark_static_address(tensor)
-    return [group["params"], *tensors], {"lr": group["lr"], "betas": group["betas"], "eps": group["eps"]}
-
-
-@torch.no_grad()
-def adam_step(grads: tuple[torch.Tensor, ...], adam: tuple[list[list[torch.Tensor]], dict]) -> None:
-    """`optimizer.step()` with these gradients, traceable: Adam (Kingma & Ba, 2015, Algorithm 1, as
-    torch.optim.Adam computes it) on the optimizer's own parameters and state (adam_state: it stays
-    their owner, for checkpoints), in foreach ops inductor fuses. Written out rather than calling
-    torch.optim.adam.adam: there each parameter has its own bias corrections (beta ** step of its
-    own step tensor), which inductor computes again for every 16-float vector of its fused kernels
-    (powf: 1.7% of a TD3 update). The group's parameters step together, so here they are computed
-    once, as exp(step * log(beta)): inductor keeps a reused exp in a buffer, where it inlines a
-    reused pow (a compiled update from a real run's state: 1.05x). Equal to torch's Adam to float32
-    round-off: tests/test_speed.py."""
-    (params, exp_avgs, exp_avg_sqs, steps), hyper = adam
-    (beta1, beta2), eps = hyper["betas"], hyper["eps"]
-    torch._foreach_add_(steps, 1)
-    step = steps[0]
-    step_size = -hyper["lr"] / (1 - torch.exp(step * math.log(beta1)))
-    bias_correction2_sqrt = (1 - torch.exp(step * math.log(beta2))).sqrt()
-    torch._foreach_lerp_(exp_avgs, grads, 1 - beta1)
-    torch._foreach_mul_(exp_avg_sqs, beta2)
-    torch._foreach_addcmul_(exp_avg_sqs, grads, grads, value=1 - beta2)
-    denom = torch._foreach_div(torch._foreach_sqrt(exp_avg_sqs), bias_correction2_sqrt)
-    torch._foreach_add_(denom, eps)
-    torch._foreach_div_(denom, step_size)
-    torch._foreach_addcdiv_(params, exp_avgs, denom)
-
-
 def load_actor(path: str | Path) -> Policy:
     """`policy = td7_sqt.load_actor("runs/<run>/model.pt")`, then `policy.act(obs)` on raw
     observations: the evaluated actor with its encoder (the checkpoint when checkpoints were on)."""
@@ -833,33 +665,18 @@ def load_actor(path: str | Path) -> Policy:
 def train(args: Args) -> dict:
     """Train TD7+SQT (or offline TD7+SQT with --offline); returns the run's directory and results.
     With `args.resume` (see common.resume_args), continue that run from its checkpoint."""
-    check_args(args)
-    resumed = common.open_resume(args, SCRIPT) if args.resume else None
-    if resumed is not None and resumed.step == args.total_timesteps:
-        return common.finished_run(resumed)
-    common.seed_everything(args.seed, args.torch_deterministic, args.torch_threads)
-    device = common.pick_device(args.cuda)
-
-    # Every bad input is found here, before the run directory exists (resuming: is changed).
-    data = None
-    if args.offline:
-        data = common.load_offline_dataset(args.dataset)
-        env, env_id, env_kwargs, env_source = common.make_offline_env(args.env_id, data, args.dataset)
-    else:
-        env_id, env_kwargs = args.env_id or "Hopper-v5", {}
-        env_source = "command line" if args.env_id else "default"
-        env = common.ReplayableEpisode(common.make_env(env_id))
-    eval_env = common.make_env(env_id, **env_kwargs, **({"render_mode": "rgb_array"} if args.capture_video else {}))
-    alpha, t_switch, sources = common.resolve_sqt(ALGORITHM, env_id, args.alpha, args.t_switch)
+    run = common.Run(args, ALGORITHM, SCRIPT, ARG_RANGES)  # checks, --resume, seeds, env or dataset
+    if run.finished:
+        return run.result()
+    env, data, device, alpha, t_switch = run.env, run.data, run.device, run.alpha, run.t_switch
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     low, high = env.action_space.low, env.action_space.high
     # Inside the agent actions live in [-1, 1] (TD7 divides by max_action); this maps any Box.
     action_scale, action_bias = (high - low) / 2, (high + low) / 2
-    use_checkpoints = args.use_checkpoints and not args.offline  # TD7's authors: none offline
-
-    fingerprint = None
-    if data is not None:
-        fingerprint = common.dataset_fingerprint(data)
+    use_checkpoints = run.resolved["use_checkpoints"] = args.use_checkpoints and not args.offline  # none offline
+    if data is None:
+        rb = LAPBuffer(obs_dim, act_dim, min(args.buffer_size, args.total_timesteps), device)
+    else:
         mean, std = np.zeros(obs_dim, np.float32), np.ones(obs_dim, np.float32)
         if args.normalize_states:  # off by default: TD7's authors train on raw states
             mean, std = data.observations.mean(0), data.observations.std(0) + 1e-3
@@ -867,49 +684,14 @@ def train(args: Args) -> dict:
             data.next_observations = (data.next_observations - mean) / std
         norm_actions = ((data.actions - action_bias) / action_scale).astype(np.float32)
         rb = LAPBuffer.from_dataset(data, norm_actions, device)
-    else:
-        rb = LAPBuffer(obs_dim, act_dim, min(args.buffer_size, args.total_timesteps), device)
     agent = TD7(obs_dim, act_dim, low, high, rb, args, device)
     if data is not None:
         for policy_net in (agent.policy, agent.checkpoint):
             policy_net.obs_mean.copy_(torch.from_numpy(mean))
             policy_net.obs_std.copy_(torch.from_numpy(std))
     ckpt = Checkpointer(args.max_eps_when_checkpointing, args.steps_before_checkpointing, args.reset_weight)
-    if resumed is not None:
-        with common.loading_checkpoint(resumed, fingerprint):
-            agent.load_state_dict(resumed.state["agent"])
-            rb.load_state_dict(resumed.state.pop("buffer"))
-
-    run_dir = resumed.run_dir if resumed else common.make_run_dir(env_id, args.exp_name, args.seed, args.run_dir)
-    resolved = {**asdict(args), "run_dir": str(run_dir), "env_id": env_id, "alpha": alpha, "t_switch": t_switch,
-                "use_checkpoints": use_checkpoints}  # fmt: skip
-    if resumed is None:
-        common.write_config(run_dir, {
-            "algorithm": ALGORITHM + ("+BC" if args.offline else "") + ("+SQT" if alpha > 0 else ""),
-            "script": SCRIPT,
-            "args": resolved,
-            "sources": {**sources, "env_id": env_source},
-            "env_kwargs": env_kwargs,
-            "dataset": None if data is None else {"source": data.source, "transitions": len(data)},
-            "device": str(device),
-        })  # fmt: skip
-    else:
-        common.continue_run(resumed, args.total_timesteps, device)
-    # Resuming, TensorBoard drops what the run logged after its checkpoint (steps > the checkpoint's).
-    writer = SummaryWriter(str(run_dir), purge_step=None if resumed is None else resumed.step + 1)
-    if resumed is None:
-        writer.add_text(
-            "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in resolved.items())
-        )
-    if args.track:
-        import wandb
-
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
-                   config=resolved, name=run_dir.name, save_code=True)  # fmt: skip
-    if args.capture_video:
-        eval_env = common.record_first_episodes(eval_env, run_dir / "videos", args.eval_episodes)
-    eval_log = common.EvalLog(run_dir / "evaluations.csv", append=resumed is not None)
     evaluated = agent.checkpoint if use_checkpoints else agent.policy  # TD7 evaluates the checkpoint
+    rng = np.random.default_rng(args.seed)  # exploration noise
 
     @torch.no_grad()
     def policy(obs: np.ndarray) -> np.ndarray:
@@ -927,121 +709,39 @@ def train(args: Args) -> dict:
         action = agent.policy(s / agent.policy.obs_std)[0].cpu().numpy()
         return (action + rng.normal(0.0, args.exploration_noise, size=act_dim)).clip(-1.0, 1.0)
 
-    start_time = time.time()
-    eval_time, train_start, evaluations = 0.0, None, []
-
-    def run_evaluation(step: int) -> None:
-        nonlocal eval_time
-        guard.check(step)  # no evaluation of a diverged state
-        t0 = time.time()
-        score_env_id = env_id if args.offline else None  # D4RL scores are for offline runs
-        ev = common.evaluate(eval_env, policy, q_value, args.seed + 100, args.eval_episodes, args.gamma, score_env_id)
-        eval_time += time.time() - t0
-        eval_log.write(step, ev, time.time() - start_time)
-        evaluations.append({"step": step, **asdict(ev)})
-        writer.add_scalar("charts/eval_return", ev.return_mean, step)
-        if ev.q_estimate is not None:  # None: no state with a nearly complete return (common.evaluate)
-            writer.add_scalar("charts/q_bias", ev.q_estimate - ev.mc_return, step)
-        if ev.normalized_score is not None:
-            writer.add_scalar("charts/normalized_score", ev.normalized_score, step)
-        pbar.set_postfix_str(f"eval {ev.return_mean:.1f}", refresh=False)
+    allow_train = args.offline  # TD7 acts randomly until the first episode end after learning_starts
+    burst_left, burst_alpha = 0, 0.0  # training steps a signal cut off, and their alpha
+    obs = run.start(agent, rb, policy, q_value, rngs={"exploration": rng},
+                    model=lambda: {**agent.state_dict(), "policy": evaluated.state_dict(), "obs_dim": obs_dim,
+                                   "act_dim": act_dim, "zs_dim": args.zs_dim, "hidden_dim": args.hidden_dim},
+                    loop_state=lambda: {"allow_train": allow_train, "checkpointer": dict(vars(ckpt)),
+                                        "burst": [burst_left, burst_alpha]})  # fmt: skip
+    if run.resumed:
+        loop = run.resumed.state["loop"]
+        allow_train, (burst_left, burst_alpha) = loop["allow_train"], loop["burst"]
+        vars(ckpt).update(loop["checkpointer"])
 
     def train_steps(n: int, alpha_t: float) -> None:
         """n training steps, unless a signal cuts them short: a burst can be 20,000 updates (minutes,
         longer than a cluster's grace period before SIGKILL), so its rest is then left for resume."""
-        nonlocal trained_alpha, burst_left, burst_alpha
+        nonlocal burst_left, burst_alpha
         if args.compile and agent.training_steps == 0 and n:
-            pbar.set_postfix_str("compiling the update", refresh=True)  # a pause, not a hang
+            run.status("compiling the update")  # a pause, not a hang
         for i in range(n):
-            if stop.signum:
+            if run.stopping:
                 burst_left, burst_alpha = n - i, alpha_t
                 return
-            with common.denormals_flushed():  # faster in long runs, the same weights: see there
-                step_metrics = agent.update(rb.sample(args.batch_size), alpha_t)
-            guard.observe(step_metrics)
-            metrics.update(step_metrics)
-            trained_alpha = alpha_t
+            with common.denormals_flushed():  # faster late in a run, the same weights: see there
+                run.observe(agent.update(rb.sample(args.batch_size), alpha_t), alpha_t)
         burst_left = 0
 
-    def end_step(step: int) -> None:
-        """What closes a step: logs, the evaluation, the checkpoint when one is due or a signal came."""
-        nonlocal next_checkpoint
-        if step % LOG_EVERY == 0:
-            guard.check(step)
-            sps = step / (time.time() - start_time)
-            writer.add_scalar("charts/SPS", sps, step)
-            if metrics:
-                writer.add_scalar("charts/sqt_alpha", trained_alpha, step)
-                for key, value in metrics.items():
-                    writer.add_scalar(key, value.item(), step)
-        if step % args.eval_freq == 0 or step == args.total_timesteps:
-            run_evaluation(step)
-        # The one per-step cost of checkpoints and signals: this comparison.
-        if step == next_checkpoint or stop.signum:
-            stop_or_checkpoint(step)
-            next_checkpoint = common.next_checkpoint_step(step, args.checkpoint_freq, args.total_timesteps)
-
-    def stop_or_checkpoint(step: int) -> None:
-        if args.checkpoint_freq:
-            save_run_checkpoint(step)
-        if stop.signum:
-            raise common.Interrupted(stop.signum, step, run_dir, SCRIPT, args.checkpoint_freq > 0)
-
-    def save_run_checkpoint(step: int) -> None:
-        """checkpoint.pt: everything the loop below needs to go on from `step` exactly. With a burst
-        cut short, the step's end (the rest of the burst, logs, evaluation) is still to come."""
-        # Never a checkpoint of a diverged state; the value clip's running bounds start at +-inf.
-        guard.check(step, {k: v for k, v in agent.state_dict().items() if k != "value_clip"})
-        common.save_checkpoint(run_dir, SCRIPT, step, resolved, {
-            "agent": agent.state_dict(),
-            "buffer": rb.state_dict(transitions=not args.offline),
-            "dataset": fingerprint,
-            "loop": {"episode": None if args.offline else env.state_dict(), "episode_return": episode_return,
-                     "episode_length": episode_length, "metrics": metrics, "allow_train": allow_train,
-                     "trained_alpha": trained_alpha, "checkpointer": dict(vars(ckpt)),
-                     "burst": [burst_left, burst_alpha]},
-            "rng": common.rng_state({"exploration": rng}),
-            "log": {"evaluations": evaluations, "elapsed_s": time.time() - start_time, "eval_time_s": eval_time},
-        })  # fmt: skip
-        guard.checkpoint_step = step
-
-    rng = np.random.default_rng(args.seed)
-    obs, _ = env.reset(seed=args.seed)
-    env.action_space.seed(args.seed)
-    episode_return, episode_length, metrics = 0.0, 0, {}
-    trained_alpha = 0.0  # the alpha of the latest update, the one its logged metrics used
-    burst_left, burst_alpha = 0, 0.0  # training steps a signal cut off, and their alpha
-    # TD7 acts randomly until the first episode end after learning_starts, then trains.
-    allow_train = args.offline
-    start_step = 0
-    if resumed is not None:
-        loop, log = resumed.state["loop"], resumed.state["log"]
-        if not args.offline:
-            obs = env.load_state_dict(loop["episode"])
-        episode_return, episode_length, metrics = loop["episode_return"], loop["episode_length"], loop["metrics"]
-        allow_train, trained_alpha, burst_left, burst_alpha = loop["allow_train"], loop["trained_alpha"], *loop["burst"]
-        vars(ckpt).update(loop["checkpointer"])
-        evaluations, eval_time, start_time = log["evaluations"], log["eval_time_s"], time.time() - log["elapsed_s"]
-        common.set_rng_state(resumed.state["rng"], {"exploration": rng})
-        start_step = resumed.step
-    guard = common.DivergenceGuard(start_step, None if resumed is None else start_step)
-    next_checkpoint = common.next_checkpoint_step(start_step, args.checkpoint_freq, args.total_timesteps)
-    pbar = tqdm(range(start_step, args.total_timesteps), desc=f"{ALGORITHM} {env_id}", initial=start_step,
-                total=args.total_timesteps, dynamic_ncols=True,
-                mininterval=1.0 if sys.stderr.isatty() else 30.0)  # fmt: skip
-    save_model = args.save_model
-    stop = common.StopSignals().install()  # SIGTERM, Ctrl-C: a checkpoint at the end of the step, then exit
-    try:
-        if resumed is None:
-            run_evaluation(0)
-        elif burst_left:  # the burst a signal cut short, then the end of its step
+    with run:
+        if burst_left:  # resumed inside a burst a signal cut short: its rest, then the end of its step
             train_steps(burst_left, burst_alpha)
             if burst_left:
-                stop_or_checkpoint(start_step)
-            end_step(start_step)
-        for global_step in pbar:
-            if train_start is None and (args.offline or global_step >= args.learning_starts):
-                train_start = (time.time(), eval_time)
+                run.interrupt(run.start_step)
+            run.end_step(run.start_step)
+        for global_step in run.steps():
             # SQT's clock: environment steps online (with checkpoints, the count when a burst
             # starts), gradient steps offline (the same count there).
             alpha_t = sqt_coefficient(global_step, alpha, t_switch, args.alpha_ramp_steps)
@@ -1058,79 +758,27 @@ def train(args: Args) -> dict:
                 # A time limit is not a termination: bootstrap through it, from the true final state.
                 rb.add(obs, action, reward, next_obs, terminated)
                 obs = next_obs
-                episode_return += float(reward)
-                episode_length += 1
                 if allow_train and not use_checkpoints:
                     train_steps(1, alpha_t)
                 if terminated or truncated:
-                    writer.add_scalar("charts/episodic_return", episode_return, global_step + 1)
-                    writer.add_scalar("charts/episodic_length", episode_length, global_step + 1)
+                    run.end_episode(global_step + 1)
                     if allow_train and use_checkpoints:
-                        save, updates = ckpt.end_episode(episode_length, episode_return, agent.training_steps)
+                        save, updates = ckpt.end_episode(env.episode_length, env.episode_return, agent.training_steps)
                         if save:
                             agent.save_checkpoint()
-                            writer.add_scalar("charts/checkpoint_return", ckpt.best_min_return, global_step + 1)
+                            run.writer.add_scalar("charts/checkpoint_return", ckpt.best_min_return, global_step + 1)
                         train_steps(updates, alpha_t)
                     if global_step >= args.learning_starts:
                         allow_train = True
                     obs, _ = env.reset()
-                    episode_return, episode_length = 0.0, 0
-
-            step = global_step + 1
             if burst_left:  # a signal cut the burst: its rest, and this step's end, come on resume
-                stop_or_checkpoint(step)
-            end_step(step)
-        guard.check(args.total_timesteps)
-    except common.Diverged:
-        save_model = False
-        raise
-    finally:
-        stop.restore()
-        pbar.close()
-        if save_model:
-            torch.save({**agent.state_dict(), "policy": evaluated.state_dict(), "obs_dim": obs_dim,
-                        "act_dim": act_dim, "zs_dim": args.zs_dim, "hidden_dim": args.hidden_dim,
-                        "args": resolved}, run_dir / "model.pt")  # fmt: skip
-        eval_log.close()
-        writer.close()
-        env.close()
-        eval_env.close()
-        if args.track:
-            wandb.finish()
-
-    train_sps = None
-    if train_start is not None:
-        trained = args.total_timesteps - max(0 if args.offline else args.learning_starts, start_step)
-        train_sps = trained / (time.time() - train_start[0] - (eval_time - train_start[1]) + 1e-9)
-    return {
-        "run_dir": run_dir,
-        "evaluations": evaluations,
-        "metrics": {key: value.item() for key, value in metrics.items()},
-        "alpha": alpha,
-        "t_switch": t_switch,
-        "train_sps": train_sps,
-    }
+                run.interrupt(global_step + 1)
+            run.end_step(global_step + 1)
+    return run.result()
 
 
 def main(argv: list[str] | None = None) -> None:
-    argv = sys.argv[1:] if argv is None else argv
-    # Until the loop takes over SIGTERM (stopping at the end of a step, with a checkpoint), a kill
-    # unwinds like Ctrl-C.
-    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
-    try:
-        # With --resume the run's config.json gives the defaults: a flag given is then a change.
-        train(tyro.cli(Args, args=argv, default=common.resume_default(Args, argv, SCRIPT)))
-    except common.ConfigError as err:
-        common.fail(err)
-    except common.Interrupted as stop:
-        print(stop, file=sys.stderr)
-        raise SystemExit(128 + stop.signum) from None
-    except common.Diverged as err:
-        print(f"diverged: {err}", file=sys.stderr)
-        raise SystemExit(3) from None
-    except KeyboardInterrupt:
-        print("interrupted: the outputs written so far are kept", file=sys.stderr)
-        raise SystemExit(130) from None
+    common.main(train, Args, SCRIPT, argv)
 
 
 if __name__ == "__main__":
