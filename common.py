@@ -158,8 +158,8 @@ class RunArgs:
     """if toggled, actor and critics are saved to `model.pt` in the run directory at the end"""
     run_dir: str | None = None
     """write the run into this new or empty directory; None: runs/{env_id}__{exp_name}__{seed}__{time}/"""
-    # A checkpoint of 1e6 Hopper transitions costs under 1% of the steps between two at this default
-    # (docs/long-runs.md); Humanoid-sized ones take ~20x longer to write: raise it there.
+    # At this default a checkpoint of 1e6 Hopper transitions costs under 1% of a run (docs/long-runs.md,
+    # measured); a Humanoid-sized buffer takes longer to write: raise it there.
     checkpoint_freq: int = 10_000
     """steps between full-state checkpoints (checkpoint.pt, also at the end and on SIGTERM/Ctrl-C); 0: none"""
     resume: str | None = None
@@ -274,7 +274,7 @@ def target_entropy(env_id: str, act_dim: int) -> float:
 # ---------------------------------------------------------------------------------------------
 def seed_everything(seed: int, torch_deterministic: bool = True, torch_threads: int = 1) -> None:
     """Seed python, numpy and torch, and pin torch's CPU threads (one thread is fastest on a shared
-    machine: two OpenMP threads ran 15x slower than one when another process was busy)."""
+    machine, where several OpenMP threads per run contend with the other runs: docs/speed.md)."""
     random.seed(seed)
     np.random.seed(seed)
     torch.manual_seed(seed)
@@ -1277,7 +1277,12 @@ def open_resume(args: Any, script: str) -> Resumed:
             raise ConfigError(f"--resume {run_dir}: {CHECKPOINT} is of another run ({name} = {value}, "
                               f"config.json says {stored.get(name)})")  # fmt: skip
 
-    # evaluations.csv: the rows up to the checkpoint's step stay, those written after it go.
+    return Resumed(run_dir, config, state, *_kept_eval_rows(run_dir, state))
+
+
+def _kept_eval_rows(run_dir: Path, state: dict[str, Any]) -> tuple[list[str], int]:
+    """evaluations.csv on --resume: the rows up to the checkpoint's step stay (with the header),
+    those written after it go; returns the kept lines and the number dropped."""
     try:
         lines = (run_dir / "evaluations.csv").read_text().splitlines(keepends=True)
     except FileNotFoundError:
@@ -1297,7 +1302,7 @@ def open_resume(args: Any, script: str) -> Resumed:
     if steps != expected:
         raise ConfigError(f"--resume {run_dir}: evaluations.csv has rows at steps {steps[-3:]}..., "
                           f"{CHECKPOINT} expects {expected[-3:]}...")  # fmt: skip
-    return Resumed(run_dir, config, state, lines[:1] + kept, len(lines) - 1 - len(kept))
+    return lines[:1] + kept, len(lines) - 1 - len(kept)
 
 
 def continue_run(resumed: Resumed, total_timesteps: int, device: torch.device) -> None:
@@ -1407,7 +1412,7 @@ class DivergenceGuard:
     """The stop on NaN or inf. `observe` adds, on the device, each metric an update returned (its
     losses, Q values and target statistics) into a float64 running sum: NaN and inf carry through a
     sum, and finite float32 values cannot reach float64's overflow. Two tensor ops, no host sync
-    (~7-9 us on a CPU, under 0.1% of a TD3 update). `check` reads the sums where the scripts sync
+    (under 0.1% of a TD3 update: docs/long-runs.md). `check` reads the sums where the scripts sync
     anyway: every LOG_EVERY steps, before each evaluation, and before each checkpoint (there with
     every parameter and optimizer state too). A NaN is so caught within LOG_EVERY steps, and never
     reaches an evaluation or a checkpoint."""

@@ -34,9 +34,8 @@ LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
 
 @dataclass
 class Args(common.RunArgs):
-    """MaxMin's flags; the generic ones (seed, device, speed, logging, checkpoints, evaluation) are
-    common.RunArgs'."""
-
+    # The generic flags (seed, device, speed, logging, outputs, checkpoints, evaluation) are
+    # common.RunArgs'; here the script's defaults of some, then the algorithm's, SQT's and offline's.
     exp_name: str = "maxmin_sqt"
     """the name of this experiment, part of the run directory's name"""
 
@@ -321,7 +320,8 @@ class MaxMin:
         self.qf_params, self.qf_target_params = list(self.qf.parameters()), list(self.qf_target.parameters())
         self.actor_params = list(self.actor.parameters())
         self.bc_alpha = args.bc_alpha if args.offline else None
-        # Each optimizer step is one function; --compile and --cuda-graphs wrap it (common.Step).
+        # Each optimizer step is one function, called through common.Step: it passes the step its
+        # optimizers, and --compile / --cuda-graphs wrap it there.
         self.critic_step = common.Step(self.critic_step, [self.q_optimizer], args)
         entropy_optimizers = [self.ent_coef_optimizer] if self.autotune else []
         self.actor_step = common.Step(self.actor_step, [self.actor_optimizer, *entropy_optimizers], args)

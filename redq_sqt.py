@@ -35,9 +35,8 @@ LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
 
 @dataclass
 class Args(common.RunArgs):
-    """REDQ's flags; the generic ones (seed, device, speed, logging, checkpoints, evaluation) are
-    common.RunArgs'."""
-
+    # The generic flags (seed, device, speed, logging, outputs, checkpoints, evaluation) are
+    # common.RunArgs'; here the script's defaults of some, then the algorithm's, SQT's and offline's.
     exp_name: str = "redq_sqt"
     """the name of this experiment, part of the run directory's name"""
     # A REDQ step is 20 updates: a checkpoint every 1,000 steps still costs under 1% (docs/long-runs.md).
@@ -340,7 +339,8 @@ class REDQ:
         self.actor_params = list(self.actor.parameters())
         self.device = torch.device(device)
         self.bc_alpha = args.bc_alpha if args.offline else None
-        # Each optimizer step is one function; --compile and --cuda-graphs wrap it (common.Step).
+        # Each optimizer step is one function, called through common.Step: it passes the step its
+        # optimizers, and --compile / --cuda-graphs wrap it there.
         self.critic_step = common.Step(self.critic_step, [self.q_optimizer], args)
         entropy_optimizers = [self.ent_coef_optimizer] if self.autotune else []
         self.actor_step = common.Step(self.actor_step, [self.actor_optimizer, *entropy_optimizers], args)

@@ -28,9 +28,8 @@ SCRIPT = Path(__file__).name
 
 @dataclass
 class Args(common.RunArgs):
-    """TD3's flags; the generic ones (seed, device, speed, logging, checkpoints, evaluation) are
-    common.RunArgs'."""
-
+    # The generic flags (seed, device, speed, logging, outputs, checkpoints, evaluation) are
+    # common.RunArgs'; here the script's defaults of some, then the algorithm's, SQT's and offline's.
     exp_name: str = "td3_sqt"
     """the name of this experiment, part of the run directory's name"""
 
@@ -275,7 +274,8 @@ class TD3:
         self.bc_alpha = args.bc_alpha if args.offline else None
         self.actor_params, self.qf_params = list(self.actor.parameters()), list(self.qf.parameters())
         self.target_params = list(self.actor_target.parameters()) + list(self.qf_target.parameters())
-        # Each optimizer step is one function; --compile and --cuda-graphs wrap it (common.Step).
+        # Each optimizer step is one function, called through common.Step: it passes the step its
+        # optimizers, and --compile / --cuda-graphs wrap it there.
         self.critic_step = common.Step(self.critic_step, [self.q_optimizer], args)
         self.actor_step = common.Step(self.actor_step, [self.actor_optimizer], args)
 

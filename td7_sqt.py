@@ -35,9 +35,8 @@ SUM_TREE_BRANCHING = 128  # 3 levels for 1e6 transitions: a sample or update is 
 
 @dataclass
 class Args(common.RunArgs):
-    """TD7's flags; the generic ones (seed, device, speed, logging, checkpoints, evaluation) are
-    common.RunArgs'."""
-
+    # The generic flags (seed, device, speed, logging, outputs, checkpoints, evaluation) are
+    # common.RunArgs'; here the script's defaults of some, then the algorithm's, SQT's and offline's.
     exp_name: str = "td7_sqt"
     """the name of this experiment, part of the run directory's name"""
     save_model: bool = False
@@ -265,7 +264,7 @@ class SumTree:
     """Priorities in the leaves of a `branching`-ary tree of float32 tensors, each node the sum of
     its children. Sampling proportionally to priority and writing a batch of priorities take a few
     tensor ops per level (3 levels at 1e6 transitions), where TD7's cumsum over the whole buffer
-    costs ~1.4 ms per step at 1e6 on one CPU thread. Nodes are recomputed from their children,
+    costs a pass over every priority per step (docs/speed.md). Nodes are recomputed from their children,
     never incremented, so float32 round-off does not accumulate."""
 
     def __init__(self, capacity: int, device: torch.device, branching: int = SUM_TREE_BRANCHING):
@@ -497,7 +496,8 @@ class TD7:
         self.bc_lambda = args.bc_alpha if args.offline else None
         self.encoder_params = list(self.encoder.parameters())
         self.actor_params, self.qf_params = list(self.actor.parameters()), list(self.qf.parameters())
-        # Each optimizer step is one function; --compile and --cuda-graphs wrap it (common.Step).
+        # Each optimizer step is one function, called through common.Step: it passes the step its
+        # optimizers, and --compile / --cuda-graphs wrap it there.
         self.encoder_step = common.Step(self.encoder_step, [self.encoder_optimizer], args)
         self.critic_step = common.Step(self.critic_step, [self.q_optimizer], args)
         self.actor_step = common.Step(self.actor_step, [self.actor_optimizer], args)

@@ -1,6 +1,6 @@
 """Every numeric flag of every script has its valid range checked before anything starts: the
 walk below covers each numeric field of each Args, so a flag added without an ARG_RANGES entry, or
-with an entry its check_args does not enforce, fails here."""
+with an entry its train() does not enforce, fails here."""
 
 from __future__ import annotations
 
@@ -55,11 +55,11 @@ def test_every_numeric_flag_has_its_range_checked(name):
     assert set(fields) == set(algo.ARG_RANGES), "numeric Args fields without an ARG_RANGES entry, or the reverse"
     for field, kind in fields.items():
         valid = algo.ARG_RANGES[field]
-        for value in just_outside(valid, kind):
+        for value in just_outside(valid, kind):  # train() checks before anything starts
             with pytest.raises(common.ConfigError, match=f"^{common.flag(field)} must be "):
-                algo.check_args(algo.Args(**{field: value}))
+                algo.train(algo.Args(**{field: value}))
         for value in just_inside(valid, kind):
-            algo.check_args(algo.Args(**{field: value}))
+            common.check_args(algo.Args(**{field: value}), algo.ARG_RANGES)
 
 
 def test_the_ranges_are_the_published_ones():

@@ -169,28 +169,26 @@ def assert_compiled_steps_match_eager(algo, compiled, updates: int, switch_at: i
     assert "losses/actor_loss" in got and got["losses/sqt_penalty"] > 0
 
 
-@pytest.mark.parametrize("script", WHOLE_STEP)
 @pytest.mark.parametrize("compiled", [False, True], ids=["eager", "compiled"])
-def test_adam_step_is_torch_s_adam(script, compiled):
+def test_adam_step_is_torch_s_adam(compiled):
     """adam_step, the compiled steps' Adam written out (its bias corrections computed once per
     group, as exp(step * log(beta))), makes torch.optim.Adam's steps (fused, as eager mode's):
     1,000 steps with non-default hyperparameters, on gradients of 1 to 1e-9 (where eps matters),
     every parameter and moment within a few float32 ulps; the step counts are the optimizer's."""
-    module = importlib.import_module(script)
     torch.manual_seed(0)
     theirs = [torch.randn(8, 16), torch.randn(16), torch.randn(3)]
     ours = [p.clone() for p in theirs]
     hyper = dict(lr=3e-3, betas=(0.8, 0.99), eps=1e-7)
     torch_adam = torch.optim.Adam([p.requires_grad_() for p in theirs], fused=True, **hyper)
     optimizer = torch.optim.Adam([p.requires_grad_() for p in ours], fused=True, **hyper)
-    step = torch.compile(module.adam_step, fullgraph=True) if compiled else module.adam_step
+    step = torch.compile(common.adam_step, fullgraph=True) if compiled else common.adam_step
     scales = torch.tensor([1.0, 1e-3, 1e-9])  # the third parameter's gradients are below eps
     for i in range(1000):
         grads = [torch.randn_like(p) * scales[k] * (1 + i % 7) for k, p in enumerate(theirs)]
         for p, g in zip(theirs, grads, strict=True):
             p.grad = g.clone()
         torch_adam.step()
-        step(tuple(grads), module.adam_state(optimizer))
+        step(tuple(grads), common.adam_state(optimizer))
     for p, q in zip(theirs, ours, strict=True):
         torch.testing.assert_close(q, p, rtol=1e-6, atol=1e-6)
         for key in ("exp_avg", "exp_avg_sq"):
@@ -198,14 +196,12 @@ def test_adam_step_is_torch_s_adam(script, compiled):
         assert optimizer.state[q]["step"] == torch_adam.state[p]["step"] == 1000
 
 
-@pytest.mark.parametrize("script", WHOLE_STEP)
 @pytest.mark.parametrize("option", [{"weight_decay": 0.01}, {"amsgrad": True}, {"maximize": True}])
-def test_adam_step_refuses_what_it_does_not_compute(script, option):
+def test_adam_step_refuses_what_it_does_not_compute(option):
     """adam_step is Adam's default form (the agents' optimizers): an optimizer with weight decay,
     amsgrad or maximize is an error, not a step that ignores them."""
-    module = importlib.import_module(script)
     with pytest.raises(ValueError, match="weight decay, amsgrad or maximize"):
-        module.adam_state(torch.optim.Adam([torch.zeros(3, requires_grad=True)], **option))
+        common.adam_state(torch.optim.Adam([torch.zeros(3, requires_grad=True)], **option))
 
 
 @pytest.mark.parametrize("algo", WHOLE_STEP, indirect=True)
@@ -299,7 +295,7 @@ def test_compiled_steps_are_not_bound_by_dynamo_s_recompile_limit(algo):
 @torch._dynamo.config.patch(recompile_limit=1)
 def test_past_the_steps_recompile_limit_is_an_error_not_eager_mode(algo, monkeypatch):
     """Past the steps' own limit the update raises dynamo's error naming the limit: no eager step."""
-    monkeypatch.setattr(algo, "RECOMPILE_LIMIT", 1)
+    monkeypatch.setattr(common, "RECOMPILE_LIMIT", 1)
     compiled, rb = make_agent(algo, obs_dim=7, compile=True)
     with pytest.raises(torch._dynamo.exc.FailOnRecompileLimitHit) as error:
         train(compiled, rb, 4, switch_at=2)
