@@ -5,7 +5,7 @@ feature when no checkpoint is due (the divergence guard's `observe`, the episode
 `step`), each as a ratio against the work it rides on, timed back to back.
 
     python benchmarks/checkpoint.py                                        # Hopper, 1e6 transitions
-    python benchmarks/checkpoint.py --env-id Humanoid-v5 --transitions 250000 --algos td3
+    python benchmarks/checkpoint.py --env-id Humanoid-v5 --transitions 250000 --scripts td3
 
 A checkpoint every N steps costs (write time) / (N * seconds per step) of the run.
 """
@@ -18,6 +18,7 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import gymnasium as gym
 import numpy as np
@@ -31,7 +32,9 @@ import common  # noqa: E402
 
 @dataclass
 class Config:
-    algos: list[str] = field(default_factory=lambda: ["td3", "td7", "maxmin", "redq"])
+    scripts: list[Literal["td3", "td7", "maxmin", "redq"]] = field(
+        default_factory=lambda: ["td3", "td7", "maxmin", "redq"]
+    )
     """which scripts' agents to checkpoint"""
     env_id: str = "Hopper-v5"
     """environment whose observation and action sizes the buffer has"""
@@ -166,7 +169,7 @@ def main(cfg: Config) -> None:
         f"({cfg.transitions * (2 * obs_dim + act_dim + 2) * 4 / 1e6:.0f} MB of buffer)"
     )
     with tempfile.TemporaryDirectory(dir=cfg.folder) as folder:
-        for name in cfg.algos:
+        for name in cfg.scripts:
             checkpoint_cost(name, obs_dim, act_dim, cfg, Path(folder))
     per_step_overhead(cfg)
 

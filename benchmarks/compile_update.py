@@ -12,11 +12,11 @@ of the first two after alpha changes (the one recompilation: alpha becomes dynam
 graphs compiled (REDQ: one more, its alpha-0 critic step on the subset's target critics only).
 With inductor's disk cache warm that is seconds; for the cold figure give it an empty cache:
 
-    python benchmarks/compile_update.py --algo td3         # Hopper-v5 sizes, batch 256, 1 thread
-    python benchmarks/compile_update.py --algo td7 --block-updates 40
-    python benchmarks/compile_update.py --algo maxmin --block-updates 100
-    python benchmarks/compile_update.py --algo redq --block-updates 10     # 10 critics, 20 critic steps
-    TORCHINDUCTOR_CACHE_DIR=$(mktemp -d) python benchmarks/compile_update.py --algo td3 --rounds 3
+    python benchmarks/compile_update.py --script td3         # Hopper-v5 sizes, batch 256, 1 thread
+    python benchmarks/compile_update.py --script td7 --block-updates 40
+    python benchmarks/compile_update.py --script maxmin --block-updates 100
+    python benchmarks/compile_update.py --script redq --block-updates 10     # 10 critics, 20 critic steps
+    TORCHINDUCTOR_CACHE_DIR=$(mktemp -d) python benchmarks/compile_update.py --script td3 --rounds 3
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ import common  # noqa: E402
 
 @dataclass
 class Config:
-    algo: Literal["td3", "td7", "maxmin", "redq"] = "td3"
+    script: Literal["td3", "td7", "maxmin", "redq"] = "td3"
     """the script timed"""
     obs_dim: int = 11
     """Hopper-v5's observation size"""
@@ -61,19 +61,19 @@ class Config:
 
 
 def make(cfg: Config, compile_: bool):
-    module = importlib.import_module(f"{cfg.algo}_sqt")
+    module = importlib.import_module(f"{cfg.script}_sqt")
     rng = np.random.default_rng(0)
-    rb = getattr(module, "LAPBuffer" if cfg.algo == "td7" else "ReplayBuffer")(cfg.obs_dim, cfg.act_dim, cfg.buffer,
+    rb = getattr(module, "LAPBuffer" if cfg.script == "td7" else "ReplayBuffer")(cfg.obs_dim, cfg.act_dim, cfg.buffer,
                                                                               torch.device("cpu"))  # fmt: skip
     for _ in range(cfg.buffer):
         rb.add(rng.normal(size=cfg.obs_dim), rng.uniform(-1, 1, cfg.act_dim), rng.normal(),
                rng.normal(size=cfg.obs_dim), rng.random() < 0.05)  # fmt: skip
-    extra = {"utd_ratio": cfg.utd_ratio} if cfg.algo == "redq" else {}
+    extra = {"utd_ratio": cfg.utd_ratio} if cfg.script == "redq" else {}
     args = module.Args(compile=compile_, bf16=cfg.bf16, alpha=0.01, **extra)
     low, high, device = -np.ones(cfg.act_dim), np.ones(cfg.act_dim), torch.device("cpu")
-    if cfg.algo == "td3":
+    if cfg.script == "td3":
         agent = module.TD3(cfg.obs_dim, cfg.act_dim, low, high, args, device)
-    elif cfg.algo == "td7":
+    elif cfg.script == "td7":
         agent = module.TD7(cfg.obs_dim, cfg.act_dim, low, high, rb, args, device)
     else:  # SAC's target entropy -act_dim
         agent_cls = getattr(module, module.ALGORITHM)  # MaxMin, REDQ
@@ -98,8 +98,8 @@ def main(cfg: Config) -> None:
                 agent.update(rb.sample(rows(agent)), alpha)
             print(f"--compile: first two updates at alpha {alpha}: {time.perf_counter() - t0:.1f} s", flush=True)
     graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
-    subset = ", subset-only and all-N," if cfg.algo == "redq" else ""
-    encoder = "encoder step, " if cfg.algo == "td7" else ""
+    subset = ", subset-only and all-N," if cfg.script == "redq" else ""
+    encoder = "encoder step, " if cfg.script == "td7" else ""
     print(f"--compile: {graphs} graphs compiled ({encoder}critic step at alpha 0{subset} and with alpha dynamic, "
           "actor step)")  # fmt: skip
     times: dict[str, list[float]] = {name: [] for name in variants}
@@ -115,7 +115,7 @@ def main(cfg: Config) -> None:
                 times[name].append((time.process_time() - t0) / cfg.block_updates * 1e3)
     ratios = np.array(times["eager"]) / np.array(times["--compile"])
     load = " ".join(f"{x:.2f}" for x in os.getloadavg())
-    print(f"{cfg.algo}_sqt.py; load {load}; torch {torch.__version__}, {cfg.torch_threads} thread(s), "
+    print(f"{cfg.script}_sqt.py; load {load}; torch {torch.__version__}, {cfg.torch_threads} thread(s), "
           f"{cfg.rounds} rounds of {cfg.block_updates} updates of {getattr(variants['eager'][0].args, 'utd_ratio', 1)} "
           f"critic step(s){', --bf16' if cfg.bf16 else ''}")  # fmt: skip
     print("| variant | CPU ms/update, median (range) | eager / variant, median of rounds (range) |")

@@ -4,8 +4,8 @@ with gradual underflow (the IEEE default, torch's default) against one with deno
 zero (what `common.denormals_flushed` sets around the scripts' updates), alternating blocks of
 updates from the same state.
 
-    python benchmarks/denormals.py --algo td7                 # every snapshot of runs/bench_state/td7
-    python benchmarks/denormals.py --algo td7 --snapshots state_0010000.pt state_final.pt --rounds 7
+    python benchmarks/denormals.py --script td7                 # every snapshot of runs/bench_state/td7
+    python benchmarks/denormals.py --script td7 --snapshots state_0010000.pt state_final.pt --rounds 7
 
 The updates are the script's own (as it is now), on copies of the snapshot, with CPU time
 (time.process_time) so that other processes on a shared core do not count.
@@ -18,6 +18,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -30,10 +31,10 @@ import run_state  # noqa: E402
 
 @dataclass
 class Config:
-    algo: str = "td7"
-    """td3, td7, maxmin or redq"""
+    script: Literal["td3", "td7", "maxmin", "redq"] = "td7"
+    """the script whose snapshots are timed: td3, td7, maxmin or redq"""
     snapshots: list[str] = field(default_factory=list)
-    """snapshot file names in runs/bench_state/<algo>/; empty: all of them"""
+    """snapshot file names in runs/bench_state/<script>/; empty: all of them"""
     rounds: int = 7
     """alternating rounds (one block each way per round)"""
     block: int = 20
@@ -44,9 +45,9 @@ class Config:
 
 def main(cfg: Config) -> None:
     torch.set_num_threads(1)
-    directory = run_state.STATE_DIR / cfg.algo
+    directory = run_state.STATE_DIR / cfg.script
     names = cfg.snapshots or sorted(p.name for p in directory.glob("state_*.pt"))
-    print(f"load: {' '.join(f'{x:.2f}' for x in os.getloadavg())}; {cfg.algo}, {cfg.rounds} rounds of {cfg.block}")
+    print(f"load: {' '.join(f'{x:.2f}' for x in os.getloadavg())}; {cfg.script}, {cfg.rounds} rounds of {cfg.block}")
     print("| snapshot | updates | denormal share: params / grads / exp_avg / exp_avg_sq | ms/update, IEEE "
           "| ms/update, flushed | IEEE / flushed, median (range) |")  # fmt: skip
     print("|---|---|---|---|---|---|")

@@ -4,9 +4,9 @@ utd_ratio critic updates and one actor update), split into the matmul kernels, t
 (Python, dispatch, autograd's bookkeeping), with the matmuls' FLOPs and the rate they ran at
 against this core's sgemm rate, measured in the same run.
 
-    python benchmarks/profile_update.py --algo td3
-    python benchmarks/profile_update.py --algo redq --start state --compile
-    python benchmarks/profile_update.py --algo td7 --start state --snapshot state_0010000.pt --no-flush-denormal
+    python benchmarks/profile_update.py --script td3
+    python benchmarks/profile_update.py --script redq --start state --compile
+    python benchmarks/profile_update.py --script td7 --start state --snapshot state_0010000.pt --no-flush-denormal
 
 The total is CPU time without the profiler; the split is the profiler's per-operator self times as
 shares of the profiled step (its own overhead lands in "rest", so read the split as approximate).
@@ -24,6 +24,7 @@ import time
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -45,12 +46,12 @@ OPTIMIZER = {"aten::_fused_adam_", "aten::lerp_", "aten::_foreach_lerp_", "Optim
 
 @dataclass
 class Config:
-    algo: str = "td3"
-    """td3, td7, maxmin or redq"""
+    script: Literal["td3", "td7", "maxmin", "redq"] = "td3"
+    """the script profiled: td3, td7, maxmin or redq"""
     start: str = "fresh"
     """fresh or state (a snapshot of benchmarks/run_state.py)"""
     snapshot: str = "state_final.pt"
-    """with --start state: the snapshot in runs/bench_state/<algo>/"""
+    """with --start state: the snapshot in runs/bench_state/<script>/"""
     compile: bool = False
     """profile the script with --compile"""
     bf16: bool = False
@@ -71,9 +72,10 @@ def main(cfg: Config) -> None:
     if cfg.bf16:
         overrides["bf16"] = True
     if cfg.start == "state":
-        _, agent, rb, args = run_state.load_state(run_state.STATE_DIR / cfg.algo / cfg.snapshot, **overrides)
+        _, agent, rb, args = run_state.load_state(run_state.STATE_DIR / cfg.script / cfg.snapshot, **overrides)
     else:
-        _, agent, rb, args = throughput.build_start(cfg.algo, cfg.start, throughput.Config(algos=[cfg.algo]), overrides)
+        config = throughput.Config(scripts=[cfg.script])
+        _, agent, rb, args = throughput.build_start(cfg.script, cfg.start, config, overrides)
     rows = args.batch_size * getattr(args, "utd_ratio", 1)
 
     def step() -> None:
@@ -120,7 +122,7 @@ def main(cfg: Config) -> None:
     peak = throughput.sgemm_gflops()
     variant = " ".join(f"--{k}" for k in ("compile", "bf16") if getattr(cfg, k)) or "eager"
     print(f"load: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
-    print(f"{cfg.algo}_sqt.py {variant}, {cfg.start} start, denormals {'flushed' if cfg.flush_denormal else 'IEEE'}: "
+    print(f"{cfg.script}_sqt.py {variant}, {cfg.start} start, denormals {'flushed' if cfg.flush_denormal else 'IEEE'}: "
           f"{total:.2f} ms per training step (CPU time, median of 5 x {steps}; range "
           f"{min(totals):.2f}-{max(totals):.2f}), {flops / 1e9:.3f} GFLOP of matmuls")  # fmt: skip
     print("| part | ms per step | share |")

@@ -4,13 +4,13 @@
 (a buffer of real transitions, LAP priorities learned over tens of thousands of updates, trained
 networks and Adam states) and not only on a fresh agent.
 
-    nice -n 10 python benchmarks/run_state.py --algo td7 --total-timesteps 55000   # ~45 min, one core
-    python benchmarks/run_state.py --algo redq --utd-ratio 1                        # REDQ's state, built at utd 1
+    nice -n 10 python benchmarks/run_state.py --script td7 --total-timesteps 55000   # ~45 min, one core
+    python benchmarks/run_state.py --script redq --utd-ratio 1                        # REDQ's state, built at utd 1
 
 While it trains it writes `updates.csv` (ms per update over each block of 1,000 updates, and the
 share of denormal floats in parameters, gradients and Adam states at each snapshot) next to the
 run's own evaluations.csv, which shows where a run's time goes as it grows.
-Snapshots go to `runs/bench_state/<algo>/` (ignored by git); `load_state` rebuilds an agent from one.
+Snapshots go to `runs/bench_state/<script>/` (ignored by git); `load_state` rebuilds an agent from one.
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import torch
 import tyro
@@ -36,8 +37,8 @@ BUFFER_CLASS = {"td3": "ReplayBuffer", "td7": "LAPBuffer", "maxmin": "ReplayBuff
 
 @dataclass
 class Config:
-    algo: str = "td7"
-    """td3, td7, maxmin or redq"""
+    script: Literal["td3", "td7", "maxmin", "redq"] = "td7"
+    """the script run: td3, td7, maxmin or redq"""
     env_id: str = "Hopper-v5"
     """environment"""
     total_timesteps: int = 55_000
@@ -51,7 +52,7 @@ class Config:
     learning_starts: int | None = None
     """random steps first; None: the script's default"""
     out: Path | None = None
-    """directory of the snapshots; None: runs/bench_state/<algo>"""
+    """directory of the snapshots; None: runs/bench_state/<script>"""
 
 
 def denormal_share(tensors: list[torch.Tensor]) -> float:
@@ -167,7 +168,7 @@ def load_state(path: str | Path, **overrides):
 
 
 def main(cfg: Config) -> None:
-    algo = cfg.algo
+    algo = cfg.script
     module = importlib.import_module(f"{algo}_sqt")
     out = cfg.out or STATE_DIR / algo
     out.mkdir(parents=True, exist_ok=True)

@@ -9,7 +9,7 @@ per-round ratios. Two starts per script:
 
 - `fresh`: a new agent, a buffer of `learning_starts` random transitions (the first steps of a run);
 - `state`: a real run's state from benchmarks/run_state.py (trained networks and Adam states, a
-  buffer of real transitions, LAP priorities), when `runs/bench_state/<algo>/state_final.pt` exists.
+  buffer of real transitions, LAP priorities), when `runs/bench_state/<script>/state_final.pt` exists.
 
 `% roofline` is the script's FLOPs per environment step (torch.utils.flop_counter, matmuls) at
 its measured steps/s, over the single-thread sgemm rate of this core (256x256x256 float32
@@ -17,8 +17,8 @@ matmuls, measured in the same run before each script): the share of the time the
 at the core's peak.
 
     python benchmarks/throughput.py                          # docs/speed.md's tables (about an hour)
-    python benchmarks/throughput.py --algos td3 --pairs 3 --starts fresh
-    python benchmarks/throughput.py --algos td7 --variants eager compile
+    python benchmarks/throughput.py --scripts td3 --pairs 3 --starts fresh
+    python benchmarks/throughput.py --scripts td7 --variants eager compile
 
 SQT is on in every variant (alpha 0.01 from step 0) except `alpha0` (SQT's overhead: alpha 0 vs
 0.01). Run it on an otherwise idle machine, and read ratios, not absolute figures.
@@ -34,6 +34,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -51,18 +52,18 @@ import common  # noqa: E402
 
 # Environment steps per timed block: about 3-6 s each at this machine's speed.
 BLOCK_STEPS = {"td3": 600, "td7": 100, "maxmin": 300, "redq": 8}
-ALGOS = list(BLOCK_STEPS)
+SCRIPTS = list(BLOCK_STEPS)
 
 
 @dataclass
 class Config:
-    algos: list[str] = field(default_factory=lambda: list(ALGOS))
+    scripts: list[Literal["td3", "td7", "maxmin", "redq"]] = field(default_factory=lambda: list(SCRIPTS))
     """which scripts to time: td3, td7, maxmin, redq"""
     variants: list[str] = field(default_factory=lambda: ["eager", "alpha0", "compile", "bf16", "bf16_compile"])
     """script variants timed beside the reference: eager (the default), alpha0 (--alpha 0), compile
     (--compile), bf16 (--bf16), bf16_compile (--bf16 --compile); those a script lacks are skipped"""
     starts: list[str] = field(default_factory=lambda: ["fresh", "state"])
-    """fresh (a new agent) and/or state (runs/bench_state/<algo>/state_final.pt)"""
+    """fresh (a new agent) and/or state (runs/bench_state/<script>/state_final.pt)"""
     pairs: int = 5
     """rounds of alternating blocks"""
     block_scale: float = 1.0
@@ -286,7 +287,7 @@ def main(cfg: Config) -> None:
           f"torch {torch.__version__}, {cfg.torch_threads} thread(s), {cfg.pairs} rounds", flush=True)  # fmt: skip
     print("| variant | start | env steps/s, median (range) | vs reference, median (range) | % fp32 roofline |")
     print("|---|---|---|---|---|", flush=True)
-    for algo in cfg.algos:
+    for algo in cfg.scripts:
         for start in cfg.starts:
             if start == "state" and not (cfg.state_dir / algo / "state_final.pt").exists():
                 print(f"| {algo} | state | (no {cfg.state_dir / algo / 'state_final.pt'}: run benchmarks/run_state.py) "

@@ -33,7 +33,7 @@ REPS = 200  # bootstrap resamples: enough to exercise the code, fast in CI
 def write_run(root: Path, name: str, final: float, *, seed: int, alpha: float = 0.0, env_id: str = "Hopper-v5",
               offline: bool = False, steps: list[int] = STEPS, total: int | None = None,
               q: list[str] | None = None, mc: list[str] | None = None, bias_states: bool = False,
-              **settings: object) -> Path:  # fmt: skip
+              base_algorithm: str = "TD3", **settings: object) -> Path:  # fmt: skip
     """A run directory as the scripts write it; scores final - 40, final - 20, final (last 3)."""
     run = root / name
     run.mkdir(parents=True)
@@ -43,7 +43,7 @@ def write_run(root: Path, name: str, final: float, *, seed: int, alpha: float = 
         "alpha": alpha, "t_switch": 2000, "alpha_ramp_steps": 0, "offline": offline,
         "dataset": "/data/hopper_medium-v2.hdf5" if offline else None, "eval_freq": 1000, "eval_episodes": 10,
     } | settings  # fmt: skip
-    algorithm = "TD3" + ("+BC" if offline else "") + ("+SQT" if alpha > 0 else "")
+    algorithm = base_algorithm + ("+BC" if offline else "") + ("+SQT" if alpha > 0 else "")
     config = {"algorithm": algorithm, "script": "td3_sqt.py", "args": args, "sources": {}, "env_kwargs": {},
               "dataset": None, "device": "cpu", "versions": {}}  # fmt: skip
     (run / "config.json").write_text(json.dumps(config))
@@ -157,8 +157,40 @@ def test_cells_with_one_seed_are_warned(tmp_path: Path, capsys: pytest.CaptureFi
     write_run(tmp_path / "runs", "a", 100, seed=1)
     write_run(tmp_path / "runs", "b", 120, seed=1, alpha=0.5)
     run_report(tmp_path / "runs", tmp_path / "out")
-    assert "TD3 on Hopper (MuJoCo) has 1 seed" in capsys.readouterr().err
+    captured = capsys.readouterr()
+    assert "TD3 on Hopper (MuJoCo) has 1 seed: no std" in captured.err
+    assert "normalizer" not in captured.err  # one seed a side: no std to compare the normalizer with
     assert md_rows(tmp_path / "out")[2] == "| Hopper (MuJoCo) | 100.0 ± — (n=1) | **120.0** ± — (n=1) | **+20.0%** |"
+
+
+def test_counts_of_one_are_singular(tmp_path: Path, capsys: pytest.CaptureFixture, monkeypatch) -> None:
+    runs = tmp_path / "runs"
+    write_run(runs, "a", 100, seed=1)
+    write_run(runs, "b", 120, seed=1, alpha=0.5)
+    summary = report.report(report.tyro.cli(report.Args, args=[str(runs), "--out", str(tmp_path / "out"),
+                                                                "--bootstrap-reps", "1"]))  # fmt: skip
+    stdout = capsys.readouterr().out.splitlines()
+    assert stdout[0] == f"table TD3: 1 row, 2 runs -> {tmp_path / 'out' / 'tables.md'}, tables.csv"
+    assert stdout[1] == f"aggregates: 1 row -> {tmp_path / 'out' / 'aggregates.md'}"
+    assert md_rows(tmp_path / "out")[-1] == "| Average (1 row) |  |  | **+20.00%** |"
+    assert "stratified bootstrap (1 resample, seed 0;" in (tmp_path / "out" / "aggregates.md").read_text()
+    curves = report.plot_rows("TD3", summary["rows"], "score")
+    assert curves.axes[0].get_title() == "Hopper (MuJoCo)\nbase 1 seed, +SQT 1 seed, t_switch 2000"
+    # and the plural beside them
+    write_run(runs, "c", 110, seed=2, alpha=0.5)
+    fig = report.plot_rows("TD3", report.build_rows([report.load_run(d) for d in report.find_run_dirs([str(runs)])],
+                                                    include_unfinished=False, warn=[]), "score")  # fmt: skip
+    assert fig.axes[0].get_title() == "Hopper (MuJoCo)\nbase 1 seed, +SQT 2 seeds, t_switch 2000"
+    monkeypatch.setattr(report, "MAX_LISTED_WARNINGS", 1)
+    write_run(runs, "d", 0, seed=3, steps=[1000], total=3000)
+    write_run(runs, "e", 0, seed=4, steps=[1000], total=3000)
+    warn: list[str] = []
+    report.build_rows([report.load_run(d) for d in report.find_run_dirs([str(runs)])], False, warn)
+    assert warn[1] == "... and 1 more unfinished run"
+    lone = tmp_path / "lone"
+    write_run(lone, "x", 0, seed=1, steps=[1000], total=3000)
+    err = expect_error(capsys, [str(lone), "--out", str(tmp_path / "o")])
+    assert err.endswith("error: no run has finished (1 run found); --include-unfinished uses them as they are\n")
 
 
 def expect_error(capsys: pytest.CaptureFixture, argv: list[str]) -> str:
@@ -174,7 +206,58 @@ def test_cells_that_disagree_are_the_one_line_error(grid: Path, tmp_path: Path, 
     write_run(grid, "hopper/sqt/4", 160, seed=4, alpha=0.01, steps=[1000, 2000, 4000])
     err = expect_error(capsys, [str(grid), "--out", str(tmp_path / "out")])
     assert "runs of TD3+SQT on Hopper (MuJoCo) disagree on total_timesteps: 3000" in err and "4000" in err
+    assert err.endswith("; select with --where total_timesteps=<value>\n")
     assert not (tmp_path / "out").exists()  # nothing written
+
+
+def ad_hoc_runs(root: Path) -> Path:
+    """The grid's Hopper cells, plus runs evaluated with 2 episodes instead of 10 in both cells."""
+    for seed, (base, sqt) in enumerate([(100, 130), (110, 140), (120, 150)], start=1):
+        write_run(root, f"base/{seed}", base, seed=seed)
+        write_run(root, f"sqt/{seed}", sqt, seed=seed, alpha=0.01)
+    write_run(root, "quick/base", 500, seed=9, eval_episodes=2)
+    write_run(root, "quick/sqt", 10, seed=9, alpha=0.01, eval_episodes=2)
+    return root
+
+
+def test_where_selects_runs_by_their_config(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    runs = ad_hoc_runs(tmp_path / "runs")
+    err = expect_error(capsys, [str(runs), "--out", str(tmp_path / "out")])
+    assert "runs of TD3 on Hopper (MuJoCo) disagree on eval_episodes: 10 (" in err and ") vs 2 (" in err
+    assert err.endswith("; select with --where eval_episodes=<value>\n")
+    # "10.0" and "10" are the same number; dashes read as the scripts' flags do.
+    for value, key in (("10", "eval_episodes"), ("10.0", "eval-episodes")):
+        out = tmp_path / f"out{value}"
+        summary = run_report(runs, out, "--where", f"{key}={value}")
+        assert summary["messages"][0] == f"--where {key}={value}: kept 6 of 8 runs"
+        row = csv_rows(out)["Hopper (MuJoCo)"]
+        assert (row["base_n"], row["sqt_n"], float(row["base_mean"]), float(row["sqt_mean"])) == ("3", "3", 110, 140)
+    run_report(runs, tmp_path / "quick", "--where", "eval_episodes=2", "--where", "offline=false")
+    row = csv_rows(tmp_path / "quick")["Hopper (MuJoCo)"]
+    assert (row["base_n"], float(row["base_mean"]), float(row["sqt_mean"])) == ("1", 500, 10)
+    capsys.readouterr()
+    # several values of one key match any of them: all 8 runs again, and the disagreement again
+    assert "disagree on eval_episodes" in expect_error(
+        capsys, [str(runs), "--out", str(tmp_path / "o"), "--where", "eval_episodes=2", "--where", "eval_episodes=10"]
+    )
+
+
+@pytest.mark.parametrize(
+    ("where", "message"),
+    [
+        (["eval_episodes=ten"], "--where eval_episodes=ten: 'ten' is not a number, as args.eval_episodes is in "),
+        (["offline=no"], "--where offline=no: 'no' is not true or false, as args.offline is in "),
+        (["eval_episodes"], "--where eval_episodes: give KEY=VALUE, e.g. --where eval_episodes=10"),
+        (["no_such_flag=1"], "--where no_such_flag: no run's config.json has args.no_such_flag (8 runs found)"),
+        (["eval_episodes=5"], "none of the 8 runs found matches --where eval_episodes=5"),
+        (["eval_episodes=10", "env_id=Walker2d-v5"], "found matches --where eval_episodes=10 env_id=Walker2d-v5"),
+    ],
+)
+def test_where_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture, where: list[str], message: str) -> None:
+    runs = ad_hoc_runs(tmp_path / "runs")
+    flags = [flag for item in where for flag in ("--where", item)]
+    assert message in expect_error(capsys, [str(runs), "--out", str(tmp_path / "out"), *flags])
+    assert not (tmp_path / "out").exists()
 
 
 def test_settings_that_may_differ_between_seeds(tmp_path: Path) -> None:
@@ -259,8 +342,9 @@ def test_other_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
 
 
 def test_bias_states_column_and_empty_q_cells(tmp_path: Path) -> None:
-    """Issue 8's evaluations.csv: a last column bias_states, and empty Q cells where no state
-    qualified; such rows are skipped in the Q-bias curve, not read as 0."""
+    """The Q-bias counts only states with a nearly complete return: evaluations.csv then ends in a
+    bias_states column, and its Q cells are empty where no state qualified; such rows are skipped
+    in the Q-bias curve, not read as 0."""
     runs = tmp_path / "runs"
     old = write_run(runs, "old", 100, seed=1, q=["15", "12", "14"], mc=["10", "10", "10"])
     new = write_run(runs, "new", 100, seed=2, q=["", "16", "12"], mc=["", "10", "10"], bias_states=True)
@@ -314,6 +398,30 @@ def test_curve_panels_plot_the_seed_means_and_mark_t_switch(grid: Path) -> None:
     assert legend[:2] == ["TD3", "TD3+SQT"]
 
 
+def test_base_stays_visible_where_the_curves_coincide(tmp_path: Path) -> None:
+    """Before t_switch base and +SQT coincide: base is dashed, open-marked and drawn above +SQT's
+    solid, square-marked line, their markers interleave, and the bands lie faint under both."""
+    steps = list(range(1000, 21000, 1000))  # 20 evaluations: markers every 20 // 8 = 2nd one
+    for seed, final in enumerate([100, 120], start=1):  # the same scores on both sides
+        write_run(tmp_path, f"base/{seed}", final, seed=seed, steps=steps)
+        write_run(tmp_path, f"sqt/{seed}", final, seed=seed, alpha=0.01, steps=steps)
+    rows = report.build_rows([report.load_run(d) for d in report.find_run_dirs([str(tmp_path)])], False, [])
+    for quantity in ("score", "q_bias"):
+        ax = report.plot_rows("TD3", rows, quantity).axes[0]
+        base, sqt = ax.lines[:2]
+        np.testing.assert_array_equal(base.get_ydata(), sqt.get_ydata())  # the case: one curve under the other
+        assert (base.get_linestyle(), sqt.get_linestyle()) == ("--", "-")
+        assert base.get_zorder() > sqt.get_zorder()
+        assert (base.get_marker(), sqt.get_marker()) == ("o", "s") and base.get_markerfacecolor() == "none"
+        assert (base.get_markevery(), sqt.get_markevery()) == ((0, 2), (1, 2))
+        bands = ax.collections
+        assert [band.get_alpha() for band in bands] == [report.BAND_ALPHA] * 2 and report.BAND_ALPHA <= 0.15
+        assert all(band.get_zorder() < sqt.get_zorder() for band in bands)
+    handles = report.plot_rows("TD3", rows, "score").legends[0].legend_handles
+    assert (handles[0].get_linestyle(), handles[0].get_marker()) == ("--", "o")
+    assert (handles[1].get_linestyle(), handles[1].get_marker()) == ("-", "s")
+
+
 def test_aggregates_when_sqt_wins_every_run() -> None:
     base = [np.array([1.0, 1.1, 0.9]), np.array([0.5, 0.6])]
     sqt = [np.array([1.2, 1.3, 1.25]), np.array([0.7, 0.8])]
@@ -357,6 +465,86 @@ def test_aggregates_normalize_online_by_the_base_mean_and_d4rl_by_100(grid: Path
     text = (tmp_path / "out" / "aggregates.md").read_text()
     assert "| TD3 (online) | 2: HalfCheetah (MuJoCo), Hopper (MuJoCo) | 5 / 5 |" in text
     assert "| TD3 (all) | 3: HalfCheetah (MuJoCo), Hopper (MuJoCo), Hopper (D4RL) | 7 / 7 | — (mixed scales) |" in text
+
+
+def small_normalizer_runs(root: Path) -> Path:
+    """TD3 on Hopper with a base mean of 1.0 against seeds that spread by 10 (the case the warning is
+    for); TD3 on HalfCheetah (220 against 28.3) and TD7 on Hopper (110 against 10) are fine."""
+    for seed, (base, sqt) in enumerate([(-5, 10), (2, 20), (6, 30)], start=1):  # base std sqrt(31), +SQT std 10
+        write_run(root, f"td3/hopper/base/{seed}", base, seed=seed)
+        write_run(root, f"td3/hopper/sqt/{seed}", sqt, seed=seed, alpha=0.01)
+    for seed, (base, sqt) in enumerate([(200, 180), (240, 200)], start=1):
+        write_run(root, f"td3/cheetah/base/{seed}", base, seed=seed, env_id="HalfCheetah-v5")
+        write_run(root, f"td3/cheetah/sqt/{seed}", sqt, seed=seed, env_id="HalfCheetah-v5", alpha=1.0)
+    for seed, (base, sqt) in enumerate([(100, 130), (110, 140), (120, 150)], start=1):
+        write_run(root, f"td7/hopper/base/{seed}", base, seed=seed, base_algorithm="TD7")
+        write_run(root, f"td7/hopper/sqt/{seed}", sqt, seed=seed, alpha=0.01, base_algorithm="TD7")
+    return root
+
+
+def test_a_small_normalizer_is_warned(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    runs = small_normalizer_runs(tmp_path / "runs")
+    out = tmp_path / "out"
+    summary = run_report(runs, out)
+    expected = ("TD3 on Hopper (MuJoCo): the aggregates' normalizer |base mean final score| 1 is below the std over "
+                "seeds 10 of the scores it normalizes: the IQMs and their ratio over this task follow the noise "
+                "(P(+SQT > base) does not)")  # fmt: skip
+    assert f"warning: {expected}\n" in capsys.readouterr().err
+    assert [line for line in summary["warnings"] if "normalizer" in line] == [expected]  # only that task
+    online = {a.algorithm: a for a in summary["aggregates"]}
+    assert online["TD3"].small_normalizers == {"Hopper (MuJoCo)": (1.0, 10.0)} and not online["TD7"].small_normalizers
+    text = (out / "aggregates.md").read_text()
+    assert "| TD3 (online) | 2: HalfCheetah (MuJoCo), Hopper (MuJoCo) † | 5 / 5 |" in text
+    assert "| TD7 (online) | 1: Hopper (MuJoCo) | 3 / 3 |" in text
+    assert "\n- TD3 on Hopper (MuJoCo): |base mean| 1, std over seeds 10\n" in text
+    assert "† **Small normalizer**: the task's |base mean final score| is below" in text
+
+
+@pytest.mark.parametrize(
+    ("base", "sqt", "flagged"),
+    [
+        ([0, 10, 20], [5, 10, 15], None),  # |mean| 10 equals base's std 10: not below it
+        ([-0.5, 10, 20.5], [5, 10, 15], (10.0, 10.5)),  # base's std 10.5
+        ([5, 10, 15], [-1, 10, 21], (10.0, 11.0)),  # +SQT's std 11: the scores it normalizes include +SQT's
+    ],
+)
+def test_small_normalizer_rule(tmp_path: Path, base: list[float], sqt: list[float], flagged) -> None:
+    for seed, (b, q) in enumerate(zip(base, sqt, strict=True), start=1):
+        write_run(tmp_path, f"base/{seed}", b, seed=seed)
+        write_run(tmp_path, f"sqt/{seed}", q, seed=seed, alpha=0.01)
+    (row,) = report.build_rows([report.load_run(d) for d in report.find_run_dirs([str(tmp_path)])], False, [])
+    assert report.small_normalizer(row, window=1) == (pytest.approx(flagged) if flagged else None)
+
+
+def test_d4rl_rows_are_never_flagged(tmp_path: Path) -> None:
+    for seed, (b, q) in enumerate([(0.1, 50), (0.2, 60)], start=1):  # divided by a fixed 100, not by the mean
+        write_run(tmp_path, f"base/{seed}", b, seed=seed, offline=True)
+        write_run(tmp_path, f"sqt/{seed}", q, seed=seed, offline=True, alpha=1.0)
+    (row,) = report.build_rows([report.load_run(d) for d in report.find_run_dirs([str(tmp_path)])], False, [])
+    assert row.d4rl and report.small_normalizer(row, window=1) is None
+
+
+def test_each_aggregate_row_has_its_own_iqm_axis(tmp_path: Path) -> None:
+    summary = run_report(small_normalizer_runs(tmp_path / "runs"), tmp_path / "out")
+    aggregates = summary["aggregates"]
+    assert [(a.algorithm, a.group) for a in aggregates] == [("TD3", "online"), ("TD7", "online")]
+    fig = report.plot_aggregates(aggregates)
+    (td3_iqm, td3_p), (td7_iqm, td7_p) = fig.axes[0:2], fig.axes[2:4]
+    assert not td3_iqm.get_shared_x_axes().joined(td3_iqm, td7_iqm)
+    for ax, a in ((td3_iqm, aggregates[0]), (td7_iqm, aggregates[1])):
+        assert ax.get_xlim() == pytest.approx(report.iqm_limits(a.values))
+    # TD7's +SQT IQM is 140 / 110, its base 1.0: its axis spans its own intervals, not TD3's
+    low, high = td7_iqm.get_xlim()
+    assert low < aggregates[1].values["iqm_base"][1] and aggregates[1].values["iqm_sqt"][2] < high
+    assert high - low < 1.0 < td3_iqm.get_xlim()[1] - td3_iqm.get_xlim()[0]
+    assert td3_p.get_xlim() == td7_p.get_xlim() == (0.0, 1.0)
+    assert "† small normalizer" in td3_iqm.get_yticklabels()[0].get_text()
+    assert "small normalizer" not in td7_iqm.get_yticklabels()[0].get_text()
+
+
+def test_iqm_limits() -> None:
+    assert report.iqm_limits({"iqm_base": (1.0, 0.5, 1.5), "iqm_sqt": (2.0, 1.0, 3.0)}) == pytest.approx((0.3, 3.2))
+    assert report.iqm_limits({"iqm_base": (2.0, 2.0, 2.0), "iqm_sqt": (2.0, 2.0, 2.0)}) == pytest.approx((1.9, 2.1))
 
 
 def test_paper_columns(grid: Path, tmp_path: Path) -> None:

@@ -49,7 +49,7 @@ def dry_run(capsys, argv: list[str]) -> list[tuple[str, str, list[str]]]:
         command = shlex.split(rest[0]) if rest else []
         assert command[:1] == (["python"] if action != "done" else [])
         runs.append((action, name, command[1:]))
-    assert lines[-1].startswith(f"{len(runs)} runs in ")
+    assert lines[-1].startswith(f"{len(runs)} run in " if len(runs) == 1 else f"{len(runs)} runs in ")
     return runs
 
 
@@ -144,6 +144,15 @@ def test_preset_narrowed_and_its_arguments_overridden(capsys, tmp_path):
                                  ["--total-timesteps", "300", "--learning-starts", "100", "--t-switch", "200",
                                   "--eval-freq", "100", "--eval-episodes", "1", "--batch-size", "32", "--num-q", "5",
                                   "--utd-ratio", "2"], tmp_path / "s" / "redq/Hopper-v5/alpha_0/seed_2")  # fmt: skip
+
+
+def test_a_grid_of_one_run_is_counted_singular(capsys, tmp_path):
+    argv = ["--dry-run", "--scripts", "td3", "--env-ids", "Hopper-v5", "--alphas", "0", "--seeds", "1",
+            "--out", str(tmp_path)]  # fmt: skip
+    assert sweep.main(argv) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 2 and lines[0].startswith("new      td3/Hopper-v5/alpha_0/seed_1  python td3_sqt.py")
+    assert lines[1] == f"1 run in {tmp_path.resolve()}: 1 new, 0 resume, 0 restart, 0 done"
 
 
 def test_run_status_reads_what_the_scripts_write(tmp_path):

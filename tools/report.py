@@ -1,8 +1,9 @@
 """Run directories -> the paper's Tables 1-4 and Figures 1-7 for *your* runs, with robust aggregates.
 
-    python tools/report.py runs/ --out results/                 # every run found below runs/
-    python tools/report.py sweep_out/ --out results/ --paper    # the published numbers beside yours
-    python tools/report.py runs/ --final-window 5               # final score = mean of the last 5 evaluations
+    python tools/report.py runs/ --out my_report/                # every run found below runs/
+    python tools/report.py sweep_out/ --out my_report/ --paper   # the published numbers beside yours
+    python tools/report.py runs/ --final-window 5                # final score = mean of the last 5 evaluations
+    python tools/report.py runs/ --where eval_episodes=10        # only the runs whose config.json says so
 
 Reads only what the scripts write into a run directory (config.json, evaluations.csv) and never
 imports a script or `common.py` (no torch needed to make a report). A run is "+SQT" when its
@@ -61,7 +62,7 @@ IGNORED_SETTINGS = frozenset({
     "torch_threads", "cuda", "compile", "torch_deterministic",  # hardware and speed, not the experiment
     "track", "wandb_project_name", "wandb_entity",            # logging
     "capture_video", "save_model",                            # extra outputs
-    "checkpoint_freq", "resume",                              # resumable runs (issue 9): bookkeeping
+    "checkpoint_freq", "resume",                              # resumable runs: bookkeeping
 })  # fmt: skip
 # With alpha = 0 the SQT schedule never acts, so base runs may differ in it.
 SQT_SCHEDULE = frozenset({"t_switch", "alpha_ramp_steps"})
@@ -70,13 +71,28 @@ PAPER_TABLES = Path(__file__).with_name("paper_tables.csv")
 
 STD_DDOF = 1  # sample std over seeds (Bessel-corrected); the paper does not say which it used
 BASE_COLOR, SQT_COLOR = "#1f77b4", "#d62728"
+# Before t_switch a base curve and its +SQT curve coincide (same seeds, SQT not acting yet): base is
+# dashed with open circles and drawn above +SQT's solid line and squares, so both stay visible, and
+# the bands are faint enough that where they overlap both lines still read.
+CURVE_STYLE = {
+    "base": dict(color=BASE_COLOR, ls="--", lw=1.8, marker="o", mfc="none", ms=5, zorder=3),
+    "sqt": dict(color=SQT_COLOR, ls="-", lw=1.8, marker="s", ms=4, zorder=2),
+}
+BAND_ALPHA = 0.12
+MARKERS_PER_CURVE = 8  # at most about this many markers per line, so long runs stay readable
 PANEL_W, PANEL_H, HEADER_H, DPI = 4.0, 3.2, 1.0, 100
 MAX_COLUMNS = 4
 MAX_LISTED_WARNINGS = 10
+SMALL_MARK = "†"  # aggregates.md's mark of a task whose normalizer is small against its scores' spread
 
 
 class ReportError(Exception):
     """Bad input: printed as one line on stderr, exit code 2, before anything is written."""
+
+
+def plural(n: int, word: str) -> str:
+    """`1 row`, `3 rows`: every count the report prints."""
+    return f"{n} {word}" if n == 1 else f"{n} {word}s"
 
 
 @dataclass
@@ -85,6 +101,11 @@ class Args:
     """run directories, or folders searched (recursively) for directories holding a config.json"""
     out: str = "report"
     """the folder the tables and figures are written into (made if missing)"""
+    where: Annotated[list[str], tyro.conf.UseAppendAction, tyro.conf.arg(metavar="KEY=VALUE")] = field(
+        default_factory=list
+    )
+    """use only runs whose config.json has args.KEY equal to VALUE (parsed as that setting's type);
+    repeatable: every KEY must match, several values of one KEY match any of them"""
     paper: bool = False
     """add the published values of the paper's Tables 1-4 beside yours"""
     final_window: int = 1
@@ -227,8 +248,9 @@ def read_evaluations(path: Path) -> dict[str, np.ndarray]:
     return out
 
 
-def load_run(run_dir: Path) -> Run:
-    config = read_config(run_dir / "config.json")
+def load_run(run_dir: Path, config: dict[str, Any] | None = None) -> Run:
+    """A run directory as a Run; `config` is its config.json when already read (by --where)."""
+    config = read_config(run_dir / "config.json") if config is None else config
     args = config["args"]
     csv_path = run_dir / "evaluations.csv"
     # A run that stopped before its first evaluation may have no evaluations.csv: it is unfinished.
@@ -259,6 +281,75 @@ def load_run(run_dir: Path) -> Run:
         score=ev["normalized_score"] if d4rl else ev["return_mean"],
         q_bias=ev["q_estimate"] - ev["mc_return"],
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# Selecting runs: --where KEY=VALUE
+# ---------------------------------------------------------------------------------------------
+def parse_where(where: list[str]) -> dict[str, list[str]]:
+    """`["eval_episodes=10", "env-id=Hopper-v5"]` -> {key: [values]}; dashes in a key read as the
+    scripts' flags do (`--eval-episodes` is args.eval_episodes)."""
+    conditions: dict[str, list[str]] = {}
+    for item in where:
+        key, sep, value = item.partition("=")
+        key = key.strip().replace("-", "_")
+        if not sep or not key:
+            raise ReportError(f"--where {item}: give KEY=VALUE, e.g. --where eval_episodes=10")
+        conditions.setdefault(key, []).append(value)
+    return conditions
+
+
+def where_matches(text: str, actual: Any, key: str, path: Path) -> bool:
+    """VALUE parsed as the type of the run's setting, then compared: `10` equals 10 and 10.0,
+    `3e-4` equals 0.0003, `true` equals True, `None` (or `null`) a setting that is None; a list or an
+    object is written as JSON. VALUE that cannot be read as that type is bad input."""
+    if actual is None:
+        return text.strip() in ("None", "none", "null")
+    if isinstance(actual, str):
+        return text == actual
+    if isinstance(actual, bool):  # before int: a bool is an int
+        kind, parsed = "true or false", {"true": True, "false": False}.get(text.strip().lower())
+    elif isinstance(actual, int | float):
+        kind, parsed = "a number", _float_or_none(text)
+    else:
+        kind, parsed = "JSON", _json_or_none(text)
+    if parsed is None:
+        raise ReportError(
+            f"--where {key}={text}: {text!r} is not {kind}, as args.{key} is in {path} ({json.dumps(actual)})"
+        )
+    return parsed == actual
+
+
+def _float_or_none(text: str) -> float | None:
+    try:
+        return float(text)
+    except ValueError:
+        return None
+
+
+def _json_or_none(text: str) -> Any:
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return None
+
+
+def select_runs(configs: dict[Path, dict[str, Any]], where: list[str]) -> dict[Path, dict[str, Any]]:
+    """The runs whose config.json's args match every --where KEY (any of its values)."""
+    conditions = parse_where(where)
+    for key in conditions:
+        if not any(key in config["args"] for config in configs.values()):
+            found = plural(len(configs), "run")
+            raise ReportError(f"--where {key}: no run's config.json has args.{key} ({found} found)")
+    selected = {
+        path: config
+        for path, config in configs.items()
+        if all(key in config["args"] and any(where_matches(text, config["args"][key], key, path) for text in values)
+               for key, values in conditions.items())
+    }  # fmt: skip
+    if not selected:
+        raise ReportError(f"none of the {plural(len(configs), 'run')} found matches --where {' '.join(where)}")
+    return selected
 
 
 # ---------------------------------------------------------------------------------------------
@@ -297,9 +388,11 @@ def check_cell(runs: list[Run]) -> None:
     for run in runs[1:]:
         key = first_difference(first.settings, run.settings)
         if key is not None:
+            # script and env_kwargs are not args, so --where cannot pick them; name the directories instead.
+            how = f"select with --where {key}=<value>" if key not in ("script", "env_kwargs") else "pass the runs apart"
             raise ReportError(
                 f"runs of {cell_name(first)} disagree on {key}: {first.settings.get(key, '<missing>')!r} "
-                f"({first.path}) vs {run.settings.get(key, '<missing>')!r} ({run.path})"
+                f"({first.path}) vs {run.settings.get(key, '<missing>')!r} ({run.path}); {how}"
             )
     seen: dict[int, Path] = {}
     for run in runs:
@@ -328,7 +421,7 @@ def build_rows(runs: list[Run], include_unfinished: bool, warn: list[str]) -> li
             where, fate = "no evaluation yet", "left out"
         warn.append(f"{run.path}: unfinished ({where}); {fate}")
     if len(unfinished) > MAX_LISTED_WARNINGS:
-        warn.append(f"... and {len(unfinished) - MAX_LISTED_WARNINGS} more unfinished runs")
+        warn.append(f"... and {plural(len(unfinished) - MAX_LISTED_WARNINGS, 'more unfinished run')}")
     used = [run for run in runs if run.finished or (include_unfinished and len(run.steps))]
     cells: dict[tuple[str, str, bool], list[Run]] = {}
     for run in used:
@@ -338,7 +431,8 @@ def build_rows(runs: list[Run], include_unfinished: bool, warn: list[str]) -> li
         members.sort(key=lambda run: run.seed)
         check_cell(members)
         if len(members) < 2:
-            warn.append(f"{cell_name(members[0])} has {len(members)} seed: no std, and no band in the figures")
+            seeds = plural(len(members), "seed")
+            warn.append(f"{cell_name(members[0])} has {seeds}: no std, and no band in the figures")
         row = rows.setdefault((algorithm, env), Row(algorithm, env))
         row.sqt, row.base = (members, row.base) if sqt else (row.sqt, members)
     for row in rows.values():
@@ -441,7 +535,8 @@ def table_markdown(algorithm: str, records: list[dict[str, Any]], args: Args, pa
     lines = ["| " + " | ".join(header) + " |", "| --- |" + " ---: |" * (len(header) - 1)]
     for r in records:
         if r["environment"] == "Average":
-            cells = [f"Average ({r['rows_averaged']} rows)", "", "", _percent(r["improv_pct"], r["improv_pct"] > 0, 2)]
+            cells = [f"Average ({plural(r['rows_averaged'], 'row')})", "", "",
+                     _percent(r["improv_pct"], r["improv_pct"] > 0, 2)]  # fmt: skip
             if paper is not None:
                 cells += ["", "", _percent(r["paper_improv_pct"], False, 2)]
         else:
@@ -493,7 +588,8 @@ def write_tables(rows: list[Row], args: Args, out: Path) -> list[str]:
         mine = [r for r in records if r["algorithm"] == algorithm]
         sections.append(table_markdown(algorithm, mine, args, paper))
         runs = sum(len(row.base) + len(row.sqt) for row in rows if row.algorithm == algorithm)
-        messages.append(f"table {algorithm}: {len(mine) - 1} rows, {runs} runs -> {out / 'tables.md'}, tables.csv")
+        messages.append(f"table {algorithm}: {plural(len(mine) - 1, 'row')}, {plural(runs, 'run')} -> "
+                        f"{out / 'tables.md'}, tables.csv")  # fmt: skip
     (out / "tables.md").write_text("# Results\n\n" + "\n".join(sections))
     frame = pd.DataFrame.from_records(records)
     counts = [column for column in ("base_n", "sqt_n", "rows_averaged", "paper_table") if column in frame]
@@ -547,25 +643,29 @@ def plot_rows(algorithm: str, rows: list[Row], quantity: str) -> Figure:
     axes = fig.subplots(nrows, columns, squeeze=False).ravel()
     for ax, row in zip(axes, rows, strict=False):
         plotted = False
-        for runs, color in ((row.base, BASE_COLOR), (row.sqt, SQT_COLOR)):
+        for runs, side in ((row.base, "base"), (row.sqt, "sqt")):
             if not runs:
                 continue
             curve = seed_curve(runs, quantity)
             plotted = plotted or len(curve) > 0
-            # base drawn wider, so it shows beside +SQT where they coincide (before t_switch)
-            ax.plot(curve.index, curve["mean"], color=color, lw=2.4 if color == BASE_COLOR else 1.4)
+            every = max(1, len(curve) // MARKERS_PER_CURVE)
+            # +SQT's markers fall between base's, so coinciding curves still show both kinds
+            offset = every // 2 if side == "sqt" else 0
+            style = CURVE_STYLE[side]
+            ax.plot(curve.index, curve["mean"], markevery=(offset, every), **style)
             ax.fill_between(curve.index, curve["mean"] - curve["std"], curve["mean"] + curve["std"],
-                            color=color, alpha=0.2, lw=0)  # fmt: skip
+                            color=style["color"], alpha=BAND_ALPHA, lw=0, zorder=1)  # fmt: skip
         last = max(int(run.steps[-1]) for run in row.base + row.sqt)
         switch = ""
         if row.sqt:
             t_switch = row.sqt[0].t_switch
             switch = f", t_switch {_short(t_switch)}" + ("" if t_switch <= last else " (after the end)")
             if 0 < t_switch <= last:
-                ax.axvline(t_switch, color="0.35", ls="--", lw=1)
+                ax.axvline(t_switch, color="0.35", ls=":", lw=1.2)  # dotted: base's line is the dashed one
         if quantity == "q_bias":
             ax.axhline(0.0, color="0.6", lw=0.8)
-        ax.set_title(f"{row.env}\nn = {len(row.base)} vs {len(row.sqt)} seeds{switch}", fontsize=10)
+        seeds = f"base {plural(len(row.base), 'seed')}, +SQT {plural(len(row.sqt), 'seed')}"
+        ax.set_title(f"{row.env}\n{seeds}{switch}", fontsize=10)
         ax.set_xlabel("gradient steps" if row.offline else "environment steps")
         if quantity == "q_bias":
             ax.set_ylabel("Q bias (return units)")
@@ -578,8 +678,8 @@ def plot_rows(algorithm: str, rows: list[Row], quantity: str) -> Figure:
             ax.text(0.5, 0.5, "no data (no state qualified)", transform=ax.transAxes, ha="center", color="0.4")
     for ax in axes[len(rows) :]:
         ax.set_visible(False)
-    handles = [Line2D([], [], color=BASE_COLOR, lw=1.5), Line2D([], [], color=SQT_COLOR, lw=1.5),
-               Patch(color="0.5", alpha=0.3), Line2D([], [], color="0.35", ls="--", lw=1)]  # fmt: skip
+    handles = [Line2D([], [], **CURVE_STYLE["base"]), Line2D([], [], **CURVE_STYLE["sqt"]),
+               Patch(color="0.5", alpha=2 * BAND_ALPHA), Line2D([], [], color="0.35", ls=":", lw=1.2)]  # fmt: skip
     labels = [algorithm, f"{algorithm}+SQT", "±1 std over seeds", "t_switch (SQT penalty starts)"]
     fig.legend(handles, labels, loc="outside lower center", ncols=4, frameon=False)
     return fig
@@ -610,6 +710,26 @@ def normalized_scores(row: Row, window: int) -> tuple[np.ndarray, np.ndarray] | 
     if scale == 0:
         return None
     return base / scale, sqt / scale
+
+
+def small_normalizer(row: Row, window: int) -> tuple[float, float] | None:
+    """(|base mean|, the larger of base's and +SQT's std over seeds) when the normalizer of a row
+    normalized by its base mean is smaller than the spread of the scores it normalizes, else None.
+
+    Divided by |m|, a side's scores spread by s / |m| > 1: one seed's noise is larger than the
+    whole base level that the normalization calls 1.0, and IQMs, their ratio and CIs over such a
+    task follow the noise (a base mean near 0 sends them to +-tens). With base's own s, it also
+    means the base mean is not told apart from 0: |m| / (s / sqrt(n)) < sqrt(n), below the 95%
+    two-sided t quantile for every n <= 6 seeds (n = 5: 2.24 < 2.78). D4RL rows are divided by a
+    fixed 100, not an estimate, and are never flagged; P(+SQT > base) does not depend on the scale."""
+    if row.d4rl:
+        return None
+    base, sqt = ([run.final_score(window) for run in side] for side in (row.base, row.sqt))
+    stds = [float(np.std(side, ddof=STD_DDOF)) for side in (base, sqt) if len(side) > STD_DDOF]
+    scale = abs(float(np.mean(base)))
+    if not stds or scale >= max(stds):
+        return None  # a side with one seed has no spread to compare with
+    return scale, max(stds)
 
 
 def _iqm(tasks: list[np.ndarray]) -> float:
@@ -667,20 +787,33 @@ class Aggregate:
     base_runs: int
     sqt_runs: int
     values: dict[str, tuple[float, float, float]]
+    # task -> (|base mean|, std over seeds) where small_normalizer flags it; empty for "all" (no IQM)
+    small_normalizers: dict[str, tuple[float, float]] = field(default_factory=dict)
+
+
+def small_normalizer_text(scale: float, std: float) -> str:
+    return (f"the aggregates' normalizer |base mean final score| {scale:.4g} is below the std over seeds "
+            f"{std:.4g} of the scores it normalizes: the IQMs and their ratio over this task follow the noise "
+            "(P(+SQT > base) does not)")  # fmt: skip
 
 
 def compute_aggregates(rows: list[Row], args: Args, warn: list[str]) -> list[Aggregate]:
     out = []
     for algorithm in dict.fromkeys(row.algorithm for row in rows):
         paired = []
+        flagged: dict[str, tuple[float, float]] = {}
         for row in rows:
             if row.algorithm != algorithm or not (row.base and row.sqt):
                 continue
             scores = normalized_scores(row, args.final_window)
             if scores is None:
                 warn.append(f"{algorithm} on {row.env}: base mean final score is 0, left out of aggregates.md")
-            else:
-                paired.append((row, scores))
+                continue
+            paired.append((row, scores))
+            small = small_normalizer(row, args.final_window)
+            if small is not None:
+                flagged[row.env] = small
+                warn.append(f"{algorithm} on {row.env}: {small_normalizer_text(*small)}")
         groups = {"online": [p for p in paired if not p[0].offline], "offline": [p for p in paired if p[0].offline]}
         if groups["online"] and groups["offline"]:
             groups["all"] = paired
@@ -690,12 +823,13 @@ def compute_aggregates(rows: list[Row], args: Args, warn: list[str]) -> list[Agg
             base = [scores[0] for _, scores in members]
             sqt = [scores[1] for _, scores in members]
             values = bootstrap_aggregates(base, sqt, args.bootstrap_reps, args.bootstrap_seed)
+            small = {row.env: flagged[row.env] for row, _ in members if row.env in flagged}
             if group == "all":
                 # online and D4RL scores are normalized differently, so an IQM across both mixes two
                 # scales; P(improvement) compares within each task and stays meaningful.
-                values = {"p_improvement": values["p_improvement"]}
+                values, small = {"p_improvement": values["p_improvement"]}, {}
             out.append(Aggregate(algorithm, group, [row.env for row, _ in members],
-                                 sum(map(len, base)), sum(map(len, sqt)), values))  # fmt: skip
+                                 sum(map(len, base)), sum(map(len, sqt)), values, small))  # fmt: skip
     return out
 
 
@@ -715,11 +849,23 @@ def aggregates_markdown(aggregates: list[Aggregate], args: Args) -> str:
     ]
     for a in aggregates:
         v = a.values
+        tasks = ", ".join(f"{task} {SMALL_MARK}" if task in a.small_normalizers else task for task in a.tasks)
         lines.append(
-            f"| {a.algorithm} ({a.group}) | {len(a.tasks)}: {', '.join(a.tasks)} | {a.base_runs} / {a.sqt_runs} | "
+            f"| {a.algorithm} ({a.group}) | {len(a.tasks)}: {tasks} | {a.base_runs} / {a.sqt_runs} | "
             f"{_interval(v.get('iqm_base'))} | {_interval(v.get('iqm_sqt'))} | {_interval(v.get('iqm_ratio'))} | "
             f"{_interval(v['p_improvement'])} |"
         )
+    flagged = {(a.algorithm, task): small for a in aggregates for task, small in a.small_normalizers.items()}
+    if flagged:
+        lines += [
+            "",
+            f"{SMALL_MARK} **Small normalizer**: the task's |base mean final score| is below the larger "
+            "of base's and +SQT's std over seeds, so its normalized scores spread by more than the base level "
+            "1.0 they are scaled to (docs/report.md: why this rule). The IQMs and IQM ratio of the rows it is "
+            "marked in follow that noise; P(+SQT > base) does not depend on the scale.",
+        ]
+        lines += [f"- {algorithm} on {task}: |base mean| {scale:.4g}, std over seeds {std:.4g}"
+                  for (algorithm, task), (scale, std) in flagged.items()]  # fmt: skip
     window = final_score_definition(args.final_window)
     lines += [
         "",
@@ -729,7 +875,7 @@ def aggregates_markdown(aggregates: list[Aggregate], args: Args) -> str:
         "mean (25% trimmed mean) over all runs of all tasks (rliable's `aggregate_iqm`). P(+SQT > base): for "
         "each task, the probability that a random +SQT run beats a random base run (ties count 1/2), averaged "
         "over tasks (rliable's `probability_of_improvement`); 0.5 = no difference. CIs: stratified bootstrap "
-        f"({args.bootstrap_reps} resamples, seed {args.bootstrap_seed}; each task's runs resampled with "
+        f"({plural(args.bootstrap_reps, 'resample')}, seed {args.bootstrap_seed}; each task's runs resampled with "
         "replacement, base and +SQT independently), percentile intervals. With few seeds per task the "
         "intervals are wide and themselves uncertain: read them as a lower bound on the uncertainty.",
         "",
@@ -739,31 +885,53 @@ def aggregates_markdown(aggregates: list[Aggregate], args: Args) -> str:
     return "\n".join(lines)
 
 
+def iqm_limits(values: dict[str, tuple[float, float, float]]) -> tuple[float, float]:
+    """An IQM panel's x-range: its own points and intervals with 8% to spare on each side (at least
+    +-0.05 around a zero-width interval), so no other row's interval sets its scale."""
+    ends = [x for key in ("iqm_base", "iqm_sqt") for x in values[key] if math.isfinite(x)]
+    low, high = (min(ends), max(ends)) if ends else (0.0, 1.0)
+    pad = 0.08 * (high - low) if high > low else 0.05 * max(abs(high), 1.0)
+    return low - pad, high + pad
+
+
 def plot_aggregates(aggregates: list[Aggregate]) -> Figure:
+    """One line of panels per aggregate row: its IQMs on an x-axis of its own (a task with a small
+    normalizer stretches only its own rows), and P(+SQT > base) on the common [0, 1]."""
     n = len(aggregates)
-    fig = Figure(figsize=(2 * PANEL_W + 1.5, 0.55 * n + 1.9), dpi=DPI, layout="constrained")
-    fig.suptitle("IQM of normalized final scores and P(+SQT > base), 95% stratified bootstrap CIs")
-    iqm_ax, p_ax = fig.subplots(1, 2, sharey=True, width_ratios=[1.4, 1])
-    y = np.arange(n)[::-1]
-    has_iqm = np.array(["iqm_base" in a.values for a in aggregates])
-    for offset, key, color in ((0.15, "iqm_base", BASE_COLOR), (-0.15, "iqm_sqt", SQT_COLOR)):
-        point, low, high = np.array([a.values[key] for a in aggregates if key in a.values]).T
-        iqm_ax.errorbar(point, y[has_iqm] + offset, xerr=[point - low, high - point], fmt="o", color=color, capsize=3)
-    for row_y in y[~has_iqm]:
-        iqm_ax.text(0.5, row_y, "(no IQM across mixed scales)", transform=iqm_ax.get_yaxis_transform(),
-                    ha="center", va="center", color="0.4")  # fmt: skip
-    point, low, high = np.array([a.values["p_improvement"] for a in aggregates]).T
-    p_ax.errorbar(point, y, xerr=[point - low, high - point], fmt="s", color="0.2", capsize=3)
-    p_ax.axvline(0.5, color="0.6", ls="--", lw=1)
-    p_ax.set_xlim(0, 1)
-    labels = [f"{a.algorithm} {a.group}\n({len(a.tasks)} task{'s' * (len(a.tasks) > 1)})" for a in aggregates]
-    iqm_ax.set_yticks(y, labels)
-    iqm_ax.set_ylim(-0.6, n - 0.4)
-    iqm_ax.set_xlabel("IQM of normalized score\n(online: ÷ |base mean|; D4RL: score / 100)")
-    p_ax.set_xlabel("P(+SQT > base)\n(0.5 = no difference)")
-    for ax in (iqm_ax, p_ax):
-        ax.grid(axis="x", alpha=0.3)
-    handles = [Line2D([], [], color=BASE_COLOR, marker="o", ls=""), Line2D([], [], color=SQT_COLOR, marker="o", ls="")]
+    fig = Figure(figsize=(2 * PANEL_W + 1.5, 1.0 * n + 1.6), dpi=DPI, layout="constrained")
+    fig.suptitle("IQM of normalized final scores and P(+SQT > base), 95% stratified bootstrap CIs\n"
+                 "(each row's IQM has its own x-axis)")  # fmt: skip
+    axes = fig.subplots(n, 2, squeeze=False, width_ratios=[1.4, 1])
+    for (iqm_ax, p_ax), a in zip(axes, aggregates, strict=True):
+        label = f"{a.algorithm} {a.group}\n({plural(len(a.tasks), 'task')})"
+        if a.small_normalizers:
+            label += f"\n{SMALL_MARK} small normalizer"
+        if "iqm_base" in a.values:
+            for y, key, side in ((0.15, "iqm_base", "base"), (-0.15, "iqm_sqt", "sqt")):
+                point, low, high = a.values[key]
+                style = CURVE_STYLE[side]
+                iqm_ax.errorbar([point], [y], xerr=[[point - low], [high - point]], fmt=style["marker"],
+                                color=style["color"], mfc=style.get("mfc"), capsize=3)  # fmt: skip
+            iqm_ax.set_xlim(*iqm_limits(a.values))
+        else:
+            iqm_ax.text(0.5, 0, "(no IQM across mixed scales)", transform=iqm_ax.get_yaxis_transform(),
+                        ha="center", va="center", color="0.4")  # fmt: skip
+            iqm_ax.set_xticks([])
+        iqm_ax.set_yticks([0], [label])
+        point, low, high = a.values["p_improvement"]
+        p_ax.errorbar(
+            [point], [0], xerr=[[point - low], [high - point]], fmt="D", color="0.2", capsize=3, clip_on=False
+        )  # P = 1.0 (or 0) sits on the frame: draw it whole
+        p_ax.axvline(0.5, color="0.6", ls="--", lw=1)
+        p_ax.set_xlim(0, 1)
+        p_ax.set_yticks([])
+        for ax in (iqm_ax, p_ax):
+            ax.set_ylim(-0.5, 0.5)
+            ax.grid(axis="x", alpha=0.3)
+    axes[-1, 0].set_xlabel("IQM of normalized score\n(online: ÷ |base mean|; D4RL: score / 100)")
+    axes[-1, 1].set_xlabel("P(+SQT > base)\n(0.5 = no difference)")
+    handles = [Line2D([], [], color=CURVE_STYLE[side]["color"], marker=CURVE_STYLE[side]["marker"],
+                      mfc=CURVE_STYLE[side].get("mfc"), ls="") for side in ("base", "sqt")]  # fmt: skip
     fig.legend(handles, ["base", "+SQT"], loc="outside lower center", ncols=2, frameon=False)
     return fig
 
@@ -787,11 +955,18 @@ def check_args(args: Args) -> Path:
 def report(args: Args) -> dict[str, Any]:
     """Everything the command does; returns what it wrote (tests read this) and its warnings."""
     out = check_args(args)
-    runs = [load_run(run_dir) for run_dir in find_run_dirs(args.runs)]
+    configs = {run_dir: read_config(run_dir / "config.json") for run_dir in find_run_dirs(args.runs)}
+    selection = []
+    if args.where:
+        selected = select_runs(configs, args.where)
+        selection.append(f"--where {' '.join(args.where)}: kept {len(selected)} of {plural(len(configs), 'run')}")
+        configs = selected
+    runs = [load_run(run_dir, config) for run_dir, config in configs.items()]
     warn: list[str] = []
     rows = build_rows(runs, args.include_unfinished, warn)
     if not rows:
-        raise ReportError(f"none of the {len(runs)} runs finished; --include-unfinished uses them as they are")
+        raise ReportError(f"no run has finished ({plural(len(runs), 'run')} found); "
+                          "--include-unfinished uses them as they are")  # fmt: skip
     short = [row for row in rows if any(len(run.score) < args.final_window for run in row.base + row.sqt)]
     for row in short:
         warn.append(f"{row.algorithm} on {row.env}: a run has fewer than {args.final_window} evaluations; "
@@ -801,7 +976,7 @@ def report(args: Args) -> dict[str, Any]:
         print(f"warning: {line}", file=sys.stderr)
     out.mkdir(parents=True, exist_ok=True)
     summary: dict[str, Any] = {"warnings": warn, "rows": rows, "figures": [], "aggregates": aggregates}
-    summary["messages"] = write_tables(rows, args, out)
+    summary["messages"] = selection + write_tables(rows, args, out)
     for algorithm in dict.fromkeys(row.algorithm for row in rows):
         mine = [row for row in rows if row.algorithm == algorithm]
         for quantity, stem in (("score", "curves"), ("q_bias", "qbias")):
@@ -809,7 +984,7 @@ def report(args: Args) -> dict[str, Any]:
     if aggregates:
         (out / "aggregates.md").write_text(aggregates_markdown(aggregates, args))
         summary["figures"].append(save(plot_aggregates(aggregates), out / "aggregates.png"))
-        summary["messages"].append(f"aggregates: {len(aggregates)} rows -> {out / 'aggregates.md'}")
+        summary["messages"].append(f"aggregates: {plural(len(aggregates), 'row')} -> {out / 'aggregates.md'}")
     else:
         summary["messages"].append("aggregates: none (no environment has both base and +SQT runs)")
     summary["messages"] += [f"figure {fig['path']}" for fig in summary["figures"]]

@@ -65,6 +65,11 @@ class SweepError(Exception):
     """Bad input: one line on stderr, exit code 2, before any run starts."""
 
 
+def plural(n: int, word: str) -> str:
+    """`1 run`, `16 runs`: every count the sweep prints."""
+    return f"{n} {word}" if n == 1 else f"{n} {word}s"
+
+
 @dataclass(frozen=True)
 class Preset:
     """A ready-made grid: per script, its online environments or offline datasets (dataset families
@@ -677,7 +682,7 @@ def print_plan(grid: Grid) -> None:
         shown = "" if action == "done" else "  python " + shlex.join(command(run, grid.out / run.name, action, status))
         print(f"{action:<8} {run.name}{shown}")
     counts = ", ".join(f"{actions.get(a, 0)} {a}" for a in ("new", "resume", "restart", "done"))
-    print(f"{len(grid.runs)} runs in {grid.out}: {counts}")
+    print(f"{plural(len(grid.runs), 'run')} in {grid.out}: {counts}")
 
 
 def execute(args: Args, grid: Grid, argv: list[str], previous: dict) -> int:
@@ -722,7 +727,7 @@ def execute(args: Args, grid: Grid, argv: list[str], previous: dict) -> int:
     inflight: dict[Any, tuple[Run, str, int | None, int, float]] = {}  # run, action, steps, first step, start
     counts = {"done": len(grid.runs) - len(todo), "failed": 0}
     start = time.time()
-    print(f"sweep: {len(grid.runs)} runs ({counts['done']} already done) in {grid.out}; "
+    print(f"sweep: {plural(len(grid.runs), 'run')} ({counts['done']} already done) in {grid.out}; "
           f"{capacity} at once on {'a local Ray' if local else args.address} "
           f"({resources['CPU']:g} CPUs, {resources['GPU']:g} GPUs)", flush=True)  # fmt: skip
     tty = sys.stderr.isatty()
@@ -860,7 +865,7 @@ def execute(args: Args, grid: Grid, argv: list[str], previous: dict) -> int:
     for run in grid.runs:
         entry = record.data["runs"][run.name]
         if entry["state"] == "failed":
-            print(f"  failed: {run.name} ({entry['error']}, {entry['attempts']} attempts), "
+            print(f"  failed: {run.name} ({entry['error']}, {plural(entry['attempts'], 'attempt')}), "
                   f"log: {grid.out / entry['log']}")  # fmt: skip
     if code:
         print("interrupted: run the same command again to continue", file=sys.stderr)
