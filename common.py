@@ -113,10 +113,10 @@ def flag(name: str) -> str:
 
 def check_ranges(args: Any, ranges: dict[str, Range]) -> None:
     """Every numeric field of `args` inside its Range; None (the paper's value, automatic tuning)
-    is resolved later and not checked here."""
+    and a word (--alpha auto) are resolved later and not checked here."""
     for name, valid in ranges.items():
         value = getattr(args, name)
-        if value is not None and value not in valid:
+        if value is not None and not isinstance(value, str) and value not in valid:  # str: --alpha auto
             raise ConfigError(f"{flag(name)} must be {valid.describe(value)}, got {value}")
 
 
@@ -168,6 +168,19 @@ class RunArgs:
     """steps between evaluations (and one at step 0)"""
     eval_episodes: int = 10
     """deterministic episodes per evaluation"""
+    # --- --alpha auto: the controller's constants (common.AlphaController, docs/auto-alpha.md) ---
+    auto_step: float = 0.2
+    """--alpha auto: alpha's step per update, alpha *= exp(auto_step * clip(bias / mean |bias|, -1, 1))"""
+    auto_floor: float = 0.001
+    """--alpha auto: alpha's least value but 0; below it alpha is 0 (the base algorithm)"""
+    auto_max: float = 10.0
+    """--alpha auto: alpha's largest value"""
+    auto_interval: int = 1000
+    """--alpha auto: environment steps between updates (each at an episode's end)"""
+    auto_window: int = 5000
+    """--alpha auto: the most recent states of finished training episodes the critic's bias is measured on"""
+    auto_min_states: int = 500
+    """--alpha auto: an update with fewer states (with a nearly complete return) is skipped"""
 
 
 RUN_RANGES = {
@@ -176,6 +189,12 @@ RUN_RANGES = {
     "checkpoint_freq": Range(0),
     "eval_freq": Range(1),
     "eval_episodes": Range(1),
+    "auto_step": Range(0, low_open=True),
+    "auto_floor": Range(0, low_open=True),
+    "auto_max": Range(0, low_open=True),
+    "auto_interval": Range(1),
+    "auto_window": Range(1),
+    "auto_min_states": Range(1),
 }
 
 
@@ -190,6 +209,14 @@ def check_args(args: Any, ranges: dict[str, Range]) -> None:
     if args.dataset is not None and not args.offline:
         raise ConfigError("--dataset is only used with --offline")
     check_speed_flags(args.compile, args.bf16, args.cuda_graphs, args.cuda)
+    if args.alpha == "auto":
+        if args.offline:
+            raise ConfigError("--alpha auto is online only: a dataset's returns are its behavior policy's, not the "
+                              "learned policy's, so they measure no bias of the critic")  # fmt: skip
+        if args.alpha_ramp_steps:
+            raise ConfigError("--alpha-ramp-steps does not apply to --alpha auto, which moves alpha gradually itself")
+        if args.auto_floor >= args.auto_max:
+            raise ConfigError(f"--auto-floor {args.auto_floor} must be below --auto-max {args.auto_max}")
     if args.capture_video:
         try:
             import moviepy  # noqa: F401
@@ -237,14 +264,17 @@ def paper_t_switch(algorithm: str, env_id: str) -> tuple[int, str]:
 
 
 def resolve_sqt(
-    algorithm: str, env_id: str, alpha: float | None, t_switch: int | None
-) -> tuple[float, int, dict[str, str]]:
-    """The (alpha, t_switch) a run uses: the user's values, else the paper's, with their sources."""
+    algorithm: str, env_id: str, alpha: float | str | None, t_switch: int | None
+) -> tuple[float | str, int, dict[str, str]]:
+    """The (alpha, t_switch) a run uses: the user's values, else the paper's, with their sources;
+    --alpha auto has a t_switch of its own (AUTO_T_SWITCH)."""
     if alpha is None:
         alpha, alpha_source = paper_alpha(algorithm, env_id)
     else:
         alpha_source = "command line"
-    if t_switch is None:
+    if t_switch is None and alpha == "auto":
+        t_switch, t_switch_source = AUTO_T_SWITCH, f"--alpha auto's default ({AUTO_T_SWITCH}: the controller starts it)"
+    elif t_switch is None:
         t_switch, t_switch_source = paper_t_switch(algorithm, env_id)
     else:
         t_switch_source = "command line"
@@ -343,6 +373,23 @@ def complete_return_horizon(gamma: float, tail: float = 0.01) -> int | None:
     return horizon
 
 
+def complete_returns(rewards: Sequence[float], terminated: bool, gamma: float, horizon: int | None,
+                     entropy: Sequence[float] | None = None) -> np.ndarray:  # fmt: skip
+    """The discounted returns of an episode's first states, those whose return is nearly complete
+    (see `evaluate`): all of a terminated episode's, and those with at least `horizon` rewards to go
+    before a truncation (`complete_return_horizon(gamma)`; None: none). With `entropy` (SAC's
+    -ent_coef * log pi of each step's action), the soft return SAC's critics estimate: the entropy
+    terms of the steps after the first, G_t = r_t + sum_k>=1 gamma^k (r_t+k + entropy_t+k)."""
+    returns = np.zeros(len(rewards))
+    running = 0.0  # the return from step t + 1 on, its entropy terms included
+    for t in reversed(range(len(rewards))):
+        returns[t] = rewards[t] + gamma * running
+        running = returns[t] if entropy is None else returns[t] + entropy[t]
+    # State t has len(rewards) - t rewards to go; a terminated episode's returns are all complete.
+    needed = 1 if terminated else math.inf if horizon is None else horizon
+    return returns[: max(0, len(rewards) - needed + 1)]
+
+
 def evaluate(
     env: gym.Env,
     policy: Callable[[np.ndarray], np.ndarray],
@@ -379,16 +426,9 @@ def evaluate(
             obs, reward, terminated, truncated, _ = env.step(policy(obs))
             rewards.append(float(reward))
         returns.append(sum(rewards))
-        mc = np.zeros(len(rewards))
-        running = 0.0
-        for t in reversed(range(len(rewards))):
-            running = rewards[t] + gamma * running
-            mc[t] = running
-        # State t has len(rewards) - t rewards to go; a terminated episode's returns are all complete.
-        needed = 1 if terminated else math.inf if horizon is None else horizon
-        keep = max(0, len(rewards) - needed + 1)
-        states.extend(episode_states[:keep])
-        mc_returns.append(mc[:keep])
+        mc = complete_returns(rewards, terminated, gamma, horizon)
+        states.extend(episode_states[: len(mc)])
+        mc_returns.append(mc)
     return_mean = float(np.mean(returns))
     q_estimate = mc_return = None
     if states:
@@ -739,10 +779,26 @@ class Run:
             self.env = ReplayableEpisode(make_env(self.env_id))
         render = {"render_mode": "rgb_array"} if args.capture_video else {}
         self.eval_env = make_env(self.env_id, **self.env_kwargs, **render)
-        self.alpha, self.t_switch, self.sources = resolve_sqt(algorithm, self.env_id, args.alpha, args.t_switch)
+        alpha, self.t_switch, self.sources = resolve_sqt(algorithm, self.env_id, args.alpha, args.t_switch)
         self.env_source = env_source
-        self.resolved: dict[str, Any] = {"env_id": self.env_id, "alpha": self.alpha, "t_switch": self.t_switch}
+        self.resolved: dict[str, Any] = {"env_id": self.env_id, "alpha": alpha, "t_switch": self.t_switch}
         self.learning_starts = 0 if args.offline else args.learning_starts
+        self.controller = None  # --alpha auto's
+        if alpha == "auto":
+            self.controller = AlphaController(args.auto_step, args.auto_floor, args.auto_max, args.auto_interval,
+                                              args.auto_window, args.auto_min_states, args.gamma,
+                                              self.t_switch)  # fmt: skip
+
+    @property
+    def alpha(self) -> float:
+        """SQT's alpha: the resolved one, or with --alpha auto the controller's at this moment
+        (before t_switch the scripts' sqt_coefficient makes it 0 either way)."""
+        return self.controller.alpha if self.controller is not None else self.resolved["alpha"]
+
+    @property
+    def sqt(self) -> bool:
+        """Whether SQT acts in this run at all (alpha > 0, or --alpha auto)."""
+        return self.controller is not None or self.resolved["alpha"] > 0
 
     def resolve(self, name: str, default: Any, source: str) -> Any:
         """A flag whose None means a value the run works out (SAC's target entropy, REDQ's
@@ -753,14 +809,15 @@ class Run:
         return value
 
     def start(self, agent: Any, buffer: Any, policy: Callable[[np.ndarray], np.ndarray],
-              q_value: Callable[[np.ndarray], np.ndarray], *, rngs: dict[str, np.random.Generator] | None = None,
+              q_value: Callable[..., np.ndarray], *, rngs: dict[str, np.random.Generator] | None = None,
               model: Callable[[], dict[str, Any]] | None = None,
               loop_state: Callable[[], dict[str, Any]] | None = None) -> np.ndarray | None:  # fmt: skip
         """Open the run's outputs and, on --resume, put every state back; returns the observation
         the loop acts on first (None offline).
 
         `agent` and `buffer` have `state_dict`/`load_state_dict` (buffer None: the dataset is the
-        buffer, nothing to save). `policy(obs)` and `q_value(states)` are what `evaluate` calls;
+        buffer, nothing to save). `policy(obs)` and `q_value(states)` (the critics' Q(s, pi(s))) are
+        what `evaluate` calls; `q_value(states, actions)`, Q(s, a), is --alpha auto's controller's;
         `rngs` the script's own numpy generators; `model()` what model.pt holds (--save-model);
         `loop_state()` what the script's loop adds to the checkpoint (read back from
         `resumed.state["loop"]`)."""
@@ -783,6 +840,7 @@ class Run:
         self.eval_time, self.train_start, self.start_time, self.start_step = 0.0, None, time.time(), 0
         if resumed is not None:
             obs = self._restore(resumed.state)
+        self.global_step = self.start_step
         self.guard = DivergenceGuard(self.start_step, None if resumed is None else self.start_step)
         self.next_checkpoint = next_checkpoint_step(self.start_step, args.checkpoint_freq, args.total_timesteps)
         return None if args.offline else obs
@@ -792,7 +850,7 @@ class Run:
         if resumed is None:
             data = self.data
             write_config(run_dir, {
-                "algorithm": self.algorithm + ("+BC" if args.offline else "") + ("+SQT" if self.alpha > 0 else ""),
+                "algorithm": self.algorithm + ("+BC" if args.offline else "") + ("+SQT" if self.sqt else ""),
                 "script": self.script,
                 "args": self.settings,
                 "sources": {**self.sources, "env_id": self.env_source},
@@ -827,6 +885,8 @@ class Run:
             self.env.episode_return, self.env.episode_length = loop["episode_return"], loop["episode_length"]
         self.metrics = loop["metrics"]
         self.trained_alpha = loop.get("trained_alpha", 0.0)  # checkpoints before it: set by the next update
+        if self.controller is not None:
+            self.controller.load_state_dict(loop["alpha_controller"])
         self.evaluations, self.eval_time = log["evaluations"], log["eval_time_s"]
         self.start_time = time.time() - log["elapsed_s"]
         set_rng_state(state["rng"], self.rngs)
@@ -867,13 +927,29 @@ class Run:
         for global_step in self.pbar:
             if self.train_start is None and global_step >= self.learning_starts:
                 self.train_start = (time.time(), self.eval_time)
+            self.global_step = global_step
             yield global_step
         self.guard.check(self.args.total_timesteps)
 
-    def end_episode(self, step: int) -> None:
-        """The training episode ended at `step` (the count of steps done): its return and length."""
+    def record(self, obs: np.ndarray, action: np.ndarray, reward: float, entropy: float = 0.0) -> None:
+        """A step of a training episode, its action the agent's (SAC: with its entropy term -ent_coef
+        * log pi(a|s)): the signal of --alpha auto's controller, which keeps the steps from
+        learning_starts on. Nothing without --alpha auto."""
+        if self.controller is not None and self.global_step >= self.learning_starts:
+            self.controller.record(obs, action, reward, entropy)
+
+    def end_episode(self, step: int, terminated: bool) -> None:
+        """The training episode ended at `step` (the count of steps done): its return and length to
+        TensorBoard; with --alpha auto, the controller's update when one is due."""
         self.writer.add_scalar("charts/episodic_return", self.env.episode_return, step)
         self.writer.add_scalar("charts/episodic_length", self.env.episode_length, step)
+        controller = self.controller
+        if controller is None:
+            return
+        controller.end_episode(self.env.episode_length, terminated)
+        if controller.due(step):
+            for key, value in controller.update(step, self.q_value).items():
+                self.writer.add_scalar(f"auto_alpha/{key}", value, step)
 
     def observe(self, metrics: dict[str, torch.Tensor], alpha: float) -> None:
         """One update's metrics (detached tensors: no host sync here), made with SQT coefficient
@@ -928,7 +1004,7 @@ class Run:
         ev = evaluate(self.eval_env, self.policy, self.q_value, args.seed + 100, args.eval_episodes, args.gamma,
                       score_env_id)  # fmt: skip
         self.eval_time += time.time() - t0
-        self.eval_log.write(step, ev, time.time() - self.start_time)
+        self.eval_log.write(step, ev, time.time() - self.start_time, self.trained_alpha)
         self.evaluations.append({"step": step, **dataclasses.asdict(ev)})
         self.writer.add_scalar("charts/eval_return", ev.return_mean, step)
         if ev.q_estimate is not None:  # None: no state with a nearly complete return (`evaluate`)
@@ -949,7 +1025,8 @@ class Run:
             "loop": {"episode": self.env.state_dict() if online else None,
                      "episode_return": self.env.episode_return if online else 0.0,
                      "episode_length": self.env.episode_length if online else 0,
-                     "metrics": self.metrics, "trained_alpha": self.trained_alpha, **self.loop_state()},
+                     "metrics": self.metrics, "trained_alpha": self.trained_alpha, **self.loop_state(),
+                     **({} if self.controller is None else {"alpha_controller": self.controller.state_dict()})},
             "rng": rng_state(self.rngs),
             "log": {"evaluations": self.evaluations, "elapsed_s": time.time() - self.start_time,
                     "eval_time_s": self.eval_time},
@@ -970,7 +1047,7 @@ class Run:
             "run_dir": self.run_dir,
             "evaluations": self.evaluations,
             "metrics": {key: value.item() for key, value in self.metrics.items()},
-            "alpha": self.alpha,
+            "alpha": self.resolved["alpha"],
             "t_switch": self.t_switch,
             "train_sps": train_sps,
         }
@@ -990,6 +1067,95 @@ def trained_state(agent: Any) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------------------------------
+# --alpha auto: SQT's coefficient set online from the critic's measured bias (docs/auto-alpha.md)
+# ---------------------------------------------------------------------------------------------
+AUTO_T_SWITCH = 0  # --alpha auto's own t_switch: the controller starts at 0, so none needs setting by hand
+NORMALIZER_DECAY = 0.95  # ACC's running mean of |bias| (Dorka et al., 2021)
+
+
+class AlphaController:
+    """SQT's alpha, moved every `interval` steps from the online critics' measured bias.
+
+    The signal, with no extra environment interaction: over the most recent `window` states of
+    finished training episodes, the mean of Q(s, a) at the action taken (the scripts' `q_taken`,
+    the mean over the critics) minus the mean discounted return that followed, counting only
+    states whose return is nearly complete (`complete_returns`: every state of a terminated
+    episode, states >= H steps before a truncation), so that time limits do not read as
+    overestimation (ACC's flaw). For SAC's critics (MaxMin, REDQ) the return is the soft return
+    they estimate, from the entropy terms recorded when acting. An episode counts when every one of
+    its steps was recorded (the policy acted throughout).
+
+    The rule, from ACC's normalized step: m <- 0.95 m + 0.05 |bias|, u = clip(bias / m, -1, 1),
+    then alpha <- alpha * exp(step * u). Multiplicative, so one setting moves alpha across decades
+    (the paper's 0.01 on Hopper, 1 on HalfCheetah); below `floor` alpha is exactly 0 (the base
+    algorithm), and from 0 an overestimation (u > 0) sets it to `floor`; at most `maximum` (above
+    the paper's largest, 1, so that reaching it shows). With fewer than `min_states` states the
+    update is skipped. The first update is due at `start` (t_switch), each at an episode's end."""
+
+    def __init__(self, step: float, floor: float, maximum: float, interval: int, window: int, min_states: int,
+                 gamma: float, start: int):  # fmt: skip
+        self.step, self.floor, self.maximum = step, floor, maximum
+        self.interval, self.window, self.min_states = interval, window, min_states
+        self.gamma, self.horizon = gamma, complete_return_horizon(gamma)
+        self.alpha, self.normalizer, self.next_update = 0.0, 0.0, start
+        self.episode: dict[str, list[Any]] = {"obs": [], "actions": [], "rewards": [], "entropy": []}
+        self.samples: dict[str, np.ndarray] | None = None  # obs, actions, returns of the window
+
+    def record(self, obs: np.ndarray, action: np.ndarray, reward: float, entropy: float) -> None:
+        for key, value in zip(self.episode, (obs, action, float(reward), float(entropy)), strict=True):
+            self.episode[key].append(value)
+
+    def end_episode(self, length: int, terminated: bool) -> None:
+        """The episode of `length` steps ended: its states with a nearly complete return join the window."""
+        ep = self.episode
+        if len(ep["rewards"]) == length:  # recorded throughout
+            returns = complete_returns(ep["rewards"], terminated, self.gamma, self.horizon, ep["entropy"])
+            new = {"obs": np.asarray(ep["obs"][: len(returns)]), "actions": np.asarray(ep["actions"][: len(returns)]),
+                   "returns": returns}  # fmt: skip
+            if len(returns):
+                old = self.samples or {key: value[:0] for key, value in new.items()}
+                self.samples = {key: np.concatenate([old[key], new[key]])[-self.window :] for key in new}
+        self.episode = {key: [] for key in ep}
+
+    def due(self, step: int) -> bool:
+        return step >= self.next_update
+
+    def update(self, step: int, q_taken: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> dict[str, float]:
+        """The controller's update at `step`: what it measured and set, for the logs."""
+        self.next_update = step + self.interval
+        states = 0 if self.samples is None else len(self.samples["returns"])
+        if states < self.min_states:
+            return {"states": states}
+        bias = float(np.mean(q_taken(self.samples["obs"], self.samples["actions"])) - np.mean(self.samples["returns"]))
+        if self.normalizer == 0.0:
+            self.normalizer = abs(bias)
+        else:
+            self.normalizer = NORMALIZER_DECAY * self.normalizer + (1 - NORMALIZER_DECAY) * abs(bias)
+        u = min(1.0, max(-1.0, bias / self.normalizer)) if self.normalizer > 0 else 0.0
+        if self.alpha == 0.0:
+            self.alpha = self.floor if u > 0 else 0.0
+        else:
+            self.alpha = min(self.maximum, self.alpha * math.exp(self.step * u))
+            if self.alpha < self.floor:
+                self.alpha = 0.0
+        return {"alpha": self.alpha, "bias": bias, "normalizer": self.normalizer, "states": states}
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything, the episode in progress and the window's samples included: a resumed run's
+        controller makes the straight run's updates."""
+        episode = {key: torch.from_numpy(np.asarray(values)) for key, values in self.episode.items()}
+        samples = None if self.samples is None else {k: torch.from_numpy(v) for k, v in self.samples.items()}
+        return {"alpha": self.alpha, "normalizer": self.normalizer, "next_update": self.next_update,
+                "episode": episode, "samples": samples}  # fmt: skip
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.alpha, self.normalizer, self.next_update = state["alpha"], state["normalizer"], state["next_update"]
+        episode = {key: value.numpy() for key, value in state["episode"].items()}
+        self.episode = {key: list(value) if value.ndim > 1 else value.tolist() for key, value in episode.items()}
+        self.samples = None if state["samples"] is None else {k: v.numpy() for k, v in state["samples"].items()}
+
+
+# ---------------------------------------------------------------------------------------------
 # Run directory and outputs
 # ---------------------------------------------------------------------------------------------
 EVAL_COLUMNS = [
@@ -1001,7 +1167,9 @@ EVAL_COLUMNS = [
     "mc_return",
     "wall_time_s",
     "bias_states",  # states behind q_estimate / mc_return (see `evaluate`); last, so old readers keep working
+    "alpha",  # SQT's alpha of the latest update (--alpha auto: the controller's); after bias_states likewise
 ]
+EVAL_COLUMNS_BEFORE_ALPHA = EVAL_COLUMNS[:-1]  # the files of runs made before the alpha column
 
 
 def check_new_run_dir(run_dir: str | Path) -> None:
@@ -1059,7 +1227,7 @@ class EvalLog:
             self.writer.writerow(EVAL_COLUMNS)
         self.file.flush()
 
-    def write(self, step: int, ev: Evaluation, wall_time_s: float) -> None:
+    def write(self, step: int, ev: Evaluation, wall_time_s: float, alpha: float) -> None:
         def cell(value: float | None) -> str:
             return "" if value is None else f"{value:.4f}"
 
@@ -1073,6 +1241,7 @@ class EvalLog:
                 cell(ev.mc_return),
                 f"{wall_time_s:.2f}",
                 ev.bias_states,
+                f"{alpha:.6g}",
             ]
         )
         self.file.flush()
@@ -1227,6 +1396,7 @@ class Resumed:
     state: dict[str, Any]
     eval_lines: list[str]
     dropped_rows: int
+    upgraded_csv: bool = False  # evaluations.csv is rewritten with the alpha column
 
     @property
     def step(self) -> int:
@@ -1280,18 +1450,22 @@ def open_resume(args: Any, script: str) -> Resumed:
     return Resumed(run_dir, config, state, *_kept_eval_rows(run_dir, state))
 
 
-def _kept_eval_rows(run_dir: Path, state: dict[str, Any]) -> tuple[list[str], int]:
+def _kept_eval_rows(run_dir: Path, state: dict[str, Any]) -> tuple[list[str], int, bool]:
     """evaluations.csv on --resume: the rows up to the checkpoint's step stay (with the header),
-    those written after it go; returns the kept lines and the number dropped."""
+    those written after it go; returns the kept lines, the number dropped, and whether the file
+    gains the alpha column (a run from before it)."""
     try:
         lines = (run_dir / "evaluations.csv").read_text().splitlines(keepends=True)
     except FileNotFoundError:
         raise ConfigError(f"--resume {run_dir}: evaluations.csv is missing") from None
     header = next(csv.reader(lines[:1]), None)
-    if header != EVAL_COLUMNS:
+    upgrade = header == EVAL_COLUMNS_BEFORE_ALPHA
+    if header != EVAL_COLUMNS and not upgrade:
         raise ConfigError(f"--resume {run_dir}: evaluations.csv has columns {header}, this script's are {EVAL_COLUMNS}")
     if lines[-1:] and not lines[-1].endswith("\n"):
         lines = lines[:-1]  # a row cut off by the kill: written after the checkpoint
+    if upgrade:  # a run from before the alpha column: its rows get an empty cell
+        lines = [",".join(EVAL_COLUMNS) + "\n"] + [line[:-1] + ",\n" for line in lines[1:]]
     try:
         rows = [(int(line.split(",", 1)[0]), line) for line in lines[1:]]
     except ValueError:
@@ -1302,7 +1476,7 @@ def _kept_eval_rows(run_dir: Path, state: dict[str, Any]) -> tuple[list[str], in
     if steps != expected:
         raise ConfigError(f"--resume {run_dir}: evaluations.csv has rows at steps {steps[-3:]}..., "
                           f"{CHECKPOINT} expects {expected[-3:]}...")  # fmt: skip
-    return lines[:1] + kept, len(lines) - 1 - len(kept)
+    return lines[:1] + kept, len(lines) - 1 - len(kept), upgrade
 
 
 def continue_run(resumed: Resumed, total_timesteps: int, device: torch.device) -> None:
@@ -1313,7 +1487,7 @@ def continue_run(resumed: Resumed, total_timesteps: int, device: torch.device) -
     if str(device) != resumed.config.get("device", str(device)):
         print(f"warning: the run trained on {resumed.config['device']} and goes on on {device}: it continues "
               "from the same state, but not bit for bit as it would have there", file=sys.stderr)  # fmt: skip
-    if resumed.dropped_rows:
+    if resumed.dropped_rows or resumed.upgraded_csv:
         with atomic_open(resumed.run_dir / "evaluations.csv", "w") as f:
             f.writelines(resumed.eval_lines)
     before = resumed.config["args"]["total_timesteps"]

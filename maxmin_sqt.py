@@ -18,6 +18,7 @@ import copy
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -66,8 +67,9 @@ class Args(common.RunArgs):
     """target entropy of the automatic tuning; None: REDQ's per-environment table, else -action_dim"""
 
     # --- SQT ---
-    alpha: float | None = None
-    """SQT coefficient; None: the paper's Table 6 value; 0: plain MaxMin"""
+    alpha: float | Literal["auto"] | None = None
+    """SQT coefficient; None: the paper's Table 6 value; 0: plain MaxMin; auto: set online from the critic's
+    measured bias (docs/auto-alpha.md)"""
     t_switch: int | None = None
     """step at which SQT starts (environment steps online, not critic updates); None: paper Table 5"""
     alpha_ramp_steps: int = 0
@@ -453,7 +455,7 @@ def train(args: Args) -> dict:
     run = common.Run(args, ALGORITHM, SCRIPT, ARG_RANGES)  # checks, --resume, seeds, env or dataset
     if run.finished:
         return run.result()
-    env, data, device, alpha, t_switch = run.env, run.data, run.device, run.alpha, run.t_switch
+    env, data, device, t_switch = run.env, run.data, run.device, run.t_switch
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     low, high = env.action_space.low, env.action_space.high
     target_entropy = run.resolve("target_entropy", common.target_entropy(run.env_id, act_dim), "REDQ's table")
@@ -470,15 +472,26 @@ def train(args: Args) -> dict:
         rb = ReplayBuffer.from_dataset(data, device)
 
     @torch.no_grad()
-    def policy(obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
-        raw_obs = torch.as_tensor(obs, dtype=torch.float32, device=device)
-        return agent.actor.act(raw_obs, deterministic).cpu().numpy()
+    def policy(obs: np.ndarray) -> np.ndarray:
+        return agent.actor.act(torch.as_tensor(obs, dtype=torch.float32, device=device)).cpu().numpy()
 
     @torch.no_grad()
-    def q_value(states: np.ndarray) -> np.ndarray:
+    def explore(obs: np.ndarray) -> tuple[np.ndarray, float]:
+        """a ~ pi(.|s), and its entropy term -ent_coef * log pi(a|s) (--alpha auto's soft return),
+        in one copy from the device."""
         actor = agent.actor
-        s = (torch.as_tensor(states, device=device) - actor.obs_mean) / actor.obs_std
-        return agent.qf(s, actor.mode(s)).mean(dim=0).cpu().numpy()  # mean over the critics
+        s = (torch.as_tensor(obs, dtype=torch.float32, device=device) - actor.obs_mean) / actor.obs_std
+        action, log_pi, _ = actor.sample(s)
+        out = torch.cat([action, -agent.ent_coef * log_pi]).cpu().numpy()
+        return out[:-1].copy(), float(out[-1])
+
+    @torch.no_grad()
+    def q_value(states: np.ndarray, actions: np.ndarray | None = None) -> np.ndarray:
+        """Q(s, tanh(mean)) (the evaluation's Q-bias), or Q(s, a) (--alpha auto's): the critics' mean."""
+        actor = agent.actor
+        s = (torch.as_tensor(states, dtype=torch.float32, device=device) - actor.obs_mean) / actor.obs_std
+        a = actor.mode(s) if actions is None else torch.as_tensor(actions, dtype=torch.float32, device=device)
+        return agent.qf(s, a).mean(dim=0).cpu().numpy()
 
     obs = run.start(agent, None if args.offline else rb, policy, q_value,
                     model=lambda: {**agent.state_dict(), "obs_dim": obs_dim, "act_dim": act_dim})  # fmt: skip
@@ -486,21 +499,22 @@ def train(args: Args) -> dict:
         for global_step in run.steps():
             if not args.offline:
                 if global_step < args.learning_starts:
-                    action = env.action_space.sample()
+                    action, entropy = env.action_space.sample(), 0.0
                 else:
-                    action = policy(obs, deterministic=False)
+                    action, entropy = explore(obs)
                 next_obs, reward, terminated, truncated, _ = env.step(action)
                 # A time limit is not a termination: bootstrap through it, from the true final state.
                 rb.add(obs, action, reward, next_obs, terminated)
+                run.record(obs, action, reward, entropy)  # --alpha auto's signal (nothing otherwise)
                 obs = next_obs
                 if terminated or truncated:
-                    run.end_episode(global_step + 1)
+                    run.end_episode(global_step + 1, terminated)
                     obs, _ = env.reset()
 
             if global_step >= run.learning_starts:
                 # t_switch counts environment steps (offline: steps of this loop), not critic updates:
                 # all utd_ratio critic updates of one step use that step's coefficient.
-                alpha_t = sqt_coefficient(global_step, alpha, t_switch, args.alpha_ramp_steps)
+                alpha_t = sqt_coefficient(global_step, run.alpha, t_switch, args.alpha_ramp_steps)
                 with common.denormals_flushed():  # faster late in a run, the same weights: see there
                     run.observe(agent.update(rb.sample(args.batch_size * args.utd_ratio), alpha_t), alpha_t)
             run.end_step(global_step + 1)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import copy
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -60,8 +61,9 @@ class Args(common.RunArgs):
     """critic updates per actor and target update"""
 
     # --- SQT ---
-    alpha: float | None = None
-    """SQT coefficient; None: the paper's Table 6 value; 0: plain TD3"""
+    alpha: float | Literal["auto"] | None = None
+    """SQT coefficient; None: the paper's Table 6 value; 0: plain TD3; auto: set online from the critic's
+    measured bias (docs/auto-alpha.md)"""
     t_switch: int | None = None
     """step at which SQT starts (gradient steps offline); None: the paper's Table 5 value"""
     alpha_ramp_steps: int = 0
@@ -379,7 +381,7 @@ def train(args: Args) -> dict:
     run = common.Run(args, ALGORITHM, SCRIPT, ARG_RANGES)  # checks, --resume, seeds, env or dataset
     if run.finished:
         return run.result()
-    env, data, device, alpha, t_switch = run.env, run.data, run.device, run.alpha, run.t_switch
+    env, data, device, t_switch = run.env, run.data, run.device, run.t_switch
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     low, high = env.action_space.low, env.action_space.high
     agent = TD3(obs_dim, act_dim, low, high, args, device)
@@ -401,10 +403,12 @@ def train(args: Args) -> dict:
         return agent.actor.act(torch.as_tensor(obs, dtype=torch.float32, device=device)).cpu().numpy()
 
     @torch.no_grad()
-    def q_value(states: np.ndarray) -> np.ndarray:
+    def q_value(states: np.ndarray, actions: np.ndarray | None = None) -> np.ndarray:
+        """Q(s, pi(s)) (the evaluation's Q-bias), or Q(s, a) (--alpha auto's): the critics' mean."""
         actor = agent.actor
-        s = (torch.as_tensor(states, device=device) - actor.obs_mean) / actor.obs_std
-        return agent.qf(s, actor(s)).mean(dim=0).cpu().numpy()  # mean over the critics
+        s = (torch.as_tensor(states, dtype=torch.float32, device=device) - actor.obs_mean) / actor.obs_std
+        a = actor(s) if actions is None else torch.as_tensor(actions, dtype=torch.float32, device=device)
+        return agent.qf(s, a).mean(dim=0).cpu().numpy()
 
     obs = run.start(agent, None if args.offline else rb, policy, q_value, rngs={"exploration": rng},
                     model=lambda: {**agent.state_dict(), "obs_dim": obs_dim, "act_dim": act_dim})  # fmt: skip
@@ -419,13 +423,14 @@ def train(args: Args) -> dict:
                 next_obs, reward, terminated, truncated, _ = env.step(action)
                 # A time limit is not a termination: bootstrap through it, from the true final state.
                 rb.add(obs, action, reward, next_obs, terminated)
+                run.record(obs, action, reward)  # --alpha auto's signal (nothing otherwise)
                 obs = next_obs
                 if terminated or truncated:
-                    run.end_episode(global_step + 1)
+                    run.end_episode(global_step + 1, terminated)
                     obs, _ = env.reset()
 
             if global_step >= run.learning_starts:
-                alpha_t = sqt_coefficient(global_step, alpha, t_switch, args.alpha_ramp_steps)
+                alpha_t = sqt_coefficient(global_step, run.alpha, t_switch, args.alpha_ramp_steps)
                 with common.denormals_flushed():  # faster late in a run, the same weights: see there
                     run.observe(agent.update(rb.sample(args.batch_size), alpha_t), alpha_t)
             run.end_step(global_step + 1)

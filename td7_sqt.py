@@ -20,6 +20,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -89,8 +90,9 @@ class Args(common.RunArgs):
     """factor on the best checkpoint's minimum return at the switch to longer assessments"""
 
     # --- SQT ---
-    alpha: float | None = None
-    """SQT coefficient; None: the paper's Table 6 value; 0: plain TD7"""
+    alpha: float | Literal["auto"] | None = None
+    """SQT coefficient; None: the paper's Table 6 value; 0: plain TD7; auto: set online from the critic's
+    measured bias (docs/auto-alpha.md)"""
     t_switch: int | None = None
     """step at which SQT starts (environment steps online, gradient steps offline); None: Table 5"""
     alpha_ramp_steps: int = 0
@@ -668,7 +670,7 @@ def train(args: Args) -> dict:
     run = common.Run(args, ALGORITHM, SCRIPT, ARG_RANGES)  # checks, --resume, seeds, env or dataset
     if run.finished:
         return run.result()
-    env, data, device, alpha, t_switch = run.env, run.data, run.device, run.alpha, run.t_switch
+    env, data, device, t_switch = run.env, run.data, run.device, run.t_switch
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     low, high = env.action_space.low, env.action_space.high
     # Inside the agent actions live in [-1, 1] (TD7 divides by max_action); this maps any Box.
@@ -698,9 +700,12 @@ def train(args: Args) -> dict:
         return evaluated.act(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])[0].cpu().numpy()
 
     @torch.no_grad()
-    def q_value(states: np.ndarray) -> np.ndarray:
-        s = (torch.as_tensor(states, device=device) - evaluated.obs_mean) / evaluated.obs_std
-        return agent.q_value(s, evaluated(s)).cpu().numpy()  # the critic on the evaluated policy
+    def q_value(states: np.ndarray, actions: np.ndarray | None = None) -> np.ndarray:
+        """The critic on the evaluated policy's actions (the evaluation's Q-bias), or on given ones in
+        [-1, 1] (--alpha auto's)."""
+        s = (torch.as_tensor(states, dtype=torch.float32, device=device) - evaluated.obs_mean) / evaluated.obs_std
+        a = evaluated(s) if actions is None else torch.as_tensor(actions, dtype=torch.float32, device=device)
+        return agent.q_value(s, a).cpu().numpy()
 
     @torch.no_grad()
     def explore(obs: np.ndarray) -> np.ndarray:
@@ -744,7 +749,7 @@ def train(args: Args) -> dict:
         for global_step in run.steps():
             # SQT's clock: environment steps online (with checkpoints, the count when a burst
             # starts), gradient steps offline (the same count there).
-            alpha_t = sqt_coefficient(global_step, alpha, t_switch, args.alpha_ramp_steps)
+            alpha_t = sqt_coefficient(global_step, run.alpha, t_switch, args.alpha_ramp_steps)
             if args.offline:
                 train_steps(1, alpha_t)
             else:
@@ -757,11 +762,13 @@ def train(args: Args) -> dict:
                 next_obs, reward, terminated, truncated, _ = env.step(env_action)
                 # A time limit is not a termination: bootstrap through it, from the true final state.
                 rb.add(obs, action, reward, next_obs, terminated)
+                if allow_train:  # the policy acted: --alpha auto's signal (nothing otherwise)
+                    run.record(obs, action, reward)
                 obs = next_obs
                 if allow_train and not use_checkpoints:
                     train_steps(1, alpha_t)
                 if terminated or truncated:
-                    run.end_episode(global_step + 1)
+                    run.end_episode(global_step + 1, terminated)
                     if allow_train and use_checkpoints:
                         save, updates = ckpt.end_episode(env.episode_length, env.episode_return, agent.training_steps)
                         if save:

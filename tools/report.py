@@ -69,6 +69,7 @@ SQT_SCHEDULE = frozenset({"t_switch", "alpha_ramp_steps"})
 REQUIRED_COLUMNS = ("step", "return_mean", "normalized_score", "q_estimate", "mc_return")
 PAPER_TABLES = Path(__file__).with_name("paper_tables.csv")
 
+AUTO = "auto"  # the scripts' --alpha auto: a +SQT run whose alpha its controller sets
 STD_DDOF = 1  # sample std over seeds (Bessel-corrected); the paper does not say which it used
 BASE_COLOR, SQT_COLOR = "#1f77b4", "#d62728"
 # Before t_switch a base curve and its +SQT curve coincide (same seeds, SQT not acting yet): base is
@@ -195,14 +196,16 @@ def read_config(path: Path) -> dict[str, Any]:
     if not isinstance(config.get("algorithm"), str) or not config["algorithm"].split("+")[0]:
         raise _malformed(path, f"'algorithm' is {config.get('algorithm')!r}")
     args = config["args"]
-    kinds = {"env_id": (str,), "seed": (int,), "alpha": (int, float), "total_timesteps": (int,), "offline": (bool,)}
-    if isinstance(args.get("alpha"), int | float) and args["alpha"] > 0:
+    auto = args.get("alpha") == AUTO  # --alpha auto: alpha set online by the script's controller
+    kinds = {"env_id": (str,), "seed": (int,), "alpha": (str,) if auto else (int, float), "total_timesteps": (int,),
+             "offline": (bool,)}  # fmt: skip
+    if auto or (isinstance(args.get("alpha"), int | float) and args["alpha"] > 0):
         kinds["t_switch"] = (int,)  # only a +SQT run needs its switch step (the figures mark it)
     for key, types in kinds.items():
         value = args.get(key)
         if not isinstance(value, types) or (bool not in types and isinstance(value, bool)):
             raise _malformed(path, f"args.{key} is {value!r}")
-    if not math.isfinite(args["alpha"]) or args["alpha"] < 0:
+    if not auto and (not math.isfinite(args["alpha"]) or args["alpha"] < 0):
         raise _malformed(path, f"args.alpha is {args['alpha']!r}")
     return config
 
@@ -261,7 +264,7 @@ def load_run(run_dir: Path, config: dict[str, Any] | None = None) -> Run:
     if scored.any() and not scored.all():
         raise _malformed(csv_path, "normalized_score is empty in some rows and not in others")
     d4rl = offline and (bool(scored.all()) if len(scored) else family in D4RL_FAMILIES)
-    sqt = args["alpha"] > 0
+    sqt = args["alpha"] == AUTO or args["alpha"] > 0
     ignored = IGNORED_SETTINGS if sqt else IGNORED_SETTINGS | SQT_SCHEDULE
     settings = {key: value for key, value in args.items() if key not in ignored}
     settings["script"] = config.get("script")

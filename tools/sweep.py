@@ -119,8 +119,8 @@ class Args:
     minari: bool = False
     """paper-offline: the Minari datasets mujoco/<env>/medium-v0 instead of D4RL files"""
     alphas: tuple[str, ...] | None = None
-    """`paper` (the script's own Table 6 value: no --alpha passed) and numbers (0: the base algorithm);
-    default paper 0"""
+    """`paper` (the script's own Table 6 value: no --alpha passed), `auto` (set online from the
+    critic's bias: --alpha auto) and numbers (0: the base algorithm); default paper 0"""
     seeds: tuple[int, ...] | None = None
     """seeds of every setting; default 1 2 3 4 5 (the paper's five; smoke: 1 2)"""
     address: str | None = None
@@ -207,15 +207,16 @@ def merge_args(preset_args: tuple[str, ...], user_args: tuple[str, ...]) -> tupl
 
 
 def canonical_alpha(value: str) -> str:
-    """`paper`, or the number as the directory and the flag spell it: 0, 0.5, 1e-05 (exact: repr)."""
-    if value == "paper":
+    """`paper`, `auto` (the scripts' --alpha auto), or the number as the directory and the flag
+    spell it: 0, 0.5, 1e-05 (exact: repr)."""
+    if value in ("paper", "auto"):
         return value
     try:
         alpha = float(value)
     except ValueError:
-        raise SweepError(f"--alphas takes `paper` or numbers >= 0, got {value!r}") from None
+        raise SweepError(f"--alphas takes `paper`, `auto` or numbers >= 0, got {value!r}") from None
     if not (math.isfinite(alpha) and alpha >= 0):
-        raise SweepError(f"--alphas takes `paper` or numbers >= 0, got {value!r}")
+        raise SweepError(f"--alphas takes `paper`, `auto` or numbers >= 0, got {value!r}")
     return str(int(alpha)) if alpha.is_integer() else repr(alpha)
 
 
