@@ -36,6 +36,8 @@ import signal
 import sys
 import threading
 import time
+import types
+import typing
 import warnings
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
@@ -1792,6 +1794,28 @@ def _copied(out: Any) -> Any:
 # ---------------------------------------------------------------------------------------------
 # The command line
 # ---------------------------------------------------------------------------------------------
+def check_numbers(args_cls: type, argv: Sequence[str]) -> None:
+    """A value that is no number where a flag takes one is the one-line error (tyro's own message is
+    a box of several lines): `--alpha 0.1x`, `--total-timesteps 1e6` (an integer flag)."""
+    for name, hint in typing.get_type_hints(args_cls).items():
+        kinds = set(typing.get_args(hint)) if isinstance(hint, types.UnionType | typing._UnionGenericAlias) else {hint}
+        numbers = kinds & {int, float}
+        value = _flag_value(argv, flag(name))
+        if not numbers or value is None:
+            continue
+        words = [str(w) for kind in kinds if typing.get_origin(kind) is typing.Literal for w in typing.get_args(kind)]
+        words += ["None"] if type(None) in kinds else []
+        if value in words:
+            continue
+        try:
+            int(value) if numbers == {int} else float(value)
+        except ValueError:
+            number = "an integer" if numbers == {int} else "a number"
+            choices = [number, *words]
+            said = choices[0] if len(choices) == 1 else ", ".join(choices[:-1]) + " or " + choices[-1]
+            raise ConfigError(f"{flag(name)} takes {said}, got {value!r}") from None
+
+
 def main(train: Callable[[Any], dict[str, Any]], args_cls: type, script: str, argv: Sequence[str] | None) -> None:
     """A script's `main`: its Args from the command line (with --resume, the run's settings as the
     defaults, so that a flag given is a change), then `train`. Each way a run ends early is one line
@@ -1799,6 +1823,10 @@ def main(train: Callable[[Any], dict[str, Any]], args_cls: type, script: str, ar
     import tyro
 
     argv = sys.argv[1:] if argv is None else list(argv)
+    try:
+        check_numbers(args_cls, argv)
+    except ConfigError as err:
+        fail(err)
     # Until the run takes over SIGTERM (stopping at the end of a step, with a checkpoint), a kill
     # unwinds like Ctrl-C.
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))

@@ -1,5 +1,6 @@
 """Hopper-v5 with test hooks, as the environment id `sqt_test_envs:HookedHopper-v0` (gymnasium
-imports this module for the id, in a subprocess too when tests/ is on PYTHONPATH).
+imports this module for the id, in a subprocess too when tests/ is on PYTHONPATH); and
+`sqt_test_envs:CostlyHopper-v0`, Hopper-v5 with a cost per step (for --alpha auto).
 
 Without SQT_TEST_HOOK it is Hopper-v5 itself, step for step. SQT_TEST_HOOK="<what>:<step>[:<arg>]"
 acts at that environment step (counted from 1) of the first env made after it is set, the training
@@ -50,4 +51,17 @@ class HookedHopper(gym.Wrapper):
         return obs, reward, terminated, truncated, info
 
 
+class CostlyHopper(gym.Wrapper):
+    """Hopper-v5 paying 5 for every step: returns far below what a fresh critic (about 0) expects,
+    so the critic starts out overestimating and --alpha auto's controller raises alpha."""
+
+    def __init__(self):
+        super().__init__(gym.make("Hopper-v5"))
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return obs, reward - 5.0, terminated, truncated, info
+
+
 gym.register("HookedHopper-v0", entry_point=HookedHopper)
+gym.register("CostlyHopper-v0", entry_point=CostlyHopper)

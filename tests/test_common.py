@@ -90,11 +90,12 @@ def test_no_complete_return_leaves_the_bias_empty(tmp_path):
                          gamma=GAMMA, score_env_id=None)  # fmt: skip
     assert (ev.q_estimate, ev.mc_return, ev.bias_states) == (None, None, 0)
     log = common.EvalLog(tmp_path / "evaluations.csv")
-    log.write(0, ev, 1.0)
+    log.write(0, ev, 1.0, 0.25)
     log.close()
     (row,) = read_csv(tmp_path / "evaluations.csv")
-    assert list(row) == common.EVAL_COLUMNS and common.EVAL_COLUMNS[-1] == "bias_states"
-    assert (row["q_estimate"], row["mc_return"], row["bias_states"]) == ("", "", "0")
+    # The columns added since the first ones come last, so old readers keep working.
+    assert list(row) == common.EVAL_COLUMNS and common.EVAL_COLUMNS[-2:] == ["bias_states", "alpha"]
+    assert (row["q_estimate"], row["mc_return"], row["bias_states"], row["alpha"]) == ("", "", "0", "0.25")
     assert float(row["return_mean"]) == 100.0
 
 
