@@ -1798,7 +1798,8 @@ def check_numbers(args_cls: type, argv: Sequence[str]) -> None:
     """A value that is no number where a flag takes one is the one-line error (tyro's own message is
     a box of several lines): `--alpha 0.1x`, `--total-timesteps 1e6` (an integer flag)."""
     for name, hint in typing.get_type_hints(args_cls).items():
-        kinds = set(typing.get_args(hint)) if isinstance(hint, types.UnionType | typing._UnionGenericAlias) else {hint}
+        union = typing.get_origin(hint) in (typing.Union, types.UnionType)  # `float | Literal[...]` is a typing.Union
+        kinds = set(typing.get_args(hint)) if union else {hint}
         numbers = kinds & {int, float}
         value = _flag_value(argv, flag(name))
         if not numbers or value is None:

@@ -17,10 +17,13 @@ import common
 
 
 def numeric_fields(args_cls) -> dict[str, type]:
-    """name -> int or float, for every field typed int, float, or either or None (bool is not numeric)."""
+    """name -> int or float, for every field typed int, float, or either or None or a word (--alpha
+    auto's Literal); bool is not numeric."""
     out = {}
     for name, hint in typing.get_type_hints(args_cls).items():
-        kinds = set(typing.get_args(hint)) if isinstance(hint, types.UnionType) else {hint}
+        union = typing.get_origin(hint) in (typing.Union, types.UnionType)  # `float | Literal[...]` is a typing.Union
+        kinds = set(typing.get_args(hint)) if union else {hint}
+        kinds = {kind for kind in kinds if typing.get_origin(kind) is not typing.Literal}
         kinds.discard(type(None))
         if kinds in ({int}, {float}):
             out[name] = kinds.pop()
