@@ -47,6 +47,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
+from tqdm import tqdm
 
 ALGORITHMS = ("TD3", "TD7", "MaxMin", "REDQ")
 
@@ -633,7 +634,9 @@ def _load_minari(dataset: str) -> OfflineDataset:
     except FileNotFoundError:
         root = os.environ.get("MINARI_DATASETS_PATH", "~/.minari/datasets")
         raise ConfigError(
-            f"dataset {dataset!r} is neither a file, a directory, nor a Minari dataset under {root}"
+            f"dataset {dataset!r} is neither a file, a directory, nor a Minari dataset under {root}: fetch it on a "
+            f"machine with internet with `minari download {dataset}` and copy it there (MINARI_DATASETS_PATH moves "
+            "where it is looked for), or see docs/offline.md"
         ) from None
     except (ValueError, KeyError, OSError) as err:
         raise ConfigError(f"dataset {dataset!r}: not a readable Minari dataset ({err})") from None
@@ -813,7 +816,8 @@ class Run:
     def start(self, agent: Any, buffer: Any, policy: Callable[[np.ndarray], np.ndarray],
               q_value: Callable[..., np.ndarray], *, rngs: dict[str, np.random.Generator] | None = None,
               model: Callable[[], dict[str, Any]] | None = None,
-              loop_state: Callable[[], dict[str, Any]] | None = None) -> np.ndarray | None:  # fmt: skip
+              loop_state: Callable[[], dict[str, Any]] | None = None,
+              notes: Sequence[str] = ()) -> np.ndarray | None:  # fmt: skip
         """Open the run's outputs and, on --resume, put every state back; returns the observation
         the loop acts on first (None offline).
 
@@ -822,10 +826,10 @@ class Run:
         what `evaluate` calls; `q_value(states, actions)`, Q(s, a), is --alpha auto's controller's;
         `rngs` the script's own numpy generators; `model()` what model.pt holds (--save-model);
         `loop_state()` what the script's loop adds to the checkpoint (read back from
-        `resumed.state["loop"]`)."""
+        `resumed.state["loop"]`); `notes` lines the header adds (what the outputs need explained)."""
         args, resumed = self.args, self.resumed
         self.agent, self.buffer, self.policy, self.q_value = agent, buffer, policy, q_value
-        self.rngs, self.model, self.loop_state = rngs or {}, model, loop_state or dict
+        self.rngs, self.model, self.loop_state, self.notes = rngs or {}, model, loop_state or dict, list(notes)
         if resumed is not None:
             with loading_checkpoint(resumed, self.fingerprint):
                 agent.load_state_dict(resumed.state["agent"])
@@ -896,14 +900,58 @@ class Run:
         return obs
 
     def __enter__(self) -> Run:
-        from tqdm import tqdm
-
         args = self.args
-        self.pbar = tqdm(range(self.start_step, args.total_timesteps), desc=f"{self.algorithm} {self.env_id}",
-                         initial=self.start_step, total=args.total_timesteps, dynamic_ncols=True,
-                         mininterval=1.0 if sys.stderr.isatty() else 30.0)  # fmt: skip
+        print(self.header(), flush=True)
+        if self.sqt and self.t_switch >= args.total_timesteps:
+            print(f"warning: t_switch {self.t_switch:,} ({self.sources['t_switch']}) is not before --total-timesteps "
+                  f"{args.total_timesteps:,}: SQT never acts in this run (give --t-switch to start it earlier)",
+                  file=sys.stderr, flush=True)  # fmt: skip
+        label = self.algorithm + ("+SQT" if self.sqt else "")
+        self.pbar = Progress(range(self.start_step, args.total_timesteps), desc=f"{label} {self.env_id}",
+                             initial=self.start_step, total=args.total_timesteps, dynamic_ncols=True,
+                             mininterval=1.0 if sys.stderr.isatty() else 30.0)  # fmt: skip
+        if self.evaluations:  # resumed: the last evaluation stays in view
+            self.pbar.set_postfix_str(f"eval {self.evaluations[-1]['return_mean']:.1f}", refresh=False)
         self.signals = StopSignals().install()  # SIGTERM, Ctrl-C: a checkpoint at the end of the step, then exit
         return self
+
+    def header(self) -> str:
+        """What the run is, printed at its start: the algorithm on what, the device, SQT's alpha and
+        t_switch with their sources, where the outputs go (and on --resume, from which step)."""
+        args, label = self.args, self.algorithm + ("+BC" if self.args.offline else "") + ("+SQT" if self.sqt else "")
+        what = self.env_id
+        if self.data is not None:
+            what = f"{self.data.source} ({len(self.data):,} transitions), evaluated on {self.env_id}"
+        speed = [flag for flag in ("compile", "bf16", "cuda_graphs") if getattr(args, flag)]
+        lines = [f"{label} on {what}, {args.total_timesteps:,} {'gradient' if args.offline else 'environment'} steps"
+                 f" on {self.device}" + "".join(f", --{flag.replace('_', '-')}" for flag in speed)]  # fmt: skip
+        alpha = self.resolved["alpha"]
+        if self.controller is not None:
+            alpha_text = "auto (set online from the critic's measured bias, from 0)"
+        else:
+            alpha_text = f"{alpha:g} ({self.sources['alpha']})" + (": the base algorithm" if alpha == 0 else "")
+        lines.append(f"  alpha {alpha_text}; t_switch {self.t_switch:,} ({self.sources['t_switch']})")
+        if self.resumed is not None:
+            lines.append(f"  resumed at step {self.start_step:,} from {self.run_dir / CHECKPOINT}")
+        lines.append(f"  outputs: {self.run_dir}")
+        return "\n".join(lines + [f"  {note}" for note in self.notes])
+
+    def footer(self) -> str:
+        """What the run did, printed at its end: the last evaluation, the wall time, the outputs."""
+        lines = [f"done: step {self.args.total_timesteps:,} in {_duration(time.time() - self.start_time)}"]
+        if self.evaluations:
+            ev = self.evaluations[-1]
+            text = f"  last evaluation (step {ev['step']:,}): return {ev['return_mean']:.1f} +- {ev['return_std']:.1f}"
+            if ev["normalized_score"] is not None:
+                text += f", D4RL score {ev['normalized_score']:.1f}"
+            if ev["q_estimate"] is not None:
+                text += (f", Q-bias {ev['q_estimate'] - ev['mc_return']:+.1f} (Q {ev['q_estimate']:.1f} against the "
+                         f"return {ev['mc_return']:.1f}, {ev['bias_states']:,} states)")  # fmt: skip
+            lines.append(text)
+        files = ["evaluations.csv", "config.json", "TensorBoard events"]
+        files += [name for name in (CHECKPOINT, "model.pt") if (self.run_dir / name).exists()]
+        lines.append(f"  outputs in {self.run_dir}: {', '.join(files)} (tensorboard --logdir {self.run_dir})")
+        return "\n".join(lines)
 
     def __exit__(self, exc_type: type | None, exc: BaseException | None, tb: Any) -> None:
         """However the run ends: the signal handlers back, model.pt (unless it diverged), every
@@ -912,6 +960,8 @@ class Run:
         self.pbar.close()
         if self.args.save_model and self.model is not None and not isinstance(exc, Diverged):
             torch.save({**self.model(), "args": self.settings}, self.run_dir / "model.pt")
+        if exc is None:
+            print(self.footer(), flush=True)
         self.eval_log.close()
         self.writer.close()
         self.env.close()
@@ -929,6 +979,7 @@ class Run:
         for global_step in self.pbar:
             if self.train_start is None and global_step >= self.learning_starts:
                 self.train_start = (time.time(), self.eval_time)
+                self.pbar.training_from(global_step)
             self.global_step = global_step
             yield global_step
         self.guard.check(self.args.total_timesteps)
@@ -1053,6 +1104,35 @@ class Run:
             "t_switch": self.t_switch,
             "train_sps": train_sps,
         }
+
+
+class Progress(tqdm):
+    """The run's progress bar. From `training_from(step)` on, its rate and ETA are the training
+    phase's, over all of it so far (TD7's: whole cycles of an episode and its training burst), not
+    tqdm's smoothed rate, which the fast random-action steps before training would inflate."""
+
+    train_from: tuple[int, float] | None = None
+
+    def training_from(self, step: int) -> None:
+        self.train_from = (step, self._time())
+
+    @property
+    def format_dict(self) -> dict[str, Any]:
+        fields = super().format_dict
+        if self.train_from is not None:
+            step, since = self.train_from
+            seconds = self._time() - since
+            if self.n > step and seconds > 0:
+                fields["rate"] = (self.n - step) / seconds
+        return fields
+
+
+def _duration(seconds: float) -> str:
+    """`3h12m`, `4m05s`, `12.3s`."""
+    if seconds < 60:
+        return f"{seconds:.1f}s"
+    minutes, secs = divmod(int(seconds), 60)
+    return f"{minutes}m{secs:02d}s" if minutes < 60 else f"{minutes // 60}h{minutes % 60:02d}m"
 
 
 def trained_state(agent: Any) -> dict[str, Any]:

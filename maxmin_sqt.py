@@ -42,7 +42,7 @@ class Args(common.RunArgs):
 
     # --- MaxMin (SAC base with N critics; the continuous form of REDQ's authors) ---
     env_id: str | None = None
-    """the environment id (default Hopper-v5; offline: the dataset's environment)"""
+    """the environment id; None: Hopper-v5 online, the dataset's environment offline"""
     total_timesteps: int = 1_000_000
     """environment steps online; offline, steps of utd_ratio critic updates and one actor update"""
     learning_rate: float = 3e-4

@@ -46,7 +46,7 @@ class Args(common.RunArgs):
 
     # --- REDQ (SAC base; the authors' hyperparameters) ---
     env_id: str | None = None
-    """the environment id (default Hopper-v5; offline: the dataset's environment)"""
+    """the environment id; None: Hopper-v5 online, the dataset's environment offline"""
     total_timesteps: int = 1_000_000
     """environment steps online, gradient steps offline (with --utd-ratio n offline: steps of n critic
     updates and one actor update)"""

@@ -36,7 +36,7 @@ class Args(common.RunArgs):
 
     # --- TD3 (authors' current hyperparameters) ---
     env_id: str | None = None
-    """the environment id (default Hopper-v5; offline: the dataset's environment)"""
+    """the environment id; None: Hopper-v5 online, the dataset's environment offline"""
     total_timesteps: int = 1_000_000
     """environment steps online, gradient steps offline"""
     learning_rate: float = 3e-4

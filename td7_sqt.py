@@ -32,6 +32,8 @@ import common
 ALGORITHM = "TD7"
 SCRIPT = Path(__file__).name
 SUM_TREE_BRANCHING = 128  # 3 levels for 1e6 transitions: a sample or update is ~10 tensor ops per level
+CHECKPOINT_NOTE = ("TD7 evaluates its checkpoint policy (paper Sec. 5), which changes only when an assessed policy "
+                   "becomes the checkpoint: until the first one, and between two, evaluations repeat the same values")
 
 
 @dataclass
@@ -49,7 +51,7 @@ class Args(common.RunArgs):
 
     # --- TD7 (authors' hyperparameters) ---
     env_id: str | None = None
-    """the environment id (default Hopper-v5; offline: the dataset's environment)"""
+    """the environment id; None: Hopper-v5 online, the dataset's environment offline"""
     total_timesteps: int = 1_000_000
     """environment steps online, gradient steps offline"""
     learning_rate: float = 3e-4
@@ -720,7 +722,8 @@ def train(args: Args) -> dict:
                     model=lambda: {**agent.state_dict(), "policy": evaluated.state_dict(), "obs_dim": obs_dim,
                                    "act_dim": act_dim, "zs_dim": args.zs_dim, "hidden_dim": args.hidden_dim},
                     loop_state=lambda: {"allow_train": allow_train, "checkpointer": dict(vars(ckpt)),
-                                        "burst": [burst_left, burst_alpha]})  # fmt: skip
+                                        "burst": [burst_left, burst_alpha]},
+                    notes=[CHECKPOINT_NOTE] if use_checkpoints else [])  # fmt: skip
     if run.resumed:
         loop = run.resumed.state["loop"]
         allow_train, (burst_left, burst_alpha) = loop["allow_train"], loop["burst"]
