@@ -1832,14 +1832,20 @@ class Step:
     Eager, `fn` runs as written with the torch optimizers. --compile runs it as one graph, the
     optimizers passed as their adam_state (read at every call, outside the graph). --cuda-graphs
     marks each call a new CUDA-graph step and copies its outputs out of the graphs' memory, which
-    the next replay overwrites."""
+    the next replay overwrites; `static` are the persistent tensors the step reads or updates in
+    place besides the optimizers' (a DeviceScalar's, TD7's running target bounds): marked static,
+    as CUDA-graph trees replay a graph that updates an input in place only where it is."""
 
-    def __init__(self, fn: Callable[..., Any], optimizers: Sequence[torch.optim.Adam], args: Any):
+    def __init__(self, fn: Callable[..., Any], optimizers: Sequence[torch.optim.Adam], args: Any,
+                 static: Sequence[torch.Tensor] = ()):  # fmt: skip
         self.fn, self.optimizers, self.cuda_graphs = fn, list(optimizers), args.cuda_graphs
         self.compiled = None
         if args.compile:
             device = self.optimizers[0].param_groups[0]["params"][0].device
             self.compiled = compile_step(fn, args.cuda_graphs, device)
+            if args.cuda_graphs:
+                for tensor in static:
+                    torch._dynamo.mark_static_address(tensor)
 
     def __call__(self, *inputs: Any) -> Any:
         if self.compiled is None:
@@ -1849,6 +1855,22 @@ class Step:
             return self.compiled(*inputs, *adams)
         torch.compiler.cudagraph_mark_step_begin()  # the previous step's graph outputs are consumed
         return _copied(self.compiled(*inputs, *adams))
+
+
+class DeviceScalar:
+    """A float the steps read from a persistent 0-dim tensor on the training device, set with fill_
+    outside the graph when it changes: a compiled step is not recompiled when it moves (SQT's alpha
+    at t_switch, every step of a ramp, --alpha auto's updates), and under CUDA graphs nothing runs
+    outside the graph for it (a Python float becomes a CPU tensor copied to the device per call)."""
+
+    def __init__(self, device: torch.device | str):
+        self.tensor, self.value = torch.zeros((), device=device), 0.0
+
+    def set(self, value: float) -> torch.Tensor:
+        if value != self.value:
+            self.tensor.fill_(value)
+            self.value = value
+        return self.tensor
 
 
 def compile_step(fn: Callable[..., Any], cuda_graphs: bool, device: torch.device) -> Callable[..., Any]:

@@ -324,12 +324,13 @@ class MaxMin:
         self.bc_alpha = args.bc_alpha if args.offline else None
         # Each optimizer step is one function, called through common.Step: it passes the step its
         # optimizers, and --compile / --cuda-graphs wrap it there.
-        self.critic_step = common.Step(self.critic_step, [self.q_optimizer], args)
+        self.sqt_alpha = common.DeviceScalar(device)  # SQT's alpha, as the compiled critic step reads it
+        self.critic_step = common.Step(self.critic_step, [self.q_optimizer], args, static=[self.sqt_alpha.tensor])
         entropy_optimizers = [self.ent_coef_optimizer] if self.autotune else []
         self.actor_step = common.Step(self.actor_step, [self.actor_optimizer, *entropy_optimizers], args)
 
     @torch.no_grad()
-    def target(self, rewards, next_obs, dones, alpha: float) -> tuple[torch.Tensor, torch.Tensor]:
+    def target(self, rewards, next_obs, dones, alpha: float | torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The SQT target (eq. 11) and std[B], on MaxMin's soft target (eq. 9): the min over all N
         target critics at a' ~ pi(s'), minus the entropy term."""
         next_actions, next_log_pi, _ = self.actor.sample(next_obs)
@@ -339,7 +340,7 @@ class MaxMin:
         next_q_value = rewards + (1.0 - dones) * self.args.gamma * min_q
         return next_q_value - alpha * sqt_std, sqt_std
 
-    def critic_loss(self, obs, actions, rewards, next_obs, dones, alpha: float) -> tuple[torch.Tensor, ...]:
+    def critic_loss(self, obs, actions, rewards, next_obs, dones, alpha: float | torch.Tensor) -> tuple:
         """The critics' MSE to the SQT target, summed over the critics: (loss, Q (N, B, 1), std[B]).
         With --bf16 the networks' hidden layers run in bfloat16; target and loss stay float32."""
         with torch.autocast(obs.device.type, torch.bfloat16, enabled=self.args.bf16):
@@ -366,7 +367,7 @@ class MaxMin:
 
     # The two optimizer steps. `common.minimize` is an Adam step on the given optimizer's parameters
     # only: the actor's step computes no critic weight gradients.
-    def critic_step(self, obs, actions, rewards, next_obs, dones, alpha: float, q_optimizer) -> tuple:
+    def critic_step(self, obs, actions, rewards, next_obs, dones, alpha: torch.Tensor, q_optimizer) -> tuple:
         qf_loss, qs, sqt_std = self.critic_loss(obs, actions, rewards, next_obs, dones, alpha)
         common.minimize(qf_loss, q_optimizer)
         polyak_update(self.qf_target_params, self.qf_params, self.args.tau)
@@ -388,18 +389,19 @@ class MaxMin:
         """`utd_ratio` critic steps, each on its own `batch_size` slice of `batch` and each followed
         by the Polyak update, then one actor step and one entropy step on the last slice. Returns
         detached metrics (tensors: no GPU sync here)."""
+        alpha_t = self.sqt_alpha.set(alpha)
         # One sample of utd_ratio * batch_size rows, cut into slices: the same i.i.d. uniform
         # minibatches as utd_ratio separate samples, in one indexing call.
         for obs, actions, rewards, next_obs, dones in zip(*(x.split(self.args.batch_size) for x in batch), strict=True):
             self.num_updates += 1
-            qf_loss, qs, sqt_std = self.critic_step(obs, actions, rewards, next_obs, dones, alpha)
+            qf_loss, qs, sqt_std = self.critic_step(obs, actions, rewards, next_obs, dones, alpha_t)
         actor_loss, log_pi, q_pi, ent_coef_loss = self.actor_step(obs, actions)
         metrics = {
             "losses/qf1_values": qs[0].mean(),
             "losses/qf2_values": qs[1].mean(),
             "losses/qf_loss": qf_loss,
             "losses/sqt_std": sqt_std,
-            "losses/sqt_penalty": alpha * sqt_std,
+            "losses/sqt_penalty": alpha_t * sqt_std,
             "losses/actor_loss": actor_loss,
             "losses/q_ensemble_mean": q_pi.mean(),
             "losses/q_ensemble_std": q_pi.std(dim=0).mean(),

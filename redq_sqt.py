@@ -343,7 +343,8 @@ class REDQ:
         self.bc_alpha = args.bc_alpha if args.offline else None
         # Each optimizer step is one function, called through common.Step: it passes the step its
         # optimizers, and --compile / --cuda-graphs wrap it there.
-        self.critic_step = common.Step(self.critic_step, [self.q_optimizer], args)
+        self.sqt_alpha = common.DeviceScalar(device)  # SQT's alpha, as the compiled critic step reads it
+        self.critic_step = common.Step(self.critic_step, [self.q_optimizer], args, static=[self.sqt_alpha.tensor])
         entropy_optimizers = [self.ent_coef_optimizer] if self.autotune else []
         self.actor_step = common.Step(self.actor_step, [self.actor_optimizer, *entropy_optimizers], args)
 
@@ -353,16 +354,19 @@ class REDQ:
 
     @torch.no_grad()
     def target(
-        self, rewards, next_obs, dones, alpha: float, subset: torch.Tensor | None = None, need_std: bool = True
+        self, rewards, next_obs, dones, alpha: float | torch.Tensor, subset: torch.Tensor | None = None,
+        need_std: bool = True,
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The SQT target (eq. 11) and std[B], on REDQ's soft target: the min over the target
         critics in `subset` (default: a fresh `sample_subset()`, one for the whole batch) at
         a' ~ pi(s'), minus the entropy term. With alpha 0 and `need_std` False only the subset's
-        target critics run (REDQ's own cost) and std[B] is None."""
+        target critics run (REDQ's own cost) and std[B] is None. (`update` passes alpha as the
+        step's 0-dim tensor, with need_std True whenever alpha > 0: a compiled step cannot branch
+        on a tensor's value.)"""
         next_actions, next_log_pi, _ = self.actor.sample(next_obs)
         if subset is None:
             subset = self.sample_subset()
-        if alpha > 0 or need_std:
+        if need_std or (isinstance(alpha, float) and alpha > 0):
             # All N target critics in one call: the std is over all of them (REFERENCE decision),
             # the min over the subset only, as REDQ does.
             next_qs = self.qf_target(next_obs, next_actions)  # (N, B, 1)
@@ -374,7 +378,7 @@ class REDQ:
         next_q_value = rewards + (1.0 - dones) * self.args.gamma * min_q
         return next_q_value if sqt_std is None else next_q_value - alpha * sqt_std, sqt_std
 
-    def critic_loss(self, obs, actions, rewards, next_obs, dones, alpha: float,
+    def critic_loss(self, obs, actions, rewards, next_obs, dones, alpha: float | torch.Tensor,
                     need_std: bool = True) -> tuple[torch.Tensor, ...]:  # fmt: skip
         """The critics' MSE to the SQT target, summed over the critics: (loss, Q (N, B, 1), std[B]).
         With --bf16 the networks' hidden layers run in bfloat16; target and loss stay float32."""
@@ -404,7 +408,8 @@ class REDQ:
     # only: the actor's step computes no critic weight gradients. need_std is a Python bool a
     # compiled step is specialized on: while alpha is 0 the critic step is two graphs, the
     # subset-only one and the last update's with all N target critics.
-    def critic_step(self, obs, actions, rewards, next_obs, dones, alpha: float, need_std: bool, q_optimizer) -> tuple:
+    def critic_step(self, obs, actions, rewards, next_obs, dones, alpha: torch.Tensor, need_std: bool,
+                    q_optimizer) -> tuple:  # fmt: skip
         qf_loss, qs, sqt_std = self.critic_loss(obs, actions, rewards, next_obs, dones, alpha, need_std)
         common.minimize(qf_loss, q_optimizer)
         polyak_update(self.qf_target_params, self.qf_params, self.args.tau)
@@ -426,6 +431,7 @@ class REDQ:
         """`utd_ratio` critic steps, each on its own `batch_size` slice of `batch` and each followed
         by the Polyak update, then one actor step and one entropy step on the last slice. Returns
         detached metrics (tensors: no GPU sync here)."""
+        alpha_t = self.sqt_alpha.set(alpha)
         # One sample of utd_ratio * batch_size rows, cut into slices: the same i.i.d. uniform
         # minibatches as utd_ratio separate samples, in one indexing call.
         slices = list(zip(*(x.split(self.args.batch_size) for x in batch), strict=True))
@@ -433,15 +439,15 @@ class REDQ:
             self.num_updates += 1
             # While alpha is 0 only the last update (whose metrics are kept) evaluates all N target
             # critics for std[B]; the others need only the subset's.
-            need_std = i == len(slices) - 1
-            qf_loss, qs, sqt_std = self.critic_step(obs, actions, rewards, next_obs, dones, alpha, need_std)
+            need_std = alpha > 0 or i == len(slices) - 1
+            qf_loss, qs, sqt_std = self.critic_step(obs, actions, rewards, next_obs, dones, alpha_t, need_std)
         actor_loss, log_pi, q_pi, ent_coef_loss = self.actor_step(obs, actions)
         metrics = {
             "losses/qf1_values": qs[0].mean(),
             "losses/qf2_values": qs[1].mean(),
             "losses/qf_loss": qf_loss,
             "losses/sqt_std": sqt_std,
-            "losses/sqt_penalty": alpha * sqt_std,
+            "losses/sqt_penalty": alpha_t * sqt_std,
             "losses/actor_loss": actor_loss,
             "losses/q_ensemble_mean": q_pi.mean(),
             "losses/q_ensemble_std": q_pi.std(dim=0).mean(),

@@ -278,11 +278,12 @@ class TD3:
         self.target_params = list(self.actor_target.parameters()) + list(self.qf_target.parameters())
         # Each optimizer step is one function, called through common.Step: it passes the step its
         # optimizers, and --compile / --cuda-graphs wrap it there.
-        self.critic_step = common.Step(self.critic_step, [self.q_optimizer], args)
+        self.sqt_alpha = common.DeviceScalar(device)  # SQT's alpha, as the compiled critic step reads it
+        self.critic_step = common.Step(self.critic_step, [self.q_optimizer], args, static=[self.sqt_alpha.tensor])
         self.actor_step = common.Step(self.actor_step, [self.actor_optimizer], args)
 
     @torch.no_grad()
-    def target(self, rewards, next_obs, dones, alpha: float) -> tuple[torch.Tensor, torch.Tensor]:
+    def target(self, rewards, next_obs, dones, alpha: float | torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The SQT target (eq. 11) and std[B]. TD3's target policy smoothing picks a' (eq. 4)."""
         scale = self.actor.action_scale
         noise = torch.randn((len(next_obs), scale.numel()), device=scale.device) * self.args.policy_noise
@@ -293,7 +294,7 @@ class TD3:
         next_q_value = rewards + (1.0 - dones) * self.args.gamma * next_qs.min(dim=0).values
         return next_q_value - alpha * sqt_std, sqt_std
 
-    def critic_loss(self, obs, actions, rewards, next_obs, dones, alpha: float) -> tuple[torch.Tensor, ...]:
+    def critic_loss(self, obs, actions, rewards, next_obs, dones, alpha: float | torch.Tensor) -> tuple:
         """The critics' MSE to the SQT target, summed over the critics: (loss, Q (2, B, 1), std[B]).
         With --bf16 the networks' hidden layers run in bfloat16; target and loss stay float32."""
         with torch.autocast(obs.device.type, torch.bfloat16, enabled=self.args.bf16):
@@ -313,7 +314,7 @@ class TD3:
 
     # The two optimizer steps. `common.minimize` is an Adam step on the given optimizer's parameters
     # only: the actor's step computes no critic weight gradients.
-    def critic_step(self, obs, actions, rewards, next_obs, dones, alpha: float, q_optimizer) -> tuple:
+    def critic_step(self, obs, actions, rewards, next_obs, dones, alpha: torch.Tensor, q_optimizer) -> tuple:
         qf_loss, qs, sqt_std = self.critic_loss(obs, actions, rewards, next_obs, dones, alpha)
         common.minimize(qf_loss, q_optimizer)
         return qf_loss.detach(), qs.detach(), sqt_std
@@ -329,13 +330,14 @@ class TD3:
         updates. Returns detached metrics (tensors: no GPU sync here)."""
         obs, actions, rewards, next_obs, dones = batch
         self.num_updates += 1
-        qf_loss, qs, sqt_std = self.critic_step(obs, actions, rewards, next_obs, dones, alpha)
+        alpha_t = self.sqt_alpha.set(alpha)
+        qf_loss, qs, sqt_std = self.critic_step(obs, actions, rewards, next_obs, dones, alpha_t)
         metrics = {
             "losses/qf1_values": qs[0].mean(),
             "losses/qf2_values": qs[1].mean(),
             "losses/qf_loss": qf_loss,
             "losses/sqt_std": sqt_std,
-            "losses/sqt_penalty": alpha * sqt_std,
+            "losses/sqt_penalty": alpha_t * sqt_std,
         }
         if self.num_updates % self.args.policy_frequency == 0:
             metrics["losses/actor_loss"] = self.actor_step(obs, actions)

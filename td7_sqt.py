@@ -503,11 +503,15 @@ class TD7:
         # Each optimizer step is one function, called through common.Step: it passes the step its
         # optimizers, and --compile / --cuda-graphs wrap it there.
         self.encoder_step = common.Step(self.encoder_step, [self.encoder_optimizer], args)
-        self.critic_step = common.Step(self.critic_step, [self.q_optimizer], args)
+        self.sqt_alpha = common.DeviceScalar(device)  # SQT's alpha, as the compiled critic step reads it
+        # The running bounds are updated in place inside the critic step: persistent state, as the
+        # Adam moments are (a graph's outputs are overwritten by its next CUDA-graph replay).
+        running = [self.sqt_alpha.tensor, self.running_min, self.running_max]
+        self.critic_step = common.Step(self.critic_step, [self.q_optimizer], args, static=running)
         self.actor_step = common.Step(self.actor_step, [self.actor_optimizer], args)
 
     @torch.no_grad()
-    def target(self, rewards, next_obs, dones, alpha: float) -> tuple[torch.Tensor, torch.Tensor]:
+    def target(self, rewards, next_obs, dones, alpha: float | torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The SQT target and std[B]: TD7's clipped target (eq. 7, with the fixed target encoder),
         minus alpha * std[B] of the two target heads at (s', a'), after the clip (eq. 11)."""
         next_zs = self.fixed_encoder_target.zs(next_obs)
@@ -560,16 +564,17 @@ class TD7:
         common.minimize(encoder_loss, encoder_optimizer)
         return encoder_loss.detach()
 
-    def critic_step(self, obs, actions, rewards, next_obs, dones, alpha: float, q_optimizer) -> tuple:
-        """The critic's step, with the running target range and the LAP priorities it sets."""
+    def critic_step(self, obs, actions, rewards, next_obs, dones, alpha: torch.Tensor, q_optimizer) -> tuple:
+        """The critic's step, with the running target range (in place) and the LAP priorities it sets."""
         qf_loss, qs, td, next_q_value, sqt_std, fixed_zs, zs_term = self.critic_loss(
             obs, actions, rewards, next_obs, dones, alpha
         )
         common.minimize(qf_loss, q_optimizer)
-        running_min = torch.minimum(self.running_min, next_q_value.min())
-        running_max = torch.maximum(self.running_max, next_q_value.max())
+        with torch.no_grad():
+            self.running_min.copy_(torch.minimum(self.running_min, next_q_value.min()))
+            self.running_max.copy_(torch.maximum(self.running_max, next_q_value.max()))
         priority = lap_priority(td, self.args.min_priority, self.args.lap_alpha)
-        return qf_loss.detach(), qs.detach(), sqt_std, fixed_zs, zs_term, running_min, running_max, priority
+        return qf_loss.detach(), qs.detach(), sqt_std, fixed_zs, zs_term, priority
 
     def actor_step(self, obs, actions, fixed_zs, zs_term, actor_optimizer) -> torch.Tensor:
         actor_loss = self.actor_loss(obs, actions, fixed_zs, zs_term)
@@ -583,8 +588,9 @@ class TD7:
         obs, actions, rewards, next_obs, dones, idx = batch
         self.training_steps += 1
         encoder_loss = self.encoder_step(obs, actions, next_obs)
-        qf_loss, qs, sqt_std, fixed_zs, zs_term, self.running_min, self.running_max, priority = self.critic_step(
-            obs, actions, rewards, next_obs, dones, alpha
+        alpha_t = self.sqt_alpha.set(alpha)
+        qf_loss, qs, sqt_std, fixed_zs, zs_term, priority = self.critic_step(
+            obs, actions, rewards, next_obs, dones, alpha_t
         )
         self.rb.update_priority(idx, priority)
         metrics = {
@@ -593,9 +599,9 @@ class TD7:
             "losses/qf_loss": qf_loss,
             "losses/encoder_loss": encoder_loss,
             "losses/sqt_std": sqt_std,
-            "losses/sqt_penalty": alpha * sqt_std,
-            "charts/value_min": self.value_min,
-            "charts/value_max": self.value_max,
+            "losses/sqt_penalty": alpha_t * sqt_std,
+            "charts/value_min": self.value_min.clone(),  # (the bounds change in place)
+            "charts/value_max": self.value_max.clone(),
         }
         if self.training_steps % args.policy_frequency == 0:
             metrics["losses/actor_loss"] = self.actor_step(obs, actions, fixed_zs, zs_term)
@@ -608,7 +614,8 @@ class TD7:
             hard_update(self.fixed_encoder, self.encoder)
             self.rb.reset_max_priority()
             # Copies, not aliases: a compiled critic step would recompile for inputs that share memory.
-            self.value_min, self.value_max = self.running_min.clone(), self.running_max.clone()
+            self.value_min.copy_(self.running_min)
+            self.value_max.copy_(self.running_max)
         return metrics
 
     def save_checkpoint(self) -> None:
@@ -643,8 +650,9 @@ class TD7:
                      "checkpoint", "encoder_optimizer", "actor_optimizer", "q_optimizer"):  # fmt: skip
             getattr(self, name).load_state_dict(state[name])
         self.training_steps = state["training_steps"]
-        device = self.value_min.device
-        self.value_min, self.value_max, self.running_min, self.running_max = (v.to(device) for v in state["value_clip"])
+        bounds = (self.value_min, self.value_max, self.running_min, self.running_max)
+        for tensor, saved in zip(bounds, state["value_clip"], strict=True):  # in place: the steps read these
+            tensor.copy_(saved)
 
 
 @torch.no_grad()

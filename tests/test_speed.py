@@ -215,6 +215,47 @@ def test_compiled_step_matches_eager_from_the_same_state(algo):
 
 
 @pytest.mark.parametrize("algo", WHOLE_STEP, indirect=True)
+def test_alpha_changes_recompile_nothing(algo):
+    """alpha reaches the compiled critic step as a persistent 0-dim tensor (common.DeviceScalar),
+    so its changes (t_switch, a ramp, --alpha auto's controller) compile no new graph."""
+    from torch._dynamo.utils import counters
+
+    agent, rb = make_agent(algo, obs_dim=8, compile=True)  # a size no other test compiles
+    rows = agent.args.batch_size * getattr(agent.args, "utd_ratio", 1)
+    for _ in range(2):  # every graph: critic (REDQ: both of its alpha-0 variants), actor
+        agent.update(rb.sample(rows), 0.0)
+    graphs = counters["stats"]["unique_graphs"]
+    for alpha in (0.5, 0.25, 0.001, 1.0, 0.0):
+        metrics = agent.update(rb.sample(rows), alpha)
+        assert metrics["losses/sqt_penalty"].item() == pytest.approx(alpha * metrics["losses/sqt_std"].item())
+    assert counters["stats"]["unique_graphs"] == graphs
+
+
+@pytest.mark.parametrize("algo", WHOLE_STEP, indirect=True)
+def test_no_state_is_a_compiled_step_s_output(algo):
+    """Under CUDA-graph trees the next step's replay overwrites a graph's outputs: nothing the agent
+    or its buffer keeps from one update to the next may be one (TD7's running target bounds are
+    updated in place inside its critic step)."""
+    agent, rb = make_agent(algo, compile=True)
+    outputs = []
+    for step in (v for v in vars(agent).values() if isinstance(v, common.Step)):
+        compiled = step.compiled
+
+        def recording(*args, compiled=compiled):
+            out = compiled(*args)
+            outputs.extend(t for t in (out if isinstance(out, tuple) else (out,)) if isinstance(t, torch.Tensor))
+            return out
+
+        step.compiled = recording
+    train(agent, rb, 4, switch_at=2)
+    assert outputs
+    kept = [t for owner in (agent, rb, getattr(rb, "tree", None)) if owner is not None
+            for v in vars(owner).values() for t in (v if isinstance(v, list) else [v]) if isinstance(t, torch.Tensor)]
+    produced = {t.untyped_storage().data_ptr() for t in outputs if t.numel()}
+    assert not [t for t in kept if t.numel() and t.untyped_storage().data_ptr() in produced]
+
+
+@pytest.mark.parametrize("algo", WHOLE_STEP, indirect=True)
 def test_compiled_run_stays_close_to_eager(algo):
     """20 updates each on its own from the same start (alpha 0.5 from the 10th): round-off grows
     along a trajectory (an eager TD3 run started 1 ulp off is ~4e-6 of the distance moved apart
