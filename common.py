@@ -26,6 +26,7 @@ import csv
 import dataclasses
 import hashlib
 import json
+import logging
 import math
 import os
 import platform
@@ -34,6 +35,7 @@ import re
 import shutil
 import signal
 import sys
+import sysconfig
 import threading
 import time
 import types
@@ -137,7 +139,8 @@ class RunArgs:
     seed: int = 1
     """seed of the experiment"""
     torch_deterministic: bool = True
-    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    """if toggled, deterministic CUDA kernels (torch.use_deterministic_algorithms, cuBLAS's fixed workspace,
+    inductor's deterministic mode; docs/long-runs.md); a CPU run is deterministic either way"""
     cuda: bool = True
     """if toggled, cuda is used when available"""
     torch_threads: int = 1
@@ -317,6 +320,16 @@ def seed_everything(seed: int, torch_deterministic: bool = True, torch_threads: 
 
 def pick_device(cuda: bool) -> torch.device:
     return torch.device("cuda" if cuda and torch.cuda.is_available() else "cpu")
+
+
+def deterministic_cuda() -> None:
+    """--torch-deterministic on CUDA (before the first cuBLAS call): deterministic kernels where
+    torch has them (a warning names an op that has none), cuBLAS's fixed workspace (its split
+    reductions otherwise depend on the stream), inductor's mode that picks no kernel by timing.
+    A CPU run is deterministic without any of this (docs/long-runs.md)."""
+    os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    torch._inductor.config.deterministic = True
 
 
 # ---------------------------------------------------------------------------------------------
@@ -772,6 +785,8 @@ class Run:
             return
         seed_everything(args.seed, args.torch_deterministic, args.torch_threads)
         self.device = pick_device(args.cuda)
+        if args.torch_deterministic and self.device.type == "cuda":
+            deterministic_cuda()
         # Every bad input is found here, before the run directory exists (resuming: is changed).
         self.data, self.fingerprint = None, None
         if args.offline:
@@ -895,7 +910,7 @@ class Run:
             self.controller.load_state_dict(loop["alpha_controller"])
         self.evaluations, self.eval_time = log["evaluations"], log["eval_time_s"]
         self.start_time = time.time() - log["elapsed_s"]
-        set_rng_state(state["rng"], self.rngs)
+        set_rng_state(state["rng"], self.rngs, self.device)
         self.start_step = state["step"]
         return obs
 
@@ -1080,7 +1095,7 @@ class Run:
                      "episode_length": self.env.episode_length if online else 0,
                      "metrics": self.metrics, "trained_alpha": self.trained_alpha, **self.loop_state(),
                      **({} if self.controller is None else {"alpha_controller": self.controller.state_dict()})},
-            "rng": rng_state(self.rngs),
+            "rng": rng_state(self.rngs, self.device),
             "log": {"evaluations": self.evaluations, "elapsed_s": time.time() - self.start_time,
                     "eval_time_s": self.eval_time},
         })  # fmt: skip
@@ -1368,28 +1383,33 @@ def filled(x: torch.Tensor, n: int) -> torch.Tensor:
     return x if n == len(x) and x.device.type == "cpu" else x[:n].to("cpu", copy=True)
 
 
-def rng_state(generators: dict[str, np.random.Generator]) -> dict[str, Any]:
+def rng_state(generators: dict[str, np.random.Generator], device: torch.device) -> dict[str, Any]:
     """Every random stream a run draws from besides its environment's: python's, numpy's global
-    one, the script's numpy `generators`, torch's CPU generator and the CUDA ones in use."""
+    one, the script's numpy `generators`, torch's CPU generator and, on CUDA, the training device's
+    (only it: a run resumed with fewer GPUs visible, as a sweep's one per run, restores the same)."""
     np_state = np.random.get_state(legacy=False)
     np_state["state"]["key"] = np_state["state"]["key"].astype(np.int64).tolist()
     return {
         "python": random.getstate(),
         "numpy": np_state,
         "torch": torch.get_rng_state(),
-        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else [],
+        "cuda": [torch.cuda.get_rng_state(device)] if device.type == "cuda" else [],
         "generators": {name: g.bit_generator.state for name, g in generators.items()},
     }
 
 
-def set_rng_state(state: dict[str, Any], generators: dict[str, np.random.Generator]) -> None:
+def set_rng_state(state: dict[str, Any], generators: dict[str, np.random.Generator], device: torch.device) -> None:
     random.setstate(state["python"])
     np_state = state["numpy"]
     np_state["state"]["key"] = np.asarray(np_state["state"]["key"], dtype=np.uint32)
     np.random.set_state(np_state)
     torch.set_rng_state(state["torch"])
-    if state["cuda"] and torch.cuda.is_available():  # a GPU run resumed on a CPU has none to restore
-        torch.cuda.set_rng_state_all(state["cuda"])
+    if state["cuda"] and device.type == "cuda":  # a GPU run resumed on a CPU has none to restore
+        # One state (this format), or checkpoints before it: every visible GPU's, the training
+        # device's at its index (the first when that index is gone).
+        index = device.index if device.index is not None else torch.cuda.current_device()
+        saved = state["cuda"][index] if index < len(state["cuda"]) and len(state["cuda"]) > 1 else state["cuda"][0]
+        torch.cuda.set_rng_state(saved, device)
     for name, g in generators.items():
         g.bit_generator.state = state["generators"][name]
 
@@ -1736,19 +1756,60 @@ def denormals_flushed() -> Iterator[None]:
         torch.set_flush_denormal(False)
 
 
+FORCE_BF16 = "SQT_FORCE_BF16"  # set to 1: --bf16 on a CPU without native bfloat16 matmuls, slow as it is
+
+
 def check_speed_flags(compile_: bool, bf16: bool, cuda_graphs: bool, cuda: bool) -> None:
     """--compile, --bf16 and --cuda-graphs as far as they can be checked before a run: what each
-    needs of this machine (a C++ compiler for inductor on the CPU, bfloat16 on the GPU, a GPU for
-    CUDA graphs)."""
+    needs of this machine. --compile: Python's headers and a C++ compiler for inductor on the CPU,
+    a C compiler for Triton's launchers on a GPU. --bf16: native bfloat16 matmuls (on a CPU, AMX
+    or AVX512-BF16; elsewhere oneDNN emulates them, and a run is several times slower than in
+    float32: docs/speed.md), or bfloat16 support on the GPU. --cuda-graphs: a GPU."""
     on_gpu = cuda and torch.cuda.is_available()
-    if compile_ and not on_gpu:
+    if compile_ and on_gpu:
+        cc = os.environ.get("CC") or next((c for c in ("cc", "gcc", "clang") if shutil.which(c)), None)
+        if cc is None or shutil.which(cc) is None:
+            raise ConfigError(f"--compile on a GPU needs a C compiler for Triton: {cc or 'cc, gcc, clang'} not found "
+                              "(or set CC)")  # fmt: skip
+    elif compile_:
         cxx = os.environ.get("CXX", "clang++" if sys.platform == "darwin" else "g++")  # what inductor calls
         if shutil.which(cxx) is None:
             raise ConfigError(f"--compile on the CPU needs a C++ compiler: {cxx} not found (or set CXX)")
+    if compile_:
+        headers = Path(sysconfig.get_paths()["include"]) / "Python.h"
+        if not headers.is_file():
+            raise ConfigError(f"--compile needs Python's headers to build its kernels: {headers} not found (Debian, "
+                              "Ubuntu: apt install python3-dev)")  # fmt: skip
     if bf16 and on_gpu and not torch.cuda.is_bf16_supported():
         raise ConfigError(f"--bf16: this GPU ({torch.cuda.get_device_name()}) has no bfloat16 support")
+    if bf16 and not on_gpu and os.environ.get(FORCE_BF16) != "1":
+        missing = cpu_bf16_missing()
+        if missing:
+            raise ConfigError(f"--bf16 on this CPU would be slower than float32: it has no native bfloat16 matmuls "
+                              f"({missing}); {FORCE_BF16}=1 runs it anyway")  # fmt: skip
     if cuda_graphs and not (compile_ and on_gpu):
         raise ConfigError("--cuda-graphs needs --compile and a CUDA device (it replays the compiled update)")
+
+
+def cpu_bf16_missing(cpuinfo: str | None = None) -> str | None:
+    """What this CPU lacks for native bfloat16 matmuls, or None when it has them (or cannot tell):
+    x86 needs AMX (amx_bf16) or AVX512-BF16 (avx512_bf16), ARM the BF16 extension (bf16); Linux's
+    /proc/cpuinfo says which it has."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            return None  # not Linux: nothing to read, no refusal
+    flags = set()
+    for line in cpuinfo.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() in ("flags", "Features"):
+            flags |= set(value.split())
+    if not flags:
+        return None
+    if "avx2" in flags or "sse2" in flags:  # x86
+        return None if flags & {"amx_bf16", "avx512_bf16"} else "neither AMX (amx_bf16) nor AVX512-BF16 (avx512_bf16)"
+    return None if "bf16" in flags else "no BF16 extension (bf16)"
 
 
 def float32_layer(layer: torch.nn.Module, x: torch.Tensor, *args: Any) -> torch.Tensor:
@@ -1839,13 +1900,14 @@ class Step:
     def __init__(self, fn: Callable[..., Any], optimizers: Sequence[torch.optim.Adam], args: Any,
                  static: Sequence[torch.Tensor] = ()):  # fmt: skip
         self.fn, self.optimizers, self.cuda_graphs = fn, list(optimizers), args.cuda_graphs
-        self.compiled = None
+        self.compiled, self.checked = None, not args.cuda_graphs
         if args.compile:
             device = self.optimizers[0].param_groups[0]["params"][0].device
             self.compiled = compile_step(fn, args.cuda_graphs, device)
             if args.cuda_graphs:
                 for tensor in static:
                     torch._dynamo.mark_static_address(tensor)
+                GRAPH_SKIPS.install()
 
     def __call__(self, *inputs: Any) -> Any:
         if self.compiled is None:
@@ -1854,7 +1916,41 @@ class Step:
         if not self.cuda_graphs:
             return self.compiled(*inputs, *adams)
         torch.compiler.cudagraph_mark_step_begin()  # the previous step's graph outputs are consumed
-        return _copied(self.compiled(*inputs, *adams))
+        out = _copied(self.compiled(*inputs, *adams))
+        if not self.checked:  # after the first call: compiled, and replayed or skipped
+            self.checked = True
+            GRAPH_SKIPS.warn(getattr(self.fn, "__name__", "a step"))
+        return out
+
+
+class _GraphSkips(logging.Handler):
+    """--cuda-graphs can do nothing without a word: inductor logs why it skips a graph on a log
+    channel that is off by default (and counts it). This catches those messages, and `warn` says
+    once per process, after a step's first call, that graphs were skipped, and why."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.reasons: list[str] = []
+        self.installed = self.warned = False
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.reasons.append(record.getMessage())
+
+    def install(self) -> None:
+        if not self.installed:
+            from torch._inductor import cudagraph_utils
+
+            cudagraph_utils.cudagraphs_log.addHandler(self)
+            self.installed = True
+
+    def warn(self, step: str) -> None:
+        if self.reasons and not self.warned:
+            self.warned = True
+            print(f"warning: --cuda-graphs: inductor replays no CUDA graph of {step} ({self.reasons[0]}); "
+                  "it runs compiled, without graphs", file=sys.stderr)  # fmt: skip
+
+
+GRAPH_SKIPS = _GraphSkips()
 
 
 class DeviceScalar:

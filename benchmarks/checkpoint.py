@@ -82,7 +82,8 @@ def checkpoint_cost(name: str, obs_dim: int, act_dim: int, cfg: Config, folder: 
     writes, reads = [], []
     for _ in range(cfg.repeats):
         t0 = time.perf_counter()
-        state = {"agent": agent.state_dict(), "buffer": rb.state_dict(), "rng": common.rng_state({})}
+        rng = common.rng_state({}, torch.device("cpu"))
+        state = {"agent": agent.state_dict(), "buffer": rb.state_dict(), "rng": rng}
         common.save_checkpoint(folder, f"{name}_sqt.py", cfg.transitions, {}, state)
         writes.append(time.perf_counter() - t0)
         t0 = time.perf_counter()

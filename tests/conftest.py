@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import importlib
+import os
 import sys
 from pathlib import Path
 
@@ -16,6 +17,12 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+# The suite runs on the CPU, also on a machine with a GPU: its bit-for-bit checks are the CPU's, and
+# every Args() there defaults to --cuda. Hidden before torch initializes CUDA, so in-process and in
+# the subprocesses the tests start; tests/test_gpu.py gives its own subprocesses the GPUs back.
+VISIBLE_GPUS = os.environ.get("CUDA_VISIBLE_DEVICES")
+os.environ["CUDA_VISIBLE_DEVICES"] = ""
 
 MINARI_ID = "sqttest/hopper/tiny-v0"
 SCRIPTS = ["td3_sqt", "td7_sqt", "maxmin_sqt", "redq_sqt"]

@@ -1,0 +1,126 @@
+"""The GPU path, as far as a CPU can see it: what the speed flags need of the machine (a C compiler
+and Python's headers for --compile, native bfloat16 for --bf16), --cuda-graphs' warning when
+inductor replays no graph, --torch-deterministic's CUDA settings, TD7's priority writes with a
+batch's duplicate indices, and the checkpoint's CUDA random state: the training device's only.
+(tests/test_gpu.py runs on a GPU, when there is one.)"""
+
+from __future__ import annotations
+
+import importlib
+import os
+
+import numpy as np
+import pytest
+import torch
+from conftest import SCRIPTS, assert_cli_error
+
+import common
+
+XEON = "processor\t: 0\nflags\t\t: fpu sse2 avx2 avx512f avx512_bf16 amx_bf16 amx_tile\n"
+EPYC = "processor\t: 0\nflags\t\t: fpu sse2 avx avx2 fma\n"
+ARM_BF16 = "processor\t: 0\nFeatures\t: fp asimd sve bf16 i8mm\n"
+ARM = "processor\t: 0\nFeatures\t: fp asimd\n"
+
+
+def test_native_bfloat16_is_read_off_the_cpu_flags():
+    assert common.cpu_bf16_missing(XEON) is None
+    assert common.cpu_bf16_missing("flags : sse2 avx2 avx512_bf16\n") is None
+    assert common.cpu_bf16_missing(EPYC) == "neither AMX (amx_bf16) nor AVX512-BF16 (avx512_bf16)"
+    assert common.cpu_bf16_missing(ARM_BF16) is None
+    assert common.cpu_bf16_missing(ARM) == "no BF16 extension (bf16)"
+    assert common.cpu_bf16_missing("") is None  # nothing to read: no refusal
+
+
+def test_bf16_on_a_cpu_without_native_bfloat16_is_the_one_line_error(in_tmp, capsys, monkeypatch):
+    monkeypatch.setattr(common, "cpu_bf16_missing", lambda: "neither AMX (amx_bf16) nor AVX512-BF16 (avx512_bf16)")
+    for name in SCRIPTS:
+        expected = ("--bf16 on this CPU would be slower than float32: it has no native bfloat16 matmuls (neither "
+                    "AMX (amx_bf16) nor AVX512-BF16 (avx512_bf16)); SQT_FORCE_BF16=1 runs it anyway")
+        assert_cli_error(importlib.import_module(name).main, ["--bf16", "--no-cuda"], capsys, expected)
+    monkeypatch.setenv(common.FORCE_BF16, "1")
+    common.check_speed_flags(False, True, False, False)  # forced: no error
+    monkeypatch.setattr(common, "cpu_bf16_missing", lambda: None)
+    monkeypatch.delenv(common.FORCE_BF16)
+    common.check_speed_flags(False, True, False, False)  # a CPU with AMX
+
+
+def test_compile_on_a_gpu_needs_a_c_compiler_and_python_s_headers(monkeypatch, tmp_path):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(common.shutil, "which", lambda name: None)
+    monkeypatch.delenv("CC", raising=False)
+    with pytest.raises(common.ConfigError, match="^--compile on a GPU needs a C compiler for Triton: cc, gcc, clang"):
+        common.check_speed_flags(True, False, False, True)
+    monkeypatch.setattr(common.shutil, "which", lambda name: f"/usr/bin/{name}")
+    common.check_speed_flags(True, False, False, True)
+    monkeypatch.setattr(common.sysconfig, "get_paths", lambda: {"include": str(tmp_path)})
+    with pytest.raises(common.ConfigError, match=r"^--compile needs Python's headers to build its kernels: .*\.h"):
+        common.check_speed_flags(True, False, False, True)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(common.ConfigError, match="^--compile needs Python's headers"):  # inductor's C++ too
+        common.check_speed_flags(True, False, False, False)
+
+
+def test_cuda_graphs_that_inductor_skips_are_said_once_with_the_reason(capsys, monkeypatch):
+    """On a CPU inductor skips every CUDA graph: the first compiled step says so, with the reason, once."""
+    td3_sqt = importlib.import_module("td3_sqt")
+    monkeypatch.setattr(common, "GRAPH_SKIPS", common._GraphSkips())
+    args = td3_sqt.Args(batch_size=16, compile=True, cuda_graphs=True)
+    agent = td3_sqt.TD3(10, 2, -np.ones(2), np.ones(2), args, torch.device("cpu"))  # a size no other test compiles
+    rb = td3_sqt.ReplayBuffer(10, 2, 64, torch.device("cpu"))
+    rng = np.random.default_rng(0)
+    for _ in range(64):
+        rb.add(rng.normal(size=10), rng.uniform(-1, 1, 2), 1.0, rng.normal(size=10), False)
+    for _ in range(4):
+        agent.update(rb.sample(16), 0.1)
+    warnings = [line for line in capsys.readouterr().err.splitlines() if line.startswith("warning: --cuda-graphs")]
+    assert len(warnings) == 1
+    assert warnings[0].startswith("warning: --cuda-graphs: inductor replays no CUDA graph of critic_step (skipping ")
+    assert warnings[0].endswith("); it runs compiled, without graphs")
+
+
+def test_torch_deterministic_on_cuda_sets_what_it_says(monkeypatch):
+    calls = []
+    monkeypatch.delenv("CUBLAS_WORKSPACE_CONFIG", raising=False)
+    record = lambda mode, warn_only=False: calls.append((mode, warn_only))  # noqa: E731
+    monkeypatch.setattr(torch, "use_deterministic_algorithms", record)
+    monkeypatch.setattr(torch._inductor.config, "deterministic", False)
+    common.deterministic_cuda()
+    assert os.environ["CUBLAS_WORKSPACE_CONFIG"] == ":4096:8"
+    assert calls == [(True, True)] and torch._inductor.config.deterministic is True
+
+
+def test_td7_priority_writes_take_each_index_s_last_value():
+    """A batch can hold an index twice: every duplicate writes its last occurrence's priority (what a
+    CPU's sequential write gives; on CUDA the winner of two writes is unspecified), and the sums follow."""
+    td7_sqt = importlib.import_module("td7_sqt")
+    tree = td7_sqt.SumTree(20, torch.device("cpu"), branching=4)
+    tree.update(torch.tensor([3, 1, 3, 5, 1, 17]), torch.tensor([1.0, 2.0, 3.0, 4.0, 5.0, 6.0]))
+    expected = torch.zeros(len(tree.leaves))
+    expected[[1, 3, 5, 17]] = torch.tensor([5.0, 3.0, 4.0, 6.0])
+    assert torch.equal(tree.leaves, expected)
+    for upper, lower in zip(tree.levels[:-1], tree.levels[1:], strict=True):
+        assert torch.equal(upper, lower.view(-1, 4).sum(1))
+
+
+def test_the_checkpoint_keeps_the_training_device_s_cuda_random_state(monkeypatch):
+    """Saved on one GPU, restored on that device, also where fewer GPUs are visible; a checkpoint of
+    before (every visible GPU's state) gives the training device its own."""
+    states = {0: torch.tensor([0], dtype=torch.uint8), 1: torch.tensor([1], dtype=torch.uint8)}
+    restored = []
+    monkeypatch.setattr(torch.cuda, "get_rng_state", lambda device: states[device.index or 0])
+    monkeypatch.setattr(torch.cuda, "set_rng_state", lambda state, device: restored.append((int(state), str(device))))
+    monkeypatch.setattr(torch.cuda, "current_device", lambda: 0)
+    saved = common.rng_state({}, torch.device("cuda:1"))
+    assert [int(s) for s in saved["cuda"]] == [1]
+    common.set_rng_state(saved, {}, torch.device("cuda"))  # resumed with one GPU visible
+    old = {**saved, "cuda": [states[0], states[1]]}  # every visible GPU's, as before
+    common.set_rng_state(old, {}, torch.device("cuda:1"))
+    common.set_rng_state(old, {}, torch.device("cuda"))
+    assert restored == [(1, "cuda"), (1, "cuda:1"), (0, "cuda")]
+    assert common.rng_state({}, torch.device("cpu"))["cuda"] == []
+
+
+def test_the_suite_runs_on_the_cpu():
+    """conftest hides any GPU from the suite (tests/test_gpu.py runs its checks in subprocesses that see it)."""
+    assert os.environ.get("CUDA_VISIBLE_DEVICES") == ""
+    assert common.pick_device(True) == torch.device("cpu")
