@@ -30,6 +30,12 @@ import torch.nn.functional as F
 from torch.distributions import Normal
 
 
+def _tensor(x) -> torch.Tensor:
+    """The authors' `torch.FloatTensor(x).to(device)`: float32, on torch's default device (benchmarks/
+    throughput.py sets it to --device; the authors' code moves its tensors to its device the same way)."""
+    return torch.as_tensor(x, dtype=torch.float32)
+
+
 def avg_l1_norm(x: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
     return x / x.abs().mean(-1, keepdim=True).clamp(min=eps)
 
@@ -91,7 +97,7 @@ class NumpyBuffer:
         self.size = min(self.size + 1, self.max_size)
 
     def sample_ind(self, ind):
-        return tuple(torch.FloatTensor(x[ind]) for x in (self.state, self.action, self.next_state, self.reward,
+        return tuple(_tensor(x[ind]) for x in (self.state, self.action, self.next_state, self.reward,
                                                          self.not_done))  # fmt: skip
 
     def sample(self, batch_size: int):
@@ -100,11 +106,11 @@ class NumpyBuffer:
     def load_from(self, rb) -> None:
         """Our buffer's transitions (capacity and order kept)."""
         n = rb.size
-        self.state[:n] = rb.obs[:n].numpy()
-        self.action[:n] = rb.actions[:n].numpy()
-        self.next_state[:n] = rb.next_obs[:n].numpy()
-        self.reward[:n] = rb.rewards[:n].numpy()
-        self.not_done[:n] = 1.0 - rb.dones[:n].numpy()
+        self.state[:n] = rb.obs[:n].cpu().numpy()
+        self.action[:n] = rb.actions[:n].cpu().numpy()
+        self.next_state[:n] = rb.next_obs[:n].cpu().numpy()
+        self.reward[:n] = rb.rewards[:n].cpu().numpy()
+        self.not_done[:n] = 1.0 - rb.dones[:n].cpu().numpy()
         self.size, self.ptr = n, rb.ptr
 
 
@@ -153,7 +159,7 @@ class TD3Reference:
         self.learning_starts = learning_starts
 
     def select_action(self, state):
-        state = torch.FloatTensor(state.reshape(1, -1))
+        state = _tensor(state.reshape(1, -1))
         return self.actor(state).cpu().data.numpy().flatten()
 
     def act(self, obs: np.ndarray) -> np.ndarray:  # main.py
@@ -303,7 +309,7 @@ class TD7Reference:
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         with torch.no_grad():
-            state = torch.tensor(obs.reshape(1, -1), dtype=torch.float)
+            state = _tensor(obs.reshape(1, -1))
             zs = self.fixed_encoder.zs(state)
             action = self.actor(state, zs)
             action = action + torch.randn_like(action) * 0.1
@@ -488,7 +494,7 @@ class REDQReference:
 
     def act(self, obs: np.ndarray) -> np.ndarray:  # get_exploration_action
         with torch.no_grad():
-            obs_tensor = torch.Tensor(obs).unsqueeze(0)
+            obs_tensor = _tensor(obs).unsqueeze(0)
             action_tensor = self.policy_net.forward(obs_tensor, deterministic=False, return_log_prob=False)[0]
             return action_tensor.cpu().numpy().reshape(-1)
 
@@ -502,9 +508,9 @@ class REDQReference:
 
     def sample_data(self, batch_size: int):
         idxs = np.random.randint(0, self.size, size=batch_size)
-        return (torch.Tensor(self.obs1_buf[idxs]), torch.Tensor(self.obs2_buf[idxs]),
-                torch.Tensor(self.acts_buf[idxs]), torch.Tensor(self.rews_buf[idxs]).unsqueeze(1),
-                torch.Tensor(self.done_buf[idxs]).unsqueeze(1))  # fmt: skip
+        return (_tensor(self.obs1_buf[idxs]), _tensor(self.obs2_buf[idxs]),
+                _tensor(self.acts_buf[idxs]), _tensor(self.rews_buf[idxs]).unsqueeze(1),
+                _tensor(self.done_buf[idxs]).unsqueeze(1))  # fmt: skip
 
     def get_redq_q_target_no_grad(self, obs_next_tensor, rews_tensor, done_tensor):
         sample_idxs = np.random.choice(self.num_q, self.num_min, replace=False)
@@ -583,7 +589,7 @@ class REDQReference:
             self.log_alpha.copy_(agent.log_ent_coef.detach().reshape(1))
         self.ent_alpha = math.exp(agent.log_ent_coef.item())
         n = rb.size
-        self.obs1_buf[:n], self.obs2_buf[:n] = rb.obs[:n].numpy(), rb.next_obs[:n].numpy()
-        self.acts_buf[:n], self.rews_buf[:n] = rb.actions[:n].numpy(), rb.rewards[:n, 0].numpy()
-        self.done_buf[:n] = rb.dones[:n, 0].numpy()
+        self.obs1_buf[:n], self.obs2_buf[:n] = rb.obs[:n].cpu().numpy(), rb.next_obs[:n].cpu().numpy()
+        self.acts_buf[:n], self.rews_buf[:n] = rb.actions[:n].cpu().numpy(), rb.rewards[:n, 0].cpu().numpy()
+        self.done_buf[:n] = rb.dones[:n, 0].cpu().numpy()
         self.size, self.ptr = n, rb.ptr

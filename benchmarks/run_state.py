@@ -109,9 +109,9 @@ def _restore(obj, saved: dict) -> None:
             getattr(obj, key).load_state_dict(value)
         elif kind == "tensor":
             current = getattr(obj, key)
-            if isinstance(current, torch.Tensor) and current.shape == value.shape and current.requires_grad:
-                with torch.no_grad():
-                    current.copy_(value)  # a leaf an optimizer holds (log_ent_coef): same object
+            if isinstance(current, torch.Tensor) and current.shape == value.shape and current.dtype == value.dtype:
+                with torch.no_grad():  # in place: a leaf an optimizer holds (log_ent_coef), state the compiled
+                    current.copy_(value)  # steps read or update (TD7's target bounds): the same object
             else:
                 setattr(obj, key, value.clone())
         elif kind == "value":
@@ -141,18 +141,18 @@ def save_state(path: Path, algo: str, agent, rb, ctor: dict, args) -> None:
     tmp.replace(path)
 
 
-def load_state(path: str | Path, **overrides):
-    """(module, agent, rb, args) rebuilt from a snapshot; `overrides` replace Args fields (e.g.
-    compile=True, utd_ratio=20). The agent is built by the script's own class, then given the
-    snapshot's networks, optimizer states, counters and buffer."""
-    state = torch.load(path, map_location="cpu", weights_only=False)
+def load_state(path: str | Path, device: torch.device | None = None, **overrides):
+    """(module, agent, rb, args) rebuilt from a snapshot on `device` (the CPU by default);
+    `overrides` replace Args fields (e.g. compile=True, utd_ratio=20). The agent is built by the
+    script's own class, then given the snapshot's networks, optimizer states, counters and buffer."""
+    device = torch.device("cpu") if device is None else device
+    state = torch.load(path, map_location=device, weights_only=False)
     algo = state["algo"]
     module = importlib.import_module(f"{algo}_sqt")
     fields = {f.name for f in dataclasses.fields(module.Args)}
     args = module.Args(**{k: v for k, v in state["args"].items() if k in fields})
     args = dataclasses.replace(args, **overrides)
     obs_dim, act_dim = state["rb_shapes"]
-    device = torch.device("cpu")
     rb = getattr(module, BUFFER_CLASS[algo])(obs_dim, act_dim, state["rb_capacity"], device)
     _restore(rb, state["rb"])
     c = state["ctor"]

@@ -76,17 +76,32 @@ class Config:
     """torch CPU threads"""
     state_dir: Path = run_state.STATE_DIR
     """where benchmarks/run_state.py saved the run states"""
+    device: Literal["cpu", "cuda"] = "cpu"
+    """the training device of scripts and references; cuda: blocks timed by the wall clock, each ended
+    by a synchronize (CPU time leaves out the GPU's)"""
+
+
+DEVICE = torch.device("cpu")  # main() sets it from --device
+
+
+def clock() -> float:
+    """CPU time on the CPU (with one thread the same as wall time on an idle core; on a shared one it
+    leaves out the time others held it); on CUDA the wall clock after the device's queued work."""
+    if DEVICE.type == "cuda":
+        torch.cuda.synchronize()
+        return time.perf_counter()
+    return time.process_time()
 
 
 def sgemm_gflops(reps: int = 300) -> float:
-    """This core's float32 matmul rate at the scripts' layer size (256 x 256 x 256), best of 5."""
-    a, b = torch.randn(256, 256), torch.randn(256, 256)
+    """The device's float32 matmul rate at the scripts' layer size (256 x 256 x 256), best of 5."""
+    a, b = torch.randn(256, 256, device=DEVICE), torch.randn(256, 256, device=DEVICE)
     best = 0.0
     for _ in range(5):
-        t0 = time.process_time()  # CPU time, as the blocks
+        t0 = clock()  # as the blocks
         for _ in range(reps):
             torch.mm(a, b)
-        best = max(best, 2 * 256**3 * reps / (time.process_time() - t0) / 1e9)
+        best = max(best, 2 * 256**3 * reps / (clock() - t0) / 1e9)
     return best
 
 
@@ -109,26 +124,27 @@ class Runner:
             self.obs, _ = self.env.reset()
 
     def block(self, n: int) -> float:
-        t0 = time.process_time()
+        t0 = clock()
         for _ in range(n):
             self.one_step()
-        return time.process_time() - t0
+        return clock() - t0
 
 
 def script_runner(algo: str, module, agent, rb, args, env_id: str, seed: int) -> Runner:
     """The script's own agent and buffer, acting and storing as its `train` loop does (one update
     per step for TD3, TD7, MaxMin; REDQ's utd_ratio updates from one sample)."""
     rng = np.random.default_rng(seed)
-    device = torch.device("cpu")
+    device = DEVICE
     alpha = args.alpha
     if algo == "td3":
-        low, high = agent.action_low.numpy(), agent.action_high.numpy()
+        low, high = agent.action_low.cpu().numpy(), agent.action_high.cpu().numpy()
         scale = (high - low) / 2
 
         @torch.no_grad()
         def act(obs):
             noise = rng.normal(0.0, args.exploration_noise, size=len(low)) * scale
-            return (agent.actor.act(torch.as_tensor(obs, dtype=torch.float32)).numpy() + noise).clip(low, high)
+            action = agent.actor.act(torch.as_tensor(obs, dtype=torch.float32, device=device)).cpu().numpy()
+            return (action + noise).clip(low, high)
 
         def train_step(obs, action, reward, next_obs, terminated):
             rb.add(obs, action, reward, next_obs, terminated)
@@ -141,7 +157,7 @@ def script_runner(algo: str, module, agent, rb, args, env_id: str, seed: int) ->
         @torch.no_grad()
         def act(obs):
             s = (torch.as_tensor(obs, dtype=torch.float32, device=device)[None] - policy.obs_mean) / policy.obs_std
-            action = policy(s)[0].numpy()
+            action = policy(s)[0].cpu().numpy()
             return (action + rng.normal(0.0, args.exploration_noise, size=len(action))).clip(-1.0, 1.0)
 
         def train_step(obs, action, reward, next_obs, terminated):
@@ -153,7 +169,7 @@ def script_runner(algo: str, module, agent, rb, args, env_id: str, seed: int) ->
 
         @torch.no_grad()
         def act(obs):
-            return agent.actor.act(torch.as_tensor(obs, dtype=torch.float32), False).numpy()
+            return agent.actor.act(torch.as_tensor(obs, dtype=torch.float32, device=device), False).cpu().numpy()
 
         def train_step(obs, action, reward, next_obs, terminated):
             rb.add(obs, action, reward, next_obs, terminated)
@@ -183,7 +199,7 @@ def build_start(algo: str, start: str, cfg: Config, overrides: dict):
         overrides = {"utd_ratio": 20, **overrides}
     if start == "state":
         path = cfg.state_dir / algo / "state_final.pt"
-        module, agent, rb, args = run_state.load_state(path, **overrides)
+        module, agent, rb, args = run_state.load_state(path, DEVICE, **overrides)
         return module, agent, rb, args
     module = importlib.import_module(f"{algo}_sqt")
     fields = {f.name for f in dataclasses.fields(module.Args)}
@@ -191,7 +207,7 @@ def build_start(algo: str, start: str, cfg: Config, overrides: dict):
     env = common.make_env(cfg.env_id)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     low, high = env.action_space.low, env.action_space.high
-    device = torch.device("cpu")
+    device = DEVICE
     capacity = cfg.learning_starts + 200_000
     if algo == "td7":
         rb = module.LAPBuffer(obs_dim, act_dim, capacity, device)
@@ -280,6 +296,9 @@ def time_algo(algo: str, start: str, cfg: Config) -> list[str]:
 
 
 def main(cfg: Config) -> None:
+    global DEVICE
+    DEVICE = torch.device(cfg.device)
+    torch.set_default_device(DEVICE)  # the references' tensors, as their own code's .to(device)
     torch.set_num_threads(cfg.torch_threads)
     torch.manual_seed(0)
     np.random.seed(0)
