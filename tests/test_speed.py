@@ -217,13 +217,17 @@ def test_compiled_step_matches_eager_from_the_same_state(algo):
 @pytest.mark.parametrize("algo", WHOLE_STEP, indirect=True)
 def test_alpha_changes_recompile_nothing(algo):
     """alpha reaches the compiled critic step as a persistent 0-dim tensor (common.DeviceScalar),
-    so its changes (t_switch, a ramp, --alpha auto's controller) compile no new graph."""
+    so its changes (t_switch, a ramp, --alpha auto's controller) compile no new graph. (REDQ's critic
+    step has a variant per `need_std`, true for every update once alpha > 0: where an earlier test's
+    sizes made dynamo's shapes dynamic, that variant meets its first update's batch slice, at
+    offset 0, only then; so REDQ warms up at one alpha > 0 too. In a run of one size it compiles
+    nothing at t_switch either.)"""
     from torch._dynamo.utils import counters
 
     agent, rb = make_agent(algo, obs_dim=8, compile=True)  # a size no other test compiles
     rows = agent.args.batch_size * getattr(agent.args, "utd_ratio", 1)
-    for _ in range(2):  # every graph: critic (REDQ: both of its alpha-0 variants), actor
-        agent.update(rb.sample(rows), 0.0)
+    for alpha in (0.0, 0.0, 0.7) if algo.__name__ == "redq_sqt" else (0.0, 0.0):  # every graph: critic, actor
+        agent.update(rb.sample(rows), alpha)
     graphs = counters["stats"]["unique_graphs"]
     for alpha in (0.5, 0.25, 0.001, 1.0, 0.0):
         metrics = agent.update(rb.sample(rows), alpha)
