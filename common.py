@@ -787,6 +787,7 @@ class Run:
         self.device = pick_device(args.cuda)
         if args.torch_deterministic and self.device.type == "cuda":
             deterministic_cuda()
+        self.transfers = HostTransfers(self.device)  # the loop's copies: one host sync per step on CUDA
         # Every bad input is found here, before the run directory exists (resuming: is changed).
         self.data, self.fingerprint = None, None
         if args.offline:
@@ -1951,6 +1952,52 @@ class _GraphSkips(logging.Handler):
 
 
 GRAPH_SKIPS = _GraphSkips()
+
+
+class HostTransfers:
+    """The copies between the host and the training device that an environment step needs: the
+    observation and the transition to the device, the action back. On CUDA they go through pinned
+    memory without waiting, but for the action, whose wait is the step's one host sync (the
+    environment needs it anyway); the update queued before runs on meanwhile. On a CPU they are
+    the plain conversions (the same values: float32, rounded once)."""
+
+    SLOTS = 2  # pinned buffers per shape, used in turn: one is written again only once its copy is done
+
+    def __init__(self, device: torch.device | str):
+        self.device = torch.device(device)
+        self.cuda = self.device.type == "cuda"
+        self.slots: dict[tuple[str, tuple[int, ...]], list[tuple[torch.Tensor, Any]]] = {}
+        self.turns: dict[tuple[str, tuple[int, ...]], int] = {}
+
+    def _slot(self, kind: str, shape: tuple[int, ...]) -> tuple[torch.Tensor, Any]:
+        key = (kind, shape)
+        if key not in self.slots:
+            self.slots[key] = [(torch.empty(shape, pin_memory=True), torch.cuda.Event()) for _ in range(self.SLOTS)]
+            self.turns[key] = 0
+        self.turns[key] = (self.turns[key] + 1) % self.SLOTS
+        return self.slots[key][self.turns[key]]
+
+    def to_device(self, array: np.ndarray | Sequence[float]) -> torch.Tensor:
+        """`array` as float32 on the training device (on CUDA: not waited for)."""
+        if not self.cuda:
+            return torch.as_tensor(array, dtype=torch.float32)
+        array = np.asarray(array)
+        pinned, event = self._slot("in", array.shape)
+        event.synchronize()  # the copy from this buffer, SLOTS calls ago: done long since
+        pinned.numpy()[...] = array  # float64 to float32 in numpy: rounded to nearest, as torch rounds
+        out = pinned.to(self.device, non_blocking=True)
+        event.record()
+        return out
+
+    def to_host(self, tensor: torch.Tensor) -> np.ndarray:
+        """`tensor` on the host: on CUDA the step's one wait."""
+        if not self.cuda:
+            return tensor.numpy()
+        pinned, event = self._slot("out", tuple(tensor.shape))
+        pinned.copy_(tensor, non_blocking=True)
+        event.record()
+        event.synchronize()
+        return pinned.numpy().copy()
 
 
 class DeviceScalar:

@@ -251,14 +251,14 @@ class ReplayBuffer:
         self.rewards = torch.zeros((capacity, 1), device=device)
         self.next_obs = torch.zeros((capacity, obs_dim), device=device)
         self.dones = torch.zeros((capacity, 1), device=device)
+        self.transfers = common.HostTransfers(device)
 
     def add(self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray, done: bool):
-        i = self.ptr
-        self.obs[i] = torch.as_tensor(obs)
-        self.actions[i] = torch.as_tensor(action)
-        self.rewards[i] = float(reward)
-        self.next_obs[i] = torch.as_tensor(next_obs)
-        self.dones[i] = float(done)
+        i, o, a = self.ptr, len(obs), len(action)
+        # The transition in one copy to the device (on CUDA not waited for), then into its rows.
+        row = self.transfers.to_device(np.concatenate([obs, action, next_obs, [reward, done]]))
+        self.obs[i], self.actions[i], self.next_obs[i] = row[:o], row[o : o + a], row[o + a : -2]
+        self.rewards[i], self.dones[i] = row[-2], row[-1]
         self.ptr = (self.ptr + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
@@ -354,7 +354,12 @@ class REDQ:
 
     @torch.no_grad()
     def target(
-        self, rewards, next_obs, dones, alpha: float | torch.Tensor, subset: torch.Tensor | None = None,
+        self,
+        rewards,
+        next_obs,
+        dones,
+        alpha: float | torch.Tensor,
+        subset: torch.Tensor | None = None,
         need_std: bool = True,
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The SQT target (eq. 11) and std[B], on REDQ's soft target: the min over the target
@@ -526,18 +531,20 @@ def train(args: Args) -> dict:
             agent.actor.obs_std.copy_(torch.from_numpy(std))
         rb = ReplayBuffer.from_dataset(data, device)
 
+    io = run.transfers  # one host sync per step on CUDA: the action
+
     @torch.no_grad()
     def policy(obs: np.ndarray) -> np.ndarray:
-        return agent.actor.act(torch.as_tensor(obs, dtype=torch.float32, device=device)).cpu().numpy()
+        return io.to_host(agent.actor.act(io.to_device(obs)))
 
     @torch.no_grad()
     def explore(obs: np.ndarray) -> tuple[np.ndarray, float]:
         """a ~ pi(.|s), and its entropy term -ent_coef * log pi(a|s) (--alpha auto's soft return),
         in one copy from the device."""
         actor = agent.actor
-        s = (torch.as_tensor(obs, dtype=torch.float32, device=device) - actor.obs_mean) / actor.obs_std
+        s = (io.to_device(obs) - actor.obs_mean) / actor.obs_std
         action, log_pi, _ = actor.sample(s)
-        out = torch.cat([action, -agent.ent_coef * log_pi]).cpu().numpy()
+        out = io.to_host(torch.cat([action, -agent.ent_coef * log_pi]))
         return out[:-1].copy(), float(out[-1])
 
     @torch.no_grad()

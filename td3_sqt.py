@@ -196,14 +196,14 @@ class ReplayBuffer:
         self.rewards = torch.zeros((capacity, 1), device=device)
         self.next_obs = torch.zeros((capacity, obs_dim), device=device)
         self.dones = torch.zeros((capacity, 1), device=device)
+        self.transfers = common.HostTransfers(device)
 
     def add(self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray, done: bool):
-        i = self.ptr
-        self.obs[i] = torch.as_tensor(obs)
-        self.actions[i] = torch.as_tensor(action)
-        self.rewards[i] = float(reward)
-        self.next_obs[i] = torch.as_tensor(next_obs)
-        self.dones[i] = float(done)
+        i, o, a = self.ptr, len(obs), len(action)
+        # The transition in one copy to the device (on CUDA not waited for), then into its rows.
+        row = self.transfers.to_device(np.concatenate([obs, action, next_obs, [reward, done]]))
+        self.obs[i], self.actions[i], self.next_obs[i] = row[:o], row[o : o + a], row[o + a : -2]
+        self.rewards[i], self.dones[i] = row[-2], row[-1]
         self.ptr = (self.ptr + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
@@ -400,9 +400,11 @@ def train(args: Args) -> dict:
     rng = np.random.default_rng(args.seed)  # exploration noise
     action_scale = (high - low) / 2  # TD3's N(0, 0.1 * max_action), for any Box
 
+    io = run.transfers  # one host sync per step on CUDA: the action
+
     @torch.no_grad()
     def policy(obs: np.ndarray) -> np.ndarray:
-        return agent.actor.act(torch.as_tensor(obs, dtype=torch.float32, device=device)).cpu().numpy()
+        return io.to_host(agent.actor.act(io.to_device(obs)))
 
     @torch.no_grad()
     def q_value(states: np.ndarray, actions: np.ndarray | None = None) -> np.ndarray:

@@ -32,8 +32,10 @@ import common
 ALGORITHM = "TD7"
 SCRIPT = Path(__file__).name
 SUM_TREE_BRANCHING = 128  # 3 levels for 1e6 transitions: a sample or update is ~10 tensor ops per level
-CHECKPOINT_NOTE = ("TD7 evaluates its checkpoint policy (paper Sec. 5), which changes only when an assessed policy "
-                   "becomes the checkpoint: until the first one, and between two, evaluations repeat the same values")
+CHECKPOINT_NOTE = (
+    "TD7 evaluates its checkpoint policy (paper Sec. 5), which changes only when an assessed policy "
+    "becomes the checkpoint: until the first one, and between two, evaluations repeat the same values"
+)
 
 
 @dataclass
@@ -320,6 +322,7 @@ class LAPBuffer:
         self.dones = torch.zeros((capacity, 1), device=device)
         self.tree = SumTree(capacity, device)
         self.max_priority = torch.ones((), device=device)  # a tensor: no .item() sync per step
+        self.transfers = common.HostTransfers(device)
         self.dataset = False  # from_dataset: the transitions are an offline dataset's, read again on resume
 
     @property
@@ -327,13 +330,13 @@ class LAPBuffer:
         return self.tree.leaves[: self.size]
 
     def add(self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray, done: bool):
-        i = self.ptr
-        self.obs[i] = torch.as_tensor(obs)
-        self.actions[i] = torch.as_tensor(action)
-        self.rewards[i] = float(reward)
-        self.next_obs[i] = torch.as_tensor(next_obs)
-        self.dones[i] = float(done)
-        self.tree.update(torch.tensor([i], device=self.obs.device), self.max_priority.view(1))
+        i, o, a = self.ptr, len(obs), len(action)
+        # The transition in one copy to the device (on CUDA not waited for), then into its rows.
+        row = self.transfers.to_device(np.concatenate([obs, action, next_obs, [reward, done]]))
+        self.obs[i], self.actions[i], self.next_obs[i] = row[:o], row[o : o + a], row[o + a : -2]
+        self.rewards[i], self.dones[i] = row[-2], row[-1]
+        # Its index made on the device (torch.tensor([i]) would be a host-to-device copy).
+        self.tree.update(torch.full((1,), i, device=self.obs.device), self.max_priority.view(1))
         self.ptr = (self.ptr + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
@@ -708,9 +711,11 @@ def train(args: Args) -> dict:
     evaluated = agent.checkpoint if use_checkpoints else agent.policy  # TD7 evaluates the checkpoint
     rng = np.random.default_rng(args.seed)  # exploration noise
 
+    io = run.transfers  # one host sync per step on CUDA: the action
+
     @torch.no_grad()
     def policy(obs: np.ndarray) -> np.ndarray:
-        return evaluated.act(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])[0].cpu().numpy()
+        return io.to_host(evaluated.act(io.to_device(obs)[None])[0])
 
     @torch.no_grad()
     def q_value(states: np.ndarray, actions: np.ndarray | None = None) -> np.ndarray:
@@ -723,8 +728,8 @@ def train(args: Args) -> dict:
     @torch.no_grad()
     def explore(obs: np.ndarray) -> np.ndarray:
         """The current actor with the fixed encoder, plus N(0, 0.1) in [-1, 1] space."""
-        s = torch.as_tensor(obs, dtype=torch.float32, device=device)[None] - agent.policy.obs_mean
-        action = agent.policy(s / agent.policy.obs_std)[0].cpu().numpy()
+        s = io.to_device(obs)[None] - agent.policy.obs_mean
+        action = io.to_host(agent.policy(s / agent.policy.obs_std)[0])
         return (action + rng.normal(0.0, args.exploration_noise, size=act_dim)).clip(-1.0, 1.0)
 
     allow_train = args.offline  # TD7 acts randomly until the first episode end after learning_starts

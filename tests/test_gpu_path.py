@@ -124,3 +124,81 @@ def test_the_suite_runs_on_the_cpu():
     """conftest hides any GPU from the suite (tests/test_gpu.py runs its checks in subprocesses that see it)."""
     assert os.environ.get("CUDA_VISIBLE_DEVICES") == ""
     assert common.pick_device(True) == torch.device("cpu")
+
+
+# --- one host sync per environment step -----------------------------------------------------------
+class HostReads(torch.utils._python_dispatch.TorchDispatchMode):
+    """Counts the ops that read a tensor's value back to the host (.item(), float(t), bool(t))."""
+
+    def __init__(self):
+        super().__init__()
+        self.reads = []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        if func is torch.ops.aten._local_scalar_dense.default:
+            self.reads.append(func)
+        return func(*args, **(kwargs or {}))
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_an_update_reads_nothing_back_to_the_host(name):
+    module = importlib.import_module(name)
+    cpu, rng = torch.device("cpu"), np.random.default_rng(0)
+    args = module.Args(batch_size=16, num_q=4, utd_ratio=2) if name == "redq_sqt" else module.Args(batch_size=16)
+    if name == "td7_sqt":
+        args = module.Args(batch_size=16, hidden_dim=16, zs_dim=8, target_update_rate=2)
+    rb = (module.LAPBuffer if name == "td7_sqt" else module.ReplayBuffer)(5, 2, 100, cpu)
+    for _ in range(100):
+        rb.add(rng.normal(size=5), rng.uniform(-1, 1, 2), rng.normal(), rng.normal(size=5), rng.random() < 0.1)
+    low, high = -np.ones(2), np.ones(2)
+    if name == "td7_sqt":
+        agent = module.TD7(5, 2, low, high, rb, args, cpu)
+    elif name == "td3_sqt":
+        agent = module.TD3(5, 2, low, high, args, cpu)
+    else:
+        agent = getattr(module, module.ALGORITHM)(5, 2, low, high, args, cpu, -1.0)
+    rows = args.batch_size * (args.utd_ratio or 1 if name == "redq_sqt" else getattr(args, "utd_ratio", 1))
+    with HostReads() as mode:
+        for alpha in (0.0, 0.3, 0.3, 0.0):  # every step kind: actor steps, TD7's copies, an alpha change
+            agent.update(rb.sample(rows), alpha)
+    assert mode.reads == []
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_an_environment_step_moves_data_once_each_way(name, in_tmp, monkeypatch):
+    """The budget per environment step of a training run: no host read at all, at most two copies to
+    the device (the observation for the policy, the transition into the buffer) and one back (the
+    action), each through common.HostTransfers (on CUDA: pinned, only the action waited for). Steps
+    with an evaluation or a log line (every 1,000) are outside the count."""
+    module = importlib.import_module(name)
+    counts = {"to_device": 0, "to_host": 0}
+    for method in counts:
+        original = getattr(common.HostTransfers, method)
+
+        def counted(self, x, method=method, original=original):
+            counts[method] += 1
+            return original(self, x)
+
+        monkeypatch.setattr(common.HostTransfers, method, counted)
+    small = dict(total_timesteps=400, learning_starts=100, eval_freq=10_000, eval_episodes=1, checkpoint_freq=0,
+                 batch_size=16, alpha=0.3, t_switch=200)  # fmt: skip
+    small |= {"td7_sqt": dict(hidden_dim=16, zs_dim=8), "redq_sqt": dict(num_q=3, utd_ratio=2)}.get(name, {})
+    mode = HostReads()
+    # Left out: the evaluations (the first and the last here), the divergence guard's reads (at
+    # evaluations and log steps) and the result's metrics, read once at the end.
+    for owner, method in ((common.Run, "evaluate"), (common.Run, "result"), (common.DivergenceGuard, "check")):
+        original = getattr(owner, method)
+
+        def outside(*args, original=original, **kwargs):
+            with torch.utils._python_dispatch._disable_current_modes():
+                before = dict(counts)
+                out = original(*args, **kwargs)
+                counts.update(before)
+                return out
+
+        monkeypatch.setattr(owner, method, outside)
+    with mode:
+        module.train(module.Args(**small))
+    assert mode.reads == []
+    assert counts["to_host"] <= 400 and counts["to_device"] <= 2 * 400
+    assert counts["to_host"] >= 300 - 50  # the policy acted from step 100 (TD7 from its first episode's end)
