@@ -9,13 +9,15 @@ bottom with this file as its only companion. Sections, in the order a run uses t
    (return, Q-bias on states with a nearly complete return), videos.
 5. D4RL scores and offline datasets (D4RL HDF5 files, Minari datasets).
 6. The run: `Run`, a script's train() around its algorithm (checks and --resume, run directory,
-   logs, evaluation and checkpoint schedules, the divergence guard, signals, the result).
+   header and footer, logs, evaluation and checkpoint schedules, the divergence guard, signals,
+   the result), its progress bar (`Progress`), and --alpha auto's `AlphaController`.
 7. The run directory and its outputs (config.json, evaluations.csv).
 8. Checkpoints and --resume (atomic writes, random streams, reading a run back).
 9. Signals and the stop on divergence.
 10. Speed: the denormal flush, the speed flags' checks, `float32_layer` (--bf16), Adam written out
-    (`adam_state`, `adam_step`, `minimize`) and `Step`, which --compile and --cuda-graphs wrap.
-11. The command line: `main`.
+    (`adam_state`, `adam_step`, `minimize`), `Step`, which --compile and --cuda-graphs wrap around
+    each optimizer step, `HostTransfers` (one host sync per step on CUDA) and `DeviceScalar`.
+11. The command line: `main`, and a bad number as one line (`check_numbers`).
 """
 
 from __future__ import annotations
