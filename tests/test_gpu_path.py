@@ -83,10 +83,11 @@ def test_torch_deterministic_on_cuda_sets_what_it_says(monkeypatch):
     monkeypatch.delenv("CUBLAS_WORKSPACE_CONFIG", raising=False)
     record = lambda mode, warn_only=False: calls.append((mode, warn_only))  # noqa: E731
     monkeypatch.setattr(torch, "use_deterministic_algorithms", record)
-    monkeypatch.setattr(torch._inductor.config, "deterministic", False)
-    common.deterministic_cuda()
+    with torch._inductor.config.patch(deterministic=False):  # (inductor's config is restored after)
+        common.deterministic_cuda()
+        assert torch._inductor.config.deterministic is True
     assert os.environ["CUBLAS_WORKSPACE_CONFIG"] == ":4096:8"
-    assert calls == [(True, True)] and torch._inductor.config.deterministic is True
+    assert calls == [(True, True)]
 
 
 def test_td7_priority_writes_take_each_index_s_last_value():
