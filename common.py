@@ -9,13 +9,15 @@ bottom with this file as its only companion. Sections, in the order a run uses t
    (return, Q-bias on states with a nearly complete return), videos.
 5. D4RL scores and offline datasets (D4RL HDF5 files, Minari datasets).
 6. The run: `Run`, a script's train() around its algorithm (checks and --resume, run directory,
-   logs, evaluation and checkpoint schedules, the divergence guard, signals, the result).
+   header and footer, logs, evaluation and checkpoint schedules, the divergence guard, signals,
+   the result), its progress bar (`Progress`), and --alpha auto's `AlphaController`.
 7. The run directory and its outputs (config.json, evaluations.csv).
 8. Checkpoints and --resume (atomic writes, random streams, reading a run back).
 9. Signals and the stop on divergence.
 10. Speed: the denormal flush, the speed flags' checks, `float32_layer` (--bf16), Adam written out
-    (`adam_state`, `adam_step`, `minimize`) and `Step`, which --compile and --cuda-graphs wrap.
-11. The command line: `main`.
+    (`adam_state`, `adam_step`, `minimize`), `Step`, which --compile and --cuda-graphs wrap around
+    each optimizer step, `HostTransfers` (one host sync per step on CUDA) and `DeviceScalar`.
+11. The command line: `main`, and a bad number as one line (`check_numbers`).
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import csv
 import dataclasses
 import hashlib
 import json
+import logging
 import math
 import os
 import platform
@@ -34,8 +37,11 @@ import re
 import shutil
 import signal
 import sys
+import sysconfig
 import threading
 import time
+import types
+import typing
 import warnings
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
@@ -45,6 +51,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
+from tqdm import tqdm
 
 ALGORITHMS = ("TD3", "TD7", "MaxMin", "REDQ")
 
@@ -113,10 +120,10 @@ def flag(name: str) -> str:
 
 def check_ranges(args: Any, ranges: dict[str, Range]) -> None:
     """Every numeric field of `args` inside its Range; None (the paper's value, automatic tuning)
-    is resolved later and not checked here."""
+    and a word (--alpha auto) are resolved later and not checked here."""
     for name, valid in ranges.items():
         value = getattr(args, name)
-        if value is not None and value not in valid:
+        if value is not None and not isinstance(value, str) and value not in valid:  # str: --alpha auto
             raise ConfigError(f"{flag(name)} must be {valid.describe(value)}, got {value}")
 
 
@@ -134,7 +141,8 @@ class RunArgs:
     seed: int = 1
     """seed of the experiment"""
     torch_deterministic: bool = True
-    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    """if toggled, deterministic CUDA kernels (torch.use_deterministic_algorithms, cuBLAS's fixed workspace,
+    inductor's deterministic mode; docs/long-runs.md); a CPU run is deterministic either way"""
     cuda: bool = True
     """if toggled, cuda is used when available"""
     torch_threads: int = 1
@@ -168,6 +176,19 @@ class RunArgs:
     """steps between evaluations (and one at step 0)"""
     eval_episodes: int = 10
     """deterministic episodes per evaluation"""
+    # --- --alpha auto: the controller's constants (common.AlphaController, docs/auto-alpha.md) ---
+    auto_step: float = 0.2
+    """--alpha auto: alpha's step per update, alpha *= exp(auto_step * clip(bias / mean |bias|, -1, 1))"""
+    auto_floor: float = 0.001
+    """--alpha auto: alpha's least value but 0; below it alpha is 0 (the base algorithm)"""
+    auto_max: float = 10.0
+    """--alpha auto: alpha's largest value"""
+    auto_interval: int = 1000
+    """--alpha auto: environment steps between updates (each at an episode's end)"""
+    auto_window: int = 5000
+    """--alpha auto: the most recent states of finished training episodes the critic's bias is measured on"""
+    auto_min_states: int = 500
+    """--alpha auto: an update with fewer states (with a nearly complete return) is skipped"""
 
 
 RUN_RANGES = {
@@ -176,6 +197,12 @@ RUN_RANGES = {
     "checkpoint_freq": Range(0),
     "eval_freq": Range(1),
     "eval_episodes": Range(1),
+    "auto_step": Range(0, low_open=True),
+    "auto_floor": Range(0, low_open=True),
+    "auto_max": Range(0, low_open=True),
+    "auto_interval": Range(1),
+    "auto_window": Range(1),
+    "auto_min_states": Range(1),
 }
 
 
@@ -190,6 +217,14 @@ def check_args(args: Any, ranges: dict[str, Range]) -> None:
     if args.dataset is not None and not args.offline:
         raise ConfigError("--dataset is only used with --offline")
     check_speed_flags(args.compile, args.bf16, args.cuda_graphs, args.cuda)
+    if args.alpha == "auto":
+        if args.offline:
+            raise ConfigError("--alpha auto is online only: a dataset's returns are its behavior policy's, not the "
+                              "learned policy's, so they measure no bias of the critic")  # fmt: skip
+        if args.alpha_ramp_steps:
+            raise ConfigError("--alpha-ramp-steps does not apply to --alpha auto, which moves alpha gradually itself")
+        if args.auto_floor >= args.auto_max:
+            raise ConfigError(f"--auto-floor {args.auto_floor} must be below --auto-max {args.auto_max}")
     if args.capture_video:
         try:
             import moviepy  # noqa: F401
@@ -237,14 +272,17 @@ def paper_t_switch(algorithm: str, env_id: str) -> tuple[int, str]:
 
 
 def resolve_sqt(
-    algorithm: str, env_id: str, alpha: float | None, t_switch: int | None
-) -> tuple[float, int, dict[str, str]]:
-    """The (alpha, t_switch) a run uses: the user's values, else the paper's, with their sources."""
+    algorithm: str, env_id: str, alpha: float | str | None, t_switch: int | None
+) -> tuple[float | str, int, dict[str, str]]:
+    """The (alpha, t_switch) a run uses: the user's values, else the paper's, with their sources;
+    --alpha auto has a t_switch of its own (AUTO_T_SWITCH)."""
     if alpha is None:
         alpha, alpha_source = paper_alpha(algorithm, env_id)
     else:
         alpha_source = "command line"
-    if t_switch is None:
+    if t_switch is None and alpha == "auto":
+        t_switch, t_switch_source = AUTO_T_SWITCH, f"--alpha auto's default ({AUTO_T_SWITCH}: the controller starts it)"
+    elif t_switch is None:
         t_switch, t_switch_source = paper_t_switch(algorithm, env_id)
     else:
         t_switch_source = "command line"
@@ -284,6 +322,16 @@ def seed_everything(seed: int, torch_deterministic: bool = True, torch_threads: 
 
 def pick_device(cuda: bool) -> torch.device:
     return torch.device("cuda" if cuda and torch.cuda.is_available() else "cpu")
+
+
+def deterministic_cuda() -> None:
+    """--torch-deterministic on CUDA (before the first cuBLAS call): deterministic kernels where
+    torch has them (a warning names an op that has none), cuBLAS's fixed workspace (its split
+    reductions otherwise depend on the stream), inductor's mode that picks no kernel by timing.
+    A CPU run is deterministic without any of this (docs/long-runs.md)."""
+    os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    torch._inductor.config.deterministic = True
 
 
 # ---------------------------------------------------------------------------------------------
@@ -343,6 +391,23 @@ def complete_return_horizon(gamma: float, tail: float = 0.01) -> int | None:
     return horizon
 
 
+def complete_returns(rewards: Sequence[float], terminated: bool, gamma: float, horizon: int | None,
+                     entropy: Sequence[float] | None = None) -> np.ndarray:  # fmt: skip
+    """The discounted returns of an episode's first states, those whose return is nearly complete
+    (see `evaluate`): all of a terminated episode's, and those with at least `horizon` rewards to go
+    before a truncation (`complete_return_horizon(gamma)`; None: none). With `entropy` (SAC's
+    -ent_coef * log pi of each step's action), the soft return SAC's critics estimate: the entropy
+    terms of the steps after the first, G_t = r_t + sum_k>=1 gamma^k (r_t+k + entropy_t+k)."""
+    returns = np.zeros(len(rewards))
+    running = 0.0  # the return from step t + 1 on, its entropy terms included
+    for t in reversed(range(len(rewards))):
+        returns[t] = rewards[t] + gamma * running
+        running = returns[t] if entropy is None else returns[t] + entropy[t]
+    # State t has len(rewards) - t rewards to go; a terminated episode's returns are all complete.
+    needed = 1 if terminated else math.inf if horizon is None else horizon
+    return returns[: max(0, len(rewards) - needed + 1)]
+
+
 def evaluate(
     env: gym.Env,
     policy: Callable[[np.ndarray], np.ndarray],
@@ -379,16 +444,9 @@ def evaluate(
             obs, reward, terminated, truncated, _ = env.step(policy(obs))
             rewards.append(float(reward))
         returns.append(sum(rewards))
-        mc = np.zeros(len(rewards))
-        running = 0.0
-        for t in reversed(range(len(rewards))):
-            running = rewards[t] + gamma * running
-            mc[t] = running
-        # State t has len(rewards) - t rewards to go; a terminated episode's returns are all complete.
-        needed = 1 if terminated else math.inf if horizon is None else horizon
-        keep = max(0, len(rewards) - needed + 1)
-        states.extend(episode_states[:keep])
-        mc_returns.append(mc[:keep])
+        mc = complete_returns(rewards, terminated, gamma, horizon)
+        states.extend(episode_states[: len(mc)])
+        mc_returns.append(mc)
     return_mean = float(np.mean(returns))
     q_estimate = mc_return = None
     if states:
@@ -591,7 +649,9 @@ def _load_minari(dataset: str) -> OfflineDataset:
     except FileNotFoundError:
         root = os.environ.get("MINARI_DATASETS_PATH", "~/.minari/datasets")
         raise ConfigError(
-            f"dataset {dataset!r} is neither a file, a directory, nor a Minari dataset under {root}"
+            f"dataset {dataset!r} is neither a file, a directory, nor a Minari dataset under {root}: fetch it on a "
+            f"machine with internet with `minari download {dataset}` and copy it there (MINARI_DATASETS_PATH moves "
+            "where it is looked for), or see docs/offline.md"
         ) from None
     except (ValueError, KeyError, OSError) as err:
         raise ConfigError(f"dataset {dataset!r}: not a readable Minari dataset ({err})") from None
@@ -727,6 +787,9 @@ class Run:
             return
         seed_everything(args.seed, args.torch_deterministic, args.torch_threads)
         self.device = pick_device(args.cuda)
+        if args.torch_deterministic and self.device.type == "cuda":
+            deterministic_cuda()
+        self.transfers = HostTransfers(self.device)  # the loop's copies: one host sync per step on CUDA
         # Every bad input is found here, before the run directory exists (resuming: is changed).
         self.data, self.fingerprint = None, None
         if args.offline:
@@ -739,10 +802,26 @@ class Run:
             self.env = ReplayableEpisode(make_env(self.env_id))
         render = {"render_mode": "rgb_array"} if args.capture_video else {}
         self.eval_env = make_env(self.env_id, **self.env_kwargs, **render)
-        self.alpha, self.t_switch, self.sources = resolve_sqt(algorithm, self.env_id, args.alpha, args.t_switch)
+        alpha, self.t_switch, self.sources = resolve_sqt(algorithm, self.env_id, args.alpha, args.t_switch)
         self.env_source = env_source
-        self.resolved: dict[str, Any] = {"env_id": self.env_id, "alpha": self.alpha, "t_switch": self.t_switch}
+        self.resolved: dict[str, Any] = {"env_id": self.env_id, "alpha": alpha, "t_switch": self.t_switch}
         self.learning_starts = 0 if args.offline else args.learning_starts
+        self.controller = None  # --alpha auto's
+        if alpha == "auto":
+            self.controller = AlphaController(args.auto_step, args.auto_floor, args.auto_max, args.auto_interval,
+                                              args.auto_window, args.auto_min_states, args.gamma,
+                                              self.t_switch)  # fmt: skip
+
+    @property
+    def alpha(self) -> float:
+        """SQT's alpha: the resolved one, or with --alpha auto the controller's at this moment
+        (before t_switch the scripts' sqt_coefficient makes it 0 either way)."""
+        return self.controller.alpha if self.controller is not None else self.resolved["alpha"]
+
+    @property
+    def sqt(self) -> bool:
+        """Whether SQT acts in this run at all (alpha > 0, or --alpha auto)."""
+        return self.controller is not None or self.resolved["alpha"] > 0
 
     def resolve(self, name: str, default: Any, source: str) -> Any:
         """A flag whose None means a value the run works out (SAC's target entropy, REDQ's
@@ -753,20 +832,22 @@ class Run:
         return value
 
     def start(self, agent: Any, buffer: Any, policy: Callable[[np.ndarray], np.ndarray],
-              q_value: Callable[[np.ndarray], np.ndarray], *, rngs: dict[str, np.random.Generator] | None = None,
+              q_value: Callable[..., np.ndarray], *, rngs: dict[str, np.random.Generator] | None = None,
               model: Callable[[], dict[str, Any]] | None = None,
-              loop_state: Callable[[], dict[str, Any]] | None = None) -> np.ndarray | None:  # fmt: skip
+              loop_state: Callable[[], dict[str, Any]] | None = None,
+              notes: Sequence[str] = ()) -> np.ndarray | None:  # fmt: skip
         """Open the run's outputs and, on --resume, put every state back; returns the observation
         the loop acts on first (None offline).
 
         `agent` and `buffer` have `state_dict`/`load_state_dict` (buffer None: the dataset is the
-        buffer, nothing to save). `policy(obs)` and `q_value(states)` are what `evaluate` calls;
+        buffer, nothing to save). `policy(obs)` and `q_value(states)` (the critics' Q(s, pi(s))) are
+        what `evaluate` calls; `q_value(states, actions)`, Q(s, a), is --alpha auto's controller's;
         `rngs` the script's own numpy generators; `model()` what model.pt holds (--save-model);
         `loop_state()` what the script's loop adds to the checkpoint (read back from
-        `resumed.state["loop"]`)."""
+        `resumed.state["loop"]`); `notes` lines the header adds (what the outputs need explained)."""
         args, resumed = self.args, self.resumed
         self.agent, self.buffer, self.policy, self.q_value = agent, buffer, policy, q_value
-        self.rngs, self.model, self.loop_state = rngs or {}, model, loop_state or dict
+        self.rngs, self.model, self.loop_state, self.notes = rngs or {}, model, loop_state or dict, list(notes)
         if resumed is not None:
             with loading_checkpoint(resumed, self.fingerprint):
                 agent.load_state_dict(resumed.state["agent"])
@@ -783,6 +864,7 @@ class Run:
         self.eval_time, self.train_start, self.start_time, self.start_step = 0.0, None, time.time(), 0
         if resumed is not None:
             obs = self._restore(resumed.state)
+        self.global_step = self.start_step
         self.guard = DivergenceGuard(self.start_step, None if resumed is None else self.start_step)
         self.next_checkpoint = next_checkpoint_step(self.start_step, args.checkpoint_freq, args.total_timesteps)
         return None if args.offline else obs
@@ -792,7 +874,7 @@ class Run:
         if resumed is None:
             data = self.data
             write_config(run_dir, {
-                "algorithm": self.algorithm + ("+BC" if args.offline else "") + ("+SQT" if self.alpha > 0 else ""),
+                "algorithm": self.algorithm + ("+BC" if args.offline else "") + ("+SQT" if self.sqt else ""),
                 "script": self.script,
                 "args": self.settings,
                 "sources": {**self.sources, "env_id": self.env_source},
@@ -827,21 +909,67 @@ class Run:
             self.env.episode_return, self.env.episode_length = loop["episode_return"], loop["episode_length"]
         self.metrics = loop["metrics"]
         self.trained_alpha = loop.get("trained_alpha", 0.0)  # checkpoints before it: set by the next update
+        if self.controller is not None:
+            self.controller.load_state_dict(loop["alpha_controller"])
         self.evaluations, self.eval_time = log["evaluations"], log["eval_time_s"]
         self.start_time = time.time() - log["elapsed_s"]
-        set_rng_state(state["rng"], self.rngs)
+        set_rng_state(state["rng"], self.rngs, self.device)
         self.start_step = state["step"]
         return obs
 
     def __enter__(self) -> Run:
-        from tqdm import tqdm
-
         args = self.args
-        self.pbar = tqdm(range(self.start_step, args.total_timesteps), desc=f"{self.algorithm} {self.env_id}",
-                         initial=self.start_step, total=args.total_timesteps, dynamic_ncols=True,
-                         mininterval=1.0 if sys.stderr.isatty() else 30.0)  # fmt: skip
+        print(self.header(), flush=True)
+        if self.sqt and self.t_switch >= args.total_timesteps:
+            print(f"warning: t_switch {self.t_switch:,} ({self.sources['t_switch']}) is not before --total-timesteps "
+                  f"{args.total_timesteps:,}: SQT never acts in this run (give --t-switch to start it earlier)",
+                  file=sys.stderr, flush=True)  # fmt: skip
+        label = self.algorithm + ("+SQT" if self.sqt else "")
+        self.pbar = Progress(range(self.start_step, args.total_timesteps), desc=f"{label} {self.env_id}",
+                             initial=self.start_step, total=args.total_timesteps, dynamic_ncols=True,
+                             mininterval=1.0 if sys.stderr.isatty() else 30.0)  # fmt: skip
+        if self.evaluations:  # resumed: the last evaluation stays in view
+            self.pbar.set_postfix_str(f"eval {self.evaluations[-1]['return_mean']:.1f}", refresh=False)
         self.signals = StopSignals().install()  # SIGTERM, Ctrl-C: a checkpoint at the end of the step, then exit
         return self
+
+    def header(self) -> str:
+        """What the run is, printed at its start: the algorithm on what, the device, SQT's alpha and
+        t_switch with their sources, where the outputs go (and on --resume, from which step)."""
+        args, label = self.args, self.algorithm + ("+BC" if self.args.offline else "") + ("+SQT" if self.sqt else "")
+        what = self.env_id
+        if self.data is not None:
+            what = f"{self.data.source} ({len(self.data):,} transitions), evaluated on {self.env_id}"
+        speed = [flag for flag in ("compile", "bf16", "cuda_graphs") if getattr(args, flag)]
+        lines = [f"{label} on {what}, {args.total_timesteps:,} {'gradient' if args.offline else 'environment'} steps"
+                 f" on {self.device}" + "".join(f", --{flag.replace('_', '-')}" for flag in speed)]  # fmt: skip
+        alpha = self.resolved["alpha"]
+        if self.controller is not None:
+            alpha_text = "auto (set online from the critic's measured bias, from 0)"
+        else:
+            alpha_text = f"{alpha:g} ({self.sources['alpha']})" + (": the base algorithm" if alpha == 0 else "")
+        lines.append(f"  alpha {alpha_text}; t_switch {self.t_switch:,} ({self.sources['t_switch']})")
+        if self.resumed is not None:
+            lines.append(f"  resumed at step {self.start_step:,} from {self.run_dir / CHECKPOINT}")
+        lines.append(f"  outputs: {self.run_dir}")
+        return "\n".join(lines + [f"  {note}" for note in self.notes])
+
+    def footer(self) -> str:
+        """What the run did, printed at its end: the last evaluation, the wall time, the outputs."""
+        lines = [f"done: step {self.args.total_timesteps:,} in {_duration(time.time() - self.start_time)}"]
+        if self.evaluations:
+            ev = self.evaluations[-1]
+            text = f"  last evaluation (step {ev['step']:,}): return {ev['return_mean']:.1f} +- {ev['return_std']:.1f}"
+            if ev["normalized_score"] is not None:
+                text += f", D4RL score {ev['normalized_score']:.1f}"
+            if ev["q_estimate"] is not None:
+                text += (f", Q-bias {ev['q_estimate'] - ev['mc_return']:+.1f} (Q {ev['q_estimate']:.1f} against the "
+                         f"return {ev['mc_return']:.1f}, {ev['bias_states']:,} states)")  # fmt: skip
+            lines.append(text)
+        files = ["evaluations.csv", "config.json", "TensorBoard events"]
+        files += [name for name in (CHECKPOINT, "model.pt") if (self.run_dir / name).exists()]
+        lines.append(f"  outputs in {self.run_dir}: {', '.join(files)} (tensorboard --logdir {self.run_dir})")
+        return "\n".join(lines)
 
     def __exit__(self, exc_type: type | None, exc: BaseException | None, tb: Any) -> None:
         """However the run ends: the signal handlers back, model.pt (unless it diverged), every
@@ -850,6 +978,8 @@ class Run:
         self.pbar.close()
         if self.args.save_model and self.model is not None and not isinstance(exc, Diverged):
             torch.save({**self.model(), "args": self.settings}, self.run_dir / "model.pt")
+        if exc is None:
+            print(self.footer(), flush=True)
         self.eval_log.close()
         self.writer.close()
         self.env.close()
@@ -867,13 +997,30 @@ class Run:
         for global_step in self.pbar:
             if self.train_start is None and global_step >= self.learning_starts:
                 self.train_start = (time.time(), self.eval_time)
+                self.pbar.training_from(global_step)
+            self.global_step = global_step
             yield global_step
         self.guard.check(self.args.total_timesteps)
 
-    def end_episode(self, step: int) -> None:
-        """The training episode ended at `step` (the count of steps done): its return and length."""
+    def record(self, obs: np.ndarray, action: np.ndarray, reward: float, entropy: float = 0.0) -> None:
+        """A step of a training episode, its action the agent's (SAC: with its entropy term -ent_coef
+        * log pi(a|s)): the signal of --alpha auto's controller, which keeps the steps from
+        learning_starts on. Nothing without --alpha auto."""
+        if self.controller is not None and self.global_step >= self.learning_starts:
+            self.controller.record(obs, action, reward, entropy)
+
+    def end_episode(self, step: int, terminated: bool) -> None:
+        """The training episode ended at `step` (the count of steps done): its return and length to
+        TensorBoard; with --alpha auto, the controller's update when one is due."""
         self.writer.add_scalar("charts/episodic_return", self.env.episode_return, step)
         self.writer.add_scalar("charts/episodic_length", self.env.episode_length, step)
+        controller = self.controller
+        if controller is None:
+            return
+        controller.end_episode(self.env.episode_length, terminated)
+        if controller.due(step):
+            for key, value in controller.update(step, self.q_value).items():
+                self.writer.add_scalar(f"auto_alpha/{key}", value, step)
 
     def observe(self, metrics: dict[str, torch.Tensor], alpha: float) -> None:
         """One update's metrics (detached tensors: no host sync here), made with SQT coefficient
@@ -928,7 +1075,7 @@ class Run:
         ev = evaluate(self.eval_env, self.policy, self.q_value, args.seed + 100, args.eval_episodes, args.gamma,
                       score_env_id)  # fmt: skip
         self.eval_time += time.time() - t0
-        self.eval_log.write(step, ev, time.time() - self.start_time)
+        self.eval_log.write(step, ev, time.time() - self.start_time, self.trained_alpha)
         self.evaluations.append({"step": step, **dataclasses.asdict(ev)})
         self.writer.add_scalar("charts/eval_return", ev.return_mean, step)
         if ev.q_estimate is not None:  # None: no state with a nearly complete return (`evaluate`)
@@ -949,8 +1096,9 @@ class Run:
             "loop": {"episode": self.env.state_dict() if online else None,
                      "episode_return": self.env.episode_return if online else 0.0,
                      "episode_length": self.env.episode_length if online else 0,
-                     "metrics": self.metrics, "trained_alpha": self.trained_alpha, **self.loop_state()},
-            "rng": rng_state(self.rngs),
+                     "metrics": self.metrics, "trained_alpha": self.trained_alpha, **self.loop_state(),
+                     **({} if self.controller is None else {"alpha_controller": self.controller.state_dict()})},
+            "rng": rng_state(self.rngs, self.device),
             "log": {"evaluations": self.evaluations, "elapsed_s": time.time() - self.start_time,
                     "eval_time_s": self.eval_time},
         })  # fmt: skip
@@ -970,10 +1118,39 @@ class Run:
             "run_dir": self.run_dir,
             "evaluations": self.evaluations,
             "metrics": {key: value.item() for key, value in self.metrics.items()},
-            "alpha": self.alpha,
+            "alpha": self.resolved["alpha"],
             "t_switch": self.t_switch,
             "train_sps": train_sps,
         }
+
+
+class Progress(tqdm):
+    """The run's progress bar. From `training_from(step)` on, its rate and ETA are the training
+    phase's, over all of it so far (TD7's: whole cycles of an episode and its training burst), not
+    tqdm's smoothed rate, which the fast random-action steps before training would inflate."""
+
+    train_from: tuple[int, float] | None = None
+
+    def training_from(self, step: int) -> None:
+        self.train_from = (step, self._time())
+
+    @property
+    def format_dict(self) -> dict[str, Any]:
+        fields = super().format_dict
+        if self.train_from is not None:
+            step, since = self.train_from
+            seconds = self._time() - since
+            if self.n > step and seconds > 0:
+                fields["rate"] = (self.n - step) / seconds
+        return fields
+
+
+def _duration(seconds: float) -> str:
+    """`3h12m`, `4m05s`, `12.3s`."""
+    if seconds < 60:
+        return f"{seconds:.1f}s"
+    minutes, secs = divmod(int(seconds), 60)
+    return f"{minutes}m{secs:02d}s" if minutes < 60 else f"{minutes // 60}h{minutes % 60:02d}m"
 
 
 def trained_state(agent: Any) -> dict[str, Any]:
@@ -990,6 +1167,95 @@ def trained_state(agent: Any) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------------------------------
+# --alpha auto: SQT's coefficient set online from the critic's measured bias (docs/auto-alpha.md)
+# ---------------------------------------------------------------------------------------------
+AUTO_T_SWITCH = 0  # --alpha auto's own t_switch: the controller starts at 0, so none needs setting by hand
+NORMALIZER_DECAY = 0.95  # ACC's running mean of |bias| (Dorka et al., 2021)
+
+
+class AlphaController:
+    """SQT's alpha, moved every `interval` steps from the online critics' measured bias.
+
+    The signal, with no extra environment interaction: over the most recent `window` states of
+    finished training episodes, the mean of Q(s, a) at the action taken (the scripts' `q_taken`,
+    the mean over the critics) minus the mean discounted return that followed, counting only
+    states whose return is nearly complete (`complete_returns`: every state of a terminated
+    episode, states >= H steps before a truncation), so that time limits do not read as
+    overestimation (ACC's flaw). For SAC's critics (MaxMin, REDQ) the return is the soft return
+    they estimate, from the entropy terms recorded when acting. An episode counts when every one of
+    its steps was recorded (the policy acted throughout).
+
+    The rule, from ACC's normalized step: m <- 0.95 m + 0.05 |bias|, u = clip(bias / m, -1, 1),
+    then alpha <- alpha * exp(step * u). Multiplicative, so one setting moves alpha across decades
+    (the paper's 0.01 on Hopper, 1 on HalfCheetah); below `floor` alpha is exactly 0 (the base
+    algorithm), and from 0 an overestimation (u > 0) sets it to `floor`; at most `maximum` (above
+    the paper's largest, 1, so that reaching it shows). With fewer than `min_states` states the
+    update is skipped. The first update is due at `start` (t_switch), each at an episode's end."""
+
+    def __init__(self, step: float, floor: float, maximum: float, interval: int, window: int, min_states: int,
+                 gamma: float, start: int):  # fmt: skip
+        self.step, self.floor, self.maximum = step, floor, maximum
+        self.interval, self.window, self.min_states = interval, window, min_states
+        self.gamma, self.horizon = gamma, complete_return_horizon(gamma)
+        self.alpha, self.normalizer, self.next_update = 0.0, 0.0, start
+        self.episode: dict[str, list[Any]] = {"obs": [], "actions": [], "rewards": [], "entropy": []}
+        self.samples: dict[str, np.ndarray] | None = None  # obs, actions, returns of the window
+
+    def record(self, obs: np.ndarray, action: np.ndarray, reward: float, entropy: float) -> None:
+        for key, value in zip(self.episode, (obs, action, float(reward), float(entropy)), strict=True):
+            self.episode[key].append(value)
+
+    def end_episode(self, length: int, terminated: bool) -> None:
+        """The episode of `length` steps ended: its states with a nearly complete return join the window."""
+        ep = self.episode
+        if len(ep["rewards"]) == length:  # recorded throughout
+            returns = complete_returns(ep["rewards"], terminated, self.gamma, self.horizon, ep["entropy"])
+            new = {"obs": np.asarray(ep["obs"][: len(returns)]), "actions": np.asarray(ep["actions"][: len(returns)]),
+                   "returns": returns}  # fmt: skip
+            if len(returns):
+                old = self.samples or {key: value[:0] for key, value in new.items()}
+                self.samples = {key: np.concatenate([old[key], new[key]])[-self.window :] for key in new}
+        self.episode = {key: [] for key in ep}
+
+    def due(self, step: int) -> bool:
+        return step >= self.next_update
+
+    def update(self, step: int, q_taken: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> dict[str, float]:
+        """The controller's update at `step`: what it measured and set, for the logs."""
+        self.next_update = step + self.interval
+        states = 0 if self.samples is None else len(self.samples["returns"])
+        if states < self.min_states:
+            return {"states": states}
+        bias = float(np.mean(q_taken(self.samples["obs"], self.samples["actions"])) - np.mean(self.samples["returns"]))
+        if self.normalizer == 0.0:
+            self.normalizer = abs(bias)
+        else:
+            self.normalizer = NORMALIZER_DECAY * self.normalizer + (1 - NORMALIZER_DECAY) * abs(bias)
+        u = min(1.0, max(-1.0, bias / self.normalizer)) if self.normalizer > 0 else 0.0
+        if self.alpha == 0.0:
+            self.alpha = self.floor if u > 0 else 0.0
+        else:
+            self.alpha = min(self.maximum, self.alpha * math.exp(self.step * u))
+            if self.alpha < self.floor:
+                self.alpha = 0.0
+        return {"alpha": self.alpha, "bias": bias, "normalizer": self.normalizer, "states": states}
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything, the episode in progress and the window's samples included: a resumed run's
+        controller makes the straight run's updates."""
+        episode = {key: torch.from_numpy(np.asarray(values)) for key, values in self.episode.items()}
+        samples = None if self.samples is None else {k: torch.from_numpy(v) for k, v in self.samples.items()}
+        return {"alpha": self.alpha, "normalizer": self.normalizer, "next_update": self.next_update,
+                "episode": episode, "samples": samples}  # fmt: skip
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.alpha, self.normalizer, self.next_update = state["alpha"], state["normalizer"], state["next_update"]
+        episode = {key: value.numpy() for key, value in state["episode"].items()}
+        self.episode = {key: list(value) if value.ndim > 1 else value.tolist() for key, value in episode.items()}
+        self.samples = None if state["samples"] is None else {k: v.numpy() for k, v in state["samples"].items()}
+
+
+# ---------------------------------------------------------------------------------------------
 # Run directory and outputs
 # ---------------------------------------------------------------------------------------------
 EVAL_COLUMNS = [
@@ -1001,7 +1267,9 @@ EVAL_COLUMNS = [
     "mc_return",
     "wall_time_s",
     "bias_states",  # states behind q_estimate / mc_return (see `evaluate`); last, so old readers keep working
+    "alpha",  # SQT's alpha of the latest update (--alpha auto: the controller's); after bias_states likewise
 ]
+EVAL_COLUMNS_BEFORE_ALPHA = EVAL_COLUMNS[:-1]  # the files of runs made before the alpha column
 
 
 def check_new_run_dir(run_dir: str | Path) -> None:
@@ -1059,7 +1327,7 @@ class EvalLog:
             self.writer.writerow(EVAL_COLUMNS)
         self.file.flush()
 
-    def write(self, step: int, ev: Evaluation, wall_time_s: float) -> None:
+    def write(self, step: int, ev: Evaluation, wall_time_s: float, alpha: float) -> None:
         def cell(value: float | None) -> str:
             return "" if value is None else f"{value:.4f}"
 
@@ -1073,6 +1341,7 @@ class EvalLog:
                 cell(ev.mc_return),
                 f"{wall_time_s:.2f}",
                 ev.bias_states,
+                f"{alpha:.6g}",
             ]
         )
         self.file.flush()
@@ -1117,28 +1386,33 @@ def filled(x: torch.Tensor, n: int) -> torch.Tensor:
     return x if n == len(x) and x.device.type == "cpu" else x[:n].to("cpu", copy=True)
 
 
-def rng_state(generators: dict[str, np.random.Generator]) -> dict[str, Any]:
+def rng_state(generators: dict[str, np.random.Generator], device: torch.device) -> dict[str, Any]:
     """Every random stream a run draws from besides its environment's: python's, numpy's global
-    one, the script's numpy `generators`, torch's CPU generator and the CUDA ones in use."""
+    one, the script's numpy `generators`, torch's CPU generator and, on CUDA, the training device's
+    (only it: a run resumed with fewer GPUs visible, as a sweep's one per run, restores the same)."""
     np_state = np.random.get_state(legacy=False)
     np_state["state"]["key"] = np_state["state"]["key"].astype(np.int64).tolist()
     return {
         "python": random.getstate(),
         "numpy": np_state,
         "torch": torch.get_rng_state(),
-        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else [],
+        "cuda": [torch.cuda.get_rng_state(device)] if device.type == "cuda" else [],
         "generators": {name: g.bit_generator.state for name, g in generators.items()},
     }
 
 
-def set_rng_state(state: dict[str, Any], generators: dict[str, np.random.Generator]) -> None:
+def set_rng_state(state: dict[str, Any], generators: dict[str, np.random.Generator], device: torch.device) -> None:
     random.setstate(state["python"])
     np_state = state["numpy"]
     np_state["state"]["key"] = np.asarray(np_state["state"]["key"], dtype=np.uint32)
     np.random.set_state(np_state)
     torch.set_rng_state(state["torch"])
-    if state["cuda"] and torch.cuda.is_available():  # a GPU run resumed on a CPU has none to restore
-        torch.cuda.set_rng_state_all(state["cuda"])
+    if state["cuda"] and device.type == "cuda":  # a GPU run resumed on a CPU has none to restore
+        # One state (this format), or checkpoints before it: every visible GPU's, the training
+        # device's at its index (the first when that index is gone).
+        index = device.index if device.index is not None else torch.cuda.current_device()
+        saved = state["cuda"][index] if index < len(state["cuda"]) and len(state["cuda"]) > 1 else state["cuda"][0]
+        torch.cuda.set_rng_state(saved, device)
     for name, g in generators.items():
         g.bit_generator.state = state["generators"][name]
 
@@ -1227,6 +1501,7 @@ class Resumed:
     state: dict[str, Any]
     eval_lines: list[str]
     dropped_rows: int
+    upgraded_csv: bool = False  # evaluations.csv is rewritten with the alpha column
 
     @property
     def step(self) -> int:
@@ -1280,18 +1555,22 @@ def open_resume(args: Any, script: str) -> Resumed:
     return Resumed(run_dir, config, state, *_kept_eval_rows(run_dir, state))
 
 
-def _kept_eval_rows(run_dir: Path, state: dict[str, Any]) -> tuple[list[str], int]:
+def _kept_eval_rows(run_dir: Path, state: dict[str, Any]) -> tuple[list[str], int, bool]:
     """evaluations.csv on --resume: the rows up to the checkpoint's step stay (with the header),
-    those written after it go; returns the kept lines and the number dropped."""
+    those written after it go; returns the kept lines, the number dropped, and whether the file
+    gains the alpha column (a run from before it)."""
     try:
         lines = (run_dir / "evaluations.csv").read_text().splitlines(keepends=True)
     except FileNotFoundError:
         raise ConfigError(f"--resume {run_dir}: evaluations.csv is missing") from None
     header = next(csv.reader(lines[:1]), None)
-    if header != EVAL_COLUMNS:
+    upgrade = header == EVAL_COLUMNS_BEFORE_ALPHA
+    if header != EVAL_COLUMNS and not upgrade:
         raise ConfigError(f"--resume {run_dir}: evaluations.csv has columns {header}, this script's are {EVAL_COLUMNS}")
     if lines[-1:] and not lines[-1].endswith("\n"):
         lines = lines[:-1]  # a row cut off by the kill: written after the checkpoint
+    if upgrade:  # a run from before the alpha column: its rows get an empty cell
+        lines = [",".join(EVAL_COLUMNS) + "\n"] + [line[:-1] + ",\n" for line in lines[1:]]
     try:
         rows = [(int(line.split(",", 1)[0]), line) for line in lines[1:]]
     except ValueError:
@@ -1302,7 +1581,7 @@ def _kept_eval_rows(run_dir: Path, state: dict[str, Any]) -> tuple[list[str], in
     if steps != expected:
         raise ConfigError(f"--resume {run_dir}: evaluations.csv has rows at steps {steps[-3:]}..., "
                           f"{CHECKPOINT} expects {expected[-3:]}...")  # fmt: skip
-    return lines[:1] + kept, len(lines) - 1 - len(kept)
+    return lines[:1] + kept, len(lines) - 1 - len(kept), upgrade
 
 
 def continue_run(resumed: Resumed, total_timesteps: int, device: torch.device) -> None:
@@ -1313,7 +1592,7 @@ def continue_run(resumed: Resumed, total_timesteps: int, device: torch.device) -
     if str(device) != resumed.config.get("device", str(device)):
         print(f"warning: the run trained on {resumed.config['device']} and goes on on {device}: it continues "
               "from the same state, but not bit for bit as it would have there", file=sys.stderr)  # fmt: skip
-    if resumed.dropped_rows:
+    if resumed.dropped_rows or resumed.upgraded_csv:
         with atomic_open(resumed.run_dir / "evaluations.csv", "w") as f:
             f.writelines(resumed.eval_lines)
     before = resumed.config["args"]["total_timesteps"]
@@ -1480,19 +1759,60 @@ def denormals_flushed() -> Iterator[None]:
         torch.set_flush_denormal(False)
 
 
+FORCE_BF16 = "SQT_FORCE_BF16"  # set to 1: --bf16 on a CPU without native bfloat16 matmuls, slow as it is
+
+
 def check_speed_flags(compile_: bool, bf16: bool, cuda_graphs: bool, cuda: bool) -> None:
     """--compile, --bf16 and --cuda-graphs as far as they can be checked before a run: what each
-    needs of this machine (a C++ compiler for inductor on the CPU, bfloat16 on the GPU, a GPU for
-    CUDA graphs)."""
+    needs of this machine. --compile: Python's headers and a C++ compiler for inductor on the CPU,
+    a C compiler for Triton's launchers on a GPU. --bf16: native bfloat16 matmuls (on a CPU, AMX
+    or AVX512-BF16; elsewhere oneDNN emulates them, and a run is several times slower than in
+    float32: docs/speed.md), or bfloat16 support on the GPU. --cuda-graphs: a GPU."""
     on_gpu = cuda and torch.cuda.is_available()
-    if compile_ and not on_gpu:
+    if compile_ and on_gpu:
+        cc = os.environ.get("CC") or next((c for c in ("cc", "gcc", "clang") if shutil.which(c)), None)
+        if cc is None or shutil.which(cc) is None:
+            raise ConfigError(f"--compile on a GPU needs a C compiler for Triton: {cc or 'cc, gcc, clang'} not found "
+                              "(or set CC)")  # fmt: skip
+    elif compile_:
         cxx = os.environ.get("CXX", "clang++" if sys.platform == "darwin" else "g++")  # what inductor calls
         if shutil.which(cxx) is None:
             raise ConfigError(f"--compile on the CPU needs a C++ compiler: {cxx} not found (or set CXX)")
+    if compile_:
+        headers = Path(sysconfig.get_paths()["include"]) / "Python.h"
+        if not headers.is_file():
+            raise ConfigError(f"--compile needs Python's headers to build its kernels: {headers} not found (Debian, "
+                              "Ubuntu: apt install python3-dev)")  # fmt: skip
     if bf16 and on_gpu and not torch.cuda.is_bf16_supported():
         raise ConfigError(f"--bf16: this GPU ({torch.cuda.get_device_name()}) has no bfloat16 support")
+    if bf16 and not on_gpu and os.environ.get(FORCE_BF16) != "1":
+        missing = cpu_bf16_missing()
+        if missing:
+            raise ConfigError(f"--bf16 on this CPU would be slower than float32: it has no native bfloat16 matmuls "
+                              f"({missing}); {FORCE_BF16}=1 runs it anyway")  # fmt: skip
     if cuda_graphs and not (compile_ and on_gpu):
         raise ConfigError("--cuda-graphs needs --compile and a CUDA device (it replays the compiled update)")
+
+
+def cpu_bf16_missing(cpuinfo: str | None = None) -> str | None:
+    """What this CPU lacks for native bfloat16 matmuls, or None when it has them (or cannot tell):
+    x86 needs AMX (amx_bf16) or AVX512-BF16 (avx512_bf16), ARM the BF16 extension (bf16); Linux's
+    /proc/cpuinfo says which it has."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            return None  # not Linux: nothing to read, no refusal
+    flags = set()
+    for line in cpuinfo.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() in ("flags", "Features"):
+            flags |= set(value.split())
+    if not flags:
+        return None
+    if "avx2" in flags or "sse2" in flags:  # x86
+        return None if flags & {"amx_bf16", "avx512_bf16"} else "neither AMX (amx_bf16) nor AVX512-BF16 (avx512_bf16)"
+    return None if "bf16" in flags else "no BF16 extension (bf16)"
 
 
 def float32_layer(layer: torch.nn.Module, x: torch.Tensor, *args: Any) -> torch.Tensor:
@@ -1576,14 +1896,21 @@ class Step:
     Eager, `fn` runs as written with the torch optimizers. --compile runs it as one graph, the
     optimizers passed as their adam_state (read at every call, outside the graph). --cuda-graphs
     marks each call a new CUDA-graph step and copies its outputs out of the graphs' memory, which
-    the next replay overwrites."""
+    the next replay overwrites; `static` are the persistent tensors the step reads or updates in
+    place besides the optimizers' (a DeviceScalar's, TD7's running target bounds): marked static,
+    as CUDA-graph trees replay a graph that updates an input in place only where it is."""
 
-    def __init__(self, fn: Callable[..., Any], optimizers: Sequence[torch.optim.Adam], args: Any):
+    def __init__(self, fn: Callable[..., Any], optimizers: Sequence[torch.optim.Adam], args: Any,
+                 static: Sequence[torch.Tensor] = ()):  # fmt: skip
         self.fn, self.optimizers, self.cuda_graphs = fn, list(optimizers), args.cuda_graphs
-        self.compiled = None
+        self.compiled, self.checked = None, not args.cuda_graphs
         if args.compile:
             device = self.optimizers[0].param_groups[0]["params"][0].device
             self.compiled = compile_step(fn, args.cuda_graphs, device)
+            if args.cuda_graphs:
+                for tensor in static:
+                    torch._dynamo.mark_static_address(tensor)
+                GRAPH_SKIPS.install()
 
     def __call__(self, *inputs: Any) -> Any:
         if self.compiled is None:
@@ -1592,7 +1919,103 @@ class Step:
         if not self.cuda_graphs:
             return self.compiled(*inputs, *adams)
         torch.compiler.cudagraph_mark_step_begin()  # the previous step's graph outputs are consumed
-        return _copied(self.compiled(*inputs, *adams))
+        out = _copied(self.compiled(*inputs, *adams))
+        if not self.checked:  # after the first call: compiled, and replayed or skipped
+            self.checked = True
+            GRAPH_SKIPS.warn(getattr(self.fn, "__name__", "a step"))
+        return out
+
+
+class _GraphSkips(logging.Handler):
+    """--cuda-graphs can do nothing without a word: inductor logs why it skips a graph on a log
+    channel that is off by default (and counts it). This catches those messages, and `warn` says
+    once per process, after a step's first call, that graphs were skipped, and why."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.reasons: list[str] = []
+        self.installed = self.warned = False
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.reasons.append(record.getMessage())
+
+    def install(self) -> None:
+        if not self.installed:
+            from torch._inductor import cudagraph_utils
+
+            cudagraph_utils.cudagraphs_log.addHandler(self)
+            self.installed = True
+
+    def warn(self, step: str) -> None:
+        if self.reasons and not self.warned:
+            self.warned = True
+            print(f"warning: --cuda-graphs: inductor replays no CUDA graph of {step} ({self.reasons[0]}); "
+                  "it runs compiled, without graphs", file=sys.stderr)  # fmt: skip
+
+
+GRAPH_SKIPS = _GraphSkips()
+
+
+class HostTransfers:
+    """The copies between the host and the training device that an environment step needs: the
+    observation and the transition to the device, the action back. On CUDA they go through pinned
+    memory without waiting, but for the action, whose wait is the step's one host sync (the
+    environment needs it anyway); the update queued before runs on meanwhile. On a CPU they are
+    the plain conversions (the same values: float32, rounded once)."""
+
+    SLOTS = 2  # pinned buffers per shape, used in turn: one is written again only once its copy is done
+
+    def __init__(self, device: torch.device | str):
+        self.device = torch.device(device)
+        self.cuda = self.device.type == "cuda"
+        self.slots: dict[tuple[str, tuple[int, ...]], list[tuple[torch.Tensor, Any]]] = {}
+        self.turns: dict[tuple[str, tuple[int, ...]], int] = {}
+
+    def _slot(self, kind: str, shape: tuple[int, ...]) -> tuple[torch.Tensor, Any]:
+        key = (kind, shape)
+        if key not in self.slots:
+            self.slots[key] = [(torch.empty(shape, pin_memory=True), torch.cuda.Event()) for _ in range(self.SLOTS)]
+            self.turns[key] = 0
+        self.turns[key] = (self.turns[key] + 1) % self.SLOTS
+        return self.slots[key][self.turns[key]]
+
+    def to_device(self, array: np.ndarray | Sequence[float]) -> torch.Tensor:
+        """`array` as float32 on the training device (on CUDA: not waited for)."""
+        if not self.cuda:
+            return torch.as_tensor(array, dtype=torch.float32)
+        array = np.asarray(array)
+        pinned, event = self._slot("in", array.shape)
+        event.synchronize()  # the copy from this buffer, SLOTS calls ago: done long since
+        pinned.numpy()[...] = array  # float64 to float32 in numpy: rounded to nearest, as torch rounds
+        out = pinned.to(self.device, non_blocking=True)
+        event.record()
+        return out
+
+    def to_host(self, tensor: torch.Tensor) -> np.ndarray:
+        """`tensor` on the host: on CUDA the step's one wait."""
+        if not self.cuda:
+            return tensor.numpy()
+        pinned, event = self._slot("out", tuple(tensor.shape))
+        pinned.copy_(tensor, non_blocking=True)
+        event.record()
+        event.synchronize()
+        return pinned.numpy().copy()
+
+
+class DeviceScalar:
+    """A float the steps read from a persistent 0-dim tensor on the training device, set with fill_
+    outside the graph when it changes: a compiled step is not recompiled when it moves (SQT's alpha
+    at t_switch, every step of a ramp, --alpha auto's updates), and under CUDA graphs nothing runs
+    outside the graph for it (a Python float becomes a CPU tensor copied to the device per call)."""
+
+    def __init__(self, device: torch.device | str):
+        self.tensor, self.value = torch.zeros((), device=device), 0.0
+
+    def set(self, value: float) -> torch.Tensor:
+        if value != self.value:
+            self.tensor.fill_(value)
+            self.value = value
+        return self.tensor
 
 
 def compile_step(fn: Callable[..., Any], cuda_graphs: bool, device: torch.device) -> Callable[..., Any]:
@@ -1618,6 +2041,29 @@ def _copied(out: Any) -> Any:
 # ---------------------------------------------------------------------------------------------
 # The command line
 # ---------------------------------------------------------------------------------------------
+def check_numbers(args_cls: type, argv: Sequence[str]) -> None:
+    """A value that is no number where a flag takes one is the one-line error (tyro's own message is
+    a box of several lines): `--alpha 0.1x`, `--total-timesteps 1e6` (an integer flag)."""
+    for name, hint in typing.get_type_hints(args_cls).items():
+        union = typing.get_origin(hint) in (typing.Union, types.UnionType)  # `float | Literal[...]` is a typing.Union
+        kinds = set(typing.get_args(hint)) if union else {hint}
+        numbers = kinds & {int, float}
+        value = _flag_value(argv, flag(name))
+        if not numbers or value is None:
+            continue
+        words = [str(w) for kind in kinds if typing.get_origin(kind) is typing.Literal for w in typing.get_args(kind)]
+        words += ["None"] if type(None) in kinds else []
+        if value in words:
+            continue
+        try:
+            int(value) if numbers == {int} else float(value)
+        except ValueError:
+            number = "an integer" if numbers == {int} else "a number"
+            choices = [number, *words]
+            said = choices[0] if len(choices) == 1 else ", ".join(choices[:-1]) + " or " + choices[-1]
+            raise ConfigError(f"{flag(name)} takes {said}, got {value!r}") from None
+
+
 def main(train: Callable[[Any], dict[str, Any]], args_cls: type, script: str, argv: Sequence[str] | None) -> None:
     """A script's `main`: its Args from the command line (with --resume, the run's settings as the
     defaults, so that a flag given is a change), then `train`. Each way a run ends early is one line
@@ -1625,6 +2071,10 @@ def main(train: Callable[[Any], dict[str, Any]], args_cls: type, script: str, ar
     import tyro
 
     argv = sys.argv[1:] if argv is None else list(argv)
+    try:
+        check_numbers(args_cls, argv)
+    except ConfigError as err:
+        fail(err)
     # Until the run takes over SIGTERM (stopping at the end of a step, with a checkpoint), a kill
     # unwinds like Ctrl-C.
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))

@@ -18,6 +18,7 @@ import copy
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -41,7 +42,7 @@ class Args(common.RunArgs):
 
     # --- MaxMin (SAC base with N critics; the continuous form of REDQ's authors) ---
     env_id: str | None = None
-    """the environment id (default Hopper-v5; offline: the dataset's environment)"""
+    """the environment id; None: Hopper-v5 online, the dataset's environment offline"""
     total_timesteps: int = 1_000_000
     """environment steps online; offline, steps of utd_ratio critic updates and one actor update"""
     learning_rate: float = 3e-4
@@ -66,8 +67,9 @@ class Args(common.RunArgs):
     """target entropy of the automatic tuning; None: REDQ's per-environment table, else -action_dim"""
 
     # --- SQT ---
-    alpha: float | None = None
-    """SQT coefficient; None: the paper's Table 6 value; 0: plain MaxMin"""
+    alpha: float | Literal["auto"] | None = None
+    """SQT coefficient; None: the paper's Table 6 value; 0: plain MaxMin; auto: set online from the critic's
+    measured bias (docs/auto-alpha.md)"""
     t_switch: int | None = None
     """step at which SQT starts (environment steps online, not critic updates); None: paper Table 5"""
     alpha_ramp_steps: int = 0
@@ -231,14 +233,14 @@ class ReplayBuffer:
         self.rewards = torch.zeros((capacity, 1), device=device)
         self.next_obs = torch.zeros((capacity, obs_dim), device=device)
         self.dones = torch.zeros((capacity, 1), device=device)
+        self.transfers = common.HostTransfers(device)
 
     def add(self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray, done: bool):
-        i = self.ptr
-        self.obs[i] = torch.as_tensor(obs)
-        self.actions[i] = torch.as_tensor(action)
-        self.rewards[i] = float(reward)
-        self.next_obs[i] = torch.as_tensor(next_obs)
-        self.dones[i] = float(done)
+        i, o, a = self.ptr, len(obs), len(action)
+        # The transition in one copy to the device (on CUDA not waited for), then into its rows.
+        row = self.transfers.to_device(np.concatenate([obs, action, next_obs, [reward, done]]))
+        self.obs[i], self.actions[i], self.next_obs[i] = row[:o], row[o : o + a], row[o + a : -2]
+        self.rewards[i], self.dones[i] = row[-2], row[-1]
         self.ptr = (self.ptr + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
@@ -322,12 +324,13 @@ class MaxMin:
         self.bc_alpha = args.bc_alpha if args.offline else None
         # Each optimizer step is one function, called through common.Step: it passes the step its
         # optimizers, and --compile / --cuda-graphs wrap it there.
-        self.critic_step = common.Step(self.critic_step, [self.q_optimizer], args)
+        self.sqt_alpha = common.DeviceScalar(device)  # SQT's alpha, as the compiled critic step reads it
+        self.critic_step = common.Step(self.critic_step, [self.q_optimizer], args, static=[self.sqt_alpha.tensor])
         entropy_optimizers = [self.ent_coef_optimizer] if self.autotune else []
         self.actor_step = common.Step(self.actor_step, [self.actor_optimizer, *entropy_optimizers], args)
 
     @torch.no_grad()
-    def target(self, rewards, next_obs, dones, alpha: float) -> tuple[torch.Tensor, torch.Tensor]:
+    def target(self, rewards, next_obs, dones, alpha: float | torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The SQT target (eq. 11) and std[B], on MaxMin's soft target (eq. 9): the min over all N
         target critics at a' ~ pi(s'), minus the entropy term."""
         next_actions, next_log_pi, _ = self.actor.sample(next_obs)
@@ -337,7 +340,7 @@ class MaxMin:
         next_q_value = rewards + (1.0 - dones) * self.args.gamma * min_q
         return next_q_value - alpha * sqt_std, sqt_std
 
-    def critic_loss(self, obs, actions, rewards, next_obs, dones, alpha: float) -> tuple[torch.Tensor, ...]:
+    def critic_loss(self, obs, actions, rewards, next_obs, dones, alpha: float | torch.Tensor) -> tuple:
         """The critics' MSE to the SQT target, summed over the critics: (loss, Q (N, B, 1), std[B]).
         With --bf16 the networks' hidden layers run in bfloat16; target and loss stay float32."""
         with torch.autocast(obs.device.type, torch.bfloat16, enabled=self.args.bf16):
@@ -364,7 +367,7 @@ class MaxMin:
 
     # The two optimizer steps. `common.minimize` is an Adam step on the given optimizer's parameters
     # only: the actor's step computes no critic weight gradients.
-    def critic_step(self, obs, actions, rewards, next_obs, dones, alpha: float, q_optimizer) -> tuple:
+    def critic_step(self, obs, actions, rewards, next_obs, dones, alpha: torch.Tensor, q_optimizer) -> tuple:
         qf_loss, qs, sqt_std = self.critic_loss(obs, actions, rewards, next_obs, dones, alpha)
         common.minimize(qf_loss, q_optimizer)
         polyak_update(self.qf_target_params, self.qf_params, self.args.tau)
@@ -386,18 +389,19 @@ class MaxMin:
         """`utd_ratio` critic steps, each on its own `batch_size` slice of `batch` and each followed
         by the Polyak update, then one actor step and one entropy step on the last slice. Returns
         detached metrics (tensors: no GPU sync here)."""
+        alpha_t = self.sqt_alpha.set(alpha)
         # One sample of utd_ratio * batch_size rows, cut into slices: the same i.i.d. uniform
         # minibatches as utd_ratio separate samples, in one indexing call.
         for obs, actions, rewards, next_obs, dones in zip(*(x.split(self.args.batch_size) for x in batch), strict=True):
             self.num_updates += 1
-            qf_loss, qs, sqt_std = self.critic_step(obs, actions, rewards, next_obs, dones, alpha)
+            qf_loss, qs, sqt_std = self.critic_step(obs, actions, rewards, next_obs, dones, alpha_t)
         actor_loss, log_pi, q_pi, ent_coef_loss = self.actor_step(obs, actions)
         metrics = {
             "losses/qf1_values": qs[0].mean(),
             "losses/qf2_values": qs[1].mean(),
             "losses/qf_loss": qf_loss,
             "losses/sqt_std": sqt_std,
-            "losses/sqt_penalty": alpha * sqt_std,
+            "losses/sqt_penalty": alpha_t * sqt_std,
             "losses/actor_loss": actor_loss,
             "losses/q_ensemble_mean": q_pi.mean(),
             "losses/q_ensemble_std": q_pi.std(dim=0).mean(),
@@ -453,7 +457,7 @@ def train(args: Args) -> dict:
     run = common.Run(args, ALGORITHM, SCRIPT, ARG_RANGES)  # checks, --resume, seeds, env or dataset
     if run.finished:
         return run.result()
-    env, data, device, alpha, t_switch = run.env, run.data, run.device, run.alpha, run.t_switch
+    env, data, device, t_switch = run.env, run.data, run.device, run.t_switch
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     low, high = env.action_space.low, env.action_space.high
     target_entropy = run.resolve("target_entropy", common.target_entropy(run.env_id, act_dim), "REDQ's table")
@@ -469,16 +473,29 @@ def train(args: Args) -> dict:
             agent.actor.obs_std.copy_(torch.from_numpy(std))
         rb = ReplayBuffer.from_dataset(data, device)
 
-    @torch.no_grad()
-    def policy(obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
-        raw_obs = torch.as_tensor(obs, dtype=torch.float32, device=device)
-        return agent.actor.act(raw_obs, deterministic).cpu().numpy()
+    io = run.transfers  # one host sync per step on CUDA: the action
 
     @torch.no_grad()
-    def q_value(states: np.ndarray) -> np.ndarray:
+    def policy(obs: np.ndarray) -> np.ndarray:
+        return io.to_host(agent.actor.act(io.to_device(obs)))
+
+    @torch.no_grad()
+    def explore(obs: np.ndarray) -> tuple[np.ndarray, float]:
+        """a ~ pi(.|s), and its entropy term -ent_coef * log pi(a|s) (--alpha auto's soft return),
+        in one copy from the device."""
         actor = agent.actor
-        s = (torch.as_tensor(states, device=device) - actor.obs_mean) / actor.obs_std
-        return agent.qf(s, actor.mode(s)).mean(dim=0).cpu().numpy()  # mean over the critics
+        s = (io.to_device(obs) - actor.obs_mean) / actor.obs_std
+        action, log_pi, _ = actor.sample(s)
+        out = io.to_host(torch.cat([action, -agent.ent_coef * log_pi]))
+        return out[:-1].copy(), float(out[-1])
+
+    @torch.no_grad()
+    def q_value(states: np.ndarray, actions: np.ndarray | None = None) -> np.ndarray:
+        """Q(s, tanh(mean)) (the evaluation's Q-bias), or Q(s, a) (--alpha auto's): the critics' mean."""
+        actor = agent.actor
+        s = (torch.as_tensor(states, dtype=torch.float32, device=device) - actor.obs_mean) / actor.obs_std
+        a = actor.mode(s) if actions is None else torch.as_tensor(actions, dtype=torch.float32, device=device)
+        return agent.qf(s, a).mean(dim=0).cpu().numpy()
 
     obs = run.start(agent, None if args.offline else rb, policy, q_value,
                     model=lambda: {**agent.state_dict(), "obs_dim": obs_dim, "act_dim": act_dim})  # fmt: skip
@@ -486,21 +503,22 @@ def train(args: Args) -> dict:
         for global_step in run.steps():
             if not args.offline:
                 if global_step < args.learning_starts:
-                    action = env.action_space.sample()
+                    action, entropy = env.action_space.sample(), 0.0
                 else:
-                    action = policy(obs, deterministic=False)
+                    action, entropy = explore(obs)
                 next_obs, reward, terminated, truncated, _ = env.step(action)
                 # A time limit is not a termination: bootstrap through it, from the true final state.
                 rb.add(obs, action, reward, next_obs, terminated)
+                run.record(obs, action, reward, entropy)  # --alpha auto's signal (nothing otherwise)
                 obs = next_obs
                 if terminated or truncated:
-                    run.end_episode(global_step + 1)
+                    run.end_episode(global_step + 1, terminated)
                     obs, _ = env.reset()
 
             if global_step >= run.learning_starts:
                 # t_switch counts environment steps (offline: steps of this loop), not critic updates:
                 # all utd_ratio critic updates of one step use that step's coefficient.
-                alpha_t = sqt_coefficient(global_step, alpha, t_switch, args.alpha_ramp_steps)
+                alpha_t = sqt_coefficient(global_step, run.alpha, t_switch, args.alpha_ramp_steps)
                 with common.denormals_flushed():  # faster late in a run, the same weights: see there
                     run.observe(agent.update(rb.sample(args.batch_size * args.utd_ratio), alpha_t), alpha_t)
             run.end_step(global_step + 1)

@@ -19,6 +19,7 @@ import copy
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -45,7 +46,7 @@ class Args(common.RunArgs):
 
     # --- REDQ (SAC base; the authors' hyperparameters) ---
     env_id: str | None = None
-    """the environment id (default Hopper-v5; offline: the dataset's environment)"""
+    """the environment id; None: Hopper-v5 online, the dataset's environment offline"""
     total_timesteps: int = 1_000_000
     """environment steps online, gradient steps offline (with --utd-ratio n offline: steps of n critic
     updates and one actor update)"""
@@ -74,8 +75,9 @@ class Args(common.RunArgs):
     """target entropy of the automatic tuning; None: REDQ's per-environment table, else -action_dim"""
 
     # --- SQT ---
-    alpha: float | None = None
-    """SQT coefficient; None: the paper's Table 6 value; 0: plain REDQ"""
+    alpha: float | Literal["auto"] | None = None
+    """SQT coefficient; None: the paper's Table 6 value; 0: plain REDQ; auto: set online from the critic's
+    measured bias (docs/auto-alpha.md)"""
     t_switch: int | None = None
     """step at which SQT starts (environment steps online, not critic updates); None: paper Table 5"""
     alpha_ramp_steps: int = 0
@@ -249,14 +251,14 @@ class ReplayBuffer:
         self.rewards = torch.zeros((capacity, 1), device=device)
         self.next_obs = torch.zeros((capacity, obs_dim), device=device)
         self.dones = torch.zeros((capacity, 1), device=device)
+        self.transfers = common.HostTransfers(device)
 
     def add(self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray, done: bool):
-        i = self.ptr
-        self.obs[i] = torch.as_tensor(obs)
-        self.actions[i] = torch.as_tensor(action)
-        self.rewards[i] = float(reward)
-        self.next_obs[i] = torch.as_tensor(next_obs)
-        self.dones[i] = float(done)
+        i, o, a = self.ptr, len(obs), len(action)
+        # The transition in one copy to the device (on CUDA not waited for), then into its rows.
+        row = self.transfers.to_device(np.concatenate([obs, action, next_obs, [reward, done]]))
+        self.obs[i], self.actions[i], self.next_obs[i] = row[:o], row[o : o + a], row[o + a : -2]
+        self.rewards[i], self.dones[i] = row[-2], row[-1]
         self.ptr = (self.ptr + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
@@ -341,7 +343,8 @@ class REDQ:
         self.bc_alpha = args.bc_alpha if args.offline else None
         # Each optimizer step is one function, called through common.Step: it passes the step its
         # optimizers, and --compile / --cuda-graphs wrap it there.
-        self.critic_step = common.Step(self.critic_step, [self.q_optimizer], args)
+        self.sqt_alpha = common.DeviceScalar(device)  # SQT's alpha, as the compiled critic step reads it
+        self.critic_step = common.Step(self.critic_step, [self.q_optimizer], args, static=[self.sqt_alpha.tensor])
         entropy_optimizers = [self.ent_coef_optimizer] if self.autotune else []
         self.actor_step = common.Step(self.actor_step, [self.actor_optimizer, *entropy_optimizers], args)
 
@@ -351,16 +354,24 @@ class REDQ:
 
     @torch.no_grad()
     def target(
-        self, rewards, next_obs, dones, alpha: float, subset: torch.Tensor | None = None, need_std: bool = True
+        self,
+        rewards,
+        next_obs,
+        dones,
+        alpha: float | torch.Tensor,
+        subset: torch.Tensor | None = None,
+        need_std: bool = True,
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The SQT target (eq. 11) and std[B], on REDQ's soft target: the min over the target
         critics in `subset` (default: a fresh `sample_subset()`, one for the whole batch) at
         a' ~ pi(s'), minus the entropy term. With alpha 0 and `need_std` False only the subset's
-        target critics run (REDQ's own cost) and std[B] is None."""
+        target critics run (REDQ's own cost) and std[B] is None. (`update` passes alpha as the
+        step's 0-dim tensor, with need_std True whenever alpha > 0: a compiled step cannot branch
+        on a tensor's value.)"""
         next_actions, next_log_pi, _ = self.actor.sample(next_obs)
         if subset is None:
             subset = self.sample_subset()
-        if alpha > 0 or need_std:
+        if need_std or (isinstance(alpha, float) and alpha > 0):
             # All N target critics in one call: the std is over all of them (REFERENCE decision),
             # the min over the subset only, as REDQ does.
             next_qs = self.qf_target(next_obs, next_actions)  # (N, B, 1)
@@ -372,7 +383,7 @@ class REDQ:
         next_q_value = rewards + (1.0 - dones) * self.args.gamma * min_q
         return next_q_value if sqt_std is None else next_q_value - alpha * sqt_std, sqt_std
 
-    def critic_loss(self, obs, actions, rewards, next_obs, dones, alpha: float,
+    def critic_loss(self, obs, actions, rewards, next_obs, dones, alpha: float | torch.Tensor,
                     need_std: bool = True) -> tuple[torch.Tensor, ...]:  # fmt: skip
         """The critics' MSE to the SQT target, summed over the critics: (loss, Q (N, B, 1), std[B]).
         With --bf16 the networks' hidden layers run in bfloat16; target and loss stay float32."""
@@ -402,7 +413,8 @@ class REDQ:
     # only: the actor's step computes no critic weight gradients. need_std is a Python bool a
     # compiled step is specialized on: while alpha is 0 the critic step is two graphs, the
     # subset-only one and the last update's with all N target critics.
-    def critic_step(self, obs, actions, rewards, next_obs, dones, alpha: float, need_std: bool, q_optimizer) -> tuple:
+    def critic_step(self, obs, actions, rewards, next_obs, dones, alpha: torch.Tensor, need_std: bool,
+                    q_optimizer) -> tuple:  # fmt: skip
         qf_loss, qs, sqt_std = self.critic_loss(obs, actions, rewards, next_obs, dones, alpha, need_std)
         common.minimize(qf_loss, q_optimizer)
         polyak_update(self.qf_target_params, self.qf_params, self.args.tau)
@@ -424,6 +436,7 @@ class REDQ:
         """`utd_ratio` critic steps, each on its own `batch_size` slice of `batch` and each followed
         by the Polyak update, then one actor step and one entropy step on the last slice. Returns
         detached metrics (tensors: no GPU sync here)."""
+        alpha_t = self.sqt_alpha.set(alpha)
         # One sample of utd_ratio * batch_size rows, cut into slices: the same i.i.d. uniform
         # minibatches as utd_ratio separate samples, in one indexing call.
         slices = list(zip(*(x.split(self.args.batch_size) for x in batch), strict=True))
@@ -431,15 +444,15 @@ class REDQ:
             self.num_updates += 1
             # While alpha is 0 only the last update (whose metrics are kept) evaluates all N target
             # critics for std[B]; the others need only the subset's.
-            need_std = i == len(slices) - 1
-            qf_loss, qs, sqt_std = self.critic_step(obs, actions, rewards, next_obs, dones, alpha, need_std)
+            need_std = alpha > 0 or i == len(slices) - 1
+            qf_loss, qs, sqt_std = self.critic_step(obs, actions, rewards, next_obs, dones, alpha_t, need_std)
         actor_loss, log_pi, q_pi, ent_coef_loss = self.actor_step(obs, actions)
         metrics = {
             "losses/qf1_values": qs[0].mean(),
             "losses/qf2_values": qs[1].mean(),
             "losses/qf_loss": qf_loss,
             "losses/sqt_std": sqt_std,
-            "losses/sqt_penalty": alpha * sqt_std,
+            "losses/sqt_penalty": alpha_t * sqt_std,
             "losses/actor_loss": actor_loss,
             "losses/q_ensemble_mean": q_pi.mean(),
             "losses/q_ensemble_std": q_pi.std(dim=0).mean(),
@@ -495,7 +508,7 @@ def train(args: Args) -> dict:
     run = common.Run(args, ALGORITHM, SCRIPT, ARG_RANGES, check_subset)  # checks, --resume, seeds, env or dataset
     if run.finished:
         return run.result()
-    env, data, device, alpha, t_switch = run.env, run.data, run.device, run.alpha, run.t_switch
+    env, data, device, t_switch = run.env, run.data, run.device, run.t_switch
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     low, high = env.action_space.low, env.action_space.high
     target_entropy = run.resolve("target_entropy", common.target_entropy(run.env_id, act_dim), "REDQ's table")
@@ -518,16 +531,29 @@ def train(args: Args) -> dict:
             agent.actor.obs_std.copy_(torch.from_numpy(std))
         rb = ReplayBuffer.from_dataset(data, device)
 
-    @torch.no_grad()
-    def policy(obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
-        raw_obs = torch.as_tensor(obs, dtype=torch.float32, device=device)
-        return agent.actor.act(raw_obs, deterministic).cpu().numpy()
+    io = run.transfers  # one host sync per step on CUDA: the action
 
     @torch.no_grad()
-    def q_value(states: np.ndarray) -> np.ndarray:
+    def policy(obs: np.ndarray) -> np.ndarray:
+        return io.to_host(agent.actor.act(io.to_device(obs)))
+
+    @torch.no_grad()
+    def explore(obs: np.ndarray) -> tuple[np.ndarray, float]:
+        """a ~ pi(.|s), and its entropy term -ent_coef * log pi(a|s) (--alpha auto's soft return),
+        in one copy from the device."""
         actor = agent.actor
-        s = (torch.as_tensor(states, device=device) - actor.obs_mean) / actor.obs_std
-        return agent.qf(s, actor.mode(s)).mean(dim=0).cpu().numpy()  # mean over the critics
+        s = (io.to_device(obs) - actor.obs_mean) / actor.obs_std
+        action, log_pi, _ = actor.sample(s)
+        out = io.to_host(torch.cat([action, -agent.ent_coef * log_pi]))
+        return out[:-1].copy(), float(out[-1])
+
+    @torch.no_grad()
+    def q_value(states: np.ndarray, actions: np.ndarray | None = None) -> np.ndarray:
+        """Q(s, tanh(mean)) (the evaluation's Q-bias), or Q(s, a) (--alpha auto's): the critics' mean."""
+        actor = agent.actor
+        s = (torch.as_tensor(states, dtype=torch.float32, device=device) - actor.obs_mean) / actor.obs_std
+        a = actor.mode(s) if actions is None else torch.as_tensor(actions, dtype=torch.float32, device=device)
+        return agent.qf(s, a).mean(dim=0).cpu().numpy()
 
     obs = run.start(agent, None if args.offline else rb, policy, q_value,
                     model=lambda: {**agent.state_dict(), "obs_dim": obs_dim, "act_dim": act_dim})  # fmt: skip
@@ -535,21 +561,22 @@ def train(args: Args) -> dict:
         for global_step in run.steps():
             if not args.offline:
                 if global_step < args.learning_starts:
-                    action = env.action_space.sample()
+                    action, entropy = env.action_space.sample(), 0.0
                 else:
-                    action = policy(obs, deterministic=False)
+                    action, entropy = explore(obs)
                 next_obs, reward, terminated, truncated, _ = env.step(action)
                 # A time limit is not a termination: bootstrap through it, from the true final state.
                 rb.add(obs, action, reward, next_obs, terminated)
+                run.record(obs, action, reward, entropy)  # --alpha auto's signal (nothing otherwise)
                 obs = next_obs
                 if terminated or truncated:
-                    run.end_episode(global_step + 1)
+                    run.end_episode(global_step + 1, terminated)
                     obs, _ = env.reset()
 
             if global_step >= run.learning_starts:
                 # t_switch counts environment steps (offline: steps of this loop), not critic updates:
                 # all utd_ratio critic updates of one step use that step's coefficient.
-                alpha_t = sqt_coefficient(global_step, alpha, t_switch, args.alpha_ramp_steps)
+                alpha_t = sqt_coefficient(global_step, run.alpha, t_switch, args.alpha_ramp_steps)
                 with common.denormals_flushed():  # faster late in a run, the same weights: see there
                     run.observe(agent.update(rb.sample(args.batch_size * utd_ratio), alpha_t), alpha_t)
             run.end_step(global_step + 1)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import copy
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -35,7 +36,7 @@ class Args(common.RunArgs):
 
     # --- TD3 (authors' current hyperparameters) ---
     env_id: str | None = None
-    """the environment id (default Hopper-v5; offline: the dataset's environment)"""
+    """the environment id; None: Hopper-v5 online, the dataset's environment offline"""
     total_timesteps: int = 1_000_000
     """environment steps online, gradient steps offline"""
     learning_rate: float = 3e-4
@@ -60,8 +61,9 @@ class Args(common.RunArgs):
     """critic updates per actor and target update"""
 
     # --- SQT ---
-    alpha: float | None = None
-    """SQT coefficient; None: the paper's Table 6 value; 0: plain TD3"""
+    alpha: float | Literal["auto"] | None = None
+    """SQT coefficient; None: the paper's Table 6 value; 0: plain TD3; auto: set online from the critic's
+    measured bias (docs/auto-alpha.md)"""
     t_switch: int | None = None
     """step at which SQT starts (gradient steps offline); None: the paper's Table 5 value"""
     alpha_ramp_steps: int = 0
@@ -194,14 +196,14 @@ class ReplayBuffer:
         self.rewards = torch.zeros((capacity, 1), device=device)
         self.next_obs = torch.zeros((capacity, obs_dim), device=device)
         self.dones = torch.zeros((capacity, 1), device=device)
+        self.transfers = common.HostTransfers(device)
 
     def add(self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray, done: bool):
-        i = self.ptr
-        self.obs[i] = torch.as_tensor(obs)
-        self.actions[i] = torch.as_tensor(action)
-        self.rewards[i] = float(reward)
-        self.next_obs[i] = torch.as_tensor(next_obs)
-        self.dones[i] = float(done)
+        i, o, a = self.ptr, len(obs), len(action)
+        # The transition in one copy to the device (on CUDA not waited for), then into its rows.
+        row = self.transfers.to_device(np.concatenate([obs, action, next_obs, [reward, done]]))
+        self.obs[i], self.actions[i], self.next_obs[i] = row[:o], row[o : o + a], row[o + a : -2]
+        self.rewards[i], self.dones[i] = row[-2], row[-1]
         self.ptr = (self.ptr + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
@@ -276,11 +278,12 @@ class TD3:
         self.target_params = list(self.actor_target.parameters()) + list(self.qf_target.parameters())
         # Each optimizer step is one function, called through common.Step: it passes the step its
         # optimizers, and --compile / --cuda-graphs wrap it there.
-        self.critic_step = common.Step(self.critic_step, [self.q_optimizer], args)
+        self.sqt_alpha = common.DeviceScalar(device)  # SQT's alpha, as the compiled critic step reads it
+        self.critic_step = common.Step(self.critic_step, [self.q_optimizer], args, static=[self.sqt_alpha.tensor])
         self.actor_step = common.Step(self.actor_step, [self.actor_optimizer], args)
 
     @torch.no_grad()
-    def target(self, rewards, next_obs, dones, alpha: float) -> tuple[torch.Tensor, torch.Tensor]:
+    def target(self, rewards, next_obs, dones, alpha: float | torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The SQT target (eq. 11) and std[B]. TD3's target policy smoothing picks a' (eq. 4)."""
         scale = self.actor.action_scale
         noise = torch.randn((len(next_obs), scale.numel()), device=scale.device) * self.args.policy_noise
@@ -291,7 +294,7 @@ class TD3:
         next_q_value = rewards + (1.0 - dones) * self.args.gamma * next_qs.min(dim=0).values
         return next_q_value - alpha * sqt_std, sqt_std
 
-    def critic_loss(self, obs, actions, rewards, next_obs, dones, alpha: float) -> tuple[torch.Tensor, ...]:
+    def critic_loss(self, obs, actions, rewards, next_obs, dones, alpha: float | torch.Tensor) -> tuple:
         """The critics' MSE to the SQT target, summed over the critics: (loss, Q (2, B, 1), std[B]).
         With --bf16 the networks' hidden layers run in bfloat16; target and loss stay float32."""
         with torch.autocast(obs.device.type, torch.bfloat16, enabled=self.args.bf16):
@@ -311,7 +314,7 @@ class TD3:
 
     # The two optimizer steps. `common.minimize` is an Adam step on the given optimizer's parameters
     # only: the actor's step computes no critic weight gradients.
-    def critic_step(self, obs, actions, rewards, next_obs, dones, alpha: float, q_optimizer) -> tuple:
+    def critic_step(self, obs, actions, rewards, next_obs, dones, alpha: torch.Tensor, q_optimizer) -> tuple:
         qf_loss, qs, sqt_std = self.critic_loss(obs, actions, rewards, next_obs, dones, alpha)
         common.minimize(qf_loss, q_optimizer)
         return qf_loss.detach(), qs.detach(), sqt_std
@@ -327,13 +330,14 @@ class TD3:
         updates. Returns detached metrics (tensors: no GPU sync here)."""
         obs, actions, rewards, next_obs, dones = batch
         self.num_updates += 1
-        qf_loss, qs, sqt_std = self.critic_step(obs, actions, rewards, next_obs, dones, alpha)
+        alpha_t = self.sqt_alpha.set(alpha)
+        qf_loss, qs, sqt_std = self.critic_step(obs, actions, rewards, next_obs, dones, alpha_t)
         metrics = {
             "losses/qf1_values": qs[0].mean(),
             "losses/qf2_values": qs[1].mean(),
             "losses/qf_loss": qf_loss,
             "losses/sqt_std": sqt_std,
-            "losses/sqt_penalty": alpha * sqt_std,
+            "losses/sqt_penalty": alpha_t * sqt_std,
         }
         if self.num_updates % self.args.policy_frequency == 0:
             metrics["losses/actor_loss"] = self.actor_step(obs, actions)
@@ -379,7 +383,7 @@ def train(args: Args) -> dict:
     run = common.Run(args, ALGORITHM, SCRIPT, ARG_RANGES)  # checks, --resume, seeds, env or dataset
     if run.finished:
         return run.result()
-    env, data, device, alpha, t_switch = run.env, run.data, run.device, run.alpha, run.t_switch
+    env, data, device, t_switch = run.env, run.data, run.device, run.t_switch
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     low, high = env.action_space.low, env.action_space.high
     agent = TD3(obs_dim, act_dim, low, high, args, device)
@@ -396,15 +400,19 @@ def train(args: Args) -> dict:
     rng = np.random.default_rng(args.seed)  # exploration noise
     action_scale = (high - low) / 2  # TD3's N(0, 0.1 * max_action), for any Box
 
-    @torch.no_grad()
-    def policy(obs: np.ndarray) -> np.ndarray:
-        return agent.actor.act(torch.as_tensor(obs, dtype=torch.float32, device=device)).cpu().numpy()
+    io = run.transfers  # one host sync per step on CUDA: the action
 
     @torch.no_grad()
-    def q_value(states: np.ndarray) -> np.ndarray:
+    def policy(obs: np.ndarray) -> np.ndarray:
+        return io.to_host(agent.actor.act(io.to_device(obs)))
+
+    @torch.no_grad()
+    def q_value(states: np.ndarray, actions: np.ndarray | None = None) -> np.ndarray:
+        """Q(s, pi(s)) (the evaluation's Q-bias), or Q(s, a) (--alpha auto's): the critics' mean."""
         actor = agent.actor
-        s = (torch.as_tensor(states, device=device) - actor.obs_mean) / actor.obs_std
-        return agent.qf(s, actor(s)).mean(dim=0).cpu().numpy()  # mean over the critics
+        s = (torch.as_tensor(states, dtype=torch.float32, device=device) - actor.obs_mean) / actor.obs_std
+        a = actor(s) if actions is None else torch.as_tensor(actions, dtype=torch.float32, device=device)
+        return agent.qf(s, a).mean(dim=0).cpu().numpy()
 
     obs = run.start(agent, None if args.offline else rb, policy, q_value, rngs={"exploration": rng},
                     model=lambda: {**agent.state_dict(), "obs_dim": obs_dim, "act_dim": act_dim})  # fmt: skip
@@ -419,13 +427,14 @@ def train(args: Args) -> dict:
                 next_obs, reward, terminated, truncated, _ = env.step(action)
                 # A time limit is not a termination: bootstrap through it, from the true final state.
                 rb.add(obs, action, reward, next_obs, terminated)
+                run.record(obs, action, reward)  # --alpha auto's signal (nothing otherwise)
                 obs = next_obs
                 if terminated or truncated:
-                    run.end_episode(global_step + 1)
+                    run.end_episode(global_step + 1, terminated)
                     obs, _ = env.reset()
 
             if global_step >= run.learning_starts:
-                alpha_t = sqt_coefficient(global_step, alpha, t_switch, args.alpha_ramp_steps)
+                alpha_t = sqt_coefficient(global_step, run.alpha, t_switch, args.alpha_ramp_steps)
                 with common.denormals_flushed():  # faster late in a run, the same weights: see there
                     run.observe(agent.update(rb.sample(args.batch_size), alpha_t), alpha_t)
             run.end_step(global_step + 1)

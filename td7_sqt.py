@@ -20,6 +20,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -31,6 +32,10 @@ import common
 ALGORITHM = "TD7"
 SCRIPT = Path(__file__).name
 SUM_TREE_BRANCHING = 128  # 3 levels for 1e6 transitions: a sample or update is ~10 tensor ops per level
+CHECKPOINT_NOTE = (
+    "TD7 evaluates its checkpoint policy (paper Sec. 5), which changes only when an assessed policy "
+    "becomes the checkpoint: until the first one, and between two, evaluations repeat the same values"
+)
 
 
 @dataclass
@@ -48,7 +53,7 @@ class Args(common.RunArgs):
 
     # --- TD7 (authors' hyperparameters) ---
     env_id: str | None = None
-    """the environment id (default Hopper-v5; offline: the dataset's environment)"""
+    """the environment id; None: Hopper-v5 online, the dataset's environment offline"""
     total_timesteps: int = 1_000_000
     """environment steps online, gradient steps offline"""
     learning_rate: float = 3e-4
@@ -89,8 +94,9 @@ class Args(common.RunArgs):
     """factor on the best checkpoint's minimum return at the switch to longer assessments"""
 
     # --- SQT ---
-    alpha: float | None = None
-    """SQT coefficient; None: the paper's Table 6 value; 0: plain TD7"""
+    alpha: float | Literal["auto"] | None = None
+    """SQT coefficient; None: the paper's Table 6 value; 0: plain TD7; auto: set online from the critic's
+    measured bias (docs/auto-alpha.md)"""
     t_switch: int | None = None
     """step at which SQT starts (environment steps online, gradient steps offline); None: Table 5"""
     alpha_ramp_steps: int = 0
@@ -279,9 +285,12 @@ class SumTree:
         return self.levels[-1]
 
     def update(self, idx: torch.Tensor, priority: torch.Tensor) -> None:
-        # Duplicate indices: the last write wins (as in TD7's `priority[ind] = ...`), and every parent
-        # is then recomputed from the leaves as written.
-        self.leaves[idx] = priority
+        # Duplicate indices: the last write wins, as in TD7's `priority[ind] = ...` (on a CPU); on
+        # CUDA which of the writes to one index wins is unspecified, so every duplicate first takes
+        # its last one's value (a stable sort, no host sync), and every parent is then recomputed.
+        idx, order = torch.sort(idx, stable=True)
+        last = torch.searchsorted(idx, idx, right=True) - 1
+        self.leaves[idx] = priority[order][last]
         for d in range(len(self.levels) - 2, -1, -1):
             idx = idx // self.branching
             self.levels[d][idx] = self.levels[d + 1].view(-1, self.branching)[idx].sum(1)
@@ -313,6 +322,7 @@ class LAPBuffer:
         self.dones = torch.zeros((capacity, 1), device=device)
         self.tree = SumTree(capacity, device)
         self.max_priority = torch.ones((), device=device)  # a tensor: no .item() sync per step
+        self.transfers = common.HostTransfers(device)
         self.dataset = False  # from_dataset: the transitions are an offline dataset's, read again on resume
 
     @property
@@ -320,13 +330,13 @@ class LAPBuffer:
         return self.tree.leaves[: self.size]
 
     def add(self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray, done: bool):
-        i = self.ptr
-        self.obs[i] = torch.as_tensor(obs)
-        self.actions[i] = torch.as_tensor(action)
-        self.rewards[i] = float(reward)
-        self.next_obs[i] = torch.as_tensor(next_obs)
-        self.dones[i] = float(done)
-        self.tree.update(torch.tensor([i], device=self.obs.device), self.max_priority.view(1))
+        i, o, a = self.ptr, len(obs), len(action)
+        # The transition in one copy to the device (on CUDA not waited for), then into its rows.
+        row = self.transfers.to_device(np.concatenate([obs, action, next_obs, [reward, done]]))
+        self.obs[i], self.actions[i], self.next_obs[i] = row[:o], row[o : o + a], row[o + a : -2]
+        self.rewards[i], self.dones[i] = row[-2], row[-1]
+        # Its index made on the device (torch.tensor([i]) would be a host-to-device copy).
+        self.tree.update(torch.full((1,), i, device=self.obs.device), self.max_priority.view(1))
         self.ptr = (self.ptr + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
@@ -499,11 +509,15 @@ class TD7:
         # Each optimizer step is one function, called through common.Step: it passes the step its
         # optimizers, and --compile / --cuda-graphs wrap it there.
         self.encoder_step = common.Step(self.encoder_step, [self.encoder_optimizer], args)
-        self.critic_step = common.Step(self.critic_step, [self.q_optimizer], args)
+        self.sqt_alpha = common.DeviceScalar(device)  # SQT's alpha, as the compiled critic step reads it
+        # The running bounds are updated in place inside the critic step: persistent state, as the
+        # Adam moments are (a graph's outputs are overwritten by its next CUDA-graph replay).
+        running = [self.sqt_alpha.tensor, self.running_min, self.running_max]
+        self.critic_step = common.Step(self.critic_step, [self.q_optimizer], args, static=running)
         self.actor_step = common.Step(self.actor_step, [self.actor_optimizer], args)
 
     @torch.no_grad()
-    def target(self, rewards, next_obs, dones, alpha: float) -> tuple[torch.Tensor, torch.Tensor]:
+    def target(self, rewards, next_obs, dones, alpha: float | torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The SQT target and std[B]: TD7's clipped target (eq. 7, with the fixed target encoder),
         minus alpha * std[B] of the two target heads at (s', a'), after the clip (eq. 11)."""
         next_zs = self.fixed_encoder_target.zs(next_obs)
@@ -556,16 +570,17 @@ class TD7:
         common.minimize(encoder_loss, encoder_optimizer)
         return encoder_loss.detach()
 
-    def critic_step(self, obs, actions, rewards, next_obs, dones, alpha: float, q_optimizer) -> tuple:
-        """The critic's step, with the running target range and the LAP priorities it sets."""
+    def critic_step(self, obs, actions, rewards, next_obs, dones, alpha: torch.Tensor, q_optimizer) -> tuple:
+        """The critic's step, with the running target range (in place) and the LAP priorities it sets."""
         qf_loss, qs, td, next_q_value, sqt_std, fixed_zs, zs_term = self.critic_loss(
             obs, actions, rewards, next_obs, dones, alpha
         )
         common.minimize(qf_loss, q_optimizer)
-        running_min = torch.minimum(self.running_min, next_q_value.min())
-        running_max = torch.maximum(self.running_max, next_q_value.max())
+        with torch.no_grad():
+            self.running_min.copy_(torch.minimum(self.running_min, next_q_value.min()))
+            self.running_max.copy_(torch.maximum(self.running_max, next_q_value.max()))
         priority = lap_priority(td, self.args.min_priority, self.args.lap_alpha)
-        return qf_loss.detach(), qs.detach(), sqt_std, fixed_zs, zs_term, running_min, running_max, priority
+        return qf_loss.detach(), qs.detach(), sqt_std, fixed_zs, zs_term, priority
 
     def actor_step(self, obs, actions, fixed_zs, zs_term, actor_optimizer) -> torch.Tensor:
         actor_loss = self.actor_loss(obs, actions, fixed_zs, zs_term)
@@ -579,8 +594,9 @@ class TD7:
         obs, actions, rewards, next_obs, dones, idx = batch
         self.training_steps += 1
         encoder_loss = self.encoder_step(obs, actions, next_obs)
-        qf_loss, qs, sqt_std, fixed_zs, zs_term, self.running_min, self.running_max, priority = self.critic_step(
-            obs, actions, rewards, next_obs, dones, alpha
+        alpha_t = self.sqt_alpha.set(alpha)
+        qf_loss, qs, sqt_std, fixed_zs, zs_term, priority = self.critic_step(
+            obs, actions, rewards, next_obs, dones, alpha_t
         )
         self.rb.update_priority(idx, priority)
         metrics = {
@@ -589,9 +605,9 @@ class TD7:
             "losses/qf_loss": qf_loss,
             "losses/encoder_loss": encoder_loss,
             "losses/sqt_std": sqt_std,
-            "losses/sqt_penalty": alpha * sqt_std,
-            "charts/value_min": self.value_min,
-            "charts/value_max": self.value_max,
+            "losses/sqt_penalty": alpha_t * sqt_std,
+            "charts/value_min": self.value_min.clone(),  # (the bounds change in place)
+            "charts/value_max": self.value_max.clone(),
         }
         if self.training_steps % args.policy_frequency == 0:
             metrics["losses/actor_loss"] = self.actor_step(obs, actions, fixed_zs, zs_term)
@@ -604,7 +620,8 @@ class TD7:
             hard_update(self.fixed_encoder, self.encoder)
             self.rb.reset_max_priority()
             # Copies, not aliases: a compiled critic step would recompile for inputs that share memory.
-            self.value_min, self.value_max = self.running_min.clone(), self.running_max.clone()
+            self.value_min.copy_(self.running_min)
+            self.value_max.copy_(self.running_max)
         return metrics
 
     def save_checkpoint(self) -> None:
@@ -639,8 +656,9 @@ class TD7:
                      "checkpoint", "encoder_optimizer", "actor_optimizer", "q_optimizer"):  # fmt: skip
             getattr(self, name).load_state_dict(state[name])
         self.training_steps = state["training_steps"]
-        device = self.value_min.device
-        self.value_min, self.value_max, self.running_min, self.running_max = (v.to(device) for v in state["value_clip"])
+        bounds = (self.value_min, self.value_max, self.running_min, self.running_max)
+        for tensor, saved in zip(bounds, state["value_clip"], strict=True):  # in place: the steps read these
+            tensor.copy_(saved)
 
 
 @torch.no_grad()
@@ -668,7 +686,7 @@ def train(args: Args) -> dict:
     run = common.Run(args, ALGORITHM, SCRIPT, ARG_RANGES)  # checks, --resume, seeds, env or dataset
     if run.finished:
         return run.result()
-    env, data, device, alpha, t_switch = run.env, run.data, run.device, run.alpha, run.t_switch
+    env, data, device, t_switch = run.env, run.data, run.device, run.t_switch
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     low, high = env.action_space.low, env.action_space.high
     # Inside the agent actions live in [-1, 1] (TD7 divides by max_action); this maps any Box.
@@ -693,20 +711,25 @@ def train(args: Args) -> dict:
     evaluated = agent.checkpoint if use_checkpoints else agent.policy  # TD7 evaluates the checkpoint
     rng = np.random.default_rng(args.seed)  # exploration noise
 
-    @torch.no_grad()
-    def policy(obs: np.ndarray) -> np.ndarray:
-        return evaluated.act(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])[0].cpu().numpy()
+    io = run.transfers  # one host sync per step on CUDA: the action
 
     @torch.no_grad()
-    def q_value(states: np.ndarray) -> np.ndarray:
-        s = (torch.as_tensor(states, device=device) - evaluated.obs_mean) / evaluated.obs_std
-        return agent.q_value(s, evaluated(s)).cpu().numpy()  # the critic on the evaluated policy
+    def policy(obs: np.ndarray) -> np.ndarray:
+        return io.to_host(evaluated.act(io.to_device(obs)[None])[0])
+
+    @torch.no_grad()
+    def q_value(states: np.ndarray, actions: np.ndarray | None = None) -> np.ndarray:
+        """The critic on the evaluated policy's actions (the evaluation's Q-bias), or on given ones in
+        [-1, 1] (--alpha auto's)."""
+        s = (torch.as_tensor(states, dtype=torch.float32, device=device) - evaluated.obs_mean) / evaluated.obs_std
+        a = evaluated(s) if actions is None else torch.as_tensor(actions, dtype=torch.float32, device=device)
+        return agent.q_value(s, a).cpu().numpy()
 
     @torch.no_grad()
     def explore(obs: np.ndarray) -> np.ndarray:
         """The current actor with the fixed encoder, plus N(0, 0.1) in [-1, 1] space."""
-        s = torch.as_tensor(obs, dtype=torch.float32, device=device)[None] - agent.policy.obs_mean
-        action = agent.policy(s / agent.policy.obs_std)[0].cpu().numpy()
+        s = io.to_device(obs)[None] - agent.policy.obs_mean
+        action = io.to_host(agent.policy(s / agent.policy.obs_std)[0])
         return (action + rng.normal(0.0, args.exploration_noise, size=act_dim)).clip(-1.0, 1.0)
 
     allow_train = args.offline  # TD7 acts randomly until the first episode end after learning_starts
@@ -715,7 +738,8 @@ def train(args: Args) -> dict:
                     model=lambda: {**agent.state_dict(), "policy": evaluated.state_dict(), "obs_dim": obs_dim,
                                    "act_dim": act_dim, "zs_dim": args.zs_dim, "hidden_dim": args.hidden_dim},
                     loop_state=lambda: {"allow_train": allow_train, "checkpointer": dict(vars(ckpt)),
-                                        "burst": [burst_left, burst_alpha]})  # fmt: skip
+                                        "burst": [burst_left, burst_alpha]},
+                    notes=[CHECKPOINT_NOTE] if use_checkpoints else [])  # fmt: skip
     if run.resumed:
         loop = run.resumed.state["loop"]
         allow_train, (burst_left, burst_alpha) = loop["allow_train"], loop["burst"]
@@ -744,7 +768,7 @@ def train(args: Args) -> dict:
         for global_step in run.steps():
             # SQT's clock: environment steps online (with checkpoints, the count when a burst
             # starts), gradient steps offline (the same count there).
-            alpha_t = sqt_coefficient(global_step, alpha, t_switch, args.alpha_ramp_steps)
+            alpha_t = sqt_coefficient(global_step, run.alpha, t_switch, args.alpha_ramp_steps)
             if args.offline:
                 train_steps(1, alpha_t)
             else:
@@ -757,11 +781,13 @@ def train(args: Args) -> dict:
                 next_obs, reward, terminated, truncated, _ = env.step(env_action)
                 # A time limit is not a termination: bootstrap through it, from the true final state.
                 rb.add(obs, action, reward, next_obs, terminated)
+                if allow_train:  # the policy acted: --alpha auto's signal (nothing otherwise)
+                    run.record(obs, action, reward)
                 obs = next_obs
                 if allow_train and not use_checkpoints:
                     train_steps(1, alpha_t)
                 if terminated or truncated:
-                    run.end_episode(global_step + 1)
+                    run.end_episode(global_step + 1, terminated)
                     if allow_train and use_checkpoints:
                         save, updates = ckpt.end_episode(env.episode_length, env.episode_return, agent.training_steps)
                         if save:
