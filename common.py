@@ -281,7 +281,7 @@ def resolve_sqt(
     else:
         alpha_source = "command line"
     if t_switch is None and alpha == "auto":
-        t_switch, t_switch_source = AUTO_T_SWITCH, f"--alpha auto's default ({AUTO_T_SWITCH}: the controller starts it)"
+        t_switch, t_switch_source = AUTO_T_SWITCH, "--alpha auto's default: the controller decides when alpha leaves 0"
     elif t_switch is None:
         t_switch, t_switch_source = paper_t_switch(algorithm, env_id)
     else:
