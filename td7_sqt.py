@@ -288,9 +288,11 @@ class SumTree:
         # Duplicate indices: the last write wins, as in TD7's `priority[ind] = ...` (on a CPU); on
         # CUDA which of the writes to one index wins is unspecified, so every duplicate first takes
         # its last one's value (a stable sort, no host sync), and every parent is then recomputed.
-        idx, order = torch.sort(idx, stable=True)
-        last = torch.searchsorted(idx, idx, right=True) - 1
-        self.leaves[idx] = priority[order][last]
+        # A single index (rb.add's, every environment step) cannot repeat.
+        if len(idx) > 1:
+            idx, order = torch.sort(idx, stable=True)
+            priority = priority[order][torch.searchsorted(idx, idx, right=True) - 1]
+        self.leaves[idx] = priority
         for d in range(len(self.levels) - 2, -1, -1):
             idx = idx // self.branching
             self.levels[d][idx] = self.levels[d + 1].view(-1, self.branching)[idx].sum(1)
