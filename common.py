@@ -22,11 +22,13 @@ bottom with this file as its only companion. Sections, in the order a run uses t
 
 from __future__ import annotations
 
+import ast
 import contextlib
 import copy
 import csv
 import dataclasses
 import hashlib
+import inspect
 import json
 import logging
 import math
@@ -38,6 +40,7 @@ import shutil
 import signal
 import sys
 import sysconfig
+import textwrap
 import threading
 import time
 import types
@@ -134,8 +137,10 @@ def check_ranges(args: Any, ranges: dict[str, Range]) -> None:
 class RunArgs:
     """The generic flags: seeding, device, speed, tracking, outputs, checkpoints and evaluation.
     Each script's `Args(RunArgs)` adds its algorithm's hyperparameters, SQT's and offline's (and
-    sets its own `exp_name`, and where it needs another, a default of these)."""
+    sets its own `exp_name`, and where it needs another, a default of these). Each `# --- label ---`
+    line starts a box of --help (`help_groups`)."""
 
+    # --- run: seeding, device, speed, tracking, outputs, checkpoints, evaluation ---
     exp_name: str = "sqt"
     """the name of this experiment, part of the run directory's name"""
     seed: int = 1
@@ -153,7 +158,7 @@ class RunArgs:
     bf16: bool = False
     """bfloat16 matmuls in the updates (float32 weights, outputs, targets, losses): other numerics (docs/speed.md)"""
     cuda_graphs: bool = False
-    """with --compile on CUDA, replay the compiled steps as CUDA graphs (reduce-overhead; untested, no GPU here)"""
+    """with --compile on CUDA, replay each compiled step as a CUDA graph (inductor's reduce-overhead; docs/speed.md)"""
     track: bool = False
     """if toggled, the run is tracked with Weights and Biases"""
     wandb_project_name: str = "sqt"
@@ -178,17 +183,17 @@ class RunArgs:
     """deterministic episodes per evaluation"""
     # --- --alpha auto: the controller's constants (common.AlphaController, docs/auto-alpha.md) ---
     auto_step: float = 0.2
-    """--alpha auto: alpha's step per update, alpha *= exp(auto_step * clip(bias / mean |bias|, -1, 1))"""
+    """alpha's step per update, alpha *= exp(auto_step * clip(bias / mean |bias|, -1, 1))"""
     auto_floor: float = 0.001
-    """--alpha auto: alpha's least value but 0; below it alpha is 0 (the base algorithm)"""
+    """alpha's least value but 0; below it alpha is 0 (the base algorithm)"""
     auto_max: float = 10.0
-    """--alpha auto: alpha's largest value"""
+    """alpha's largest value"""
     auto_interval: int = 1000
-    """--alpha auto: environment steps between updates (each at an episode's end)"""
+    """environment steps between updates (each at an episode's end)"""
     auto_window: int = 5000
-    """--alpha auto: the most recent states of finished training episodes the critic's bias is measured on"""
+    """the most recent states of finished training episodes the critic's bias is measured on"""
     auto_min_states: int = 500
-    """--alpha auto: an update with fewer states (with a nearly complete return) is skipped"""
+    """an update with fewer states (with a nearly complete return) is skipped"""
 
 
 RUN_RANGES = {
@@ -2064,12 +2069,94 @@ def check_numbers(args_cls: type, argv: Sequence[str]) -> None:
             raise ConfigError(f"{flag(name)} takes {said}, got {value!r}") from None
 
 
+HELP_MARK = re.compile(r"#\s*---\s*(.+?)\s*---$")  # `# --- label: description ---` over a block of Args fields
+HELP_LABEL = re.compile(r"(?P<label>[^(:]+?)(?:: (?P<colon>.+)| \((?P<paren>.+)\))?")
+# --help's boxes in this order; any other label (the algorithm's) comes between --alpha auto's and offline's.
+HELP_ORDER = {"SQT": 0, "--alpha auto": 1, "offline": 3, "run": 4}
+
+
+@dataclass
+class HelpGroup:
+    """One box of --help: `label` (its title, "SQT", "TD3", ...), `description` (its first line) and
+    the Args fields it holds, in their declaration order."""
+
+    label: str
+    description: str
+    names: list[str]
+
+
+def _declared_fields(cls: type) -> dict[str, tuple[str | None, str | None]]:
+    """The fields `cls` itself declares: name -> (the `# --- ... ---` text above it, its docstring)."""
+    lines, _ = inspect.getsourcelines(cls)
+    body = ast.parse(textwrap.dedent("".join(lines))).body[0].body
+    marks = [(i + 1, m.group(1)) for i, line in enumerate(lines) if (m := HELP_MARK.match(line.strip()))]
+    fields = {}
+    for node, after in zip(body, [*body[1:], None], strict=True):
+        if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+            mark = next((text for line, text in reversed(marks) if line < node.lineno), None)
+            doc = after.value.value if isinstance(after, ast.Expr) and isinstance(after.value, ast.Constant) else None
+            fields[node.target.id] = (mark, doc if isinstance(doc, str) else None)
+    return fields
+
+
+def help_groups(args_cls: type) -> tuple[list[HelpGroup], dict[str, str]]:
+    """--help's boxes of a script's Args, and each field's help text (its docstring on one line: the
+    terminal's width wraps it). A `# --- label: description ---` (or `# --- label (description) ---`)
+    line in the class starts a block of fields; a field stays in the block of the class that first
+    declares it (a script's own default of exp_name is still a run flag). The boxes come in
+    HELP_ORDER: SQT's first, then --alpha auto's, the algorithm's, offline's, the run's."""
+    marks: dict[str, str] = {}
+    docs: dict[str, str] = {}
+    for cls in reversed(args_cls.__mro__):
+        if not dataclasses.is_dataclass(cls):
+            continue
+        for name, (mark, doc) in _declared_fields(cls).items():
+            marks.setdefault(name, mark or "other")
+            if doc:
+                docs[name] = " ".join(doc.split())
+    groups: dict[str, HelpGroup] = {}
+    for f in dataclasses.fields(args_cls):
+        match = HELP_LABEL.fullmatch(marks[f.name])
+        label = match.group("label")
+        if label not in groups:
+            groups[label] = HelpGroup(label, match.group("colon") or match.group("paren") or "", [])
+        groups[label].names.append(f.name)
+    return sorted(groups.values(), key=lambda g: HELP_ORDER.get(g.label, 2)), docs
+
+
+def parse_args(args_cls: type, argv: Sequence[str], default: Any) -> Any:
+    """`args_cls` from the command line, `default` giving each flag's default. The flags keep their
+    names and Args stays flat (`args.alpha`, config.json's keys); only --help is grouped: tyro parses
+    a view of Args with one nested dataclass per help_groups box, whose prefix it omits (`--alpha`,
+    not `--sqt.alpha`), and the result is flattened back. Without the class's source (help_groups
+    reads its blocks there, as tyro reads docstrings) it is tyro on Args itself, in one box."""
+    import tyro
+
+    try:
+        groups, docs = help_groups(args_cls)
+    except (OSError, TypeError):  # no source to read
+        return tyro.cli(args_cls, args=list(argv), default=default)
+    hints = typing.get_type_hints(args_cls, include_extras=True)
+    boxes = []
+    for i, group in enumerate(groups):
+        fields = [(name, typing.Annotated[hints[name], tyro.conf.arg(help=docs.get(name))],
+                   dataclasses.field(default=getattr(default, name))) for name in group.names]  # fmt: skip
+        box = dataclasses.make_dataclass(f"Box{i}", fields)
+        box.__doc__ = ""  # not make_dataclass's signature
+        named = tyro.conf.arg(name=group.label, help=group.description)
+        boxes.append((f"box{i}", typing.Annotated[box, tyro.conf.OmitArgPrefixes, named],
+                      dataclasses.field(default_factory=box)))  # fmt: skip
+    view = dataclasses.make_dataclass(args_cls.__name__, boxes)
+    view.__doc__ = ""
+    parsed = tyro.cli(view, args=list(argv))
+    return args_cls(**{name: getattr(getattr(parsed, f"box{i}"), name)
+                       for i, group in enumerate(groups) for name in group.names})  # fmt: skip
+
+
 def main(train: Callable[[Any], dict[str, Any]], args_cls: type, script: str, argv: Sequence[str] | None) -> None:
     """A script's `main`: its Args from the command line (with --resume, the run's settings as the
     defaults, so that a flag given is a change), then `train`. Each way a run ends early is one line
     on stderr and an exit code: 2 bad input, 3 diverged, 128 + the signal's number when stopped."""
-    import tyro
-
     argv = sys.argv[1:] if argv is None else list(argv)
     try:
         check_numbers(args_cls, argv)
@@ -2079,7 +2166,7 @@ def main(train: Callable[[Any], dict[str, Any]], args_cls: type, script: str, ar
     # unwinds like Ctrl-C.
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     try:
-        train(tyro.cli(args_cls, args=argv, default=resume_default(args_cls, argv, script)))
+        train(parse_args(args_cls, argv, resume_default(args_cls, argv, script)))
     except ConfigError as err:
         fail(err)
     except Interrupted as stop:

@@ -104,7 +104,8 @@ class Args(common.RunArgs):
 
     # --- offline (TD7's behavior-cloning variant) ---
     offline: bool = False
-    """train on a fixed dataset (no checkpoints, BC term in the actor loss) instead of interacting"""
+    """train on a fixed dataset instead of interacting, with a behavior-cloning term in the actor loss and
+    without TD7's policy checkpoints (--use-checkpoints is online only)"""
     dataset: str | None = None
     """D4RL HDF5 file, Minari dataset id, or Minari dataset directory"""
     bc_alpha: float = 0.1
