@@ -181,7 +181,7 @@ class RunArgs:
     """steps between evaluations (and one at step 0)"""
     eval_episodes: int = 10
     """deterministic episodes per evaluation"""
-    # --- --alpha auto: the controller's constants (common.AlphaController, docs/auto-alpha.md) ---
+    # --- auto alpha: the constants of --alpha auto's controller (common.AlphaController, docs/auto-alpha.md) ---
     auto_step: float = 0.2
     """alpha's step per update, alpha *= exp(auto_step * clip(bias / mean |bias|, -1, 1))"""
     auto_floor: float = 0.001
@@ -2072,7 +2072,7 @@ def check_numbers(args_cls: type, argv: Sequence[str]) -> None:
 HELP_MARK = re.compile(r"#\s*---\s*(.+?)\s*---$")  # `# --- label: description ---` over a block of Args fields
 HELP_LABEL = re.compile(r"(?P<label>[^(:]+?)(?:: (?P<colon>.+)| \((?P<paren>.+)\))?")
 # --help's boxes in this order; any other label (the algorithm's) comes between --alpha auto's and offline's.
-HELP_ORDER = {"SQT": 0, "--alpha auto": 1, "offline": 3, "run": 4}
+HELP_ORDER = {"SQT": 0, "auto alpha": 1, "offline": 3, "run": 4}
 
 
 @dataclass

@@ -5,9 +5,11 @@ script can differ."""
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import io
 import re
+import typing
 
 import pytest
 from conftest import SCRIPTS, assert_cli_error
@@ -110,6 +112,108 @@ def test_help_says_each_default_once_and_no_speed_figures(name, capsys):
         words = " ".join(block.split())
         assert words.count("default") == 1 and "(default: " in words, words
     assert not re.search(r"\b\d+(\.\d+)?x\b", text)  # a figure like 1.3x lives in docs/speed.md
+
+
+def help_text(name: str, capsys, monkeypatch, columns: int = 120) -> str:
+    monkeypatch.setenv("COLUMNS", str(columns))  # tyro wraps to the terminal's width, read from here
+    with pytest.raises(SystemExit):
+        importlib.import_module(name).main(["--help"])
+    return capsys.readouterr().out
+
+
+def plain(text: str) -> str:
+    """tyro's help without box drawing (what it prints where stdout's encoding is not "utf-8", as in
+    pytest's capture): a box is ` title`, a line of dashes, and its lines indented by two spaces."""
+    text = re.sub(r"^╭─ (.*?) ─+╮$", r" \1\n ---", text, flags=re.M)
+    text = re.sub(r"^│ (.*) │$", r"  \1", text, flags=re.M)
+    return re.sub(r"^╰─+╯$", "", text, flags=re.M)
+
+
+def help_boxes(text: str) -> dict[str, list[str]]:
+    """--help's boxes in order: title -> the flags it lists (a bool flag by its first spelling)."""
+    boxes = re.split(r"^ (\S.*?)\s*\n -+\s*$", plain(text), flags=re.M)[1:]
+    titles, bodies = boxes[::2], boxes[1::2]
+    flag_line = re.compile(r"^  (--?[a-z][a-z0-9-]*)", flags=re.M)
+    return {title: flag_line.findall(body) for title, body in zip(titles, bodies, strict=True)}
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_help_boxes_sqt_first_then_the_algorithm_offline_and_the_run(name, capsys, monkeypatch):
+    module = importlib.import_module(name)
+    boxes = help_boxes(help_text(name, capsys, monkeypatch))
+    algorithm = f"{module.ALGORITHM} options"
+    assert list(boxes) == ["options", "SQT options", "auto alpha options", algorithm, "offline options", "run options"]
+    assert boxes["SQT options"][:3] == ["--alpha", "--t-switch", "--alpha-ramp-steps"]
+    assert boxes["auto alpha options"][0] == "--auto-step"
+    assert boxes[algorithm][:2] == ["--env-id", "--total-timesteps"]
+    assert boxes["offline options"] == ["--offline", "--dataset", "--bc-alpha", "--normalize-states"]
+    assert boxes["run options"][:2] == ["--exp-name", "--seed"] and "--resume" in boxes["run options"]
+    listed = [f for flags in boxes.values() for f in flags]
+    fields = [common.flag(f.name) for f in dataclasses.fields(module.Args)]
+    assert sorted(listed) == sorted(["-h", *fields])  # every flag, once
+    groups, _ = common.help_groups(module.Args)
+    assert "other" not in [g.label for g in groups]  # every field under a `# --- label ---` line
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+@pytest.mark.parametrize("columns", [80, 120])
+def test_help_lines_break_only_at_the_width(name, columns, capsys, monkeypatch):
+    """A help text goes on to the next line only where its next word does not fit: no break inside a
+    sentence that the source's line breaks would put there."""
+    inner = [line[2:] for line in plain(help_text(name, capsys, monkeypatch, columns)).splitlines()
+             if line.startswith("  ") and not set(line) <= {" ", "-"}]  # fmt: skip
+    width = max(len(line) for line in inner)
+    assert width in (columns - 4, columns - 2)  # the box's inside (plain text: 2 more)
+    checked = 0
+    for line, following in zip(inner[:-1], inner[1:], strict=True):
+        invocation_only = line.startswith("--") and "  " not in line.rstrip()
+        if not following.startswith("   ") or invocation_only or not line.strip():
+            continue  # the next line starts a flag, or this one is a flag whose help starts below
+        checked += 1
+        assert len(line.rstrip()) + 1 + len(following.split()[0]) > width, (line, following)
+    assert checked > 10
+
+
+# Every flag name before --help had boxes (the old single box's list): all still accepted.
+RUN_FLAGS = ("exp_name seed torch_deterministic cuda torch_threads compile bf16 cuda_graphs track wandb_project_name "
+             "wandb_entity capture_video save_model run_dir checkpoint_freq resume eval_freq eval_episodes auto_step "
+             "auto_floor auto_max auto_interval auto_window auto_min_states")  # fmt: skip
+SCRIPT_FLAGS = {
+    "td3_sqt": "env_id total_timesteps learning_rate buffer_size gamma tau batch_size learning_starts "
+               "exploration_noise policy_noise noise_clip policy_frequency alpha t_switch alpha_ramp_steps offline "
+               "dataset bc_alpha normalize_states",
+    "td7_sqt": "env_id total_timesteps learning_rate buffer_size gamma batch_size learning_starts exploration_noise "
+               "policy_noise noise_clip policy_frequency target_update_rate lap_alpha min_priority zs_dim hidden_dim "
+               "use_checkpoints max_eps_when_checkpointing steps_before_checkpointing reset_weight alpha t_switch "
+               "alpha_ramp_steps offline dataset bc_alpha normalize_states",
+    "maxmin_sqt": "env_id total_timesteps learning_rate buffer_size gamma tau batch_size learning_starts num_q "
+                  "utd_ratio ent_coef target_entropy alpha t_switch alpha_ramp_steps offline dataset bc_alpha "
+                  "normalize_states",
+    "redq_sqt": "env_id total_timesteps learning_rate buffer_size gamma tau batch_size learning_starts num_q num_min "
+                "utd_ratio ent_coef target_entropy alpha t_switch alpha_ramp_steps offline dataset bc_alpha "
+                "normalize_states",
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_every_flag_name_is_still_accepted(name):
+    args_cls = importlib.import_module(name).Args
+    hints, default = typing.get_type_hints(args_cls), args_cls()
+    argv, expected = [], {}
+    for field in (RUN_FLAGS + " " + SCRIPT_FLAGS[name]).split():
+        kinds = set(typing.get_args(hints[field])) or {hints[field]}
+        before = getattr(default, field)
+        if kinds == {bool}:  # --x / --no-x
+            argv.append(common.flag(field) if not before else "--no-" + common.flag(field)[2:])
+            expected[field] = not before
+        else:
+            value = 7 if int in kinds else 0.25 if float in kinds else "given"
+            argv += [common.flag(field), str(value)]
+            expected[field] = value
+    args = common.parse_args(args_cls, argv, default)
+    assert type(args) is args_cls
+    assert {field: getattr(args, field) for field in expected} == expected
+    assert common.parse_args(args_cls, ["--total_timesteps=9", "--alpha", "auto"], default).total_timesteps == 9
 
 
 @pytest.mark.parametrize("name", SCRIPTS)
