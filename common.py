@@ -808,7 +808,8 @@ class Run:
         render = {"render_mode": "rgb_array"} if args.capture_video else {}
         self.eval_env = make_env(self.env_id, **self.env_kwargs, **render)
         alpha, self.t_switch, self.sources = resolve_sqt(algorithm, self.env_id, args.alpha, args.t_switch)
-        self.env_source = env_source
+        self.sources = {name: self._source(name, source) for name, source in self.sources.items()}
+        self.env_source = self._source("env_id", env_source)
         self.resolved: dict[str, Any] = {"env_id": self.env_id, "alpha": alpha, "t_switch": self.t_switch}
         self.learning_starts = 0 if args.offline else args.learning_starts
         self.controller = None  # --alpha auto's
@@ -832,9 +833,18 @@ class Run:
         """A flag whose None means a value the run works out (SAC's target entropy, REDQ's
         utd_ratio): the command line's, else `default`, recorded in config.json with its source."""
         given = getattr(self.args, name)
-        value, self.sources[name] = (default, source) if given is None else (given, "command line")
-        self.resolved[name] = value
+        value, source = (default, source) if given is None else (given, "command line")
+        self.sources[name], self.resolved[name] = self._source(name, source), value
         return value
+
+    def _source(self, name: str, source: str) -> str:
+        """Where a resolved setting came from: `source`, or on --resume the run's own (config.json's
+        `sources`). A resumed run's args hold its resolved values as if typed (resume_args), so
+        resolving them again would say "command line" of the paper's alpha; only
+        --total-timesteps may change with --resume, so the run's sources still hold."""
+        if self.resumed is None:
+            return source
+        return self.resumed.config.get("sources", {}).get(name, source)
 
     def start(self, agent: Any, buffer: Any, policy: Callable[[np.ndarray], np.ndarray],
               q_value: Callable[..., np.ndarray], *, rngs: dict[str, np.random.Generator] | None = None,

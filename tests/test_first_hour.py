@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import io
+import json
 import re
 import typing
 
@@ -51,6 +52,25 @@ def test_header_and_footer_say_what_the_run_does_and_did(in_tmp, capsys):
     assert out[0] == "TD3+SQT on Hopper-v5, 450 environment steps on cpu"
     assert f"  resumed at step 300 from {run_dir / common.CHECKPOINT}" in out
     assert out[-3].startswith("done: step 450 in ")
+
+
+def test_a_resumed_run_s_header_gives_the_sources_it_started_with(in_tmp, capsys):
+    """--resume hands the run its resolved alpha and t_switch as if typed; the header still names the
+    paper as their source, as config.json does, in a resume from Python and from the command line."""
+    td3_sqt = importlib.import_module("td3_sqt")
+    out, err, result = run("td3_sqt", capsys, total_timesteps=200, run_dir="run")  # the paper's alpha, t_switch
+    sqt_line = "  alpha 0.01 (paper Table 6 (TD3, Hopper)); t_switch 500,000 (paper Table 5 (TD3, Hopper))"
+    assert out.splitlines()[1] == sqt_line
+    sources = json.loads((result["run_dir"] / "config.json").read_text())["sources"]
+    assert (sources["alpha"], sources["t_switch"]) == ("paper Table 6 (TD3, Hopper)", "paper Table 5 (TD3, Hopper)")
+    td3_sqt.train(common.resume_args(td3_sqt.Args, result["run_dir"], "td3_sqt.py", total_timesteps=250))
+    out, err = capsys.readouterr()
+    assert out.splitlines()[1] == sqt_line and "t_switch 500,000 (paper Table 5 (TD3, Hopper)) is not before" in err
+    td3_sqt.main(["--resume", str(result["run_dir"]), "--total-timesteps", "300"])
+    out, err = capsys.readouterr()
+    assert out.splitlines()[1] == sqt_line and "resumed at step 250" in out
+    config = json.loads((result["run_dir"] / "config.json").read_text())
+    assert config["sources"] == sources and config["args"]["total_timesteps"] == 300
 
 
 def test_the_header_of_an_offline_run_and_of_the_base_algorithm(in_tmp, capsys, d4rl_hdf5):
