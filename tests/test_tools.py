@@ -1,12 +1,14 @@
 """tools/make_d4rl_dataset.py: the file it writes is D4RL's layout, replays exactly in the
 environment it came from, and goes through the scripts' offline path (load_offline_dataset and a
-short td3_sqt.py --offline run); its default names let the scripts infer the environment; bad input
-is one line and exit code 2 with nothing written."""
+short td3_sqt.py --offline run); its default names let the scripts infer the environment, in a
+folder git ignores; the command it prints runs with SQT acting; bad input is one line and exit code
+2 with nothing written."""
 
 from __future__ import annotations
 
 import importlib.util
 import json
+import shlex
 import subprocess
 import sys
 import warnings
@@ -93,30 +95,52 @@ def test_file_goes_through_the_offline_path(dataset: Path, tmp_path: Path) -> No
 @pytest.mark.parametrize(
     ("env_id", "name", "command_env_id"),
     [
-        ("Hopper-v4", "hopper_random-small.hdf5", None),  # the scripts infer Hopper-v4 from the name
-        ("Walker2d-v4", "walker2d_random-small.hdf5", None),
-        ("HalfCheetah-v5", "halfcheetah_random-small.hdf5", "HalfCheetah-v5"),  # the name would give v4
-        ("Pendulum-v1", "pendulum_random-small.hdf5", "Pendulum-v1"),  # no D4RL family: --env-id
+        ("Hopper-v4", "data/hopper_random-small.hdf5", None),  # the scripts infer Hopper-v4 from the name
+        ("Walker2d-v4", "data/walker2d_random-small.hdf5", None),
+        ("HalfCheetah-v5", "data/halfcheetah_random-small.hdf5", "HalfCheetah-v5"),  # the name would give v4
+        ("Pendulum-v1", "data/pendulum_random-small.hdf5", "Pendulum-v1"),  # no D4RL family: --env-id
     ],
 )
 def test_default_names_and_the_command_to_try(env_id: str, name: str, command_env_id: str | None) -> None:
     assert tool.default_out(env_id) == name
     expected = f"python td3_sqt.py --offline --dataset {name}"
     expected += f" --env-id {command_env_id}" if command_env_id else ""
-    assert tool.try_command(name, env_id) == expected + " --total-timesteps 2000 --eval-freq 1000 --eval-episodes 2"
+    expected += " --total-timesteps 2000 --t-switch 1000 --eval-freq 1000 --eval-episodes 2"  # SQT from step 1,000
+    assert tool.try_command(name, env_id) == expected
+
+
+def test_the_default_file_goes_where_git_does_not_see_it() -> None:
+    folder = Path(tool.default_out("Hopper-v4")).parent
+    ignored = subprocess.run(["git", "check-ignore", "-q", f"{folder}/hopper_random-small.hdf5"], cwd=ROOT)
+    assert folder == Path("data") and ignored.returncode == 0  # 0: ignored by the repository's .gitignore
+
+
+@pytest.mark.slow
+def test_the_command_to_try_runs_with_sqt_acting(dataset: Path, in_tmp) -> None:
+    """The printed command, as printed (with this file): 2,000 gradient steps, SQT's alpha in force
+    from step 1,000 on (the paper's 0.01 for TD3 on Hopper), and no warning that SQT never acts."""
+    command = shlex.split(tool.try_command(str(dataset), "Hopper-v4"))
+    assert command[:2] == ["python", "td3_sqt.py"]
+    done = subprocess.run([sys.executable, str(ROOT / "td3_sqt.py"), *command[2:], "--run-dir", "run"],
+                          capture_output=True, text=True)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert "t_switch 1,000 (command line)" in done.stdout and "SQT never acts" not in done.stderr
+    rows = read_csv(Path("run") / "evaluations.csv")
+    assert [(int(r["step"]), float(r["alpha"])) for r in rows] == [(0, 0.0), (1000, 0.0), (2000, 0.01)]
 
 
 def test_default_output_and_its_report(tmp_path: Path, monkeypatch, capsys) -> None:
     monkeypatch.chdir(tmp_path)
     tool.main(["--env-id", "Pendulum-v1", "--steps", "250"])  # Pendulum: 200-step episodes, no terminations
     out = capsys.readouterr().out.splitlines()
-    data = read(tmp_path / "pendulum_random-small.hdf5")
+    assert [p.name for p in tmp_path.iterdir()] == ["data"]  # nothing beside the default folder
+    data = read(tmp_path / "data" / "pendulum_random-small.hdf5")
     assert data["timeouts"].nonzero()[0].tolist() == [199, 249] and not data["terminals"].any()
     returns = [float(data["rewards"][:200].sum()), float(data["rewards"][200:].sum())]
     assert out[0] == ("wrote 250 steps of Pendulum-v1 (uniform random actions, seed 0): 2 episodes, 0 ended by "
                       "termination, 1 by the time limit, the last cut by --steps; mean episode return "
-                      f"{np.mean(returns):.1f} -> pendulum_random-small.hdf5")  # fmt: skip
-    assert out[1] == "try: " + tool.try_command("pendulum_random-small.hdf5", "Pendulum-v1")
+                      f"{np.mean(returns):.1f} -> data/pendulum_random-small.hdf5")  # fmt: skip
+    assert out[1] == "try: " + tool.try_command("data/pendulum_random-small.hdf5", "Pendulum-v1")
 
 
 @pytest.mark.parametrize(

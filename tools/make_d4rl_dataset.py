@@ -1,9 +1,9 @@
 """A small offline dataset in D4RL's HDF5 layout, from a random policy: to try the scripts' offline
 path (`--offline --dataset FILE`) in a minute, without D4RL's archived package or its data.
 
-    python tools/make_d4rl_dataset.py                     # 10,000 Hopper-v4 steps -> hopper_random-small.hdf5
-    python td3_sqt.py --offline --dataset hopper_random-small.hdf5 --total-timesteps 2000 --eval-freq 1000
-    python tools/make_d4rl_dataset.py --env-id Walker2d-v4 --steps 5000 --out data/walker2d_random-small.hdf5
+    python tools/make_d4rl_dataset.py          # 10,000 Hopper-v4 steps -> data/hopper_random-small.hdf5
+    python td3_sqt.py --offline --dataset data/hopper_random-small.hdf5 --total-timesteps 2000 --t-switch 1000
+    python tools/make_d4rl_dataset.py --env-id Walker2d-v4 --steps 5000 --out ~/d4rl/walker2d_random-small.hdf5
     python tools/make_d4rl_dataset.py --env-id Pendulum-v1   # then pass the script --env-id Pendulum-v1 too
 
 The file holds D4RL's keys, one row per environment step: `observations` (the state the action was
@@ -13,8 +13,10 @@ drawn uniformly from the action space; the first reset is seeded with --seed, la
 its generator, so the same flags write the same file. The default name starts with the family
 (`hopper_`, `walker2d_`, ...) so the scripts infer the environment from it, on its v4 version (see
 docs/offline.md); for another environment or version give the script `--env-id`, as the tool's last
-line says. It is random data: a policy trained on it learns next to nothing. docs/offline.md says
-how to get D4RL's real datasets.
+line says. The file goes where --out says; by default into data/ under the current directory (from
+the repository's root, as the commands above run, a folder its .gitignore leaves out). It is random
+data: a policy trained on it learns next to nothing. docs/offline.md says how to get D4RL's real
+datasets.
 """
 
 from __future__ import annotations
@@ -54,7 +56,8 @@ class Args:
     seed: int = 0
     """seed of the first reset and of the action sampler"""
     out: str | None = None
-    """the file to write (.hdf5); None: <family>_random-small.hdf5 here, e.g. hopper_random-small.hdf5"""
+    """the file to write (.hdf5; its folder is made); None: data/<family>_random-small.hdf5 under the current
+    directory (the repository's .gitignore leaves out its root's data/), e.g. data/hopper_random-small.hdf5"""
     overwrite: bool = False
     """replace --out if it exists"""
 
@@ -64,9 +67,14 @@ def env_family(env_id: str) -> str:
     return re.sub(r"-v\d+$", "", env_id.split("/")[-1])
 
 
+DEFAULT_DIR = "data"  # in .gitignore: a generated file is no change to the repository
+# The first offline run the tool suggests: short, with SQT acting for its second half.
+TRY_STEPS, TRY_T_SWITCH = 2000, 1000
+
+
 def default_out(env_id: str) -> str:
     # Not D4RL's own names (hopper_random-v2.hdf5 is a real D4RL dataset): this file is not that one.
-    return f"{env_family(env_id).lower()}_random-small.hdf5"
+    return f"{DEFAULT_DIR}/{env_family(env_id).lower()}_random-small.hdf5"
 
 
 def inferred_env_id(path: str) -> str | None:
@@ -76,11 +84,14 @@ def inferred_env_id(path: str) -> str | None:
 
 
 def try_command(path: str, env_id: str) -> str:
-    """The script command to try the file with: --env-id only where the file name would not give it."""
+    """The script command to try the file with (--env-id only where the file name would not give it):
+    a short run whose t_switch is inside it, so that SQT acts (the paper's Table 5 t_switch, 100,000
+    steps or more, is far beyond it)."""
     command = ["python", "td3_sqt.py", "--offline", "--dataset", path]
     if inferred_env_id(path) != env_id:
         command += ["--env-id", env_id]
-    return shlex.join(command + ["--total-timesteps", "2000", "--eval-freq", "1000", "--eval-episodes", "2"])
+    return shlex.join(command + ["--total-timesteps", str(TRY_STEPS), "--t-switch", str(TRY_T_SWITCH),
+                                 "--eval-freq", "1000", "--eval-episodes", "2"])  # fmt: skip
 
 
 def check_args(args: Args) -> Path:
