@@ -829,6 +829,12 @@ class Run:
         """Whether SQT acts in this run at all (alpha > 0, or --alpha auto)."""
         return self.controller is not None or self.resolved["alpha"] > 0
 
+    @property
+    def label(self) -> str:
+        """What runs, as config.json, the header and the progress bar name it: `TD3+SQT`, `TD3+BC+SQT`
+        (offline), `TD3` (--alpha 0)."""
+        return self.algorithm + ("+BC" if self.args.offline else "") + ("+SQT" if self.sqt else "")
+
     def resolve(self, name: str, default: Any, source: str) -> Any:
         """A flag whose None means a value the run works out (SAC's target entropy, REDQ's
         utd_ratio): the command line's, else `default`, recorded in config.json with its source."""
@@ -877,6 +883,7 @@ class Run:
         self.trained_alpha = 0.0  # the alpha of the latest update, the one its logged metrics used
         self.evaluations: list[dict[str, Any]] = []
         self.eval_time, self.train_start, self.start_time, self.start_step = 0.0, None, time.time(), 0
+        self.process_start = self.start_time  # start_time is the whole run's: set back on --resume
         if resumed is not None:
             obs = self._restore(resumed.state)
         self.global_step = self.start_step
@@ -889,7 +896,7 @@ class Run:
         if resumed is None:
             data = self.data
             write_config(run_dir, {
-                "algorithm": self.algorithm + ("+BC" if args.offline else "") + ("+SQT" if self.sqt else ""),
+                "algorithm": self.label,
                 "script": self.script,
                 "args": self.settings,
                 "sources": {**self.sources, "env_id": self.env_source},
@@ -939,8 +946,7 @@ class Run:
             print(f"warning: t_switch {self.t_switch:,} ({self.sources['t_switch']}) is not before --total-timesteps "
                   f"{args.total_timesteps:,}: SQT never acts in this run (give --t-switch to start it earlier)",
                   file=sys.stderr, flush=True)  # fmt: skip
-        label = self.algorithm + ("+SQT" if self.sqt else "")
-        self.pbar = Progress(range(self.start_step, args.total_timesteps), desc=f"{label} {self.env_id}",
+        self.pbar = Progress(range(self.start_step, args.total_timesteps), desc=f"{self.label} {self.env_id}",
                              initial=self.start_step, total=args.total_timesteps, dynamic_ncols=True,
                              mininterval=1.0 if sys.stderr.isatty() else 30.0)  # fmt: skip
         if self.evaluations:  # resumed: the last evaluation stays in view
@@ -951,7 +957,7 @@ class Run:
     def header(self) -> str:
         """What the run is, printed at its start: the algorithm on what, the device, SQT's alpha and
         t_switch with their sources, where the outputs go (and on --resume, from which step)."""
-        args, label = self.args, self.algorithm + ("+BC" if self.args.offline else "") + ("+SQT" if self.sqt else "")
+        args, label = self.args, self.label
         what = self.env_id
         if self.data is not None:
             what = f"{self.data.source} ({len(self.data):,} transitions), evaluated on {self.env_id}"
@@ -970,16 +976,24 @@ class Run:
         return "\n".join(lines + [f"  {note}" for note in self.notes])
 
     def footer(self) -> str:
-        """What the run did, printed at its end: the last evaluation, the wall time, the outputs."""
-        lines = [f"done: step {self.args.total_timesteps:,} in {_duration(time.time() - self.start_time)}"]
+        """What the run did, printed at its end: the wall time (resumed: the whole run's and this
+        process's), the last evaluation, the outputs."""
+        now, args = time.time(), self.args
+        done = f"done: step {args.total_timesteps:,} in {_duration(now - self.start_time)}"
+        if self.resumed is not None:
+            done += (f" over the whole run; this process ran {_duration(now - self.process_start)}, from step "
+                     f"{self.start_step:,}")  # fmt: skip
+        lines = [done]
         if self.evaluations:
             ev = self.evaluations[-1]
-            text = f"  last evaluation (step {ev['step']:,}): return {ev['return_mean']:.1f} +- {ev['return_std']:.1f}"
+            episodes = f"{args.eval_episodes} episode{'s' * (args.eval_episodes != 1)}"
+            text = (f"  last evaluation (step {ev['step']:,}): return {ev['return_mean']:.1f} +- "
+                    f"{ev['return_std']:.1f} (mean of {episodes})")  # fmt: skip
             if ev["normalized_score"] is not None:
                 text += f", D4RL score {ev['normalized_score']:.1f}"
             if ev["q_estimate"] is not None:
-                text += (f", Q-bias {ev['q_estimate'] - ev['mc_return']:+.1f} (Q {ev['q_estimate']:.1f} against the "
-                         f"return {ev['mc_return']:.1f}, {ev['bias_states']:,} states)")  # fmt: skip
+                text += (f", Q-bias {ev['q_estimate'] - ev['mc_return']:+.1f} (Q {ev['q_estimate']:.1f} vs the "
+                         f"discounted MC return {ev['mc_return']:.1f} over {ev['bias_states']:,} states)")  # fmt: skip
             lines.append(text)
         files = ["evaluations.csv", "config.json", "TensorBoard events"]
         files += [name for name in (CHECKPOINT, "model.pt") if (self.run_dir / name).exists()]

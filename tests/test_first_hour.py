@@ -21,6 +21,12 @@ TINY = dict(total_timesteps=300, learning_starts=100, eval_freq=150, eval_episod
 SMALL_NETS = {"td7_sqt": dict(hidden_dim=32, zs_dim=32), "redq_sqt": dict(num_q=3, utd_ratio=1)}
 
 
+def seconds(duration: str) -> float:
+    """`12.3s`, `4m05s`, `3h12m` (the footer's durations) in seconds."""
+    h, m, s = re.fullmatch(r"(?:(\d+)h)?(?:(\d+)m)?(?:([\d.]+)s)?", duration).groups()
+    return 3600 * int(h or 0) + 60 * int(m or 0) + float(s or 0)
+
+
 def run(name: str, capsys, **changes) -> tuple[str, str, dict]:
     module = importlib.import_module(name)
     capsys.readouterr()
@@ -30,7 +36,7 @@ def run(name: str, capsys, **changes) -> tuple[str, str, dict]:
 
 
 def test_header_and_footer_say_what_the_run_does_and_did(in_tmp, capsys):
-    out, err, result = run("td3_sqt", capsys, alpha=0.5, t_switch=200, run_dir="run")
+    out, err, result = run("td3_sqt", capsys, alpha=0.5, t_switch=200, eval_episodes=2, run_dir="run")
     run_dir = result["run_dir"]
     lines = out.splitlines()
     assert lines[0] == "TD3+SQT on Hopper-v5, 300 environment steps on cpu"
@@ -38,10 +44,14 @@ def test_header_and_footer_say_what_the_run_does_and_did(in_tmp, capsys):
     assert lines[2] == f"  outputs: {run_dir}"
     assert lines[-3] == "done: step 300 in " + lines[-3].split(" in ")[-1]
     ev = result["evaluations"][-1]
-    returns = f"return {ev['return_mean']:.1f} +- {ev['return_std']:.1f}"
-    assert lines[-2].startswith(f"  last evaluation (step 300): {returns}")
-    if ev["q_estimate"] is not None:
-        assert f", Q-bias {ev['q_estimate'] - ev['mc_return']:+.1f} (Q {ev['q_estimate']:.1f}" in lines[-2]
+    returns = f"return {ev['return_mean']:.1f} +- {ev['return_std']:.1f} (mean of 2 episodes)"
+    if ev["q_estimate"] is None:  # no state with a nearly complete return: no Q-bias to say
+        assert lines[-2] == f"  last evaluation (step 300): {returns}"
+    else:
+        bias = ev["q_estimate"] - ev["mc_return"]
+        assert lines[-2] == (f"  last evaluation (step 300): {returns}, Q-bias {bias:+.1f} (Q {ev['q_estimate']:.1f} "
+                             f"vs the discounted MC return {ev['mc_return']:.1f} over {ev['bias_states']:,} "
+                             "states)")  # fmt: skip
     assert lines[-1] == (f"  outputs in {run_dir}: evaluations.csv, config.json, TensorBoard events, checkpoint.pt "
                          f"(tensorboard --logdir {run_dir})")  # fmt: skip
     assert "warning" not in err and "TD3+SQT Hopper-v5" in err  # the bar's label says SQT is on
@@ -51,7 +61,10 @@ def test_header_and_footer_say_what_the_run_does_and_did(in_tmp, capsys):
     out = capsys.readouterr().out.splitlines()
     assert out[0] == "TD3+SQT on Hopper-v5, 450 environment steps on cpu"
     assert f"  resumed at step 300 from {run_dir / common.CHECKPOINT}" in out
-    assert out[-3].startswith("done: step 450 in ")
+    # The whole run's time, then this process's: of the 150 steps from the checkpoint on.
+    whole, this = re.fullmatch(r"done: step 450 in (\S+) over the whole run; this process ran (\S+), from step 300",
+                               out[-3]).groups()  # fmt: skip
+    assert seconds(whole) > seconds(this) > 0  # the whole run's holds the first process's too
 
 
 def test_a_resumed_run_s_header_gives_the_sources_it_started_with(in_tmp, capsys):
@@ -74,13 +87,19 @@ def test_a_resumed_run_s_header_gives_the_sources_it_started_with(in_tmp, capsys
 
 
 def test_the_header_of_an_offline_run_and_of_the_base_algorithm(in_tmp, capsys, d4rl_hdf5):
-    out, _, _ = run("td3_sqt", capsys, offline=True, dataset=str(d4rl_hdf5), alpha=0.0, total_timesteps=20,
-                    eval_freq=20)  # fmt: skip
+    out, err, _ = run("td3_sqt", capsys, offline=True, dataset=str(d4rl_hdf5), alpha=0.0, total_timesteps=20,
+                      eval_freq=20)  # fmt: skip
     lines = out.splitlines()
     assert lines[0].startswith(f"TD3+BC on D4RL HDF5 file {d4rl_hdf5} (")
     assert lines[0].endswith("transitions), evaluated on Hopper-v4, 20 gradient steps on cpu")
     assert lines[1].startswith("  alpha 0 (command line): the base algorithm; t_switch ")
     assert "D4RL score" in lines[-2]
+    assert "TD3+BC Hopper-v4" in err  # the progress bar names it as the header does
+    out, err, result = run("td3_sqt", capsys, offline=True, dataset=str(d4rl_hdf5), t_switch=10, total_timesteps=20,
+                           eval_freq=20)  # fmt: skip
+    assert out.startswith("TD3+BC+SQT on D4RL HDF5 file") and "TD3+BC+SQT Hopper-v4" in err
+    config = json.loads((result["run_dir"] / "config.json").read_text())
+    assert config["algorithm"] == "TD3+BC+SQT"
 
 
 def test_td7_explains_its_repeated_evaluations(in_tmp, capsys):
