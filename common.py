@@ -17,7 +17,8 @@ bottom with this file as its only companion. Sections, in the order a run uses t
 10. Speed: the denormal flush, the speed flags' checks, `float32_layer` (--bf16), Adam written out
     (`adam_state`, `adam_step`, `minimize`), `Step`, which --compile and --cuda-graphs wrap around
     each optimizer step, `HostTransfers` (one host sync per step on CUDA) and `DeviceScalar`.
-11. The command line: `main`, and a bad number as one line (`check_numbers`).
+11. The command line: `main`, a bad number as one line (`check_numbers`), and --help in boxes
+    with the flags and Args unchanged (`help_groups`, `parse_args`).
 """
 
 from __future__ import annotations
@@ -2095,7 +2096,7 @@ def check_numbers(args_cls: type, argv: Sequence[str]) -> None:
 
 HELP_MARK = re.compile(r"#\s*---\s*(.+?)\s*---$")  # `# --- label: description ---` over a block of Args fields
 HELP_LABEL = re.compile(r"(?P<label>[^(:]+?)(?:: (?P<colon>.+)| \((?P<paren>.+)\))?")
-# --help's boxes in this order; any other label (the algorithm's) comes between --alpha auto's and offline's.
+# --help's boxes in this order; any other label (the algorithm's) comes between auto alpha's and offline's.
 HELP_ORDER = {"SQT": 0, "auto alpha": 1, "offline": 3, "run": 4}
 
 
