@@ -17,16 +17,19 @@ bottom with this file as its only companion. Sections, in the order a run uses t
 10. Speed: the denormal flush, the speed flags' checks, `float32_layer` (--bf16), Adam written out
     (`adam_state`, `adam_step`, `minimize`), `Step`, which --compile and --cuda-graphs wrap around
     each optimizer step, `HostTransfers` (one host sync per step on CUDA) and `DeviceScalar`.
-11. The command line: `main`, and a bad number as one line (`check_numbers`).
+11. The command line: `main`, a bad number as one line (`check_numbers`), and --help in boxes
+    with the flags and Args unchanged (`help_groups`, `parse_args`).
 """
 
 from __future__ import annotations
 
+import ast
 import contextlib
 import copy
 import csv
 import dataclasses
 import hashlib
+import inspect
 import json
 import logging
 import math
@@ -38,6 +41,7 @@ import shutil
 import signal
 import sys
 import sysconfig
+import textwrap
 import threading
 import time
 import types
@@ -134,8 +138,10 @@ def check_ranges(args: Any, ranges: dict[str, Range]) -> None:
 class RunArgs:
     """The generic flags: seeding, device, speed, tracking, outputs, checkpoints and evaluation.
     Each script's `Args(RunArgs)` adds its algorithm's hyperparameters, SQT's and offline's (and
-    sets its own `exp_name`, and where it needs another, a default of these)."""
+    sets its own `exp_name`, and where it needs another, a default of these). Each `# --- label ---`
+    line starts a box of --help (`help_groups`)."""
 
+    # --- run: seeding, device, speed, tracking, outputs, checkpoints, evaluation ---
     exp_name: str = "sqt"
     """the name of this experiment, part of the run directory's name"""
     seed: int = 1
@@ -153,7 +159,7 @@ class RunArgs:
     bf16: bool = False
     """bfloat16 matmuls in the updates (float32 weights, outputs, targets, losses): other numerics (docs/speed.md)"""
     cuda_graphs: bool = False
-    """with --compile on CUDA, replay the compiled steps as CUDA graphs (reduce-overhead; untested, no GPU here)"""
+    """with --compile on CUDA, replay each compiled step as a CUDA graph (inductor's reduce-overhead; docs/speed.md)"""
     track: bool = False
     """if toggled, the run is tracked with Weights and Biases"""
     wandb_project_name: str = "sqt"
@@ -176,19 +182,19 @@ class RunArgs:
     """steps between evaluations (and one at step 0)"""
     eval_episodes: int = 10
     """deterministic episodes per evaluation"""
-    # --- --alpha auto: the controller's constants (common.AlphaController, docs/auto-alpha.md) ---
+    # --- auto alpha: the constants of --alpha auto's controller (common.AlphaController, docs/auto-alpha.md) ---
     auto_step: float = 0.2
-    """--alpha auto: alpha's step per update, alpha *= exp(auto_step * clip(bias / mean |bias|, -1, 1))"""
+    """alpha's step per update, alpha *= exp(auto_step * clip(bias / mean |bias|, -1, 1))"""
     auto_floor: float = 0.001
-    """--alpha auto: alpha's least value but 0; below it alpha is 0 (the base algorithm)"""
+    """alpha's least value but 0; below it alpha is 0 (the base algorithm)"""
     auto_max: float = 10.0
-    """--alpha auto: alpha's largest value"""
+    """alpha's largest value"""
     auto_interval: int = 1000
-    """--alpha auto: environment steps between updates (each at an episode's end)"""
+    """environment steps between updates (each at an episode's end)"""
     auto_window: int = 5000
-    """--alpha auto: the most recent states of finished training episodes the critic's bias is measured on"""
+    """the most recent states of finished training episodes the critic's bias is measured on"""
     auto_min_states: int = 500
-    """--alpha auto: an update with fewer states (with a nearly complete return) is skipped"""
+    """an update with fewer states (with a nearly complete return) is skipped"""
 
 
 RUN_RANGES = {
@@ -803,7 +809,8 @@ class Run:
         render = {"render_mode": "rgb_array"} if args.capture_video else {}
         self.eval_env = make_env(self.env_id, **self.env_kwargs, **render)
         alpha, self.t_switch, self.sources = resolve_sqt(algorithm, self.env_id, args.alpha, args.t_switch)
-        self.env_source = env_source
+        self.sources = {name: self._source(name, source) for name, source in self.sources.items()}
+        self.env_source = self._source("env_id", env_source)
         self.resolved: dict[str, Any] = {"env_id": self.env_id, "alpha": alpha, "t_switch": self.t_switch}
         self.learning_starts = 0 if args.offline else args.learning_starts
         self.controller = None  # --alpha auto's
@@ -823,13 +830,28 @@ class Run:
         """Whether SQT acts in this run at all (alpha > 0, or --alpha auto)."""
         return self.controller is not None or self.resolved["alpha"] > 0
 
+    @property
+    def label(self) -> str:
+        """What runs, as config.json, the header and the progress bar name it: `TD3+SQT`, `TD3+BC+SQT`
+        (offline), `TD3` (--alpha 0)."""
+        return self.algorithm + ("+BC" if self.args.offline else "") + ("+SQT" if self.sqt else "")
+
     def resolve(self, name: str, default: Any, source: str) -> Any:
         """A flag whose None means a value the run works out (SAC's target entropy, REDQ's
         utd_ratio): the command line's, else `default`, recorded in config.json with its source."""
         given = getattr(self.args, name)
-        value, self.sources[name] = (default, source) if given is None else (given, "command line")
-        self.resolved[name] = value
+        value, source = (default, source) if given is None else (given, "command line")
+        self.sources[name], self.resolved[name] = self._source(name, source), value
         return value
+
+    def _source(self, name: str, source: str) -> str:
+        """Where a resolved setting came from: `source`, or on --resume the run's own (config.json's
+        `sources`). A resumed run's args hold its resolved values as if typed (resume_args), so
+        resolving them again would say "command line" of the paper's alpha; only
+        --total-timesteps may change with --resume, so the run's sources still hold."""
+        if self.resumed is None:
+            return source
+        return self.resumed.config.get("sources", {}).get(name, source)
 
     def start(self, agent: Any, buffer: Any, policy: Callable[[np.ndarray], np.ndarray],
               q_value: Callable[..., np.ndarray], *, rngs: dict[str, np.random.Generator] | None = None,
@@ -862,6 +884,7 @@ class Run:
         self.trained_alpha = 0.0  # the alpha of the latest update, the one its logged metrics used
         self.evaluations: list[dict[str, Any]] = []
         self.eval_time, self.train_start, self.start_time, self.start_step = 0.0, None, time.time(), 0
+        self.process_start = self.start_time  # start_time is the whole run's: set back on --resume
         if resumed is not None:
             obs = self._restore(resumed.state)
         self.global_step = self.start_step
@@ -874,7 +897,7 @@ class Run:
         if resumed is None:
             data = self.data
             write_config(run_dir, {
-                "algorithm": self.algorithm + ("+BC" if args.offline else "") + ("+SQT" if self.sqt else ""),
+                "algorithm": self.label,
                 "script": self.script,
                 "args": self.settings,
                 "sources": {**self.sources, "env_id": self.env_source},
@@ -924,8 +947,7 @@ class Run:
             print(f"warning: t_switch {self.t_switch:,} ({self.sources['t_switch']}) is not before --total-timesteps "
                   f"{args.total_timesteps:,}: SQT never acts in this run (give --t-switch to start it earlier)",
                   file=sys.stderr, flush=True)  # fmt: skip
-        label = self.algorithm + ("+SQT" if self.sqt else "")
-        self.pbar = Progress(range(self.start_step, args.total_timesteps), desc=f"{label} {self.env_id}",
+        self.pbar = Progress(range(self.start_step, args.total_timesteps), desc=f"{self.label} {self.env_id}",
                              initial=self.start_step, total=args.total_timesteps, dynamic_ncols=True,
                              mininterval=1.0 if sys.stderr.isatty() else 30.0)  # fmt: skip
         if self.evaluations:  # resumed: the last evaluation stays in view
@@ -936,7 +958,7 @@ class Run:
     def header(self) -> str:
         """What the run is, printed at its start: the algorithm on what, the device, SQT's alpha and
         t_switch with their sources, where the outputs go (and on --resume, from which step)."""
-        args, label = self.args, self.algorithm + ("+BC" if self.args.offline else "") + ("+SQT" if self.sqt else "")
+        args, label = self.args, self.label
         what = self.env_id
         if self.data is not None:
             what = f"{self.data.source} ({len(self.data):,} transitions), evaluated on {self.env_id}"
@@ -955,16 +977,24 @@ class Run:
         return "\n".join(lines + [f"  {note}" for note in self.notes])
 
     def footer(self) -> str:
-        """What the run did, printed at its end: the last evaluation, the wall time, the outputs."""
-        lines = [f"done: step {self.args.total_timesteps:,} in {_duration(time.time() - self.start_time)}"]
+        """What the run did, printed at its end: the wall time (resumed: the whole run's and this
+        process's), the last evaluation, the outputs."""
+        now, args = time.time(), self.args
+        done = f"done: step {args.total_timesteps:,} in {_duration(now - self.start_time)}"
+        if self.resumed is not None:
+            done += (f" over the whole run; this process ran {_duration(now - self.process_start)}, from step "
+                     f"{self.start_step:,}")  # fmt: skip
+        lines = [done]
         if self.evaluations:
             ev = self.evaluations[-1]
-            text = f"  last evaluation (step {ev['step']:,}): return {ev['return_mean']:.1f} +- {ev['return_std']:.1f}"
+            episodes = f"{args.eval_episodes} episode{'s' * (args.eval_episodes != 1)}"
+            text = (f"  last evaluation (step {ev['step']:,}): return {ev['return_mean']:.1f} +- "
+                    f"{ev['return_std']:.1f} (mean of {episodes})")  # fmt: skip
             if ev["normalized_score"] is not None:
                 text += f", D4RL score {ev['normalized_score']:.1f}"
             if ev["q_estimate"] is not None:
-                text += (f", Q-bias {ev['q_estimate'] - ev['mc_return']:+.1f} (Q {ev['q_estimate']:.1f} against the "
-                         f"return {ev['mc_return']:.1f}, {ev['bias_states']:,} states)")  # fmt: skip
+                text += (f", Q-bias {ev['q_estimate'] - ev['mc_return']:+.1f} (Q {ev['q_estimate']:.1f} vs the "
+                         f"discounted MC return {ev['mc_return']:.1f} over {ev['bias_states']:,} states)")  # fmt: skip
             lines.append(text)
         files = ["evaluations.csv", "config.json", "TensorBoard events"]
         files += [name for name in (CHECKPOINT, "model.pt") if (self.run_dir / name).exists()]
@@ -2064,12 +2094,94 @@ def check_numbers(args_cls: type, argv: Sequence[str]) -> None:
             raise ConfigError(f"{flag(name)} takes {said}, got {value!r}") from None
 
 
+HELP_MARK = re.compile(r"#\s*---\s*(.+?)\s*---$")  # `# --- label: description ---` over a block of Args fields
+HELP_LABEL = re.compile(r"(?P<label>[^(:]+?)(?:: (?P<colon>.+)| \((?P<paren>.+)\))?")
+# --help's boxes in this order; any other label (the algorithm's) comes between auto alpha's and offline's.
+HELP_ORDER = {"SQT": 0, "auto alpha": 1, "offline": 3, "run": 4}
+
+
+@dataclass
+class HelpGroup:
+    """One box of --help: `label` (its title, "SQT", "TD3", ...), `description` (its first line) and
+    the Args fields it holds, in their declaration order."""
+
+    label: str
+    description: str
+    names: list[str]
+
+
+def _declared_fields(cls: type) -> dict[str, tuple[str | None, str | None]]:
+    """The fields `cls` itself declares: name -> (the `# --- ... ---` text above it, its docstring)."""
+    lines, _ = inspect.getsourcelines(cls)
+    body = ast.parse(textwrap.dedent("".join(lines))).body[0].body
+    marks = [(i + 1, m.group(1)) for i, line in enumerate(lines) if (m := HELP_MARK.match(line.strip()))]
+    fields = {}
+    for node, after in zip(body, [*body[1:], None], strict=True):
+        if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+            mark = next((text for line, text in reversed(marks) if line < node.lineno), None)
+            doc = after.value.value if isinstance(after, ast.Expr) and isinstance(after.value, ast.Constant) else None
+            fields[node.target.id] = (mark, doc if isinstance(doc, str) else None)
+    return fields
+
+
+def help_groups(args_cls: type) -> tuple[list[HelpGroup], dict[str, str]]:
+    """--help's boxes of a script's Args, and each field's help text (its docstring on one line: the
+    terminal's width wraps it). A `# --- label: description ---` (or `# --- label (description) ---`)
+    line in the class starts a block of fields; a field stays in the block of the class that first
+    declares it (a script's own default of exp_name is still a run flag). The boxes come in
+    HELP_ORDER: SQT's first, then --alpha auto's, the algorithm's, offline's, the run's."""
+    marks: dict[str, str] = {}
+    docs: dict[str, str] = {}
+    for cls in reversed(args_cls.__mro__):
+        if not dataclasses.is_dataclass(cls):
+            continue
+        for name, (mark, doc) in _declared_fields(cls).items():
+            marks.setdefault(name, mark or "other")
+            if doc:
+                docs[name] = " ".join(doc.split())
+    groups: dict[str, HelpGroup] = {}
+    for f in dataclasses.fields(args_cls):
+        match = HELP_LABEL.fullmatch(marks[f.name])
+        label = match.group("label")
+        if label not in groups:
+            groups[label] = HelpGroup(label, match.group("colon") or match.group("paren") or "", [])
+        groups[label].names.append(f.name)
+    return sorted(groups.values(), key=lambda g: HELP_ORDER.get(g.label, 2)), docs
+
+
+def parse_args(args_cls: type, argv: Sequence[str], default: Any) -> Any:
+    """`args_cls` from the command line, `default` giving each flag's default. The flags keep their
+    names and Args stays flat (`args.alpha`, config.json's keys); only --help is grouped: tyro parses
+    a view of Args with one nested dataclass per help_groups box, whose prefix it omits (`--alpha`,
+    not `--sqt.alpha`), and the result is flattened back. Without the class's source (help_groups
+    reads its blocks there, as tyro reads docstrings) it is tyro on Args itself, in one box."""
+    import tyro
+
+    try:
+        groups, docs = help_groups(args_cls)
+    except (OSError, TypeError):  # no source to read
+        return tyro.cli(args_cls, args=list(argv), default=default)
+    hints = typing.get_type_hints(args_cls, include_extras=True)
+    boxes = []
+    for i, group in enumerate(groups):
+        fields = [(name, typing.Annotated[hints[name], tyro.conf.arg(help=docs.get(name))],
+                   dataclasses.field(default=getattr(default, name))) for name in group.names]  # fmt: skip
+        box = dataclasses.make_dataclass(f"Box{i}", fields)
+        box.__doc__ = ""  # not make_dataclass's signature
+        named = tyro.conf.arg(name=group.label, help=group.description)
+        boxes.append((f"box{i}", typing.Annotated[box, tyro.conf.OmitArgPrefixes, named],
+                      dataclasses.field(default_factory=box)))  # fmt: skip
+    view = dataclasses.make_dataclass(args_cls.__name__, boxes)
+    view.__doc__ = ""
+    parsed = tyro.cli(view, args=list(argv))
+    return args_cls(**{name: getattr(getattr(parsed, f"box{i}"), name)
+                       for i, group in enumerate(groups) for name in group.names})  # fmt: skip
+
+
 def main(train: Callable[[Any], dict[str, Any]], args_cls: type, script: str, argv: Sequence[str] | None) -> None:
     """A script's `main`: its Args from the command line (with --resume, the run's settings as the
     defaults, so that a flag given is a change), then `train`. Each way a run ends early is one line
     on stderr and an exit code: 2 bad input, 3 diverged, 128 + the signal's number when stopped."""
-    import tyro
-
     argv = sys.argv[1:] if argv is None else list(argv)
     try:
         check_numbers(args_cls, argv)
@@ -2079,7 +2191,7 @@ def main(train: Callable[[Any], dict[str, Any]], args_cls: type, script: str, ar
     # unwinds like Ctrl-C.
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     try:
-        train(tyro.cli(args_cls, args=argv, default=resume_default(args_cls, argv, script)))
+        train(parse_args(args_cls, argv, resume_default(args_cls, argv, script)))
     except ConfigError as err:
         fail(err)
     except Interrupted as stop:

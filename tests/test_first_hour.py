@@ -5,9 +5,12 @@ script can differ."""
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import io
+import json
 import re
+import typing
 
 import pytest
 from conftest import SCRIPTS, assert_cli_error
@@ -16,6 +19,12 @@ import common
 
 TINY = dict(total_timesteps=300, learning_starts=100, eval_freq=150, eval_episodes=1, batch_size=32)
 SMALL_NETS = {"td7_sqt": dict(hidden_dim=32, zs_dim=32), "redq_sqt": dict(num_q=3, utd_ratio=1)}
+
+
+def seconds(duration: str) -> float:
+    """`12.3s`, `4m05s`, `3h12m` (the footer's durations) in seconds."""
+    h, m, s = re.fullmatch(r"(?:(\d+)h)?(?:(\d+)m)?(?:([\d.]+)s)?", duration).groups()
+    return 3600 * int(h or 0) + 60 * int(m or 0) + float(s or 0)
 
 
 def run(name: str, capsys, **changes) -> tuple[str, str, dict]:
@@ -27,7 +36,7 @@ def run(name: str, capsys, **changes) -> tuple[str, str, dict]:
 
 
 def test_header_and_footer_say_what_the_run_does_and_did(in_tmp, capsys):
-    out, err, result = run("td3_sqt", capsys, alpha=0.5, t_switch=200, run_dir="run")
+    out, err, result = run("td3_sqt", capsys, alpha=0.5, t_switch=200, eval_episodes=2, run_dir="run")
     run_dir = result["run_dir"]
     lines = out.splitlines()
     assert lines[0] == "TD3+SQT on Hopper-v5, 300 environment steps on cpu"
@@ -35,10 +44,14 @@ def test_header_and_footer_say_what_the_run_does_and_did(in_tmp, capsys):
     assert lines[2] == f"  outputs: {run_dir}"
     assert lines[-3] == "done: step 300 in " + lines[-3].split(" in ")[-1]
     ev = result["evaluations"][-1]
-    returns = f"return {ev['return_mean']:.1f} +- {ev['return_std']:.1f}"
-    assert lines[-2].startswith(f"  last evaluation (step 300): {returns}")
-    if ev["q_estimate"] is not None:
-        assert f", Q-bias {ev['q_estimate'] - ev['mc_return']:+.1f} (Q {ev['q_estimate']:.1f}" in lines[-2]
+    returns = f"return {ev['return_mean']:.1f} +- {ev['return_std']:.1f} (mean of 2 episodes)"
+    if ev["q_estimate"] is None:  # no state with a nearly complete return: no Q-bias to say
+        assert lines[-2] == f"  last evaluation (step 300): {returns}"
+    else:
+        bias = ev["q_estimate"] - ev["mc_return"]
+        assert lines[-2] == (f"  last evaluation (step 300): {returns}, Q-bias {bias:+.1f} (Q {ev['q_estimate']:.1f} "
+                             f"vs the discounted MC return {ev['mc_return']:.1f} over {ev['bias_states']:,} "
+                             "states)")  # fmt: skip
     assert lines[-1] == (f"  outputs in {run_dir}: evaluations.csv, config.json, TensorBoard events, checkpoint.pt "
                          f"(tensorboard --logdir {run_dir})")  # fmt: skip
     assert "warning" not in err and "TD3+SQT Hopper-v5" in err  # the bar's label says SQT is on
@@ -48,17 +61,45 @@ def test_header_and_footer_say_what_the_run_does_and_did(in_tmp, capsys):
     out = capsys.readouterr().out.splitlines()
     assert out[0] == "TD3+SQT on Hopper-v5, 450 environment steps on cpu"
     assert f"  resumed at step 300 from {run_dir / common.CHECKPOINT}" in out
-    assert out[-3].startswith("done: step 450 in ")
+    # The whole run's time, then this process's: of the 150 steps from the checkpoint on.
+    whole, this = re.fullmatch(r"done: step 450 in (\S+) over the whole run; this process ran (\S+), from step 300",
+                               out[-3]).groups()  # fmt: skip
+    assert seconds(whole) > seconds(this) > 0  # the whole run's holds the first process's too
+
+
+def test_a_resumed_run_s_header_gives_the_sources_it_started_with(in_tmp, capsys):
+    """--resume hands the run its resolved alpha and t_switch as if typed; the header still names the
+    paper as their source, as config.json does, in a resume from Python and from the command line."""
+    td3_sqt = importlib.import_module("td3_sqt")
+    out, err, result = run("td3_sqt", capsys, total_timesteps=200, run_dir="run")  # the paper's alpha, t_switch
+    sqt_line = "  alpha 0.01 (paper Table 6 (TD3, Hopper)); t_switch 500,000 (paper Table 5 (TD3, Hopper))"
+    assert out.splitlines()[1] == sqt_line
+    sources = json.loads((result["run_dir"] / "config.json").read_text())["sources"]
+    assert (sources["alpha"], sources["t_switch"]) == ("paper Table 6 (TD3, Hopper)", "paper Table 5 (TD3, Hopper)")
+    td3_sqt.train(common.resume_args(td3_sqt.Args, result["run_dir"], "td3_sqt.py", total_timesteps=250))
+    out, err = capsys.readouterr()
+    assert out.splitlines()[1] == sqt_line and "t_switch 500,000 (paper Table 5 (TD3, Hopper)) is not before" in err
+    td3_sqt.main(["--resume", str(result["run_dir"]), "--total-timesteps", "300"])
+    out, err = capsys.readouterr()
+    assert out.splitlines()[1] == sqt_line and "resumed at step 250" in out
+    config = json.loads((result["run_dir"] / "config.json").read_text())
+    assert config["sources"] == sources and config["args"]["total_timesteps"] == 300
 
 
 def test_the_header_of_an_offline_run_and_of_the_base_algorithm(in_tmp, capsys, d4rl_hdf5):
-    out, _, _ = run("td3_sqt", capsys, offline=True, dataset=str(d4rl_hdf5), alpha=0.0, total_timesteps=20,
-                    eval_freq=20)  # fmt: skip
+    out, err, _ = run("td3_sqt", capsys, offline=True, dataset=str(d4rl_hdf5), alpha=0.0, total_timesteps=20,
+                      eval_freq=20)  # fmt: skip
     lines = out.splitlines()
     assert lines[0].startswith(f"TD3+BC on D4RL HDF5 file {d4rl_hdf5} (")
     assert lines[0].endswith("transitions), evaluated on Hopper-v4, 20 gradient steps on cpu")
     assert lines[1].startswith("  alpha 0 (command line): the base algorithm; t_switch ")
     assert "D4RL score" in lines[-2]
+    assert "TD3+BC Hopper-v4" in err  # the progress bar names it as the header does
+    out, err, result = run("td3_sqt", capsys, offline=True, dataset=str(d4rl_hdf5), t_switch=10, total_timesteps=20,
+                           eval_freq=20)  # fmt: skip
+    assert out.startswith("TD3+BC+SQT on D4RL HDF5 file") and "TD3+BC+SQT Hopper-v4" in err
+    config = json.loads((result["run_dir"] / "config.json").read_text())
+    assert config["algorithm"] == "TD3+BC+SQT"
 
 
 def test_td7_explains_its_repeated_evaluations(in_tmp, capsys):
@@ -110,6 +151,108 @@ def test_help_says_each_default_once_and_no_speed_figures(name, capsys):
         words = " ".join(block.split())
         assert words.count("default") == 1 and "(default: " in words, words
     assert not re.search(r"\b\d+(\.\d+)?x\b", text)  # a figure like 1.3x lives in docs/speed.md
+
+
+def help_text(name: str, capsys, monkeypatch, columns: int = 120) -> str:
+    monkeypatch.setenv("COLUMNS", str(columns))  # tyro wraps to the terminal's width, read from here
+    with pytest.raises(SystemExit):
+        importlib.import_module(name).main(["--help"])
+    return capsys.readouterr().out
+
+
+def plain(text: str) -> str:
+    """tyro's help without box drawing (what it prints where stdout's encoding is not "utf-8", as in
+    pytest's capture): a box is ` title`, a line of dashes, and its lines indented by two spaces."""
+    text = re.sub(r"^╭─ (.*?) ─+╮$", r" \1\n ---", text, flags=re.M)
+    text = re.sub(r"^│ (.*) │$", r"  \1", text, flags=re.M)
+    return re.sub(r"^╰─+╯$", "", text, flags=re.M)
+
+
+def help_boxes(text: str) -> dict[str, list[str]]:
+    """--help's boxes in order: title -> the flags it lists (a bool flag by its first spelling)."""
+    boxes = re.split(r"^ (\S.*?)\s*\n -+\s*$", plain(text), flags=re.M)[1:]
+    titles, bodies = boxes[::2], boxes[1::2]
+    flag_line = re.compile(r"^  (--?[a-z][a-z0-9-]*)", flags=re.M)
+    return {title: flag_line.findall(body) for title, body in zip(titles, bodies, strict=True)}
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_help_boxes_sqt_first_then_the_algorithm_offline_and_the_run(name, capsys, monkeypatch):
+    module = importlib.import_module(name)
+    boxes = help_boxes(help_text(name, capsys, monkeypatch))
+    algorithm = f"{module.ALGORITHM} options"
+    assert list(boxes) == ["options", "SQT options", "auto alpha options", algorithm, "offline options", "run options"]
+    assert boxes["SQT options"][:3] == ["--alpha", "--t-switch", "--alpha-ramp-steps"]
+    assert boxes["auto alpha options"][0] == "--auto-step"
+    assert boxes[algorithm][:2] == ["--env-id", "--total-timesteps"]
+    assert boxes["offline options"] == ["--offline", "--dataset", "--bc-alpha", "--normalize-states"]
+    assert boxes["run options"][:2] == ["--exp-name", "--seed"] and "--resume" in boxes["run options"]
+    listed = [f for flags in boxes.values() for f in flags]
+    fields = [common.flag(f.name) for f in dataclasses.fields(module.Args)]
+    assert sorted(listed) == sorted(["-h", *fields])  # every flag, once
+    groups, _ = common.help_groups(module.Args)
+    assert "other" not in [g.label for g in groups]  # every field under a `# --- label ---` line
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+@pytest.mark.parametrize("columns", [80, 120])
+def test_help_lines_break_only_at_the_width(name, columns, capsys, monkeypatch):
+    """A help text goes on to the next line only where its next word does not fit: no break inside a
+    sentence that the source's line breaks would put there."""
+    inner = [line[2:] for line in plain(help_text(name, capsys, monkeypatch, columns)).splitlines()
+             if line.startswith("  ") and not set(line) <= {" ", "-"}]  # fmt: skip
+    width = max(len(line) for line in inner)
+    assert width in (columns - 4, columns - 2)  # the box's inside (plain text: 2 more)
+    checked = 0
+    for line, following in zip(inner[:-1], inner[1:], strict=True):
+        invocation_only = line.startswith("--") and "  " not in line.rstrip()
+        if not following.startswith("   ") or invocation_only or not line.strip():
+            continue  # the next line starts a flag, or this one is a flag whose help starts below
+        checked += 1
+        assert len(line.rstrip()) + 1 + len(following.split()[0]) > width, (line, following)
+    assert checked > 10
+
+
+# Every flag name before --help had boxes (the old single box's list): all still accepted.
+RUN_FLAGS = ("exp_name seed torch_deterministic cuda torch_threads compile bf16 cuda_graphs track wandb_project_name "
+             "wandb_entity capture_video save_model run_dir checkpoint_freq resume eval_freq eval_episodes auto_step "
+             "auto_floor auto_max auto_interval auto_window auto_min_states")  # fmt: skip
+SCRIPT_FLAGS = {
+    "td3_sqt": "env_id total_timesteps learning_rate buffer_size gamma tau batch_size learning_starts "
+               "exploration_noise policy_noise noise_clip policy_frequency alpha t_switch alpha_ramp_steps offline "
+               "dataset bc_alpha normalize_states",
+    "td7_sqt": "env_id total_timesteps learning_rate buffer_size gamma batch_size learning_starts exploration_noise "
+               "policy_noise noise_clip policy_frequency target_update_rate lap_alpha min_priority zs_dim hidden_dim "
+               "use_checkpoints max_eps_when_checkpointing steps_before_checkpointing reset_weight alpha t_switch "
+               "alpha_ramp_steps offline dataset bc_alpha normalize_states",
+    "maxmin_sqt": "env_id total_timesteps learning_rate buffer_size gamma tau batch_size learning_starts num_q "
+                  "utd_ratio ent_coef target_entropy alpha t_switch alpha_ramp_steps offline dataset bc_alpha "
+                  "normalize_states",
+    "redq_sqt": "env_id total_timesteps learning_rate buffer_size gamma tau batch_size learning_starts num_q num_min "
+                "utd_ratio ent_coef target_entropy alpha t_switch alpha_ramp_steps offline dataset bc_alpha "
+                "normalize_states",
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_every_flag_name_is_still_accepted(name):
+    args_cls = importlib.import_module(name).Args
+    hints, default = typing.get_type_hints(args_cls), args_cls()
+    argv, expected = [], {}
+    for field in (RUN_FLAGS + " " + SCRIPT_FLAGS[name]).split():
+        kinds = set(typing.get_args(hints[field])) or {hints[field]}
+        before = getattr(default, field)
+        if kinds == {bool}:  # --x / --no-x
+            argv.append(common.flag(field) if not before else "--no-" + common.flag(field)[2:])
+            expected[field] = not before
+        else:
+            value = 7 if int in kinds else 0.25 if float in kinds else "given"
+            argv += [common.flag(field), str(value)]
+            expected[field] = value
+    args = common.parse_args(args_cls, argv, default)
+    assert type(args) is args_cls
+    assert {field: getattr(args, field) for field in expected} == expected
+    assert common.parse_args(args_cls, ["--total_timesteps=9", "--alpha", "auto"], default).total_timesteps == 9
 
 
 @pytest.mark.parametrize("name", SCRIPTS)
