@@ -85,6 +85,34 @@ def write_d4rl_hdf5(path: Path, episodes: list[dict[str, np.ndarray]], **replace
     return path
 
 
+# --- the two tiers ---------------------------------------------------------------------------
+SLOW_LEFT_OUT = pytest.StashKey[int]()
+
+
+def pytest_addoption(parser) -> None:
+    parser.addoption("--slow", action="store_true",
+                     help="also run the tests marked slow: the whole contract, as .ci/run does")  # fmt: skip
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    """Without --slow (or an -m of the user's own) the tests marked slow are left out: that is the
+    contributor's loop, the README's test command. Each slow test checks more of what the fast tier
+    already covers at smoke scale, or pays for a cold compile or a minute of training (tests/README.md)."""
+    if config.getoption("--slow") or config.getoption("markexpr"):
+        return
+    slow = [item for item in items if item.get_closest_marker("slow")]
+    if slow:
+        config.hook.pytest_deselected(items=slow)
+        items[:] = [item for item in items if not item.get_closest_marker("slow")]
+    config.stash[SLOW_LEFT_OUT] = len(slow)
+
+
+def pytest_terminal_summary(terminalreporter, config) -> None:
+    left_out = config.stash.get(SLOW_LEFT_OUT, 0)  # (0 under xdist, whose controller collects nothing)
+    if left_out:
+        terminalreporter.write_line(f"fast tier: {left_out} slow test{'s' * (left_out != 1)} left out; --slow runs them too")
+
+
 @pytest.fixture(scope="session", autouse=True)
 def one_torch_thread():
     """One CPU thread, as every train() pins it (common.seed_everything): the unit tests then run

@@ -1,6 +1,7 @@
-"""What common.py measures and chooses for every script: the Q-bias over states with a nearly
-complete Monte Carlo return, the v4 environment for D4RL files, environment keywords as bad input,
-and the video trigger of --capture-video."""
+"""What common.py measures and chooses for every script: the paper's alpha and t_switch tables, the
+Q-bias over states with a nearly complete Monte Carlo return, D4RL's normalized score, the offline
+loaders (D4RL files, Minari datasets), the v4 environment for D4RL files, environment keywords as
+bad input, and the video trigger of --capture-video."""
 
 from __future__ import annotations
 
@@ -208,3 +209,80 @@ def test_a_rejected_keyword_from_the_command_line_is_the_one_line_error(in_tmp, 
     monkeypatch.setattr(common, "make_env", lambda env_id, **kw: original(env_id, **kw, bogus_keyword=1))
     assert_cli_error(td3_sqt.main, ["--offline", "--dataset", str(d4rl_hdf5)], capsys,
                      "environment 'Hopper-v4' rejects the keywords {'bogus_keyword': 1}")  # fmt: skip
+
+
+# --- the paper's tables ----------------------------------------------------------------------
+# Every row of the Appendix's Table 6 (alpha) and Table 5 (t_switch), and the "otherwise" rows.
+ALPHA_ROWS = [(algo, "Hopper-v5", 0.01) for algo in common.ALGORITHMS] + [
+    ("TD3", "Ant-v5", 0.1), ("MaxMin", "Ant-v5", 0.1), ("REDQ", "Ant-v5", 0.1), ("TD7", "Ant-v5", 1.0),
+    ("TD3", "Walker2d-v5", 1.0), ("TD7", "Humanoid-v5", 1.0), ("REDQ", "HalfCheetah-v5", 1.0),
+]  # fmt: skip
+T_SWITCH_ROWS = (
+    [(algo, env, 500_000) for algo in ("TD3", "MaxMin", "REDQ") for env in ("Ant-v5", "Hopper-v5")]
+    + [(algo, "Humanoid-v5", 200_000) for algo in ("TD3", "MaxMin", "REDQ")]
+    + [(algo, env, 200_000) for algo in common.ALGORITHMS for env in ("HumanoidStandup-v5", "Swimmer-v5")]
+    + [("TD7", "Ant-v5", 100_000), ("TD7", "Hopper-v5", 100_000), ("TD7", "Humanoid-v5", 100_000)]
+    + [(algo, "Walker2d-v5", 100_000) for algo in common.ALGORITHMS]
+    + [("TD3", "HalfCheetah-v5", 100_000)]
+)
+
+
+@pytest.mark.parametrize(("algo", "env_id", "expected"), ALPHA_ROWS)
+def test_paper_alpha_table(algo, env_id, expected):
+    assert common.paper_alpha(algo, env_id)[0] == expected
+
+
+@pytest.mark.parametrize(("algo", "env_id", "expected"), T_SWITCH_ROWS)
+def test_paper_t_switch_table(algo, env_id, expected):
+    assert common.paper_t_switch(algo, env_id)[0] == expected
+
+
+def test_command_line_values_override_the_tables():
+    assert common.resolve_sqt("TD3", "Hopper-v5", None, None)[:2] == (0.01, 500_000)
+    alpha, t_switch, sources = common.resolve_sqt("TD3", "Hopper-v5", 0.0, 7)
+    assert (alpha, t_switch) == (0.0, 7)
+    assert sources == {"alpha": "command line", "t_switch": "command line"}
+    assert common.env_family("Hopper-v5") == "Hopper"
+    assert common.env_family("HumanoidStandup-v5") == "HumanoidStandup"
+
+
+# --- D4RL score normalization ----------------------------------------------------------------
+def test_d4rl_normalized_score():
+    assert common.d4rl_normalized_score("Hopper-v5", 3234.3) == pytest.approx(100.0)
+    assert common.d4rl_normalized_score("Hopper-v5", -20.272305) == pytest.approx(0.0)
+    mid = (-280.178953 + 12135.0) / 2
+    assert common.d4rl_normalized_score("HalfCheetah-v5", mid) == pytest.approx(50.0)
+    assert common.d4rl_normalized_score("Walker2d-v5", 4592.3) == pytest.approx(100.0)
+    assert common.d4rl_normalized_score("Ant-v5", 1777.05) == pytest.approx(50.0)
+    assert common.d4rl_normalized_score("Swimmer-v5", 100.0) is None
+
+
+# --- offline data ----------------------------------------------------------------------------
+def test_d4rl_loader_drops_transitions_after_time_limits(d4rl_hdf5, episodes):
+    data = common.load_offline_dataset(str(d4rl_hdf5))
+    total = sum(len(ep["actions"]) for ep in episodes)
+    timeouts = sum(int(ep["truncations"].sum()) for ep in episodes)
+    assert len(data) == total - timeouts  # a time limit's next state was never recorded
+    assert data.observations.dtype == np.float32 and data.observations.shape[1] == 11
+    # Non-terminal transitions have the true next state (after a termination, obs[i + 1] is the
+    # next episode's start, masked by done = 1); terminal ones are flagged.
+    first = episodes[0]
+    keep = len(first["actions"]) - int(first["truncations"].sum())
+    live = ~first["terminations"][:keep]
+    expected = first["observations"][1 : keep + 1][live]
+    np.testing.assert_allclose(data.next_observations[:keep][live], expected, rtol=1e-6)
+    np.testing.assert_array_equal(data.terminals[:keep], first["terminations"][:keep].astype(np.float32))
+
+
+def test_minari_loader_reads_episodes(minari_id, episodes):
+    data = common.load_offline_dataset(minari_id)
+    assert len(data) == sum(len(ep["actions"]) for ep in episodes)
+    assert data.env_spec.id == "Hopper-v5"
+    n = len(episodes[0]["actions"])
+    np.testing.assert_allclose(data.next_observations[:n], episodes[0]["observations"][1:], rtol=1e-6)
+    np.testing.assert_array_equal(data.terminals[:n], episodes[0]["terminations"].astype(np.float32))
+
+
+def test_minari_dataset_directory_is_accepted(minari_root, episodes):
+    data = common.load_offline_dataset(str(minari_root / "sqttest" / "hopper" / "tiny-v0"))
+    assert len(data) == sum(len(ep["actions"]) for ep in episodes)

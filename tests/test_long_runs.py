@@ -149,10 +149,10 @@ def sigterm_then_resume(name: str, folder: Path) -> dict:
     return out
 
 
-@pytest.fixture(scope="module", autouse=True)
+@pytest.fixture(scope="module")
 def sigterm_runs(tmp_path_factory):
-    """The four scripts' SIGTERM-and-resume subprocesses, started together in threads before this
-    module's first test: they run mostly on the core the in-process tests leave idle."""
+    """The four scripts' SIGTERM-and-resume subprocesses, started together in threads by the first
+    test that asks for them: they run mostly on the core the in-process tests leave idle."""
     results, threads = {}, []
     for script in SCRIPTS:
         folder = tmp_path_factory.mktemp(f"sigterm_{script}")
@@ -167,6 +167,7 @@ def sigterm_runs(tmp_path_factory):
         thread.join()
 
 
+@pytest.mark.slow
 def test_sigterm_to_a_subprocess_then_resume_is_the_straight_run(name, sigterm_runs, straight_runs):
     out = sigterm_runs(name)
     assert out["stop_rc"] == 143, out["stop_stderr"]
@@ -184,6 +185,7 @@ def test_sigterm_to_a_subprocess_then_resume_is_the_straight_run(name, sigterm_r
         assert scalars[tag] == expected[tag], tag
 
 
+@pytest.mark.slow
 def test_the_midpoint_is_where_the_issue_asks(name, sigterm_runs):
     state = sigterm_runs(name)["stopped"]
     loop, args = state["loop"], state["args"]
@@ -212,6 +214,7 @@ def test_crash_after_a_periodic_checkpoint_then_resume_is_the_straight_run(name,
     assert read_scalars(run_dir)["charts/eval_return"] == read_scalars(straight)["charts/eval_return"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("script", ["td3_sqt", "td7_sqt", "maxmin_sqt", "redq_sqt"])
 def test_compiled_crash_then_resume_is_the_straight_compiled_run(script, tmp_path, monkeypatch):
     """--compile steps Adam on the optimizers' own state, read afresh at each

@@ -169,7 +169,7 @@ def assert_compiled_steps_match_eager(algo, compiled, updates: int, switch_at: i
     assert "losses/actor_loss" in got and got["losses/sqt_penalty"] > 0
 
 
-@pytest.mark.parametrize("compiled", [False, True], ids=["eager", "compiled"])
+@pytest.mark.parametrize("compiled", [False, pytest.param(True, marks=pytest.mark.slow)], ids=["eager", "compiled"])
 def test_adam_step_is_torch_s_adam(compiled):
     """adam_step, the compiled steps' Adam written out (its bias corrections computed once per
     group, as exp(step * log(beta))), makes torch.optim.Adam's steps (fused, as eager mode's):
@@ -214,6 +214,7 @@ def test_compiled_step_matches_eager_from_the_same_state(algo):
     assert_compiled_steps_match_eager(algo, make_agent(algo, compile=True)[0], 152, switch_at=100)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", WHOLE_STEP, indirect=True)
 def test_alpha_changes_recompile_nothing(algo):
     """alpha reaches the compiled critic step as a persistent 0-dim tensor (common.DeviceScalar),
@@ -277,6 +278,7 @@ def test_compiled_run_stays_close_to_eager(algo):
     assert (flat(compiled) - flat(eager)).norm() <= 1e-3 * (flat(eager) - start).norm()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", WHOLE_STEP, indirect=True)
 def test_cuda_graph_path_matches_eager_on_the_cpu(algo):
     """--cuda-graphs' code path (inductor's CUDA-graph option, step marks, metrics copied out of
@@ -285,6 +287,7 @@ def test_cuda_graph_path_matches_eager_on_the_cpu(algo):
     assert_compiled_steps_match_eager(algo, make_agent(algo, compile=True, cuda_graphs=True)[0], 12, switch_at=6)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", WHOLE_STEP, indirect=True)
 def test_cuda_graph_steps_update_only_static_inputs_in_place(algo, monkeypatch):
     """CUDA-graph trees replay a graph that updates its inputs in place only where those are
@@ -324,6 +327,7 @@ def test_a_compiled_step_that_dynamo_runs_eagerly_is_the_same_step(algo):
 # lower the limits to 1 so that a few compiles pass them (at 8, REDQ needs three sizes: nine
 # compiles), and use observation sizes no other test compiles, so that their compiles happen
 # whatever ran before.
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", WHOLE_STEP, indirect=True)
 @torch._dynamo.config.patch(recompile_limit=1)
 def test_compiled_steps_are_not_bound_by_dynamo_s_recompile_limit(algo):
@@ -336,6 +340,7 @@ def test_compiled_steps_are_not_bound_by_dynamo_s_recompile_limit(algo):
     assert got["losses/sqt_penalty"] > 0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", WHOLE_STEP, indirect=True)
 @torch._dynamo.config.patch(recompile_limit=1)
 def test_past_the_steps_recompile_limit_is_an_error_not_eager_mode(algo, monkeypatch):

@@ -166,6 +166,7 @@ def test_bad_input(argv: list[str], expected: str, tmp_path: Path, monkeypatch, 
     assert (tmp_path / "taken.hdf5").read_text() == "a file of the user's"
 
 
+@pytest.mark.slow
 def test_the_device_check_runs_on_a_cpu(tmp_path):
     """benchmarks/gpu_check.py without CUDA (the suite hides any GPU): its CUDA parts skipped, saying so,
     a short eager run and the SIGTERM + --resume round trip on the CPU, exit 0, the table in --out."""
