@@ -17,7 +17,7 @@ after `pip install -r requirements.txt`, in about 8 minutes on one GPU:
    kernels are deterministic: said, not failed).
 
 Exit 1 on any failure or skipped graph. Without CUDA the CUDA parts are skipped, saying so, and the
-rest runs on the CPU (tests/test_tools.py runs that mode, small, so this script cannot rot).
+rest runs on the CPU (tests/test_device_check.py runs that mode, small, so this script cannot rot).
 """
 
 from __future__ import annotations

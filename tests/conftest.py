@@ -20,14 +20,14 @@ sys.path.insert(0, str(ROOT))
 
 # The suite runs on the CPU, also on a machine with a GPU: its bit-for-bit checks are the CPU's, and
 # every Args() there defaults to --cuda. Hidden before torch initializes CUDA, so in-process and in
-# the subprocesses the tests start; tests/test_gpu.py gives its own subprocesses the GPUs back.
+# the subprocesses the tests start; tests/test_device_check.py gives its own subprocesses the GPUs back.
 VISIBLE_GPUS = os.environ.get("CUDA_VISIBLE_DEVICES")
 os.environ["CUDA_VISIBLE_DEVICES"] = ""
 
 MINARI_ID = "sqttest/hopper/tiny-v0"
 SCRIPTS = ["td3_sqt", "td7_sqt", "maxmin_sqt", "redq_sqt"]
 
-# The smoke run: 2,000 steps, learning from 500, t_switch 1,000, evaluations every 1,000.
+# The smoke run: 2,000 steps, learning from 500, t_switch 1,000, evaluations every 1,000.
 SMOKE = dict(total_timesteps=2000, learning_starts=500, t_switch=1000, eval_freq=1000, eval_episodes=2,
              save_model=True)  # fmt: skip
 # Per script, what its smoke run sets on top: TD3 and TD7 a command-line alpha (MaxMin and REDQ
@@ -110,7 +110,8 @@ def pytest_collection_modifyitems(config, items) -> None:
 def pytest_terminal_summary(terminalreporter, config) -> None:
     left_out = config.stash.get(SLOW_LEFT_OUT, 0)  # (0 under xdist, whose controller collects nothing)
     if left_out:
-        terminalreporter.write_line(f"fast tier: {left_out} slow test{'s' * (left_out != 1)} left out; --slow runs them too")
+        tests = f"{left_out} slow test{'s' * (left_out != 1)}"
+        terminalreporter.write_line(f"fast tier: {tests} left out; --slow runs them too")
 
 
 @pytest.fixture(scope="session", autouse=True)

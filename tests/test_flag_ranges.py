@@ -79,7 +79,7 @@ def test_the_ranges_are_the_published_ones():
             assert ranges.get(noise, common.Range(0)) == common.Range(0)
 
 
-# The examples, from the command line: each was accepted or ended in a traceback.
+# Examples from the command line that were once accepted or ended in a traceback.
 @pytest.mark.parametrize(
     ("argv", "expected", "scripts"),
     [

@@ -8,7 +8,7 @@ with exit 3 and the last good checkpoint.
 The environment is Hopper-v5 behind tests/sqt_test_envs.py, whose hooks pause, signal, crash or
 return a NaN at a chosen step. The schedules put T/2 inside an episode, after learning_starts and
 before t_switch (the switch comes after it), and for TD7 between two episodes of a three-episode
-policy assessment; `test_the_midpoint_is_where_the_issue_asks` checks that on the checkpoint."""
+policy assessment; `test_the_midpoint_is_inside_an_episode_before_t_switch` checks that on the checkpoint."""
 
 from __future__ import annotations
 
@@ -186,7 +186,7 @@ def test_sigterm_to_a_subprocess_then_resume_is_the_straight_run(name, sigterm_r
 
 
 @pytest.mark.slow
-def test_the_midpoint_is_where_the_issue_asks(name, sigterm_runs):
+def test_the_midpoint_is_inside_an_episode_before_t_switch(name, sigterm_runs):
     state = sigterm_runs(name)["stopped"]
     loop, args = state["loop"], state["args"]
     assert args["learning_starts"] < state["step"] < args["t_switch"] < args["total_timesteps"]

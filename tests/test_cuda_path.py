@@ -2,7 +2,7 @@
 and Python's headers for --compile, native bfloat16 for --bf16), --cuda-graphs' warning when
 inductor replays no graph, --torch-deterministic's CUDA settings, TD7's priority writes with a
 batch's duplicate indices, and the checkpoint's CUDA random state: the training device's only.
-(tests/test_gpu.py runs on a GPU, when there is one.)"""
+(tests/test_device_check.py runs the device check on a GPU, when there is one.)"""
 
 from __future__ import annotations
 
@@ -122,7 +122,7 @@ def test_the_checkpoint_keeps_the_training_device_s_cuda_random_state(monkeypatc
 
 
 def test_the_suite_runs_on_the_cpu():
-    """conftest hides any GPU from the suite (tests/test_gpu.py runs its checks in subprocesses that see it)."""
+    """conftest hides any GPU from the suite (tests/test_device_check.py runs its checks in subprocesses that see it)."""
     assert os.environ.get("CUDA_VISIBLE_DEVICES") == ""
     assert common.pick_device(True) == torch.device("cpu")
 

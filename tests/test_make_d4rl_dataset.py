@@ -164,17 +164,3 @@ def test_bad_input(argv: list[str], expected: str, tmp_path: Path, monkeypatch, 
     assert err.startswith(f"error: {expected}") and err.count("\n") == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == ["taken.hdf5"]  # nothing written
     assert (tmp_path / "taken.hdf5").read_text() == "a file of the user's"
-
-
-@pytest.mark.slow
-def test_the_device_check_runs_on_a_cpu(tmp_path):
-    """benchmarks/gpu_check.py without CUDA (the suite hides any GPU): its CUDA parts skipped, saying so,
-    a short eager run and the SIGTERM + --resume round trip on the CPU, exit 0, the table in --out."""
-    out = tmp_path / "gpu_check.md"
-    done = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "gpu_check.py"), "--scripts", "td3", "--variants",
-                           "eager", "--steps", "300", "--jobs", "1", "--resume-steps", "400", "--out", str(out)],
-                          capture_output=True, text=True, cwd=tmp_path)  # fmt: skip
-    assert done.returncode == 0, done.stdout + done.stderr
-    assert "no CUDA device: the CUDA parts are skipped" in done.stdout
-    assert "| td3_sqt.py | eager | 300 |" in done.stdout and done.stdout.rstrip().endswith("all checks passed")
-    assert "SIGTERM + --resume on cpu: ok, resumed run equal to the straight one" in out.read_text()
