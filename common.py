@@ -46,11 +46,12 @@ import warnings
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import gymnasium as gym
 import numpy as np
 import torch
+import tyro
 from tqdm import tqdm
 
 ALGORITHMS = ("TD3", "TD7", "MaxMin", "REDQ")
@@ -130,6 +131,13 @@ def check_ranges(args: Any, ranges: dict[str, Range]) -> None:
 # ---------------------------------------------------------------------------------------------
 # The flags every script shares, and the checks made before anything starts
 # ---------------------------------------------------------------------------------------------
+# --compile's default: on from this many critic updates in the run (`choose_compile`). Compiling
+# takes up to a minute at the first updates and saves a few ms on every one after; from here it is
+# paid back several times over by each of the four scripts (measured: docs/speed.md, "--compile by
+# default"), and every test and the quickstart stay far below it.
+COMPILE_FROM_UPDATES = 100_000
+
+
 @dataclass
 class RunArgs:
     """The generic flags: seeding, device, speed, tracking, outputs, checkpoints and evaluation.
@@ -147,9 +155,11 @@ class RunArgs:
     """if toggled, cuda is used when available"""
     torch_threads: int = 1
     """torch CPU threads; 1 is fastest when several runs share a machine"""
-    compile: bool = False
+    compile: Annotated[bool | None, tyro.conf.DisallowNone, tyro.conf.arg(help_behavior_hint=(
+        f"(default: on for runs of {COMPILE_FROM_UPDATES:,} critic updates or more, where compiling pays, "
+        "if this machine has the compiler it needs; eager below)"))] = None  # fmt: skip
     """torch.compile each whole step of the update (loss, gradients, Adam, target update) into one graph: eager's
-    update to float round-off, not bit for bit (docs/speed.md)"""
+    update to float round-off, not bit for bit (docs/speed.md); --no-compile: eager"""
     bf16: bool = False
     """bfloat16 matmuls in the updates (float32 weights, outputs, targets, losses): other numerics (docs/speed.md)"""
     cuda_graphs: bool = False
@@ -775,8 +785,10 @@ class Run:
     (TensorBoard), `start_step`, `metrics` (the latest update's), `stopping` (a signal came)."""
 
     def __init__(self, args: Any, algorithm: str, script: str, ranges: dict[str, Range],
-                 check: Callable[[Any], None] | None = None):  # fmt: skip
-        """`ranges`: the script's ARG_RANGES; `check(args)`: its own checks beyond them."""
+                 check: Callable[[Any], None] | None = None, *, updates_per_step: int = 1):  # fmt: skip
+        """`ranges`: the script's ARG_RANGES; `check(args)`: its own checks beyond them;
+        `updates_per_step`: the critic updates of a training step (MaxMin's, REDQ's utd_ratio), for
+        --compile's default. `args` stays as given; `run.args` is it with --compile decided."""
         check_args(args, ranges)
         if check is not None:
             check(args)
@@ -785,6 +797,16 @@ class Run:
         self.finished = self.resumed is not None and self.resumed.step == args.total_timesteps
         if self.finished:
             return
+        if self.resumed is not None:  # as the run started (one from before this default recorded true or false)
+            use, self.compile_reason = bool(self.resumed.config["args"].get("compile")), "as the run started"
+            compile_source = self.resumed.config.get("sources", {}).get("compile", "command line")
+        else:
+            missing = compile_toolchain_missing(args.cuda and torch.cuda.is_available())
+            updates = expected_updates(args.total_timesteps, 0 if args.offline else args.learning_starts,
+                                       updates_per_step)  # fmt: skip
+            use, self.compile_reason = choose_compile(args.compile, updates, missing and missing[0])
+            compile_source = "command line" if args.compile is not None else f"default: {self.compile_reason}"
+        args = self.args = dataclasses.replace(args, compile=use)
         seed_everything(args.seed, args.torch_deterministic, args.torch_threads)
         self.device = pick_device(args.cuda)
         if args.torch_deterministic and self.device.type == "cuda":
@@ -804,6 +826,7 @@ class Run:
         self.eval_env = make_env(self.env_id, **self.env_kwargs, **render)
         alpha, self.t_switch, self.sources = resolve_sqt(algorithm, self.env_id, args.alpha, args.t_switch)
         self.env_source = env_source
+        self.sources["compile"] = compile_source
         self.resolved: dict[str, Any] = {"env_id": self.env_id, "alpha": alpha, "t_switch": self.t_switch}
         self.learning_starts = 0 if args.offline else args.learning_starts
         self.controller = None  # --alpha auto's
@@ -935,12 +958,13 @@ class Run:
 
     def header(self) -> str:
         """What the run is, printed at its start: the algorithm on what, the device, SQT's alpha and
-        t_switch with their sources, where the outputs go (and on --resume, from which step)."""
+        t_switch with their sources, whether it compiles and why, where the outputs go (and on
+        --resume, from which step)."""
         args, label = self.args, self.algorithm + ("+BC" if self.args.offline else "") + ("+SQT" if self.sqt else "")
         what = self.env_id
         if self.data is not None:
             what = f"{self.data.source} ({len(self.data):,} transitions), evaluated on {self.env_id}"
-        speed = [flag for flag in ("compile", "bf16", "cuda_graphs") if getattr(args, flag)]
+        speed = [flag for flag in ("bf16", "cuda_graphs") if getattr(args, flag)]  # --compile: its own line
         lines = [f"{label} on {what}, {args.total_timesteps:,} {'gradient' if args.offline else 'environment'} steps"
                  f" on {self.device}" + "".join(f", --{flag.replace('_', '-')}" for flag in speed)]  # fmt: skip
         alpha = self.resolved["alpha"]
@@ -949,6 +973,7 @@ class Run:
         else:
             alpha_text = f"{alpha:g} ({self.sources['alpha']})" + (": the base algorithm" if alpha == 0 else "")
         lines.append(f"  alpha {alpha_text}; t_switch {self.t_switch:,} ({self.sources['t_switch']})")
+        lines.append(f"  --compile: {'on' if args.compile else 'off'} ({self.compile_reason})")
         if self.resumed is not None:
             lines.append(f"  resumed at step {self.start_step:,} from {self.run_dir / CHECKPOINT}")
         lines.append(f"  outputs: {self.run_dir}")
@@ -1519,6 +1544,8 @@ def open_resume(args: Any, script: str) -> Resumed:
         value, before = getattr(args, f.name), stored.get(f.name, f.default)
         if f.name == "resume" or value == before:
             continue
+        if f.name == "compile" and value is None:  # the default: what the run started with
+            continue
         if f.name == "run_dir" and value is not None and Path(value).resolve() == run_dir.resolve():
             continue
         if f.name == "total_timesteps" and value > before:
@@ -1762,36 +1789,70 @@ def denormals_flushed() -> Iterator[None]:
 FORCE_BF16 = "SQT_FORCE_BF16"  # set to 1: --bf16 on a CPU without native bfloat16 matmuls, slow as it is
 
 
-def check_speed_flags(compile_: bool, bf16: bool, cuda_graphs: bool, cuda: bool) -> None:
-    """--compile, --bf16 and --cuda-graphs as far as they can be checked before a run: what each
-    needs of this machine. --compile: Python's headers and a C++ compiler for inductor on the CPU,
-    a C compiler for Triton's launchers on a GPU. --bf16: native bfloat16 matmuls (on a CPU, AMX
-    or AVX512-BF16; elsewhere oneDNN emulates them, and a run is several times slower than in
-    float32: docs/speed.md), or bfloat16 support on the GPU. --cuda-graphs: a GPU."""
-    on_gpu = cuda and torch.cuda.is_available()
-    if compile_ and on_gpu:
+def compile_toolchain_missing(on_gpu: bool) -> tuple[str, str] | None:
+    """What --compile needs of this machine and it lacks, or None: (the reason in a few words, for
+    the header of a run whose default stays eager; the error, where --compile was asked for).
+    On the CPU: a C++ compiler for inductor's kernels; on a GPU: a C compiler for Triton's
+    launchers; both: Python's headers."""
+    if on_gpu:
         cc = os.environ.get("CC") or next((c for c in ("cc", "gcc", "clang") if shutil.which(c)), None)
         if cc is None or shutil.which(cc) is None:
-            raise ConfigError(f"--compile on a GPU needs a C compiler for Triton: {cc or 'cc, gcc, clang'} not found "
-                              "(or set CC)")  # fmt: skip
-    elif compile_:
+            return (f"no C compiler for Triton: {cc or 'cc, gcc, clang'} not found; or set CC",
+                    f"--compile on a GPU needs a C compiler for Triton: {cc or 'cc, gcc, clang'} not found "
+                    "(or set CC)")  # fmt: skip
+    else:
         cxx = os.environ.get("CXX", "clang++" if sys.platform == "darwin" else "g++")  # what inductor calls
         if shutil.which(cxx) is None:
-            raise ConfigError(f"--compile on the CPU needs a C++ compiler: {cxx} not found (or set CXX)")
-    if compile_:
-        headers = Path(sysconfig.get_paths()["include"]) / "Python.h"
-        if not headers.is_file():
-            raise ConfigError(f"--compile needs Python's headers to build its kernels: {headers} not found (Debian, "
-                              "Ubuntu: apt install python3-dev)")  # fmt: skip
+            return (f"no C++ compiler: {cxx} not found; or set CXX",
+                    f"--compile on the CPU needs a C++ compiler: {cxx} not found (or set CXX)")
+    headers = Path(sysconfig.get_paths()["include"]) / "Python.h"
+    if not headers.is_file():
+        return (f"no Python headers: {headers} not found; Debian, Ubuntu: apt install python3-dev",
+                f"--compile needs Python's headers to build its kernels: {headers} not found (Debian, Ubuntu: apt "
+                "install python3-dev)")  # fmt: skip
+    return None
+
+
+def check_speed_flags(compile_: bool | None, bf16: bool, cuda_graphs: bool, cuda: bool) -> None:
+    """--compile, --bf16 and --cuda-graphs as far as they can be checked before a run: what each
+    needs of this machine. --compile (asked for: True; None, the default, is decided by
+    `choose_compile`): its toolchain (`compile_toolchain_missing`). --bf16: native bfloat16 matmuls
+    (on a CPU, AMX or AVX512-BF16; elsewhere oneDNN emulates them, and a run is several times slower
+    than in float32: docs/speed.md), or bfloat16 support on the GPU. --cuda-graphs: --compile asked
+    for, and a GPU."""
+    on_gpu = cuda and torch.cuda.is_available()
+    missing = compile_toolchain_missing(on_gpu) if compile_ else None
+    if missing is not None:
+        raise ConfigError(missing[1])
     if bf16 and on_gpu and not torch.cuda.is_bf16_supported():
         raise ConfigError(f"--bf16: this GPU ({torch.cuda.get_device_name()}) has no bfloat16 support")
     if bf16 and not on_gpu and os.environ.get(FORCE_BF16) != "1":
-        missing = cpu_bf16_missing()
-        if missing:
+        missing_bf16 = cpu_bf16_missing()
+        if missing_bf16:
             raise ConfigError(f"--bf16 on this CPU would be slower than float32: it has no native bfloat16 matmuls "
-                              f"({missing}); {FORCE_BF16}=1 runs it anyway")  # fmt: skip
+                              f"({missing_bf16}); {FORCE_BF16}=1 runs it anyway")  # fmt: skip
     if cuda_graphs and not (compile_ and on_gpu):
         raise ConfigError("--cuda-graphs needs --compile and a CUDA device (it replays the compiled update)")
+
+
+def expected_updates(total_timesteps: int, learning_starts: int, updates_per_step: int = 1) -> int:
+    """The critic updates a run will make: `updates_per_step` (MaxMin's and REDQ's utd_ratio; TD3
+    and TD7 make one, TD7 in bursts at episode ends) on every step from `learning_starts` (0
+    offline, where a step is a gradient step) to `total_timesteps`."""
+    return max(0, total_timesteps - learning_starts) * updates_per_step
+
+
+def choose_compile(asked: bool | None, updates: int, missing: str | None) -> tuple[bool, str]:
+    """Whether a run compiles its steps, and why, in a few words. `asked`: --compile (True),
+    --no-compile (False), or None: the default, on where the run makes `COMPILE_FROM_UPDATES`
+    critic updates or more and the toolchain is there (`missing`: what of it is not, or None)."""
+    if asked is not None:
+        return asked, "--compile" if asked else "--no-compile"
+    if missing is not None:
+        return False, missing
+    if updates < COMPILE_FROM_UPDATES:
+        return False, f"{updates:,} critic updates, fewer than the {COMPILE_FROM_UPDATES:,} from which compiling pays"
+    return True, f"{updates:,} critic updates; compiling takes up to a minute at the first ones"
 
 
 def cpu_bf16_missing(cpuinfo: str | None = None) -> str | None:
@@ -1893,7 +1954,8 @@ class Step:
     """One optimizer step of an agent, written once as `fn(*inputs, *optimizers)` (the loss, then
     `minimize` per optimizer, then e.g. the Polyak update), and what the speed flags wrap around it.
 
-    Eager, `fn` runs as written with the torch optimizers. --compile runs it as one graph, the
+    Eager (`args.compile` False, or None: undecided, as in an agent built outside a Run), `fn`
+    runs as written with the torch optimizers. --compile runs it as one graph, the
     optimizers passed as their adam_state (read at every call, outside the graph). --cuda-graphs
     marks each call a new CUDA-graph step and copies its outputs out of the graphs' memory, which
     the next replay overwrites; `static` are the persistent tensors the step reads or updates in

@@ -454,7 +454,9 @@ def load_actor(path: str | Path) -> Actor:
 def train(args: Args) -> dict:
     """Train MaxMin+SQT (or MaxMin+BC+SQT with --offline); returns the run's directory and results.
     With `args.resume` (see common.resume_args), continue that run from its checkpoint."""
-    run = common.Run(args, ALGORITHM, SCRIPT, ARG_RANGES)  # checks, --resume, seeds, env or dataset
+    # checks, --resume, seeds, env or dataset; utd_ratio critic updates per step (--compile's default)
+    run = common.Run(args, ALGORITHM, SCRIPT, ARG_RANGES, updates_per_step=args.utd_ratio)
+    args = run.args  # with --compile decided
     if run.finished:
         return run.result()
     env, data, device, t_switch = run.env, run.data, run.device, run.t_switch

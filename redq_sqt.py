@@ -505,20 +505,21 @@ def load_actor(path: str | Path) -> Actor:
 def train(args: Args) -> dict:
     """Train REDQ+SQT (or REDQ+BC+SQT with --offline); returns the run's directory and results.
     With `args.resume` (see common.resume_args), continue that run from its checkpoint."""
-    run = common.Run(args, ALGORITHM, SCRIPT, ARG_RANGES, check_subset)  # checks, --resume, seeds, env or dataset
+    # Offline there is no sample efficiency to buy with 20 critic updates per actor update, and the
+    # paper ran 1e6 offline iterations for every algorithm: one critic update per step, so
+    # --total-timesteps and --t-switch count gradient steps as in the other three scripts.
+    utd_default = (1, "offline default (one gradient step per step)") if args.offline else (20, "REDQ's default")
+    # checks, --resume, seeds, env or dataset; utd_ratio critic updates per step (--compile's default)
+    run = common.Run(args, ALGORITHM, SCRIPT, ARG_RANGES, check_subset,
+                     updates_per_step=utd_default[0] if args.utd_ratio is None else args.utd_ratio)  # fmt: skip
+    args = run.args  # with --compile decided
     if run.finished:
         return run.result()
     env, data, device, t_switch = run.env, run.data, run.device, run.t_switch
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     low, high = env.action_space.low, env.action_space.high
     target_entropy = run.resolve("target_entropy", common.target_entropy(run.env_id, act_dim), "REDQ's table")
-    # Offline there is no sample efficiency to buy with 20 critic updates per actor update, and the
-    # paper ran 1e6 offline iterations for every algorithm: one critic update per step, so
-    # --total-timesteps and --t-switch count gradient steps as in the other three scripts.
-    if args.offline:
-        utd_ratio = run.resolve("utd_ratio", 1, "offline default (one gradient step per step)")
-    else:
-        utd_ratio = run.resolve("utd_ratio", 20, "REDQ's default")
+    utd_ratio = run.resolve("utd_ratio", *utd_default)
     agent = REDQ(obs_dim, act_dim, low, high, args, device, target_entropy)
     if data is None:
         rb = ReplayBuffer(obs_dim, act_dim, min(args.buffer_size, args.total_timesteps), device)

@@ -686,6 +686,7 @@ def train(args: Args) -> dict:
     """Train TD7+SQT (or offline TD7+SQT with --offline); returns the run's directory and results.
     With `args.resume` (see common.resume_args), continue that run from its checkpoint."""
     run = common.Run(args, ALGORITHM, SCRIPT, ARG_RANGES)  # checks, --resume, seeds, env or dataset
+    args = run.args  # with --compile decided
     if run.finished:
         return run.result()
     env, data, device, t_switch = run.env, run.data, run.device, run.t_switch

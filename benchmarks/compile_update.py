@@ -91,11 +91,13 @@ def main(cfg: Config) -> None:
     torch.manual_seed(0)
     variants = {"eager": make(cfg, False), "--compile": make(cfg, True)}
     agent, rb = variants["--compile"]
+    first = 0.0  # wall time of the four updates that compile
     with common.denormals_flushed():
         for alpha in (0.0, 0.01):
             t0 = time.perf_counter()
             for _ in range(2):
                 agent.update(rb.sample(rows(agent)), alpha)
+            first += time.perf_counter() - t0
             print(f"--compile: first two updates at alpha {alpha}: {time.perf_counter() - t0:.1f} s", flush=True)
     graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
     subset = ", subset-only and all-N," if cfg.script == "redq" else ""
@@ -126,6 +128,16 @@ def main(cfg: Config) -> None:
             f"| {name} | {np.median(ts):.2f} ({min(ts):.2f}-{max(ts):.2f}) | "
             f"{np.median(r):.2f}x ({r.min():.2f}-{r.max():.2f}) |"
         )
+    # What --compile's default weighs (common.COMPILE_FROM_UPDATES): compiling's cost against the
+    # time it saves per critic update.
+    eager_ms, compiled_ms = np.median(times["eager"]), np.median(times["--compile"])
+    cost = first - 4 * compiled_ms / 1e3  # the four compiling updates, less what they take compiled
+    critic = getattr(variants["eager"][0].args, "utd_ratio", 1)
+    gain = (eager_ms - compiled_ms) / critic  # ms per critic update
+    even = cost / gain * 1e3 if gain > 0 else float("inf")
+    print(f"compiling: {cost:.1f} s (wall); saved per critic update: {gain:.2f} ms "
+          f"(eager {eager_ms / critic:.2f} ms); break-even: {even:,.0f} critic updates; "
+          f"compiling is 2% of eager's time from {cost / (0.02 * eager_ms / critic) * 1e3:,.0f}")  # fmt: skip
 
 
 if __name__ == "__main__":

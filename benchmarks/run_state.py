@@ -232,8 +232,9 @@ def main(cfg: Config) -> None:
         import shutil
 
         shutil.rmtree(run_dir)
+    # Eager, as its CPU ms per update and docs/speed.md's states have been (the run's default could compile).
     args = module.Args(env_id=cfg.env_id, total_timesteps=cfg.total_timesteps, seed=cfg.seed, run_dir=str(run_dir),
-                       **extra)  # fmt: skip
+                       compile=False, **extra)  # fmt: skip
     module.train(args)
     agent = captured["agent"]
     rb = captured.get("rb", getattr(agent, "rb", None))
