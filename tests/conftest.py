@@ -94,6 +94,30 @@ def one_torch_thread():
     torch.set_num_threads(1)
 
 
+@pytest.fixture(autouse=True)
+def no_compiling_by_default(request, monkeypatch):
+    """No test's run compiles unless it asks for --compile (or is marked compiles_by_default): a
+    test made long enough for the default to compile fails at its first compiled step instead of
+    adding its compiling, tens of seconds, to the suite's time."""
+    if request.node.get_closest_marker("compiles_by_default"):
+        return
+    import common
+
+    choose, compile_step, default_on = common.choose_compile, common.compile_step, []
+
+    def choose_compile(asked, updates, missing):  # each new run decides before it builds its steps
+        use, why = choose(asked, updates, missing)
+        default_on[:] = [why] if use and asked is None else []
+        return use, why
+
+    def compile_step_asked_for(fn, cuda_graphs, device):
+        assert not default_on, f"this test's run compiles by default ({default_on[0]}): give it fewer steps"
+        return compile_step(fn, cuda_graphs, device)
+
+    monkeypatch.setattr(common, "choose_compile", choose_compile)
+    monkeypatch.setattr(common, "compile_step", compile_step_asked_for)
+
+
 @pytest.fixture(scope="session")
 def episodes() -> list[dict[str, np.ndarray]]:
     return hopper_episodes()

@@ -32,7 +32,9 @@ def test_header_and_footer_say_what_the_run_does_and_did(in_tmp, capsys):
     lines = out.splitlines()
     assert lines[0] == "TD3+SQT on Hopper-v5, 300 environment steps on cpu"
     assert lines[1] == "  alpha 0.5 (command line); t_switch 200 (command line)"
-    assert lines[2] == f"  outputs: {run_dir}"
+    eager = f"200 critic updates, fewer than the {common.COMPILE_FROM_UPDATES:,} from which compiling pays"
+    assert lines[2] == f"  --compile: off ({eager})"
+    assert lines[3] == f"  outputs: {run_dir}"
     assert lines[-3] == "done: step 300 in " + lines[-3].split(" in ")[-1]
     ev = result["evaluations"][-1]
     returns = f"return {ev['return_mean']:.1f} +- {ev['return_std']:.1f}"
@@ -48,6 +50,7 @@ def test_header_and_footer_say_what_the_run_does_and_did(in_tmp, capsys):
     out = capsys.readouterr().out.splitlines()
     assert out[0] == "TD3+SQT on Hopper-v5, 450 environment steps on cpu"
     assert f"  resumed at step 300 from {run_dir / common.CHECKPOINT}" in out
+    assert "  --compile: off (as the run started)" in out
     assert out[-3].startswith("done: step 450 in ")
 
 
