@@ -8,9 +8,13 @@ is not counted), the median and range over rounds of ms per update, and the medi
 per-round ratios.
 
 Before timing it reports what compiling costs: the wall time of the first two updates at alpha 0,
-of the first two after alpha changes (the one recompilation: alpha becomes dynamic), and the
-graphs compiled (REDQ: one more, its alpha-0 critic step on the subset's target critics only).
-With inductor's disk cache warm that is seconds; for the cold figure give it an empty cache:
+of the first two after alpha changes (alpha reaches the steps as a tensor, so nothing should
+recompile there), and the graphs compiled (REDQ: one more, its alpha-0 critic step on the
+subset's target critics only). With inductor's disk cache warm that is seconds; for the cold
+figure give it an empty cache. At the end, what --compile's default weighs
+(common.COMPILE_FROM_UPDATES): compiling's wall time less the four compiling updates' compiled
+time, the CPU time saved per critic update, the critic updates that pay compiling back, and those
+from which it is 2% of eager's update time.
 
     python benchmarks/compile_update.py --script td3         # Hopper-v5 sizes, batch 256, 1 thread
     python benchmarks/compile_update.py --script td7 --block-updates 40
@@ -100,10 +104,9 @@ def main(cfg: Config) -> None:
             first += time.perf_counter() - t0
             print(f"--compile: first two updates at alpha {alpha}: {time.perf_counter() - t0:.1f} s", flush=True)
     graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
-    subset = ", subset-only and all-N," if cfg.script == "redq" else ""
+    subset = " (at alpha 0: subset-only and all-N)" if cfg.script == "redq" else ""
     encoder = "encoder step, " if cfg.script == "td7" else ""
-    print(f"--compile: {graphs} graphs compiled ({encoder}critic step at alpha 0{subset} and with alpha dynamic, "
-          "actor step)")  # fmt: skip
+    print(f"--compile: {graphs} graphs compiled ({encoder}critic step{subset}, actor step)")
     times: dict[str, list[float]] = {name: [] for name in variants}
     with common.denormals_flushed():  # as the scripts' updates run
         for agent, rb in variants.values():  # warm-up, not timed
