@@ -797,11 +797,13 @@ class Run:
         self.finished = self.resumed is not None and self.resumed.step == args.total_timesteps
         if self.finished:
             return
+        missing = compile_toolchain_missing(args.cuda and torch.cuda.is_available())
         if self.resumed is not None:  # as the run started (one from before this default recorded true or false)
             use, self.compile_reason = bool(self.resumed.config["args"].get("compile")), "as the run started"
             compile_source = self.resumed.config.get("sources", {}).get("compile", "command line")
+            if use and missing is not None:  # the run compiled where it started; this machine cannot
+                raise ConfigError(missing[1])
         else:
-            missing = compile_toolchain_missing(args.cuda and torch.cuda.is_available())
             updates = expected_updates(args.total_timesteps, 0 if args.offline else args.learning_starts,
                                        updates_per_step)  # fmt: skip
             use, self.compile_reason = choose_compile(args.compile, updates, missing and missing[0])

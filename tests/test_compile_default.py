@@ -219,3 +219,14 @@ def test_resuming_with_the_default_or_against_what_the_run_used(in_tmp, capsys, 
                      "--compile True contradicts the run's compile = False (config.json of run); only "
                      "--total-timesteps can change with --resume")  # fmt: skip
     assert compiled == []
+
+
+def test_a_compiled_run_resumed_where_the_toolchain_is_missing_is_the_error(in_tmp, capsys, compiled, monkeypatch):
+    tiny_run(capsys, run_dir="run", compile=True)
+    monkeypatch.setenv("CXX", "no-such-g++")
+    td3_sqt = importlib.import_module("td3_sqt")
+    args = common.resume_args(td3_sqt.Args, "run", "td3_sqt.py", total_timesteps=90)
+    for given in (args, dataclasses.replace(args, compile=None)):  # as recorded, and the default (the run's own)
+        with pytest.raises(common.ConfigError, match=r"^--compile on the CPU needs a C\+\+ compiler: no-such-g\+\+"):
+            td3_sqt.train(given)
+    assert compiled == ["critic_step", "actor_step"]  # the first run's only
