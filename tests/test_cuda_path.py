@@ -122,7 +122,8 @@ def test_the_checkpoint_keeps_the_training_device_s_cuda_random_state(monkeypatc
 
 
 def test_the_suite_runs_on_the_cpu():
-    """conftest hides any GPU from the suite (tests/test_device_check.py runs its checks in subprocesses that see it)."""
+    """conftest hides any GPU from the suite (tests/test_device_check.py runs its checks in subprocesses that
+    see it)."""
     assert os.environ.get("CUDA_VISIBLE_DEVICES") == ""
     assert common.pick_device(True) == torch.device("cpu")
 
