@@ -243,7 +243,7 @@ def test_every_flag_name_is_still_accepted(name):
     hints, default = typing.get_type_hints(args_cls), args_cls()
     argv, expected = [], {}
     for field in (RUN_FLAGS + " " + SCRIPT_FLAGS[name]).split():
-        kinds = set(typing.get_args(hints[field])) or {hints[field]}
+        kinds = (set(typing.get_args(hints[field])) or {hints[field]}) - {type(None)}  # --compile: bool | None
         before = getattr(default, field)
         if kinds == {bool}:  # --x / --no-x
             argv.append(common.flag(field) if not before else "--no-" + common.flag(field)[2:])
