@@ -217,6 +217,8 @@ def check_args(args: Any, ranges: dict[str, Range]) -> None:
     if args.dataset is not None and not args.offline:
         raise ConfigError("--dataset is only used with --offline")
     check_speed_flags(args.compile, args.bf16, args.cuda_graphs, args.cuda)
+    if args.sqt_form not in SQT_FORMS:  # the command line's tyro checks it; train(Args(...)) does not
+        raise ConfigError(f"--sqt-form takes {' or '.join(SQT_FORMS)}, got {args.sqt_form!r}")
     if args.alpha == "auto":
         if args.offline:
             raise ConfigError("--alpha auto is online only: a dataset's returns are its behavior policy's, not the "
@@ -269,6 +271,14 @@ def paper_t_switch(algorithm: str, env_id: str) -> tuple[int, str]:
         if algorithm in algos and family in families:
             return value, f"paper Table 5 ({algorithm}, {family})"
     return T_SWITCH_DEFAULT, "paper Appendix default (t_switch = 100,000)"
+
+
+# Where SQT's penalty enters the target, the scripts' --sqt-form: the SQT authors' code and the
+# paper's eq. 11 differ there (docs/fidelity.md). Runs made before --sqt-form computed eq. 11.
+SQT_FORMS = {
+    "bootstrap": "the authors' code: penalty inside gamma * (1 - done)",
+    "eq11": "the paper's eq. 11: penalty outside",
+}
 
 
 def resolve_sqt(
@@ -935,7 +945,8 @@ class Run:
 
     def header(self) -> str:
         """What the run is, printed at its start: the algorithm on what, the device, SQT's alpha and
-        t_switch with their sources, where the outputs go (and on --resume, from which step)."""
+        t_switch with their sources (and where SQT acts, its target's form), where the outputs go
+        (and on --resume, from which step)."""
         args, label = self.args, self.algorithm + ("+BC" if self.args.offline else "") + ("+SQT" if self.sqt else "")
         what = self.env_id
         if self.data is not None:
@@ -949,6 +960,8 @@ class Run:
         else:
             alpha_text = f"{alpha:g} ({self.sources['alpha']})" + (": the base algorithm" if alpha == 0 else "")
         lines.append(f"  alpha {alpha_text}; t_switch {self.t_switch:,} ({self.sources['t_switch']})")
+        if self.sqt:
+            lines.append(f"  SQT target: {args.sqt_form} ({SQT_FORMS[args.sqt_form]})")
         if self.resumed is not None:
             lines.append(f"  resumed at step {self.start_step:,} from {self.run_dir / CHECKPOINT}")
         lines.append(f"  outputs: {self.run_dir}")
@@ -1456,13 +1469,20 @@ def _flag_value(argv: Sequence[str], name: str) -> str | None:
     return None
 
 
+# Settings added after runs were made, with the value a run from before them has (not today's default).
+SETTINGS_BEFORE = {"sqt_form": "eq11"}
+
+
 def read_run_config(run_dir: str | Path, script: str) -> dict[str, Any]:
+    """config.json of the run in `run_dir`, made by `script`; a setting it lacks that is in
+    SETTINGS_BEFORE has the value the run had."""
     path = Path(run_dir) / "config.json"
     if not Path(run_dir).is_dir():
         raise ConfigError(f"--resume {run_dir}: no such directory")
     try:
         config = json.loads(path.read_text())
-        config["args"], config["script"]  # noqa: B018 -- both must be there
+        config["script"]  # noqa: B018 -- it must be there
+        config["args"] = {**SETTINGS_BEFORE, **config["args"]}
     except FileNotFoundError:
         raise ConfigError(f"--resume {run_dir}: no config.json there, not a run directory") from None
     except (ValueError, KeyError, TypeError):
@@ -1475,7 +1495,7 @@ def read_run_config(run_dir: str | Path, script: str) -> dict[str, Any]:
 def resume_args(args_cls: type, run_dir: str | Path, script: str, **changes: Any) -> Any:
     """The settings of the run in `run_dir` (its config.json) as an `args_cls`, with `changes`
     (only total_timesteps may change) and resume=run_dir: what `train` takes to continue it.
-    Settings newer than the run take their defaults."""
+    Settings newer than the run take the value it had (SETTINGS_BEFORE), else their defaults."""
     stored = read_run_config(run_dir, script)["args"]
     names = {f.name for f in dataclasses.fields(args_cls)}
     unknown = sorted(set(stored) - names)
@@ -2042,26 +2062,31 @@ def _copied(out: Any) -> Any:
 # The command line
 # ---------------------------------------------------------------------------------------------
 def check_numbers(args_cls: type, argv: Sequence[str]) -> None:
-    """A value that is no number where a flag takes one is the one-line error (tyro's own message is
-    a box of several lines): `--alpha 0.1x`, `--total-timesteps 1e6` (an integer flag)."""
+    """A value that is no number where a flag takes one, or none of the words a flag takes, is the
+    one-line error (tyro's own message is a box of several lines): `--alpha 0.1x`,
+    `--total-timesteps 1e6` (an integer flag), `--sqt-form foo`."""
     for name, hint in typing.get_type_hints(args_cls).items():
         union = typing.get_origin(hint) in (typing.Union, types.UnionType)  # `float | Literal[...]` is a typing.Union
         kinds = set(typing.get_args(hint)) if union else {hint}
         numbers = kinds & {int, float}
         value = _flag_value(argv, flag(name))
-        if not numbers or value is None:
-            continue
         words = [str(w) for kind in kinds if typing.get_origin(kind) is typing.Literal for w in typing.get_args(kind)]
-        words += ["None"] if type(None) in kinds else []
-        if value in words:
+        if not (numbers or words) or value is None:
             continue
-        try:
-            int(value) if numbers == {int} else float(value)
-        except ValueError:
-            number = "an integer" if numbers == {int} else "a number"
-            choices = [number, *words]
-            said = choices[0] if len(choices) == 1 else ", ".join(choices[:-1]) + " or " + choices[-1]
-            raise ConfigError(f"{flag(name)} takes {said}, got {value!r}") from None
+        words += ["None"] if type(None) in kinds else []
+        if value in words or (numbers and _is_number(value, integer=numbers == {int})):
+            continue
+        choices = (["an integer" if numbers == {int} else "a number"] if numbers else []) + words
+        said = choices[0] if len(choices) == 1 else ", ".join(choices[:-1]) + " or " + choices[-1]
+        raise ConfigError(f"{flag(name)} takes {said}, got {value!r}")
+
+
+def _is_number(text: str, integer: bool) -> bool:
+    try:
+        int(text) if integer else float(text)
+    except ValueError:
+        return False
+    return True
 
 
 def main(train: Callable[[Any], dict[str, Any]], args_cls: type, script: str, argv: Sequence[str] | None) -> None:

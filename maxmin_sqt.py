@@ -74,6 +74,8 @@ class Args(common.RunArgs):
     """step at which SQT starts (environment steps online, not critic updates); None: paper Table 5"""
     alpha_ramp_steps: int = 0
     """ramp alpha linearly from 0 over this many steps after t_switch; 0 jumps, as in the paper"""
+    sqt_form: Literal["bootstrap", "eq11"] = "bootstrap"
+    """bootstrap: SQT's penalty inside gamma * (1 - done) (the authors' code); eq11: outside (the paper's eq. 11)"""
 
     # --- offline (SAC + TD3+BC's behavior cloning) ---
     offline: bool = False
@@ -331,14 +333,18 @@ class MaxMin:
 
     @torch.no_grad()
     def target(self, rewards, next_obs, dones, alpha: float | torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The SQT target (eq. 11) and std[B], on MaxMin's soft target (eq. 9): the min over all N
-        target critics at a' ~ pi(s'), minus the entropy term."""
+        """The SQT target in --sqt-form's form, and std[B], on MaxMin's soft target (eq. 9): the min
+        over all N target critics at a' ~ pi(s'), minus the entropy term."""
         next_actions, next_log_pi, _ = self.actor.sample(next_obs)
         next_qs = self.qf_target(next_obs, next_actions)  # (N, B, 1): every target critic, one call
-        sqt_std = sqt_penalty(next_qs, 1.0)  # std[B] over all N; the penalty is alpha times it
-        min_q = next_qs.min(dim=0).values - self.ent_coef * next_log_pi
-        next_q_value = rewards + (1.0 - dones) * self.args.gamma * min_q
-        return next_q_value - alpha * sqt_std, sqt_std
+        q_hat = next_qs.min(dim=0).values - self.ent_coef * next_log_pi
+        std = sqt_penalty(next_qs, 1.0)  # std[B] over all N; the penalty is alpha times it
+        gamma = self.args.gamma
+        if self.args.sqt_form == "bootstrap":  # the SQT authors' code: no penalty on a terminal transition
+            y = rewards + (1.0 - dones) * gamma * (q_hat - alpha * std)
+        else:  # "eq11", the paper's eq. 11
+            y = rewards + (1.0 - dones) * gamma * q_hat - alpha * std
+        return y, std
 
     def critic_loss(self, obs, actions, rewards, next_obs, dones, alpha: float | torch.Tensor) -> tuple:
         """The critics' MSE to the SQT target, summed over the critics: (loss, Q (N, B, 1), std[B]).

@@ -82,6 +82,8 @@ class Args(common.RunArgs):
     """step at which SQT starts (environment steps online, not critic updates); None: paper Table 5"""
     alpha_ramp_steps: int = 0
     """ramp alpha linearly from 0 over this many steps after t_switch; 0 jumps, as in the paper"""
+    sqt_form: Literal["bootstrap", "eq11"] = "bootstrap"
+    """bootstrap: SQT's penalty inside gamma * (1 - done) (the authors' code); eq11: outside (the paper's eq. 11)"""
 
     # --- offline (SAC + TD3+BC's behavior cloning) ---
     offline: bool = False
@@ -362,8 +364,8 @@ class REDQ:
         subset: torch.Tensor | None = None,
         need_std: bool = True,
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """The SQT target (eq. 11) and std[B], on REDQ's soft target: the min over the target
-        critics in `subset` (default: a fresh `sample_subset()`, one for the whole batch) at
+        """The SQT target in --sqt-form's form, and std[B], on REDQ's soft target: the min over the
+        target critics in `subset` (default: a fresh `sample_subset()`, one for the whole batch) at
         a' ~ pi(s'), minus the entropy term. With alpha 0 and `need_std` False only the subset's
         target critics run (REDQ's own cost) and std[B] is None. (`update` passes alpha as the
         step's 0-dim tensor, with need_std True whenever alpha > 0: a compiled step cannot branch
@@ -375,13 +377,19 @@ class REDQ:
             # All N target critics in one call: the std is over all of them (REFERENCE decision),
             # the min over the subset only, as REDQ does.
             next_qs = self.qf_target(next_obs, next_actions)  # (N, B, 1)
-            sqt_std = sqt_penalty(next_qs, 1.0)  # std[B]; the penalty is alpha times it
+            std = sqt_penalty(next_qs, 1.0)  # std[B]; the penalty is alpha times it
             subset_qs = next_qs[subset]
         else:
-            subset_qs, sqt_std = self.qf_target(next_obs, next_actions, members=subset), None  # (M, B, 1)
-        min_q = subset_qs.min(dim=0).values - self.ent_coef * next_log_pi
-        next_q_value = rewards + (1.0 - dones) * self.args.gamma * min_q
-        return next_q_value if sqt_std is None else next_q_value - alpha * sqt_std, sqt_std
+            subset_qs, std = self.qf_target(next_obs, next_actions, members=subset), None  # (M, B, 1)
+        q_hat = subset_qs.min(dim=0).values - self.ent_coef * next_log_pi
+        gamma = self.args.gamma
+        if std is None:  # alpha 0: REDQ's own target
+            y = rewards + (1.0 - dones) * gamma * q_hat
+        elif self.args.sqt_form == "bootstrap":  # the SQT authors' code: no penalty on a terminal transition
+            y = rewards + (1.0 - dones) * gamma * (q_hat - alpha * std)
+        else:  # "eq11", the paper's eq. 11
+            y = rewards + (1.0 - dones) * gamma * q_hat - alpha * std
+        return y, std
 
     def critic_loss(self, obs, actions, rewards, next_obs, dones, alpha: float | torch.Tensor,
                     need_std: bool = True) -> tuple[torch.Tensor, ...]:  # fmt: skip

@@ -68,6 +68,8 @@ class Args(common.RunArgs):
     """step at which SQT starts (gradient steps offline); None: the paper's Table 5 value"""
     alpha_ramp_steps: int = 0
     """ramp alpha linearly from 0 over this many steps after t_switch; 0 jumps, as in the paper"""
+    sqt_form: Literal["bootstrap", "eq11"] = "bootstrap"
+    """bootstrap: SQT's penalty inside gamma * (1 - done) (the authors' code); eq11: outside (the paper's eq. 11)"""
 
     # --- offline (TD3+BC) ---
     offline: bool = False
@@ -284,15 +286,20 @@ class TD3:
 
     @torch.no_grad()
     def target(self, rewards, next_obs, dones, alpha: float | torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The SQT target (eq. 11) and std[B]. TD3's target policy smoothing picks a' (eq. 4)."""
+        """The SQT target in --sqt-form's form, and std[B]. TD3's target policy smoothing picks a' (eq. 4)."""
         scale = self.actor.action_scale
         noise = torch.randn((len(next_obs), scale.numel()), device=scale.device) * self.args.policy_noise
         noise = noise.clamp(-self.args.noise_clip, self.args.noise_clip) * scale
         next_actions = (self.actor_target(next_obs) + noise).clamp(self.action_low, self.action_high)
         next_qs = self.qf_target(next_obs, next_actions)  # (2, B, 1)
-        sqt_std = sqt_penalty(next_qs, 1.0)  # std[B]; the penalty is alpha times it
-        next_q_value = rewards + (1.0 - dones) * self.args.gamma * next_qs.min(dim=0).values
-        return next_q_value - alpha * sqt_std, sqt_std
+        q_hat = next_qs.min(dim=0).values  # TD3's clipped double Q
+        std = sqt_penalty(next_qs, 1.0)  # std[B]; the penalty is alpha times it
+        gamma = self.args.gamma
+        if self.args.sqt_form == "bootstrap":  # the SQT authors' code: no penalty on a terminal transition
+            y = rewards + (1.0 - dones) * gamma * (q_hat - alpha * std)
+        else:  # "eq11", the paper's eq. 11
+            y = rewards + (1.0 - dones) * gamma * q_hat - alpha * std
+        return y, std
 
     def critic_loss(self, obs, actions, rewards, next_obs, dones, alpha: float | torch.Tensor) -> tuple:
         """The critics' MSE to the SQT target, summed over the critics: (loss, Q (2, B, 1), std[B]).

@@ -101,6 +101,8 @@ class Args(common.RunArgs):
     """step at which SQT starts (environment steps online, gradient steps offline); None: Table 5"""
     alpha_ramp_steps: int = 0
     """ramp alpha linearly from 0 over this many steps after t_switch; 0 jumps, as in the paper"""
+    sqt_form: Literal["bootstrap", "eq11"] = "bootstrap"
+    """bootstrap: SQT's penalty inside gamma * (1 - done) (the authors' code); eq11: outside (the paper's eq. 11)"""
 
     # --- offline (TD7's behavior-cloning variant) ---
     offline: bool = False
@@ -520,18 +522,22 @@ class TD7:
 
     @torch.no_grad()
     def target(self, rewards, next_obs, dones, alpha: float | torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The SQT target and std[B]: TD7's clipped target (eq. 7, with the fixed target encoder),
-        minus alpha * std[B] of the two target heads at (s', a'), after the clip (eq. 11)."""
+        """The SQT target in --sqt-form's form, and std[B] of the two target heads at (s', a'), on
+        TD7's clipped target (eq. 7, with the fixed target encoder)."""
         next_zs = self.fixed_encoder_target.zs(next_obs)
         noise = torch.randn((len(next_obs), self.actor.l3.out_features), device=next_obs.device)
         noise = (noise * self.args.policy_noise).clamp(-self.args.noise_clip, self.args.noise_clip)
         next_actions = (self.actor_target(next_obs, next_zs) + noise).clamp(-1.0, 1.0)
         next_zsa = self.fixed_encoder_target.zsa(next_zs, next_actions)
         next_qs = self.qf_target(next_obs, next_actions, next_zsa, next_zs)  # (2, B, 1)
-        sqt_std = sqt_penalty(next_qs, 1.0)  # std[B]; the penalty is alpha times it
-        next_q = next_qs.min(dim=0).values.clamp(self.value_min, self.value_max)
-        next_q_value = rewards + (1.0 - dones) * self.args.gamma * next_q
-        return next_q_value - alpha * sqt_std, sqt_std
+        q_hat = next_qs.min(dim=0).values
+        std = sqt_penalty(next_qs, 1.0)  # std[B]; the penalty is alpha times it
+        gamma, lo, hi = self.args.gamma, self.value_min, self.value_max
+        if self.args.sqt_form == "bootstrap":  # the SQT authors' code: the clip after the penalty
+            y = rewards + (1.0 - dones) * gamma * (q_hat - alpha * std).clamp(lo, hi)
+        else:  # "eq11", the paper's eq. 11: the penalty after the clip
+            y = rewards + (1.0 - dones) * gamma * q_hat.clamp(lo, hi) - alpha * std
+        return y, std
 
     def encoder_loss(self, obs, actions, next_obs) -> torch.Tensor:
         """SALE's loss: g(f(s), a) regresses onto f(s') of the current encoder. With --bf16 the

@@ -32,7 +32,8 @@ def test_header_and_footer_say_what_the_run_does_and_did(in_tmp, capsys):
     lines = out.splitlines()
     assert lines[0] == "TD3+SQT on Hopper-v5, 300 environment steps on cpu"
     assert lines[1] == "  alpha 0.5 (command line); t_switch 200 (command line)"
-    assert lines[2] == f"  outputs: {run_dir}"
+    assert lines[2] == "  SQT target: bootstrap (the authors' code: penalty inside gamma * (1 - done))"
+    assert lines[3] == f"  outputs: {run_dir}"
     assert lines[-3] == "done: step 300 in " + lines[-3].split(" in ")[-1]
     ev = result["evaluations"][-1]
     returns = f"return {ev['return_mean']:.1f} +- {ev['return_std']:.1f}"
@@ -58,6 +59,7 @@ def test_the_header_of_an_offline_run_and_of_the_base_algorithm(in_tmp, capsys, 
     assert lines[0].startswith(f"TD3+BC on D4RL HDF5 file {d4rl_hdf5} (")
     assert lines[0].endswith("transitions), evaluated on Hopper-v4, 20 gradient steps on cpu")
     assert lines[1].startswith("  alpha 0 (command line): the base algorithm; t_switch ")
+    assert not any("SQT target" in line for line in lines)  # no form where SQT never acts
     assert "D4RL score" in lines[-2]
 
 

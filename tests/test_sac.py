@@ -60,8 +60,8 @@ def member_mlp(critic, i: int) -> nn.Sequential:
 
 
 def hand_target(agent, rewards, next_obs, dones, subset, alpha, seed):
-    """The target written out: a' ~ pi(s') from `seed`, each critic as its own MLP in float64, the
-    min over `subset`, the entropy term, and SQT's std over all N critics."""
+    """The target of --sqt-form eq11 written out: a' ~ pi(s') from `seed`, each critic as its own MLP
+    in float64, the min over `subset`, the entropy term, and SQT's std over all N critics."""
     torch.manual_seed(seed)
     with torch.no_grad():
         next_actions, next_log_pi, _ = agent.actor.sample(next_obs)
@@ -136,7 +136,7 @@ def test_init_is_redqs_xavier_uniform_per_member_with_zero_biases(algo):
 
 # --- the target around t_switch --------------------------------------------------------------
 def test_target_below_and_from_t_switch(algo):
-    agent = make_agent(algo)
+    agent = make_agent(algo, sqt_form="eq11")
     _, _, rewards, next_obs, dones = make_batch()
     alpha, t_switch = 0.5, 100
 
@@ -149,7 +149,7 @@ def test_target_below_and_from_t_switch(algo):
     assert torch.equal(target_at(t_switch - 1)[0], base)  # plain MaxMin / REDQ, bit for bit
     y, _ = target_at(t_switch)
     assert std.item() > 0
-    assert torch.equal(y, base - alpha * std)  # exactly the penalty, the same for every row
+    assert torch.equal(y, base - alpha * std)  # exactly the penalty, the same for every row (eq. 11)
 
 
 # --- SAC: tanh-Gaussian actor, entropy tuning, the actor loss, updates -----------------------
@@ -227,7 +227,7 @@ def test_update_runs_utd_ratio_critic_steps_each_with_polyak(algo):
 
 # --- MaxMin: the min over all critics --------------------------------------------------------
 def test_maxmin_target_is_min_over_all_critics_minus_entropy_and_sqt():
-    agent = make_agent(maxmin_sqt, num_q=3)
+    agent = make_agent(maxmin_sqt, num_q=3, sqt_form="eq11")
     agent.ent_coef = torch.tensor(0.3)
     _, _, rewards, next_obs, dones = make_batch()
     torch.manual_seed(5)
@@ -241,7 +241,7 @@ def test_maxmin_target_is_min_over_all_critics_minus_entropy_and_sqt():
 
 # --- REDQ: the min over a random subset ------------------------------------------------------
 def test_redq_target_is_min_over_the_given_subset():
-    agent = make_agent(redq_sqt, num_q=5, num_min=2)
+    agent = make_agent(redq_sqt, num_q=5, num_min=2, sqt_form="eq11")
     agent.ent_coef = torch.tensor(0.3)
     _, _, rewards, next_obs, dones = make_batch()
     subset = torch.tensor([1, 3])
@@ -255,7 +255,7 @@ def test_redq_target_is_min_over_the_given_subset():
 
 
 def test_redq_target_uses_the_sampled_subset():
-    agent = make_agent(redq_sqt, num_q=10, num_min=2)
+    agent = make_agent(redq_sqt, num_q=10, num_min=2, sqt_form="eq11")
     _, _, rewards, next_obs, dones = make_batch()
     torch.manual_seed(11)
     y, _ = agent.target(rewards, next_obs, dones, alpha=0.2)

@@ -20,7 +20,7 @@ def agent_and_batch():
     torch.manual_seed(0)
     obs_dim, act_dim, batch = 5, 2, 32
     low, high = np.array([-1.0, -2.0]), np.array([1.0, 3.0])  # asymmetric bounds on purpose
-    agent = td3_sqt.TD3(obs_dim, act_dim, low, high, td3_sqt.Args(), torch.device("cpu"))
+    agent = td3_sqt.TD3(obs_dim, act_dim, low, high, td3_sqt.Args(sqt_form="eq11"), torch.device("cpu"))
     rewards = torch.randn(batch, 1)
     next_obs = torch.randn(batch, obs_dim)
     dones = (torch.rand(batch, 1) < 0.3).float()
@@ -55,7 +55,7 @@ def test_target_from_t_switch_subtracts_exactly_the_penalty(agent_and_batch):
     torch.manual_seed(2)
     y1, std1 = agent.target(rewards, next_obs, dones, alpha)
     assert torch.equal(std0, std1) and std0.item() > 0
-    # One scalar for the whole batch, not multiplied by gamma or (1 - done): eq. 11.
+    # One scalar for the whole batch, not multiplied by gamma or (1 - done): eq. 11 (--sqt-form eq11).
     assert torch.equal(y1, y0 - 0.7 * std0)
     torch.manual_seed(2)
     q = target_q_by_hand(agent, next_obs)

@@ -135,9 +135,9 @@ def test_clip_bounds_start_at_zero_then_track_all_targets():
 
 def test_clip_bounds_apply_before_the_penalty():
     rb = random_buffer()
-    agent = tiny_agent(rb)
+    agent = tiny_agent(rb, sqt_form="eq11")
     obs, actions, rewards, next_obs, dones, _ = rb.sample(16)
-    # With [0, 0], the bootstrap is 0 whatever the critic says: y = r - alpha * std exactly.
+    # With [0, 0], the bootstrap is 0 whatever the critic says: y = r - alpha * std exactly (eq. 11).
     y, std = agent.target(rewards, next_obs, dones, 0.5)
     assert std.item() > 0
     assert torch.equal(y, rewards - 0.5 * std)
@@ -259,7 +259,7 @@ def td7_target_by_hand(agent: td7_sqt.TD7, rewards, next_obs, dones):
 @pytest.fixture
 def agent_with_wide_bounds():
     rb = random_buffer()
-    agent = tiny_agent(rb)
+    agent = tiny_agent(rb, sqt_form="eq11")
     agent.value_min, agent.value_max = torch.tensor(-0.05), torch.tensor(0.05)  # clips some, not all
     _, _, rewards, next_obs, dones, _ = rb.sample(16)
     return agent, rewards, next_obs, dones
@@ -285,7 +285,7 @@ def test_target_below_t_switch_is_td7_exactly(agent_with_wide_bounds):
 
 def test_target_from_t_switch_subtracts_exactly_the_penalty(agent_with_wide_bounds):
     y1, std1, base, q = target_and_hand(agent_with_wide_bounds, step=1000, seed=2)
-    # One scalar for the batch, after the clip, not multiplied by gamma or (1 - done): eq. 11.
+    # One scalar for the batch, after the clip, not multiplied by gamma or (1 - done): eq. 11 (--sqt-form eq11).
     assert torch.equal(y1, base - 0.7 * std1)
     assert std1.item() == pytest.approx(((q[0] - q[1]).abs() / math.sqrt(2)).mean().item(), rel=1e-5)
     assert std1.item() > 0
