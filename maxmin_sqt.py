@@ -3,8 +3,12 @@ critics and the min over all of them in the target (as REDQ's authors ran it), w
 Q-target of "Conservative Reinforcement Learning by Q-function Disagreement"; offline, the same
 with a TD3+BC-style behavior-cloning term (Fujimoto & Gu, 2021) in the actor loss.
 
-    y = r + gamma * (1 - done) * (min_i Q'_i(s', a') - ent_coef * log pi(a'|s')) - alpha * std[B]
-                                                                          (paper eq. 9-11)
+    y = r + gamma * (1 - done) * (min_i Q'_i(s', a') - ent_coef * log pi(a'|s') - alpha * std[B])
+                                                                (paper eq. 9-10; --sqt-form bootstrap)
+
+std[B] is over all N target critics. The penalty sits inside the bootstrap, as in the SQT authors'
+code, so a terminal transition carries none. `--sqt-form eq11` is the paper's eq. 11 as printed,
+alpha * std[B] subtracted outside gamma * (1 - done).
 
 Online:      python maxmin_sqt.py --env-id Hopper-v5         (alpha, t_switch from the paper's tables)
 Plain MaxMin: python maxmin_sqt.py --env-id Hopper-v5 --alpha 0

@@ -4,8 +4,12 @@ critics, `utd_ratio` critic updates per environment step and the min over a rand
 Q-function Disagreement"; offline, the same with a TD3+BC-style behavior-cloning term
 (Fujimoto & Gu, 2021) in the actor loss.
 
-    y = r + gamma * (1 - done) * (min_{i in M} Q'_i(s', a') - ent_coef * log pi(a'|s')) - alpha * std[B]
-                                                    (paper eq. 10-11; M: num_min of the N critics)
+    y = r + gamma * (1 - done) * (min_{i in M} Q'_i(s', a') - ent_coef * log pi(a'|s') - alpha * std[B])
+                                       (paper eq. 10; M: num_min of the N critics; --sqt-form bootstrap)
+
+std[B] is over all N target critics. The penalty sits inside the bootstrap, as in the SQT authors'
+code, so a terminal transition carries none. `--sqt-form eq11` is the paper's eq. 11 as printed,
+alpha * std[B] subtracted outside gamma * (1 - done).
 
 Online:     python redq_sqt.py --env-id Hopper-v5           (alpha, t_switch from the paper's tables)
 Plain REDQ: python redq_sqt.py --env-id Hopper-v5 --alpha 0

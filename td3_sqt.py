@@ -1,7 +1,12 @@
 """TD3 + SQT: TD3 (Fujimoto et al., 2018) with the Std Q-target of "Conservative Reinforcement
 Learning by Q-function Disagreement"; offline, TD3+BC (Fujimoto & Gu, 2021) with the same target.
 
-    y = r + gamma * (1 - done) * min_i Q'_i(s', a') - alpha * std[B]          (paper eq. 10-11)
+    y = r + gamma * (1 - done) * (min_i Q'_i(s', a') - alpha * std[B])    (--sqt-form bootstrap, the default)
+
+std[B] is the batch mean of the std across the two target critics (paper eq. 10). The penalty sits
+inside the bootstrap, as in the SQT authors' code, so a terminal transition carries none.
+`--sqt-form eq11` is the paper's eq. 11 as printed, the penalty outside:
+y = r + gamma * (1 - done) * min_i Q'_i(s', a') - alpha * std[B].
 
 Online:   python td3_sqt.py --env-id Hopper-v5            (alpha, t_switch from the paper's tables)
 Plain TD3: python td3_sqt.py --env-id Hopper-v5 --alpha 0

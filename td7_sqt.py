@@ -2,10 +2,13 @@
 Q-target of "Conservative Reinforcement Learning by Q-function Disagreement"; offline, TD7's own
 behavior-cloning variant with the same target.
 
-    y = r + gamma * (1 - done) * clip(min_i Q'_i(s', a'), lo, hi) - alpha * std[B]   (paper eq. 7, 10-11)
+    y = r + gamma * (1 - done) * clip(min_i Q'_i(s', a') - alpha * std[B], lo, hi)   (--sqt-form bootstrap)
 
-The penalty comes from the two target heads at the same (s', a') and is subtracted after TD7's clip;
-the running min/max that set the next [lo, hi] track this final target.
+std[B] (paper eq. 10) comes from the two target heads at the same (s', a'). The penalty sits inside
+the bootstrap and before TD7's clip (eq. 7), as in the SQT authors' code, so a terminal transition
+carries none; the running min/max that set the next [lo, hi] track this final target.
+`--sqt-form eq11` is the paper's eq. 11 as printed, the penalty outside and after the clip:
+y = r + gamma * (1 - done) * clip(min_i Q'_i(s', a'), lo, hi) - alpha * std[B].
 
 Online:   python td7_sqt.py --env-id Hopper-v5            (alpha, t_switch from the paper's tables)
 Plain TD7: python td7_sqt.py --env-id Hopper-v5 --alpha 0
