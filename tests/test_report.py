@@ -277,6 +277,27 @@ def test_sqt_runs_must_agree_on_the_schedule(tmp_path: Path, capsys: pytest.Capt
     assert "disagree on t_switch: 2000" in expect_error(capsys, [str(runs), "--out", str(tmp_path / "out")])
 
 
+def test_sqt_runs_must_agree_on_the_target_form(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """A config.json without sqt_form (a run from before --sqt-form) is eq11; +SQT seeds of both forms
+    are refused, base seeds (alpha 0: no penalty either way) are not."""
+    runs = tmp_path / "runs"
+    write_run(runs, "base/1", 100, seed=1)  # no sqt_form: eq11
+    write_run(runs, "base/2", 120, seed=2, sqt_form="bootstrap")
+    write_run(runs, "sqt/1", 130, seed=1, alpha=0.1)  # no sqt_form: eq11
+    write_run(runs, "sqt/2", 150, seed=2, alpha=0.1, sqt_form="eq11")
+    run_report(runs, tmp_path / "out")
+    row = csv_rows(tmp_path / "out")["Hopper (MuJoCo)"]
+    assert (row["base_n"], row["sqt_n"], float(row["base_mean"]), float(row["sqt_mean"])) == ("2", "2", 110, 140)
+    assert "differ in sqt_form" not in capsys.readouterr().err
+    write_run(runs, "sqt/3", 170, seed=3, alpha=0.1, sqt_form="bootstrap")
+    err = expect_error(capsys, [str(runs), "--out", str(tmp_path / "out2")])
+    assert "runs of TD3+SQT on Hopper (MuJoCo) disagree on sqt_form: 'eq11' (" in err and ") vs 'bootstrap' (" in err
+    assert err.endswith("; select with --where sqt_form=<value>\n")
+    summary = run_report(runs, tmp_path / "out3", "--where", "sqt_form=eq11")  # the runs without the key too
+    assert summary["messages"][0] == "--where sqt_form=eq11: kept 3 of 5 runs"
+    assert csv_rows(tmp_path / "out3")["Hopper (MuJoCo)"]["sqt_n"] == "2"
+
+
 def test_base_and_sqt_differing_beyond_alpha_is_a_warning(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     runs = tmp_path / "runs"
     write_run(runs, "a", 100, seed=1, learning_rate=1e-3)

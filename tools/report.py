@@ -64,8 +64,9 @@ IGNORED_SETTINGS = frozenset({
     "capture_video", "save_model",                            # extra outputs
     "checkpoint_freq", "resume",                              # resumable runs: bookkeeping
 })  # fmt: skip
-# With alpha = 0 the SQT schedule never acts, so base runs may differ in it.
-SQT_SCHEDULE = frozenset({"t_switch", "alpha_ramp_steps"})
+# With alpha = 0 SQT never acts, so base runs may differ in its schedule and its target's form.
+SQT_SCHEDULE = frozenset({"t_switch", "alpha_ramp_steps", "sqt_form"})
+SQT_FORM_BEFORE = "eq11"  # the target of runs made before the scripts' --sqt-form: config.json has no sqt_form
 REQUIRED_COLUMNS = ("step", "return_mean", "normalized_score", "q_estimate", "mc_return")
 PAPER_TABLES = Path(__file__).with_name("paper_tables.csv")
 
@@ -207,6 +208,7 @@ def read_config(path: Path) -> dict[str, Any]:
             raise _malformed(path, f"args.{key} is {value!r}")
     if not auto and (not math.isfinite(args["alpha"]) or args["alpha"] < 0):
         raise _malformed(path, f"args.alpha is {args['alpha']!r}")
+    args.setdefault("sqt_form", SQT_FORM_BEFORE)
     return config
 
 
