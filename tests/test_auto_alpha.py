@@ -178,6 +178,7 @@ def auto_runs(tmp_path_factory):
     return run
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", SCRIPTS)
 def test_a_run_records_the_controller(name, auto_runs):
     straight, _ = auto_runs(name)
@@ -197,6 +198,7 @@ def test_a_run_records_the_controller(name, auto_runs):
     assert rows[0]["alpha"] == "0" and float(rows[-1]["alpha"]) > 0  # the alpha in force at each evaluation
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", SCRIPTS)
 def test_a_resumed_auto_run_is_the_straight_run(name, auto_runs):
     straight, extended = auto_runs(name)

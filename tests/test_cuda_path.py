@@ -60,6 +60,7 @@ def test_compile_on_a_gpu_needs_a_c_compiler_and_python_s_headers(monkeypatch, t
         common.check_speed_flags(True, False, False, False)
 
 
+@pytest.mark.slow
 def test_cuda_graphs_that_inductor_skips_are_said_once_with_the_reason(capsys, monkeypatch):
     """On a CPU inductor skips every CUDA graph: the first compiled step says so, with the reason, once."""
     td3_sqt = importlib.import_module("td3_sqt")

@@ -263,6 +263,7 @@ def local_ray():
     ray.shutdown()
 
 
+@pytest.mark.slow
 def test_gpus_per_run_without_a_gpu(local_ray, capsys, tmp_path):
     assert sweep.main(["--env-ids", "Hopper-v5", "--gpus-per-run", "0.5", "--out", str(tmp_path / "out")]) == 2
     assert_one_line_error(capsys.readouterr().err, "--gpus-per-run 0.5, but the Ray cluster has no GPU")
@@ -296,6 +297,7 @@ def first_sweep(local_ray, tmp_path_factory):
     return out, sweep.main(grid_argv(out))
 
 
+@pytest.mark.slow
 def test_sweep_makes_every_run_with_complete_outputs(first_sweep):
     out, code = first_sweep
     assert code == 0
@@ -322,6 +324,7 @@ def test_sweep_makes_every_run_with_complete_outputs(first_sweep):
         assert log.rstrip().split("\n")[-1].startswith("=== exit code 0 after ")
 
 
+@pytest.mark.slow
 def test_the_same_command_again_starts_nothing(first_sweep, capsys):
     out, _ = first_sweep
     before = snapshot(out)
@@ -332,6 +335,7 @@ def test_the_same_command_again_starts_nothing(first_sweep, capsys):
     assert {e["attempts"] for e in json.loads((out / "sweep.json").read_text())["runs"].values()} == {1}
 
 
+@pytest.mark.slow
 def test_a_damaged_run_is_repeated_alone(first_sweep, tmp_path, capsys):
     out = tmp_path / "out"
     shutil.copytree(first_sweep[0], out)
@@ -354,12 +358,14 @@ def test_a_damaged_run_is_repeated_alone(first_sweep, tmp_path, capsys):
     assert "=== exit code 2 " in log and "evaluations.csv has rows at steps" in log
 
 
+@pytest.mark.slow
 def test_rerun_with_other_arguments_is_refused(first_sweep, capsys):
     out, _ = first_sweep
     assert sweep.main(["--dry-run", *grid_argv(out, "--gamma", "0.9")]) == 2
     assert_one_line_error(capsys.readouterr().err, "was run with other arguments")
 
 
+@pytest.mark.slow
 def test_a_failing_run_is_retried_and_reported(local_ray, tmp_path, capsys):
     # --num-q exists in maxmin_sqt.py, not in td3_sqt.py: td3's run fails at its command line (exit 2).
     out = tmp_path / "out"
@@ -391,6 +397,7 @@ def sqt_processes(marker: str) -> list[int]:
     return pids
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 def test_ctrl_c_stops_the_runs_cleanly_and_the_same_command_continues(local_ray, tmp_path, capsys):
     out = tmp_path / "out"
