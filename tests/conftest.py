@@ -98,6 +98,11 @@ def pytest_collection_modifyitems(config, items) -> None:
     """Without --slow (or an -m of the user's own) the tests marked slow are left out: that is the
     contributor's loop, the README's test command. Each slow test checks more of what the fast tier
     already covers at smoke scale, or pays for a cold compile or a minute of training (tests/README.md)."""
+    for item in items:  # under xdist's --dist loadgroup, one worker per script: it compiles and trains each once
+        params = item.callspec.params.values() if hasattr(item, "callspec") else ()
+        script = next((v for v in params if isinstance(v, str) and v in SCRIPTS), None)
+        if script is not None:
+            item.add_marker(pytest.mark.xdist_group(script))
     if config.getoption("--slow") or config.getoption("markexpr"):
         return
     slow = [item for item in items if item.get_closest_marker("slow")]
