@@ -4,13 +4,15 @@
     python tools/report.py sweep_out/ --out my_report/ --paper   # the published numbers beside yours
     python tools/report.py runs/ --final-window 5                # final score = mean of the last 5 evaluations
     python tools/report.py runs/ --where eval_episodes=10        # only the runs whose config.json says so
+    python tools/report.py --authors --out authors/              # the SQT authors' own runs, analysed
+    python tools/report.py runs/ --authors                       # ... and beside yours
 
 Reads only what the scripts write into a run directory (config.json, evaluations.csv) and never
 imports a script or `common.py` (no torch needed to make a report). A run is "+SQT" when its
-resolved alpha is > 0; a cell is (algorithm, environment or dataset, base or +SQT) and its runs are
-seeds of one experiment. Writes into --out: tables.md, tables.csv, curves_<algorithm>.png,
-qbias_<algorithm>.png, aggregates.md, aggregates.png. docs/report.md explains each output and its
-statistics.
+resolved alpha is > 0 and SQT acted before its last evaluation; a cell is (algorithm, environment or
+dataset, base or +SQT) and its runs are seeds of one experiment. Writes into --out: tables.md,
+tables.csv, curves_<algorithm>.png, qbias_<algorithm>.png, aggregates.md, aggregates.png; with
+--authors, authors_*.md/csv/png. docs/report.md explains each output and its statistics.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import math
 import os
 import re
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -33,6 +35,7 @@ import numpy as np
 import pandas as pd
 import scipy.stats
 import tyro
+from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
@@ -67,7 +70,9 @@ IGNORED_SETTINGS = frozenset({
 # With alpha = 0 the SQT schedule never acts, so base runs may differ in it.
 SQT_SCHEDULE = frozenset({"t_switch", "alpha_ramp_steps"})
 REQUIRED_COLUMNS = ("step", "return_mean", "normalized_score", "q_estimate", "mc_return")
-PAPER_TABLES = Path(__file__).with_name("paper_tables.csv")
+# SQT's alpha of the latest update before each evaluation; runs made before the column have none.
+ALPHA_COLUMN = "alpha"
+PAPER_TABLES = Path(__file__).with_name("paper_tables.csv")  # the repository's one transcription of Tables 1-4
 
 AUTO = "auto"  # the scripts' --alpha auto: a +SQT run whose alpha its controller sets
 STD_DDOF = 1  # sample std over seeds (Bessel-corrected); the paper does not say which it used
@@ -80,11 +85,35 @@ CURVE_STYLE = {
     "sqt": dict(color=SQT_COLOR, ls="-", lw=1.8, marker="s", ms=4, zorder=2),
 }
 BAND_ALPHA = 0.12
+# The SQT authors' curves under ours (--authors with RUNS): thin, faint, no markers, drawn below ours.
+AUTHORS_STYLE = {
+    "base": dict(color=BASE_COLOR, ls="-", lw=1.1, alpha=0.6, zorder=1.5),
+    "sqt": dict(color=SQT_COLOR, ls="-", lw=1.1, alpha=0.6, zorder=1.5),
+}
 MARKERS_PER_CURVE = 8  # at most about this many markers per line, so long runs stay readable
 PANEL_W, PANEL_H, HEADER_H, DPI = 4.0, 3.2, 1.0, 100
 MAX_COLUMNS = 4
 MAX_LISTED_WARNINGS = 10
 SMALL_MARK = "†"  # aggregates.md's mark of a task whose normalizer is small against its scores' spread
+MIN_SEEDS = 2  # a comparison or an interval needs a spread over seeds on each side: one seed has none
+TITLE_SIZE, MIN_TITLE_SIZE = 10.0, 6.5  # a panel title wider than its panel shrinks down to MIN_TITLE_SIZE
+
+# The SQT authors' runs (results/authors/data/README.md): their GitHub repository's SQTResults.zip as one table.
+AUTHORS_DATA = Path(__file__).resolve().parents[1] / "results" / "authors" / "data" / "sqt_authors_runs.csv.gz"
+AUTHORS_COLUMNS = ("env", "algorithm", "seed", "step", "score")
+# Their step counter is t + 1 at the evaluation made after t steps (main.py); the report's x-axis counts
+# the steps done, so their step s is s - 1 here: the paper's evaluation 200 (plot.py keeps the first
+# total_points = 200 evaluations) is their step 995,001, after 995,000 steps.
+PAPER_EVAL_STEP = 995_000
+AUTHORS_FINAL_STEP = 1_000_000  # the last evaluation of the paper's 1e6 steps (Humanoid TD3 has 4 runs to 5e6)
+# Their t_switch counts calls of the agent's train(), not environment steps: online, training starts
+# after 25,000 random steps (main.py's timesteps_before_training) with one train() per step, and
+# their TD7 trains a second time per step in its checkpoint bursts (TD.py's train_and_reset).
+AUTHORS_LEARNING_STARTS = 25_000
+AUTHORS_UPDATES_PER_STEP = {"TD7": 2}
+# Table 4 has no Ant row, but the authors ran REDQ there too; its t_switch by Table 5's row
+# "TD3, MaxMin, REDQ | Ant, Hopper".
+AUTHORS_NOT_IN_PAPER = {("REDQ", "Ant (MuJoCo)"): 500_000}
 
 
 class ReportError(Exception):
@@ -98,7 +127,7 @@ def plural(n: int, word: str) -> str:
 
 @dataclass
 class Args:
-    runs: Annotated[list[str], tyro.conf.Positional, tyro.conf.arg(metavar="RUNS...")]
+    runs: Annotated[list[str], tyro.conf.Positional, tyro.conf.arg(metavar="RUNS...")] = field(default_factory=list)
     """run directories, or folders searched (recursively) for directories holding a config.json"""
     out: str = "report"
     """the folder the tables and figures are written into (made if missing)"""
@@ -117,6 +146,11 @@ class Args:
     """stratified bootstrap resamples behind each 95% CI of aggregates.md"""
     bootstrap_seed: int = 0
     """seed of the bootstrap, so a report is reproducible"""
+    authors: bool = False
+    """the SQT authors' own runs: without RUNS, the paper's Tables 1-4 re-derived from them and analysed
+    (authors_*.md, .csv, .png); with RUNS, their curves drawn under yours and their scores beside yours"""
+    authors_data: str = str(AUTHORS_DATA)
+    """the authors' runs, one CSV (env, algorithm, seed, step, score): by default the copy in results/authors/data/"""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -137,6 +171,9 @@ class Run:
     steps: np.ndarray
     score: np.ndarray  # online: return; offline: D4RL normalized score (else return)
     q_bias: np.ndarray  # q_estimate - mc_return; NaN where no state qualified
+    never_acted: str | None = None  # a +SQT run whose SQT never acted before its last evaluation: why
+    authors: bool = False  # one of the SQT authors' runs (--authors), not a run directory
+    source_env: str = ""  # the authors' environment name (Hopper-v2, hopper-medium-v2)
 
     @property
     def finished(self) -> bool:
@@ -224,7 +261,8 @@ def _number(text: str, path: Path, line: int, column: str, required: bool) -> fl
 
 def read_evaluations(path: Path) -> dict[str, np.ndarray]:
     """The columns the report uses. Empty normalized_score (online) and empty q_estimate/mc_return
-    (no state qualified for the Q-bias) are NaN; extra columns (bias_states) are ignored."""
+    (no state qualified for the Q-bias) are NaN, and so is an empty alpha (a run made before that
+    column, then resumed); the alpha column is read where the file has it, others (bias_states) ignored."""
     try:
         with open(path, newline="") as f:
             rows = [row for row in csv.reader(f) if row]
@@ -236,12 +274,13 @@ def read_evaluations(path: Path) -> dict[str, np.ndarray]:
     missing = [column for column in REQUIRED_COLUMNS if column not in header]
     if missing:
         raise _malformed(path, f"missing column(s) {', '.join(missing)}")
-    index = {column: header.index(column) for column in REQUIRED_COLUMNS}
-    columns: dict[str, list[float]] = {column: [] for column in REQUIRED_COLUMNS}
+    read = REQUIRED_COLUMNS + ((ALPHA_COLUMN,) if ALPHA_COLUMN in header else ())
+    index = {column: header.index(column) for column in read}
+    columns: dict[str, list[float]] = {column: [] for column in read}
     for line, row in enumerate(rows[1:], start=2):
         if len(row) != len(header):
             raise _malformed(path, f"line {line} has {len(row)} fields, the header {len(header)}")
-        for column in REQUIRED_COLUMNS:
+        for column in read:
             required = column in ("step", "return_mean")
             columns[column].append(_number(row[index[column]], path, line, column, required))
     out = {column: np.asarray(values, dtype=float) for column, values in columns.items()}
@@ -265,6 +304,7 @@ def load_run(run_dir: Path, config: dict[str, Any] | None = None) -> Run:
         raise _malformed(csv_path, "normalized_score is empty in some rows and not in others")
     d4rl = offline and (bool(scored.all()) if len(scored) else family in D4RL_FAMILIES)
     sqt = args["alpha"] == AUTO or args["alpha"] > 0
+    never = sqt_never_acted(args, ev["step"], ev.get(ALPHA_COLUMN)) if sqt else None
     ignored = IGNORED_SETTINGS if sqt else IGNORED_SETTINGS | SQT_SCHEDULE
     settings = {key: value for key, value in args.items() if key not in ignored}
     settings["script"] = config.get("script")
@@ -283,7 +323,26 @@ def load_run(run_dir: Path, config: dict[str, Any] | None = None) -> Run:
         steps=ev["step"].astype(np.int64),
         score=ev["normalized_score"] if d4rl else ev["return_mean"],
         q_bias=ev["q_estimate"] - ev["mc_return"],
+        never_acted=never,
     )
+
+
+def sqt_never_acted(args: dict[str, Any], steps: np.ndarray, alphas: np.ndarray | None) -> str | None:
+    """Why a +SQT run's SQT never acted before its last evaluation, or None if it did (or it has no
+    evaluation yet: then it is unfinished). Its final score is then the base algorithm's, so it is not
+    counted as +SQT. The scripts penalize the updates at steps >= t_switch, and log in evaluations.csv's
+    alpha column the alpha of the latest update (0 before t_switch; --alpha auto's controller may keep
+    it 0 throughout)."""
+    if not len(steps):
+        return None
+    last = int(steps[-1])
+    if args["t_switch"] >= last:
+        return f"t_switch {args['t_switch']:,} >= its last evaluated step {last:,}"
+    logged = alphas[steps > args["t_switch"]] if alphas is not None else np.zeros(0)
+    logged = logged[~np.isnan(logged)]
+    if len(logged) and not (logged > 0).any():
+        return "alpha 0 at every evaluation after t_switch"
+    return None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -366,6 +425,7 @@ class Row:
     env: str
     base: list[Run] = field(default_factory=list)
     sqt: list[Run] = field(default_factory=list)
+    never_acted: list[Run] = field(default_factory=list)  # +SQT runs in which SQT never acted: not counted
 
     @property
     def offline(self) -> bool:
@@ -426,9 +486,15 @@ def build_rows(runs: list[Run], include_unfinished: bool, warn: list[str]) -> li
     if len(unfinished) > MAX_LISTED_WARNINGS:
         warn.append(f"... and {plural(len(unfinished) - MAX_LISTED_WARNINGS, 'more unfinished run')}")
     used = [run for run in runs if run.finished or (include_unfinished and len(run.steps))]
+    never = [run for run in used if run.sqt and run.never_acted]
+    for run in never[:MAX_LISTED_WARNINGS]:
+        warn.append(f"{run.path}: SQT never acted ({run.never_acted}); not counted as +SQT")
+    if len(never) > MAX_LISTED_WARNINGS:
+        warn.append(f"... and {plural(len(never) - MAX_LISTED_WARNINGS, 'more run')} in which SQT never acted")
     cells: dict[tuple[str, str, bool], list[Run]] = {}
     for run in used:
-        cells.setdefault((run.algorithm, run.env, run.sqt), []).append(run)
+        if not (run.sqt and run.never_acted):
+            cells.setdefault((run.algorithm, run.env, run.sqt), []).append(run)
     rows: dict[tuple[str, str], Row] = {}
     for (algorithm, env, sqt), members in cells.items():
         members.sort(key=lambda run: run.seed)
@@ -438,6 +504,9 @@ def build_rows(runs: list[Run], include_unfinished: bool, warn: list[str]) -> li
             warn.append(f"{cell_name(members[0])} has {seeds}: no std, and no band in the figures")
         row = rows.setdefault((algorithm, env), Row(algorithm, env))
         row.sqt, row.base = (members, row.base) if sqt else (row.sqt, members)
+    for run in never:
+        if (run.algorithm, run.env) in rows:
+            rows[(run.algorithm, run.env)].never_acted.append(run)
     for row in rows.values():
         if row.base and row.sqt:
             key = first_difference(row.base[0].settings, row.sqt[0].settings, skip=frozenset({"alpha"}) | SQT_SCHEDULE)
@@ -472,6 +541,17 @@ def improvement(base: float, sqt: float) -> float:
     return 100.0 * (sqt - base) / abs(base)
 
 
+def no_comparison(base_n: int, sqt_n: int) -> str | None:
+    """Why a row's base and +SQT are not compared (no Improv., no bold, no difference), or None: a
+    side without runs, or with one seed, whose score has no spread over seeds to judge a gap by."""
+    if base_n == 0 or sqt_n == 0:
+        return "no runs" if base_n == sqt_n else f"no {'base' if base_n == 0 else '+SQT'} runs"
+    short = [f"{name} n={n}" for name, n in (("base", base_n), ("+SQT", sqt_n)) if n < MIN_SEEDS]
+    if not short:
+        return None
+    return f"n={base_n}: no comparison" if len(short) == 2 else f"{short[0]}: no comparison"
+
+
 def load_paper() -> pd.DataFrame:
     return pd.read_csv(PAPER_TABLES, comment="#", dtype={"improv_printed": str})
 
@@ -486,7 +566,8 @@ def table_records(rows: list[Row], window: int, paper: pd.DataFrame | None) -> l
         for row in mine:
             base_n, base_mean, base_std = summarize(row.base, window)
             sqt_n, sqt_mean, sqt_std = summarize(row.sqt, window)
-            improv = improvement(base_mean, sqt_mean)
+            why_not = no_comparison(base_n, sqt_n)
+            improv = improvement(base_mean, sqt_mean) if why_not is None else math.nan
             if not math.isnan(improv):
                 improvs.append(improv)
             better = "" if math.isnan(improv) or sqt_mean == base_mean else "sqt" if sqt_mean > base_mean else "base"
@@ -494,11 +575,12 @@ def table_records(rows: list[Row], window: int, paper: pd.DataFrame | None) -> l
                           score="D4RL normalized score" if row.d4rl else "return",
                           base_n=base_n, base_mean=base_mean, base_std=base_std,
                           sqt_n=sqt_n, sqt_mean=sqt_mean, sqt_std=sqt_std,
-                          improv_pct=improv, better=better)  # fmt: skip
+                          improv_pct=improv, better=better, no_comparison=why_not or "",
+                          sqt_never_acted=len(row.never_acted))  # fmt: skip
             if published is not None:
                 match = published[published.environment == row.env]
                 paper_row = match.iloc[0] if len(match) else None
-                for key in ("base_mean", "base_std", "sqt_mean", "sqt_std", "improv_pct"):
+                for key in ("base_mean", "base_pm", "sqt_mean", "sqt_pm", "improv_pct"):
                     record[f"paper_{key}"] = float(paper_row[key]) if paper_row is not None else math.nan
                 record["paper_improv_printed"] = paper_row["improv_printed"] if paper_row is not None else ""
                 record["paper_table"] = int(paper_row["table"]) if paper_row is not None else None
@@ -512,9 +594,9 @@ def table_records(rows: list[Row], window: int, paper: pd.DataFrame | None) -> l
     return records
 
 
-def _value(mean: float, std: float, n: int, bold: bool) -> str:
+def _value(mean: float, std: float, n: int, bold: bool, never_acted: int = 0) -> str:
     if n == 0:
-        return "—"
+        return f"— (SQT never acted in {plural(never_acted, 'run')})" if never_acted else "—"
     text = f"**{mean:,.1f}**" if bold else f"{mean:,.1f}"
     return f"{text} ± {'—' if math.isnan(std) else f'{std:,.1f}'} (n={n})"
 
@@ -538,18 +620,22 @@ def table_markdown(algorithm: str, records: list[dict[str, Any]], args: Args, pa
     lines = ["| " + " | ".join(header) + " |", "| --- |" + " ---: |" * (len(header) - 1)]
     for r in records:
         if r["environment"] == "Average":
-            cells = [f"Average ({plural(r['rows_averaged'], 'row')})", "", "",
-                     _percent(r["improv_pct"], r["improv_pct"] > 0, 2)]  # fmt: skip
+            average = _percent(r["improv_pct"], r["improv_pct"] > 0, 2)
+            if not r["rows_averaged"]:
+                average = f"— (no row with {MIN_SEEDS} seeds a side)"
+            cells = [f"Average ({plural(r['rows_averaged'], 'row')})", "", "", average]
             if paper is not None:
                 cells += ["", "", _percent(r["paper_improv_pct"], False, 2)]
         else:
+            improv = _percent(r["improv_pct"], r["improv_pct"] > 0)
+            improv = f"— ({r['no_comparison']})" if r["no_comparison"] else improv
             cells = [r["environment"], _value(r["base_mean"], r["base_std"], r["base_n"], r["better"] == "base"),
-                     _value(r["sqt_mean"], r["sqt_std"], r["sqt_n"], r["better"] == "sqt"),
-                     _percent(r["improv_pct"], r["improv_pct"] > 0)]  # fmt: skip
+                     _value(r["sqt_mean"], r["sqt_std"], r["sqt_n"], r["better"] == "sqt", r["sqt_never_acted"]),
+                     improv]  # fmt: skip
             if paper is not None:
                 printed = r["paper_improv_printed"]
-                cells += [_paper_value(r["paper_base_mean"], r["paper_base_std"]),
-                          _paper_value(r["paper_sqt_mean"], r["paper_sqt_std"]),
+                cells += [_paper_value(r["paper_base_mean"], r["paper_base_pm"]),
+                          _paper_value(r["paper_sqt_mean"], r["paper_sqt_pm"]),
                           "—" if not printed else printed if printed.endswith("%") else f"{printed}%"]  # fmt: skip
         lines.append("| " + " | ".join(cells) + " |")
     window = final_score_definition(args.final_window)
@@ -564,9 +650,16 @@ def table_markdown(algorithm: str, records: list[dict[str, Any]], args: Args, pa
             else ""
         )
         + f"). Cells: mean ± std over seeds (std with ddof={STD_DDOF}, the sample std), n = seeds. "
-        "Bold: the better mean, and a positive Improv. = (SQT − base) / |base|. "
-        "Last row: the mean of the rows' Improv., as the paper averages."
-    )
+        "Bold: the better mean, and a positive Improv. = (SQT − base) / |base|"
+        + (f", both only where each side has at least {MIN_SEEDS} seeds" if any(r.get("no_comparison") for r in records)
+           else "")
+        + ". Last row: the mean of the rows' Improv., as the paper averages."
+    )  # fmt: skip
+    never = [(r["environment"], r["sqt_never_acted"]) for r in records if r.get("sqt_never_acted")]
+    if never:
+        caption += (" Not counted as +SQT: " + ", ".join(f"{plural(n, 'run')} on {env}" for env, n in never)
+                    + " in which SQT never acted before the last evaluation (its t_switch at or after it, or alpha 0 "
+                    "throughout; the warnings name each run).")  # fmt: skip
     if args.include_unfinished:
         caption += " Includes unfinished runs (--include-unfinished): their last evaluations so far."
     number = PAPER_TABLE_NUMBER.get(algorithm)
@@ -574,8 +667,10 @@ def table_markdown(algorithm: str, records: list[dict[str, Any]], args: Args, pa
         published = paper[(paper.algorithm == algorithm) & (paper.environment == "Average")]
         if number is not None and len(published):
             caption += (
-                f" Paper columns: the paper's Table {number} (5 seeds, 1e6 steps); its Average is over the rows "
-                f"shown here, its own over all its rows is {published.iloc[0]['improv_printed']}."
+                f" Paper columns: the paper's Table {number} (5 seeds, 1e6 steps) as printed; its ± is the authors' "
+                "std over seeds divided by 5 (their plot.py), not a std: times 5 it compares with the std here. "
+                f"Its Average is over the rows shown here, its own over all its rows is "
+                f"{published.iloc[0]['improv_printed']}."
             )
         else:
             caption += f" The paper has no table for {algorithm}."
@@ -637,15 +732,57 @@ def figure_size(panels: int) -> tuple[float, float]:
     return max(columns, 2) * PANEL_W, rows * PANEL_H + HEADER_H
 
 
-def plot_rows(algorithm: str, rows: list[Row], quantity: str) -> Figure:
-    """`quantity` "score" (curves_*.png) or "q_bias" (qbias_*.png) of one algorithm's rows."""
+def sqt_start(row: Row) -> tuple[float | None, str]:
+    """Where a panel marks SQT's start on its x-axis (None: no line) and the title's words for it.
+    The authors' t_switch counts their agent's updates, not environment steps (AUTHORS_LEARNING_STARTS)."""
+    if not row.sqt:
+        return None, ""
+    run = row.sqt[0]
+    if run.authors:
+        if run.offline:  # one update per gradient step, from the first
+            return run.t_switch, f"t_switch {_short(run.t_switch)} updates"
+        step = AUTHORS_LEARNING_STARTS + run.t_switch / AUTHORS_UPDATES_PER_STEP.get(row.algorithm, 1)
+        return step, f"t_switch {_short(run.t_switch)} updates ≈ step {_short(step)}"
+    return (run.t_switch if run.t_switch > 0 else None), f"t_switch {_short(run.t_switch)}"
+
+
+def panel_name(row: Row) -> str:
+    """A panel's first title line: the row, or for the authors' runs their environment's own name."""
+    run = (row.base + row.sqt)[0]
+    if not run.authors:
+        return row.env
+    setting = "D4RL" if run.offline else "MuJoCo"
+    missing = " (not in the paper)" if (row.algorithm, row.env) in AUTHORS_NOT_IN_PAPER else ""
+    return f"{run.source_env} ({setting}){missing}"
+
+
+def fit_titles(fig: Figure) -> None:
+    """Shrink each panel title wider than its panel, and a suptitle wider than the figure, until it
+    fits (down to MIN_TITLE_SIZE): a long row name or a long note never runs into the next panel."""
+    FigureCanvasAgg(fig)
+    fig.draw_without_rendering()
+    renderer = fig.canvas.get_renderer()
+    texts = [(ax.title, ax.get_window_extent(renderer).width) for ax in fig.axes if ax.get_visible()]
+    if fig._suptitle is not None:
+        texts.append((fig._suptitle, fig.bbox.width * 0.98))
+    for text, width in texts:
+        while text.get_text() and text.get_window_extent(renderer).width > width and (
+            text.get_fontsize() > MIN_TITLE_SIZE
+        ):
+            text.set_fontsize(text.get_fontsize() - 0.5)
+
+
+def plot_rows(algorithm: str, rows: list[Row], quantity: str, theirs: dict[str, Row] | None = None,
+              header: str | None = None) -> Figure:  # fmt: skip
+    """`quantity` "score" (curves_*.png) or "q_bias" (qbias_*.png) of one algorithm's rows; `theirs`:
+    the SQT authors' rows of the same algorithm by row name, drawn thin under ours up to our last step."""
     columns, nrows = grid_shape(len(rows))
     fig = Figure(figsize=figure_size(len(rows)), dpi=DPI, layout="constrained")
-    what = "evaluation score" if quantity == "score" else "Q-value bias: critic's Q(s, π(s)) − Monte Carlo return"
-    fig.suptitle(f"{algorithm} vs {algorithm}+SQT: {what}\nline: mean over seeds; band: ±1 std over seeds (ddof=1)")
     axes = fig.subplots(nrows, columns, squeeze=False).ravel()
+    drawn: set[str] = set()  # what the legend may show
     for ax, row in zip(axes, rows, strict=False):
         plotted = False
+        last = max(int(run.steps[-1]) for run in row.base + row.sqt)
         for runs, side in ((row.base, "base"), (row.sqt, "sqt")):
             if not runs:
                 continue
@@ -656,19 +793,31 @@ def plot_rows(algorithm: str, rows: list[Row], quantity: str) -> Figure:
             offset = every // 2 if side == "sqt" else 0
             style = CURVE_STYLE[side]
             ax.plot(curve.index, curve["mean"], markevery=(offset, every), **style)
-            ax.fill_between(curve.index, curve["mean"] - curve["std"], curve["mean"] + curve["std"],
-                            color=style["color"], alpha=BAND_ALPHA, lw=0, zorder=1)  # fmt: skip
-        last = max(int(run.steps[-1]) for run in row.base + row.sqt)
-        switch = ""
-        if row.sqt:
-            t_switch = row.sqt[0].t_switch
-            switch = f", t_switch {_short(t_switch)}" + ("" if t_switch <= last else " (after the end)")
-            if 0 < t_switch <= last:
-                ax.axvline(t_switch, color="0.35", ls=":", lw=1.2)  # dotted: base's line is the dashed one
+            drawn.add(side)
+            spread = (curve["n"] >= MIN_SEEDS).to_numpy()
+            if spread.any():  # one seed has no spread: no band
+                ax.fill_between(curve.index, curve["mean"] - curve["std"], curve["mean"] + curve["std"], where=spread,
+                                color=style["color"], alpha=BAND_ALPHA, lw=0, zorder=1)  # fmt: skip
+                drawn.add("band")
+        other = (theirs or {}).get(row.env) if quantity == "score" else None
+        if other is not None:
+            for runs, side in ((other.base, "base"), (other.sqt, "sqt")):
+                curve = seed_curve(runs, "score") if runs else pd.DataFrame()
+                curve = curve[curve.index <= last] if len(curve) else curve
+                if len(curve):
+                    ax.plot(curve.index, curve["mean"], **AUTHORS_STYLE[side])
+                    drawn.add(f"authors_{side}")
+        x_switch, switch = sqt_start(row)
+        if x_switch is not None and x_switch <= last:
+            ax.axvline(x_switch, color="0.35", ls=":", lw=1.2)  # dotted: base's line is the dashed one
+            drawn.add("switch")
         if quantity == "q_bias":
             ax.axhline(0.0, color="0.6", lw=0.8)
-        seeds = f"base {plural(len(row.base), 'seed')}, +SQT {plural(len(row.sqt), 'seed')}"
-        ax.set_title(f"{row.env}\n{seeds}{switch}", fontsize=10)
+        lines = [panel_name(row), f"base {plural(len(row.base), 'seed')}, +SQT {plural(len(row.sqt), 'seed')}"]
+        if row.never_acted:
+            lines[1] += f" ({len(row.never_acted)} never acted)"
+        lines += [switch] if switch else []
+        ax.set_title("\n".join(lines), fontsize=TITLE_SIZE)
         ax.set_xlabel("gradient steps" if row.offline else "environment steps")
         if quantity == "q_bias":
             ax.set_ylabel("Q bias (return units)")
@@ -681,10 +830,26 @@ def plot_rows(algorithm: str, rows: list[Row], quantity: str) -> Figure:
             ax.text(0.5, 0.5, "no data (no state qualified)", transform=ax.transAxes, ha="center", color="0.4")
     for ax in axes[len(rows) :]:
         ax.set_visible(False)
-    handles = [Line2D([], [], **CURVE_STYLE["base"]), Line2D([], [], **CURVE_STYLE["sqt"]),
-               Patch(color="0.5", alpha=2 * BAND_ALPHA), Line2D([], [], color="0.35", ls=":", lw=1.2)]  # fmt: skip
-    labels = [algorithm, f"{algorithm}+SQT", "±1 std over seeds", "t_switch (SQT penalty starts)"]
-    fig.legend(handles, labels, loc="outside lower center", ncols=4, frameon=False)
+    what = "evaluation score" if quantity == "score" else "Q-value bias: critic's Q(s, π(s)) − Monte Carlo return"
+    ours = " (ours)" if drawn & {"authors_base", "authors_sqt"} else ""
+    title = [header or f"{algorithm} vs {algorithm}+SQT: {what}",
+             "line: mean over seeds" + ("; band: ±1 std over seeds (ddof=1)" if "band" in drawn else "")]  # fmt: skip
+    if ours:
+        title.append("thin lines: the SQT authors' runs, mean of 5 seeds, cut at our last step "
+                     "(their MuJoCo v2 and D4RL medium-v2 against our Gymnasium v5)")  # fmt: skip
+    fig.suptitle("\n".join(title))
+    legend = {
+        "base": (Line2D([], [], **CURVE_STYLE["base"]), f"{algorithm}{ours}"),
+        "sqt": (Line2D([], [], **CURVE_STYLE["sqt"]), f"{algorithm}+SQT{ours}"),
+        "authors_base": (Line2D([], [], **AUTHORS_STYLE["base"]), f"authors' {algorithm}"),
+        "authors_sqt": (Line2D([], [], **AUTHORS_STYLE["sqt"]), f"authors' {algorithm}+SQT"),
+        "band": (Patch(color="0.5", alpha=2 * BAND_ALPHA), "±1 std over seeds"),
+        "switch": (Line2D([], [], color="0.35", ls=":", lw=1.2), "t_switch (SQT penalty starts)"),
+    }
+    shown = [entry for key, entry in legend.items() if key in drawn]
+    fig.legend([h for h, _ in shown], [label for _, label in shown], loc="outside lower center",
+               ncols=min(len(shown), 3 if len(shown) > 4 else 4), frameon=False)  # fmt: skip
+    fit_titles(fig)
     return fig
 
 
@@ -792,6 +957,21 @@ class Aggregate:
     values: dict[str, tuple[float, float, float]]
     # task -> (|base mean|, std over seeds) where small_normalizer flags it; empty for "all" (no IQM)
     small_normalizers: dict[str, tuple[float, float]] = field(default_factory=dict)
+    task_seeds: list[tuple[int, int]] = field(default_factory=list)  # (base, +SQT) seeds of each task
+
+
+def aggregate_left_out(rows: list[Row]) -> list[str]:
+    """The rows the aggregates cannot use, each with why: a side without runs, or with one seed (its
+    task would enter the bootstrap with no spread, and a task of one seed a side gives a zero-width
+    interval that says nothing)."""
+    out = []
+    for row in rows:
+        why = no_comparison(len(row.base), len(row.sqt))
+        if why is not None:
+            if row.never_acted and not row.sqt:
+                why = f"SQT never acted in its {plural(len(row.never_acted), '+SQT run')}"
+            out.append(f"{row.algorithm} on {row.env} ({why})")
+    return out
 
 
 def small_normalizer_text(scale: float, std: float) -> str:
@@ -806,8 +986,8 @@ def compute_aggregates(rows: list[Row], args: Args, warn: list[str]) -> list[Agg
         paired = []
         flagged: dict[str, tuple[float, float]] = {}
         for row in rows:
-            if row.algorithm != algorithm or not (row.base and row.sqt):
-                continue
+            if row.algorithm != algorithm or no_comparison(len(row.base), len(row.sqt)) is not None:
+                continue  # aggregate_left_out names it
             scores = normalized_scores(row, args.final_window)
             if scores is None:
                 warn.append(f"{algorithm} on {row.env}: base mean final score is 0, left out of aggregates.md")
@@ -832,7 +1012,8 @@ def compute_aggregates(rows: list[Row], args: Args, warn: list[str]) -> list[Agg
                 # scales; P(improvement) compares within each task and stays meaningful.
                 values, small = {"p_improvement": values["p_improvement"]}, {}
             out.append(Aggregate(algorithm, group, [row.env for row, _ in members],
-                                 sum(map(len, base)), sum(map(len, sqt)), values, small))  # fmt: skip
+                                 sum(map(len, base)), sum(map(len, sqt)), values, small,
+                                 [(len(b), len(q)) for b, q in zip(base, sqt, strict=True)]))  # fmt: skip
     return out
 
 
@@ -843,7 +1024,19 @@ def _interval(value: tuple[float, float, float] | None) -> str:
     return f"{point:.3f} [{low:.3f}, {high:.3f}]"
 
 
-def aggregates_markdown(aggregates: list[Aggregate], args: Args) -> str:
+def seeds_text(aggregates: list[Aggregate]) -> str:
+    """`3 seeds` or `2 to 5 seeds`: the seeds per task and side behind the aggregates' intervals."""
+    counts = [n for a in aggregates for pair in a.task_seeds for n in pair]
+    low, high = min(counts), max(counts)
+    return plural(low, "seed") if low == high else f"{low} to {high} seeds"
+
+
+def aggregates_markdown(aggregates: list[Aggregate], args: Args, left_out: list[str] = ()) -> str:
+    if not aggregates:
+        lines = ["# Aggregates", "", f"None: no task has at least {MIN_SEEDS} seeds of both base and +SQT, so no "
+                 "interval can be computed."]  # fmt: skip
+        lines += ["", "Left out: " + "; ".join(left_out) + "."] if left_out else []
+        return "\n".join(lines) + "\n"
     lines = [
         "# Aggregates",
         "",
@@ -879,12 +1072,13 @@ def aggregates_markdown(aggregates: list[Aggregate], args: Args) -> str:
         "each task, the probability that a random +SQT run beats a random base run (ties count 1/2), averaged "
         "over tasks (rliable's `probability_of_improvement`); 0.5 = no difference. CIs: stratified bootstrap "
         f"({plural(args.bootstrap_reps, 'resample')}, seed {args.bootstrap_seed}; each task's runs resampled with "
-        "replacement, base and +SQT independently), percentile intervals. With few seeds per task the "
-        "intervals are wide and themselves uncertain: read them as a lower bound on the uncertainty.",
-        "",
-        "![aggregates](aggregates.png)",
-        "",
+        "replacement, base and +SQT independently), percentile intervals, over "
+        f"{seeds_text(aggregates)} per task and side: a bootstrap over so few seeds understates the "
+        "uncertainty, so read the intervals as a lower bound on it.",
     ]
+    if left_out:
+        lines += ["", f"Left out (each side needs at least {MIN_SEEDS} seeds): " + "; ".join(left_out) + "."]
+    lines += ["", "![aggregates](aggregates.png)", ""]
     return "\n".join(lines)
 
 
@@ -897,12 +1091,12 @@ def iqm_limits(values: dict[str, tuple[float, float, float]]) -> tuple[float, fl
     return low - pad, high + pad
 
 
-def plot_aggregates(aggregates: list[Aggregate]) -> Figure:
+def plot_aggregates(aggregates: list[Aggregate], scores: str = "final scores") -> Figure:
     """One line of panels per aggregate row: its IQMs on an x-axis of its own (a task with a small
     normalizer stretches only its own rows), and P(+SQT > base) on the common [0, 1]."""
     n = len(aggregates)
     fig = Figure(figsize=(2 * PANEL_W + 1.5, 1.0 * n + 1.6), dpi=DPI, layout="constrained")
-    fig.suptitle("IQM of normalized final scores and P(+SQT > base), 95% stratified bootstrap CIs\n"
+    fig.suptitle(f"IQM of normalized {scores} and P(+SQT > base), 95% stratified bootstrap CIs\n"
                  "(each row's IQM has its own x-axis)")  # fmt: skip
     axes = fig.subplots(n, 2, squeeze=False, width_ratios=[1.4, 1])
     for (iqm_ax, p_ax), a in zip(axes, aggregates, strict=True):
@@ -940,11 +1134,392 @@ def plot_aggregates(aggregates: list[Aggregate]) -> Figure:
 
 
 # ---------------------------------------------------------------------------------------------
+# The SQT authors' runs (--authors): the paper's tables re-derived, analysed, and beside ours
+# ---------------------------------------------------------------------------------------------
+# (name, the step the runs are cut at, what it is): the tables' statistic, and the runs' last evaluation.
+AUTHORS_STATISTICS = (
+    ("paper", PAPER_EVAL_STEP, "evaluation 200 (their step 995,001), the statistic of the paper's tables"),
+    ("final", AUTHORS_FINAL_STEP, "the final evaluation (their step 1,000,001)"),
+)
+
+
+def authors_row_name(env: str, path: Path) -> tuple[str, bool]:
+    """Their environment as the report's row, and whether it is offline: `Hopper-v2` -> Hopper
+    (MuJoCo); `halfcheetah-medium-v2` -> HalfCheetah (D4RL), the paper's D4RL "medium" rows."""
+    if env.endswith("-medium-v2"):
+        family = next((f for f in OFFLINE_ORDER if f.lower() == env.removesuffix("-medium-v2")), None)
+        if family is None:
+            raise ReportError(f"{path}: unknown D4RL environment {env!r}")
+        return f"{family} (D4RL)", True
+    return f"{env_family(env)} (MuJoCo)", False
+
+
+def load_authors(path: str) -> list[Run]:
+    """The authors' runs (results/authors/data/README.md) as Runs to step 1,000,000 (their step label
+    minus 1, the steps done), each +SQT run with the paper's t_switch for its algorithm and task."""
+    source = Path(path)
+    if not source.is_file():
+        raise ReportError(f"--authors-data {path} does not exist")
+    try:
+        frame = pd.read_csv(source)
+    except (OSError, UnicodeDecodeError, ValueError) as err:
+        raise ReportError(f"{path}: not a CSV of the authors' runs ({err})") from None
+    missing = [column for column in AUTHORS_COLUMNS if column not in frame]
+    if missing:
+        raise ReportError(f"{path}: missing column(s) {', '.join(missing)}")
+    frame = frame[frame["step"] - 1 <= AUTHORS_FINAL_STEP]
+    paper = load_paper()
+    switch = {(r.algorithm, r.environment): int(r.t_switch) for r in paper.itertuples() if r.environment != "Average"}
+    switch |= AUTHORS_NOT_IN_PAPER
+    runs = []
+    for (env, algorithm, seed), group in frame.groupby(["env", "algorithm", "seed"], sort=True):
+        base, plus, rest = algorithm.partition("+")
+        row, offline = authors_row_name(env, source)
+        if rest not in ("", "SQT") or (plus and not rest) or (base, row) not in switch:
+            raise ReportError(f"{path}: {algorithm} on {env} is not a run of the paper's tables")
+        group = group.sort_values("step")
+        steps = group["step"].to_numpy(np.int64) - 1
+        runs.append(Run(path=Path(f"{source.name}:{env}/{algorithm}/seed {seed}"), algorithm=base, sqt=bool(rest),
+                        env=row, offline=offline, d4rl=offline, seed=int(seed), total_timesteps=int(steps[-1]),
+                        t_switch=switch[(base, row)], settings={}, steps=steps,
+                        score=group["score"].to_numpy(float), q_bias=np.full(len(steps), np.nan), authors=True,
+                        source_env=env))  # fmt: skip
+    return runs
+
+
+def at_step(run: Run, step: int) -> Run:
+    """The run as it stood at its last evaluation at or before `step`."""
+    keep = run.steps <= step
+    return replace(run, steps=run.steps[keep], score=run.score[keep], q_bias=run.q_bias[keep],
+                   total_timesteps=int(run.steps[keep][-1]))  # fmt: skip
+
+
+def in_paper(row: Row) -> bool:
+    return (row.algorithm, row.env) not in AUTHORS_NOT_IN_PAPER
+
+
+def printed_digits(text: str) -> int:
+    """Decimals of a printed number: `+0.6%` -> 1, `-15%` -> 0."""
+    number = text.rstrip("%")
+    return len(number.split(".")[1]) if "." in number else 0
+
+
+def improv_rule(printed: str, base_mean: float, sqt_mean: float) -> tuple[float, str]:
+    """The Improv. of the means as printed, and how the printed cell follows from it: "rounded" to
+    its digits, "cut" (truncated toward 0; the paper does both), or "not reproduced"."""
+    value = improvement(base_mean, sqt_mean)
+    digits, target = printed_digits(printed), float(printed.rstrip("%"))
+    if round(value, digits) == target:
+        return value, "rounded"
+    if math.trunc(value * 10**digits) / 10**digits == target:
+        return value, "cut"
+    return value, "not reproduced"
+
+
+def side_scores(runs: list[Run], window: int) -> np.ndarray:
+    return np.array([run.final_score(window) for run in runs])
+
+
+def authors_table_records(rows: list[Row], paper: pd.DataFrame) -> list[dict[str, Any]]:
+    """Each printed cell of Tables 1-4 beside the authors' runs' value by the rule: the mean over
+    seeds of evaluation 200 (rows cut at PAPER_EVAL_STEP), ± std (ddof=1) / n."""
+    by_key = {(row.algorithm, row.env): row for row in rows}
+    records = []
+    for table, published in paper.groupby("table", sort=True):
+        improvs, unrounded = [], []
+        for p in published.itertuples():
+            if p.environment == "Average":
+                continue
+            row = by_key[(p.algorithm, p.environment)]
+            record: dict[str, Any] = dict(table=table, algorithm=p.algorithm, environment=p.environment)
+            for side, runs, mean, pm in (("base", row.base, p.base_mean, p.base_pm), ("sqt", row.sqt, p.sqt_mean,
+                                                                                    p.sqt_pm)):  # fmt: skip
+                scores = side_scores(runs, 1)
+                std = float(np.std(scores, ddof=STD_DDOF))
+                record |= {f"{side}_n": len(scores), f"{side}_mean": float(np.mean(scores)), f"{side}_std": std,
+                           f"{side}_pm": std / len(scores), f"paper_{side}_mean": mean, f"paper_{side}_pm": pm}
+                record[f"{side}_reproduced"] = (f"{record[f'{side}_mean']:.1f}", f"{record[f'{side}_pm']:.1f}") == (
+                    f"{mean:.1f}", f"{pm:.1f}")  # fmt: skip
+            value, how = improv_rule(p.improv_printed, p.base_mean, p.sqt_mean)
+            record |= dict(paper_improv_printed=p.improv_printed, improv_of_printed_means=value, improv_rule=how,
+                           improv_pct=improvement(record["base_mean"], record["sqt_mean"]))  # fmt: skip
+            improvs.append(float(p.improv_printed.rstrip("%")))
+            unrounded.append(record["improv_pct"])
+            records.append(record)
+        printed = published[published.environment == "Average"].iloc[0]
+        mean_printed = float(np.mean(improvs))
+        records.append(dict(table=table, algorithm=printed.algorithm, environment="Average",
+                            paper_improv_printed=printed.improv_printed, improv_of_printed_means=mean_printed,
+                            improv_rule="mean of the printed cells" if round(mean_printed, 2) == printed.improv_pct
+                            else "not reproduced", improv_pct=float(np.mean(unrounded))))  # fmt: skip
+    return records
+
+
+def _mean_pm(mean: float, pm: float) -> str:
+    return f"{mean:,.1f} ± {pm:,.1f}"
+
+
+def authors_tables_markdown(records: list[dict[str, Any]]) -> str:
+    sections = []
+    for table in dict.fromkeys(r["table"] for r in records):
+        mine = [r for r in records if r["table"] == table]
+        algo = mine[0]["algorithm"]
+        header = (f"| Environment | {algo}: paper | {algo}: runs | {algo}+SQT: paper | {algo}+SQT: runs "
+                  "| Improv.: paper | Improv. of the printed means |")  # fmt: skip
+        lines = [f"## Table {table}: {algo} vs {algo}+SQT", "", header, "| --- |" + " ---: |" * 6]
+        for r in mine:
+            rule = r["improv_rule"]
+            mark = "✓" if rule in ("rounded", "cut", "mean of the printed cells") else "✗"
+            digits = 2 if r["environment"] == "Average" else 3
+            improv = f"{r['improv_of_printed_means']:+.{digits}f}: {rule} {mark}"
+            if r["environment"] == "Average":
+                lines.append(f"| Average (the unlabeled last row) |  |  |  |  | {r['paper_improv_printed']} | {improv} "
+                             f"(of the runs' unrounded means: {r['improv_pct']:+.2f}) |")  # fmt: skip
+                continue
+            cells = [r["environment"]]
+            for side in ("base", "sqt"):
+                ours = _mean_pm(r[f"{side}_mean"], r[f"{side}_pm"])
+                cells += [_mean_pm(r[f"paper_{side}_mean"], r[f"paper_{side}_pm"]),
+                          f"{ours} {'✓' if r[f'{side}_reproduced'] else '✗'}"]  # fmt: skip
+            printed = r["paper_improv_printed"]
+            cells += [printed if printed.endswith("%") else f"{printed} (no %)", improv]
+            lines.append("| " + " | ".join(cells) + " |")
+        sections.append("\n".join(lines))
+    cells = [r for r in records if r["environment"] != "Average"]
+    means = sum(r[f"{side}_reproduced"] for r in cells for side in ("base", "sqt"))
+    rules = {how: sum(r["improv_rule"] == how for r in cells) for how in ("rounded", "cut", "not reproduced")}
+    averages = [r for r in records if r["environment"] == "Average"]
+    missed = [f"Table {r['table']} {r['environment']} (printed {r['paper_improv_printed']}, the rule gives "
+              f"{r['improv_of_printed_means']:+.2f})"
+              for r in cells if r["improv_rule"] == "not reproduced"]  # fmt: skip
+    rule = (
+        "**The rule.** Each printed cell is the mean over the 5 seeds of each run's evaluation 200 (their step "
+        "995,001, after 995,000 steps: their plot.py keeps the first `total_points = 200` evaluations of a run, "
+        "of 201), ± the std over the seeds (ddof=1) divided by n = 5 (plot.py's table line divides `torch.std` "
+        "by the seed count, not by its square root): a fifth of the std, 0.45 of the standard error. "
+        "Improv. = (SQT − base) / |base| × 100 of the means as printed (one decimal), given to the printed "
+        "digits, sometimes rounded and sometimes cut; the last row is the mean of the printed Improv. cells. "
+        f"**Checked:** {means} of the {2 * len(cells)} mean ± cells reproduce to the printed digits; of the "
+        f"{len(cells)} Improv. cells {rules['rounded']} are the rounded value, {rules['cut']} the cut one "
+        f"(truncated toward 0), {rules['not reproduced']} neither"
+        + (": " + "; ".join(missed) if missed else "")
+        + f"; {sum(r['improv_rule'] != 'not reproduced' for r in averages)} of the {len(averages)} last rows are "
+        "the mean of their table's printed Improv. cells to 2 decimals. ✓: reproduced; ✗: not. Three cells of "
+        "Table 4 print no %."
+    )
+    return "# The paper's Tables 1-4 from the authors' own runs\n\n" + rule + "\n\n" + "\n\n".join(sections) + "\n"
+
+
+def welch(base: np.ndarray, sqt: np.ndarray) -> dict[str, float] | str:
+    """+SQT − base with Welch's 95% interval and two-sided p-value over seeds, or why there is none."""
+    why = no_comparison(len(base), len(sqt))
+    if why is not None:
+        return why.replace("no comparison", "no interval")
+    diff = float(np.mean(sqt) - np.mean(base))
+    if np.std(base) == 0 and np.std(sqt) == 0:
+        return "no spread over seeds: no interval"
+    result = scipy.stats.ttest_ind(sqt, base, equal_var=False)
+    interval = result.confidence_interval(0.95)
+    return dict(diff=diff, low=float(interval.low), high=float(interval.high), p=float(result.pvalue),
+                df=float(result.df))  # fmt: skip
+
+
+def verdict(test: dict[str, float] | str) -> str:
+    if isinstance(test, str):
+        return test
+    return "+SQT higher" if test["low"] > 0 else "+SQT lower" if test["high"] < 0 else "not resolved"
+
+
+def comparison_records(rows: list[Row], statistic: str, window: int) -> list[dict[str, Any]]:
+    records = []
+    for row in rows:
+        base, sqt = side_scores(row.base, window), side_scores(row.sqt, window)
+        test = welch(base, sqt)
+        record = dict(statistic=statistic, algorithm=row.algorithm, environment=row.env,
+                      in_paper=in_paper(row), setting="offline" if row.offline else "online")  # fmt: skip
+        for side, scores in (("base", base), ("sqt", sqt)):
+            std = float(np.std(scores, ddof=STD_DDOF)) if len(scores) > STD_DDOF else math.nan
+            record |= {f"{side}_n": len(scores), f"{side}_mean": float(np.mean(scores)), f"{side}_std": std,
+                       f"{side}_printed_pm": std / len(scores)}  # fmt: skip
+        record["improv_pct"] = improvement(record["base_mean"], record["sqt_mean"])
+        fields = test if isinstance(test, dict) else {}
+        record |= {key: fields.get(key, math.nan) for key in ("diff", "low", "high", "p", "df")}
+        record["verdict"] = verdict(test)
+        records.append(record)
+    return records
+
+
+def _difference(r: dict[str, Any]) -> str:
+    if math.isnan(r["low"]):
+        return f"— ({r['verdict']})"
+    return f"{r['diff']:+,.1f} [{r['low']:+,.1f}, {r['high']:+,.1f}]"
+
+
+def comparisons_markdown(records: list[dict[str, Any]], what: str) -> list[str]:
+    lines = ["| Algorithm | Environment | base: mean ± std | +SQT: mean ± std | +SQT − base [95% CI] | Improv. | "
+             "Welch p | the interval |", "| --- | --- | ---: | ---: | ---: | ---: | ---: | --- |"]  # fmt: skip
+    for r in records:
+        env = r["environment"] + ("" if r["in_paper"] else " (not in the paper)")
+        p = "—" if math.isnan(r["p"]) else f"{r['p']:.3f}"
+        lines.append(f"| {r['algorithm']} | {env} | {r['base_mean']:,.1f} ± {r['base_std']:,.1f} | "
+                     f"{r['sqt_mean']:,.1f} ± {r['sqt_std']:,.1f} | {_difference(r)} | {r['improv_pct']:+.1f}% | {p} | "
+                     f"{r['verdict']} |")  # fmt: skip
+    return lines
+
+
+def verdict_counts(records: list[dict[str, Any]]) -> str:
+    counts = {v: sum(r["verdict"] == v for r in records) for v in ("+SQT higher", "+SQT lower", "not resolved")}
+    return f"{counts['+SQT higher']} / {counts['+SQT lower']} / {counts['not resolved']}"
+
+
+def authors_report(args: Args, out: Path) -> dict[str, Any]:
+    """--authors without RUNS: the authors' runs analysed into --out (authors_*.md, .csv, .png)."""
+    runs = load_authors(args.authors_data)
+    paper = load_paper()
+    warn: list[str] = []
+    stats = {name: build_rows([at_step(run, step) for run in runs], False, []) for name, step, _ in AUTHORS_STATISTICS}
+    out.mkdir(parents=True, exist_ok=True)
+    summary: dict[str, Any] = {"warnings": warn, "figures": [], "messages": [], "rows": stats}
+    tables = authors_table_records(stats["paper"], paper)
+    (out / "authors_tables.md").write_text(authors_tables_markdown(tables))
+    pd.DataFrame.from_records(tables).to_csv(out / "authors_tables.csv", index=False)
+    summary["tables"] = tables
+    comparisons, aggregates = [], {}
+    md = ["# The authors' runs: +SQT against base, per comparison and per algorithm", ""]
+    for name, _, what in AUTHORS_STATISTICS:
+        rows = stats[name]
+        records = comparison_records(rows, name, args.final_window)
+        comparisons += records
+        paper_rows = [row for row in rows if in_paper(row)]
+        aggregates[name] = compute_aggregates(paper_rows, args, warn)
+        score = what if args.final_window == 1 else f"the mean of {args.final_window} evaluations up to {what}"
+        inside = [r for r in records if r["in_paper"]]
+        md += [f"## At {what}", "",
+               "| Algorithm | Tasks | +SQT higher / lower / not resolved | IQM base | IQM +SQT "
+               "| IQM ratio (+SQT / base) | P(+SQT > base) |", "| --- | --- | ---: | ---: | ---: | ---: | ---: |"]  # fmt: skip
+        for a in aggregates[name]:
+            mine = [r for r in inside
+                    if r["algorithm"] == a.algorithm and (a.group == "all" or r["setting"] == a.group)]  # fmt: skip
+            md.append(f"| {a.algorithm} ({a.group}) | {len(a.tasks)} | {verdict_counts(mine)} | "
+                      f"{_interval(a.values.get('iqm_base'))} | {_interval(a.values.get('iqm_sqt'))} | "
+                      f"{_interval(a.values.get('iqm_ratio'))} | {_interval(a.values['p_improvement'])} |")  # fmt: skip
+        md.append(f"| all four (the paper's tables) | {len(inside)} | {verdict_counts(inside)} |  |  |  |  |")
+        flagged = sorted({(a.algorithm, t) for a in aggregates[name] for t in a.small_normalizers})
+        md += ["", f"Scores: {score}. Per comparison (algorithm × task, 5 seeds a side): +SQT − base of the means "
+               "with Welch's 95% interval (unequal variances); higher / lower: the interval excludes 0 above / below; "
+               "not resolved: it holds 0. At the 5% level about 1 in 20 comparisons of no true difference still "
+               f"excludes 0: of {len(inside)}, about {0.05 * len(inside):.1f} by chance. Aggregates over the paper's "
+               "rows, as aggregates.md of a report (docs/report.md): online scores normalized by |base mean| per "
+               "task, D4RL by 100; IQM and P(+SQT > base) with stratified-bootstrap 95% CIs "
+               f"({plural(args.bootstrap_reps, 'resample')}, seed {args.bootstrap_seed})"
+               + ("; small normalizer (the IQMs of its row follow the noise): "
+                  + ", ".join(f"{alg} on {task}" for alg, task in flagged) if flagged else "")
+               + ".", "", *comparisons_markdown(records, what), "",
+               f"![aggregates](authors_aggregates_{name}.png)", ""]  # fmt: skip
+        summary["figures"].append(save(plot_aggregates(aggregates[name], f"scores at {what.split(' (')[0]}"),
+                                       out / f"authors_aggregates_{name}.png"))  # fmt: skip
+    (out / "authors_comparisons.md").write_text("\n".join(md))
+    pd.DataFrame.from_records(comparisons).to_csv(out / "authors_comparisons.csv", index=False)
+    summary["comparisons"], summary["aggregates"] = comparisons, aggregates
+    for algorithm in dict.fromkeys(row.algorithm for row in stats["final"]):
+        mine = [row for row in stats["final"] if row.algorithm == algorithm]
+        per_step = AUTHORS_UPDATES_PER_STEP.get(algorithm, 1)
+        header = (f"The SQT authors' runs: {algorithm} vs {algorithm}+SQT, evaluation score (MuJoCo v2, D4RL "
+                  "medium-v2)\ndotted: where SQT started. Their t_switch counts updates, not environment steps: "
+                  f"online they start after 25k random steps, {plural(per_step, 'update')} per step")  # fmt: skip
+        summary["figures"].append(save(plot_rows(algorithm, mine, "score", header=header),
+                                       out / f"authors_curves_{algorithm}.png"))  # fmt: skip
+    summary["messages"] += [
+        f"the paper's Tables 1-4 from {plural(len(runs), 'run')} of the authors -> {out / 'authors_tables.md'}, .csv",
+        f"comparisons and aggregates -> {out / 'authors_comparisons.md'}, authors_comparisons.csv",
+    ] + [f"figure {fig['path']}" for fig in summary["figures"]]
+    for line in warn:
+        print(f"warning: {line}", file=sys.stderr)
+    for line in summary["messages"]:
+        print(line)
+    return summary
+
+
+def ours_vs_theirs(rows: list[Row], theirs: dict[tuple[str, str], Row], window: int) -> list[dict[str, Any]]:
+    """Per row of ours that the authors ran too: both at our last evaluation step, theirs at their
+    last evaluation at or before it."""
+    records = []
+    for row in rows:
+        other = theirs.get((row.algorithm, row.env))
+        if other is None:
+            continue
+        step = min(int(run.steps[-1]) for run in row.base + row.sqt)
+        cut = Row(other.algorithm, other.env, [at_step(r, step) for r in other.base],
+                  [at_step(r, step) for r in other.sqt])  # fmt: skip
+        their_step = int(cut.sqt[0].steps[-1])
+        starts, _ = sqt_start(other)
+        record = dict(algorithm=row.algorithm, environment=row.env, in_paper=in_paper(other), step=step,
+                      their_step=their_step, env_ids=", ".join(sorted({r.settings.get("env_id", "") or "" for r in
+                                                                        row.base + row.sqt})),
+                      their_env=other.base[0].source_env, their_sqt_from=starts)  # fmt: skip
+        for who, mine in (("ours", row), ("theirs", cut)):
+            for side in ("base", "sqt"):
+                scores = side_scores(getattr(mine, side), window)
+                record |= {f"{who}_{side}_n": len(scores),
+                           f"{who}_{side}_mean": float(np.mean(scores)) if len(scores) else math.nan,
+                           f"{who}_{side}_std": float(np.std(scores, ddof=STD_DDOF)) if len(scores) > 1 else math.nan}
+            test = welch(side_scores(mine.base, window), side_scores(mine.sqt, window))
+            if who == "theirs" and starts is not None and their_step <= starts:
+                test = f"their SQT starts ≈ step {starts:,.0f}: no comparison yet"
+            fields = test if isinstance(test, dict) else {}
+            record |= {f"{who}_{key}": fields.get(key, math.nan) for key in ("diff", "low", "high", "p")}
+            record[f"{who}_verdict"] = verdict(test)
+        records.append(record)
+    return records
+
+
+def _cell(r: dict[str, Any], prefix: str) -> str:
+    n, mean, std = r[f"{prefix}_n"], r[f"{prefix}_mean"], r[f"{prefix}_std"]
+    return _value(mean, std, n, False)
+
+
+def ours_vs_theirs_markdown(records: list[dict[str, Any]], missing: list[str], window: int) -> str:
+    lines = ["# Ours beside the SQT authors' runs", "",
+             "| Algorithm | Environment | step: ours / theirs | base: ours | base: theirs | +SQT: ours | +SQT: theirs "
+             "| +SQT − base [95% CI]: ours | +SQT − base [95% CI]: theirs |",
+             "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]  # fmt: skip
+    for r in records:
+        diffs = []
+        for who in ("ours", "theirs"):
+            if math.isnan(r[f"{who}_low"]):
+                diffs.append(f"— ({r[f'{who}_verdict']})")
+            else:
+                diffs.append(f"{r[f'{who}_diff']:+,.1f} [{r[f'{who}_low']:+,.1f}, {r[f'{who}_high']:+,.1f}]: "
+                             f"{r[f'{who}_verdict']}")  # fmt: skip
+        env = f"{r['environment']}: {r['env_ids']} / {r['their_env']}"
+        env += "" if r["in_paper"] else " (not in the paper)"
+        lines.append(f"| {r['algorithm']} | {env} | {r['step']:,} / {r['their_step']:,} | {_cell(r, 'ours_base')} | "
+                     f"{_cell(r, 'theirs_base')} | {_cell(r, 'ours_sqt')} | {_cell(r, 'theirs_sqt')} | {diffs[0]} | "
+                     f"{diffs[1]} |")  # fmt: skip
+    score = "the last evaluation" if window == 1 else f"the mean of the last {window} evaluations"
+    lines += ["", f"Each side's score: {score} at or before the step shown (ours: our runs' last evaluation step; "
+              "theirs: their last evaluation at or before it, their step label minus 1, the steps done), mean ± std "
+              "over seeds (ddof=1), n = seeds; +SQT − base of the means with Welch's 95% interval. Their environments "
+              "are Gym's MuJoCo v2 (mujoco-py) and D4RL's medium-v2 datasets, ours the ids shown (Gymnasium's v5 "
+              "online): the same tasks, not the same simulators or datasets. Their runs learn from 25,000 random "
+              "steps, with their own code (one TD7-based agent: docs/report.md), and their t_switch counts updates."]
+    if missing:
+        lines += ["", "The authors have no runs of: " + ", ".join(missing) + "."]
+    return "\n".join(lines) + "\n"
+
+# ---------------------------------------------------------------------------------------------
 # The command
 # ---------------------------------------------------------------------------------------------
 def check_args(args: Args) -> Path:
+    if not args.runs and not args.authors:
+        raise ReportError("give the run directories, or folders that hold them: python tools/report.py runs/ "
+                          "(or --authors for the SQT authors' own runs)")  # fmt: skip
     if not args.runs:
-        raise ReportError("give the run directories, or folders that hold them: python tools/report.py runs/")
+        given = [flag for flag, on in (("--where", args.where), ("--paper", args.paper),
+                                       ("--include-unfinished", args.include_unfinished)) if on]  # fmt: skip
+        if given:
+            raise ReportError(f"{', '.join(given)} select or add to RUNS; --authors alone always shows the paper's "
+                              "numbers beside the authors' runs")  # fmt: skip
     if args.final_window < 1:
         raise ReportError(f"--final-window must be >= 1, got {args.final_window}")
     if args.bootstrap_reps < 1:
@@ -958,6 +1533,8 @@ def check_args(args: Args) -> Path:
 def report(args: Args) -> dict[str, Any]:
     """Everything the command does; returns what it wrote (tests read this) and its warnings."""
     out = check_args(args)
+    if not args.runs:
+        return authors_report(args, out)
     configs = {run_dir: read_config(run_dir / "config.json") for run_dir in find_run_dirs(args.runs)}
     selection = []
     if args.where:
@@ -975,6 +1552,10 @@ def report(args: Args) -> dict[str, Any]:
         warn.append(f"{row.algorithm} on {row.env}: a run has fewer than {args.final_window} evaluations; "
                     "its final score averages those it has")  # fmt: skip
     aggregates = compute_aggregates(rows, args, warn)
+    theirs = {(row.algorithm, row.env): row for row in build_rows(load_authors(args.authors_data), False, [])
+              } if args.authors else None  # fmt: skip
+    left_out = aggregate_left_out(rows)
+    warn += [f"{line}: left out of aggregates.md" for line in left_out]
     for line in warn:
         print(f"warning: {line}", file=sys.stderr)
     out.mkdir(parents=True, exist_ok=True)
@@ -982,14 +1563,25 @@ def report(args: Args) -> dict[str, Any]:
     summary["messages"] = selection + write_tables(rows, args, out)
     for algorithm in dict.fromkeys(row.algorithm for row in rows):
         mine = [row for row in rows if row.algorithm == algorithm]
+        overlay = {env: row for (alg, env), row in theirs.items() if alg == algorithm} if theirs else None
         for quantity, stem in (("score", "curves"), ("q_bias", "qbias")):
-            summary["figures"].append(save(plot_rows(algorithm, mine, quantity), out / f"{stem}_{algorithm}.png"))
+            summary["figures"].append(save(plot_rows(algorithm, mine, quantity, overlay), out / f"{stem}_{algorithm}.png"))
+    if theirs is not None:
+        records = ours_vs_theirs(rows, theirs, args.final_window)
+        missing = [f"{row.algorithm} on {row.env}" for row in rows if (row.algorithm, row.env) not in theirs]
+        (out / "authors_vs_ours.md").write_text(ours_vs_theirs_markdown(records, missing, args.final_window))
+        pd.DataFrame.from_records(records).to_csv(out / "authors_vs_ours.csv", index=False)
+        summary["authors_vs_ours"] = records
+        summary["messages"].append(f"ours beside the authors' runs: {plural(len(records), 'row')} -> "
+                                   f"{out / 'authors_vs_ours.md'}, .csv")  # fmt: skip
     if aggregates:
-        (out / "aggregates.md").write_text(aggregates_markdown(aggregates, args))
+        (out / "aggregates.md").write_text(aggregates_markdown(aggregates, args, left_out))
         summary["figures"].append(save(plot_aggregates(aggregates), out / "aggregates.png"))
         summary["messages"].append(f"aggregates: {plural(len(aggregates), 'row')} -> {out / 'aggregates.md'}")
     else:
-        summary["messages"].append("aggregates: none (no environment has both base and +SQT runs)")
+        (out / "aggregates.md").write_text(aggregates_markdown(aggregates, args, left_out))
+        summary["messages"].append(f"aggregates: none (no environment has {MIN_SEEDS} seeds of both base and +SQT) "
+                                   f"-> {out / 'aggregates.md'}")  # fmt: skip
     summary["messages"] += [f"figure {fig['path']}" for fig in summary["figures"]]
     for line in summary["messages"]:
         print(line)

@@ -18,6 +18,7 @@ continues interrupted ones from their checkpoint (`--resume`) and restarts the r
 from __future__ import annotations
 
 import contextlib
+import csv
 import json
 import math
 import os
@@ -39,13 +40,30 @@ import tyro
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = {"td3": "td3_sqt.py", "td7": "td7_sqt.py", "maxmin": "maxmin_sqt.py", "redq": "redq_sqt.py"}
 
-# The paper's Tables 1-4. Online: seven MuJoCo tasks (Gymnasium's v5) for TD3, TD7 and MaxMin; Table 4
-# (REDQ) has no Ant row. Offline: the D4RL "medium" datasets of four of them, for all four algorithms.
-PAPER_ENVS = ("Humanoid-v5", "Walker2d-v5", "Ant-v5", "HalfCheetah-v5", "Hopper-v5", "HumanoidStandup-v5",
-              "Swimmer-v5")  # fmt: skip
-PAPER_ONLINE = {"td3": PAPER_ENVS, "td7": PAPER_ENVS, "maxmin": PAPER_ENVS,
-                "redq": tuple(e for e in PAPER_ENVS if e != "Ant-v5")}  # fmt: skip
-PAPER_OFFLINE = {"walker2d": "Walker2d-v5", "ant": "Ant-v5", "halfcheetah": "HalfCheetah-v5", "hopper": "Hopper-v5"}
+# The paper's Tables 1-4, read from the repository's one transcription of them (report.py reads it
+# too): per script, its table's online rows as Gymnasium's v5 environments (seven MuJoCo tasks; Table 4,
+# REDQ, has no Ant) and its offline rows as D4RL "medium" dataset families, in the table's order.
+PAPER_TABLES = Path(__file__).with_name("paper_tables.csv")
+
+
+def paper_grid() -> tuple[dict[str, tuple[str, ...]], dict[str, tuple[str, ...]], dict[str, str]]:
+    """(script -> online environment ids, script -> offline dataset families, family -> environment id)."""
+    online: dict[str, list[str]] = {}
+    offline: dict[str, list[str]] = {}
+    env_ids: dict[str, str] = {}
+    with open(PAPER_TABLES, newline="") as f:
+        for row in csv.DictReader(line for line in f if not line.startswith("#")):
+            family, _, setting = row["environment"].partition(" (")
+            script = row["algorithm"].lower()
+            if setting == "MuJoCo)":
+                online.setdefault(script, []).append(f"{family}-v5")
+            elif setting == "D4RL)":
+                offline.setdefault(script, []).append(family.lower())
+                env_ids[family.lower()] = f"{family}-v5"
+    return ({s: tuple(e) for s, e in online.items()}, {s: tuple(e) for s, e in offline.items()}, env_ids)
+
+
+PAPER_ONLINE, PAPER_OFFLINE_ROWS, PAPER_OFFLINE = paper_grid()
 D4RL_FILE = "{}_medium-v2.hdf5"  # D4RL's own names (d4rl.qlearning_dataset downloads these)
 MINARI_ID = "mujoco/{}/medium-v0"
 PAPER_STEPS = 1_000_000  # "We ran all algorithms and environments with 1e6 iterations" (Section 5)
@@ -85,8 +103,7 @@ class Preset:
 
 PRESETS = {
     "paper-online": Preset(online=PAPER_ONLINE, args=("--total-timesteps", str(PAPER_STEPS))),
-    "paper-offline": Preset(offline={s: tuple(PAPER_OFFLINE) for s in SCRIPTS},
-                            args=("--total-timesteps", str(PAPER_STEPS))),
+    "paper-offline": Preset(offline=PAPER_OFFLINE_ROWS, args=("--total-timesteps", str(PAPER_STEPS))),
     # A few hundred steps of every script with SQT switched on mid-run, at the test suite's small sizes.
     "smoke": Preset(
         online={s: ("Hopper-v5",) for s in SCRIPTS}, seeds=(1, 2),
