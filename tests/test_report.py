@@ -12,6 +12,7 @@ import csv
 import importlib.util
 import json
 import math
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -156,31 +157,116 @@ def test_unfinished_runs_are_left_out_and_warned(grid: Path, tmp_path: Path, cap
 def test_cells_with_one_seed_are_warned(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     write_run(tmp_path / "runs", "a", 100, seed=1)
     write_run(tmp_path / "runs", "b", 120, seed=1, alpha=0.5)
-    run_report(tmp_path / "runs", tmp_path / "out")
+    summary = run_report(tmp_path / "runs", tmp_path / "out")
     captured = capsys.readouterr()
     assert "TD3 on Hopper (MuJoCo) has 1 seed: no std" in captured.err
     assert "normalizer" not in captured.err  # one seed a side: no std to compare the normalizer with
-    assert md_rows(tmp_path / "out")[2] == "| Hopper (MuJoCo) | 100.0 ± — (n=1) | **120.0** ± — (n=1) | **+20.0%** |"
+    # one seed a side: no Improv., no bold, no average, and no aggregate with a zero-width "interval"
+    rows = md_rows(tmp_path / "out")
+    assert rows[2] == "| Hopper (MuJoCo) | 100.0 ± — (n=1) | 120.0 ± — (n=1) | — (n=1: no comparison) |"
+    assert rows[3] == "| Average (0 rows) |  |  | — (no row with 2 seeds a side) |"
+    assert "both only where each side has at least 2 seeds" in (tmp_path / "out" / "tables.md").read_text()
+    row = csv_rows(tmp_path / "out")["Hopper (MuJoCo)"]
+    assert (row["improv_pct"], row["better"], row["no_comparison"]) == ("", "", "n=1: no comparison")
+    assert summary["aggregates"] == [] and not (tmp_path / "out" / "aggregates.png").exists()
+    text = (tmp_path / "out" / "aggregates.md").read_text()
+    assert "None: no task has at least 2 seeds of both base and +SQT" in text and "[" not in text
+    assert "Left out: TD3 on Hopper (MuJoCo) (n=1: no comparison)." in text
+    assert "warning: TD3 on Hopper (MuJoCo) (n=1: no comparison): left out of aggregates.md" in captured.err
+
+
+def test_a_comparison_needs_two_seeds_a_side(grid: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """One seed on one side is enough to leave a row out of Improv., bold and the aggregates; the
+    other rows keep theirs, and the aggregates' caption says how many seeds its intervals rest on."""
+    write_run(grid, "walker/base/1", 300, seed=1, env_id="Walker2d-v5")
+    write_run(grid, "walker/base/2", 320, seed=2, env_id="Walker2d-v5")
+    write_run(grid, "walker/sqt/1", 400, seed=1, env_id="Walker2d-v5", alpha=1.0)
+    out = tmp_path / "out"
+    summary = run_report(grid, out)
+    rows = md_rows(out)
+    assert "| Walker2d (MuJoCo) | 310.0 ± 14.1 (n=2) | 400.0 ± — (n=1) | — (+SQT n=1: no comparison) |" in rows
+    assert rows[-1] == "| Average (3 rows) |  |  | **+7.58%** |"  # the grid's three rows, as without Walker2d
+    online = next(a for a in summary["aggregates"] if a.group == "online")
+    assert online.tasks == ["HalfCheetah (MuJoCo)", "Hopper (MuJoCo)"]
+    assert online.task_seeds == [(2, 2), (3, 3)]
+    text = (out / "aggregates.md").read_text()
+    assert "percentile intervals, over 2 to 3 seeds per task and side:" in text
+    assert "Left out (each side needs at least 2 seeds): TD3 on Walker2d (MuJoCo) (+SQT n=1: no comparison)." in text
+    assert report.no_comparison(2, 0) == "no +SQT runs" and report.no_comparison(1, 3) == "base n=1: no comparison"
+    assert report.no_comparison(2, 2) is None
+
+
+def write_never_acted(root: Path, name: str, final: float, seed: int, **kw: object) -> Path:
+    return write_run(root, name, final, seed=seed, alpha=0.5, **kw)
+
+
+def test_a_run_in_which_sqt_never_acted_is_not_sqt(grid: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """+SQT runs whose t_switch is at or after their last evaluation (or whose logged alpha stayed 0
+    after t_switch) are named, and count neither as +SQT nor in the aggregates."""
+    for seed in (1, 2):  # Walker2d: t_switch 3000 = the last step; base 300, 320
+        write_run(grid, f"walker/base/{seed}", 280 + 20 * seed, seed=seed, env_id="Walker2d-v5")
+        write_run(grid, f"walker/sqt/{seed}", 900, seed=seed, env_id="Walker2d-v5", alpha=0.5, t_switch=3000)
+    out = tmp_path / "out"
+    summary = run_report(grid, out)
+    err = capsys.readouterr().err
+    assert err.count("SQT never acted (t_switch 3,000 >= its last evaluated step 3,000); not counted as +SQT") == 2
+    assert "walker/sqt/1" in err
+    walker = next(row for row in summary["rows"] if row.env == "Walker2d (MuJoCo)")
+    assert (len(walker.base), len(walker.sqt), len(walker.never_acted)) == (2, 0, 2)
+    row = "| Walker2d (MuJoCo) | 310.0 ± 14.1 (n=2) | — (SQT never acted in 2 runs) | — (no +SQT runs) |"
+    assert row in md_rows(out)
+    text = (out / "tables.md").read_text()
+    assert "Not counted as +SQT: 2 runs on Walker2d (MuJoCo) in which SQT never acted" in text
+    assert csv_rows(out)["Walker2d (MuJoCo)"]["sqt_never_acted"] == "2"
+    assert "TD3 on Walker2d (MuJoCo) (SQT never acted in its 2 +SQT runs)" in (out / "aggregates.md").read_text()
+    assert all("Walker2d (MuJoCo)" not in a.tasks for a in summary["aggregates"])
+    curves = report.plot_rows("TD3", summary["rows"], "score")
+    walker_ax = next(ax for ax in curves.axes if ax.get_title().startswith("Walker2d"))
+    assert walker_ax.get_title().splitlines()[1] == "base 2 seeds, +SQT 0 seeds (2 never acted)"
+
+
+@pytest.mark.parametrize(
+    ("alphas", "t_switch", "never"),
+    [
+        (None, 2999, None),  # no alpha column (a run from before it): t_switch before the last step acted
+        (None, 3000, "t_switch 3,000 >= its last evaluated step 3,000"),
+        (["0", "0", "0"], 1500, "alpha 0 at every evaluation after t_switch"),  # --alpha auto that stayed at 0
+        (["0", "0", "0.2"], 1500, None),
+        (["0", "", ""], 1500, None),  # resumed from a run before the column: empty cells say nothing
+        (["0.5", "0", "0"], 1000, "alpha 0 at every evaluation after t_switch"),  # only rows after t_switch count
+    ],
+)
+def test_sqt_never_acted_rule(tmp_path: Path, alphas: list[str] | None, t_switch: int, never: str | None) -> None:
+    run = write_run(tmp_path, "r", 100, seed=1, alpha=0.5, t_switch=t_switch)
+    if alphas is not None:
+        lines = (run / "evaluations.csv").read_text().splitlines()
+        rows = [lines[0] + ",alpha"] + [f"{line},{a}" for line, a in zip(lines[1:], alphas, strict=True)]
+        (run / "evaluations.csv").write_text("\n".join(rows) + "\n")
+    assert report.load_run(run).never_acted == never
 
 
 def test_counts_of_one_are_singular(tmp_path: Path, capsys: pytest.CaptureFixture, monkeypatch) -> None:
     runs = tmp_path / "runs"
     write_run(runs, "a", 100, seed=1)
     write_run(runs, "b", 120, seed=1, alpha=0.5)
+    write_run(runs, "a2", 100, seed=2)
+    write_run(runs, "b2", 120, seed=2, alpha=0.5)
     summary = report.report(report.tyro.cli(report.Args, args=[str(runs), "--out", str(tmp_path / "out"),
                                                                 "--bootstrap-reps", "1"]))  # fmt: skip
     stdout = capsys.readouterr().out.splitlines()
-    assert stdout[0] == f"table TD3: 1 row, 2 runs -> {tmp_path / 'out' / 'tables.md'}, tables.csv"
+    assert stdout[0] == f"table TD3: 1 row, 4 runs -> {tmp_path / 'out' / 'tables.md'}, tables.csv"
     assert stdout[1] == f"aggregates: 1 row -> {tmp_path / 'out' / 'aggregates.md'}"
     assert md_rows(tmp_path / "out")[-1] == "| Average (1 row) |  |  | **+20.00%** |"
     assert "stratified bootstrap (1 resample, seed 0;" in (tmp_path / "out" / "aggregates.md").read_text()
     curves = report.plot_rows("TD3", summary["rows"], "score")
-    assert curves.axes[0].get_title() == "Hopper (MuJoCo)\nbase 1 seed, +SQT 1 seed, t_switch 2000"
-    # and the plural beside them
+    assert curves.axes[0].get_title() == "Hopper (MuJoCo)\nbase 2 seeds, +SQT 2 seeds\nt_switch 2000"
+    # and the singular beside them
+    for name in ("a2", "b2"):
+        shutil.rmtree(runs / name)
     write_run(runs, "c", 110, seed=2, alpha=0.5)
     fig = report.plot_rows("TD3", report.build_rows([report.load_run(d) for d in report.find_run_dirs([str(runs)])],
                                                     include_unfinished=False, warn=[]), "score")  # fmt: skip
-    assert fig.axes[0].get_title() == "Hopper (MuJoCo)\nbase 1 seed, +SQT 2 seeds, t_switch 2000"
+    assert fig.axes[0].get_title() == "Hopper (MuJoCo)\nbase 1 seed, +SQT 2 seeds\nt_switch 2000"
     monkeypatch.setattr(report, "MAX_LISTED_WARNINGS", 1)
     write_run(runs, "d", 0, seed=3, steps=[1000], total=3000)
     write_run(runs, "e", 0, seed=4, steps=[1000], total=3000)
@@ -420,6 +506,56 @@ def test_base_stays_visible_where_the_curves_coincide(tmp_path: Path) -> None:
     handles = report.plot_rows("TD3", rows, "score").legends[0].legend_handles
     assert (handles[0].get_linestyle(), handles[0].get_marker()) == ("--", "o")
     assert (handles[1].get_linestyle(), handles[1].get_marker()) == ("-", "s")
+
+
+def legend_labels(fig) -> list[str]:
+    return [text.get_text() for text in fig.legends[0].get_texts()]
+
+
+def test_the_legend_shows_only_what_is_drawn(tmp_path: Path) -> None:
+    """One seed a side: no band, so no band in the legend or the title; SQT from step 0: no t_switch line."""
+    write_run(tmp_path, "base/1", 100, seed=1)
+    write_run(tmp_path, "sqt/1", 120, seed=1, alpha=0.5, t_switch=0)
+    rows = report.build_rows([report.load_run(d) for d in report.find_run_dirs([str(tmp_path)])], False, [])
+    fig = report.plot_rows("TD3", rows, "score")
+    assert legend_labels(fig) == ["TD3", "TD3+SQT"]
+    assert len(fig.axes[0].collections) == 0 and len(fig.axes[0].lines) == 2  # two curves, no band, no t_switch line
+    assert fig.axes[0].get_title().endswith("\nt_switch 0")
+    assert "band" not in fig._suptitle.get_text()
+    # a second base seed: its band, and only then the legend's band entry
+    write_run(tmp_path, "base/2", 110, seed=2)
+    rows = report.build_rows([report.load_run(d) for d in report.find_run_dirs([str(tmp_path)])], False, [])
+    fig = report.plot_rows("TD3", rows, "score")
+    assert legend_labels(fig) == ["TD3", "TD3+SQT", "±1 std over seeds"]
+    assert len(fig.axes[0].collections) == 1 and "band: ±1 std over seeds" in fig._suptitle.get_text()
+
+
+def title_widths(fig) -> list[tuple[float, float]]:
+    fig.draw_without_rendering()
+    renderer = fig.canvas.get_renderer()
+    return [(ax.title.get_window_extent(renderer).width, ax.get_window_extent(renderer).width)
+            for ax in fig.axes if ax.get_visible()]  # fmt: skip
+
+
+def test_panel_titles_fit_their_panels(tmp_path: Path) -> None:
+    """A long row name (a dataset's own name) shrinks its title to its panel's width; the others keep
+    their size, and every title fits."""
+    long = "/d/hopper_my_own_collection_of_trajectories_v3.hdf5"  # no quality: the file's name is the row
+    for seed in (1, 2):
+        write_run(tmp_path, f"long/base/{seed}", 50 + seed, seed=seed, offline=True, dataset=long)
+        write_run(tmp_path, f"long/sqt/{seed}", 55 + seed, seed=seed, offline=True, dataset=long, alpha=1.0)
+        write_run(tmp_path, f"short/base/{seed}", 100 + seed, seed=seed)
+        write_run(tmp_path, f"short/sqt/{seed}", 120 + seed, seed=seed, alpha=0.5)
+    rows = report.build_rows([report.load_run(d) for d in report.find_run_dirs([str(tmp_path)])], False, [])
+    fig = report.plot_rows("TD3", rows, "score")
+    titles = {ax.get_title().splitlines()[0]: ax.title.get_fontsize() for ax in fig.axes if ax.get_visible()}
+    assert titles["Hopper (MuJoCo)"] == report.TITLE_SIZE
+    assert titles["Hopper (D4RL hopper_my_own_collection_of_trajectories_v3)"] < report.TITLE_SIZE
+    for title, panel in title_widths(fig):
+        assert title <= panel
+    fig.savefig(tmp_path / "fig.png")  # saving keeps the layout the fit was made for
+    for title, panel in title_widths(fig):
+        assert title <= panel
 
 
 def test_aggregates_when_sqt_wins_every_run() -> None:

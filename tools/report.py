@@ -690,7 +690,8 @@ def write_tables(rows: list[Row], args: Args, out: Path) -> list[str]:
                         f"{out / 'tables.md'}, tables.csv")  # fmt: skip
     (out / "tables.md").write_text("# Results\n\n" + "\n".join(sections))
     frame = pd.DataFrame.from_records(records)
-    counts = [column for column in ("base_n", "sqt_n", "rows_averaged", "paper_table") if column in frame]
+    counts = ("base_n", "sqt_n", "sqt_never_acted", "rows_averaged", "paper_table")
+    counts = [column for column in counts if column in frame]
     frame[counts] = frame[counts].astype("Int64")  # counts stay integers beside the Average rows' blanks
     frame.insert(len(frame.columns), "final_window", args.final_window)
     frame.insert(len(frame.columns), "std_ddof", STD_DDOF)
@@ -1396,7 +1397,8 @@ def authors_report(args: Args, out: Path) -> dict[str, Any]:
         inside = [r for r in records if r["in_paper"]]
         md += [f"## At {what}", "",
                "| Algorithm | Tasks | +SQT higher / lower / not resolved | IQM base | IQM +SQT "
-               "| IQM ratio (+SQT / base) | P(+SQT > base) |", "| --- | --- | ---: | ---: | ---: | ---: | ---: |"]  # fmt: skip
+               "| IQM ratio (+SQT / base) | P(+SQT > base) |",
+               "| --- | --- | ---: | ---: | ---: | ---: | ---: |"]  # fmt: skip
         for a in aggregates[name]:
             mine = [r for r in inside
                     if r["algorithm"] == a.algorithm and (a.group == "all" or r["setting"] == a.group)]  # fmt: skip
@@ -1465,7 +1467,7 @@ def ours_vs_theirs(rows: list[Row], theirs: dict[tuple[str, str], Row], window: 
                            f"{who}_{side}_std": float(np.std(scores, ddof=STD_DDOF)) if len(scores) > 1 else math.nan}
             test = welch(side_scores(mine.base, window), side_scores(mine.sqt, window))
             if who == "theirs" and starts is not None and their_step <= starts:
-                test = f"their SQT starts ≈ step {starts:,.0f}: no comparison yet"
+                test = f"their SQT starts {'at' if other.offline else '≈'} step {starts:,.0f}: no comparison yet"
             fields = test if isinstance(test, dict) else {}
             record |= {f"{who}_{key}": fields.get(key, math.nan) for key in ("diff", "low", "high", "p")}
             record[f"{who}_verdict"] = verdict(test)
@@ -1565,7 +1567,8 @@ def report(args: Args) -> dict[str, Any]:
         mine = [row for row in rows if row.algorithm == algorithm]
         overlay = {env: row for (alg, env), row in theirs.items() if alg == algorithm} if theirs else None
         for quantity, stem in (("score", "curves"), ("q_bias", "qbias")):
-            summary["figures"].append(save(plot_rows(algorithm, mine, quantity, overlay), out / f"{stem}_{algorithm}.png"))
+            figure = plot_rows(algorithm, mine, quantity, overlay)
+            summary["figures"].append(save(figure, out / f"{stem}_{algorithm}.png"))
     if theirs is not None:
         records = ours_vs_theirs(rows, theirs, args.final_window)
         missing = [f"{row.algorithm} on {row.env}" for row in rows if (row.algorithm, row.env) not in theirs]
