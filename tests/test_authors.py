@@ -217,13 +217,42 @@ def test_authors_curves(authors_runs: list) -> None:
     assert [line.get_xdata()[0] for line in offline.lines if line.get_linestyle() == ":"] == [100_000]
 
 
+def test_repeated_runs_and_where_sqt_acted(authors_runs: list, data: pd.DataFrame) -> None:
+    """Runs equal at every evaluation (checked here with pandas), and where each +SQT run departs from its
+    base seed: MaxMin on Hopper-v2 equal through step 225,000 and different at 230,000 in all 5 seeds, so
+    SQT acted from t_switch 199,001-205,000 updates, not the paper's 500,000."""
+    groups = {frozenset(report.run_name(run) for run in group) for group in report.repeated_runs(authors_runs)}
+    series = data[data.step <= 1_000_001].groupby(["env", "algorithm", "seed"]).score.apply(tuple)
+    by_series: dict[tuple, list] = {}
+    for (env, algorithm, seed), scores in series.items():
+        base, _, plus = algorithm.partition("+")
+        by_series.setdefault(scores, []).append(f"{env} {base}{'+SQT' if plus else ''} seed {seed}")
+    assert groups == {frozenset(names) for names in by_series.values() if len(names) > 1}
+    assert frozenset({"Hopper-v2 TD7 seed 0", "Hopper-v2 TD7 seed 3"}) in groups and len(groups) == 8
+    rows = report.build_rows(authors_runs, False, [])
+    departures = {(d["algorithm"], d["source_env"], d["seed"]): d for row in rows for d in report.sqt_departure(row)}
+    assert len(departures) == 220
+    hopper = [departures[("MaxMin", "Hopper-v2", seed)] for seed in range(5)]
+    assert {(d["last_equal"], d["first_different"], d["t_switch_low"], d["t_switch_high"], d["kind"]) for d in hopper} \
+        == {(225_000, 230_000, 199_001, 205_000, "not as the paper")}  # fmt: skip
+    ant = departures[("REDQ", "ant-medium-v2", 0)]  # offline: equal at 495,000, different at 500,000
+    assert (ant["t_switch_low"], ant["t_switch_high"], ant["kind"]) == (495_001, 500_000, "as the paper")
+    assert departures[("REDQ", "Humanoid-v2", 2)]["kind"] == "unchanged"
+    assert departures[("TD7", "Hopper-v2", 0)]["kind"] == "no reading"  # differs from step 0
+    text = report.authors_checks_markdown(authors_runs, list(departures.values()))
+    assert "- Ant-v2 TD3 seed 3 = Humanoid-v2 TD3 seed 3 (201 evaluations)" in text
+    assert "Of the 220 +SQT runs: SQT acted where the paper's t_switch puts it: 83; SQT acted with another " \
+        "t_switch than the paper's: 34; +SQT equal to base at every evaluation: 5; no reading: 98." in text  # fmt: skip
+
+
 @pytest.mark.slow
 def test_authors_report_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     out = tmp_path / "out"
     summary = report.report(report.tyro.cli(report.Args, args=["--authors", "--out", str(out),
                                                                 "--bootstrap-reps", str(REPS)]))  # fmt: skip
     names = sorted(p.name for p in out.iterdir())
-    assert names == ["authors_aggregates_final.png", "authors_aggregates_paper.png", "authors_comparisons.csv",
+    assert names == ["authors_aggregates_final.png", "authors_aggregates_paper.png", "authors_checks.csv",
+                     "authors_checks.md", "authors_comparisons.csv",
                      "authors_comparisons.md", "authors_curves_MaxMin.png", "authors_curves_REDQ.png",
                      "authors_curves_TD3.png", "authors_curves_TD7.png", "authors_tables.csv",
                      "authors_tables.md"]  # fmt: skip
@@ -232,6 +261,8 @@ def test_authors_report_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture
     assert len(rows) == 88 and {r["statistic"] for r in rows} == {"paper", "final"}
     text = (out / "authors_comparisons.md").read_text()
     assert "| all four (the paper's tables) | 43 | 2 / 0 / 41 |" in text
+    flips = "12 of the 43 differences +SQT − base change sign between the two: TD3 on Walker2d (MuJoCo) +0.5% → -0.5%;"
+    assert flips in text
     assert len(summary["figures"]) == 6 and capsys.readouterr().out.startswith("the paper's Tables 1-4 from 440 runs")
 
 

@@ -1392,7 +1392,9 @@ def authors_report(args: Args, out: Path) -> dict[str, Any]:
         records = comparison_records(rows, name, args.final_window)
         comparisons += records
         paper_rows = [row for row in rows if in_paper(row)]
-        aggregates[name] = compute_aggregates(paper_rows, args, warn)
+        noted: list[str] = []
+        aggregates[name] = compute_aggregates(paper_rows, args, noted)
+        warn += [f"at {what.split(' (')[0]}: {line}" for line in noted]
         score = what if args.final_window == 1 else f"the mean of {args.final_window} evaluations up to {what}"
         inside = [r for r in records if r["in_paper"]]
         md += [f"## At {what}", "",
@@ -1420,7 +1422,18 @@ def authors_report(args: Args, out: Path) -> dict[str, Any]:
                f"![aggregates](authors_aggregates_{name}.png)", ""]  # fmt: skip
         summary["figures"].append(save(plot_aggregates(aggregates[name], f"scores at {what.split(' (')[0]}"),
                                        out / f"authors_aggregates_{name}.png"))  # fmt: skip
+    by_key = {(r["algorithm"], r["environment"]): r for r in comparisons if r["statistic"] == "final" and r["in_paper"]}
+    flips = [(r, by_key[(r["algorithm"], r["environment"])]) for r in comparisons if r["statistic"] == "paper"
+             and r["in_paper"] and np.sign(r["diff"]) != np.sign(by_key[(r["algorithm"], r["environment"])]["diff"])]
+    md += ["## Evaluation 200 against the final evaluation, 5,000 steps later", "",
+           f"{len(flips)} of the {len(by_key)} differences +SQT − base change sign between the two: "
+           + "; ".join(f"{a['algorithm']} on {a['environment']} {a['improv_pct']:+.1f}% → {b['improv_pct']:+.1f}%"
+                       for a, b in flips) + ".", ""]  # fmt: skip
     (out / "authors_comparisons.md").write_text("\n".join(md))
+    departures = [d for row in stats["final"] for d in sqt_departure(row)]
+    (out / "authors_checks.md").write_text(authors_checks_markdown(runs, departures))
+    pd.DataFrame.from_records(departures).to_csv(out / "authors_checks.csv", index=False)
+    summary["departures"] = departures
     pd.DataFrame.from_records(comparisons).to_csv(out / "authors_comparisons.csv", index=False)
     summary["comparisons"], summary["aggregates"] = comparisons, aggregates
     for algorithm in dict.fromkeys(row.algorithm for row in stats["final"]):
@@ -1434,12 +1447,124 @@ def authors_report(args: Args, out: Path) -> dict[str, Any]:
     summary["messages"] += [
         f"the paper's Tables 1-4 from {plural(len(runs), 'run')} of the authors -> {out / 'authors_tables.md'}, .csv",
         f"comparisons and aggregates -> {out / 'authors_comparisons.md'}, authors_comparisons.csv",
+        f"repeated runs and where SQT acted -> {out / 'authors_checks.md'}, authors_checks.csv",
     ] + [f"figure {fig['path']}" for fig in summary["figures"]]
     for line in warn:
         print(f"warning: {line}", file=sys.stderr)
     for line in summary["messages"]:
         print(line)
     return summary
+
+
+def repeated_runs(runs: list[Run]) -> list[list[Run]]:
+    """Groups of runs whose scores are equal at every evaluation: one experiment filed twice (a copy),
+    or a +SQT run that SQT never changed."""
+    groups: dict[tuple[float, ...], list[Run]] = {}
+    for run in runs:
+        groups.setdefault(tuple(run.score.tolist()), []).append(run)
+    return [group for group in groups.values() if len(group) > 1]
+
+
+def run_name(run: Run) -> str:
+    return f"{run.source_env} {run.algorithm}{'+SQT' if run.sqt else ''} seed {run.seed}"
+
+
+def sqt_departure(row: Row) -> list[dict[str, Any]]:
+    """Per seed, the last evaluation at which the +SQT run still equals the base run of the same seed,
+    and the first at which it differs. Runs of one seed that are otherwise deterministic stay equal
+    until SQT's first update, so the pair (last equal, first different] brackets where SQT acted;
+    runs that differ as soon as learning starts (nondeterministic) bracket nothing."""
+    base = {run.seed: run for run in row.base}
+    starts, _ = sqt_start(row)
+    learning = 0 if row.offline else AUTHORS_LEARNING_STARTS
+    out = []
+    for sqt in row.sqt:
+        other = base.get(sqt.seed)
+        if other is None or not np.array_equal(other.steps, sqt.steps):
+            continue
+        equal = other.score == sqt.score
+        first = int(np.argmin(equal)) if not equal.all() else None
+        record = dict(algorithm=row.algorithm, environment=row.env, source_env=sqt.source_env, seed=sqt.seed,
+                      paper_t_switch=sqt.t_switch, sqt_starts=starts,
+                      last_equal=int(sqt.steps[first - 1]) if first else (None if first == 0 else int(sqt.steps[-1])),
+                      first_different=int(sqt.steps[first]) if first is not None else None)  # fmt: skip
+        low, high = t_switch_between(row, record["last_equal"], record["first_different"])
+        record |= dict(t_switch_low=low, t_switch_high=high)
+        if first is None:
+            kind, reading = "unchanged", "equal to base at every evaluation: SQT changed nothing"
+        elif record["first_different"] <= learning + 5_000:
+            kind, reading = "no reading", "differs before SQT could act (the runs are not deterministic): no reading"
+        elif low is None:  # their TD7's updates per step vary: no exact t_switch from a step
+            kind, reading = "no reading", (f"SQT acted between steps {record['last_equal']:,} and "
+                                           f"{record['first_different']:,}")  # fmt: skip
+        elif low <= sqt.t_switch <= high:
+            kind, reading = "as the paper", "SQT acted where the paper's t_switch puts it"
+        else:
+            kind = "not as the paper"
+            reading = f"SQT acted with a t_switch of {low:,}-{high:,} updates, not the paper's"
+        record |= dict(kind=kind, reading=reading)
+        out.append(record)
+    return out
+
+
+def t_switch_between(row: Row, last_equal: int | None, first_different: int | None) -> tuple[int | None, int | None]:
+    """The t_switch (in updates) that makes a +SQT run equal to its base run at `last_equal` and
+    different at `first_different`: offline the first SQT update is at step t_switch - 1, so t_switch
+    lies in (last_equal, first_different]; online (one update per step after the first episode end
+    at or after 25,000 steps, an episode being at most 1,000 steps) in [last_equal - 25,999,
+    first_different - 25,000]. None where it cannot be read."""
+    if last_equal is None or first_different is None or AUTHORS_UPDATES_PER_STEP.get(row.algorithm, 1) != 1:
+        return None, None
+    if row.offline:
+        return last_equal + 1, first_different
+    return last_equal - AUTHORS_LEARNING_STARTS - 999, first_different - AUTHORS_LEARNING_STARTS
+
+
+def authors_checks_markdown(runs: list[Run], departures: list[dict[str, Any]]) -> str:
+    lines = ["# The authors' runs: repeated runs and where SQT acted", "",
+             "## Runs equal to another at every evaluation", ""]
+    for group in repeated_runs(runs):
+        lines.append(f"- {' = '.join(run_name(run) for run in group)} ({len(group[0].steps)} evaluations)")
+    lines += ["", "A base run and its +SQT run of the same seed that are equal at every evaluation mean SQT never "
+              "changed that run (it never acted, or the file is a copy); two seeds, or two environments, with equal "
+              "runs mean one run filed twice. The paper's tables count every file as a seed.", "",
+              "## Where each +SQT run first departs from the base run of its seed", "",
+              "Per cell, seeds 0-4: the last evaluation (steps done) at which the +SQT run equals its base run, then "
+              "the first at which they differ; SQT's first update lies between them where the runs are otherwise "
+              "deterministic. `=` : equal at every evaluation; `≠ from s`: they differ from step s, before SQT could "
+              "act (not deterministic: no reading). The paper's t_switch (Table 5, in updates) puts SQT's start at "
+              "the step shown (online: after 25,000 random steps, one update per step; their TD7 about two). Where "
+              "SQT acted elsewhere, the reading gives the t_switch the two steps bracket (online: learning starts at "
+              "the first episode end at or after 25,000 steps, an episode is at most 1,000 steps; offline: the first "
+              "SQT update is at step t_switch − 1).", "",
+              "| Algorithm | Environment | paper: SQT starts at | seed 0 | seed 1 | seed 2 | seed 3 | seed 4 "
+              "| reading |",
+              "| --- | --- | ---: | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+    cells: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for d in departures:
+        cells.setdefault((d["algorithm"], d["environment"]), []).append(d)
+    for (algorithm, env), seeds in cells.items():
+        shown = []
+        for d in sorted(seeds, key=lambda d: d["seed"]):
+            if d["first_different"] is None:
+                shown.append("=")
+            elif d["last_equal"] is None:
+                shown.append(f"≠ from {_short(d['first_different'])}")
+            else:
+                shown.append(f"{_short(d['last_equal'])} → {_short(d['first_different'])}")
+        readings = dict.fromkeys(d["reading"] for d in seeds)
+        reading = "; ".join(f"{r} ({', '.join(str(d['seed']) for d in seeds if d['reading'] == r)})"
+                            if len(readings) > 1 else r for r in readings)  # fmt: skip
+        name = seeds[0]["source_env"] + ("" if (algorithm, env) not in AUTHORS_NOT_IN_PAPER else " (not in the paper)")
+        lines.append(f"| {algorithm} | {name} | {_short(seeds[0]['sqt_starts'])} "
+                     f"(t_switch {_short(seeds[0]['paper_t_switch'])}) | " + " | ".join(shown) + f" | {reading} |")
+    kinds = {"as the paper": "SQT acted where the paper's t_switch puts it",
+             "not as the paper": "SQT acted with another t_switch than the paper's",
+             "unchanged": "+SQT equal to base at every evaluation", "no reading": "no reading"}  # fmt: skip
+    counts = {k: sum(d["kind"] == k for d in departures) for k in kinds}
+    lines += ["", f"Of the {len(departures)} +SQT runs: " + "; ".join(f"{kinds[k]}: {n}" for k, n in counts.items())
+              + "."]  # fmt: skip
+    return "\n".join(lines) + "\n"
 
 
 def ours_vs_theirs(rows: list[Row], theirs: dict[tuple[str, str], Row], window: int) -> list[dict[str, Any]]:
