@@ -313,6 +313,7 @@ def test_ours_beside_theirs(tmp_path: Path, data: pd.DataFrame) -> None:
     text = (out / "authors_vs_ours.md").read_text()
     assert "| TD3 | Hopper (MuJoCo): Hopper-v5 / Hopper-v2 | 12,000 / 10,000 | 41.5 ± 0.7 (n=2) |" in text
     assert "The authors have no runs of: TD3 on Pendulum (online)." in text
+    assert "Their runs learn after 25,000 random steps online (ours after 1,000: learning_starts in config.json)" in text
     theirs = report.build_rows(report.load_authors(str(DATA)), False, [])
     fig = report.plot_rows("TD3", summary["rows"], "score", {row.env: row for row in theirs if row.algorithm == "TD3"})
     ax = next(ax for ax in fig.axes if ax.get_title().startswith("Hopper (MuJoCo)"))
@@ -320,7 +321,7 @@ def test_ours_beside_theirs(tmp_path: Path, data: pd.DataFrame) -> None:
     assert len(faint) == 2 and all(max(line.get_xdata()) <= 12_000 for line in faint)
     assert [text.get_text() for text in fig.legends[0].get_texts()][:4] == [
         "TD3 (ours)", "TD3+SQT (ours)", "authors' TD3", "authors' TD3+SQT"]  # fmt: skip
-    assert "their MuJoCo v2 and D4RL medium-v2 against our Gymnasium v5" in fig._suptitle.get_text()
+    assert "their MuJoCo v2 and D4RL medium-v2 against our Gymnasium v5" in fig._suptitle.get_text().replace("\n", " ")
 
 
 def test_authors_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:

@@ -23,6 +23,7 @@ import math
 import os
 import re
 import sys
+import textwrap
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Annotated, Any
@@ -758,14 +759,23 @@ def panel_name(row: Row) -> str:
 
 
 def fit_titles(fig: Figure) -> None:
-    """Shrink each panel title wider than its panel, and a suptitle wider than the figure, until it
-    fits (down to MIN_TITLE_SIZE): a long row name or a long note never runs into the next panel."""
+    """Shrink each panel title wider than its panel until it fits (down to MIN_TITLE_SIZE), and wrap a
+    suptitle line wider than the figure: a long row name or a long note never runs into the next panel
+    or off the figure."""
     FigureCanvasAgg(fig)
     fig.draw_without_rendering()
     renderer = fig.canvas.get_renderer()
     texts = [(ax.title, ax.get_window_extent(renderer).width) for ax in fig.axes if ax.get_visible()]
-    if fig._suptitle is not None:
-        texts.append((fig._suptitle, fig.bbox.width * 0.98))
+    suptitle = fig._suptitle
+    if suptitle is not None:
+        width = fig.bbox.width * 0.98
+        measured = suptitle.get_window_extent(renderer).width
+        if measured > width:  # wrap every line at the characters that fit
+            longest = max(len(line) for line in suptitle.get_text().splitlines())
+            chars = max(20, int(longest * width / measured) - 2)
+            suptitle.set_text("\n".join(textwrap.fill(line, chars) for line in suptitle.get_text().splitlines()))
+            fig.draw_without_rendering()
+        texts.append((suptitle, width))
     for text, width in texts:
         while text.get_text() and text.get_window_extent(renderer).width > width and (
             text.get_fontsize() > MIN_TITLE_SIZE
@@ -836,7 +846,7 @@ def plot_rows(algorithm: str, rows: list[Row], quantity: str, theirs: dict[str, 
     title = [header or f"{algorithm} vs {algorithm}+SQT: {what}",
              "line: mean over seeds" + ("; band: ±1 std over seeds (ddof=1)" if "band" in drawn else "")]  # fmt: skip
     if ours:
-        title.append("thin lines: the SQT authors' runs, mean of 5 seeds, cut at our last step "
+        title.append("thin lines: the SQT authors' runs, mean of 5 seeds, to our last step "
                      "(their MuJoCo v2 and D4RL medium-v2 against our Gymnasium v5)")  # fmt: skip
     fig.suptitle("\n".join(title))
     legend = {
@@ -1583,7 +1593,9 @@ def ours_vs_theirs(rows: list[Row], theirs: dict[tuple[str, str], Row], window: 
         record = dict(algorithm=row.algorithm, environment=row.env, in_paper=in_paper(other), step=step,
                       their_step=their_step, env_ids=", ".join(sorted({r.settings.get("env_id", "") or "" for r in
                                                                         row.base + row.sqt})),
-                      their_env=other.base[0].source_env, their_sqt_from=starts)  # fmt: skip
+                      their_env=other.base[0].source_env, their_sqt_from=starts,
+                      learning_starts=", ".join(f"{v:,}" for v in sorted({r.settings.get("learning_starts") for r in
+                                                row.base + row.sqt} - {None})) if not row.offline else "")  # fmt: skip
         for who, mine in (("ours", row), ("theirs", cut)):
             for side in ("base", "sqt"):
                 scores = side_scores(getattr(mine, side), window)
@@ -1624,12 +1636,15 @@ def ours_vs_theirs_markdown(records: list[dict[str, Any]], missing: list[str], w
                      f"{_cell(r, 'theirs_base')} | {_cell(r, 'ours_sqt')} | {_cell(r, 'theirs_sqt')} | {diffs[0]} | "
                      f"{diffs[1]} |")  # fmt: skip
     score = "the last evaluation" if window == 1 else f"the mean of the last {window} evaluations"
+    starts = list(dict.fromkeys(r["learning_starts"] for r in records if r["learning_starts"]))
+    ours_start = f" (ours after {' or '.join(starts)}: learning_starts in config.json)" if starts else ""
     lines += ["", f"Each side's score: {score} at or before the step shown (ours: our runs' last evaluation step; "
               "theirs: their last evaluation at or before it, their step label minus 1, the steps done), mean ± std "
               "over seeds (ddof=1), n = seeds; +SQT − base of the means with Welch's 95% interval. Their environments "
               "are Gym's MuJoCo v2 (mujoco-py) and D4RL's medium-v2 datasets, ours the ids shown (Gymnasium's v5 "
-              "online): the same tasks, not the same simulators or datasets. Their runs learn from 25,000 random "
-              "steps, with their own code (one TD7-based agent: docs/report.md), and their t_switch counts updates."]
+              "online): the same tasks, not the same simulators or datasets. Their runs learn after 25,000 random "
+              f"steps online{ours_start}, with their own code (one TD7-based agent: docs/report.md), and their "
+              "t_switch counts updates."]
     if missing:
         lines += ["", "The authors have no runs of: " + ", ".join(missing) + "."]
     return "\n".join(lines) + "\n"
