@@ -313,7 +313,7 @@ def test_ours_beside_theirs(tmp_path: Path, data: pd.DataFrame) -> None:
     text = (out / "authors_vs_ours.md").read_text()
     assert "| TD3 | Hopper (MuJoCo): Hopper-v5 / Hopper-v2 | 12,000 / 10,000 | 41.5 ± 0.7 (n=2) |" in text
     assert "The authors have no runs of: TD3 on Pendulum (online)." in text
-    assert "Their runs learn after 25,000 random steps online (ours after 1,000: learning_starts in config.json)" in text
+    assert "learn after 25,000 random steps online (ours after 1,000: learning_starts in config.json)" in text
     theirs = report.build_rows(report.load_authors(str(DATA)), False, [])
     fig = report.plot_rows("TD3", summary["rows"], "score", {row.env: row for row in theirs if row.algorithm == "TD3"})
     ax = next(ax for ax in fig.axes if ax.get_title().startswith("Hopper (MuJoCo)"))
