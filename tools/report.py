@@ -502,7 +502,7 @@ def build_rows(runs: list[Run], include_unfinished: bool, warn: list[str]) -> li
         check_cell(members)
         if len(members) < 2:
             seeds = plural(len(members), "seed")
-            warn.append(f"{cell_name(members[0])} has {seeds}: no std, and no band in the figures")
+            warn.append(f"{cell_name(members[0])} has {seeds}: no std, no comparison, and no band in the figures")
         row = rows.setdefault((algorithm, env), Row(algorithm, env))
         row.sqt, row.base = (members, row.base) if sqt else (row.sqt, members)
     for run in never:
