@@ -1419,7 +1419,9 @@ def authors_report(args: Args, out: Path) -> dict[str, Any]:
                       f"{_interval(a.values.get('iqm_ratio'))} | {_interval(a.values['p_improvement'])} |")  # fmt: skip
         md.append(f"| all four (the paper's tables) | {len(inside)} | {verdict_counts(inside)} |  |  |  |  |")
         flagged = sorted({(a.algorithm, t) for a in aggregates[name] for t in a.small_normalizers})
-        md += ["", f"Scores: {score}. Per comparison (algorithm × task, 5 seeds a side): +SQT − base of the means "
+        seeds = sorted({r[f"{side}_n"] for r in records for side in ("base", "sqt")})
+        seeds_text = plural(seeds[0], "seed") if len(seeds) == 1 else f"{seeds[0]}-{seeds[-1]} seeds"
+        md += ["", f"Scores: {score}. Per comparison (algorithm × task, {seeds_text} a side): +SQT − base of the means "
                "with Welch's 95% interval (unequal variances); higher / lower: the interval excludes 0 above / below; "
                "not resolved: it holds 0. At the 5% level about 1 in 20 comparisons of no true difference still "
                f"excludes 0: of {len(inside)}, about {0.05 * len(inside):.1f} by chance. Aggregates over the paper's "
@@ -1433,8 +1435,11 @@ def authors_report(args: Args, out: Path) -> dict[str, Any]:
         summary["figures"].append(save(plot_aggregates(aggregates[name], f"scores at {what.split(' (')[0]}"),
                                        out / f"authors_aggregates_{name}.png"))  # fmt: skip
     by_key = {(r["algorithm"], r["environment"]): r for r in comparisons if r["statistic"] == "final" and r["in_paper"]}
+    def sign(r: dict[str, Any]) -> float:
+        return float(np.sign(r["sqt_mean"] - r["base_mean"]))
+
     flips = [(r, by_key[(r["algorithm"], r["environment"])]) for r in comparisons if r["statistic"] == "paper"
-             and r["in_paper"] and np.sign(r["diff"]) != np.sign(by_key[(r["algorithm"], r["environment"])]["diff"])]
+             and r["in_paper"] and sign(r) != sign(by_key[(r["algorithm"], r["environment"])])]  # fmt: skip
     md += ["## Evaluation 200 against the final evaluation, 5,000 steps later", "",
            f"{len(flips)} of the {len(by_key)} differences +SQT − base change sign between the two: "
            + "; ".join(f"{a['algorithm']} on {a['environment']} {a['improv_pct']:+.1f}% → {b['improv_pct']:+.1f}%"
@@ -1450,8 +1455,8 @@ def authors_report(args: Args, out: Path) -> dict[str, Any]:
         mine = [row for row in stats["final"] if row.algorithm == algorithm]
         per_step = AUTHORS_UPDATES_PER_STEP.get(algorithm, 1)
         header = (f"The SQT authors' runs: {algorithm} vs {algorithm}+SQT, evaluation score (MuJoCo v2, D4RL "
-                  "medium-v2)\ndotted: where SQT started. Their t_switch counts updates, not environment steps: "
-                  f"online they start after 25k random steps, {plural(per_step, 'update')} per step")  # fmt: skip
+                  "medium-v2)\ndotted: SQT's start by the paper's t_switch, which counts updates, not environment "
+                  f"steps (online: after 25k random steps, {plural(per_step, 'update')} per step)")  # fmt: skip
         summary["figures"].append(save(plot_rows(algorithm, mine, "score", header=header),
                                        out / f"authors_curves_{algorithm}.png"))  # fmt: skip
     summary["messages"] += [
