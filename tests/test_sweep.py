@@ -248,6 +248,11 @@ def test_bad_input_from_the_real_command_line(tmp_path):
 
 
 # --- real sweeps on a local Ray ------------------------------------------------------------
+# Under xdist (-n 2) the tests that start Ray share one worker: two local Rays of 2 CPUs each, on
+# 2 cores, would change the timing the Ctrl-C test's signal relies on.
+RAY = pytest.mark.xdist_group("ray")
+
+
 @pytest.fixture(scope="module")
 def local_ray():
     """One local Ray of 2 CPUs, on loopback, for every in-process sweep of this file (a start costs
@@ -264,6 +269,7 @@ def local_ray():
 
 
 @pytest.mark.slow
+@RAY
 def test_gpus_per_run_without_a_gpu(local_ray, capsys, tmp_path):
     assert sweep.main(["--env-ids", "Hopper-v5", "--gpus-per-run", "0.5", "--out", str(tmp_path / "out")]) == 2
     assert_one_line_error(capsys.readouterr().err, "--gpus-per-run 0.5, but the Ray cluster has no GPU")
@@ -298,6 +304,7 @@ def first_sweep(local_ray, tmp_path_factory):
 
 
 @pytest.mark.slow
+@RAY
 def test_sweep_makes_every_run_with_complete_outputs(first_sweep):
     out, code = first_sweep
     assert code == 0
@@ -325,6 +332,7 @@ def test_sweep_makes_every_run_with_complete_outputs(first_sweep):
 
 
 @pytest.mark.slow
+@RAY
 def test_the_same_command_again_starts_nothing(first_sweep, capsys):
     out, _ = first_sweep
     before = snapshot(out)
@@ -336,6 +344,7 @@ def test_the_same_command_again_starts_nothing(first_sweep, capsys):
 
 
 @pytest.mark.slow
+@RAY
 def test_a_damaged_run_is_repeated_alone(first_sweep, tmp_path, capsys):
     out = tmp_path / "out"
     shutil.copytree(first_sweep[0], out)
@@ -359,6 +368,7 @@ def test_a_damaged_run_is_repeated_alone(first_sweep, tmp_path, capsys):
 
 
 @pytest.mark.slow
+@RAY
 def test_rerun_with_other_arguments_is_refused(first_sweep, capsys):
     out, _ = first_sweep
     assert sweep.main(["--dry-run", *grid_argv(out, "--gamma", "0.9")]) == 2
@@ -366,6 +376,7 @@ def test_rerun_with_other_arguments_is_refused(first_sweep, capsys):
 
 
 @pytest.mark.slow
+@RAY
 def test_a_failing_run_is_retried_and_reported(local_ray, tmp_path, capsys):
     # --num-q exists in maxmin_sqt.py, not in td3_sqt.py: td3's run fails at its command line (exit 2).
     out = tmp_path / "out"
@@ -398,6 +409,7 @@ def sqt_processes(marker: str) -> list[int]:
 
 
 @pytest.mark.slow
+@RAY
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 def test_ctrl_c_stops_the_runs_cleanly_and_the_same_command_continues(local_ray, tmp_path, capsys):
     out = tmp_path / "out"
