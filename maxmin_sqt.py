@@ -285,10 +285,10 @@ class ReplayBuffer:
 # SQT
 # ---------------------------------------------------------------------------------------------
 @torch.no_grad()
-def sqt_penalty(next_qs: torch.Tensor, alpha: float) -> torch.Tensor:
-    """alpha * std[B] (paper eq. 10): the batch mean of the Bessel-corrected std across the
-    critics (dim 0 of `next_qs`, shape (N, B, 1)). A scalar, with no gradient."""
-    return alpha * next_qs.std(dim=0).mean()
+def sqt_std(next_qs: torch.Tensor) -> torch.Tensor:
+    """std[B] (paper eq. 10): the batch mean of the Bessel-corrected std across the critics (dim 0
+    of `next_qs`, shape (N, B, 1)). A scalar, with no gradient; SQT's penalty is alpha times it."""
+    return next_qs.std(dim=0).mean()
 
 
 def sqt_coefficient(step: int, alpha: float, t_switch: int, ramp_steps: int) -> float:
@@ -342,7 +342,7 @@ class MaxMin:
         next_actions, next_log_pi, _ = self.actor.sample(next_obs)
         next_qs = self.qf_target(next_obs, next_actions)  # (N, B, 1): every target critic, one call
         q_hat = next_qs.min(dim=0).values - self.ent_coef * next_log_pi
-        std = sqt_penalty(next_qs, 1.0)  # std[B] over all N; the penalty is alpha times it
+        std = sqt_std(next_qs)  # std[B] over all N (paper eq. 10)
         gamma = self.args.gamma
         if self.args.sqt_form == "bootstrap":  # the SQT authors' code: no penalty on a terminal transition
             y = rewards + (1.0 - dones) * gamma * (q_hat - alpha * std)

@@ -303,10 +303,10 @@ class ReplayBuffer:
 # SQT
 # ---------------------------------------------------------------------------------------------
 @torch.no_grad()
-def sqt_penalty(next_qs: torch.Tensor, alpha: float) -> torch.Tensor:
-    """alpha * std[B] (paper eq. 10): the batch mean of the Bessel-corrected std across the
-    critics (dim 0 of `next_qs`, shape (N, B, 1)). A scalar, with no gradient."""
-    return alpha * next_qs.std(dim=0).mean()
+def sqt_std(next_qs: torch.Tensor) -> torch.Tensor:
+    """std[B] (paper eq. 10): the batch mean of the Bessel-corrected std across the critics (dim 0
+    of `next_qs`, shape (N, B, 1)). A scalar, with no gradient; SQT's penalty is alpha times it."""
+    return next_qs.std(dim=0).mean()
 
 
 def sqt_coefficient(step: int, alpha: float, t_switch: int, ramp_steps: int) -> float:
@@ -381,7 +381,7 @@ class REDQ:
             # All N target critics in one call: the std is over all of them (REFERENCE decision),
             # the min over the subset only, as REDQ does.
             next_qs = self.qf_target(next_obs, next_actions)  # (N, B, 1)
-            std = sqt_penalty(next_qs, 1.0)  # std[B]; the penalty is alpha times it
+            std = sqt_std(next_qs)  # std[B] (paper eq. 10)
             subset_qs = next_qs[subset]
         else:
             subset_qs, std = self.qf_target(next_obs, next_actions, members=subset), None  # (M, B, 1)

@@ -249,10 +249,10 @@ class ReplayBuffer:
 # SQT
 # ---------------------------------------------------------------------------------------------
 @torch.no_grad()
-def sqt_penalty(next_qs: torch.Tensor, alpha: float) -> torch.Tensor:
-    """alpha * std[B] (paper eq. 10): the batch mean of the Bessel-corrected std across the
-    critics (dim 0 of `next_qs`, shape (N, B, 1)). A scalar, with no gradient."""
-    return alpha * next_qs.std(dim=0).mean()
+def sqt_std(next_qs: torch.Tensor) -> torch.Tensor:
+    """std[B] (paper eq. 10): the batch mean of the Bessel-corrected std across the critics (dim 0
+    of `next_qs`, shape (N, B, 1)). A scalar, with no gradient; SQT's penalty is alpha times it."""
+    return next_qs.std(dim=0).mean()
 
 
 def sqt_coefficient(step: int, alpha: float, t_switch: int, ramp_steps: int) -> float:
@@ -298,7 +298,7 @@ class TD3:
         next_actions = (self.actor_target(next_obs) + noise).clamp(self.action_low, self.action_high)
         next_qs = self.qf_target(next_obs, next_actions)  # (2, B, 1)
         q_hat = next_qs.min(dim=0).values  # TD3's clipped double Q
-        std = sqt_penalty(next_qs, 1.0)  # std[B]; the penalty is alpha times it
+        std = sqt_std(next_qs)  # std[B] (paper eq. 10)
         gamma = self.args.gamma
         if self.args.sqt_form == "bootstrap":  # the SQT authors' code: no penalty on a terminal transition
             y = rewards + (1.0 - dones) * gamma * (q_hat - alpha * std)

@@ -23,7 +23,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 import torch
@@ -231,7 +231,7 @@ class Actor(nn.Module):
 
 class Critic(nn.Module):
     """TD7's two critic heads in one call: Linear(s, a) -> AvgL1Norm, concat [zsa, zs], 256-256
-    ELU, 1. Output (2, B, 1), heads on dim 0 (the layout `sqt_penalty` takes)."""
+    ELU, 1. Output (2, B, 1), heads on dim 0 (the layout `sqt_std` takes)."""
 
     def __init__(self, obs_dim: int, act_dim: int, zs_dim: int, hidden_dim: int, num_q: int = 2):
         super().__init__()
@@ -420,10 +420,10 @@ def lap_priority(td: torch.Tensor, min_priority: float, lap_alpha: float) -> tor
 # SQT
 # ---------------------------------------------------------------------------------------------
 @torch.no_grad()
-def sqt_penalty(next_qs: torch.Tensor, alpha: float) -> torch.Tensor:
-    """alpha * std[B] (paper eq. 10): the batch mean of the Bessel-corrected std across the
-    critics (dim 0 of `next_qs`, shape (N, B, 1)). A scalar, with no gradient."""
-    return alpha * next_qs.std(dim=0).mean()
+def sqt_std(next_qs: torch.Tensor) -> torch.Tensor:
+    """std[B] (paper eq. 10): the batch mean of the Bessel-corrected std across the critics (dim 0
+    of `next_qs`, shape (N, B, 1)). A scalar, with no gradient; SQT's penalty is alpha times it."""
+    return next_qs.std(dim=0).mean()
 
 
 def sqt_coefficient(step: int, alpha: float, t_switch: int, ramp_steps: int) -> float:
@@ -486,6 +486,18 @@ class Checkpointer:
 # ---------------------------------------------------------------------------------------------
 # The agent: one gradient step at a time
 # ---------------------------------------------------------------------------------------------
+class CriticLoss(NamedTuple):
+    """TD7's critic loss and what the rest of its update reuses."""
+
+    loss: torch.Tensor  # LAP's Huber loss to the SQT target
+    qs: torch.Tensor  # Q(s, a) of both heads, (2, B, 1)
+    td: torch.Tensor  # |Q - y|, for LAP's priorities
+    target: torch.Tensor  # y, for the running target range of the value clip
+    sqt_std: torch.Tensor  # std[B]
+    fixed_zs: torch.Tensor  # the fixed encoder's zs of s, which the actor step reuses,
+    zs_term: torch.Tensor  # and its term of g(zs, a)
+
+
 class TD7:
     def __init__(self, obs_dim: int, act_dim: int, action_low, action_high, rb: LAPBuffer, args: Args,
                  device: torch.device):  # fmt: skip
@@ -535,7 +547,7 @@ class TD7:
         next_zsa = self.fixed_encoder_target.zsa(next_zs, next_actions)
         next_qs = self.qf_target(next_obs, next_actions, next_zsa, next_zs)  # (2, B, 1)
         q_hat = next_qs.min(dim=0).values
-        std = sqt_penalty(next_qs, 1.0)  # std[B]; the penalty is alpha times it
+        std = sqt_std(next_qs)  # std[B] (paper eq. 10)
         gamma, lo, hi = self.args.gamma, self.value_min, self.value_max
         if self.args.sqt_form == "bootstrap":  # the SQT authors' code: the clip after the penalty
             y = rewards + (1.0 - dones) * gamma * (q_hat - alpha * std).clamp(lo, hi)
@@ -552,9 +564,8 @@ class TD7:
             zsa = self.encoder.zsa(self.encoder.zs(obs), actions)
         return F.mse_loss(zsa.float(), next_zs.float())
 
-    def critic_loss(self, obs, actions, rewards, next_obs, dones, alpha: float) -> tuple[torch.Tensor, ...]:
-        """LAP Huber loss on the SQT target, with what the rest of the step reuses:
-        (loss, Q (2, B, 1), |td|, target, std[B], fixed zs, fixed encoder's zs term of g)."""
+    def critic_loss(self, obs, actions, rewards, next_obs, dones, alpha: float | torch.Tensor) -> CriticLoss:
+        """LAP Huber loss on the SQT target, with what the rest of the step reuses."""
         with torch.autocast(obs.device.type, torch.bfloat16, enabled=self.args.bf16):
             next_q_value, sqt_std = self.target(rewards, next_obs, dones, alpha)
             with torch.no_grad():
@@ -563,7 +574,7 @@ class TD7:
                 fixed_zsa = self.fixed_encoder.zsa(fixed_zs, actions, zs_term)
             qs = self.qf(obs, actions, fixed_zsa, fixed_zs)
         td = (qs - next_q_value).abs()
-        return lap_huber(td, self.args.min_priority), qs, td, next_q_value, sqt_std, fixed_zs, zs_term
+        return CriticLoss(lap_huber(td, self.args.min_priority), qs, td, next_q_value, sqt_std, fixed_zs, zs_term)
 
     def actor_loss(self, obs, actions, fixed_zs, zs_term) -> torch.Tensor:
         """-Q(s, pi(s)), the mean of both heads (not Q1 as in TD3); offline plus TD7's BC term."""
@@ -584,15 +595,13 @@ class TD7:
 
     def critic_step(self, obs, actions, rewards, next_obs, dones, alpha: torch.Tensor, q_optimizer) -> tuple:
         """The critic's step, with the running target range (in place) and the LAP priorities it sets."""
-        qf_loss, qs, td, next_q_value, sqt_std, fixed_zs, zs_term = self.critic_loss(
-            obs, actions, rewards, next_obs, dones, alpha
-        )
-        common.minimize(qf_loss, q_optimizer)
+        c = self.critic_loss(obs, actions, rewards, next_obs, dones, alpha)
+        common.minimize(c.loss, q_optimizer)
         with torch.no_grad():
-            self.running_min.copy_(torch.minimum(self.running_min, next_q_value.min()))
-            self.running_max.copy_(torch.maximum(self.running_max, next_q_value.max()))
-        priority = lap_priority(td, self.args.min_priority, self.args.lap_alpha)
-        return qf_loss.detach(), qs.detach(), sqt_std, fixed_zs, zs_term, priority
+            self.running_min.copy_(torch.minimum(self.running_min, c.target.min()))
+            self.running_max.copy_(torch.maximum(self.running_max, c.target.max()))
+        priority = lap_priority(c.td, self.args.min_priority, self.args.lap_alpha)
+        return c.loss.detach(), c.qs.detach(), c.sqt_std, c.fixed_zs, c.zs_term, priority
 
     def actor_step(self, obs, actions, fixed_zs, zs_term, actor_optimizer) -> torch.Tensor:
         actor_loss = self.actor_loss(obs, actions, fixed_zs, zs_term)

@@ -115,29 +115,28 @@ def hopper_score(episode_return: float) -> float:
     return 100 * (episode_return + 20.272305) / (3234.3 + 20.272305)
 
 
-# --- sqt_penalty and the schedule ------------------------------------------------------------
+# --- sqt_std and the schedule ----------------------------------------------------------------
 @pytest.mark.parametrize(
-    ("next_qs", "alpha", "expected"),
+    ("next_qs", "expected"),
     [
         # N = 2: the Bessel-corrected std of two values is |q1 - q2| / sqrt(2): sqrt(2) and 0 here,
-        (torch.tensor([[[1.0], [2.0]], [[3.0], [2.0]]]), 0.5, 0.5 * (math.sqrt(2) + 0) / 2),
+        (torch.tensor([[[1.0], [2.0]], [[3.0], [2.0]]]), (math.sqrt(2) + 0) / 2),
         # and 3 / sqrt(2) and 0 here.
-        (torch.tensor([[[1.0], [2.0]], [[4.0], [2.0]]]), 2.0, 2.0 * (3 / math.sqrt(2) + 0) / 2),
+        (torch.tensor([[[1.0], [2.0]], [[4.0], [2.0]]]), (3 / math.sqrt(2) + 0) / 2),
         # N = 3: std(1, 2, 3) = 1; (0, 0, 6): mean 2, var (4 + 4 + 16) / 2 = 12, std sqrt(12).
-        (torch.tensor([[[1.0], [0.0]], [[2.0], [0.0]], [[3.0], [6.0]]]), 2.0, 2.0 * (1.0 + math.sqrt(12)) / 2),
-        (torch.tensor([[[1.0], [0.0]], [[2.0], [0.0]], [[3.0], [6.0]]]), 0.5, 0.5 * (1.0 + math.sqrt(12)) / 2),
+        (torch.tensor([[[1.0], [0.0]], [[2.0], [0.0]], [[3.0], [6.0]]]), (1.0 + math.sqrt(12)) / 2),
     ],
 )
-def test_sqt_penalty_hand_values(algo, next_qs, alpha, expected):
-    penalty = algo.sqt_penalty(next_qs, alpha)
-    assert penalty.shape == ()
-    assert penalty.item() == pytest.approx(expected, rel=1e-6)
+def test_sqt_std_hand_values(algo, next_qs, expected):
+    std = algo.sqt_std(next_qs)
+    assert std.shape == ()
+    assert std.item() == pytest.approx(expected, rel=1e-6)
 
 
-def test_sqt_penalty_has_no_gradient(algo):
-    assert not algo.sqt_penalty(torch.randn(2, 8, 1, requires_grad=True), 1.0).requires_grad
+def test_sqt_std_has_no_gradient(algo):
+    assert not algo.sqt_std(torch.randn(2, 8, 1, requires_grad=True)).requires_grad
     qs = torch.tensor([[[1.0], [0.0]], [[2.0], [0.0]], [[3.0], [6.0]]], requires_grad=True)
-    assert not algo.sqt_penalty(qs, 0.5).requires_grad
+    assert not algo.sqt_std(qs).requires_grad
 
 
 # (step, alpha, t_switch, ramp_steps) -> coefficient
