@@ -788,9 +788,9 @@ class Run:
         with run:                                             # signals; everything closed however it ends
             for global_step in run.steps():                   # progress bar; a new run evaluates step 0
                 ...                                           # act, env.step, rb.add; at an episode's end
-                run.end_episode(global_step + 1)              #   its return and length to TensorBoard
-                run.observe(agent.update(batch, alpha), alpha)  # metrics for the logs and the guard
-                run.end_step(global_step + 1)                 # logs, evaluation, checkpoint, signals
+                run.end_episode(terminated)                   #   its return and length to TensorBoard
+                run.observe(agent.update(batch, alpha))       # metrics for the logs and the guard
+                run.end_step()                                # logs, evaluation, checkpoint, signals
         return run.result()
 
     After __init__: `env` (online: the training env, a ReplayableEpisode; offline: the dataset's
@@ -798,7 +798,9 @@ class Run:
     `alpha` and `t_switch` (resolved: the command line's or the paper's), `learning_starts` (0
     offline), `resumed` (the checked Resumed, or None). `resolve` and `resolved` add a script's own
     resolved settings to config.json before `start`. After `start`: `run_dir`, `writer`
-    (TensorBoard), `start_step`, `metrics` (the latest update's), `stopping` (a signal came)."""
+    (TensorBoard), `start_step`, `global_step` (the step `steps()` yielded last; before the loop
+    start_step - 1, the step the checkpoint closed), `metrics` (the latest update's), `stopping`
+    (a signal came)."""
 
     def __init__(self, args: Any, algorithm: str, script: str, ranges: dict[str, Range],
                  check: Callable[[Any], None] | None = None, *, updates_per_step: int = 1):  # fmt: skip
@@ -897,7 +899,8 @@ class Run:
         the loop acts on first (None offline).
 
         `agent` and `buffer` have `state_dict`/`load_state_dict` (buffer None: the dataset is the
-        buffer, nothing to save). `policy(obs)` and `q_value(states)` (the critics' Q(s, pi(s))) are
+        buffer, nothing to save); `agent.sqt_alpha.value` is the SQT coefficient of its latest update,
+        which the logs and evaluations.csv record. `policy(obs)` and `q_value(states)` (the critics' Q(s, pi(s))) are
         what `evaluate` calls; `q_value(states, actions)`, Q(s, a), is --alpha auto's controller's;
         `rngs` the script's own numpy generators; `model()` what model.pt holds (--save-model);
         `loop_state()` what the script's loop adds to the checkpoint (read back from
@@ -922,7 +925,7 @@ class Run:
         self.process_start = self.start_time  # start_time is the whole run's: set back on --resume
         if resumed is not None:
             obs = self._restore(resumed.state)
-        self.global_step = self.start_step
+        self.global_step = self.start_step - 1
         self.guard = DivergenceGuard(self.start_step, None if resumed is None else self.start_step)
         self.next_checkpoint = next_checkpoint_step(self.start_step, args.checkpoint_freq, args.total_timesteps)
         return None if args.offline else obs
@@ -1078,9 +1081,10 @@ class Run:
         if self.controller is not None and self.global_step >= self.learning_starts:
             self.controller.record(obs, action, reward, entropy)
 
-    def end_episode(self, step: int, terminated: bool) -> None:
-        """The training episode ended at `step` (the count of steps done): its return and length to
-        TensorBoard; with --alpha auto, the controller's update when one is due."""
+    def end_episode(self, terminated: bool) -> None:
+        """The training episode ended with this step: its return and length to TensorBoard; with
+        --alpha auto, the controller's update when one is due."""
+        step = self.global_step + 1  # the count of steps done
         self.writer.add_scalar("charts/episodic_return", self.env.episode_return, step)
         self.writer.add_scalar("charts/episodic_length", self.env.episode_length, step)
         controller = self.controller
@@ -1091,12 +1095,12 @@ class Run:
             for key, value in controller.update(step, self.q_value).items():
                 self.writer.add_scalar(f"auto_alpha/{key}", value, step)
 
-    def observe(self, metrics: dict[str, torch.Tensor], alpha: float) -> None:
-        """One update's metrics (detached tensors: no host sync here), made with SQT coefficient
-        `alpha`: summed by the divergence guard, the latest kept for the logs."""
+    def observe(self, metrics: dict[str, torch.Tensor]) -> None:
+        """One update's metrics (detached tensors: no host sync here): summed by the divergence
+        guard, the latest kept for the logs with the SQT coefficient the update used."""
         self.guard.observe(metrics)
         self.metrics.update(metrics)
-        self.trained_alpha = alpha
+        self.trained_alpha = self.agent.sqt_alpha.value
 
     @property
     def stopping(self) -> bool:
@@ -1107,11 +1111,11 @@ class Run:
         """A note in the progress bar, shown at once (e.g. a pause that is not a hang)."""
         self.pbar.set_postfix_str(text, refresh=True)
 
-    def end_step(self, step: int) -> None:
-        """What closes a step (`step`: the count of steps done): the logs every LOG_EVERY steps, the
-        evaluation every eval_freq steps and at the end, the stop when a signal came (with its
-        checkpoint), and the checkpoint every checkpoint_freq steps and at the end."""
-        args = self.args
+    def end_step(self) -> None:
+        """What closes a step: the logs every LOG_EVERY steps, the evaluation every eval_freq steps
+        and at the end, the stop when a signal came (with its checkpoint), and the checkpoint every
+        checkpoint_freq steps and at the end."""
+        args, step = self.args, self.global_step + 1  # the count of steps done
         if step % LOG_EVERY == 0:
             self.guard.check(step)
             self.writer.add_scalar("charts/SPS", step / (time.time() - self.start_time), step)
@@ -1123,14 +1127,15 @@ class Run:
             self.evaluate(step)
         # The one per-step cost of checkpoints and signals: these comparisons.
         if self.signals.signum:
-            self.interrupt(step)
+            self.interrupt()
         if step == self.next_checkpoint:
             self.save_checkpoint(step)
             self.next_checkpoint = next_checkpoint_step(step, args.checkpoint_freq, args.total_timesteps)
 
-    def interrupt(self, step: int) -> None:
-        """Stop for the signal that came, at `step`: its checkpoint (when checkpoints are on), then
-        Interrupted. Inside a step (TD7's bursts) the checkpoint holds what the step still owes."""
+    def interrupt(self) -> None:
+        """Stop for the signal that came, at the end of this step: its checkpoint (when checkpoints are
+        on), then Interrupted. Inside a step (TD7's bursts) the checkpoint holds what the step still owes."""
+        step = self.global_step + 1
         if self.args.checkpoint_freq:
             self.save_checkpoint(step)
         raise Interrupted(self.signals.signum, step, self.run_dir, self.script, self.args.checkpoint_freq > 0)

@@ -514,7 +514,7 @@ def train(args: Args) -> dict:
     with run:
         for global_step in run.steps():
             if not args.offline:
-                if global_step < args.learning_starts:
+                if global_step < run.learning_starts:
                     action, entropy = env.action_space.sample(), 0.0
                 else:
                     action, entropy = explore(obs)
@@ -524,7 +524,7 @@ def train(args: Args) -> dict:
                 run.record(obs, action, reward, entropy)  # --alpha auto's signal (nothing otherwise)
                 obs = next_obs
                 if terminated or truncated:
-                    run.end_episode(global_step + 1, terminated)
+                    run.end_episode(terminated)
                     obs, _ = env.reset()
 
             if global_step >= run.learning_starts:
@@ -532,8 +532,8 @@ def train(args: Args) -> dict:
                 # all utd_ratio critic updates of one step use that step's coefficient.
                 alpha_t = sqt_coefficient(global_step, run.alpha, t_switch, args.alpha_ramp_steps)
                 with common.denormals_flushed():  # faster late in a run, the same weights: see there
-                    run.observe(agent.update(rb.sample(args.batch_size * args.utd_ratio), alpha_t), alpha_t)
-            run.end_step(global_step + 1)
+                    run.observe(agent.update(rb.sample(args.batch_size * args.utd_ratio), alpha_t))
+            run.end_step()
     return run.result()
 
 

@@ -778,15 +778,15 @@ def train(args: Args) -> dict:
                 burst_left, burst_alpha = n - i, alpha_t
                 return
             with common.denormals_flushed():  # faster late in a run, the same weights: see there
-                run.observe(agent.update(rb.sample(args.batch_size), alpha_t), alpha_t)
+                run.observe(agent.update(rb.sample(args.batch_size), alpha_t))
         burst_left = 0
 
     with run:
         if burst_left:  # resumed inside a burst a signal cut short: its rest, then the end of its step
             train_steps(burst_left, burst_alpha)
             if burst_left:
-                run.interrupt(run.start_step)
-            run.end_step(run.start_step)
+                run.interrupt()
+            run.end_step()
         for global_step in run.steps():
             # SQT's clock: environment steps online (with checkpoints, the count when a burst
             # starts), gradient steps offline (the same count there).
@@ -809,19 +809,19 @@ def train(args: Args) -> dict:
                 if allow_train and not use_checkpoints:
                     train_steps(1, alpha_t)
                 if terminated or truncated:
-                    run.end_episode(global_step + 1, terminated)
+                    run.end_episode(terminated)
                     if allow_train and use_checkpoints:
                         save, updates = ckpt.end_episode(env.episode_length, env.episode_return, agent.training_steps)
                         if save:
                             agent.save_checkpoint()
                             run.writer.add_scalar("charts/checkpoint_return", ckpt.best_min_return, global_step + 1)
                         train_steps(updates, alpha_t)
-                    if global_step >= args.learning_starts:
+                    if global_step >= run.learning_starts:
                         allow_train = True
                     obs, _ = env.reset()
             if burst_left:  # a signal cut the burst: its rest, and this step's end, come on resume
-                run.interrupt(global_step + 1)
-            run.end_step(global_step + 1)
+                run.interrupt()
+            run.end_step()
     return run.result()
 
 
