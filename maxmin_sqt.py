@@ -328,12 +328,12 @@ class MaxMin:
         self.qf_params, self.qf_target_params = list(self.qf.parameters()), list(self.qf_target.parameters())
         self.actor_params = list(self.actor.parameters())
         self.bc_alpha = args.bc_alpha if args.offline else None
-        # Each optimizer step is one function, called through common.Step: it passes the step its
-        # optimizers, and --compile / --cuda-graphs wrap it there.
-        self.sqt_alpha = common.DeviceScalar(device)  # SQT's alpha, as the compiled critic step reads it
-        self.critic_step = common.Step(self.critic_step, [self.q_optimizer], args, static=[self.sqt_alpha.tensor])
+        # Speed: each optimizer step runs through its common.Step, which passes it its optimizers and
+        # where --compile and --cuda-graphs wrap it; alpha reaches the critic step as a device tensor.
+        self.sqt_alpha = common.DeviceScalar(device)
+        self.critic_update = common.Step(self.critic_step, [self.q_optimizer], args, static=[self.sqt_alpha.tensor])
         entropy_optimizers = [self.ent_coef_optimizer] if self.autotune else []
-        self.actor_step = common.Step(self.actor_step, [self.actor_optimizer, *entropy_optimizers], args)
+        self.actor_update = common.Step(self.actor_step, [self.actor_optimizer, *entropy_optimizers], args)
 
     @torch.no_grad()
     def target(self, rewards, next_obs, dones, alpha: float | torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -404,8 +404,8 @@ class MaxMin:
         # minibatches as utd_ratio separate samples, in one indexing call.
         for obs, actions, rewards, next_obs, dones in zip(*(x.split(self.args.batch_size) for x in batch), strict=True):
             self.num_updates += 1
-            qf_loss, qs, sqt_std = self.critic_step(obs, actions, rewards, next_obs, dones, alpha_t)
-        actor_loss, log_pi, q_pi, ent_coef_loss = self.actor_step(obs, actions)
+            qf_loss, qs, sqt_std = self.critic_update(obs, actions, rewards, next_obs, dones, alpha_t)
+        actor_loss, log_pi, q_pi, ent_coef_loss = self.actor_update(obs, actions)
         metrics = {
             "losses/qf1_values": qs[0].mean(),
             "losses/qf2_values": qs[1].mean(),

@@ -347,12 +347,12 @@ class REDQ:
         self.actor_params = list(self.actor.parameters())
         self.device = torch.device(device)
         self.bc_alpha = args.bc_alpha if args.offline else None
-        # Each optimizer step is one function, called through common.Step: it passes the step its
-        # optimizers, and --compile / --cuda-graphs wrap it there.
-        self.sqt_alpha = common.DeviceScalar(device)  # SQT's alpha, as the compiled critic step reads it
-        self.critic_step = common.Step(self.critic_step, [self.q_optimizer], args, static=[self.sqt_alpha.tensor])
+        # Speed: each optimizer step runs through its common.Step, which passes it its optimizers and
+        # where --compile and --cuda-graphs wrap it; alpha reaches the critic step as a device tensor.
+        self.sqt_alpha = common.DeviceScalar(device)
+        self.critic_update = common.Step(self.critic_step, [self.q_optimizer], args, static=[self.sqt_alpha.tensor])
         entropy_optimizers = [self.ent_coef_optimizer] if self.autotune else []
-        self.actor_step = common.Step(self.actor_step, [self.actor_optimizer, *entropy_optimizers], args)
+        self.actor_update = common.Step(self.actor_step, [self.actor_optimizer, *entropy_optimizers], args)
 
     def sample_subset(self) -> torch.Tensor:
         """REDQ's M distinct critic indices, drawn uniformly for each update."""
@@ -457,8 +457,8 @@ class REDQ:
             # While alpha is 0 only the last update (whose metrics are kept) evaluates all N target
             # critics for std[B]; the others need only the subset's.
             need_std = alpha > 0 or i == len(slices) - 1
-            qf_loss, qs, sqt_std = self.critic_step(obs, actions, rewards, next_obs, dones, alpha_t, need_std)
-        actor_loss, log_pi, q_pi, ent_coef_loss = self.actor_step(obs, actions)
+            qf_loss, qs, sqt_std = self.critic_update(obs, actions, rewards, next_obs, dones, alpha_t, need_std)
+        actor_loss, log_pi, q_pi, ent_coef_loss = self.actor_update(obs, actions)
         metrics = {
             "losses/qf1_values": qs[0].mean(),
             "losses/qf2_values": qs[1].mean(),

@@ -283,11 +283,11 @@ class TD3:
         self.bc_alpha = args.bc_alpha if args.offline else None
         self.actor_params, self.qf_params = list(self.actor.parameters()), list(self.qf.parameters())
         self.target_params = list(self.actor_target.parameters()) + list(self.qf_target.parameters())
-        # Each optimizer step is one function, called through common.Step: it passes the step its
-        # optimizers, and --compile / --cuda-graphs wrap it there.
-        self.sqt_alpha = common.DeviceScalar(device)  # SQT's alpha, as the compiled critic step reads it
-        self.critic_step = common.Step(self.critic_step, [self.q_optimizer], args, static=[self.sqt_alpha.tensor])
-        self.actor_step = common.Step(self.actor_step, [self.actor_optimizer], args)
+        # Speed: each optimizer step runs through its common.Step, which passes it its optimizers and
+        # where --compile and --cuda-graphs wrap it; alpha reaches the critic step as a device tensor.
+        self.sqt_alpha = common.DeviceScalar(device)
+        self.critic_update = common.Step(self.critic_step, [self.q_optimizer], args, static=[self.sqt_alpha.tensor])
+        self.actor_update = common.Step(self.actor_step, [self.actor_optimizer], args)
 
     @torch.no_grad()
     def target(self, rewards, next_obs, dones, alpha: float | torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -343,7 +343,7 @@ class TD3:
         obs, actions, rewards, next_obs, dones = batch
         self.num_updates += 1
         alpha_t = self.sqt_alpha.set(alpha)
-        qf_loss, qs, sqt_std = self.critic_step(obs, actions, rewards, next_obs, dones, alpha_t)
+        qf_loss, qs, sqt_std = self.critic_update(obs, actions, rewards, next_obs, dones, alpha_t)
         metrics = {
             "losses/qf1_values": qs[0].mean(),
             "losses/qf2_values": qs[1].mean(),
@@ -352,7 +352,7 @@ class TD3:
             "losses/sqt_penalty": alpha_t * sqt_std,
         }
         if self.num_updates % self.args.policy_frequency == 0:
-            metrics["losses/actor_loss"] = self.actor_step(obs, actions)
+            metrics["losses/actor_loss"] = self.actor_update(obs, actions)
         return metrics
 
     def state_dict(self) -> dict:

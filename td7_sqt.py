@@ -526,15 +526,15 @@ class TD7:
         self.bc_lambda = args.bc_alpha if args.offline else None
         self.encoder_params = list(self.encoder.parameters())
         self.actor_params, self.qf_params = list(self.actor.parameters()), list(self.qf.parameters())
-        # Each optimizer step is one function, called through common.Step: it passes the step its
-        # optimizers, and --compile / --cuda-graphs wrap it there.
-        self.encoder_step = common.Step(self.encoder_step, [self.encoder_optimizer], args)
-        self.sqt_alpha = common.DeviceScalar(device)  # SQT's alpha, as the compiled critic step reads it
+        # Speed: each optimizer step runs through its common.Step, which passes it its optimizers and
+        # where --compile and --cuda-graphs wrap it; alpha reaches the critic step as a device tensor.
+        self.encoder_update = common.Step(self.encoder_step, [self.encoder_optimizer], args)
+        self.sqt_alpha = common.DeviceScalar(device)
         # The running bounds are updated in place inside the critic step: persistent state, as the
         # Adam moments are (a graph's outputs are overwritten by its next CUDA-graph replay).
         running = [self.sqt_alpha.tensor, self.running_min, self.running_max]
-        self.critic_step = common.Step(self.critic_step, [self.q_optimizer], args, static=running)
-        self.actor_step = common.Step(self.actor_step, [self.actor_optimizer], args)
+        self.critic_update = common.Step(self.critic_step, [self.q_optimizer], args, static=running)
+        self.actor_update = common.Step(self.actor_step, [self.actor_optimizer], args)
 
     @torch.no_grad()
     def target(self, rewards, next_obs, dones, alpha: float | torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -614,9 +614,9 @@ class TD7:
         args = self.args
         obs, actions, rewards, next_obs, dones, idx = batch
         self.training_steps += 1
-        encoder_loss = self.encoder_step(obs, actions, next_obs)
+        encoder_loss = self.encoder_update(obs, actions, next_obs)
         alpha_t = self.sqt_alpha.set(alpha)
-        qf_loss, qs, sqt_std, fixed_zs, zs_term, priority = self.critic_step(
+        qf_loss, qs, sqt_std, fixed_zs, zs_term, priority = self.critic_update(
             obs, actions, rewards, next_obs, dones, alpha_t
         )
         self.rb.update_priority(idx, priority)
@@ -631,7 +631,7 @@ class TD7:
             "charts/value_max": self.value_max.clone(),
         }
         if self.training_steps % args.policy_frequency == 0:
-            metrics["losses/actor_loss"] = self.actor_step(obs, actions, fixed_zs, zs_term)
+            metrics["losses/actor_loss"] = self.actor_update(obs, actions, fixed_zs, zs_term)
         if self.training_steps % args.target_update_rate == 0:
             # Hard copies, in TD7's order: the fixed target takes the old fixed encoder before the
             # fixed encoder takes the current one.
