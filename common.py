@@ -1832,9 +1832,9 @@ def denormals_flushed() -> Iterator[None]:
     run they made the actor's Adam step several times slower. Flushed to zero, a moment moves its
     weight by less than lr * 1.2e-38 / eps = 4e-34 per update: the same weights up to that, faster.
     Why only here: the flag is the CPU thread's floating-point mode, not torch's. Left on, it would
-    change every float of the process, Python's and MuJoCo's too (`5e-324 > 0` reads False), so the
-    scripts wrap only their network updates in it. It covers the calling thread, which does all of
-    an update at the default --torch-threads 1 (on a GPU the update does not run on the CPU)."""
+    change every float of the process, Python's and MuJoCo's too (`5e-324 > 0` reads False), so
+    `Step` enters it around each optimizer step only. It covers the calling thread, which does all
+    of a step at the default --torch-threads 1 (on a GPU the step does not run on the CPU)."""
     torch.set_flush_denormal(True)
     try:
         yield
@@ -1933,9 +1933,9 @@ def cpu_bf16_missing(cpuinfo: str | None = None) -> str | None:
 
 
 def float32_layer(layer: torch.nn.Module, x: torch.Tensor, *args: Any) -> torch.Tensor:
-    """`layer(x, *args)`, in float32 also inside --bf16's autocast: the output layers (Q values,
-    actions, the policy's mean and log-std) are a sliver of the FLOPs and need more than
-    bfloat16's 8 significant bits."""
+    """`layer(x, *args)`, in float32 also inside --bf16's autocast (which `Step` enters): the output
+    layers (Q values, actions, the policy's mean and log-std) are a sliver of the FLOPs and need
+    more than bfloat16's 8 significant bits."""
     if not torch.is_autocast_enabled(x.device.type):
         return layer(x, *args)
     with torch.autocast(x.device.type, enabled=False):
@@ -1997,7 +1997,11 @@ def minimize(loss: torch.Tensor, optimizer: torch.optim.Adam | AdamState) -> Non
     tensor are computed: what freezing the rest would give), inside a Step's function. Eager,
     `optimizer` is the torch optimizer and this is its fused Adam; compiled, it is the optimizer's
     adam_state and this is torch.autograd.grad and adam_step, inside the graph (torch.compile
-    breaks a graph at Optimizer.step, at fused Adam, at zero_grad and at requires_grad_)."""
+    breaks a graph at Optimizer.step, at fused Adam, at zero_grad and at requires_grad_). The
+    gradients are computed outside --bf16's autocast, each op in the dtype of its forward."""
+    if torch.is_autocast_enabled(loss.device.type):
+        with torch.autocast(loss.device.type, enabled=False):
+            return minimize(loss, optimizer)
     if isinstance(optimizer, torch.optim.Optimizer):
         optimizer.zero_grad()
         loss.backward(inputs=optimizer.param_groups[0]["params"])
@@ -2010,20 +2014,24 @@ class Step:
     """One optimizer step of an agent, written once as `fn(*inputs, *optimizers)` (the loss, then
     `minimize` per optimizer, then e.g. the Polyak update), and what the speed flags wrap around it.
 
-    Eager (`args.compile` False, or None: undecided, as in an agent built outside a Run), `fn`
-    runs as written with the torch optimizers. --compile runs it as one graph, the
-    optimizers passed as their adam_state (read at every call, outside the graph). --cuda-graphs
-    marks each call a new CUDA-graph step and copies its outputs out of the graphs' memory, which
-    the next replay overwrites; `static` are the persistent tensors the step reads or updates in
-    place besides the optimizers' (a DeviceScalar's, TD7's running target bounds): marked static,
-    as CUDA-graph trees replay a graph that updates an input in place only where it is."""
+    Every call runs with denormals flushed (`denormals_flushed`) and, with --bf16, inside autocast
+    to bfloat16 (the networks' `float32_layer`s and `minimize` excepted; a step's forward passes
+    come before its Adam steps, so autocast's cached bfloat16 weights are never stale). Eager
+    (`args.compile` False, or None: undecided, as in an agent built outside a Run), `fn` runs as
+    written with the torch optimizers. --compile runs it as one graph, the optimizers passed as
+    their adam_state (read at every call, outside the graph). --cuda-graphs marks each call a new
+    CUDA-graph step and copies its outputs out of the graphs' memory, which the next replay
+    overwrites; `static` are the persistent tensors the step reads or updates in place besides the
+    optimizers' (a DeviceScalar's, TD7's running target bounds): marked static, as CUDA-graph
+    trees replay a graph that updates an input in place only where it is."""
 
     def __init__(self, fn: Callable[..., Any], optimizers: Sequence[torch.optim.Adam], args: Any,
                  static: Sequence[torch.Tensor] = ()):  # fmt: skip
         self.fn, self.optimizers, self.cuda_graphs = fn, list(optimizers), args.cuda_graphs
         self.compiled, self.checked = None, not args.cuda_graphs
+        device = self.optimizers[0].param_groups[0]["params"][0].device
+        self.autocast = torch.autocast(device.type, torch.bfloat16) if args.bf16 else contextlib.nullcontext()
         if args.compile:
-            device = self.optimizers[0].param_groups[0]["params"][0].device
             self.compiled = compile_step(fn, args.cuda_graphs, device)
             if args.cuda_graphs:
                 for tensor in static:
@@ -2031,17 +2039,18 @@ class Step:
                 GRAPH_SKIPS.install()
 
     def __call__(self, *inputs: Any) -> Any:
-        if self.compiled is None:
-            return self.fn(*inputs, *self.optimizers)
-        adams = [adam_state(optimizer, self.cuda_graphs) for optimizer in self.optimizers]
-        if not self.cuda_graphs:
-            return self.compiled(*inputs, *adams)
-        torch.compiler.cudagraph_mark_step_begin()  # the previous step's graph outputs are consumed
-        out = _copied(self.compiled(*inputs, *adams))
-        if not self.checked:  # after the first call: compiled, and replayed or skipped
-            self.checked = True
-            GRAPH_SKIPS.warn(getattr(self.fn, "__name__", "a step"))
-        return out
+        with denormals_flushed(), self.autocast:
+            if self.compiled is None:
+                return self.fn(*inputs, *self.optimizers)
+            adams = [adam_state(optimizer, self.cuda_graphs) for optimizer in self.optimizers]
+            if not self.cuda_graphs:
+                return self.compiled(*inputs, *adams)
+            torch.compiler.cudagraph_mark_step_begin()  # the previous step's graph outputs are consumed
+            out = _copied(self.compiled(*inputs, *adams))
+            if not self.checked:  # after the first call: compiled, and replayed or skipped
+                self.checked = True
+                GRAPH_SKIPS.warn(getattr(self.fn, "__name__", "a step"))
+            return out
 
 
 class _GraphSkips(logging.Handler):

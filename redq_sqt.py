@@ -166,9 +166,8 @@ class Actor(nn.Module):
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean and log-std of the Gaussian before the tanh."""
         h = self.trunk(obs)
-        return common.float32_layer(self.fc_mean, h), common.float32_layer(self.fc_logstd, h).clamp(
-            LOG_STD_MIN, LOG_STD_MAX
-        )
+        mean, log_std = common.float32_layer(self.fc_mean, h), common.float32_layer(self.fc_logstd, h)
+        return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
     def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """A reparameterized action a ~ pi(.|s), its log-probability (B, 1), and the deterministic
@@ -399,17 +398,15 @@ class REDQ:
                     need_std: bool = True) -> tuple[torch.Tensor, ...]:  # fmt: skip
         """The critics' MSE to the SQT target, summed over the critics: (loss, Q (N, B, 1), std[B]).
         With --bf16 the networks' hidden layers run in bfloat16; target and loss stay float32."""
-        with torch.autocast(obs.device.type, torch.bfloat16, enabled=self.args.bf16):
-            next_q_value, sqt_std = self.target(rewards, next_obs, dones, alpha, need_std=need_std)
-            qs = self.qf(obs, actions)
+        next_q_value, sqt_std = self.target(rewards, next_obs, dones, alpha, need_std=need_std)
+        qs = self.qf(obs, actions)
         return ((qs - next_q_value) ** 2).mean(dim=(1, 2)).sum(), qs, sqt_std
 
     def actor_loss(self, obs, actions) -> tuple[torch.Tensor, ...]:
         """SAC's actor loss on the mean of the N critics (as REDQ's code), offline in TD3+BC's form:
         (loss, log pi(a~|s), Q_i(s, a~) (N, B, 1))."""
-        with torch.autocast(obs.device.type, torch.bfloat16, enabled=self.args.bf16):
-            pi, log_pi, pi_mode = self.actor.sample(obs)
-            q_pi = self.qf(obs, pi)  # (N, B, 1)
+        pi, log_pi, pi_mode = self.actor.sample(obs)
+        q_pi = self.qf(obs, pi)  # (N, B, 1)
         q_pi_mean = q_pi.mean(dim=0)
         actor_loss = (self.ent_coef * log_pi - q_pi_mean).mean()
         if self.bc_alpha is not None:  # TD3+BC's form: lambda = bc_alpha / mean|Q| (detached), plus BC
@@ -590,8 +587,7 @@ def train(args: Args) -> dict:
                 # t_switch counts environment steps (offline: steps of this loop), not critic updates:
                 # all utd_ratio critic updates of one step use that step's coefficient.
                 alpha_t = sqt_coefficient(global_step, run.alpha, t_switch, args.alpha_ramp_steps)
-                with common.denormals_flushed():  # faster late in a run, the same weights: see there
-                    run.observe(agent.update(rb.sample(args.batch_size * utd_ratio), alpha_t))
+                run.observe(agent.update(rb.sample(args.batch_size * utd_ratio), alpha_t))
             run.end_step()
     return run.result()
 

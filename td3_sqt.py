@@ -134,10 +134,9 @@ class Actor(nn.Module):
         self.register_buffer("obs_std", torch.ones(obs_dim))
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        x = obs
-        for i, layer in enumerate(self.net):
-            x = common.float32_layer(layer, x) if i == len(self.net) - 2 else layer(x)  # the output layer
-        return x * self.action_scale + self.action_bias
+        fc1, relu1, fc2, relu2, fc_out, tanh = self.net
+        x = relu2(fc2(relu1(fc1(obs))))
+        return tanh(common.float32_layer(fc_out, x)) * self.action_scale + self.action_bias
 
     def act(self, raw_obs: torch.Tensor) -> torch.Tensor:
         return self((raw_obs - self.obs_mean) / self.obs_std)
@@ -309,16 +308,14 @@ class TD3:
     def critic_loss(self, obs, actions, rewards, next_obs, dones, alpha: float | torch.Tensor) -> tuple:
         """The critics' MSE to the SQT target, summed over the critics: (loss, Q (2, B, 1), std[B]).
         With --bf16 the networks' hidden layers run in bfloat16; target and loss stay float32."""
-        with torch.autocast(obs.device.type, torch.bfloat16, enabled=self.args.bf16):
-            next_q_value, sqt_std = self.target(rewards, next_obs, dones, alpha)
-            qs = self.qf(obs, actions)
+        next_q_value, sqt_std = self.target(rewards, next_obs, dones, alpha)
+        qs = self.qf(obs, actions)
         return ((qs - next_q_value) ** 2).mean(dim=(1, 2)).sum(), qs, sqt_std
 
     def actor_loss(self, obs, actions) -> torch.Tensor:
         """-Q1(s, pi(s)); offline, TD3+BC's lambda * that plus behavior cloning."""
-        with torch.autocast(obs.device.type, torch.bfloat16, enabled=self.args.bf16):
-            pi = self.actor(obs)
-            q1_pi = self.qf(obs, pi, members=slice(0, 1))
+        pi = self.actor(obs)
+        q1_pi = self.qf(obs, pi, members=slice(0, 1))
         if self.bc_alpha is None:
             return -q1_pi.mean()
         lmbda = self.bc_alpha / q1_pi.abs().mean().detach()  # TD3+BC: lambda = bc_alpha / mean|Q|
@@ -448,8 +445,7 @@ def train(args: Args) -> dict:
 
             if global_step >= run.learning_starts:
                 alpha_t = sqt_coefficient(global_step, run.alpha, t_switch, args.alpha_ramp_steps)
-                with common.denormals_flushed():  # faster late in a run, the same weights: see there
-                    run.observe(agent.update(rb.sample(args.batch_size), alpha_t))
+                run.observe(agent.update(rb.sample(args.batch_size), alpha_t))
             run.end_step()
     return run.result()
 

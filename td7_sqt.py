@@ -558,29 +558,26 @@ class TD7:
     def encoder_loss(self, obs, actions, next_obs) -> torch.Tensor:
         """SALE's loss: g(f(s), a) regresses onto f(s') of the current encoder. With --bf16 the
         networks run in bfloat16 (output layers aside, see float32_layer); losses stay float32."""
-        with torch.autocast(obs.device.type, torch.bfloat16, enabled=self.args.bf16):
-            with torch.no_grad():
-                next_zs = self.encoder.zs(next_obs)
-            zsa = self.encoder.zsa(self.encoder.zs(obs), actions)
+        with torch.no_grad():
+            next_zs = self.encoder.zs(next_obs)
+        zsa = self.encoder.zsa(self.encoder.zs(obs), actions)
         return F.mse_loss(zsa.float(), next_zs.float())
 
     def critic_loss(self, obs, actions, rewards, next_obs, dones, alpha: float | torch.Tensor) -> CriticLoss:
         """LAP Huber loss on the SQT target, with what the rest of the step reuses."""
-        with torch.autocast(obs.device.type, torch.bfloat16, enabled=self.args.bf16):
-            next_q_value, sqt_std = self.target(rewards, next_obs, dones, alpha)
-            with torch.no_grad():
-                fixed_zs = self.fixed_encoder.zs(obs)
-                zs_term = self.fixed_encoder.zsa1(fixed_zs)
-                fixed_zsa = self.fixed_encoder.zsa(fixed_zs, actions, zs_term)
-            qs = self.qf(obs, actions, fixed_zsa, fixed_zs)
+        next_q_value, sqt_std = self.target(rewards, next_obs, dones, alpha)
+        with torch.no_grad():
+            fixed_zs = self.fixed_encoder.zs(obs)
+            zs_term = self.fixed_encoder.zsa1(fixed_zs)
+            fixed_zsa = self.fixed_encoder.zsa(fixed_zs, actions, zs_term)
+        qs = self.qf(obs, actions, fixed_zsa, fixed_zs)
         td = (qs - next_q_value).abs()
         return CriticLoss(lap_huber(td, self.args.min_priority), qs, td, next_q_value, sqt_std, fixed_zs, zs_term)
 
     def actor_loss(self, obs, actions, fixed_zs, zs_term) -> torch.Tensor:
         """-Q(s, pi(s)), the mean of both heads (not Q1 as in TD3); offline plus TD7's BC term."""
-        with torch.autocast(obs.device.type, torch.bfloat16, enabled=self.args.bf16):
-            pi = self.actor(obs, fixed_zs)
-            q_pi = self.qf(obs, pi, self.fixed_encoder.zsa(fixed_zs, pi, zs_term), fixed_zs)
+        pi = self.actor(obs, fixed_zs)
+        q_pi = self.qf(obs, pi, self.fixed_encoder.zsa(fixed_zs, pi, zs_term), fixed_zs)
         actor_loss = -q_pi.mean()
         if self.bc_lambda is not None:  # offline TD7: lambda * mean|Q| (detached) * BC
             actor_loss = actor_loss + self.bc_lambda * q_pi.abs().mean().detach() * F.mse_loss(pi, actions)
@@ -777,8 +774,7 @@ def train(args: Args) -> dict:
             if run.stopping:
                 burst_left, burst_alpha = n - i, alpha_t
                 return
-            with common.denormals_flushed():  # faster late in a run, the same weights: see there
-                run.observe(agent.update(rb.sample(args.batch_size), alpha_t))
+            run.observe(agent.update(rb.sample(args.batch_size), alpha_t))
         burst_left = 0
 
     with run:

@@ -39,8 +39,6 @@ import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import common  # noqa: E402
-
 
 @dataclass
 class Config:
@@ -96,28 +94,26 @@ def main(cfg: Config) -> None:
     variants = {"eager": make(cfg, False), "--compile": make(cfg, True)}
     agent, rb = variants["--compile"]
     first = 0.0  # wall time of the four updates that compile
-    with common.denormals_flushed():
-        for alpha in (0.0, 0.01):
-            t0 = time.perf_counter()
-            for _ in range(2):
-                agent.update(rb.sample(rows(agent)), alpha)
-            first += time.perf_counter() - t0
-            print(f"--compile: first two updates at alpha {alpha}: {time.perf_counter() - t0:.1f} s", flush=True)
+    for alpha in (0.0, 0.01):
+        t0 = time.perf_counter()
+        for _ in range(2):
+            agent.update(rb.sample(rows(agent)), alpha)
+        first += time.perf_counter() - t0
+        print(f"--compile: first two updates at alpha {alpha}: {time.perf_counter() - t0:.1f} s", flush=True)
     graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
     subset = " (at alpha 0: subset-only and all-N)" if cfg.script == "redq" else ""
     encoder = "encoder step, " if cfg.script == "td7" else ""
     print(f"--compile: {graphs} graphs compiled ({encoder}critic step{subset}, actor step)")
     times: dict[str, list[float]] = {name: [] for name in variants}
-    with common.denormals_flushed():  # as the scripts' updates run
-        for agent, rb in variants.values():  # warm-up, not timed
-            for _ in range(cfg.block_updates // 4):
+    for agent, rb in variants.values():  # warm-up, not timed
+        for _ in range(cfg.block_updates // 4):
+            agent.update(rb.sample(rows(agent)), 0.01)
+    for _ in range(cfg.rounds):
+        for name, (agent, rb) in variants.items():
+            t0 = time.process_time()
+            for _ in range(cfg.block_updates):
                 agent.update(rb.sample(rows(agent)), 0.01)
-        for _ in range(cfg.rounds):
-            for name, (agent, rb) in variants.items():
-                t0 = time.process_time()
-                for _ in range(cfg.block_updates):
-                    agent.update(rb.sample(rows(agent)), 0.01)
-                times[name].append((time.process_time() - t0) / cfg.block_updates * 1e3)
+            times[name].append((time.process_time() - t0) / cfg.block_updates * 1e3)
     ratios = np.array(times["eager"]) / np.array(times["--compile"])
     load = " ".join(f"{x:.2f}" for x in os.getloadavg())
     print(f"{cfg.script}_sqt.py; load {load}; torch {torch.__version__}, {cfg.torch_threads} thread(s), "

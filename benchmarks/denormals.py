@@ -13,6 +13,7 @@ The updates are the script's own (as it is now), on copies of the snapshot, with
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 import time
@@ -27,6 +28,10 @@ import tyro
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import run_state  # noqa: E402
+
+import common  # noqa: E402  (run_state puts the repository on the path)
+
+FLUSHED = common.denormals_flushed  # what common.Step enters around each step
 
 
 @dataclass
@@ -57,19 +62,19 @@ def main(cfg: Config) -> None:
         _, fast, fast_rb, _ = run_state.load_state(directory / name, **overrides)
         updates = getattr(slow, "training_steps", getattr(slow, "num_updates", 0))  # at the snapshot
         # Gradients as the last update left them (the snapshot has none): one update each way first.
-        torch.set_flush_denormal(False)
+        common.denormals_flushed = contextlib.nullcontext  # gradual underflow inside the steps too
         slow.update(slow_rb.sample(args.batch_size * getattr(args, "utd_ratio", 1)), 0.01)
         shares = {k: run_state.denormal_share(v) for k, v in run_state.float_groups(slow).items()}
         rows = args.batch_size * getattr(args, "utd_ratio", 1)
         times: dict[bool, list[float]] = {False: [], True: []}
         for _ in range(cfg.rounds):
             for flush, agent, rb in ((False, slow, slow_rb), (True, fast, fast_rb)):
-                torch.set_flush_denormal(flush)
+                common.denormals_flushed = FLUSHED if flush else contextlib.nullcontext
                 t0 = time.process_time()
                 for _ in range(cfg.block):
                     agent.update(rb.sample(rows), 0.01)
                 times[flush].append((time.process_time() - t0) / cfg.block * 1e3)
-        torch.set_flush_denormal(False)
+        common.denormals_flushed = FLUSHED
         ratio = np.array(times[False]) / np.array(times[True])
         print(f"| {name} | {updates} | " + " / ".join(f"{shares[k]:.2%}" for k in shares)
               + f" | {np.median(times[False]):.1f} | {np.median(times[True]):.1f} "

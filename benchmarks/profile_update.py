@@ -18,6 +18,7 @@ lookup, the wrapper around each graph) each get a row.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 import time
@@ -57,14 +58,15 @@ class Config:
     bf16: bool = False
     """profile the script with --bf16"""
     flush_denormal: bool = True
-    """flush denormals to zero, as the scripts do around their updates"""
+    """flush denormals to zero, as the scripts' steps do"""
     steps: int = 20
     """training steps timed (REDQ: fewer suffice)"""
 
 
 def main(cfg: Config) -> None:
     torch.set_num_threads(1)
-    torch.set_flush_denormal(cfg.flush_denormal)
+    if not cfg.flush_denormal:  # common.Step flushes around each step: gradual underflow there too
+        throughput.common.denormals_flushed = contextlib.nullcontext
     overrides = {"alpha": 0.01, "torch_threads": 1}
     if cfg.compile:
         overrides["compile"] = True

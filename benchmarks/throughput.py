@@ -148,8 +148,7 @@ def script_runner(algo: str, module, agent, rb, args, env_id: str, seed: int) ->
 
         def train_step(obs, action, reward, next_obs, terminated):
             rb.add(obs, action, reward, next_obs, terminated)
-            with common.denormals_flushed():  # as the scripts' loops do; the authors' code does not
-                agent.update(rb.sample(args.batch_size), alpha)
+            agent.update(rb.sample(args.batch_size), alpha)
 
     elif algo == "td7":
         policy = agent.policy
@@ -162,8 +161,7 @@ def script_runner(algo: str, module, agent, rb, args, env_id: str, seed: int) ->
 
         def train_step(obs, action, reward, next_obs, terminated):
             rb.add(obs, action, reward, next_obs, terminated)
-            with common.denormals_flushed():  # as the scripts' loops do; the authors' code does not
-                agent.update(rb.sample(args.batch_size), alpha)
+            agent.update(rb.sample(args.batch_size), alpha)
 
     else:
 
@@ -173,8 +171,7 @@ def script_runner(algo: str, module, agent, rb, args, env_id: str, seed: int) ->
 
         def train_step(obs, action, reward, next_obs, terminated):
             rb.add(obs, action, reward, next_obs, terminated)
-            with common.denormals_flushed():  # as the scripts' loops do; the authors' code does not
-                agent.update(rb.sample(args.batch_size * args.utd_ratio), alpha)
+            agent.update(rb.sample(args.batch_size * args.utd_ratio), alpha)
 
     return Runner(env_id, act, train_step, seed)
 

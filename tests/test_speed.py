@@ -6,6 +6,7 @@ in float32. Checked on all four scripts with tiny networks; no timing here (that
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import importlib
 
@@ -379,17 +380,16 @@ def test_denormals_are_flushed_only_inside_the_context():
     assert not flushed()
 
 
-def test_a_run_flushes_its_updates_and_nothing_else(algo, monkeypatch, tmp_path):
-    """Every update of a run is flushed; the environment, evaluation and Python around them, and
-    the process after the run, are not."""
-    agent_cls = {"td3_sqt": "TD3", "td7_sqt": "TD7"}.get(algo.__name__) or algo.ALGORITHM
-    update, modes = getattr(algo, agent_cls).update, []
+def test_a_run_flushes_its_optimizer_steps_and_nothing_else(algo, monkeypatch, tmp_path):
+    """Every optimizer step of a run is flushed (common.Step enters the mode); the environment,
+    evaluation and Python around them, and the process after the run, are not."""
+    minimize, modes = common.minimize, []
 
-    def recording_update(self, *args, **kwargs):
+    def recording_minimize(*args, **kwargs):
         modes.append(flushed())
-        return update(self, *args, **kwargs)
+        return minimize(*args, **kwargs)
 
-    monkeypatch.setattr(getattr(algo, agent_cls), "update", recording_update)
+    monkeypatch.setattr(common, "minimize", recording_minimize)
     simulate, env_modes = MujocoEnv.do_simulation, []  # every MuJoCo environment's physics step
 
     def recording_simulation(self, *args, **kwargs):
@@ -404,16 +404,17 @@ def test_a_run_flushes_its_updates_and_nothing_else(algo, monkeypatch, tmp_path)
     assert not flushed() and 5e-324 > 0.0
 
 
-def test_flushing_denormals_moves_weights_by_less_than_the_bound(algo):
+def test_flushing_denormals_moves_weights_by_less_than_the_bound(algo, monkeypatch):
     """Adam's first moment of a weight behind a dead ReLU decays through the denormal range (what
     slowed TD7 in long runs). Flushed to zero, a moment m moves its weight by lr * m / (sqrt(v) +
     eps) < lr * 1.2e-38 / eps less per update. Here every first moment starts denormal, with half
     of each tensor's entries: after 30 updates no parameter is further than 30 times that bound
     from gradual underflow's (most are bit for bit equal; a weight near zero shows the difference)."""
     results = []
-    try:
-        for flush in (False, True):
-            torch.set_flush_denormal(flush)
+    for flush in (False, True):
+        with monkeypatch.context() as patch:
+            if not flush:  # gradual underflow inside the steps too
+                patch.setattr(common, "denormals_flushed", contextlib.nullcontext)
             agent, rb = make_agent(algo)
             train(agent, rb, 2, switch_at=0)  # creates Adam's moments
             moments = [s["exp_avg"] for opt in vars(agent).values() if isinstance(opt, torch.optim.Adam)
@@ -422,8 +423,6 @@ def test_flushing_denormals_moves_weights_by_less_than_the_bound(algo):
                 m.copy_(torch.where(torch.rand_like(m) < 0.5, SMALLEST_DENORMAL * 1000, m))
             train(agent, rb, 30, switch_at=0)
             results.append(agent)
-    finally:
-        torch.set_flush_denormal(False)
     bound = 30 * agent.args.learning_rate * torch.finfo(torch.float32).tiny / 1e-8  # Adam's eps: 1e-8
     assert_same_networks(algo, results[0], results[1], rtol=0.0, atol=bound)
 
@@ -460,5 +459,6 @@ def test_bf16_keeps_float32_where_it_matters(algo):
     for opt in (v for v in vars(bf16).values() if isinstance(v, torch.optim.Adam)):
         assert all(s["exp_avg"].dtype == torch.float32 for s in opt.state.values())
     obs, actions, rewards, next_obs, dones = rb16.sample(16)[:5]
-    outputs = bf16.critic_loss(obs, actions, rewards, next_obs, dones, 0.5)
+    with bf16.critic_update.autocast:  # as the critic step runs it
+        outputs = bf16.critic_loss(obs, actions, rewards, next_obs, dones, 0.5)
     assert all(t.dtype == torch.float32 for t in outputs[:3])  # loss, Q values, then target or std[B]
