@@ -892,22 +892,23 @@ class Run:
 
     def start(self, agent: Any, buffer: Any, policy: Callable[[np.ndarray], np.ndarray],
               q_value: Callable[..., np.ndarray], *, rngs: dict[str, np.random.Generator] | None = None,
-              model: Callable[[], dict[str, Any]] | None = None,
-              loop_state: Callable[[], dict[str, Any]] | None = None,
+              model: dict[str, Any] | None = None, loop_state: Any = None,
               notes: Sequence[str] = ()) -> np.ndarray | None:  # fmt: skip
         """Open the run's outputs and, on --resume, put every state back; returns the observation
         the loop acts on first (None offline).
 
         `agent` and `buffer` have `state_dict`/`load_state_dict` (buffer None: the dataset is the
-        buffer, nothing to save); `agent.sqt_alpha.value` is the SQT coefficient of its latest update,
-        which the logs and evaluations.csv record. `policy(obs)` and `q_value(states)` (the critics' Q(s, pi(s))) are
-        what `evaluate` calls; `q_value(states, actions)`, Q(s, a), is --alpha auto's controller's;
-        `rngs` the script's own numpy generators; `model()` what model.pt holds (--save-model);
-        `loop_state()` what the script's loop adds to the checkpoint (read back from
-        `resumed.state["loop"]`); `notes` lines the header adds (what the outputs need explained)."""
+        buffer, nothing to save); `agent.sqt_alpha.value` is the SQT coefficient of its latest
+        update, which the logs and evaluations.csv record. `policy(obs)` and `q_value(states)` (the
+        critics' Q(s, pi(s))) are what `evaluate` calls; `q_value(states, actions)`, Q(s, a), is
+        --alpha auto's controller's; `rngs` the script's own numpy generators; `model` what model.pt
+        holds besides the agent's state (--save-model; a module there is saved as its state_dict);
+        `loop_state` an object of the script's loop with `state_dict` (a dict the checkpoint's loop
+        section adds) and `load_state_dict` (given that section back on --resume); `notes` lines
+        the header adds (what the outputs need explained)."""
         args, resumed = self.args, self.resumed
         self.agent, self.buffer, self.policy, self.q_value = agent, buffer, policy, q_value
-        self.rngs, self.model, self.loop_state, self.notes = rngs or {}, model, loop_state or dict, list(notes)
+        self.rngs, self.model, self.loop_state, self.notes = rngs or {}, model or {}, loop_state, list(notes)
         if resumed is not None:
             with loading_checkpoint(resumed, self.fingerprint):
                 agent.load_state_dict(resumed.state["agent"])
@@ -972,6 +973,8 @@ class Run:
         self.trained_alpha = loop.get("trained_alpha", 0.0)  # checkpoints before it: set by the next update
         if self.controller is not None:
             self.controller.load_state_dict(loop["alpha_controller"])
+        if self.loop_state is not None:
+            self.loop_state.load_state_dict(loop)
         self.evaluations, self.eval_time = log["evaluations"], log["eval_time_s"]
         self.start_time = time.time() - log["elapsed_s"]
         set_rng_state(state["rng"], self.rngs, self.device)
@@ -1048,8 +1051,9 @@ class Run:
         output and environment closed."""
         self.signals.restore()
         self.pbar.close()
-        if self.args.save_model and self.model is not None and not isinstance(exc, Diverged):
-            torch.save({**self.model(), "args": self.settings}, self.run_dir / "model.pt")
+        if self.args.save_model and not isinstance(exc, Diverged):
+            model = {name: v.state_dict() if isinstance(v, torch.nn.Module) else v for name, v in self.model.items()}
+            torch.save({**self.agent.state_dict(), **model, "args": self.settings}, self.run_dir / "model.pt")
         if exc is None:
             print(self.footer(), flush=True)
         self.eval_log.close()
@@ -1170,7 +1174,8 @@ class Run:
             "loop": {"episode": self.env.state_dict() if online else None,
                      "episode_return": self.env.episode_return if online else 0.0,
                      "episode_length": self.env.episode_length if online else 0,
-                     "metrics": self.metrics, "trained_alpha": self.trained_alpha, **self.loop_state(),
+                     "metrics": self.metrics, "trained_alpha": self.trained_alpha,
+                     **({} if self.loop_state is None else self.loop_state.state_dict()),
                      **({} if self.controller is None else {"alpha_controller": self.controller.state_dict()})},
             "rng": rng_state(self.rngs, self.device),
             "log": {"evaluations": self.evaluations, "elapsed_s": time.time() - self.start_time,

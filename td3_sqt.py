@@ -425,7 +425,7 @@ def train(args: Args) -> dict:
         return agent.qf(s, a).mean(dim=0).cpu().numpy()
 
     obs = run.start(agent, None if args.offline else rb, policy, q_value, rngs={"exploration": rng},
-                    model=lambda: {**agent.state_dict(), "obs_dim": obs_dim, "act_dim": act_dim})  # fmt: skip
+                    model={"obs_dim": obs_dim, "act_dim": act_dim})  # fmt: skip
     with run:
         for global_step in run.steps():
             if not args.offline:

@@ -482,6 +482,15 @@ class Checkpointer:
         self._reset()
         return save, updates
 
+    COUNTERS = ("max_eps_before_update", "best_min_return", "eps_since_update", "timesteps_since_update", "min_return")
+
+    def state_dict(self) -> dict:
+        return {name: getattr(self, name) for name in self.COUNTERS}
+
+    def load_state_dict(self, state: dict) -> None:
+        for name in self.COUNTERS:
+            setattr(self, name, state[name])
+
 
 # ---------------------------------------------------------------------------------------------
 # The agent: one gradient step at a time
@@ -698,6 +707,36 @@ def load_actor(path: str | Path) -> Policy:
 # ---------------------------------------------------------------------------------------------
 # The run
 # ---------------------------------------------------------------------------------------------
+class Training:
+    """What TD7's loop carries across steps besides agent and buffer (its checkpoint's loop
+    section): whether the policy acts yet (it acts randomly until the first episode end after
+    learning_starts), the policy checkpoints' `Checkpointer`, and what is left of a training burst.
+    A burst can be 20,000 updates (minutes, longer than a cluster's grace period before SIGKILL):
+    a signal stops it between two updates, and its rest runs first on resume."""
+
+    def __init__(self, agent: TD7, run: common.Run, checkpointer: Checkpointer):
+        self.agent, self.run, self.checkpointer = agent, run, checkpointer
+        self.allow_train = run.args.offline
+        self.left, self.alpha = 0, 0.0  # the updates of a burst a signal cut short, and their alpha
+
+    def train(self, updates: int, alpha: float) -> None:
+        """`updates` training steps at SQT coefficient `alpha`, unless a signal stops them."""
+        if self.run.args.compile and self.agent.training_steps == 0 and updates:
+            self.run.status("compiling the update")  # a pause, not a hang
+        self.left, self.alpha = updates, alpha
+        while self.left and not self.run.stopping:
+            self.run.observe(self.agent.update(self.agent.rb.sample(self.run.args.batch_size), alpha))
+            self.left -= 1
+
+    def state_dict(self) -> dict:
+        return {"allow_train": self.allow_train, "checkpointer": self.checkpointer.state_dict(),
+                "burst": [self.left, self.alpha]}  # fmt: skip
+
+    def load_state_dict(self, loop: dict) -> None:
+        self.allow_train, (self.left, self.alpha) = loop["allow_train"], loop["burst"]
+        self.checkpointer.load_state_dict(loop["checkpointer"])
+
+
 def train(args: Args) -> dict:
     """Train TD7+SQT (or offline TD7+SQT with --offline); returns the run's directory and results.
     With `args.resume` (see common.resume_args), continue that run from its checkpoint."""
@@ -727,6 +766,7 @@ def train(args: Args) -> dict:
             policy_net.obs_mean.copy_(torch.from_numpy(mean))
             policy_net.obs_std.copy_(torch.from_numpy(std))
     ckpt = Checkpointer(args.max_eps_when_checkpointing, args.steps_before_checkpointing, args.reset_weight)
+    training = Training(agent, run, ckpt)  # with --resume, as the checkpoint left it (run.start)
     evaluated = agent.checkpoint if use_checkpoints else agent.policy  # TD7 evaluates the checkpoint
     rng = np.random.default_rng(args.seed)  # exploration noise
 
@@ -751,36 +791,14 @@ def train(args: Args) -> dict:
         action = io.to_host(agent.policy(s / agent.policy.obs_std)[0])
         return (action + rng.normal(0.0, args.exploration_noise, size=act_dim)).clip(-1.0, 1.0)
 
-    allow_train = args.offline  # TD7 acts randomly until the first episode end after learning_starts
-    burst_left, burst_alpha = 0, 0.0  # training steps a signal cut off, and their alpha
-    obs = run.start(agent, rb, policy, q_value, rngs={"exploration": rng},
-                    model=lambda: {**agent.state_dict(), "policy": evaluated.state_dict(), "obs_dim": obs_dim,
-                                   "act_dim": act_dim, "zs_dim": args.zs_dim, "hidden_dim": args.hidden_dim},
-                    loop_state=lambda: {"allow_train": allow_train, "checkpointer": dict(vars(ckpt)),
-                                        "burst": [burst_left, burst_alpha]},
+    obs = run.start(agent, rb, policy, q_value, rngs={"exploration": rng}, loop_state=training,
+                    model={"policy": evaluated, "obs_dim": obs_dim, "act_dim": act_dim, "zs_dim": args.zs_dim,
+                           "hidden_dim": args.hidden_dim},
                     notes=[CHECKPOINT_NOTE] if use_checkpoints else [])  # fmt: skip
-    if run.resumed:
-        loop = run.resumed.state["loop"]
-        allow_train, (burst_left, burst_alpha) = loop["allow_train"], loop["burst"]
-        vars(ckpt).update(loop["checkpointer"])
-
-    def train_steps(n: int, alpha_t: float) -> None:
-        """n training steps, unless a signal cuts them short: a burst can be 20,000 updates (minutes,
-        longer than a cluster's grace period before SIGKILL), so its rest is then left for resume."""
-        nonlocal burst_left, burst_alpha
-        if args.compile and agent.training_steps == 0 and n:
-            run.status("compiling the update")  # a pause, not a hang
-        for i in range(n):
-            if run.stopping:
-                burst_left, burst_alpha = n - i, alpha_t
-                return
-            run.observe(agent.update(rb.sample(args.batch_size), alpha_t))
-        burst_left = 0
-
     with run:
-        if burst_left:  # resumed inside a burst a signal cut short: its rest, then the end of its step
-            train_steps(burst_left, burst_alpha)
-            if burst_left:
+        if training.left:  # resumed inside a burst a signal cut short: its rest, then the end of its step
+            training.train(training.left, training.alpha)
+            if training.left:
                 run.interrupt()
             run.end_step()
         for global_step in run.steps():
@@ -788,9 +806,9 @@ def train(args: Args) -> dict:
             # starts), gradient steps offline (the same count there).
             alpha_t = sqt_coefficient(global_step, run.alpha, t_switch, args.alpha_ramp_steps)
             if args.offline:
-                train_steps(1, alpha_t)
+                training.train(1, alpha_t)
             else:
-                if allow_train:
+                if training.allow_train:
                     action = explore(obs)
                     env_action = action * action_scale + action_bias
                 else:
@@ -799,23 +817,23 @@ def train(args: Args) -> dict:
                 next_obs, reward, terminated, truncated, _ = env.step(env_action)
                 # A time limit is not a termination: bootstrap through it, from the true final state.
                 rb.add(obs, action, reward, next_obs, terminated)
-                if allow_train:  # the policy acted: --alpha auto's signal (nothing otherwise)
+                if training.allow_train:  # the policy acted: --alpha auto's signal (nothing otherwise)
                     run.record(obs, action, reward)
                 obs = next_obs
-                if allow_train and not use_checkpoints:
-                    train_steps(1, alpha_t)
+                if training.allow_train and not use_checkpoints:
+                    training.train(1, alpha_t)
                 if terminated or truncated:
                     run.end_episode(terminated)
-                    if allow_train and use_checkpoints:
+                    if training.allow_train and use_checkpoints:
                         save, updates = ckpt.end_episode(env.episode_length, env.episode_return, agent.training_steps)
                         if save:
                             agent.save_checkpoint()
                             run.writer.add_scalar("charts/checkpoint_return", ckpt.best_min_return, global_step + 1)
-                        train_steps(updates, alpha_t)
+                        training.train(updates, alpha_t)
                     if global_step >= run.learning_starts:
-                        allow_train = True
+                        training.allow_train = True
                     obs, _ = env.reset()
-            if burst_left:  # a signal cut the burst: its rest, and this step's end, come on resume
+            if training.left:  # a signal cut the burst: its rest, and this step's end, come on resume
                 run.interrupt()
             run.end_step()
     return run.result()
