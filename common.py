@@ -62,9 +62,9 @@ ALGORITHMS = ("TD3", "TD7", "MaxMin", "REDQ")
 
 
 # ---------------------------------------------------------------------------------------------
-# Bad input: one line on stderr, exit 2. Valid values of numeric flags: each script's ARG_RANGES
-# names one Range per numeric Args field (tests/test_flag_ranges.py walks them all, so a new flag
-# without a range fails CI).
+# Bad input: one line on stderr, exit 2. Valid values of numeric flags: each numeric Args field is
+# `Annotated[type, Range(...)]` (tests/test_flag_ranges.py walks them all, so a new flag without a
+# range fails CI).
 # ---------------------------------------------------------------------------------------------
 class ConfigError(Exception):
     """Bad input from the user. The scripts print it as one line on stderr and exit 2, before any
@@ -123,10 +123,22 @@ def flag(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
-def check_ranges(args: Any, ranges: dict[str, Range]) -> None:
+def arg_ranges(args_cls: type) -> dict[str, Range]:
+    """Each field's Range, from its `Annotated[type, Range(...)]` (a subclass that declares a field
+    again without one keeps its base class's)."""
+    ranges = {}
+    for cls in reversed([c for c in args_cls.__mro__ if dataclasses.is_dataclass(c)]):
+        for name, hint in typing.get_type_hints(cls, include_extras=True).items():
+            for mark in getattr(hint, "__metadata__", ()):
+                if isinstance(mark, Range):
+                    ranges[name] = mark
+    return ranges
+
+
+def check_ranges(args: Any) -> None:
     """Every numeric field of `args` inside its Range; None (the paper's value, automatic tuning)
     and a word (--alpha auto) are resolved later and not checked here."""
-    for name, valid in ranges.items():
+    for name, valid in arg_ranges(type(args)).items():
         value = getattr(args, name)
         if value is not None and not isinstance(value, str) and value not in valid:  # str: --alpha auto
             raise ConfigError(f"{flag(name)} must be {valid.describe(value)}, got {value}")
@@ -152,14 +164,14 @@ class RunArgs:
     # --- run: seeding, device, speed, tracking, outputs, checkpoints, evaluation ---
     exp_name: str = "sqt"
     """the name of this experiment, part of the run directory's name"""
-    seed: int = 1
+    seed: Annotated[int, SEED_RANGE] = 1
     """seed of the experiment"""
     torch_deterministic: bool = True
     """if toggled, deterministic CUDA kernels (torch.use_deterministic_algorithms, cuBLAS's fixed workspace,
     inductor's deterministic mode; docs/long-runs.md); a CPU run is deterministic either way"""
     cuda: bool = True
     """if toggled, cuda is used when available"""
-    torch_threads: int = 1
+    torch_threads: Annotated[int, Range(1)] = 1
     """torch CPU threads; 1 is fastest when several runs share a machine"""
     compile: Annotated[bool | None, tyro.conf.DisallowNone, tyro.conf.arg(help_behavior_hint=(
         f"(default: on for runs of {COMPILE_FROM_UPDATES:,} critic updates or more, where compiling pays, "
@@ -184,48 +196,35 @@ class RunArgs:
     """write the run into this new or empty directory; None: runs/{env_id}__{exp_name}__{seed}__{time}/"""
     # At this default a checkpoint of 1e6 Hopper transitions costs under 1% of a run (docs/long-runs.md,
     # measured); a Humanoid-sized buffer takes longer to write: raise it there.
-    checkpoint_freq: int = 10_000
+    checkpoint_freq: Annotated[int, Range(0)] = 10_000
     """steps between full-state checkpoints (checkpoint.pt, also at the end and on SIGTERM/Ctrl-C); 0: none"""
     resume: str | None = None
     """continue the run in this directory from its checkpoint.pt, exactly, with its config.json's settings"""
-    eval_freq: int = 5000
+    eval_freq: Annotated[int, Range(1)] = 5000
     """steps between evaluations (and one at step 0)"""
-    eval_episodes: int = 10
+    eval_episodes: Annotated[int, Range(1)] = 10
     """deterministic episodes per evaluation"""
     # --- auto alpha: the constants of --alpha auto's controller (common.AlphaController, docs/auto-alpha.md) ---
-    auto_step: float = 0.2
+    auto_step: Annotated[float, Range(0, low_open=True)] = 0.2
     """alpha's step per update, alpha *= exp(auto_step * clip(bias / mean |bias|, -1, 1))"""
-    auto_floor: float = 0.001
+    auto_floor: Annotated[float, Range(0, low_open=True)] = 0.001
     """alpha's least value but 0; below it alpha is 0 (the base algorithm)"""
-    auto_max: float = 10.0
+    auto_max: Annotated[float, Range(0, low_open=True)] = 10.0
     """alpha's largest value"""
-    auto_interval: int = 1000
+    auto_interval: Annotated[int, Range(1)] = 1000
     """environment steps between updates (each at an episode's end)"""
-    auto_window: int = 5000
+    auto_window: Annotated[int, Range(1)] = 5000
     """the most recent states of finished training episodes the critic's bias is measured on"""
-    auto_min_states: int = 500
+    auto_min_states: Annotated[int, Range(1)] = 500
     """an update with fewer states (with a nearly complete return) is skipped"""
 
 
-RUN_RANGES = {
-    "seed": SEED_RANGE,
-    "torch_threads": Range(1),
-    "checkpoint_freq": Range(0),
-    "eval_freq": Range(1),
-    "eval_episodes": Range(1),
-    "auto_step": Range(0, low_open=True),
-    "auto_floor": Range(0, low_open=True),
-    "auto_max": Range(0, low_open=True),
-    "auto_interval": Range(1),
-    "auto_window": Range(1),
-    "auto_min_states": Range(1),
-}
 
 
-def check_args(args: Any, ranges: dict[str, Range]) -> None:
-    """Bad input that needs no environment or dataset to see: `ranges` (a script's ARG_RANGES: one
-    Range per numeric flag, RUN_RANGES among them) and the generic flags' rules."""
-    check_ranges(args, ranges)
+def check_args(args: Any) -> None:
+    """Bad input that needs no environment or dataset to see: each numeric flag in its Range
+    (`check_ranges`) and the generic flags' rules."""
+    check_ranges(args)
     if args.run_dir is not None and args.resume is None:
         check_new_run_dir(args.run_dir)
     if args.offline and args.dataset is None:
@@ -780,7 +779,7 @@ class Run:
     the evaluation and checkpoint schedules, the divergence guard, SIGTERM and Ctrl-C, clean-up and
     the result. A script's train() hands it only what the script alone knows, and reads:
 
-        run = common.Run(args, ALGORITHM, SCRIPT, ARG_RANGES)  # checks, --resume, seeds; envs or dataset
+        run = common.Run(args, ALGORITHM, SCRIPT)             # checks, --resume, seeds; envs or dataset
         if run.finished:                                      # --resume of a finished run: nothing to do
             return run.result()
         ...                                                   # the agent, its buffer, policy(), q_value()
@@ -802,12 +801,12 @@ class Run:
     start_step - 1, the step the checkpoint closed), `metrics` (the latest update's), `stopping`
     (a signal came)."""
 
-    def __init__(self, args: Any, algorithm: str, script: str, ranges: dict[str, Range],
-                 check: Callable[[Any], None] | None = None, *, updates_per_step: int = 1):  # fmt: skip
-        """`ranges`: the script's ARG_RANGES; `check(args)`: its own checks beyond them;
-        `updates_per_step`: the critic updates of a training step (MaxMin's, REDQ's utd_ratio), for
-        --compile's default. `args` stays as given; `run.args` is it with --compile decided."""
-        check_args(args, ranges)
+    def __init__(self, args: Any, algorithm: str, script: str, check: Callable[[Any], None] | None = None,
+                 *, updates_per_step: int = 1):  # fmt: skip
+        """`check(args)`: the script's own checks beyond its flags' Ranges; `updates_per_step`: the
+        critic updates of a training step (MaxMin's, REDQ's utd_ratio), for --compile's default.
+        `args` stays as given; `run.args` is it with --compile decided."""
+        check_args(args)
         if check is not None:
             check(args)
         self.args, self.algorithm, self.script = args, algorithm, script

@@ -22,7 +22,7 @@ import copy
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
 import torch
@@ -33,9 +33,9 @@ import common
 
 ALGORITHM = "MaxMin"
 SCRIPT = Path(__file__).name
+Range = common.Range  # each numeric flag's valid values, checked before a run starts
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # SAC's log-std clamp, as in REDQ's code
 LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
-
 
 @dataclass
 class Args(common.RunArgs):
@@ -47,36 +47,36 @@ class Args(common.RunArgs):
     # --- MaxMin (SAC base with N critics; the continuous form of REDQ's authors) ---
     env_id: str | None = None
     """the environment id; None: Hopper-v5 online, the dataset's environment offline"""
-    total_timesteps: int = 1_000_000
+    total_timesteps: Annotated[int, Range(1)] = 1_000_000
     """environment steps online; offline, steps of utd_ratio critic updates and one actor update"""
-    learning_rate: float = 3e-4
+    learning_rate: Annotated[float, Range(0, low_open=True)] = 3e-4
     """Adam learning rate of actor, critics and entropy coefficient"""
-    buffer_size: int = 1_000_000
+    buffer_size: Annotated[int, Range(1)] = 1_000_000
     """replay buffer capacity"""
-    gamma: float = 0.99
+    gamma: Annotated[float, Range(0, 1)] = 0.99
     """discount factor"""
-    tau: float = 0.005
+    tau: Annotated[float, Range(0, 1, low_open=True)] = 0.005
     """Polyak coefficient of the target critics, applied after every critic update"""
-    batch_size: int = 256
+    batch_size: Annotated[int, Range(1)] = 256
     """minibatch size"""
-    learning_starts: int = 5_000
+    learning_starts: Annotated[int, Range(0)] = 5_000
     """random-action steps before training starts (online)"""
-    num_q: int = 3
+    num_q: Annotated[int, Range(2, why="SQT's std needs two critics")] = 3
     """number of critics N; the target takes the min over all of them"""
-    utd_ratio: int = 1
+    utd_ratio: Annotated[int, Range(1)] = 1
     """critic updates per step (REDQ's paper also ran MaxMin with 20); one actor update per step"""
-    ent_coef: float | None = None
+    ent_coef: Annotated[float | None, Range(0)] = None
     """SAC's entropy coefficient, fixed; None: tuned automatically from 1 (log_ent_coef = 0)"""
-    target_entropy: float | None = None
+    target_entropy: Annotated[float | None, Range()] = None
     """target entropy of the automatic tuning; None: REDQ's per-environment table, else -action_dim"""
 
     # --- SQT ---
-    alpha: float | Literal["auto"] | None = None
+    alpha: Annotated[float | Literal["auto"] | None, Range(0)] = None
     """SQT coefficient; None: the paper's Table 6 value; 0: plain MaxMin; auto: set online from the critic's
     measured bias (docs/auto-alpha.md)"""
-    t_switch: int | None = None
+    t_switch: Annotated[int | None, Range(0)] = None
     """step at which SQT starts (environment steps online, not critic updates); None: paper Table 5"""
-    alpha_ramp_steps: int = 0
+    alpha_ramp_steps: Annotated[int, Range(0)] = 0
     """ramp alpha linearly from 0 over this many steps after t_switch; 0 jumps, as in the paper"""
     sqt_form: Literal["bootstrap", "eq11"] = "bootstrap"
     """bootstrap: SQT's penalty inside gamma * (1 - done) (the authors' code); eq11: outside (the paper's eq. 11)"""
@@ -86,33 +86,10 @@ class Args(common.RunArgs):
     """train on a fixed dataset with a behavior-cloning actor loss instead of interacting"""
     dataset: str | None = None
     """D4RL HDF5 file, Minari dataset id, or Minari dataset directory"""
-    bc_alpha: float = 2.5
+    bc_alpha: Annotated[float, Range(0)] = 2.5
     """TD3+BC's alpha: actor loss bc_alpha / mean|Q| * SAC loss + (pi_mean(s) - a)^2"""
     normalize_states: bool = True
     """normalize states by the dataset's mean and std (offline)"""
-
-
-# The valid values of every numeric flag (tests/test_flag_ranges.py walks all numeric fields of
-# Args: a new one needs its entry here).
-Range = common.Range
-ARG_RANGES = {
-    **common.RUN_RANGES,
-    "total_timesteps": Range(1),
-    "learning_rate": Range(0, low_open=True),
-    "buffer_size": Range(1),
-    "gamma": Range(0, 1),
-    "tau": Range(0, 1, low_open=True),
-    "batch_size": Range(1),
-    "learning_starts": Range(0),
-    "num_q": Range(2, why="SQT's std needs two critics"),
-    "utd_ratio": Range(1),
-    "ent_coef": Range(0),
-    "target_entropy": Range(),
-    "alpha": Range(0),
-    "t_switch": Range(0),
-    "alpha_ramp_steps": Range(0),
-    "bc_alpha": Range(0),
-}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -462,7 +439,7 @@ def train(args: Args) -> dict:
     """Train MaxMin+SQT (or MaxMin+BC+SQT with --offline); returns the run's directory and results.
     With `args.resume` (see common.resume_args), continue that run from its checkpoint."""
     # checks, --resume, seeds, env or dataset; utd_ratio critic updates per step (--compile's default)
-    run = common.Run(args, ALGORITHM, SCRIPT, ARG_RANGES, updates_per_step=args.utd_ratio)
+    run = common.Run(args, ALGORITHM, SCRIPT, updates_per_step=args.utd_ratio)
     args = run.args  # with --compile decided
     if run.finished:
         return run.result()

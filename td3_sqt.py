@@ -19,7 +19,7 @@ from __future__ import annotations
 import copy
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
 import torch
@@ -30,6 +30,7 @@ import common
 
 ALGORITHM = "TD3"
 SCRIPT = Path(__file__).name
+Range = common.Range  # each numeric flag's valid values, checked before a run starts
 
 
 @dataclass
@@ -42,36 +43,36 @@ class Args(common.RunArgs):
     # --- TD3 (authors' current hyperparameters) ---
     env_id: str | None = None
     """the environment id; None: Hopper-v5 online, the dataset's environment offline"""
-    total_timesteps: int = 1_000_000
+    total_timesteps: Annotated[int, Range(1)] = 1_000_000
     """environment steps online, gradient steps offline"""
-    learning_rate: float = 3e-4
+    learning_rate: Annotated[float, Range(0, low_open=True)] = 3e-4
     """Adam learning rate of actor and critics"""
-    buffer_size: int = 1_000_000
+    buffer_size: Annotated[int, Range(1)] = 1_000_000
     """replay buffer capacity"""
-    gamma: float = 0.99
+    gamma: Annotated[float, Range(0, 1)] = 0.99
     """discount factor"""
-    tau: float = 0.005
+    tau: Annotated[float, Range(0, 1, low_open=True)] = 0.005
     """Polyak coefficient of the target networks"""
-    batch_size: int = 256
+    batch_size: Annotated[int, Range(1)] = 256
     """minibatch size"""
-    learning_starts: int = 25_000
+    learning_starts: Annotated[int, Range(0)] = 25_000
     """random-action steps before training starts (online)"""
-    exploration_noise: float = 0.1
+    exploration_noise: Annotated[float, Range(0)] = 0.1
     """std of the Gaussian exploration noise, in units of max_action (half the action range)"""
-    policy_noise: float = 0.2
+    policy_noise: Annotated[float, Range(0)] = 0.2
     """std of the target policy smoothing noise, in units of max_action (half the action range)"""
-    noise_clip: float = 0.5
+    noise_clip: Annotated[float, Range(0)] = 0.5
     """clip of the target policy smoothing noise, in units of max_action (half the action range)"""
-    policy_frequency: int = 2
+    policy_frequency: Annotated[int, Range(1)] = 2
     """critic updates per actor and target update"""
 
     # --- SQT ---
-    alpha: float | Literal["auto"] | None = None
+    alpha: Annotated[float | Literal["auto"] | None, Range(0)] = None
     """SQT coefficient; None: the paper's Table 6 value; 0: plain TD3; auto: set online from the critic's
     measured bias (docs/auto-alpha.md)"""
-    t_switch: int | None = None
+    t_switch: Annotated[int | None, Range(0)] = None
     """step at which SQT starts (gradient steps offline); None: the paper's Table 5 value"""
-    alpha_ramp_steps: int = 0
+    alpha_ramp_steps: Annotated[int, Range(0)] = 0
     """ramp alpha linearly from 0 over this many steps after t_switch; 0 jumps, as in the paper"""
     sqt_form: Literal["bootstrap", "eq11"] = "bootstrap"
     """bootstrap: SQT's penalty inside gamma * (1 - done) (the authors' code); eq11: outside (the paper's eq. 11)"""
@@ -81,33 +82,10 @@ class Args(common.RunArgs):
     """train on a fixed dataset with TD3+BC instead of interacting"""
     dataset: str | None = None
     """D4RL HDF5 file, Minari dataset id, or Minari dataset directory"""
-    bc_alpha: float = 2.5
+    bc_alpha: Annotated[float, Range(0)] = 2.5
     """TD3+BC's alpha: the actor maximizes bc_alpha / mean|Q| * Q - (pi(s) - a)^2"""
     normalize_states: bool = True
     """normalize states by the dataset's mean and std (offline)"""
-
-
-# The valid values of every numeric flag (tests/test_flag_ranges.py walks all numeric fields of
-# Args: a new one needs its entry here).
-Range = common.Range
-ARG_RANGES = {
-    **common.RUN_RANGES,
-    "total_timesteps": Range(1),
-    "learning_rate": Range(0, low_open=True),
-    "buffer_size": Range(1),
-    "gamma": Range(0, 1),
-    "tau": Range(0, 1, low_open=True),
-    "batch_size": Range(1),
-    "learning_starts": Range(0),
-    "exploration_noise": Range(0),
-    "policy_noise": Range(0),
-    "noise_clip": Range(0),
-    "policy_frequency": Range(1),
-    "alpha": Range(0),
-    "t_switch": Range(0),
-    "alpha_ramp_steps": Range(0),
-    "bc_alpha": Range(0),
-}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -389,7 +367,7 @@ def load_actor(path: str | Path) -> Actor:
 def train(args: Args) -> dict:
     """Train TD3+SQT (or TD3+BC+SQT with --offline); returns the run's directory and results.
     With `args.resume` (see common.resume_args), continue that run from its checkpoint."""
-    run = common.Run(args, ALGORITHM, SCRIPT, ARG_RANGES)  # checks, --resume, seeds, env or dataset
+    run = common.Run(args, ALGORITHM, SCRIPT)  # checks, --resume, seeds, env or dataset
     args = run.args  # with --compile decided
     if run.finished:
         return run.result()

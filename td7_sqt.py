@@ -23,7 +23,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, NamedTuple
+from typing import Annotated, Literal, NamedTuple
 
 import numpy as np
 import torch
@@ -34,12 +34,12 @@ import common
 
 ALGORITHM = "TD7"
 SCRIPT = Path(__file__).name
+Range = common.Range  # each numeric flag's valid values, checked before a run starts
 SUM_TREE_BRANCHING = 128  # 3 levels for 1e6 transitions: a sample or update is ~10 tensor ops per level
 CHECKPOINT_NOTE = (
     "TD7 evaluates its checkpoint policy (paper Sec. 5), which changes only when an assessed policy "
     "becomes the checkpoint: until the first one, and between two, evaluations repeat the same values"
 )
-
 
 @dataclass
 class Args(common.RunArgs):
@@ -57,52 +57,52 @@ class Args(common.RunArgs):
     # --- TD7 (authors' hyperparameters) ---
     env_id: str | None = None
     """the environment id; None: Hopper-v5 online, the dataset's environment offline"""
-    total_timesteps: int = 1_000_000
+    total_timesteps: Annotated[int, Range(1)] = 1_000_000
     """environment steps online, gradient steps offline"""
-    learning_rate: float = 3e-4
+    learning_rate: Annotated[float, Range(0, low_open=True)] = 3e-4
     """Adam learning rate of encoder, actor and critic"""
-    buffer_size: int = 1_000_000
+    buffer_size: Annotated[int, Range(1)] = 1_000_000
     """replay buffer capacity"""
-    gamma: float = 0.99
+    gamma: Annotated[float, Range(0, 1)] = 0.99
     """discount factor"""
-    batch_size: int = 256
+    batch_size: Annotated[int, Range(1)] = 256
     """minibatch size"""
-    learning_starts: int = 25_000
+    learning_starts: Annotated[int, Range(0)] = 25_000
     """random-action steps before training starts (online; training starts at the next episode end)"""
-    exploration_noise: float = 0.1
+    exploration_noise: Annotated[float, Range(0)] = 0.1
     """std of the Gaussian exploration noise, in the agent's [-1, 1] action space (units of max_action)"""
-    policy_noise: float = 0.2
+    policy_noise: Annotated[float, Range(0)] = 0.2
     """std of the target policy smoothing noise, in the agent's [-1, 1] action space (units of max_action)"""
-    noise_clip: float = 0.5
+    noise_clip: Annotated[float, Range(0)] = 0.5
     """clip of the target policy smoothing noise, in the agent's [-1, 1] action space (units of max_action)"""
-    policy_frequency: int = 2
+    policy_frequency: Annotated[int, Range(1)] = 2
     """critic updates per actor update"""
-    target_update_rate: int = 250
+    target_update_rate: Annotated[int, Range(1)] = 250
     """training steps between hard target copies, encoder copies, LAP max-priority and clip refreshes"""
-    lap_alpha: float = 0.4
+    lap_alpha: Annotated[float, Range(0)] = 0.4
     """LAP's priority exponent: priority = max(|td|, min_priority) ** lap_alpha"""
-    min_priority: float = 1.0
+    min_priority: Annotated[float, Range(0, low_open=True)] = 1.0
     """LAP's priority floor, also the Huber loss's switch point"""
-    zs_dim: int = 256
+    zs_dim: Annotated[int, Range(1)] = 256
     """width of the SALE embeddings zs and zsa"""
-    hidden_dim: int = 256
+    hidden_dim: Annotated[int, Range(1)] = 256
     """width of the hidden layers of encoders, critic and actor"""
     use_checkpoints: bool = True
     """policy checkpoints (online only): train in bursts at episode ends, evaluate the checkpoint"""
-    max_eps_when_checkpointing: int = 20
+    max_eps_when_checkpointing: Annotated[int, Range(1)] = 20
     """assessment episodes per checkpoint after steps_before_checkpointing (1 before)"""
-    steps_before_checkpointing: int = 750_000
+    steps_before_checkpointing: Annotated[int, Range(0)] = 750_000
     """training steps after which assessment uses max_eps_when_checkpointing episodes"""
-    reset_weight: float = 0.9
+    reset_weight: Annotated[float, Range(0, 1)] = 0.9
     """factor on the best checkpoint's minimum return at the switch to longer assessments"""
 
     # --- SQT ---
-    alpha: float | Literal["auto"] | None = None
+    alpha: Annotated[float | Literal["auto"] | None, Range(0)] = None
     """SQT coefficient; None: the paper's Table 6 value; 0: plain TD7; auto: set online from the critic's
     measured bias (docs/auto-alpha.md)"""
-    t_switch: int | None = None
+    t_switch: Annotated[int | None, Range(0)] = None
     """step at which SQT starts (environment steps online, gradient steps offline); None: Table 5"""
-    alpha_ramp_steps: int = 0
+    alpha_ramp_steps: Annotated[int, Range(0)] = 0
     """ramp alpha linearly from 0 over this many steps after t_switch; 0 jumps, as in the paper"""
     sqt_form: Literal["bootstrap", "eq11"] = "bootstrap"
     """bootstrap: SQT's penalty inside gamma * (1 - done) (the authors' code); eq11: outside (the paper's eq. 11)"""
@@ -113,40 +113,10 @@ class Args(common.RunArgs):
     without TD7's policy checkpoints (--use-checkpoints is online only)"""
     dataset: str | None = None
     """D4RL HDF5 file, Minari dataset id, or Minari dataset directory"""
-    bc_alpha: float = 0.1
+    bc_alpha: Annotated[float, Range(0)] = 0.1
     """TD7's lambda: the actor loss adds bc_alpha * mean|Q| (detached) * (pi(s) - a)^2"""
     normalize_states: bool = False
     """normalize states by the dataset's mean and std (offline; TD7's authors do not)"""
-
-
-# The valid values of every numeric flag (tests/test_flag_ranges.py walks all numeric fields of
-# Args: a new one needs its entry here).
-Range = common.Range
-ARG_RANGES = {
-    **common.RUN_RANGES,
-    "total_timesteps": Range(1),
-    "learning_rate": Range(0, low_open=True),
-    "buffer_size": Range(1),
-    "gamma": Range(0, 1),
-    "batch_size": Range(1),
-    "learning_starts": Range(0),
-    "exploration_noise": Range(0),
-    "policy_noise": Range(0),
-    "noise_clip": Range(0),
-    "policy_frequency": Range(1),
-    "target_update_rate": Range(1),
-    "lap_alpha": Range(0),
-    "min_priority": Range(0, low_open=True),
-    "zs_dim": Range(1),
-    "hidden_dim": Range(1),
-    "max_eps_when_checkpointing": Range(1),
-    "steps_before_checkpointing": Range(0),
-    "reset_weight": Range(0, 1),
-    "alpha": Range(0),
-    "t_switch": Range(0),
-    "alpha_ramp_steps": Range(0),
-    "bc_alpha": Range(0),
-}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -740,7 +710,7 @@ class Training:
 def train(args: Args) -> dict:
     """Train TD7+SQT (or offline TD7+SQT with --offline); returns the run's directory and results.
     With `args.resume` (see common.resume_args), continue that run from its checkpoint."""
-    run = common.Run(args, ALGORITHM, SCRIPT, ARG_RANGES)  # checks, --resume, seeds, env or dataset
+    run = common.Run(args, ALGORITHM, SCRIPT)  # checks, --resume, seeds, env or dataset
     args = run.args  # with --compile decided
     if run.finished:
         return run.result()

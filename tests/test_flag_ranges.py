@@ -1,6 +1,6 @@
 """Every numeric flag of every script has its valid range checked before anything starts: the
-walk below covers each numeric field of each Args, so a flag added without an ARG_RANGES entry, or
-with an entry its train() does not enforce, fails here."""
+walk below covers each numeric field of each Args, so a flag added without its Range
+(`Annotated[type, Range(...)]`), or with one its train() does not enforce, fails here."""
 
 from __future__ import annotations
 
@@ -54,22 +54,22 @@ def just_inside(valid: common.Range, kind: type) -> list:
 @pytest.mark.parametrize("name", SCRIPTS)
 def test_every_numeric_flag_has_its_range_checked(name):
     algo = importlib.import_module(name)
-    fields = numeric_fields(algo.Args)
-    assert set(fields) == set(algo.ARG_RANGES), "numeric Args fields without an ARG_RANGES entry, or the reverse"
+    fields, ranges = numeric_fields(algo.Args), common.arg_ranges(algo.Args)
+    assert set(fields) == set(ranges), "numeric Args fields without a Range, or the reverse"
     for field, kind in fields.items():
-        valid = algo.ARG_RANGES[field]
+        valid = ranges[field]
         for value in just_outside(valid, kind):  # train() checks before anything starts
             with pytest.raises(common.ConfigError, match=f"^{common.flag(field)} must be "):
                 algo.train(algo.Args(**{field: value}))
         for value in just_inside(valid, kind):
-            common.check_args(algo.Args(**{field: value}), algo.ARG_RANGES)
+            common.check_args(algo.Args(**{field: value}))
 
 
 def test_the_ranges_are_the_published_ones():
     """Discount in [0, 1], Polyak in (0, 1], learning rates > 0, noises and clips >= 0, seeds in
     numpy's range, counts >= 1: the parts of the walk above that a typo could get wrong."""
     for name in SCRIPTS:
-        ranges = importlib.import_module(name).ARG_RANGES
+        ranges = common.arg_ranges(importlib.import_module(name).Args)
         assert ranges["gamma"] == common.Range(0, 1)
         assert ranges["learning_rate"] == common.Range(0, low_open=True)
         assert ranges["seed"] == common.Range(0, 2**32 - 1, why="numpy's seed range")
