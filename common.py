@@ -115,9 +115,6 @@ class Range:
         return text + (f" ({self.why})" if self.why else "")
 
 
-SEED_RANGE = Range(0, 2**32 - 1, why="numpy's seed range")  # np.random.seed takes no more
-
-
 def flag(name: str) -> str:
     """The command-line flag of an Args field: `total_timesteps` -> `--total-timesteps`."""
     return "--" + name.replace("_", "-")
@@ -126,22 +123,9 @@ def flag(name: str) -> str:
 def arg_ranges(args_cls: type) -> dict[str, Range]:
     """Each field's Range, from its `Annotated[type, Range(...)]` (a subclass that declares a field
     again without one keeps its base class's)."""
-    ranges = {}
-    for cls in reversed([c for c in args_cls.__mro__ if dataclasses.is_dataclass(c)]):
-        for name, hint in typing.get_type_hints(cls, include_extras=True).items():
-            for mark in getattr(hint, "__metadata__", ()):
-                if isinstance(mark, Range):
-                    ranges[name] = mark
-    return ranges
-
-
-def check_ranges(args: Any) -> None:
-    """Every numeric field of `args` inside its Range; None (the paper's value, automatic tuning)
-    and a word (--alpha auto) are resolved later and not checked here."""
-    for name, valid in arg_ranges(type(args)).items():
-        value = getattr(args, name)
-        if value is not None and not isinstance(value, str) and value not in valid:  # str: --alpha auto
-            raise ConfigError(f"{flag(name)} must be {valid.describe(value)}, got {value}")
+    classes = reversed([c for c in args_cls.__mro__ if dataclasses.is_dataclass(c)])
+    hints = [(name, hint) for c in classes for name, hint in typing.get_type_hints(c, include_extras=True).items()]
+    return {name: m for name, hint in hints for m in getattr(hint, "__metadata__", ()) if isinstance(m, Range)}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -164,7 +148,7 @@ class RunArgs:
     # --- run: seeding, device, speed, tracking, outputs, checkpoints, evaluation ---
     exp_name: str = "sqt"
     """the name of this experiment, part of the run directory's name"""
-    seed: Annotated[int, SEED_RANGE] = 1
+    seed: Annotated[int, Range(0, 2**32 - 1, why="numpy's seed range")] = 1
     """seed of the experiment"""
     torch_deterministic: bool = True
     """if toggled, deterministic CUDA kernels (torch.use_deterministic_algorithms, cuBLAS's fixed workspace,
@@ -222,9 +206,12 @@ class RunArgs:
 
 
 def check_args(args: Any) -> None:
-    """Bad input that needs no environment or dataset to see: each numeric flag in its Range
-    (`check_ranges`) and the generic flags' rules."""
-    check_ranges(args)
+    """Bad input that needs no environment or dataset to see: each numeric field inside its Range
+    (None and --alpha auto's word are resolved later), and the generic flags' rules."""
+    for name, valid in arg_ranges(type(args)).items():
+        value = getattr(args, name)
+        if value is not None and not isinstance(value, str) and value not in valid:  # str: --alpha auto
+            raise ConfigError(f"{flag(name)} must be {valid.describe(value)}, got {value}")
     if args.run_dir is not None and args.resume is None:
         check_new_run_dir(args.run_dir)
     if args.offline and args.dataset is None:
@@ -797,9 +784,8 @@ class Run:
     `alpha` and `t_switch` (resolved: the command line's or the paper's), `learning_starts` (0
     offline), `resumed` (the checked Resumed, or None). `resolve` and `resolved` add a script's own
     resolved settings to config.json before `start`. After `start`: `run_dir`, `writer`
-    (TensorBoard), `start_step`, `global_step` (the step `steps()` yielded last; before the loop
-    start_step - 1, the step the checkpoint closed), `metrics` (the latest update's), `stopping`
-    (a signal came)."""
+    (TensorBoard), `start_step`, `global_step` (the step in progress; start_step - 1 before the
+    loop), `metrics` (the latest update's), `stopping` (a signal came)."""
 
     def __init__(self, args: Any, algorithm: str, script: str, check: Callable[[Any], None] | None = None,
                  *, updates_per_step: int = 1):  # fmt: skip
@@ -896,15 +882,13 @@ class Run:
         """Open the run's outputs and, on --resume, put every state back; returns the observation
         the loop acts on first (None offline).
 
-        `agent` and `buffer` have `state_dict`/`load_state_dict` (buffer None: the dataset is the
-        buffer, nothing to save); `agent.sqt_alpha.value` is the SQT coefficient of its latest
-        update, which the logs and evaluations.csv record. `policy(obs)` and `q_value(states)` (the
+        `agent`, `buffer` (None: the dataset, nothing to save) and `loop_state` (what the script's
+        loop carries, or None; its state dict goes into the checkpoint's loop section) have
+        `state_dict`/`load_state_dict`; `agent.sqt_alpha.value` is its latest update's SQT
+        coefficient (for the logs and evaluations.csv). `policy(obs)` and `q_value(states)` (the
         critics' Q(s, pi(s))) are what `evaluate` calls; `q_value(states, actions)`, Q(s, a), is
-        --alpha auto's controller's; `rngs` the script's own numpy generators; `model` what model.pt
-        holds besides the agent's state (--save-model; a module there is saved as its state_dict);
-        `loop_state` an object of the script's loop with `state_dict` (a dict the checkpoint's loop
-        section adds) and `load_state_dict` (given that section back on --resume); `notes` lines
-        the header adds (what the outputs need explained)."""
+        --alpha auto's controller's; `rngs` the script's numpy generators; `model` what model.pt
+        adds to the agent's state (a module as its state_dict); `notes` lines the header adds."""
         args, resumed = self.args, self.resumed
         self.agent, self.buffer, self.policy, self.q_value = agent, buffer, policy, q_value
         self.rngs, self.model, self.loop_state, self.notes = rngs or {}, model or {}, loop_state, list(notes)
@@ -2001,9 +1985,8 @@ def minimize(loss: torch.Tensor, optimizer: torch.optim.Adam | AdamState) -> Non
     tensor are computed: what freezing the rest would give), inside a Step's function. Eager,
     `optimizer` is the torch optimizer and this is its fused Adam; compiled, it is the optimizer's
     adam_state and this is torch.autograd.grad and adam_step, inside the graph (torch.compile
-    breaks a graph at Optimizer.step, at fused Adam, at zero_grad and at requires_grad_). The
-    gradients are computed outside --bf16's autocast, each op in the dtype of its forward."""
-    if torch.is_autocast_enabled(loss.device.type):
+    breaks a graph at Optimizer.step, at fused Adam, at zero_grad and at requires_grad_)."""
+    if torch.is_autocast_enabled(loss.device.type):  # --bf16: the gradients in their forwards' dtypes
         with torch.autocast(loss.device.type, enabled=False):
             return minimize(loss, optimizer)
     if isinstance(optimizer, torch.optim.Optimizer):
@@ -2016,18 +1999,17 @@ def minimize(loss: torch.Tensor, optimizer: torch.optim.Adam | AdamState) -> Non
 
 class Step:
     """One optimizer step of an agent, written once as `fn(*inputs, *optimizers)` (the loss, then
-    `minimize` per optimizer, then e.g. the Polyak update), and what the speed flags wrap around it.
-
-    Every call runs with denormals flushed (`denormals_flushed`) and, with --bf16, inside autocast
-    to bfloat16 (the networks' `float32_layer`s and `minimize` excepted; a step's forward passes
-    come before its Adam steps, so autocast's cached bfloat16 weights are never stale). Eager
-    (`args.compile` False, or None: undecided, as in an agent built outside a Run), `fn` runs as
-    written with the torch optimizers. --compile runs it as one graph, the optimizers passed as
-    their adam_state (read at every call, outside the graph). --cuda-graphs marks each call a new
-    CUDA-graph step and copies its outputs out of the graphs' memory, which the next replay
-    overwrites; `static` are the persistent tensors the step reads or updates in place besides the
-    optimizers' (a DeviceScalar's, TD7's running target bounds): marked static, as CUDA-graph
-    trees replay a graph that updates an input in place only where it is."""
+    `minimize` per optimizer, then e.g. the Polyak update), and what the speed flags wrap around it:
+    each call flushes denormals (`denormals_flushed`), and with --bf16 runs in autocast to bfloat16
+    (`float32_layer`s and `minimize`'s gradients excepted; a step's forwards come before its Adam
+    steps, so autocast's cached bfloat16 weights are never stale). Eager (`args.compile` False, or
+    None: undecided, as in an agent built outside a Run), `fn` runs as written with the torch
+    optimizers. --compile runs it as one graph, the optimizers passed as their adam_state (read at
+    every call, outside the graph). --cuda-graphs marks each call a new CUDA-graph step and copies
+    its outputs out of the graphs' memory, which the next replay overwrites; `static` are the
+    persistent tensors the step reads or updates in place besides the optimizers' (a DeviceScalar's,
+    TD7's running target bounds): marked static, as CUDA-graph trees replay a graph that updates an
+    input in place only where it is."""
 
     def __init__(self, fn: Callable[..., Any], optimizers: Sequence[torch.optim.Adam], args: Any,
                  static: Sequence[torch.Tensor] = ()):  # fmt: skip
