@@ -62,9 +62,9 @@ ALGORITHMS = ("TD3", "TD7", "MaxMin", "REDQ")
 
 
 # ---------------------------------------------------------------------------------------------
-# Bad input: one line on stderr, exit 2. Valid values of numeric flags: each script's ARG_RANGES
-# names one Range per numeric Args field (tests/test_flag_ranges.py walks them all, so a new flag
-# without a range fails CI).
+# Bad input: one line on stderr, exit 2. Valid values of numeric flags: each numeric Args field is
+# `Annotated[type, Range(...)]` (tests/test_flag_ranges.py walks them all, so a new flag without a
+# range fails CI).
 # ---------------------------------------------------------------------------------------------
 class ConfigError(Exception):
     """Bad input from the user. The scripts print it as one line on stderr and exit 2, before any
@@ -115,21 +115,17 @@ class Range:
         return text + (f" ({self.why})" if self.why else "")
 
 
-SEED_RANGE = Range(0, 2**32 - 1, why="numpy's seed range")  # np.random.seed takes no more
-
-
 def flag(name: str) -> str:
     """The command-line flag of an Args field: `total_timesteps` -> `--total-timesteps`."""
     return "--" + name.replace("_", "-")
 
 
-def check_ranges(args: Any, ranges: dict[str, Range]) -> None:
-    """Every numeric field of `args` inside its Range; None (the paper's value, automatic tuning)
-    and a word (--alpha auto) are resolved later and not checked here."""
-    for name, valid in ranges.items():
-        value = getattr(args, name)
-        if value is not None and not isinstance(value, str) and value not in valid:  # str: --alpha auto
-            raise ConfigError(f"{flag(name)} must be {valid.describe(value)}, got {value}")
+def arg_ranges(args_cls: type) -> dict[str, Range]:
+    """Each field's Range, from its `Annotated[type, Range(...)]` (a subclass that declares a field
+    again without one keeps its base class's)."""
+    classes = reversed([c for c in args_cls.__mro__ if dataclasses.is_dataclass(c)])
+    hints = [(name, hint) for c in classes for name, hint in typing.get_type_hints(c, include_extras=True).items()]
+    return {name: m for name, hint in hints for m in getattr(hint, "__metadata__", ()) if isinstance(m, Range)}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -152,14 +148,14 @@ class RunArgs:
     # --- run: seeding, device, speed, tracking, outputs, checkpoints, evaluation ---
     exp_name: str = "sqt"
     """the name of this experiment, part of the run directory's name"""
-    seed: int = 1
+    seed: Annotated[int, Range(0, 2**32 - 1, why="numpy's seed range")] = 1
     """seed of the experiment"""
     torch_deterministic: bool = True
     """if toggled, deterministic CUDA kernels (torch.use_deterministic_algorithms, cuBLAS's fixed workspace,
     inductor's deterministic mode; docs/long-runs.md); a CPU run is deterministic either way"""
     cuda: bool = True
     """if toggled, cuda is used when available"""
-    torch_threads: int = 1
+    torch_threads: Annotated[int, Range(1)] = 1
     """torch CPU threads; 1 is fastest when several runs share a machine"""
     compile: Annotated[bool | None, tyro.conf.DisallowNone, tyro.conf.arg(help_behavior_hint=(
         f"(default: on for runs of {COMPILE_FROM_UPDATES:,} critic updates or more, where compiling pays, "
@@ -184,48 +180,38 @@ class RunArgs:
     """write the run into this new or empty directory; None: runs/{env_id}__{exp_name}__{seed}__{time}/"""
     # At this default a checkpoint of 1e6 Hopper transitions costs under 1% of a run (docs/long-runs.md,
     # measured); a Humanoid-sized buffer takes longer to write: raise it there.
-    checkpoint_freq: int = 10_000
+    checkpoint_freq: Annotated[int, Range(0)] = 10_000
     """steps between full-state checkpoints (checkpoint.pt, also at the end and on SIGTERM/Ctrl-C); 0: none"""
     resume: str | None = None
     """continue the run in this directory from its checkpoint.pt, exactly, with its config.json's settings"""
-    eval_freq: int = 5000
+    eval_freq: Annotated[int, Range(1)] = 5000
     """steps between evaluations (and one at step 0)"""
-    eval_episodes: int = 10
+    eval_episodes: Annotated[int, Range(1)] = 10
     """deterministic episodes per evaluation"""
     # --- auto alpha: the constants of --alpha auto's controller (common.AlphaController, docs/auto-alpha.md) ---
-    auto_step: float = 0.2
+    auto_step: Annotated[float, Range(0, low_open=True)] = 0.2
     """alpha's step per update, alpha *= exp(auto_step * clip(bias / mean |bias|, -1, 1))"""
-    auto_floor: float = 0.001
+    auto_floor: Annotated[float, Range(0, low_open=True)] = 0.001
     """alpha's least value but 0; below it alpha is 0 (the base algorithm)"""
-    auto_max: float = 10.0
+    auto_max: Annotated[float, Range(0, low_open=True)] = 10.0
     """alpha's largest value"""
-    auto_interval: int = 1000
+    auto_interval: Annotated[int, Range(1)] = 1000
     """environment steps between updates (each at an episode's end)"""
-    auto_window: int = 5000
+    auto_window: Annotated[int, Range(1)] = 5000
     """the most recent states of finished training episodes the critic's bias is measured on"""
-    auto_min_states: int = 500
+    auto_min_states: Annotated[int, Range(1)] = 500
     """an update with fewer states (with a nearly complete return) is skipped"""
 
 
-RUN_RANGES = {
-    "seed": SEED_RANGE,
-    "torch_threads": Range(1),
-    "checkpoint_freq": Range(0),
-    "eval_freq": Range(1),
-    "eval_episodes": Range(1),
-    "auto_step": Range(0, low_open=True),
-    "auto_floor": Range(0, low_open=True),
-    "auto_max": Range(0, low_open=True),
-    "auto_interval": Range(1),
-    "auto_window": Range(1),
-    "auto_min_states": Range(1),
-}
 
 
-def check_args(args: Any, ranges: dict[str, Range]) -> None:
-    """Bad input that needs no environment or dataset to see: `ranges` (a script's ARG_RANGES: one
-    Range per numeric flag, RUN_RANGES among them) and the generic flags' rules."""
-    check_ranges(args, ranges)
+def check_args(args: Any) -> None:
+    """Bad input that needs no environment or dataset to see: each numeric field inside its Range
+    (None and --alpha auto's word are resolved later), and the generic flags' rules."""
+    for name, valid in arg_ranges(type(args)).items():
+        value = getattr(args, name)
+        if value is not None and not isinstance(value, str) and value not in valid:  # str: --alpha auto
+            raise ConfigError(f"{flag(name)} must be {valid.describe(value)}, got {value}")
     if args.run_dir is not None and args.resume is None:
         check_new_run_dir(args.run_dir)
     if args.offline and args.dataset is None:
@@ -780,7 +766,7 @@ class Run:
     the evaluation and checkpoint schedules, the divergence guard, SIGTERM and Ctrl-C, clean-up and
     the result. A script's train() hands it only what the script alone knows, and reads:
 
-        run = common.Run(args, ALGORITHM, SCRIPT, ARG_RANGES)  # checks, --resume, seeds; envs or dataset
+        run = common.Run(args, ALGORITHM, SCRIPT)             # checks, --resume, seeds; envs or dataset
         if run.finished:                                      # --resume of a finished run: nothing to do
             return run.result()
         ...                                                   # the agent, its buffer, policy(), q_value()
@@ -788,9 +774,9 @@ class Run:
         with run:                                             # signals; everything closed however it ends
             for global_step in run.steps():                   # progress bar; a new run evaluates step 0
                 ...                                           # act, env.step, rb.add; at an episode's end
-                run.end_episode(global_step + 1)              #   its return and length to TensorBoard
-                run.observe(agent.update(batch, alpha), alpha)  # metrics for the logs and the guard
-                run.end_step(global_step + 1)                 # logs, evaluation, checkpoint, signals
+                run.end_episode(terminated)                   #   its return and length to TensorBoard
+                run.observe(agent.update(batch, alpha))       # metrics for the logs and the guard
+                run.end_step()                                # logs, evaluation, checkpoint, signals
         return run.result()
 
     After __init__: `env` (online: the training env, a ReplayableEpisode; offline: the dataset's
@@ -798,14 +784,15 @@ class Run:
     `alpha` and `t_switch` (resolved: the command line's or the paper's), `learning_starts` (0
     offline), `resumed` (the checked Resumed, or None). `resolve` and `resolved` add a script's own
     resolved settings to config.json before `start`. After `start`: `run_dir`, `writer`
-    (TensorBoard), `start_step`, `metrics` (the latest update's), `stopping` (a signal came)."""
+    (TensorBoard), `start_step`, `global_step` (the step in progress; start_step - 1 before the
+    loop), `metrics` (the latest update's), `stopping` (a signal came)."""
 
-    def __init__(self, args: Any, algorithm: str, script: str, ranges: dict[str, Range],
-                 check: Callable[[Any], None] | None = None, *, updates_per_step: int = 1):  # fmt: skip
-        """`ranges`: the script's ARG_RANGES; `check(args)`: its own checks beyond them;
-        `updates_per_step`: the critic updates of a training step (MaxMin's, REDQ's utd_ratio), for
-        --compile's default. `args` stays as given; `run.args` is it with --compile decided."""
-        check_args(args, ranges)
+    def __init__(self, args: Any, algorithm: str, script: str, check: Callable[[Any], None] | None = None,
+                 *, updates_per_step: int = 1):  # fmt: skip
+        """`check(args)`: the script's own checks beyond its flags' Ranges; `updates_per_step`: the
+        critic updates of a training step (MaxMin's, REDQ's utd_ratio), for --compile's default.
+        `args` stays as given; `run.args` is it with --compile decided."""
+        check_args(args)
         if check is not None:
             check(args)
         self.args, self.algorithm, self.script = args, algorithm, script
@@ -890,21 +877,21 @@ class Run:
 
     def start(self, agent: Any, buffer: Any, policy: Callable[[np.ndarray], np.ndarray],
               q_value: Callable[..., np.ndarray], *, rngs: dict[str, np.random.Generator] | None = None,
-              model: Callable[[], dict[str, Any]] | None = None,
-              loop_state: Callable[[], dict[str, Any]] | None = None,
+              model: dict[str, Any] | None = None, loop_state: Any = None,
               notes: Sequence[str] = ()) -> np.ndarray | None:  # fmt: skip
         """Open the run's outputs and, on --resume, put every state back; returns the observation
         the loop acts on first (None offline).
 
-        `agent` and `buffer` have `state_dict`/`load_state_dict` (buffer None: the dataset is the
-        buffer, nothing to save). `policy(obs)` and `q_value(states)` (the critics' Q(s, pi(s))) are
-        what `evaluate` calls; `q_value(states, actions)`, Q(s, a), is --alpha auto's controller's;
-        `rngs` the script's own numpy generators; `model()` what model.pt holds (--save-model);
-        `loop_state()` what the script's loop adds to the checkpoint (read back from
-        `resumed.state["loop"]`); `notes` lines the header adds (what the outputs need explained)."""
+        `agent`, `buffer` (None: the dataset, nothing to save) and `loop_state` (what the script's
+        loop carries, or None; its state dict goes into the checkpoint's loop section) have
+        `state_dict`/`load_state_dict`; `agent.sqt_alpha.value` is its latest update's SQT
+        coefficient (for the logs and evaluations.csv). `policy(obs)` and `q_value(states)` (the
+        critics' Q(s, pi(s))) are what `evaluate` calls; `q_value(states, actions)`, Q(s, a), is
+        --alpha auto's controller's; `rngs` the script's numpy generators; `model` what model.pt
+        adds to the agent's state (a module as its state_dict); `notes` lines the header adds."""
         args, resumed = self.args, self.resumed
         self.agent, self.buffer, self.policy, self.q_value = agent, buffer, policy, q_value
-        self.rngs, self.model, self.loop_state, self.notes = rngs or {}, model, loop_state or dict, list(notes)
+        self.rngs, self.model, self.loop_state, self.notes = rngs or {}, model or {}, loop_state, list(notes)
         if resumed is not None:
             with loading_checkpoint(resumed, self.fingerprint):
                 agent.load_state_dict(resumed.state["agent"])
@@ -922,7 +909,7 @@ class Run:
         self.process_start = self.start_time  # start_time is the whole run's: set back on --resume
         if resumed is not None:
             obs = self._restore(resumed.state)
-        self.global_step = self.start_step
+        self.global_step = self.start_step - 1
         self.guard = DivergenceGuard(self.start_step, None if resumed is None else self.start_step)
         self.next_checkpoint = next_checkpoint_step(self.start_step, args.checkpoint_freq, args.total_timesteps)
         return None if args.offline else obs
@@ -969,6 +956,8 @@ class Run:
         self.trained_alpha = loop.get("trained_alpha", 0.0)  # checkpoints before it: set by the next update
         if self.controller is not None:
             self.controller.load_state_dict(loop["alpha_controller"])
+        if self.loop_state is not None:
+            self.loop_state.load_state_dict(loop)
         self.evaluations, self.eval_time = log["evaluations"], log["eval_time_s"]
         self.start_time = time.time() - log["elapsed_s"]
         set_rng_state(state["rng"], self.rngs, self.device)
@@ -1045,8 +1034,9 @@ class Run:
         output and environment closed."""
         self.signals.restore()
         self.pbar.close()
-        if self.args.save_model and self.model is not None and not isinstance(exc, Diverged):
-            torch.save({**self.model(), "args": self.settings}, self.run_dir / "model.pt")
+        if self.args.save_model and not isinstance(exc, Diverged):
+            model = {name: v.state_dict() if isinstance(v, torch.nn.Module) else v for name, v in self.model.items()}
+            torch.save({**self.agent.state_dict(), **model, "args": self.settings}, self.run_dir / "model.pt")
         if exc is None:
             print(self.footer(), flush=True)
         self.eval_log.close()
@@ -1078,9 +1068,10 @@ class Run:
         if self.controller is not None and self.global_step >= self.learning_starts:
             self.controller.record(obs, action, reward, entropy)
 
-    def end_episode(self, step: int, terminated: bool) -> None:
-        """The training episode ended at `step` (the count of steps done): its return and length to
-        TensorBoard; with --alpha auto, the controller's update when one is due."""
+    def end_episode(self, terminated: bool) -> None:
+        """The training episode ended with this step: its return and length to TensorBoard; with
+        --alpha auto, the controller's update when one is due."""
+        step = self.global_step + 1  # the count of steps done
         self.writer.add_scalar("charts/episodic_return", self.env.episode_return, step)
         self.writer.add_scalar("charts/episodic_length", self.env.episode_length, step)
         controller = self.controller
@@ -1091,12 +1082,12 @@ class Run:
             for key, value in controller.update(step, self.q_value).items():
                 self.writer.add_scalar(f"auto_alpha/{key}", value, step)
 
-    def observe(self, metrics: dict[str, torch.Tensor], alpha: float) -> None:
-        """One update's metrics (detached tensors: no host sync here), made with SQT coefficient
-        `alpha`: summed by the divergence guard, the latest kept for the logs."""
+    def observe(self, metrics: dict[str, torch.Tensor]) -> None:
+        """One update's metrics (detached tensors: no host sync here): summed by the divergence
+        guard, the latest kept for the logs with the SQT coefficient the update used."""
         self.guard.observe(metrics)
         self.metrics.update(metrics)
-        self.trained_alpha = alpha
+        self.trained_alpha = self.agent.sqt_alpha.value
 
     @property
     def stopping(self) -> bool:
@@ -1107,11 +1098,11 @@ class Run:
         """A note in the progress bar, shown at once (e.g. a pause that is not a hang)."""
         self.pbar.set_postfix_str(text, refresh=True)
 
-    def end_step(self, step: int) -> None:
-        """What closes a step (`step`: the count of steps done): the logs every LOG_EVERY steps, the
-        evaluation every eval_freq steps and at the end, the stop when a signal came (with its
-        checkpoint), and the checkpoint every checkpoint_freq steps and at the end."""
-        args = self.args
+    def end_step(self) -> None:
+        """What closes a step: the logs every LOG_EVERY steps, the evaluation every eval_freq steps
+        and at the end, the stop when a signal came (with its checkpoint), and the checkpoint every
+        checkpoint_freq steps and at the end."""
+        args, step = self.args, self.global_step + 1  # the count of steps done
         if step % LOG_EVERY == 0:
             self.guard.check(step)
             self.writer.add_scalar("charts/SPS", step / (time.time() - self.start_time), step)
@@ -1123,14 +1114,15 @@ class Run:
             self.evaluate(step)
         # The one per-step cost of checkpoints and signals: these comparisons.
         if self.signals.signum:
-            self.interrupt(step)
+            self.interrupt()
         if step == self.next_checkpoint:
             self.save_checkpoint(step)
             self.next_checkpoint = next_checkpoint_step(step, args.checkpoint_freq, args.total_timesteps)
 
-    def interrupt(self, step: int) -> None:
-        """Stop for the signal that came, at `step`: its checkpoint (when checkpoints are on), then
-        Interrupted. Inside a step (TD7's bursts) the checkpoint holds what the step still owes."""
+    def interrupt(self) -> None:
+        """Stop for the signal that came, at the end of this step: its checkpoint (when checkpoints are
+        on), then Interrupted. Inside a step (TD7's bursts) the checkpoint holds what the step still owes."""
+        step = self.global_step + 1
         if self.args.checkpoint_freq:
             self.save_checkpoint(step)
         raise Interrupted(self.signals.signum, step, self.run_dir, self.script, self.args.checkpoint_freq > 0)
@@ -1165,7 +1157,8 @@ class Run:
             "loop": {"episode": self.env.state_dict() if online else None,
                      "episode_return": self.env.episode_return if online else 0.0,
                      "episode_length": self.env.episode_length if online else 0,
-                     "metrics": self.metrics, "trained_alpha": self.trained_alpha, **self.loop_state(),
+                     "metrics": self.metrics, "trained_alpha": self.trained_alpha,
+                     **({} if self.loop_state is None else self.loop_state.state_dict()),
                      **({} if self.controller is None else {"alpha_controller": self.controller.state_dict()})},
             "rng": rng_state(self.rngs, self.device),
             "log": {"evaluations": self.evaluations, "elapsed_s": time.time() - self.start_time,
@@ -1827,9 +1820,9 @@ def denormals_flushed() -> Iterator[None]:
     run they made the actor's Adam step several times slower. Flushed to zero, a moment moves its
     weight by less than lr * 1.2e-38 / eps = 4e-34 per update: the same weights up to that, faster.
     Why only here: the flag is the CPU thread's floating-point mode, not torch's. Left on, it would
-    change every float of the process, Python's and MuJoCo's too (`5e-324 > 0` reads False), so the
-    scripts wrap only their network updates in it. It covers the calling thread, which does all of
-    an update at the default --torch-threads 1 (on a GPU the update does not run on the CPU)."""
+    change every float of the process, Python's and MuJoCo's too (`5e-324 > 0` reads False), so
+    `Step` enters it around each optimizer step only. It covers the calling thread, which does all
+    of a step at the default --torch-threads 1 (on a GPU the step does not run on the CPU)."""
     torch.set_flush_denormal(True)
     try:
         yield
@@ -1928,9 +1921,9 @@ def cpu_bf16_missing(cpuinfo: str | None = None) -> str | None:
 
 
 def float32_layer(layer: torch.nn.Module, x: torch.Tensor, *args: Any) -> torch.Tensor:
-    """`layer(x, *args)`, in float32 also inside --bf16's autocast: the output layers (Q values,
-    actions, the policy's mean and log-std) are a sliver of the FLOPs and need more than
-    bfloat16's 8 significant bits."""
+    """`layer(x, *args)`, in float32 also inside --bf16's autocast (which `Step` enters): the output
+    layers (Q values, actions, the policy's mean and log-std) are a sliver of the FLOPs and need
+    more than bfloat16's 8 significant bits."""
     if not torch.is_autocast_enabled(x.device.type):
         return layer(x, *args)
     with torch.autocast(x.device.type, enabled=False):
@@ -1993,6 +1986,9 @@ def minimize(loss: torch.Tensor, optimizer: torch.optim.Adam | AdamState) -> Non
     `optimizer` is the torch optimizer and this is its fused Adam; compiled, it is the optimizer's
     adam_state and this is torch.autograd.grad and adam_step, inside the graph (torch.compile
     breaks a graph at Optimizer.step, at fused Adam, at zero_grad and at requires_grad_)."""
+    if torch.is_autocast_enabled(loss.device.type):  # --bf16: the gradients in their forwards' dtypes
+        with torch.autocast(loss.device.type, enabled=False):
+            return minimize(loss, optimizer)
     if isinstance(optimizer, torch.optim.Optimizer):
         optimizer.zero_grad()
         loss.backward(inputs=optimizer.param_groups[0]["params"])
@@ -2003,22 +1999,25 @@ def minimize(loss: torch.Tensor, optimizer: torch.optim.Adam | AdamState) -> Non
 
 class Step:
     """One optimizer step of an agent, written once as `fn(*inputs, *optimizers)` (the loss, then
-    `minimize` per optimizer, then e.g. the Polyak update), and what the speed flags wrap around it.
-
-    Eager (`args.compile` False, or None: undecided, as in an agent built outside a Run), `fn`
-    runs as written with the torch optimizers. --compile runs it as one graph, the
-    optimizers passed as their adam_state (read at every call, outside the graph). --cuda-graphs
-    marks each call a new CUDA-graph step and copies its outputs out of the graphs' memory, which
-    the next replay overwrites; `static` are the persistent tensors the step reads or updates in
-    place besides the optimizers' (a DeviceScalar's, TD7's running target bounds): marked static,
-    as CUDA-graph trees replay a graph that updates an input in place only where it is."""
+    `minimize` per optimizer, then e.g. the Polyak update), and what the speed flags wrap around it:
+    each call flushes denormals (`denormals_flushed`), and with --bf16 runs in autocast to bfloat16
+    (`float32_layer`s and `minimize`'s gradients excepted; a step's forwards come before its Adam
+    steps, so autocast's cached bfloat16 weights are never stale). Eager (`args.compile` False, or
+    None: undecided, as in an agent built outside a Run), `fn` runs as written with the torch
+    optimizers. --compile runs it as one graph, the optimizers passed as their adam_state (read at
+    every call, outside the graph). --cuda-graphs marks each call a new CUDA-graph step and copies
+    its outputs out of the graphs' memory, which the next replay overwrites; `static` are the
+    persistent tensors the step reads or updates in place besides the optimizers' (a DeviceScalar's,
+    TD7's running target bounds): marked static, as CUDA-graph trees replay a graph that updates an
+    input in place only where it is."""
 
     def __init__(self, fn: Callable[..., Any], optimizers: Sequence[torch.optim.Adam], args: Any,
                  static: Sequence[torch.Tensor] = ()):  # fmt: skip
         self.fn, self.optimizers, self.cuda_graphs = fn, list(optimizers), args.cuda_graphs
         self.compiled, self.checked = None, not args.cuda_graphs
+        device = self.optimizers[0].param_groups[0]["params"][0].device
+        self.autocast = torch.autocast(device.type, torch.bfloat16) if args.bf16 else contextlib.nullcontext()
         if args.compile:
-            device = self.optimizers[0].param_groups[0]["params"][0].device
             self.compiled = compile_step(fn, args.cuda_graphs, device)
             if args.cuda_graphs:
                 for tensor in static:
@@ -2026,17 +2025,18 @@ class Step:
                 GRAPH_SKIPS.install()
 
     def __call__(self, *inputs: Any) -> Any:
-        if self.compiled is None:
-            return self.fn(*inputs, *self.optimizers)
-        adams = [adam_state(optimizer, self.cuda_graphs) for optimizer in self.optimizers]
-        if not self.cuda_graphs:
-            return self.compiled(*inputs, *adams)
-        torch.compiler.cudagraph_mark_step_begin()  # the previous step's graph outputs are consumed
-        out = _copied(self.compiled(*inputs, *adams))
-        if not self.checked:  # after the first call: compiled, and replayed or skipped
-            self.checked = True
-            GRAPH_SKIPS.warn(getattr(self.fn, "__name__", "a step"))
-        return out
+        with denormals_flushed(), self.autocast:
+            if self.compiled is None:
+                return self.fn(*inputs, *self.optimizers)
+            adams = [adam_state(optimizer, self.cuda_graphs) for optimizer in self.optimizers]
+            if not self.cuda_graphs:
+                return self.compiled(*inputs, *adams)
+            torch.compiler.cudagraph_mark_step_begin()  # the previous step's graph outputs are consumed
+            out = _copied(self.compiled(*inputs, *adams))
+            if not self.checked:  # after the first call: compiled, and replayed or skipped
+                self.checked = True
+                GRAPH_SKIPS.warn(getattr(self.fn, "__name__", "a step"))
+            return out
 
 
 class _GraphSkips(logging.Handler):

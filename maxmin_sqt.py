@@ -22,7 +22,7 @@ import copy
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
 import torch
@@ -33,9 +33,9 @@ import common
 
 ALGORITHM = "MaxMin"
 SCRIPT = Path(__file__).name
+Range = common.Range  # each numeric flag's valid values, checked before a run starts
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # SAC's log-std clamp, as in REDQ's code
 LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
-
 
 @dataclass
 class Args(common.RunArgs):
@@ -47,36 +47,36 @@ class Args(common.RunArgs):
     # --- MaxMin (SAC base with N critics; the continuous form of REDQ's authors) ---
     env_id: str | None = None
     """the environment id; None: Hopper-v5 online, the dataset's environment offline"""
-    total_timesteps: int = 1_000_000
+    total_timesteps: Annotated[int, Range(1)] = 1_000_000
     """environment steps online; offline, steps of utd_ratio critic updates and one actor update"""
-    learning_rate: float = 3e-4
+    learning_rate: Annotated[float, Range(0, low_open=True)] = 3e-4
     """Adam learning rate of actor, critics and entropy coefficient"""
-    buffer_size: int = 1_000_000
+    buffer_size: Annotated[int, Range(1)] = 1_000_000
     """replay buffer capacity"""
-    gamma: float = 0.99
+    gamma: Annotated[float, Range(0, 1)] = 0.99
     """discount factor"""
-    tau: float = 0.005
+    tau: Annotated[float, Range(0, 1, low_open=True)] = 0.005
     """Polyak coefficient of the target critics, applied after every critic update"""
-    batch_size: int = 256
+    batch_size: Annotated[int, Range(1)] = 256
     """minibatch size"""
-    learning_starts: int = 5_000
+    learning_starts: Annotated[int, Range(0)] = 5_000
     """random-action steps before training starts (online)"""
-    num_q: int = 3
+    num_q: Annotated[int, Range(2, why="SQT's std needs two critics")] = 3
     """number of critics N; the target takes the min over all of them"""
-    utd_ratio: int = 1
+    utd_ratio: Annotated[int, Range(1)] = 1
     """critic updates per step (REDQ's paper also ran MaxMin with 20); one actor update per step"""
-    ent_coef: float | None = None
+    ent_coef: Annotated[float | None, Range(0)] = None
     """SAC's entropy coefficient, fixed; None: tuned automatically from 1 (log_ent_coef = 0)"""
-    target_entropy: float | None = None
+    target_entropy: Annotated[float | None, Range()] = None
     """target entropy of the automatic tuning; None: REDQ's per-environment table, else -action_dim"""
 
     # --- SQT ---
-    alpha: float | Literal["auto"] | None = None
+    alpha: Annotated[float | Literal["auto"] | None, Range(0)] = None
     """SQT coefficient; None: the paper's Table 6 value; 0: plain MaxMin; auto: set online from the critic's
     measured bias (docs/auto-alpha.md)"""
-    t_switch: int | None = None
+    t_switch: Annotated[int | None, Range(0)] = None
     """step at which SQT starts (environment steps online, not critic updates); None: paper Table 5"""
-    alpha_ramp_steps: int = 0
+    alpha_ramp_steps: Annotated[int, Range(0)] = 0
     """ramp alpha linearly from 0 over this many steps after t_switch; 0 jumps, as in the paper"""
     sqt_form: Literal["bootstrap", "eq11"] = "bootstrap"
     """bootstrap: SQT's penalty inside gamma * (1 - done) (the authors' code); eq11: outside (the paper's eq. 11)"""
@@ -86,33 +86,10 @@ class Args(common.RunArgs):
     """train on a fixed dataset with a behavior-cloning actor loss instead of interacting"""
     dataset: str | None = None
     """D4RL HDF5 file, Minari dataset id, or Minari dataset directory"""
-    bc_alpha: float = 2.5
+    bc_alpha: Annotated[float, Range(0)] = 2.5
     """TD3+BC's alpha: actor loss bc_alpha / mean|Q| * SAC loss + (pi_mean(s) - a)^2"""
     normalize_states: bool = True
     """normalize states by the dataset's mean and std (offline)"""
-
-
-# The valid values of every numeric flag (tests/test_flag_ranges.py walks all numeric fields of
-# Args: a new one needs its entry here).
-Range = common.Range
-ARG_RANGES = {
-    **common.RUN_RANGES,
-    "total_timesteps": Range(1),
-    "learning_rate": Range(0, low_open=True),
-    "buffer_size": Range(1),
-    "gamma": Range(0, 1),
-    "tau": Range(0, 1, low_open=True),
-    "batch_size": Range(1),
-    "learning_starts": Range(0),
-    "num_q": Range(2, why="SQT's std needs two critics"),
-    "utd_ratio": Range(1),
-    "ent_coef": Range(0),
-    "target_entropy": Range(),
-    "alpha": Range(0),
-    "t_switch": Range(0),
-    "alpha_ramp_steps": Range(0),
-    "bc_alpha": Range(0),
-}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -151,9 +128,8 @@ class Actor(nn.Module):
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean and log-std of the Gaussian before the tanh."""
         h = self.trunk(obs)
-        return common.float32_layer(self.fc_mean, h), common.float32_layer(self.fc_logstd, h).clamp(
-            LOG_STD_MIN, LOG_STD_MAX
-        )
+        mean, log_std = common.float32_layer(self.fc_mean, h), common.float32_layer(self.fc_logstd, h)
+        return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
     def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """A reparameterized action a ~ pi(.|s), its log-probability (B, 1), and the deterministic
@@ -285,10 +261,10 @@ class ReplayBuffer:
 # SQT
 # ---------------------------------------------------------------------------------------------
 @torch.no_grad()
-def sqt_penalty(next_qs: torch.Tensor, alpha: float) -> torch.Tensor:
-    """alpha * std[B] (paper eq. 10): the batch mean of the Bessel-corrected std across the
-    critics (dim 0 of `next_qs`, shape (N, B, 1)). A scalar, with no gradient."""
-    return alpha * next_qs.std(dim=0).mean()
+def sqt_std(next_qs: torch.Tensor) -> torch.Tensor:
+    """std[B] (paper eq. 10): the batch mean of the Bessel-corrected std across the critics (dim 0
+    of `next_qs`, shape (N, B, 1)). A scalar, with no gradient; SQT's penalty is alpha times it."""
+    return next_qs.std(dim=0).mean()
 
 
 def sqt_coefficient(step: int, alpha: float, t_switch: int, ramp_steps: int) -> float:
@@ -328,12 +304,12 @@ class MaxMin:
         self.qf_params, self.qf_target_params = list(self.qf.parameters()), list(self.qf_target.parameters())
         self.actor_params = list(self.actor.parameters())
         self.bc_alpha = args.bc_alpha if args.offline else None
-        # Each optimizer step is one function, called through common.Step: it passes the step its
-        # optimizers, and --compile / --cuda-graphs wrap it there.
-        self.sqt_alpha = common.DeviceScalar(device)  # SQT's alpha, as the compiled critic step reads it
-        self.critic_step = common.Step(self.critic_step, [self.q_optimizer], args, static=[self.sqt_alpha.tensor])
+        # Speed: each optimizer step runs through its common.Step, which passes it its optimizers and
+        # where --compile and --cuda-graphs wrap it; alpha reaches the critic step as a device tensor.
+        self.sqt_alpha = common.DeviceScalar(device)
+        self.critic_update = common.Step(self.critic_step, [self.q_optimizer], args, static=[self.sqt_alpha.tensor])
         entropy_optimizers = [self.ent_coef_optimizer] if self.autotune else []
-        self.actor_step = common.Step(self.actor_step, [self.actor_optimizer, *entropy_optimizers], args)
+        self.actor_update = common.Step(self.actor_step, [self.actor_optimizer, *entropy_optimizers], args)
 
     @torch.no_grad()
     def target(self, rewards, next_obs, dones, alpha: float | torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -342,7 +318,7 @@ class MaxMin:
         next_actions, next_log_pi, _ = self.actor.sample(next_obs)
         next_qs = self.qf_target(next_obs, next_actions)  # (N, B, 1): every target critic, one call
         q_hat = next_qs.min(dim=0).values - self.ent_coef * next_log_pi
-        std = sqt_penalty(next_qs, 1.0)  # std[B] over all N; the penalty is alpha times it
+        std = sqt_std(next_qs)  # std[B] over all N (paper eq. 10)
         gamma = self.args.gamma
         if self.args.sqt_form == "bootstrap":  # the SQT authors' code: no penalty on a terminal transition
             y = rewards + (1.0 - dones) * gamma * (q_hat - alpha * std)
@@ -353,17 +329,15 @@ class MaxMin:
     def critic_loss(self, obs, actions, rewards, next_obs, dones, alpha: float | torch.Tensor) -> tuple:
         """The critics' MSE to the SQT target, summed over the critics: (loss, Q (N, B, 1), std[B]).
         With --bf16 the networks' hidden layers run in bfloat16; target and loss stay float32."""
-        with torch.autocast(obs.device.type, torch.bfloat16, enabled=self.args.bf16):
-            next_q_value, sqt_std = self.target(rewards, next_obs, dones, alpha)
-            qs = self.qf(obs, actions)
+        next_q_value, sqt_std = self.target(rewards, next_obs, dones, alpha)
+        qs = self.qf(obs, actions)
         return ((qs - next_q_value) ** 2).mean(dim=(1, 2)).sum(), qs, sqt_std
 
     def actor_loss(self, obs, actions) -> tuple[torch.Tensor, ...]:
         """SAC's actor loss on the mean of the N critics (as REDQ's code), offline in TD3+BC's form:
         (loss, log pi(a~|s), Q_i(s, a~) (N, B, 1))."""
-        with torch.autocast(obs.device.type, torch.bfloat16, enabled=self.args.bf16):
-            pi, log_pi, pi_mode = self.actor.sample(obs)
-            q_pi = self.qf(obs, pi)  # (N, B, 1)
+        pi, log_pi, pi_mode = self.actor.sample(obs)
+        q_pi = self.qf(obs, pi)  # (N, B, 1)
         q_pi_mean = q_pi.mean(dim=0)
         actor_loss = (self.ent_coef * log_pi - q_pi_mean).mean()
         if self.bc_alpha is not None:  # TD3+BC's form: lambda = bc_alpha / mean|Q| (detached), plus BC
@@ -404,8 +378,8 @@ class MaxMin:
         # minibatches as utd_ratio separate samples, in one indexing call.
         for obs, actions, rewards, next_obs, dones in zip(*(x.split(self.args.batch_size) for x in batch), strict=True):
             self.num_updates += 1
-            qf_loss, qs, sqt_std = self.critic_step(obs, actions, rewards, next_obs, dones, alpha_t)
-        actor_loss, log_pi, q_pi, ent_coef_loss = self.actor_step(obs, actions)
+            qf_loss, qs, sqt_std = self.critic_update(obs, actions, rewards, next_obs, dones, alpha_t)
+        actor_loss, log_pi, q_pi, ent_coef_loss = self.actor_update(obs, actions)
         metrics = {
             "losses/qf1_values": qs[0].mean(),
             "losses/qf2_values": qs[1].mean(),
@@ -465,7 +439,7 @@ def train(args: Args) -> dict:
     """Train MaxMin+SQT (or MaxMin+BC+SQT with --offline); returns the run's directory and results.
     With `args.resume` (see common.resume_args), continue that run from its checkpoint."""
     # checks, --resume, seeds, env or dataset; utd_ratio critic updates per step (--compile's default)
-    run = common.Run(args, ALGORITHM, SCRIPT, ARG_RANGES, updates_per_step=args.utd_ratio)
+    run = common.Run(args, ALGORITHM, SCRIPT, updates_per_step=args.utd_ratio)
     args = run.args  # with --compile decided
     if run.finished:
         return run.result()
@@ -510,11 +484,11 @@ def train(args: Args) -> dict:
         return agent.qf(s, a).mean(dim=0).cpu().numpy()
 
     obs = run.start(agent, None if args.offline else rb, policy, q_value,
-                    model=lambda: {**agent.state_dict(), "obs_dim": obs_dim, "act_dim": act_dim})  # fmt: skip
+                    model={"obs_dim": obs_dim, "act_dim": act_dim})  # fmt: skip
     with run:
         for global_step in run.steps():
             if not args.offline:
-                if global_step < args.learning_starts:
+                if global_step < run.learning_starts:
                     action, entropy = env.action_space.sample(), 0.0
                 else:
                     action, entropy = explore(obs)
@@ -524,16 +498,15 @@ def train(args: Args) -> dict:
                 run.record(obs, action, reward, entropy)  # --alpha auto's signal (nothing otherwise)
                 obs = next_obs
                 if terminated or truncated:
-                    run.end_episode(global_step + 1, terminated)
+                    run.end_episode(terminated)
                     obs, _ = env.reset()
 
             if global_step >= run.learning_starts:
                 # t_switch counts environment steps (offline: steps of this loop), not critic updates:
                 # all utd_ratio critic updates of one step use that step's coefficient.
                 alpha_t = sqt_coefficient(global_step, run.alpha, t_switch, args.alpha_ramp_steps)
-                with common.denormals_flushed():  # faster late in a run, the same weights: see there
-                    run.observe(agent.update(rb.sample(args.batch_size * args.utd_ratio), alpha_t), alpha_t)
-            run.end_step(global_step + 1)
+                run.observe(agent.update(rb.sample(args.batch_size * args.utd_ratio), alpha_t))
+            run.end_step()
     return run.result()
 
 

@@ -23,7 +23,7 @@ import copy
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
 import torch
@@ -34,9 +34,9 @@ import common
 
 ALGORITHM = "REDQ"
 SCRIPT = Path(__file__).name
+Range = common.Range  # each numeric flag's valid values, checked before a run starts
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # SAC's log-std clamp, as in REDQ's code
 LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
-
 
 @dataclass
 class Args(common.RunArgs):
@@ -51,40 +51,40 @@ class Args(common.RunArgs):
     # --- REDQ (SAC base; the authors' hyperparameters) ---
     env_id: str | None = None
     """the environment id; None: Hopper-v5 online, the dataset's environment offline"""
-    total_timesteps: int = 1_000_000
+    total_timesteps: Annotated[int, Range(1)] = 1_000_000
     """environment steps online, gradient steps offline (with --utd-ratio n offline: steps of n critic
     updates and one actor update)"""
-    learning_rate: float = 3e-4
+    learning_rate: Annotated[float, Range(0, low_open=True)] = 3e-4
     """Adam learning rate of actor, critics and entropy coefficient"""
-    buffer_size: int = 1_000_000
+    buffer_size: Annotated[int, Range(1)] = 1_000_000
     """replay buffer capacity"""
-    gamma: float = 0.99
+    gamma: Annotated[float, Range(0, 1)] = 0.99
     """discount factor"""
-    tau: float = 0.005
+    tau: Annotated[float, Range(0, 1, low_open=True)] = 0.005
     """Polyak coefficient of the target critics, applied after every critic update"""
-    batch_size: int = 256
+    batch_size: Annotated[int, Range(1)] = 256
     """minibatch size"""
-    learning_starts: int = 5_000
+    learning_starts: Annotated[int, Range(0)] = 5_000
     """random-action steps before training starts (online)"""
-    num_q: int = 10
+    num_q: Annotated[int, Range(2, why="SQT's std needs two critics")] = 10
     """number of critics N"""
-    num_min: int = 2
+    num_min: Annotated[int, Range(1)] = 2  # and <= num_q
     """size M of the random subset of target critics the target takes the min over, one per update"""
-    utd_ratio: int | None = None
+    utd_ratio: Annotated[int | None, Range(1)] = None
     """critic updates per step (the update-to-data ratio; one actor and entropy update per step);
     None: 20 online (REDQ's), 1 offline (one gradient step per step, as the other three scripts)"""
-    ent_coef: float | None = None
+    ent_coef: Annotated[float | None, Range(0)] = None
     """SAC's entropy coefficient, fixed; None: tuned automatically from 1 (log_ent_coef = 0)"""
-    target_entropy: float | None = None
+    target_entropy: Annotated[float | None, Range()] = None
     """target entropy of the automatic tuning; None: REDQ's per-environment table, else -action_dim"""
 
     # --- SQT ---
-    alpha: float | Literal["auto"] | None = None
+    alpha: Annotated[float | Literal["auto"] | None, Range(0)] = None
     """SQT coefficient; None: the paper's Table 6 value; 0: plain REDQ; auto: set online from the critic's
     measured bias (docs/auto-alpha.md)"""
-    t_switch: int | None = None
+    t_switch: Annotated[int | None, Range(0)] = None
     """step at which SQT starts (environment steps online, not critic updates); None: paper Table 5"""
-    alpha_ramp_steps: int = 0
+    alpha_ramp_steps: Annotated[int, Range(0)] = 0
     """ramp alpha linearly from 0 over this many steps after t_switch; 0 jumps, as in the paper"""
     sqt_form: Literal["bootstrap", "eq11"] = "bootstrap"
     """bootstrap: SQT's penalty inside gamma * (1 - done) (the authors' code); eq11: outside (the paper's eq. 11)"""
@@ -94,34 +94,10 @@ class Args(common.RunArgs):
     """train on a fixed dataset with a behavior-cloning actor loss instead of interacting"""
     dataset: str | None = None
     """D4RL HDF5 file, Minari dataset id, or Minari dataset directory"""
-    bc_alpha: float = 2.5
+    bc_alpha: Annotated[float, Range(0)] = 2.5
     """TD3+BC's alpha: actor loss bc_alpha / mean|Q| * SAC loss + (pi_mean(s) - a)^2"""
     normalize_states: bool = True
     """normalize states by the dataset's mean and std (offline)"""
-
-
-# The valid values of every numeric flag (tests/test_flag_ranges.py walks all numeric fields of
-# Args: a new one needs its entry here).
-Range = common.Range
-ARG_RANGES = {
-    **common.RUN_RANGES,
-    "total_timesteps": Range(1),
-    "learning_rate": Range(0, low_open=True),
-    "buffer_size": Range(1),
-    "gamma": Range(0, 1),
-    "tau": Range(0, 1, low_open=True),
-    "batch_size": Range(1),
-    "learning_starts": Range(0),
-    "num_q": Range(2, why="SQT's std needs two critics"),
-    "num_min": Range(1),  # and <= num_q
-    "utd_ratio": Range(1),
-    "ent_coef": Range(0),
-    "target_entropy": Range(),
-    "alpha": Range(0),
-    "t_switch": Range(0),
-    "alpha_ramp_steps": Range(0),
-    "bc_alpha": Range(0),
-}
 
 
 def check_subset(args: Args) -> None:
@@ -166,9 +142,8 @@ class Actor(nn.Module):
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean and log-std of the Gaussian before the tanh."""
         h = self.trunk(obs)
-        return common.float32_layer(self.fc_mean, h), common.float32_layer(self.fc_logstd, h).clamp(
-            LOG_STD_MIN, LOG_STD_MAX
-        )
+        mean, log_std = common.float32_layer(self.fc_mean, h), common.float32_layer(self.fc_logstd, h)
+        return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
     def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """A reparameterized action a ~ pi(.|s), its log-probability (B, 1), and the deterministic
@@ -303,10 +278,10 @@ class ReplayBuffer:
 # SQT
 # ---------------------------------------------------------------------------------------------
 @torch.no_grad()
-def sqt_penalty(next_qs: torch.Tensor, alpha: float) -> torch.Tensor:
-    """alpha * std[B] (paper eq. 10): the batch mean of the Bessel-corrected std across the
-    critics (dim 0 of `next_qs`, shape (N, B, 1)). A scalar, with no gradient."""
-    return alpha * next_qs.std(dim=0).mean()
+def sqt_std(next_qs: torch.Tensor) -> torch.Tensor:
+    """std[B] (paper eq. 10): the batch mean of the Bessel-corrected std across the critics (dim 0
+    of `next_qs`, shape (N, B, 1)). A scalar, with no gradient; SQT's penalty is alpha times it."""
+    return next_qs.std(dim=0).mean()
 
 
 def sqt_coefficient(step: int, alpha: float, t_switch: int, ramp_steps: int) -> float:
@@ -347,12 +322,12 @@ class REDQ:
         self.actor_params = list(self.actor.parameters())
         self.device = torch.device(device)
         self.bc_alpha = args.bc_alpha if args.offline else None
-        # Each optimizer step is one function, called through common.Step: it passes the step its
-        # optimizers, and --compile / --cuda-graphs wrap it there.
-        self.sqt_alpha = common.DeviceScalar(device)  # SQT's alpha, as the compiled critic step reads it
-        self.critic_step = common.Step(self.critic_step, [self.q_optimizer], args, static=[self.sqt_alpha.tensor])
+        # Speed: each optimizer step runs through its common.Step, which passes it its optimizers and
+        # where --compile and --cuda-graphs wrap it; alpha reaches the critic step as a device tensor.
+        self.sqt_alpha = common.DeviceScalar(device)
+        self.critic_update = common.Step(self.critic_step, [self.q_optimizer], args, static=[self.sqt_alpha.tensor])
         entropy_optimizers = [self.ent_coef_optimizer] if self.autotune else []
-        self.actor_step = common.Step(self.actor_step, [self.actor_optimizer, *entropy_optimizers], args)
+        self.actor_update = common.Step(self.actor_step, [self.actor_optimizer, *entropy_optimizers], args)
 
     def sample_subset(self) -> torch.Tensor:
         """REDQ's M distinct critic indices, drawn uniformly for each update."""
@@ -381,7 +356,7 @@ class REDQ:
             # All N target critics in one call: the std is over all of them (REFERENCE decision),
             # the min over the subset only, as REDQ does.
             next_qs = self.qf_target(next_obs, next_actions)  # (N, B, 1)
-            std = sqt_penalty(next_qs, 1.0)  # std[B]; the penalty is alpha times it
+            std = sqt_std(next_qs)  # std[B] (paper eq. 10)
             subset_qs = next_qs[subset]
         else:
             subset_qs, std = self.qf_target(next_obs, next_actions, members=subset), None  # (M, B, 1)
@@ -399,17 +374,15 @@ class REDQ:
                     need_std: bool = True) -> tuple[torch.Tensor, ...]:  # fmt: skip
         """The critics' MSE to the SQT target, summed over the critics: (loss, Q (N, B, 1), std[B]).
         With --bf16 the networks' hidden layers run in bfloat16; target and loss stay float32."""
-        with torch.autocast(obs.device.type, torch.bfloat16, enabled=self.args.bf16):
-            next_q_value, sqt_std = self.target(rewards, next_obs, dones, alpha, need_std=need_std)
-            qs = self.qf(obs, actions)
+        next_q_value, sqt_std = self.target(rewards, next_obs, dones, alpha, need_std=need_std)
+        qs = self.qf(obs, actions)
         return ((qs - next_q_value) ** 2).mean(dim=(1, 2)).sum(), qs, sqt_std
 
     def actor_loss(self, obs, actions) -> tuple[torch.Tensor, ...]:
         """SAC's actor loss on the mean of the N critics (as REDQ's code), offline in TD3+BC's form:
         (loss, log pi(a~|s), Q_i(s, a~) (N, B, 1))."""
-        with torch.autocast(obs.device.type, torch.bfloat16, enabled=self.args.bf16):
-            pi, log_pi, pi_mode = self.actor.sample(obs)
-            q_pi = self.qf(obs, pi)  # (N, B, 1)
+        pi, log_pi, pi_mode = self.actor.sample(obs)
+        q_pi = self.qf(obs, pi)  # (N, B, 1)
         q_pi_mean = q_pi.mean(dim=0)
         actor_loss = (self.ent_coef * log_pi - q_pi_mean).mean()
         if self.bc_alpha is not None:  # TD3+BC's form: lambda = bc_alpha / mean|Q| (detached), plus BC
@@ -457,8 +430,8 @@ class REDQ:
             # While alpha is 0 only the last update (whose metrics are kept) evaluates all N target
             # critics for std[B]; the others need only the subset's.
             need_std = alpha > 0 or i == len(slices) - 1
-            qf_loss, qs, sqt_std = self.critic_step(obs, actions, rewards, next_obs, dones, alpha_t, need_std)
-        actor_loss, log_pi, q_pi, ent_coef_loss = self.actor_step(obs, actions)
+            qf_loss, qs, sqt_std = self.critic_update(obs, actions, rewards, next_obs, dones, alpha_t, need_std)
+        actor_loss, log_pi, q_pi, ent_coef_loss = self.actor_update(obs, actions)
         metrics = {
             "losses/qf1_values": qs[0].mean(),
             "losses/qf2_values": qs[1].mean(),
@@ -522,7 +495,7 @@ def train(args: Args) -> dict:
     # --total-timesteps and --t-switch count gradient steps as in the other three scripts.
     utd_default = (1, "offline default (one gradient step per step)") if args.offline else (20, "REDQ's default")
     # checks, --resume, seeds, env or dataset; utd_ratio critic updates per step (--compile's default)
-    run = common.Run(args, ALGORITHM, SCRIPT, ARG_RANGES, check_subset,
+    run = common.Run(args, ALGORITHM, SCRIPT, check_subset,
                      updates_per_step=utd_default[0] if args.utd_ratio is None else args.utd_ratio)  # fmt: skip
     args = run.args  # with --compile decided
     if run.finished:
@@ -569,11 +542,11 @@ def train(args: Args) -> dict:
         return agent.qf(s, a).mean(dim=0).cpu().numpy()
 
     obs = run.start(agent, None if args.offline else rb, policy, q_value,
-                    model=lambda: {**agent.state_dict(), "obs_dim": obs_dim, "act_dim": act_dim})  # fmt: skip
+                    model={"obs_dim": obs_dim, "act_dim": act_dim})  # fmt: skip
     with run:
         for global_step in run.steps():
             if not args.offline:
-                if global_step < args.learning_starts:
+                if global_step < run.learning_starts:
                     action, entropy = env.action_space.sample(), 0.0
                 else:
                     action, entropy = explore(obs)
@@ -583,16 +556,15 @@ def train(args: Args) -> dict:
                 run.record(obs, action, reward, entropy)  # --alpha auto's signal (nothing otherwise)
                 obs = next_obs
                 if terminated or truncated:
-                    run.end_episode(global_step + 1, terminated)
+                    run.end_episode(terminated)
                     obs, _ = env.reset()
 
             if global_step >= run.learning_starts:
                 # t_switch counts environment steps (offline: steps of this loop), not critic updates:
                 # all utd_ratio critic updates of one step use that step's coefficient.
                 alpha_t = sqt_coefficient(global_step, run.alpha, t_switch, args.alpha_ramp_steps)
-                with common.denormals_flushed():  # faster late in a run, the same weights: see there
-                    run.observe(agent.update(rb.sample(args.batch_size * utd_ratio), alpha_t), alpha_t)
-            run.end_step(global_step + 1)
+                run.observe(agent.update(rb.sample(args.batch_size * utd_ratio), alpha_t))
+            run.end_step()
     return run.result()
 
 

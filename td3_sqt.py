@@ -19,7 +19,7 @@ from __future__ import annotations
 import copy
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
 import torch
@@ -30,6 +30,7 @@ import common
 
 ALGORITHM = "TD3"
 SCRIPT = Path(__file__).name
+Range = common.Range  # each numeric flag's valid values, checked before a run starts
 
 
 @dataclass
@@ -42,36 +43,36 @@ class Args(common.RunArgs):
     # --- TD3 (authors' current hyperparameters) ---
     env_id: str | None = None
     """the environment id; None: Hopper-v5 online, the dataset's environment offline"""
-    total_timesteps: int = 1_000_000
+    total_timesteps: Annotated[int, Range(1)] = 1_000_000
     """environment steps online, gradient steps offline"""
-    learning_rate: float = 3e-4
+    learning_rate: Annotated[float, Range(0, low_open=True)] = 3e-4
     """Adam learning rate of actor and critics"""
-    buffer_size: int = 1_000_000
+    buffer_size: Annotated[int, Range(1)] = 1_000_000
     """replay buffer capacity"""
-    gamma: float = 0.99
+    gamma: Annotated[float, Range(0, 1)] = 0.99
     """discount factor"""
-    tau: float = 0.005
+    tau: Annotated[float, Range(0, 1, low_open=True)] = 0.005
     """Polyak coefficient of the target networks"""
-    batch_size: int = 256
+    batch_size: Annotated[int, Range(1)] = 256
     """minibatch size"""
-    learning_starts: int = 25_000
+    learning_starts: Annotated[int, Range(0)] = 25_000
     """random-action steps before training starts (online)"""
-    exploration_noise: float = 0.1
+    exploration_noise: Annotated[float, Range(0)] = 0.1
     """std of the Gaussian exploration noise, in units of max_action (half the action range)"""
-    policy_noise: float = 0.2
+    policy_noise: Annotated[float, Range(0)] = 0.2
     """std of the target policy smoothing noise, in units of max_action (half the action range)"""
-    noise_clip: float = 0.5
+    noise_clip: Annotated[float, Range(0)] = 0.5
     """clip of the target policy smoothing noise, in units of max_action (half the action range)"""
-    policy_frequency: int = 2
+    policy_frequency: Annotated[int, Range(1)] = 2
     """critic updates per actor and target update"""
 
     # --- SQT ---
-    alpha: float | Literal["auto"] | None = None
+    alpha: Annotated[float | Literal["auto"] | None, Range(0)] = None
     """SQT coefficient; None: the paper's Table 6 value; 0: plain TD3; auto: set online from the critic's
     measured bias (docs/auto-alpha.md)"""
-    t_switch: int | None = None
+    t_switch: Annotated[int | None, Range(0)] = None
     """step at which SQT starts (gradient steps offline); None: the paper's Table 5 value"""
-    alpha_ramp_steps: int = 0
+    alpha_ramp_steps: Annotated[int, Range(0)] = 0
     """ramp alpha linearly from 0 over this many steps after t_switch; 0 jumps, as in the paper"""
     sqt_form: Literal["bootstrap", "eq11"] = "bootstrap"
     """bootstrap: SQT's penalty inside gamma * (1 - done) (the authors' code); eq11: outside (the paper's eq. 11)"""
@@ -81,33 +82,10 @@ class Args(common.RunArgs):
     """train on a fixed dataset with TD3+BC instead of interacting"""
     dataset: str | None = None
     """D4RL HDF5 file, Minari dataset id, or Minari dataset directory"""
-    bc_alpha: float = 2.5
+    bc_alpha: Annotated[float, Range(0)] = 2.5
     """TD3+BC's alpha: the actor maximizes bc_alpha / mean|Q| * Q - (pi(s) - a)^2"""
     normalize_states: bool = True
     """normalize states by the dataset's mean and std (offline)"""
-
-
-# The valid values of every numeric flag (tests/test_flag_ranges.py walks all numeric fields of
-# Args: a new one needs its entry here).
-Range = common.Range
-ARG_RANGES = {
-    **common.RUN_RANGES,
-    "total_timesteps": Range(1),
-    "learning_rate": Range(0, low_open=True),
-    "buffer_size": Range(1),
-    "gamma": Range(0, 1),
-    "tau": Range(0, 1, low_open=True),
-    "batch_size": Range(1),
-    "learning_starts": Range(0),
-    "exploration_noise": Range(0),
-    "policy_noise": Range(0),
-    "noise_clip": Range(0),
-    "policy_frequency": Range(1),
-    "alpha": Range(0),
-    "t_switch": Range(0),
-    "alpha_ramp_steps": Range(0),
-    "bc_alpha": Range(0),
-}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -134,10 +112,9 @@ class Actor(nn.Module):
         self.register_buffer("obs_std", torch.ones(obs_dim))
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        x = obs
-        for i, layer in enumerate(self.net):
-            x = common.float32_layer(layer, x) if i == len(self.net) - 2 else layer(x)  # the output layer
-        return x * self.action_scale + self.action_bias
+        fc1, relu1, fc2, relu2, fc_out, tanh = self.net
+        x = relu2(fc2(relu1(fc1(obs))))
+        return tanh(common.float32_layer(fc_out, x)) * self.action_scale + self.action_bias
 
     def act(self, raw_obs: torch.Tensor) -> torch.Tensor:
         return self((raw_obs - self.obs_mean) / self.obs_std)
@@ -249,10 +226,10 @@ class ReplayBuffer:
 # SQT
 # ---------------------------------------------------------------------------------------------
 @torch.no_grad()
-def sqt_penalty(next_qs: torch.Tensor, alpha: float) -> torch.Tensor:
-    """alpha * std[B] (paper eq. 10): the batch mean of the Bessel-corrected std across the
-    critics (dim 0 of `next_qs`, shape (N, B, 1)). A scalar, with no gradient."""
-    return alpha * next_qs.std(dim=0).mean()
+def sqt_std(next_qs: torch.Tensor) -> torch.Tensor:
+    """std[B] (paper eq. 10): the batch mean of the Bessel-corrected std across the critics (dim 0
+    of `next_qs`, shape (N, B, 1)). A scalar, with no gradient; SQT's penalty is alpha times it."""
+    return next_qs.std(dim=0).mean()
 
 
 def sqt_coefficient(step: int, alpha: float, t_switch: int, ramp_steps: int) -> float:
@@ -283,11 +260,11 @@ class TD3:
         self.bc_alpha = args.bc_alpha if args.offline else None
         self.actor_params, self.qf_params = list(self.actor.parameters()), list(self.qf.parameters())
         self.target_params = list(self.actor_target.parameters()) + list(self.qf_target.parameters())
-        # Each optimizer step is one function, called through common.Step: it passes the step its
-        # optimizers, and --compile / --cuda-graphs wrap it there.
-        self.sqt_alpha = common.DeviceScalar(device)  # SQT's alpha, as the compiled critic step reads it
-        self.critic_step = common.Step(self.critic_step, [self.q_optimizer], args, static=[self.sqt_alpha.tensor])
-        self.actor_step = common.Step(self.actor_step, [self.actor_optimizer], args)
+        # Speed: each optimizer step runs through its common.Step, which passes it its optimizers and
+        # where --compile and --cuda-graphs wrap it; alpha reaches the critic step as a device tensor.
+        self.sqt_alpha = common.DeviceScalar(device)
+        self.critic_update = common.Step(self.critic_step, [self.q_optimizer], args, static=[self.sqt_alpha.tensor])
+        self.actor_update = common.Step(self.actor_step, [self.actor_optimizer], args)
 
     @torch.no_grad()
     def target(self, rewards, next_obs, dones, alpha: float | torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -298,7 +275,7 @@ class TD3:
         next_actions = (self.actor_target(next_obs) + noise).clamp(self.action_low, self.action_high)
         next_qs = self.qf_target(next_obs, next_actions)  # (2, B, 1)
         q_hat = next_qs.min(dim=0).values  # TD3's clipped double Q
-        std = sqt_penalty(next_qs, 1.0)  # std[B]; the penalty is alpha times it
+        std = sqt_std(next_qs)  # std[B] (paper eq. 10)
         gamma = self.args.gamma
         if self.args.sqt_form == "bootstrap":  # the SQT authors' code: no penalty on a terminal transition
             y = rewards + (1.0 - dones) * gamma * (q_hat - alpha * std)
@@ -309,16 +286,14 @@ class TD3:
     def critic_loss(self, obs, actions, rewards, next_obs, dones, alpha: float | torch.Tensor) -> tuple:
         """The critics' MSE to the SQT target, summed over the critics: (loss, Q (2, B, 1), std[B]).
         With --bf16 the networks' hidden layers run in bfloat16; target and loss stay float32."""
-        with torch.autocast(obs.device.type, torch.bfloat16, enabled=self.args.bf16):
-            next_q_value, sqt_std = self.target(rewards, next_obs, dones, alpha)
-            qs = self.qf(obs, actions)
+        next_q_value, sqt_std = self.target(rewards, next_obs, dones, alpha)
+        qs = self.qf(obs, actions)
         return ((qs - next_q_value) ** 2).mean(dim=(1, 2)).sum(), qs, sqt_std
 
     def actor_loss(self, obs, actions) -> torch.Tensor:
         """-Q1(s, pi(s)); offline, TD3+BC's lambda * that plus behavior cloning."""
-        with torch.autocast(obs.device.type, torch.bfloat16, enabled=self.args.bf16):
-            pi = self.actor(obs)
-            q1_pi = self.qf(obs, pi, members=slice(0, 1))
+        pi = self.actor(obs)
+        q1_pi = self.qf(obs, pi, members=slice(0, 1))
         if self.bc_alpha is None:
             return -q1_pi.mean()
         lmbda = self.bc_alpha / q1_pi.abs().mean().detach()  # TD3+BC: lambda = bc_alpha / mean|Q|
@@ -343,7 +318,7 @@ class TD3:
         obs, actions, rewards, next_obs, dones = batch
         self.num_updates += 1
         alpha_t = self.sqt_alpha.set(alpha)
-        qf_loss, qs, sqt_std = self.critic_step(obs, actions, rewards, next_obs, dones, alpha_t)
+        qf_loss, qs, sqt_std = self.critic_update(obs, actions, rewards, next_obs, dones, alpha_t)
         metrics = {
             "losses/qf1_values": qs[0].mean(),
             "losses/qf2_values": qs[1].mean(),
@@ -352,7 +327,7 @@ class TD3:
             "losses/sqt_penalty": alpha_t * sqt_std,
         }
         if self.num_updates % self.args.policy_frequency == 0:
-            metrics["losses/actor_loss"] = self.actor_step(obs, actions)
+            metrics["losses/actor_loss"] = self.actor_update(obs, actions)
         return metrics
 
     def state_dict(self) -> dict:
@@ -392,7 +367,7 @@ def load_actor(path: str | Path) -> Actor:
 def train(args: Args) -> dict:
     """Train TD3+SQT (or TD3+BC+SQT with --offline); returns the run's directory and results.
     With `args.resume` (see common.resume_args), continue that run from its checkpoint."""
-    run = common.Run(args, ALGORITHM, SCRIPT, ARG_RANGES)  # checks, --resume, seeds, env or dataset
+    run = common.Run(args, ALGORITHM, SCRIPT)  # checks, --resume, seeds, env or dataset
     args = run.args  # with --compile decided
     if run.finished:
         return run.result()
@@ -428,11 +403,11 @@ def train(args: Args) -> dict:
         return agent.qf(s, a).mean(dim=0).cpu().numpy()
 
     obs = run.start(agent, None if args.offline else rb, policy, q_value, rngs={"exploration": rng},
-                    model=lambda: {**agent.state_dict(), "obs_dim": obs_dim, "act_dim": act_dim})  # fmt: skip
+                    model={"obs_dim": obs_dim, "act_dim": act_dim})  # fmt: skip
     with run:
         for global_step in run.steps():
             if not args.offline:
-                if global_step < args.learning_starts:
+                if global_step < run.learning_starts:
                     action = env.action_space.sample()
                 else:
                     noise = rng.normal(0.0, args.exploration_noise, size=act_dim) * action_scale
@@ -443,14 +418,13 @@ def train(args: Args) -> dict:
                 run.record(obs, action, reward)  # --alpha auto's signal (nothing otherwise)
                 obs = next_obs
                 if terminated or truncated:
-                    run.end_episode(global_step + 1, terminated)
+                    run.end_episode(terminated)
                     obs, _ = env.reset()
 
             if global_step >= run.learning_starts:
                 alpha_t = sqt_coefficient(global_step, run.alpha, t_switch, args.alpha_ramp_steps)
-                with common.denormals_flushed():  # faster late in a run, the same weights: see there
-                    run.observe(agent.update(rb.sample(args.batch_size), alpha_t), alpha_t)
-            run.end_step(global_step + 1)
+                run.observe(agent.update(rb.sample(args.batch_size), alpha_t))
+            run.end_step()
     return run.result()
 
 

@@ -23,7 +23,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal, NamedTuple
 
 import numpy as np
 import torch
@@ -34,12 +34,12 @@ import common
 
 ALGORITHM = "TD7"
 SCRIPT = Path(__file__).name
+Range = common.Range  # each numeric flag's valid values, checked before a run starts
 SUM_TREE_BRANCHING = 128  # 3 levels for 1e6 transitions: a sample or update is ~10 tensor ops per level
 CHECKPOINT_NOTE = (
     "TD7 evaluates its checkpoint policy (paper Sec. 5), which changes only when an assessed policy "
     "becomes the checkpoint: until the first one, and between two, evaluations repeat the same values"
 )
-
 
 @dataclass
 class Args(common.RunArgs):
@@ -57,52 +57,52 @@ class Args(common.RunArgs):
     # --- TD7 (authors' hyperparameters) ---
     env_id: str | None = None
     """the environment id; None: Hopper-v5 online, the dataset's environment offline"""
-    total_timesteps: int = 1_000_000
+    total_timesteps: Annotated[int, Range(1)] = 1_000_000
     """environment steps online, gradient steps offline"""
-    learning_rate: float = 3e-4
+    learning_rate: Annotated[float, Range(0, low_open=True)] = 3e-4
     """Adam learning rate of encoder, actor and critic"""
-    buffer_size: int = 1_000_000
+    buffer_size: Annotated[int, Range(1)] = 1_000_000
     """replay buffer capacity"""
-    gamma: float = 0.99
+    gamma: Annotated[float, Range(0, 1)] = 0.99
     """discount factor"""
-    batch_size: int = 256
+    batch_size: Annotated[int, Range(1)] = 256
     """minibatch size"""
-    learning_starts: int = 25_000
+    learning_starts: Annotated[int, Range(0)] = 25_000
     """random-action steps before training starts (online; training starts at the next episode end)"""
-    exploration_noise: float = 0.1
+    exploration_noise: Annotated[float, Range(0)] = 0.1
     """std of the Gaussian exploration noise, in the agent's [-1, 1] action space (units of max_action)"""
-    policy_noise: float = 0.2
+    policy_noise: Annotated[float, Range(0)] = 0.2
     """std of the target policy smoothing noise, in the agent's [-1, 1] action space (units of max_action)"""
-    noise_clip: float = 0.5
+    noise_clip: Annotated[float, Range(0)] = 0.5
     """clip of the target policy smoothing noise, in the agent's [-1, 1] action space (units of max_action)"""
-    policy_frequency: int = 2
+    policy_frequency: Annotated[int, Range(1)] = 2
     """critic updates per actor update"""
-    target_update_rate: int = 250
+    target_update_rate: Annotated[int, Range(1)] = 250
     """training steps between hard target copies, encoder copies, LAP max-priority and clip refreshes"""
-    lap_alpha: float = 0.4
+    lap_alpha: Annotated[float, Range(0)] = 0.4
     """LAP's priority exponent: priority = max(|td|, min_priority) ** lap_alpha"""
-    min_priority: float = 1.0
+    min_priority: Annotated[float, Range(0, low_open=True)] = 1.0
     """LAP's priority floor, also the Huber loss's switch point"""
-    zs_dim: int = 256
+    zs_dim: Annotated[int, Range(1)] = 256
     """width of the SALE embeddings zs and zsa"""
-    hidden_dim: int = 256
+    hidden_dim: Annotated[int, Range(1)] = 256
     """width of the hidden layers of encoders, critic and actor"""
     use_checkpoints: bool = True
     """policy checkpoints (online only): train in bursts at episode ends, evaluate the checkpoint"""
-    max_eps_when_checkpointing: int = 20
+    max_eps_when_checkpointing: Annotated[int, Range(1)] = 20
     """assessment episodes per checkpoint after steps_before_checkpointing (1 before)"""
-    steps_before_checkpointing: int = 750_000
+    steps_before_checkpointing: Annotated[int, Range(0)] = 750_000
     """training steps after which assessment uses max_eps_when_checkpointing episodes"""
-    reset_weight: float = 0.9
+    reset_weight: Annotated[float, Range(0, 1)] = 0.9
     """factor on the best checkpoint's minimum return at the switch to longer assessments"""
 
     # --- SQT ---
-    alpha: float | Literal["auto"] | None = None
+    alpha: Annotated[float | Literal["auto"] | None, Range(0)] = None
     """SQT coefficient; None: the paper's Table 6 value; 0: plain TD7; auto: set online from the critic's
     measured bias (docs/auto-alpha.md)"""
-    t_switch: int | None = None
+    t_switch: Annotated[int | None, Range(0)] = None
     """step at which SQT starts (environment steps online, gradient steps offline); None: Table 5"""
-    alpha_ramp_steps: int = 0
+    alpha_ramp_steps: Annotated[int, Range(0)] = 0
     """ramp alpha linearly from 0 over this many steps after t_switch; 0 jumps, as in the paper"""
     sqt_form: Literal["bootstrap", "eq11"] = "bootstrap"
     """bootstrap: SQT's penalty inside gamma * (1 - done) (the authors' code); eq11: outside (the paper's eq. 11)"""
@@ -113,40 +113,10 @@ class Args(common.RunArgs):
     without TD7's policy checkpoints (--use-checkpoints is online only)"""
     dataset: str | None = None
     """D4RL HDF5 file, Minari dataset id, or Minari dataset directory"""
-    bc_alpha: float = 0.1
+    bc_alpha: Annotated[float, Range(0)] = 0.1
     """TD7's lambda: the actor loss adds bc_alpha * mean|Q| (detached) * (pi(s) - a)^2"""
     normalize_states: bool = False
     """normalize states by the dataset's mean and std (offline; TD7's authors do not)"""
-
-
-# The valid values of every numeric flag (tests/test_flag_ranges.py walks all numeric fields of
-# Args: a new one needs its entry here).
-Range = common.Range
-ARG_RANGES = {
-    **common.RUN_RANGES,
-    "total_timesteps": Range(1),
-    "learning_rate": Range(0, low_open=True),
-    "buffer_size": Range(1),
-    "gamma": Range(0, 1),
-    "batch_size": Range(1),
-    "learning_starts": Range(0),
-    "exploration_noise": Range(0),
-    "policy_noise": Range(0),
-    "noise_clip": Range(0),
-    "policy_frequency": Range(1),
-    "target_update_rate": Range(1),
-    "lap_alpha": Range(0),
-    "min_priority": Range(0, low_open=True),
-    "zs_dim": Range(1),
-    "hidden_dim": Range(1),
-    "max_eps_when_checkpointing": Range(1),
-    "steps_before_checkpointing": Range(0),
-    "reset_weight": Range(0, 1),
-    "alpha": Range(0),
-    "t_switch": Range(0),
-    "alpha_ramp_steps": Range(0),
-    "bc_alpha": Range(0),
-}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -231,7 +201,7 @@ class Actor(nn.Module):
 
 class Critic(nn.Module):
     """TD7's two critic heads in one call: Linear(s, a) -> AvgL1Norm, concat [zsa, zs], 256-256
-    ELU, 1. Output (2, B, 1), heads on dim 0 (the layout `sqt_penalty` takes)."""
+    ELU, 1. Output (2, B, 1), heads on dim 0 (the layout `sqt_std` takes)."""
 
     def __init__(self, obs_dim: int, act_dim: int, zs_dim: int, hidden_dim: int, num_q: int = 2):
         super().__init__()
@@ -420,10 +390,10 @@ def lap_priority(td: torch.Tensor, min_priority: float, lap_alpha: float) -> tor
 # SQT
 # ---------------------------------------------------------------------------------------------
 @torch.no_grad()
-def sqt_penalty(next_qs: torch.Tensor, alpha: float) -> torch.Tensor:
-    """alpha * std[B] (paper eq. 10): the batch mean of the Bessel-corrected std across the
-    critics (dim 0 of `next_qs`, shape (N, B, 1)). A scalar, with no gradient."""
-    return alpha * next_qs.std(dim=0).mean()
+def sqt_std(next_qs: torch.Tensor) -> torch.Tensor:
+    """std[B] (paper eq. 10): the batch mean of the Bessel-corrected std across the critics (dim 0
+    of `next_qs`, shape (N, B, 1)). A scalar, with no gradient; SQT's penalty is alpha times it."""
+    return next_qs.std(dim=0).mean()
 
 
 def sqt_coefficient(step: int, alpha: float, t_switch: int, ramp_steps: int) -> float:
@@ -482,10 +452,31 @@ class Checkpointer:
         self._reset()
         return save, updates
 
+    COUNTERS = ("max_eps_before_update", "best_min_return", "eps_since_update", "timesteps_since_update", "min_return")
+
+    def state_dict(self) -> dict:
+        return {name: getattr(self, name) for name in self.COUNTERS}
+
+    def load_state_dict(self, state: dict) -> None:
+        for name in self.COUNTERS:
+            setattr(self, name, state[name])
+
 
 # ---------------------------------------------------------------------------------------------
 # The agent: one gradient step at a time
 # ---------------------------------------------------------------------------------------------
+class CriticLoss(NamedTuple):
+    """TD7's critic loss and what the rest of its update reuses."""
+
+    loss: torch.Tensor  # LAP's Huber loss to the SQT target
+    qs: torch.Tensor  # Q(s, a) of both heads, (2, B, 1)
+    td: torch.Tensor  # |Q - y|, for LAP's priorities
+    target: torch.Tensor  # y, for the running target range of the value clip
+    sqt_std: torch.Tensor  # std[B]
+    fixed_zs: torch.Tensor  # the fixed encoder's zs of s, which the actor step reuses,
+    zs_term: torch.Tensor  # and its term of g(zs, a)
+
+
 class TD7:
     def __init__(self, obs_dim: int, act_dim: int, action_low, action_high, rb: LAPBuffer, args: Args,
                  device: torch.device):  # fmt: skip
@@ -514,15 +505,15 @@ class TD7:
         self.bc_lambda = args.bc_alpha if args.offline else None
         self.encoder_params = list(self.encoder.parameters())
         self.actor_params, self.qf_params = list(self.actor.parameters()), list(self.qf.parameters())
-        # Each optimizer step is one function, called through common.Step: it passes the step its
-        # optimizers, and --compile / --cuda-graphs wrap it there.
-        self.encoder_step = common.Step(self.encoder_step, [self.encoder_optimizer], args)
-        self.sqt_alpha = common.DeviceScalar(device)  # SQT's alpha, as the compiled critic step reads it
+        # Speed: each optimizer step runs through its common.Step, which passes it its optimizers and
+        # where --compile and --cuda-graphs wrap it; alpha reaches the critic step as a device tensor.
+        self.encoder_update = common.Step(self.encoder_step, [self.encoder_optimizer], args)
+        self.sqt_alpha = common.DeviceScalar(device)
         # The running bounds are updated in place inside the critic step: persistent state, as the
         # Adam moments are (a graph's outputs are overwritten by its next CUDA-graph replay).
         running = [self.sqt_alpha.tensor, self.running_min, self.running_max]
-        self.critic_step = common.Step(self.critic_step, [self.q_optimizer], args, static=running)
-        self.actor_step = common.Step(self.actor_step, [self.actor_optimizer], args)
+        self.critic_update = common.Step(self.critic_step, [self.q_optimizer], args, static=running)
+        self.actor_update = common.Step(self.actor_step, [self.actor_optimizer], args)
 
     @torch.no_grad()
     def target(self, rewards, next_obs, dones, alpha: float | torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -535,7 +526,7 @@ class TD7:
         next_zsa = self.fixed_encoder_target.zsa(next_zs, next_actions)
         next_qs = self.qf_target(next_obs, next_actions, next_zsa, next_zs)  # (2, B, 1)
         q_hat = next_qs.min(dim=0).values
-        std = sqt_penalty(next_qs, 1.0)  # std[B]; the penalty is alpha times it
+        std = sqt_std(next_qs)  # std[B] (paper eq. 10)
         gamma, lo, hi = self.args.gamma, self.value_min, self.value_max
         if self.args.sqt_form == "bootstrap":  # the SQT authors' code: the clip after the penalty
             y = rewards + (1.0 - dones) * gamma * (q_hat - alpha * std).clamp(lo, hi)
@@ -546,30 +537,26 @@ class TD7:
     def encoder_loss(self, obs, actions, next_obs) -> torch.Tensor:
         """SALE's loss: g(f(s), a) regresses onto f(s') of the current encoder. With --bf16 the
         networks run in bfloat16 (output layers aside, see float32_layer); losses stay float32."""
-        with torch.autocast(obs.device.type, torch.bfloat16, enabled=self.args.bf16):
-            with torch.no_grad():
-                next_zs = self.encoder.zs(next_obs)
-            zsa = self.encoder.zsa(self.encoder.zs(obs), actions)
+        with torch.no_grad():
+            next_zs = self.encoder.zs(next_obs)
+        zsa = self.encoder.zsa(self.encoder.zs(obs), actions)
         return F.mse_loss(zsa.float(), next_zs.float())
 
-    def critic_loss(self, obs, actions, rewards, next_obs, dones, alpha: float) -> tuple[torch.Tensor, ...]:
-        """LAP Huber loss on the SQT target, with what the rest of the step reuses:
-        (loss, Q (2, B, 1), |td|, target, std[B], fixed zs, fixed encoder's zs term of g)."""
-        with torch.autocast(obs.device.type, torch.bfloat16, enabled=self.args.bf16):
-            next_q_value, sqt_std = self.target(rewards, next_obs, dones, alpha)
-            with torch.no_grad():
-                fixed_zs = self.fixed_encoder.zs(obs)
-                zs_term = self.fixed_encoder.zsa1(fixed_zs)
-                fixed_zsa = self.fixed_encoder.zsa(fixed_zs, actions, zs_term)
-            qs = self.qf(obs, actions, fixed_zsa, fixed_zs)
+    def critic_loss(self, obs, actions, rewards, next_obs, dones, alpha: float | torch.Tensor) -> CriticLoss:
+        """LAP Huber loss on the SQT target, with what the rest of the step reuses."""
+        next_q_value, sqt_std = self.target(rewards, next_obs, dones, alpha)
+        with torch.no_grad():
+            fixed_zs = self.fixed_encoder.zs(obs)
+            zs_term = self.fixed_encoder.zsa1(fixed_zs)
+            fixed_zsa = self.fixed_encoder.zsa(fixed_zs, actions, zs_term)
+        qs = self.qf(obs, actions, fixed_zsa, fixed_zs)
         td = (qs - next_q_value).abs()
-        return lap_huber(td, self.args.min_priority), qs, td, next_q_value, sqt_std, fixed_zs, zs_term
+        return CriticLoss(lap_huber(td, self.args.min_priority), qs, td, next_q_value, sqt_std, fixed_zs, zs_term)
 
     def actor_loss(self, obs, actions, fixed_zs, zs_term) -> torch.Tensor:
         """-Q(s, pi(s)), the mean of both heads (not Q1 as in TD3); offline plus TD7's BC term."""
-        with torch.autocast(obs.device.type, torch.bfloat16, enabled=self.args.bf16):
-            pi = self.actor(obs, fixed_zs)
-            q_pi = self.qf(obs, pi, self.fixed_encoder.zsa(fixed_zs, pi, zs_term), fixed_zs)
+        pi = self.actor(obs, fixed_zs)
+        q_pi = self.qf(obs, pi, self.fixed_encoder.zsa(fixed_zs, pi, zs_term), fixed_zs)
         actor_loss = -q_pi.mean()
         if self.bc_lambda is not None:  # offline TD7: lambda * mean|Q| (detached) * BC
             actor_loss = actor_loss + self.bc_lambda * q_pi.abs().mean().detach() * F.mse_loss(pi, actions)
@@ -584,15 +571,13 @@ class TD7:
 
     def critic_step(self, obs, actions, rewards, next_obs, dones, alpha: torch.Tensor, q_optimizer) -> tuple:
         """The critic's step, with the running target range (in place) and the LAP priorities it sets."""
-        qf_loss, qs, td, next_q_value, sqt_std, fixed_zs, zs_term = self.critic_loss(
-            obs, actions, rewards, next_obs, dones, alpha
-        )
-        common.minimize(qf_loss, q_optimizer)
+        c = self.critic_loss(obs, actions, rewards, next_obs, dones, alpha)
+        common.minimize(c.loss, q_optimizer)
         with torch.no_grad():
-            self.running_min.copy_(torch.minimum(self.running_min, next_q_value.min()))
-            self.running_max.copy_(torch.maximum(self.running_max, next_q_value.max()))
-        priority = lap_priority(td, self.args.min_priority, self.args.lap_alpha)
-        return qf_loss.detach(), qs.detach(), sqt_std, fixed_zs, zs_term, priority
+            self.running_min.copy_(torch.minimum(self.running_min, c.target.min()))
+            self.running_max.copy_(torch.maximum(self.running_max, c.target.max()))
+        priority = lap_priority(c.td, self.args.min_priority, self.args.lap_alpha)
+        return c.loss.detach(), c.qs.detach(), c.sqt_std, c.fixed_zs, c.zs_term, priority
 
     def actor_step(self, obs, actions, fixed_zs, zs_term, actor_optimizer) -> torch.Tensor:
         actor_loss = self.actor_loss(obs, actions, fixed_zs, zs_term)
@@ -605,9 +590,9 @@ class TD7:
         args = self.args
         obs, actions, rewards, next_obs, dones, idx = batch
         self.training_steps += 1
-        encoder_loss = self.encoder_step(obs, actions, next_obs)
+        encoder_loss = self.encoder_update(obs, actions, next_obs)
         alpha_t = self.sqt_alpha.set(alpha)
-        qf_loss, qs, sqt_std, fixed_zs, zs_term, priority = self.critic_step(
+        qf_loss, qs, sqt_std, fixed_zs, zs_term, priority = self.critic_update(
             obs, actions, rewards, next_obs, dones, alpha_t
         )
         self.rb.update_priority(idx, priority)
@@ -622,7 +607,7 @@ class TD7:
             "charts/value_max": self.value_max.clone(),
         }
         if self.training_steps % args.policy_frequency == 0:
-            metrics["losses/actor_loss"] = self.actor_step(obs, actions, fixed_zs, zs_term)
+            metrics["losses/actor_loss"] = self.actor_update(obs, actions, fixed_zs, zs_term)
         if self.training_steps % args.target_update_rate == 0:
             # Hard copies, in TD7's order: the fixed target takes the old fixed encoder before the
             # fixed encoder takes the current one.
@@ -692,10 +677,40 @@ def load_actor(path: str | Path) -> Policy:
 # ---------------------------------------------------------------------------------------------
 # The run
 # ---------------------------------------------------------------------------------------------
+class Training:
+    """What TD7's loop carries across steps besides agent and buffer (its checkpoint's loop
+    section): whether the policy acts yet (it acts randomly until the first episode end after
+    learning_starts), the policy checkpoints' `Checkpointer`, and what is left of a training burst.
+    A burst can be 20,000 updates (minutes, longer than a cluster's grace period before SIGKILL):
+    a signal stops it between two updates, and its rest runs first on resume."""
+
+    def __init__(self, agent: TD7, run: common.Run, checkpointer: Checkpointer):
+        self.agent, self.run, self.checkpointer = agent, run, checkpointer
+        self.allow_train = run.args.offline
+        self.left, self.alpha = 0, 0.0  # the updates of a burst a signal cut short, and their alpha
+
+    def train(self, updates: int, alpha: float) -> None:
+        """`updates` training steps at SQT coefficient `alpha`, unless a signal stops them."""
+        if self.run.args.compile and self.agent.training_steps == 0 and updates:
+            self.run.status("compiling the update")  # a pause, not a hang
+        self.left, self.alpha = updates, alpha
+        while self.left and not self.run.stopping:
+            self.run.observe(self.agent.update(self.agent.rb.sample(self.run.args.batch_size), alpha))
+            self.left -= 1
+
+    def state_dict(self) -> dict:
+        return {"allow_train": self.allow_train, "checkpointer": self.checkpointer.state_dict(),
+                "burst": [self.left, self.alpha]}  # fmt: skip
+
+    def load_state_dict(self, loop: dict) -> None:
+        self.allow_train, (self.left, self.alpha) = loop["allow_train"], loop["burst"]
+        self.checkpointer.load_state_dict(loop["checkpointer"])
+
+
 def train(args: Args) -> dict:
     """Train TD7+SQT (or offline TD7+SQT with --offline); returns the run's directory and results.
     With `args.resume` (see common.resume_args), continue that run from its checkpoint."""
-    run = common.Run(args, ALGORITHM, SCRIPT, ARG_RANGES)  # checks, --resume, seeds, env or dataset
+    run = common.Run(args, ALGORITHM, SCRIPT)  # checks, --resume, seeds, env or dataset
     args = run.args  # with --compile decided
     if run.finished:
         return run.result()
@@ -721,6 +736,7 @@ def train(args: Args) -> dict:
             policy_net.obs_mean.copy_(torch.from_numpy(mean))
             policy_net.obs_std.copy_(torch.from_numpy(std))
     ckpt = Checkpointer(args.max_eps_when_checkpointing, args.steps_before_checkpointing, args.reset_weight)
+    training = Training(agent, run, ckpt)  # with --resume, as the checkpoint left it (run.start)
     evaluated = agent.checkpoint if use_checkpoints else agent.policy  # TD7 evaluates the checkpoint
     rng = np.random.default_rng(args.seed)  # exploration noise
 
@@ -745,47 +761,24 @@ def train(args: Args) -> dict:
         action = io.to_host(agent.policy(s / agent.policy.obs_std)[0])
         return (action + rng.normal(0.0, args.exploration_noise, size=act_dim)).clip(-1.0, 1.0)
 
-    allow_train = args.offline  # TD7 acts randomly until the first episode end after learning_starts
-    burst_left, burst_alpha = 0, 0.0  # training steps a signal cut off, and their alpha
-    obs = run.start(agent, rb, policy, q_value, rngs={"exploration": rng},
-                    model=lambda: {**agent.state_dict(), "policy": evaluated.state_dict(), "obs_dim": obs_dim,
-                                   "act_dim": act_dim, "zs_dim": args.zs_dim, "hidden_dim": args.hidden_dim},
-                    loop_state=lambda: {"allow_train": allow_train, "checkpointer": dict(vars(ckpt)),
-                                        "burst": [burst_left, burst_alpha]},
+    obs = run.start(agent, rb, policy, q_value, rngs={"exploration": rng}, loop_state=training,
+                    model={"policy": evaluated, "obs_dim": obs_dim, "act_dim": act_dim, "zs_dim": args.zs_dim,
+                           "hidden_dim": args.hidden_dim},
                     notes=[CHECKPOINT_NOTE] if use_checkpoints else [])  # fmt: skip
-    if run.resumed:
-        loop = run.resumed.state["loop"]
-        allow_train, (burst_left, burst_alpha) = loop["allow_train"], loop["burst"]
-        vars(ckpt).update(loop["checkpointer"])
-
-    def train_steps(n: int, alpha_t: float) -> None:
-        """n training steps, unless a signal cuts them short: a burst can be 20,000 updates (minutes,
-        longer than a cluster's grace period before SIGKILL), so its rest is then left for resume."""
-        nonlocal burst_left, burst_alpha
-        if args.compile and agent.training_steps == 0 and n:
-            run.status("compiling the update")  # a pause, not a hang
-        for i in range(n):
-            if run.stopping:
-                burst_left, burst_alpha = n - i, alpha_t
-                return
-            with common.denormals_flushed():  # faster late in a run, the same weights: see there
-                run.observe(agent.update(rb.sample(args.batch_size), alpha_t), alpha_t)
-        burst_left = 0
-
     with run:
-        if burst_left:  # resumed inside a burst a signal cut short: its rest, then the end of its step
-            train_steps(burst_left, burst_alpha)
-            if burst_left:
-                run.interrupt(run.start_step)
-            run.end_step(run.start_step)
+        if training.left:  # resumed inside a burst a signal cut short: its rest, then the end of its step
+            training.train(training.left, training.alpha)
+            if training.left:
+                run.interrupt()
+            run.end_step()
         for global_step in run.steps():
             # SQT's clock: environment steps online (with checkpoints, the count when a burst
             # starts), gradient steps offline (the same count there).
             alpha_t = sqt_coefficient(global_step, run.alpha, t_switch, args.alpha_ramp_steps)
             if args.offline:
-                train_steps(1, alpha_t)
+                training.train(1, alpha_t)
             else:
-                if allow_train:
+                if training.allow_train:
                     action = explore(obs)
                     env_action = action * action_scale + action_bias
                 else:
@@ -794,25 +787,25 @@ def train(args: Args) -> dict:
                 next_obs, reward, terminated, truncated, _ = env.step(env_action)
                 # A time limit is not a termination: bootstrap through it, from the true final state.
                 rb.add(obs, action, reward, next_obs, terminated)
-                if allow_train:  # the policy acted: --alpha auto's signal (nothing otherwise)
+                if training.allow_train:  # the policy acted: --alpha auto's signal (nothing otherwise)
                     run.record(obs, action, reward)
                 obs = next_obs
-                if allow_train and not use_checkpoints:
-                    train_steps(1, alpha_t)
+                if training.allow_train and not use_checkpoints:
+                    training.train(1, alpha_t)
                 if terminated or truncated:
-                    run.end_episode(global_step + 1, terminated)
-                    if allow_train and use_checkpoints:
+                    run.end_episode(terminated)
+                    if training.allow_train and use_checkpoints:
                         save, updates = ckpt.end_episode(env.episode_length, env.episode_return, agent.training_steps)
                         if save:
                             agent.save_checkpoint()
                             run.writer.add_scalar("charts/checkpoint_return", ckpt.best_min_return, global_step + 1)
-                        train_steps(updates, alpha_t)
-                    if global_step >= args.learning_starts:
-                        allow_train = True
+                        training.train(updates, alpha_t)
+                    if global_step >= run.learning_starts:
+                        training.allow_train = True
                     obs, _ = env.reset()
-            if burst_left:  # a signal cut the burst: its rest, and this step's end, come on resume
-                run.interrupt(global_step + 1)
-            run.end_step(global_step + 1)
+            if training.left:  # a signal cut the burst: its rest, and this step's end, come on resume
+                run.interrupt()
+            run.end_step()
     return run.result()
 
 
