@@ -28,6 +28,7 @@ import contextlib
 import copy
 import csv
 import dataclasses
+import functools
 import hashlib
 import inspect
 import json
@@ -580,6 +581,17 @@ class OfflineDataset:
     def __len__(self) -> int:
         return len(self.observations)
 
+    def normalize_states(self, *policies: torch.nn.Module) -> None:
+        """TD3+BC's state normalization, in place: states and next states by the per-dimension mean
+        and std + 1e-3 of the states. Each policy keeps both in its `obs_mean` and `obs_std` buffers,
+        so that it acts on raw observations."""
+        mean, std = self.observations.mean(0), self.observations.std(0) + 1e-3
+        self.observations = (self.observations - mean) / std
+        self.next_observations = (self.next_observations - mean) / std
+        for policy in policies:
+            policy.obs_mean.copy_(torch.from_numpy(mean))
+            policy.obs_std.copy_(torch.from_numpy(std))
+
 
 def _checked(arrays: dict[str, np.ndarray], source: str) -> dict[str, np.ndarray]:
     """Same length, right rank, all finite; float32 from here on."""
@@ -769,8 +781,8 @@ class Run:
         run = common.Run(args, ALGORITHM, SCRIPT)             # checks, --resume, seeds; envs or dataset
         if run.finished:                                      # --resume of a finished run: nothing to do
             return run.result()
-        ...                                                   # the agent, its buffer, policy(), q_value()
-        obs = run.start(agent, buffer, policy, q_value, ...)  # outputs opened; --resume: every state back
+        ...                                                   # the agent, its buffer, act(), q_value()
+        obs = run.start(agent, buffer, act, q_value, ...)     # outputs opened; --resume: every state back
         with run:                                             # signals; everything closed however it ends
             for global_step in run.steps():                   # progress bar; a new run evaluates step 0
                 ...                                           # act, env.step, rb.add; at an episode's end
@@ -875,8 +887,8 @@ class Run:
             return source
         return self.resumed.config.get("sources", {}).get(name, source)
 
-    def start(self, agent: Any, buffer: Any, policy: Callable[[np.ndarray], np.ndarray],
-              q_value: Callable[..., np.ndarray], *, rngs: dict[str, np.random.Generator] | None = None,
+    def start(self, agent: Any, buffer: Any, act: Callable[[torch.Tensor], torch.Tensor],
+              q_value: Callable[..., torch.Tensor], *, rngs: dict[str, np.random.Generator] | None = None,
               model: dict[str, Any] | None = None, loop_state: Any = None,
               notes: Sequence[str] = ()) -> np.ndarray | None:  # fmt: skip
         """Open the run's outputs and, on --resume, put every state back; returns the observation
@@ -885,12 +897,14 @@ class Run:
         `agent`, `buffer` (None: the dataset, nothing to save) and `loop_state` (what the script's
         loop carries, or None; its state dict goes into the checkpoint's loop section) have
         `state_dict`/`load_state_dict`; `agent.sqt_alpha.value` is its latest update's SQT
-        coefficient (for the logs and evaluations.csv). `policy(obs)` and `q_value(states)` (the
-        critics' Q(s, pi(s))) are what `evaluate` calls; `q_value(states, actions)`, Q(s, a), is
-        --alpha auto's controller's; `rngs` the script's numpy generators; `model` what model.pt
-        adds to the agent's state (a module as its state_dict); `notes` lines the header adds."""
+        coefficient (for the logs and evaluations.csv). `act(obs)` (a raw observation -> the
+        evaluated policy's action) and `q_value(states)` (raw states -> the critics' Q(s, pi(s)))
+        are what `evaluate` calls, `q_value(states, actions)`, Q(s, a), --alpha auto's controller:
+        tensors on the device, called without gradients (`policy`, `q_value` take host arrays);
+        `rngs` the script's numpy generators; `model` what model.pt adds to the agent's state (a
+        module as its state_dict); `notes` lines the header adds."""
         args, resumed = self.args, self.resumed
-        self.agent, self.buffer, self.policy, self.q_value = agent, buffer, policy, q_value
+        self.agent, self.buffer, self._act, self._q_value = agent, buffer, act, q_value
         self.rngs, self.model, self.loop_state, self.notes = rngs or {}, model or {}, loop_state, list(notes)
         if resumed is not None:
             with loading_checkpoint(resumed, self.fingerprint):
@@ -913,6 +927,17 @@ class Run:
         self.guard = DivergenceGuard(self.start_step, None if resumed is None else self.start_step)
         self.next_checkpoint = next_checkpoint_step(self.start_step, args.checkpoint_freq, args.total_timesteps)
         return None if args.offline else obs
+
+    @torch.no_grad()
+    def policy(self, obs: np.ndarray) -> np.ndarray:
+        """The script's `act` on a host observation: one host sync per step on CUDA, the action."""
+        return self.transfers.to_host(self._act(self.transfers.to_device(obs)))
+
+    @torch.no_grad()
+    def q_value(self, states: np.ndarray, actions: np.ndarray | None = None) -> np.ndarray:
+        """The script's `q_value` on host arrays: Q(s, pi(s)), or Q(s, a)."""
+        as_tensor = functools.partial(torch.as_tensor, dtype=torch.float32, device=self.device)
+        return self._q_value(as_tensor(states), None if actions is None else as_tensor(actions)).cpu().numpy()
 
     def _open_outputs(self) -> None:
         args, resumed, run_dir = self.args, self.resumed, self.run_dir

@@ -248,11 +248,10 @@ class ReplayBuffer:
     @classmethod
     def from_dataset(cls, data: common.OfflineDataset, device: torch.device) -> ReplayBuffer:
         rb = cls(data.observations.shape[1], data.actions.shape[1], len(data), device)
-        rb.obs.copy_(torch.from_numpy(data.observations))
-        rb.actions.copy_(torch.from_numpy(data.actions))
-        rb.rewards.copy_(torch.from_numpy(data.rewards)[:, None])
-        rb.next_obs.copy_(torch.from_numpy(data.next_observations))
-        rb.dones.copy_(torch.from_numpy(data.terminals)[:, None])
+        columns = (data.observations, data.actions, data.rewards[:, None], data.next_observations,
+                   data.terminals[:, None])  # fmt: skip
+        for name, column in zip(cls.FIELDS, columns, strict=True):
+            getattr(rb, name).copy_(torch.from_numpy(column))
         rb.size = len(data)
         return rb
 
@@ -302,7 +301,6 @@ class MaxMin:
             self.ent_coef = torch.tensor(args.ent_coef, device=device)
         self.num_updates = 0  # critic updates
         self.qf_params, self.qf_target_params = list(self.qf.parameters()), list(self.qf_target.parameters())
-        self.actor_params = list(self.actor.parameters())
         self.bc_alpha = args.bc_alpha if args.offline else None
         # Speed: each optimizer step runs through its common.Step, which passes it its optimizers and
         # where --compile and --cuda-graphs wrap it; alpha reaches the critic step as a device tensor.
@@ -380,36 +378,23 @@ class MaxMin:
             self.num_updates += 1
             qf_loss, qs, sqt_std = self.critic_update(obs, actions, rewards, next_obs, dones, alpha_t)
         actor_loss, log_pi, q_pi, ent_coef_loss = self.actor_update(obs, actions)
-        metrics = {
-            "losses/qf1_values": qs[0].mean(),
-            "losses/qf2_values": qs[1].mean(),
-            "losses/qf_loss": qf_loss,
-            "losses/sqt_std": sqt_std,
-            "losses/sqt_penalty": alpha_t * sqt_std,
-            "losses/actor_loss": actor_loss,
-            "losses/q_ensemble_mean": q_pi.mean(),
-            "losses/q_ensemble_std": q_pi.std(dim=0).mean(),
-        }
+        metrics = {"losses/qf1_values": qs[0].mean(), "losses/qf2_values": qs[1].mean(), "losses/qf_loss": qf_loss,
+                   "losses/sqt_std": sqt_std, "losses/sqt_penalty": alpha_t * sqt_std, "losses/actor_loss": actor_loss,
+                   "losses/q_ensemble_mean": q_pi.mean(), "losses/q_ensemble_std": q_pi.std(dim=0).mean()}  # fmt: skip
         if self.autotune:
             self.ent_coef = self.log_ent_coef.detach().exp()
             metrics["losses/ent_coef_loss"] = ent_coef_loss
         metrics["losses/ent_coef"] = self.ent_coef
         return metrics
 
+    SAVED = ("actor", "qf", "qf_target", "actor_optimizer", "q_optimizer", "ent_coef_optimizer")  # and these two:
+
     def state_dict(self) -> dict:
-        return {
-            "actor": self.actor.state_dict(),
-            "qf": self.qf.state_dict(),
-            "qf_target": self.qf_target.state_dict(),
-            "log_ent_coef": self.log_ent_coef.detach().clone(),
-            "actor_optimizer": self.actor_optimizer.state_dict(),
-            "q_optimizer": self.q_optimizer.state_dict(),
-            "ent_coef_optimizer": self.ent_coef_optimizer.state_dict(),
-            "num_updates": self.num_updates,
-        }
+        return {**{name: getattr(self, name).state_dict() for name in self.SAVED},
+                "log_ent_coef": self.log_ent_coef.detach().clone(), "num_updates": self.num_updates}  # fmt: skip
 
     def load_state_dict(self, state: dict) -> None:
-        for name in ("actor", "qf", "qf_target", "actor_optimizer", "q_optimizer", "ent_coef_optimizer"):
+        for name in self.SAVED:
             getattr(self, name).load_state_dict(state[name])
         with torch.no_grad():
             self.log_ent_coef.copy_(state["log_ent_coef"])
@@ -451,39 +436,27 @@ def train(args: Args) -> dict:
     if data is None:
         rb = ReplayBuffer(obs_dim, act_dim, min(args.buffer_size, args.total_timesteps), device)
     else:
-        if args.normalize_states:  # TD3+BC: per-dimension mean and std + 1e-3 of the dataset's states
-            mean, std = data.observations.mean(0), data.observations.std(0) + 1e-3
-            data.observations = (data.observations - mean) / std
-            data.next_observations = (data.next_observations - mean) / std
-            agent.actor.obs_mean.copy_(torch.from_numpy(mean))
-            agent.actor.obs_std.copy_(torch.from_numpy(std))
+        if args.normalize_states:  # TD3+BC: by the per-dimension mean and std + 1e-3 of the dataset's states
+            data.normalize_states(agent.actor)
         rb = ReplayBuffer.from_dataset(data, device)
 
     io = run.transfers  # one host sync per step on CUDA: the action
 
     @torch.no_grad()
-    def policy(obs: np.ndarray) -> np.ndarray:
-        return io.to_host(agent.actor.act(io.to_device(obs)))
-
-    @torch.no_grad()
     def explore(obs: np.ndarray) -> tuple[np.ndarray, float]:
         """a ~ pi(.|s), and its entropy term -ent_coef * log pi(a|s) (--alpha auto's soft return),
         in one copy from the device."""
-        actor = agent.actor
-        s = (io.to_device(obs) - actor.obs_mean) / actor.obs_std
-        action, log_pi, _ = actor.sample(s)
+        s = (io.to_device(obs) - agent.actor.obs_mean) / agent.actor.obs_std
+        action, log_pi, _ = agent.actor.sample(s)
         out = io.to_host(torch.cat([action, -agent.ent_coef * log_pi]))
         return out[:-1].copy(), float(out[-1])
 
-    @torch.no_grad()
-    def q_value(states: np.ndarray, actions: np.ndarray | None = None) -> np.ndarray:
+    def q_value(states: torch.Tensor, actions: torch.Tensor | None = None) -> torch.Tensor:
         """Q(s, tanh(mean)) (the evaluation's Q-bias), or Q(s, a) (--alpha auto's): the critics' mean."""
-        actor = agent.actor
-        s = (torch.as_tensor(states, dtype=torch.float32, device=device) - actor.obs_mean) / actor.obs_std
-        a = actor.mode(s) if actions is None else torch.as_tensor(actions, dtype=torch.float32, device=device)
-        return agent.qf(s, a).mean(dim=0).cpu().numpy()
+        s = (states - agent.actor.obs_mean) / agent.actor.obs_std
+        return agent.qf(s, agent.actor.mode(s) if actions is None else actions).mean(dim=0)
 
-    obs = run.start(agent, None if args.offline else rb, policy, q_value,
+    obs = run.start(agent, None if args.offline else rb, agent.actor.act, q_value,
                     model={"obs_dim": obs_dim, "act_dim": act_dim})  # fmt: skip
     with run:
         for global_step in run.steps():

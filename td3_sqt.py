@@ -213,11 +213,10 @@ class ReplayBuffer:
     @classmethod
     def from_dataset(cls, data: common.OfflineDataset, device: torch.device) -> ReplayBuffer:
         rb = cls(data.observations.shape[1], data.actions.shape[1], len(data), device)
-        rb.obs.copy_(torch.from_numpy(data.observations))
-        rb.actions.copy_(torch.from_numpy(data.actions))
-        rb.rewards.copy_(torch.from_numpy(data.rewards)[:, None])
-        rb.next_obs.copy_(torch.from_numpy(data.next_observations))
-        rb.dones.copy_(torch.from_numpy(data.terminals)[:, None])
+        columns = (data.observations, data.actions, data.rewards[:, None], data.next_observations,
+                   data.terminals[:, None])  # fmt: skip
+        for name, column in zip(cls.FIELDS, columns, strict=True):
+            getattr(rb, name).copy_(torch.from_numpy(column))
         rb.size = len(data)
         return rb
 
@@ -319,30 +318,19 @@ class TD3:
         self.num_updates += 1
         alpha_t = self.sqt_alpha.set(alpha)
         qf_loss, qs, sqt_std = self.critic_update(obs, actions, rewards, next_obs, dones, alpha_t)
-        metrics = {
-            "losses/qf1_values": qs[0].mean(),
-            "losses/qf2_values": qs[1].mean(),
-            "losses/qf_loss": qf_loss,
-            "losses/sqt_std": sqt_std,
-            "losses/sqt_penalty": alpha_t * sqt_std,
-        }
+        metrics = {"losses/qf1_values": qs[0].mean(), "losses/qf2_values": qs[1].mean(), "losses/qf_loss": qf_loss,
+                   "losses/sqt_std": sqt_std, "losses/sqt_penalty": alpha_t * sqt_std}  # fmt: skip
         if self.num_updates % self.args.policy_frequency == 0:
             metrics["losses/actor_loss"] = self.actor_update(obs, actions)
         return metrics
 
+    SAVED = ("actor", "actor_target", "qf", "qf_target", "actor_optimizer", "q_optimizer")  # with num_updates
+
     def state_dict(self) -> dict:
-        return {
-            "actor": self.actor.state_dict(),
-            "actor_target": self.actor_target.state_dict(),
-            "qf": self.qf.state_dict(),
-            "qf_target": self.qf_target.state_dict(),
-            "actor_optimizer": self.actor_optimizer.state_dict(),
-            "q_optimizer": self.q_optimizer.state_dict(),
-            "num_updates": self.num_updates,
-        }
+        return {**{name: getattr(self, name).state_dict() for name in self.SAVED}, "num_updates": self.num_updates}
 
     def load_state_dict(self, state: dict) -> None:
-        for name in ("actor", "actor_target", "qf", "qf_target", "actor_optimizer", "q_optimizer"):
+        for name in self.SAVED:
             getattr(self, name).load_state_dict(state[name])
         self.num_updates = state["num_updates"]
 
@@ -378,31 +366,18 @@ def train(args: Args) -> dict:
     if data is None:
         rb = ReplayBuffer(obs_dim, act_dim, min(args.buffer_size, args.total_timesteps), device)
     else:
-        if args.normalize_states:  # TD3+BC: per-dimension mean and std + 1e-3 of the dataset's states
-            mean, std = data.observations.mean(0), data.observations.std(0) + 1e-3
-            data.observations = (data.observations - mean) / std
-            data.next_observations = (data.next_observations - mean) / std
-            agent.actor.obs_mean.copy_(torch.from_numpy(mean))
-            agent.actor.obs_std.copy_(torch.from_numpy(std))
+        if args.normalize_states:  # TD3+BC: by the per-dimension mean and std + 1e-3 of the dataset's states
+            data.normalize_states(agent.actor)
         rb = ReplayBuffer.from_dataset(data, device)
     rng = np.random.default_rng(args.seed)  # exploration noise
     action_scale = (high - low) / 2  # TD3's N(0, 0.1 * max_action), for any Box
 
-    io = run.transfers  # one host sync per step on CUDA: the action
-
-    @torch.no_grad()
-    def policy(obs: np.ndarray) -> np.ndarray:
-        return io.to_host(agent.actor.act(io.to_device(obs)))
-
-    @torch.no_grad()
-    def q_value(states: np.ndarray, actions: np.ndarray | None = None) -> np.ndarray:
+    def q_value(states: torch.Tensor, actions: torch.Tensor | None = None) -> torch.Tensor:
         """Q(s, pi(s)) (the evaluation's Q-bias), or Q(s, a) (--alpha auto's): the critics' mean."""
-        actor = agent.actor
-        s = (torch.as_tensor(states, dtype=torch.float32, device=device) - actor.obs_mean) / actor.obs_std
-        a = actor(s) if actions is None else torch.as_tensor(actions, dtype=torch.float32, device=device)
-        return agent.qf(s, a).mean(dim=0).cpu().numpy()
+        s = (states - agent.actor.obs_mean) / agent.actor.obs_std
+        return agent.qf(s, agent.actor(s) if actions is None else actions).mean(dim=0)
 
-    obs = run.start(agent, None if args.offline else rb, policy, q_value, rngs={"exploration": rng},
+    obs = run.start(agent, None if args.offline else rb, agent.actor.act, q_value, rngs={"exploration": rng},
                     model={"obs_dim": obs_dim, "act_dim": act_dim})  # fmt: skip
     with run:
         for global_step in run.steps():
@@ -411,7 +386,7 @@ def train(args: Args) -> dict:
                     action = env.action_space.sample()
                 else:
                     noise = rng.normal(0.0, args.exploration_noise, size=act_dim) * action_scale
-                    action = (policy(obs) + noise).clip(low, high)
+                    action = (run.policy(obs) + noise).clip(low, high)
                 next_obs, reward, terminated, truncated, _ = env.step(action)
                 # A time limit is not a termination: bootstrap through it, from the true final state.
                 rb.add(obs, action, reward, next_obs, terminated)

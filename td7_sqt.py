@@ -35,11 +35,8 @@ import common
 ALGORITHM = "TD7"
 SCRIPT = Path(__file__).name
 Range = common.Range  # each numeric flag's valid values, checked before a run starts
-SUM_TREE_BRANCHING = 128  # 3 levels for 1e6 transitions: a sample or update is ~10 tensor ops per level
-CHECKPOINT_NOTE = (
-    "TD7 evaluates its checkpoint policy (paper Sec. 5), which changes only when an assessed policy "
-    "becomes the checkpoint: until the first one, and between two, evaluations repeat the same values"
-)
+CHECKPOINT_NOTE = ("TD7 evaluates its checkpoint policy (paper Sec. 5), which changes only when an assessed policy "
+                   "becomes the checkpoint: until the first one, and between two, evaluations repeat the same values")
 
 @dataclass
 class Args(common.RunArgs):
@@ -249,7 +246,7 @@ class SumTree:
     costs a pass over every priority per step (docs/speed.md). Nodes are recomputed from their children,
     never incremented, so float32 round-off does not accumulate."""
 
-    def __init__(self, capacity: int, device: torch.device, branching: int = SUM_TREE_BRANCHING):
+    def __init__(self, capacity: int, device: torch.device, branching: int = 128):  # 3 levels for 1e6
         self.branching = branching
         depth = 1
         while branching**depth < capacity:
@@ -301,7 +298,7 @@ class LAPBuffer:
         self.tree = SumTree(capacity, device)
         self.max_priority = torch.ones((), device=device)  # a tensor: no .item() sync per step
         self.transfers = common.HostTransfers(device)
-        self.dataset = False  # from_dataset: the transitions are an offline dataset's, read again on resume
+        self.dataset = False  # fill: the transitions are an offline dataset's, read again on resume
 
     @property
     def priority(self) -> torch.Tensor:
@@ -360,18 +357,13 @@ class LAPBuffer:
             self.tree.update(torch.arange(n, device=self.obs.device), self.tree.leaves[:n].clone())
         self.max_priority = state["max_priority"].to(self.obs.device)
 
-    @classmethod
-    def from_dataset(cls, data: common.OfflineDataset, actions: np.ndarray, device: torch.device) -> LAPBuffer:
-        """The dataset, with `actions` already mapped to [-1, 1]; every priority 1, as TD7 does."""
-        rb = cls(data.observations.shape[1], data.actions.shape[1], len(data), device)
-        rb.obs.copy_(torch.from_numpy(data.observations))
-        rb.actions.copy_(torch.from_numpy(actions))
-        rb.rewards.copy_(torch.from_numpy(data.rewards)[:, None])
-        rb.next_obs.copy_(torch.from_numpy(data.next_observations))
-        rb.dones.copy_(torch.from_numpy(data.terminals)[:, None])
-        rb.size, rb.dataset = len(data), True
-        rb.tree.update(torch.arange(rb.size, device=device), torch.ones(rb.size, device=device))
-        return rb
+    def fill(self, data: common.OfflineDataset, actions: np.ndarray) -> None:
+        """The dataset (capacity len(data)), `actions` mapped to [-1, 1]; every priority 1, as TD7 does."""
+        columns = (data.observations, actions, data.rewards[:, None], data.next_observations, data.terminals[:, None])
+        for name, column in zip(self.FIELDS, columns, strict=True):
+            getattr(self, name).copy_(torch.from_numpy(column))
+        self.size, self.dataset = len(data), True
+        self.tree.update(torch.arange(self.size, device=self.obs.device), torch.ones(self.size, device=self.obs.device))
 
 
 def lap_huber(td: torch.Tensor, min_priority: float = 1.0) -> torch.Tensor:
@@ -503,8 +495,6 @@ class TD7:
         self.running_min = torch.full((), math.inf, device=device)
         self.running_max = torch.full((), -math.inf, device=device)
         self.bc_lambda = args.bc_alpha if args.offline else None
-        self.encoder_params = list(self.encoder.parameters())
-        self.actor_params, self.qf_params = list(self.actor.parameters()), list(self.qf.parameters())
         # Speed: each optimizer step runs through its common.Step, which passes it its optimizers and
         # where --compile and --cuda-graphs wrap it; alpha reaches the critic step as a device tensor.
         self.encoder_update = common.Step(self.encoder_step, [self.encoder_optimizer], args)
@@ -592,65 +582,37 @@ class TD7:
         self.training_steps += 1
         encoder_loss = self.encoder_update(obs, actions, next_obs)
         alpha_t = self.sqt_alpha.set(alpha)
-        qf_loss, qs, sqt_std, fixed_zs, zs_term, priority = self.critic_update(
-            obs, actions, rewards, next_obs, dones, alpha_t
-        )
+        qf_loss, qs, sqt_std, fixed_zs, zs_term, priority = self.critic_update(obs, actions, rewards, next_obs,
+                                                                               dones, alpha_t)  # fmt: skip
         self.rb.update_priority(idx, priority)
-        metrics = {
-            "losses/qf1_values": qs[0].mean(),
-            "losses/qf2_values": qs[1].mean(),
-            "losses/qf_loss": qf_loss,
-            "losses/encoder_loss": encoder_loss,
-            "losses/sqt_std": sqt_std,
-            "losses/sqt_penalty": alpha_t * sqt_std,
-            "charts/value_min": self.value_min.clone(),  # (the bounds change in place)
-            "charts/value_max": self.value_max.clone(),
-        }
+        metrics = {"losses/qf1_values": qs[0].mean(), "losses/qf2_values": qs[1].mean(), "losses/qf_loss": qf_loss,
+                   "losses/encoder_loss": encoder_loss, "losses/sqt_std": sqt_std,
+                   "losses/sqt_penalty": alpha_t * sqt_std,  # the bounds change in place: copies
+                   "charts/value_min": self.value_min.clone(), "charts/value_max": self.value_max.clone()}  # fmt: skip
         if self.training_steps % args.policy_frequency == 0:
             metrics["losses/actor_loss"] = self.actor_update(obs, actions, fixed_zs, zs_term)
         if self.training_steps % args.target_update_rate == 0:
             # Hard copies, in TD7's order: the fixed target takes the old fixed encoder before the
             # fixed encoder takes the current one.
-            hard_update(self.actor_target, self.actor)
-            hard_update(self.qf_target, self.qf)
-            hard_update(self.fixed_encoder_target, self.fixed_encoder)
-            hard_update(self.fixed_encoder, self.encoder)
+            for target, source in ((self.actor_target, self.actor), (self.qf_target, self.qf),
+                                   (self.fixed_encoder_target, self.fixed_encoder), (self.fixed_encoder, self.encoder)):
+                hard_update(target, source)
             self.rb.reset_max_priority()
             # Copies, not aliases: a compiled critic step would recompile for inputs that share memory.
             self.value_min.copy_(self.running_min)
             self.value_max.copy_(self.running_max)
         return metrics
 
-    def save_checkpoint(self) -> None:
-        """The current actor and fixed encoder become the checkpoint."""
-        hard_update(self.checkpoint, self.policy)
-
-    @torch.no_grad()
-    def q_value(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """Q(s, a) of the current critic (mean of the heads), with the fixed encoder's embeddings."""
-        zs = self.fixed_encoder.zs(obs)
-        return self.qf(obs, actions, self.fixed_encoder.zsa(zs, actions), zs).mean(dim=0)
+    SAVED = ("encoder", "fixed_encoder", "fixed_encoder_target", "actor", "actor_target", "qf", "qf_target",
+             "checkpoint", "encoder_optimizer", "actor_optimizer", "q_optimizer")  # fmt: skip
 
     def state_dict(self) -> dict:
-        return {
-            "encoder": self.encoder.state_dict(),
-            "fixed_encoder": self.fixed_encoder.state_dict(),
-            "fixed_encoder_target": self.fixed_encoder_target.state_dict(),
-            "actor": self.actor.state_dict(),
-            "actor_target": self.actor_target.state_dict(),
-            "qf": self.qf.state_dict(),
-            "qf_target": self.qf_target.state_dict(),
-            "checkpoint": self.checkpoint.state_dict(),
-            "encoder_optimizer": self.encoder_optimizer.state_dict(),
-            "actor_optimizer": self.actor_optimizer.state_dict(),
-            "q_optimizer": self.q_optimizer.state_dict(),
-            "training_steps": self.training_steps,
-            "value_clip": [self.value_min, self.value_max, self.running_min, self.running_max],
-        }
+        value_clip = [self.value_min, self.value_max, self.running_min, self.running_max]
+        return {**{name: getattr(self, name).state_dict() for name in self.SAVED},
+                "training_steps": self.training_steps, "value_clip": value_clip}  # fmt: skip
 
     def load_state_dict(self, state: dict) -> None:
-        for name in ("encoder", "fixed_encoder", "fixed_encoder_target", "actor", "actor_target", "qf", "qf_target",
-                     "checkpoint", "encoder_optimizer", "actor_optimizer", "q_optimizer"):  # fmt: skip
+        for name in self.SAVED:
             getattr(self, name).load_state_dict(state[name])
         self.training_steps = state["training_steps"]
         bounds = (self.value_min, self.value_max, self.running_min, self.running_max)
@@ -720,21 +682,12 @@ def train(args: Args) -> dict:
     # Inside the agent actions live in [-1, 1] (TD7 divides by max_action); this maps any Box.
     action_scale, action_bias = (high - low) / 2, (high + low) / 2
     use_checkpoints = run.resolved["use_checkpoints"] = args.use_checkpoints and not args.offline  # none offline
-    if data is None:
-        rb = LAPBuffer(obs_dim, act_dim, min(args.buffer_size, args.total_timesteps), device)
-    else:
-        mean, std = np.zeros(obs_dim, np.float32), np.ones(obs_dim, np.float32)
-        if args.normalize_states:  # off by default: TD7's authors train on raw states
-            mean, std = data.observations.mean(0), data.observations.std(0) + 1e-3
-            data.observations = (data.observations - mean) / std
-            data.next_observations = (data.next_observations - mean) / std
-        norm_actions = ((data.actions - action_bias) / action_scale).astype(np.float32)
-        rb = LAPBuffer.from_dataset(data, norm_actions, device)
+    rb = LAPBuffer(obs_dim, act_dim, min(args.buffer_size, args.total_timesteps) if data is None else len(data), device)
     agent = TD7(obs_dim, act_dim, low, high, rb, args, device)
     if data is not None:
-        for policy_net in (agent.policy, agent.checkpoint):
-            policy_net.obs_mean.copy_(torch.from_numpy(mean))
-            policy_net.obs_std.copy_(torch.from_numpy(std))
+        if args.normalize_states:  # off by default: TD7's authors train on raw states
+            data.normalize_states(agent.policy, agent.checkpoint)
+        rb.fill(data, ((data.actions - action_bias) / action_scale).astype(np.float32))
     ckpt = Checkpointer(args.max_eps_when_checkpointing, args.steps_before_checkpointing, args.reset_weight)
     training = Training(agent, run, ckpt)  # with --resume, as the checkpoint left it (run.start)
     evaluated = agent.checkpoint if use_checkpoints else agent.policy  # TD7 evaluates the checkpoint
@@ -742,17 +695,13 @@ def train(args: Args) -> dict:
 
     io = run.transfers  # one host sync per step on CUDA: the action
 
-    @torch.no_grad()
-    def policy(obs: np.ndarray) -> np.ndarray:
-        return io.to_host(evaluated.act(io.to_device(obs)[None])[0])
-
-    @torch.no_grad()
-    def q_value(states: np.ndarray, actions: np.ndarray | None = None) -> np.ndarray:
-        """The critic on the evaluated policy's actions (the evaluation's Q-bias), or on given ones in
-        [-1, 1] (--alpha auto's)."""
-        s = (torch.as_tensor(states, dtype=torch.float32, device=device) - evaluated.obs_mean) / evaluated.obs_std
-        a = evaluated(s) if actions is None else torch.as_tensor(actions, dtype=torch.float32, device=device)
-        return agent.q_value(s, a).cpu().numpy()
+    def q_value(states: torch.Tensor, actions: torch.Tensor | None = None) -> torch.Tensor:
+        """The critic (mean of the heads, fixed encoder) on the evaluated policy's actions (the
+        evaluation's Q-bias), or on given ones in [-1, 1] (--alpha auto's)."""
+        s = (states - evaluated.obs_mean) / evaluated.obs_std
+        a = evaluated(s) if actions is None else actions
+        zs = agent.fixed_encoder.zs(s)
+        return agent.qf(s, a, agent.fixed_encoder.zsa(zs, a), zs).mean(dim=0)
 
     @torch.no_grad()
     def explore(obs: np.ndarray) -> np.ndarray:
@@ -761,7 +710,8 @@ def train(args: Args) -> dict:
         action = io.to_host(agent.policy(s / agent.policy.obs_std)[0])
         return (action + rng.normal(0.0, args.exploration_noise, size=act_dim)).clip(-1.0, 1.0)
 
-    obs = run.start(agent, rb, policy, q_value, rngs={"exploration": rng}, loop_state=training,
+    act = lambda obs: evaluated.act(obs[None])[0]  # noqa: E731
+    obs = run.start(agent, rb, act, q_value, rngs={"exploration": rng}, loop_state=training,
                     model={"policy": evaluated, "obs_dim": obs_dim, "act_dim": act_dim, "zs_dim": args.zs_dim,
                            "hidden_dim": args.hidden_dim},
                     notes=[CHECKPOINT_NOTE] if use_checkpoints else [])  # fmt: skip
@@ -797,7 +747,7 @@ def train(args: Args) -> dict:
                     if training.allow_train and use_checkpoints:
                         save, updates = ckpt.end_episode(env.episode_length, env.episode_return, agent.training_steps)
                         if save:
-                            agent.save_checkpoint()
+                            hard_update(agent.checkpoint, agent.policy)  # the current actor and fixed encoder
                             run.writer.add_scalar("charts/checkpoint_return", ckpt.best_min_return, global_step + 1)
                         training.train(updates, alpha_t)
                     if global_step >= run.learning_starts:

@@ -71,7 +71,10 @@ def main(cfg: Config) -> None:
     def q_taken(states: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """What the scripts' q_value(states, actions) computes: the critics' mean Q(s, a)."""
         s, a = torch.as_tensor(states, dtype=torch.float32), torch.as_tensor(actions, dtype=torch.float32)
-        return (agent.q_value(s, a) if cfg.script == "td7" else agent.qf(s, a).mean(0)).numpy()
+        if cfg.script == "td7":
+            zs = agent.fixed_encoder.zs(s)
+            return agent.qf(s, a, agent.fixed_encoder.zsa(zs, a), zs).mean(0).numpy()
+        return agent.qf(s, a).mean(0).numpy()
 
     for _ in range(10_000):
         rb.add(rng.normal(size=obs_dim), rng.uniform(-1, 1, act_dim), rng.normal(), rng.normal(size=obs_dim), False)

@@ -236,7 +236,7 @@ def test_checkpoint_saves_actor_and_fixed_encoder():
     for _ in range(260):
         agent.update(rb.sample(16), 0.0)
     assert not same(snapshot(agent.checkpoint.actor), snapshot(agent.actor))
-    agent.save_checkpoint()
+    td7_sqt.hard_update(agent.checkpoint, agent.policy)  # what train() does when a policy is kept
     assert same(snapshot(agent.checkpoint.actor), snapshot(agent.actor))
     assert same(snapshot(agent.checkpoint.encoder), snapshot(agent.fixed_encoder))  # not the current one
     assert not same(snapshot(agent.checkpoint.encoder), snapshot(agent.encoder))
