@@ -176,7 +176,7 @@ class RunArgs:
     capture_video: bool = False
     """if toggled, the first episode of each evaluation is recorded to `videos/` (needs moviepy)"""
     save_model: bool = False
-    """if toggled, actor and critics are saved to `model.pt` in the run directory at the end"""
+    """if toggled, the whole agent and the evaluated policy are saved to `model.pt` in the run directory at the end"""
     run_dir: str | None = None
     """write the run into this new or empty directory; None: runs/{env_id}__{exp_name}__{seed}__{time}/"""
     # At this default a checkpoint of 1e6 Hopper transitions costs under 1% of a run (docs/long-runs.md,
@@ -1123,10 +1123,13 @@ class Run:
         """A note in the progress bar, shown at once (e.g. a pause that is not a hang)."""
         self.pbar.set_postfix_str(text, refresh=True)
 
-    def end_step(self) -> None:
+    def end_step(self, unfinished: bool = False) -> None:
         """What closes a step: the logs every LOG_EVERY steps, the evaluation every eval_freq steps
         and at the end, the stop when a signal came (with its checkpoint), and the checkpoint every
-        checkpoint_freq steps and at the end."""
+        checkpoint_freq steps and at the end. `unfinished`: a signal cut the step short (TD7's
+        bursts): the stop at once, the step's end on resume, after what it still owed."""
+        if unfinished:
+            self.interrupt()
         args, step = self.args, self.global_step + 1  # the count of steps done
         if step % LOG_EVERY == 0:
             self.guard.check(step)

@@ -44,8 +44,6 @@ class Args(common.RunArgs):
     # common.RunArgs'; here the script's defaults of some, then the algorithm's, SQT's and offline's.
     exp_name: str = "td7_sqt"
     """the name of this experiment, part of the run directory's name"""
-    save_model: bool = False
-    """if toggled, the evaluated policy and the whole agent are saved to `model.pt` at the end"""
     # TD7's steps are slower than TD3's: a checkpoint every 5,000 still costs under 1% (docs/long-runs.md).
     checkpoint_freq: int = 5_000
     """steps between full-state run checkpoints (checkpoint.pt, for --resume; not TD7's policy checkpoints),
@@ -125,14 +123,12 @@ def avg_l1_norm(x: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
 
 
 class PartsLinear(nn.Module):
-    """A linear layer on a concatenation `[x_1, ..., x_k]`, kept as one weight block per input.
-
-    Autograd differentiates a `torch.cat` as a whole, so an input that needs no gradient (TD7
-    concatenates learned features with fixed-encoder embeddings everywhere) would still get its
-    input gradient computed; block by block it gets none. Every block is initialized like one
-    `nn.Linear` on the whole concatenation: U(-1/sqrt(fan_in), 1/sqrt(fan_in)), fan_in the total
-    width. With `num_q`, that many independent layers run in one batched matmul, (N, B, out); an
-    input of shape (B, in) is shared by all members (a stride-0 view, not a copy)."""
+    """A linear layer on a concatenation `[x_1, ..., x_k]`, one weight block per input: autograd
+    differentiates a `torch.cat` as a whole, so an input that needs no gradient (TD7 concatenates
+    learned features with fixed-encoder embeddings everywhere) would still get its input gradient
+    computed; block by block it gets none. Initialized like one `nn.Linear` on the concatenation,
+    U(+-1/sqrt(total width)). With `num_q`, that many independent layers in one batched matmul,
+    (N, B, out); a (B, in) input is shared by all members (a stride-0 view, not a copy)."""
 
     def __init__(self, in_features: Sequence[int], out_features: int, num_q: int | None = None):
         super().__init__()
@@ -640,11 +636,10 @@ def load_actor(path: str | Path) -> Policy:
 # The run
 # ---------------------------------------------------------------------------------------------
 class Training:
-    """What TD7's loop carries across steps besides agent and buffer (its checkpoint's loop
-    section): whether the policy acts yet (it acts randomly until the first episode end after
-    learning_starts), the policy checkpoints' `Checkpointer`, and what is left of a training burst.
-    A burst can be 20,000 updates (minutes, longer than a cluster's grace period before SIGKILL):
-    a signal stops it between two updates, and its rest runs first on resume."""
+    """What TD7's loop carries across steps besides agent and buffer (its checkpoint's loop section):
+    whether the policy acts yet (randomly until the first episode end after learning_starts), the
+    policy checkpoints' `Checkpointer`, and what is left of a training burst. A burst can be 20,000
+    updates (longer than a cluster's grace before SIGKILL): a signal stops it, its rest runs on resume."""
 
     def __init__(self, agent: TD7, run: common.Run, checkpointer: Checkpointer):
         self.agent, self.run, self.checkpointer = agent, run, checkpointer
@@ -710,7 +705,9 @@ def train(args: Args) -> dict:
         action = io.to_host(agent.policy(s / agent.policy.obs_std)[0])
         return (action + rng.normal(0.0, args.exploration_noise, size=act_dim)).clip(-1.0, 1.0)
 
-    act = lambda obs: evaluated.act(obs[None])[0]  # noqa: E731
+    def act(obs: torch.Tensor) -> torch.Tensor:  # one observation, as a batch of one
+        return evaluated.act(obs[None])[0]
+
     obs = run.start(agent, rb, act, q_value, rngs={"exploration": rng}, loop_state=training,
                     model={"policy": evaluated, "obs_dim": obs_dim, "act_dim": act_dim, "zs_dim": args.zs_dim,
                            "hidden_dim": args.hidden_dim},
@@ -718,9 +715,7 @@ def train(args: Args) -> dict:
     with run:
         if training.left:  # resumed inside a burst a signal cut short: its rest, then the end of its step
             training.train(training.left, training.alpha)
-            if training.left:
-                run.interrupt()
-            run.end_step()
+            run.end_step(unfinished=training.left > 0)
         for global_step in run.steps():
             # SQT's clock: environment steps online (with checkpoints, the count when a burst
             # starts), gradient steps offline (the same count there).
@@ -753,9 +748,7 @@ def train(args: Args) -> dict:
                     if global_step >= run.learning_starts:
                         training.allow_train = True
                     obs, _ = env.reset()
-            if training.left:  # a signal cut the burst: its rest, and this step's end, come on resume
-                run.interrupt()
-            run.end_step()
+            run.end_step(unfinished=training.left > 0)  # a signal cut the burst: its rest comes on resume
     return run.result()
 
 
