@@ -432,7 +432,7 @@ class REDQ:
         metrics["losses/ent_coef"] = self.ent_coef
         return metrics
 
-    SAVED = ("actor", "qf", "qf_target", "actor_optimizer", "q_optimizer", "ent_coef_optimizer")  # by state_dict
+    SAVED = ("actor", "qf", "qf_target", "actor_optimizer", "q_optimizer", "ent_coef_optimizer")
 
     def state_dict(self) -> dict:
         return {**{name: getattr(self, name).state_dict() for name in self.SAVED},

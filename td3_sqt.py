@@ -324,7 +324,7 @@ class TD3:
             metrics["losses/actor_loss"] = self.actor_update(obs, actions)
         return metrics
 
-    SAVED = ("actor", "actor_target", "qf", "qf_target", "actor_optimizer", "q_optimizer")  # by state_dict
+    SAVED = ("actor", "actor_target", "qf", "qf_target", "actor_optimizer", "q_optimizer")
 
     def state_dict(self) -> dict:
         return {**{name: getattr(self, name).state_dict() for name in self.SAVED}, "num_updates": self.num_updates}

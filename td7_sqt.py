@@ -583,8 +583,9 @@ class TD7:
         self.rb.update_priority(idx, priority)
         metrics = {"losses/qf1_values": qs[0].mean(), "losses/qf2_values": qs[1].mean(), "losses/qf_loss": qf_loss,
                    "losses/encoder_loss": encoder_loss, "losses/sqt_std": sqt_std,
-                   "losses/sqt_penalty": alpha_t * sqt_std,  # the bounds change in place: copies
-                   "charts/value_min": self.value_min.clone(), "charts/value_max": self.value_max.clone()}  # fmt: skip
+                   "losses/sqt_penalty": alpha_t * sqt_std,
+                   "charts/value_min": self.value_min.clone(),  # clones: the clip's bounds change in place
+                   "charts/value_max": self.value_max.clone()}  # fmt: skip
         if self.training_steps % args.policy_frequency == 0:
             metrics["losses/actor_loss"] = self.actor_update(obs, actions, fixed_zs, zs_term)
         if self.training_steps % args.target_update_rate == 0:
@@ -688,8 +689,6 @@ def train(args: Args) -> dict:
     evaluated = agent.checkpoint if use_checkpoints else agent.policy  # TD7 evaluates the checkpoint
     rng = np.random.default_rng(args.seed)  # exploration noise
 
-    io = run.transfers  # one host sync per step on CUDA: the action
-
     def q_value(states: torch.Tensor, actions: torch.Tensor | None = None) -> torch.Tensor:
         """The critic (mean of the heads, fixed encoder) on the evaluated policy's actions (the
         evaluation's Q-bias), or on given ones in [-1, 1] (--alpha auto's)."""
@@ -701,8 +700,8 @@ def train(args: Args) -> dict:
     @torch.no_grad()
     def explore(obs: np.ndarray) -> np.ndarray:
         """The current actor with the fixed encoder, plus N(0, 0.1) in [-1, 1] space."""
-        s = io.to_device(obs)[None] - agent.policy.obs_mean
-        action = io.to_host(agent.policy(s / agent.policy.obs_std)[0])
+        s = run.transfers.to_device(obs)[None] - agent.policy.obs_mean  # (on CUDA the action's copy is the step's sync)
+        action = run.transfers.to_host(agent.policy(s / agent.policy.obs_std)[0])
         return (action + rng.normal(0.0, args.exploration_noise, size=act_dim)).clip(-1.0, 1.0)
 
     def act(obs: torch.Tensor) -> torch.Tensor:  # one observation, as a batch of one
