@@ -1257,95 +1257,6 @@ def trained_state(agent: Any) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------------------------------
-# --alpha auto: SQT's coefficient set online from the critic's measured bias (docs/auto-alpha.md)
-# ---------------------------------------------------------------------------------------------
-AUTO_T_SWITCH = 0  # --alpha auto's own t_switch: the controller starts at 0, so none needs setting by hand
-NORMALIZER_DECAY = 0.95  # ACC's running mean of |bias| (Dorka et al., 2021)
-
-
-class AlphaController:
-    """SQT's alpha, moved every `interval` steps from the online critics' measured bias.
-
-    The signal, with no extra environment interaction: over the most recent `window` states of
-    finished training episodes, the mean of Q(s, a) at the action taken (the scripts' `q_taken`,
-    the mean over the critics) minus the mean discounted return that followed, counting only
-    states whose return is nearly complete (`complete_returns`: every state of a terminated
-    episode, states >= H steps before a truncation), so that time limits do not read as
-    overestimation (ACC's flaw). For SAC's critics (MaxMin, REDQ) the return is the soft return
-    they estimate, from the entropy terms recorded when acting. An episode counts when every one of
-    its steps was recorded (the policy acted throughout).
-
-    The rule, from ACC's normalized step: m <- 0.95 m + 0.05 |bias|, u = clip(bias / m, -1, 1),
-    then alpha <- alpha * exp(step * u). Multiplicative, so one setting moves alpha across decades
-    (the paper's 0.01 on Hopper, 1 on HalfCheetah); below `floor` alpha is exactly 0 (the base
-    algorithm), and from 0 an overestimation (u > 0) sets it to `floor`; at most `maximum` (above
-    the paper's largest, 1, so that reaching it shows). With fewer than `min_states` states the
-    update is skipped. The first update is due at `start` (t_switch), each at an episode's end."""
-
-    def __init__(self, step: float, floor: float, maximum: float, interval: int, window: int, min_states: int,
-                 gamma: float, start: int):  # fmt: skip
-        self.step, self.floor, self.maximum = step, floor, maximum
-        self.interval, self.window, self.min_states = interval, window, min_states
-        self.gamma, self.horizon = gamma, complete_return_horizon(gamma)
-        self.alpha, self.normalizer, self.next_update = 0.0, 0.0, start
-        self.episode: dict[str, list[Any]] = {"obs": [], "actions": [], "rewards": [], "entropy": []}
-        self.samples: dict[str, np.ndarray] | None = None  # obs, actions, returns of the window
-
-    def record(self, obs: np.ndarray, action: np.ndarray, reward: float, entropy: float) -> None:
-        for key, value in zip(self.episode, (obs, action, float(reward), float(entropy)), strict=True):
-            self.episode[key].append(value)
-
-    def end_episode(self, length: int, terminated: bool) -> None:
-        """The episode of `length` steps ended: its states with a nearly complete return join the window."""
-        ep = self.episode
-        if len(ep["rewards"]) == length:  # recorded throughout
-            returns = complete_returns(ep["rewards"], terminated, self.gamma, self.horizon, ep["entropy"])
-            new = {"obs": np.asarray(ep["obs"][: len(returns)]), "actions": np.asarray(ep["actions"][: len(returns)]),
-                   "returns": returns}  # fmt: skip
-            if len(returns):
-                old = self.samples or {key: value[:0] for key, value in new.items()}
-                self.samples = {key: np.concatenate([old[key], new[key]])[-self.window :] for key in new}
-        self.episode = {key: [] for key in ep}
-
-    def due(self, step: int) -> bool:
-        return step >= self.next_update
-
-    def update(self, step: int, q_taken: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> dict[str, float]:
-        """The controller's update at `step`: what it measured and set, for the logs."""
-        self.next_update = step + self.interval
-        states = 0 if self.samples is None else len(self.samples["returns"])
-        if states < self.min_states:
-            return {"states": states}
-        bias = float(np.mean(q_taken(self.samples["obs"], self.samples["actions"])) - np.mean(self.samples["returns"]))
-        if self.normalizer == 0.0:
-            self.normalizer = abs(bias)
-        else:
-            self.normalizer = NORMALIZER_DECAY * self.normalizer + (1 - NORMALIZER_DECAY) * abs(bias)
-        u = min(1.0, max(-1.0, bias / self.normalizer)) if self.normalizer > 0 else 0.0
-        if self.alpha == 0.0:
-            self.alpha = self.floor if u > 0 else 0.0
-        else:
-            self.alpha = min(self.maximum, self.alpha * math.exp(self.step * u))
-            if self.alpha < self.floor:
-                self.alpha = 0.0
-        return {"alpha": self.alpha, "bias": bias, "normalizer": self.normalizer, "states": states}
-
-    def state_dict(self) -> dict[str, Any]:
-        """Everything, the episode in progress and the window's samples included: a resumed run's
-        controller makes the straight run's updates."""
-        episode = {key: torch.from_numpy(np.asarray(values)) for key, values in self.episode.items()}
-        samples = None if self.samples is None else {k: torch.from_numpy(v) for k, v in self.samples.items()}
-        return {"alpha": self.alpha, "normalizer": self.normalizer, "next_update": self.next_update,
-                "episode": episode, "samples": samples}  # fmt: skip
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.alpha, self.normalizer, self.next_update = state["alpha"], state["normalizer"], state["next_update"]
-        episode = {key: value.numpy() for key, value in state["episode"].items()}
-        self.episode = {key: list(value) if value.ndim > 1 else value.tolist() for key, value in episode.items()}
-        self.samples = None if state["samples"] is None else {k: v.numpy() for k, v in state["samples"].items()}
-
-
-# ---------------------------------------------------------------------------------------------
 # Run directory and outputs
 # ---------------------------------------------------------------------------------------------
 EVAL_COLUMNS = [
@@ -1359,7 +1270,6 @@ EVAL_COLUMNS = [
     "bias_states",  # states behind q_estimate / mc_return (see `evaluate`); last, so old readers keep working
     "alpha",  # SQT's alpha of the latest update (--alpha auto: the controller's); after bias_states likewise
 ]
-EVAL_COLUMNS_BEFORE_ALPHA = EVAL_COLUMNS[:-1]  # the files of runs made before the alpha column
 
 
 def check_new_run_dir(run_dir: str | Path) -> None:
@@ -1545,9 +1455,6 @@ def _flag_value(argv: Sequence[str], name: str) -> str | None:
             return arg[len(name) + 1 :]
     return None
 
-
-# Settings added after runs were made, with the value a run from before them has (not today's default).
-SETTINGS_BEFORE = {"sqt_form": "eq11"}
 
 
 def read_run_config(run_dir: str | Path, script: str) -> dict[str, Any]:
@@ -1830,15 +1737,6 @@ class DivergenceGuard:
 # Speed: what --compile, --cuda-graphs and --bf16 add around the steps eager mode runs
 # (LeanRL's rule: speed wraps, never forks; measurements in docs/speed.md)
 # ---------------------------------------------------------------------------------------------
-# --compile: compiled variants of each step in one process. A step's variants (dynamo's cache
-# entries) are shared by all agents of the process: a critic step has 2-3 per configuration (alpha 0,
-# then alpha dynamic; REDQ's alpha-0 subset-only graph) and 1 more at the first change of the batch
-# size or of a float hyperparameter. Past dynamo's default limit of 8 (a notebook or sweep building
-# several configurations in one process) it would run the step eagerly, slowly and unannounced; 64
-# holds ~20-60 configurations, and fullgraph makes passing it an error (as it makes a graph break one).
-RECOMPILE_LIMIT = 64
-
-
 @contextlib.contextmanager
 def denormals_flushed() -> Iterator[None]:
     """Flush denormal floats to zero inside, gradual underflow (the IEEE default) again after.
@@ -1856,55 +1754,6 @@ def denormals_flushed() -> Iterator[None]:
         yield
     finally:
         torch.set_flush_denormal(False)
-
-
-FORCE_BF16 = "SQT_FORCE_BF16"  # set to 1: --bf16 on a CPU without native bfloat16 matmuls, slow as it is
-
-
-def compile_toolchain_missing(on_gpu: bool) -> tuple[str, str] | None:
-    """What --compile needs of this machine and it lacks, or None: (the reason in a few words, for
-    the header of a run whose default stays eager; the error, where --compile was asked for).
-    On the CPU: a C++ compiler for inductor's kernels; on a GPU: a C compiler for Triton's
-    launchers; both: Python's headers."""
-    if on_gpu:
-        cc = os.environ.get("CC") or next((c for c in ("cc", "gcc", "clang") if shutil.which(c)), None)
-        if cc is None or shutil.which(cc) is None:
-            return (f"no C compiler for Triton: {cc or 'cc, gcc, clang'} not found; or set CC",
-                    f"--compile on a GPU needs a C compiler for Triton: {cc or 'cc, gcc, clang'} not found "
-                    "(or set CC)")  # fmt: skip
-    else:
-        cxx = os.environ.get("CXX", "clang++" if sys.platform == "darwin" else "g++")  # what inductor calls
-        if shutil.which(cxx) is None:
-            return (f"no C++ compiler: {cxx} not found; or set CXX",
-                    f"--compile on the CPU needs a C++ compiler: {cxx} not found (or set CXX)")
-    headers = Path(sysconfig.get_paths()["include"]) / "Python.h"
-    if not headers.is_file():
-        return (f"no Python headers: {headers} not found; Debian, Ubuntu: apt install python3-dev",
-                f"--compile needs Python's headers to build its kernels: {headers} not found (Debian, Ubuntu: apt "
-                "install python3-dev)")  # fmt: skip
-    return None
-
-
-def check_speed_flags(compile_: bool | None, bf16: bool, cuda_graphs: bool, cuda: bool) -> None:
-    """--compile, --bf16 and --cuda-graphs as far as they can be checked before a run: what each
-    needs of this machine. --compile (asked for: True; None, the default, is decided by
-    `choose_compile`): its toolchain (`compile_toolchain_missing`). --bf16: native bfloat16 matmuls
-    (on a CPU, AMX or AVX512-BF16; elsewhere oneDNN emulates them, and a run is several times slower
-    than in float32: docs/speed.md), or bfloat16 support on the GPU. --cuda-graphs: --compile asked
-    for, and a GPU."""
-    on_gpu = cuda and torch.cuda.is_available()
-    missing = compile_toolchain_missing(on_gpu) if compile_ else None
-    if missing is not None:
-        raise ConfigError(missing[1])
-    if bf16 and on_gpu and not torch.cuda.is_bf16_supported():
-        raise ConfigError(f"--bf16: this GPU ({torch.cuda.get_device_name()}) has no bfloat16 support")
-    if bf16 and not on_gpu and os.environ.get(FORCE_BF16) != "1":
-        missing_bf16 = cpu_bf16_missing()
-        if missing_bf16:
-            raise ConfigError(f"--bf16 on this CPU would be slower than float32: it has no native bfloat16 matmuls "
-                              f"({missing_bf16}); {FORCE_BF16}=1 runs it anyway")  # fmt: skip
-    if cuda_graphs and not (compile_ and on_gpu):
-        raise ConfigError("--cuda-graphs needs --compile and a CUDA device (it replays the compiled update)")
 
 
 def expected_updates(total_timesteps: int, learning_starts: int, updates_per_step: int = 1) -> int:
@@ -1927,27 +1776,6 @@ def choose_compile(asked: bool | None, updates: int, missing: str | None) -> tup
     return True, f"{updates:,} critic updates; compiling takes up to a minute at the first ones"
 
 
-def cpu_bf16_missing(cpuinfo: str | None = None) -> str | None:
-    """What this CPU lacks for native bfloat16 matmuls, or None when it has them (or cannot tell):
-    x86 needs AMX (amx_bf16) or AVX512-BF16 (avx512_bf16), ARM the BF16 extension (bf16); Linux's
-    /proc/cpuinfo says which it has."""
-    if cpuinfo is None:
-        try:
-            cpuinfo = Path("/proc/cpuinfo").read_text()
-        except OSError:
-            return None  # not Linux: nothing to read, no refusal
-    flags = set()
-    for line in cpuinfo.splitlines():
-        key, _, value = line.partition(":")
-        if key.strip() in ("flags", "Features"):
-            flags |= set(value.split())
-    if not flags:
-        return None
-    if "avx2" in flags or "sse2" in flags:  # x86
-        return None if flags & {"amx_bf16", "avx512_bf16"} else "neither AMX (amx_bf16) nor AVX512-BF16 (avx512_bf16)"
-    return None if "bf16" in flags else "no BF16 extension (bf16)"
-
-
 def float32_layer(layer: torch.nn.Module, x: torch.Tensor, *args: Any) -> torch.Tensor:
     """`layer(x, *args)`, in float32 also inside --bf16's autocast (which `Step` enters): the output
     layers (Q values, actions, the policy's mean and log-std) are a sliver of the FLOPs and need
@@ -1959,54 +1787,6 @@ def float32_layer(layer: torch.nn.Module, x: torch.Tensor, *args: Any) -> torch.
 
 
 AdamState = tuple[list[list[torch.Tensor]], dict[str, Any]]
-
-
-def adam_state(optimizer: torch.optim.Adam, static: bool = False) -> AdamState:
-    """What `optimizer.step()` reads, for adam_step: parameters, state tensors (exp_avg, exp_avg_sq
-    and step, created as Adam creates them before its first step) and hyperparameters. Read at
-    every update, outside the graph: load_state_dict (--resume) replaces the state tensors, and a
-    graph that read the optimizer object would be tied to that one object (a guard on its id).
-    `static` (--cuda-graphs): CUDA-graph trees replay a graph that updates its inputs in place only
-    where those are static; parameters already are, the moments, step counts and SAC's log entropy
-    coefficient are marked (else inductor skips the graphs: "mutated inputs")."""
-    group = optimizer.param_groups[0]
-    if group["weight_decay"] or group["amsgrad"] or group["maximize"]:
-        raise ValueError("adam_step is Adam without weight decay, amsgrad or maximize (the agent's optimizers)")
-    for p in group["params"]:
-        if not optimizer.state[p]:
-            optimizer.state[p] = {"step": torch.zeros((), device=p.device), "exp_avg": torch.zeros_like(p),
-                                  "exp_avg_sq": torch.zeros_like(p)}  # fmt: skip
-    tensors = [[optimizer.state[p][key] for p in group["params"]] for key in ("exp_avg", "exp_avg_sq", "step")]
-    if static:
-        for tensor in (t for ts in (group["params"], *tensors) for t in ts):
-            torch._dynamo.mark_static_address(tensor)
-    return [group["params"], *tensors], {"lr": group["lr"], "betas": group["betas"], "eps": group["eps"]}
-
-
-@torch.no_grad()
-def adam_step(grads: Sequence[torch.Tensor], adam: AdamState) -> None:
-    """`optimizer.step()` with these gradients, traceable: Adam (Kingma & Ba, 2015, Algorithm 1, as
-    torch.optim.Adam computes it) on the optimizer's own parameters and state (adam_state: it stays
-    their owner, for checkpoints), in foreach ops inductor fuses. Written out rather than calling
-    torch.optim.adam.adam: there each parameter has its own bias corrections (beta ** step of its
-    own step tensor), which inductor computes again for every 16-float vector of its fused kernels.
-    The group's parameters step together, so here they are computed once, as exp(step * log(beta)):
-    inductor keeps a reused exp in a buffer, where it inlines a reused pow. Equal to torch's Adam
-    to float32 round-off: tests/test_speed.py."""
-    (params, exp_avgs, exp_avg_sqs, steps), hyper = adam
-    (beta1, beta2), eps = hyper["betas"], hyper["eps"]
-    torch._foreach_add_(steps, 1)
-    step = steps[0]
-    step_size = -hyper["lr"] / (1 - torch.exp(step * math.log(beta1)))
-    bias_correction2_sqrt = (1 - torch.exp(step * math.log(beta2))).sqrt()
-    torch._foreach_lerp_(exp_avgs, grads, 1 - beta1)
-    torch._foreach_mul_(exp_avg_sqs, beta2)
-    torch._foreach_addcmul_(exp_avg_sqs, grads, grads, value=1 - beta2)
-    denom = torch._foreach_div(torch._foreach_sqrt(exp_avg_sqs), bias_correction2_sqrt)
-    torch._foreach_add_(denom, eps)
-    torch._foreach_div_(denom, step_size)
-    torch._foreach_addcdiv_(params, exp_avgs, denom)
-
 
 def minimize(loss: torch.Tensor, optimizer: torch.optim.Adam | AdamState) -> None:
     """One Adam step on `loss` for the optimizer's parameters only (the gradients of no other
@@ -2065,36 +1845,6 @@ class Step:
                 self.checked = True
                 GRAPH_SKIPS.warn(getattr(self.fn, "__name__", "a step"))
             return out
-
-
-class _GraphSkips(logging.Handler):
-    """--cuda-graphs can do nothing without a word: inductor logs why it skips a graph on a log
-    channel that is off by default (and counts it). This catches those messages, and `warn` says
-    once per process, after a step's first call, that graphs were skipped, and why."""
-
-    def __init__(self) -> None:
-        super().__init__(logging.WARNING)
-        self.reasons: list[str] = []
-        self.installed = self.warned = False
-
-    def emit(self, record: logging.LogRecord) -> None:
-        self.reasons.append(record.getMessage())
-
-    def install(self) -> None:
-        if not self.installed:
-            from torch._inductor import cudagraph_utils
-
-            cudagraph_utils.cudagraphs_log.addHandler(self)
-            self.installed = True
-
-    def warn(self, step: str) -> None:
-        if self.reasons and not self.warned:
-            self.warned = True
-            print(f"warning: --cuda-graphs: inductor replays no CUDA graph of {step} ({self.reasons[0]}); "
-                  "it runs compiled, without graphs", file=sys.stderr)  # fmt: skip
-
-
-GRAPH_SKIPS = _GraphSkips()
 
 
 class HostTransfers:
@@ -2157,26 +1907,6 @@ class DeviceScalar:
             self.tensor.fill_(value)
             self.value = value
         return self.tensor
-
-
-def compile_step(fn: Callable[..., Any], cuda_graphs: bool, device: torch.device) -> Callable[..., Any]:
-    """`fn` compiled whole (fullgraph: a graph break is an error, not a slow step).
-
-    trace_autograd_ops: the graph holds the backward (torch.autograd.grad); fallback_random: eager
-    mode's stream of random draws (policy noise, SAC's actions, REDQ's subsets); cpp_wrapper: the
-    CPU kernels are called from C++, not from Python. Compiling only the losses, with Adam, Polyak
-    and autograd's engine left eager around them, was no faster than eager (docs/speed.md)."""
-    torch._inductor.config.fallback_random = True
-    torch._dynamo.config.trace_autograd_ops = True
-    options = {"triton.cudagraphs": cuda_graphs, "cpp_wrapper": device.type == "cpu"}
-    limit = max(RECOMPILE_LIMIT, torch._dynamo.config.recompile_limit)  # or a higher one dynamo was given
-    return torch.compile(fn, fullgraph=True, recompile_limit=limit, options=options)
-
-
-def _copied(out: Any) -> Any:
-    if isinstance(out, torch.Tensor):
-        return out.clone()
-    return tuple(_copied(x) for x in out) if isinstance(out, tuple) else out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -2319,3 +2049,276 @@ def main(train: Callable[[Any], dict[str, Any]], args_cls: type, script: str, ar
     except KeyboardInterrupt:
         print("interrupted: the outputs written so far are kept", file=sys.stderr)
         raise SystemExit(130) from None
+
+
+#SPEED-HEADER
+# --compile: compiled variants of each step in one process. A step's variants (dynamo's cache
+# entries) are shared by all agents of the process: a critic step has 2-3 per configuration (alpha 0,
+# then alpha dynamic; REDQ's alpha-0 subset-only graph) and 1 more at the first change of the batch
+# size or of a float hyperparameter. Past dynamo's default limit of 8 (a notebook or sweep building
+# several configurations in one process) it would run the step eagerly, slowly and unannounced; 64
+# holds ~20-60 configurations, and fullgraph makes passing it an error (as it makes a graph break one).
+RECOMPILE_LIMIT = 64
+
+
+FORCE_BF16 = "SQT_FORCE_BF16"  # set to 1: --bf16 on a CPU without native bfloat16 matmuls, slow as it is
+
+
+def compile_toolchain_missing(on_gpu: bool) -> tuple[str, str] | None:
+    """What --compile needs of this machine and it lacks, or None: (the reason in a few words, for
+    the header of a run whose default stays eager; the error, where --compile was asked for).
+    On the CPU: a C++ compiler for inductor's kernels; on a GPU: a C compiler for Triton's
+    launchers; both: Python's headers."""
+    if on_gpu:
+        cc = os.environ.get("CC") or next((c for c in ("cc", "gcc", "clang") if shutil.which(c)), None)
+        if cc is None or shutil.which(cc) is None:
+            return (f"no C compiler for Triton: {cc or 'cc, gcc, clang'} not found; or set CC",
+                    f"--compile on a GPU needs a C compiler for Triton: {cc or 'cc, gcc, clang'} not found "
+                    "(or set CC)")  # fmt: skip
+    else:
+        cxx = os.environ.get("CXX", "clang++" if sys.platform == "darwin" else "g++")  # what inductor calls
+        if shutil.which(cxx) is None:
+            return (f"no C++ compiler: {cxx} not found; or set CXX",
+                    f"--compile on the CPU needs a C++ compiler: {cxx} not found (or set CXX)")
+    headers = Path(sysconfig.get_paths()["include"]) / "Python.h"
+    if not headers.is_file():
+        return (f"no Python headers: {headers} not found; Debian, Ubuntu: apt install python3-dev",
+                f"--compile needs Python's headers to build its kernels: {headers} not found (Debian, Ubuntu: apt "
+                "install python3-dev)")  # fmt: skip
+    return None
+
+
+def check_speed_flags(compile_: bool | None, bf16: bool, cuda_graphs: bool, cuda: bool) -> None:
+    """--compile, --bf16 and --cuda-graphs as far as they can be checked before a run: what each
+    needs of this machine. --compile (asked for: True; None, the default, is decided by
+    `choose_compile`): its toolchain (`compile_toolchain_missing`). --bf16: native bfloat16 matmuls
+    (on a CPU, AMX or AVX512-BF16; elsewhere oneDNN emulates them, and a run is several times slower
+    than in float32: docs/speed.md), or bfloat16 support on the GPU. --cuda-graphs: --compile asked
+    for, and a GPU."""
+    on_gpu = cuda and torch.cuda.is_available()
+    missing = compile_toolchain_missing(on_gpu) if compile_ else None
+    if missing is not None:
+        raise ConfigError(missing[1])
+    if bf16 and on_gpu and not torch.cuda.is_bf16_supported():
+        raise ConfigError(f"--bf16: this GPU ({torch.cuda.get_device_name()}) has no bfloat16 support")
+    if bf16 and not on_gpu and os.environ.get(FORCE_BF16) != "1":
+        missing_bf16 = cpu_bf16_missing()
+        if missing_bf16:
+            raise ConfigError(f"--bf16 on this CPU would be slower than float32: it has no native bfloat16 matmuls "
+                              f"({missing_bf16}); {FORCE_BF16}=1 runs it anyway")  # fmt: skip
+    if cuda_graphs and not (compile_ and on_gpu):
+        raise ConfigError("--cuda-graphs needs --compile and a CUDA device (it replays the compiled update)")
+
+
+def cpu_bf16_missing(cpuinfo: str | None = None) -> str | None:
+    """What this CPU lacks for native bfloat16 matmuls, or None when it has them (or cannot tell):
+    x86 needs AMX (amx_bf16) or AVX512-BF16 (avx512_bf16), ARM the BF16 extension (bf16); Linux's
+    /proc/cpuinfo says which it has."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            return None  # not Linux: nothing to read, no refusal
+    flags = set()
+    for line in cpuinfo.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() in ("flags", "Features"):
+            flags |= set(value.split())
+    if not flags:
+        return None
+    if "avx2" in flags or "sse2" in flags:  # x86
+        return None if flags & {"amx_bf16", "avx512_bf16"} else "neither AMX (amx_bf16) nor AVX512-BF16 (avx512_bf16)"
+    return None if "bf16" in flags else "no BF16 extension (bf16)"
+
+
+
+def adam_state(optimizer: torch.optim.Adam, static: bool = False) -> AdamState:
+    """What `optimizer.step()` reads, for adam_step: parameters, state tensors (exp_avg, exp_avg_sq
+    and step, created as Adam creates them before its first step) and hyperparameters. Read at
+    every update, outside the graph: load_state_dict (--resume) replaces the state tensors, and a
+    graph that read the optimizer object would be tied to that one object (a guard on its id).
+    `static` (--cuda-graphs): CUDA-graph trees replay a graph that updates its inputs in place only
+    where those are static; parameters already are, the moments, step counts and SAC's log entropy
+    coefficient are marked (else inductor skips the graphs: "mutated inputs")."""
+    group = optimizer.param_groups[0]
+    if group["weight_decay"] or group["amsgrad"] or group["maximize"]:
+        raise ValueError("adam_step is Adam without weight decay, amsgrad or maximize (the agent's optimizers)")
+    for p in group["params"]:
+        if not optimizer.state[p]:
+            optimizer.state[p] = {"step": torch.zeros((), device=p.device), "exp_avg": torch.zeros_like(p),
+                                  "exp_avg_sq": torch.zeros_like(p)}  # fmt: skip
+    tensors = [[optimizer.state[p][key] for p in group["params"]] for key in ("exp_avg", "exp_avg_sq", "step")]
+    if static:
+        for tensor in (t for ts in (group["params"], *tensors) for t in ts):
+            torch._dynamo.mark_static_address(tensor)
+    return [group["params"], *tensors], {"lr": group["lr"], "betas": group["betas"], "eps": group["eps"]}
+
+
+@torch.no_grad()
+def adam_step(grads: Sequence[torch.Tensor], adam: AdamState) -> None:
+    """`optimizer.step()` with these gradients, traceable: Adam (Kingma & Ba, 2015, Algorithm 1, as
+    torch.optim.Adam computes it) on the optimizer's own parameters and state (adam_state: it stays
+    their owner, for checkpoints), in foreach ops inductor fuses. Written out rather than calling
+    torch.optim.adam.adam: there each parameter has its own bias corrections (beta ** step of its
+    own step tensor), which inductor computes again for every 16-float vector of its fused kernels.
+    The group's parameters step together, so here they are computed once, as exp(step * log(beta)):
+    inductor keeps a reused exp in a buffer, where it inlines a reused pow. Equal to torch's Adam
+    to float32 round-off: tests/test_speed.py."""
+    (params, exp_avgs, exp_avg_sqs, steps), hyper = adam
+    (beta1, beta2), eps = hyper["betas"], hyper["eps"]
+    torch._foreach_add_(steps, 1)
+    step = steps[0]
+    step_size = -hyper["lr"] / (1 - torch.exp(step * math.log(beta1)))
+    bias_correction2_sqrt = (1 - torch.exp(step * math.log(beta2))).sqrt()
+    torch._foreach_lerp_(exp_avgs, grads, 1 - beta1)
+    torch._foreach_mul_(exp_avg_sqs, beta2)
+    torch._foreach_addcmul_(exp_avg_sqs, grads, grads, value=1 - beta2)
+    denom = torch._foreach_div(torch._foreach_sqrt(exp_avg_sqs), bias_correction2_sqrt)
+    torch._foreach_add_(denom, eps)
+    torch._foreach_div_(denom, step_size)
+    torch._foreach_addcdiv_(params, exp_avgs, denom)
+
+
+def compile_step(fn: Callable[..., Any], cuda_graphs: bool, device: torch.device) -> Callable[..., Any]:
+    """`fn` compiled whole (fullgraph: a graph break is an error, not a slow step).
+
+    trace_autograd_ops: the graph holds the backward (torch.autograd.grad); fallback_random: eager
+    mode's stream of random draws (policy noise, SAC's actions, REDQ's subsets); cpp_wrapper: the
+    CPU kernels are called from C++, not from Python. Compiling only the losses, with Adam, Polyak
+    and autograd's engine left eager around them, was no faster than eager (docs/speed.md)."""
+    torch._inductor.config.fallback_random = True
+    torch._dynamo.config.trace_autograd_ops = True
+    options = {"triton.cudagraphs": cuda_graphs, "cpp_wrapper": device.type == "cpu"}
+    limit = max(RECOMPILE_LIMIT, torch._dynamo.config.recompile_limit)  # or a higher one dynamo was given
+    return torch.compile(fn, fullgraph=True, recompile_limit=limit, options=options)
+
+
+def _copied(out: Any) -> Any:
+    if isinstance(out, torch.Tensor):
+        return out.clone()
+    return tuple(_copied(x) for x in out) if isinstance(out, tuple) else out
+
+
+class _GraphSkips(logging.Handler):
+    """--cuda-graphs can do nothing without a word: inductor logs why it skips a graph on a log
+    channel that is off by default (and counts it). This catches those messages, and `warn` says
+    once per process, after a step's first call, that graphs were skipped, and why."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.reasons: list[str] = []
+        self.installed = self.warned = False
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.reasons.append(record.getMessage())
+
+    def install(self) -> None:
+        if not self.installed:
+            from torch._inductor import cudagraph_utils
+
+            cudagraph_utils.cudagraphs_log.addHandler(self)
+            self.installed = True
+
+    def warn(self, step: str) -> None:
+        if self.reasons and not self.warned:
+            self.warned = True
+            print(f"warning: --cuda-graphs: inductor replays no CUDA graph of {step} ({self.reasons[0]}); "
+                  "it runs compiled, without graphs", file=sys.stderr)  # fmt: skip
+
+
+GRAPH_SKIPS = _GraphSkips()
+
+
+
+#AUTO-HEADER
+AUTO_T_SWITCH = 0  # --alpha auto's own t_switch: the controller starts at 0, so none needs setting by hand
+NORMALIZER_DECAY = 0.95  # ACC's running mean of |bias| (Dorka et al., 2021)
+
+
+class AlphaController:
+    """SQT's alpha, moved every `interval` steps from the online critics' measured bias.
+
+    The signal, with no extra environment interaction: over the most recent `window` states of
+    finished training episodes, the mean of Q(s, a) at the action taken (the scripts' `q_taken`,
+    the mean over the critics) minus the mean discounted return that followed, counting only
+    states whose return is nearly complete (`complete_returns`: every state of a terminated
+    episode, states >= H steps before a truncation), so that time limits do not read as
+    overestimation (ACC's flaw). For SAC's critics (MaxMin, REDQ) the return is the soft return
+    they estimate, from the entropy terms recorded when acting. An episode counts when every one of
+    its steps was recorded (the policy acted throughout).
+
+    The rule, from ACC's normalized step: m <- 0.95 m + 0.05 |bias|, u = clip(bias / m, -1, 1),
+    then alpha <- alpha * exp(step * u). Multiplicative, so one setting moves alpha across decades
+    (the paper's 0.01 on Hopper, 1 on HalfCheetah); below `floor` alpha is exactly 0 (the base
+    algorithm), and from 0 an overestimation (u > 0) sets it to `floor`; at most `maximum` (above
+    the paper's largest, 1, so that reaching it shows). With fewer than `min_states` states the
+    update is skipped. The first update is due at `start` (t_switch), each at an episode's end."""
+
+    def __init__(self, step: float, floor: float, maximum: float, interval: int, window: int, min_states: int,
+                 gamma: float, start: int):  # fmt: skip
+        self.step, self.floor, self.maximum = step, floor, maximum
+        self.interval, self.window, self.min_states = interval, window, min_states
+        self.gamma, self.horizon = gamma, complete_return_horizon(gamma)
+        self.alpha, self.normalizer, self.next_update = 0.0, 0.0, start
+        self.episode: dict[str, list[Any]] = {"obs": [], "actions": [], "rewards": [], "entropy": []}
+        self.samples: dict[str, np.ndarray] | None = None  # obs, actions, returns of the window
+
+    def record(self, obs: np.ndarray, action: np.ndarray, reward: float, entropy: float) -> None:
+        for key, value in zip(self.episode, (obs, action, float(reward), float(entropy)), strict=True):
+            self.episode[key].append(value)
+
+    def end_episode(self, length: int, terminated: bool) -> None:
+        """The episode of `length` steps ended: its states with a nearly complete return join the window."""
+        ep = self.episode
+        if len(ep["rewards"]) == length:  # recorded throughout
+            returns = complete_returns(ep["rewards"], terminated, self.gamma, self.horizon, ep["entropy"])
+            new = {"obs": np.asarray(ep["obs"][: len(returns)]), "actions": np.asarray(ep["actions"][: len(returns)]),
+                   "returns": returns}  # fmt: skip
+            if len(returns):
+                old = self.samples or {key: value[:0] for key, value in new.items()}
+                self.samples = {key: np.concatenate([old[key], new[key]])[-self.window :] for key in new}
+        self.episode = {key: [] for key in ep}
+
+    def due(self, step: int) -> bool:
+        return step >= self.next_update
+
+    def update(self, step: int, q_taken: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> dict[str, float]:
+        """The controller's update at `step`: what it measured and set, for the logs."""
+        self.next_update = step + self.interval
+        states = 0 if self.samples is None else len(self.samples["returns"])
+        if states < self.min_states:
+            return {"states": states}
+        bias = float(np.mean(q_taken(self.samples["obs"], self.samples["actions"])) - np.mean(self.samples["returns"]))
+        if self.normalizer == 0.0:
+            self.normalizer = abs(bias)
+        else:
+            self.normalizer = NORMALIZER_DECAY * self.normalizer + (1 - NORMALIZER_DECAY) * abs(bias)
+        u = min(1.0, max(-1.0, bias / self.normalizer)) if self.normalizer > 0 else 0.0
+        if self.alpha == 0.0:
+            self.alpha = self.floor if u > 0 else 0.0
+        else:
+            self.alpha = min(self.maximum, self.alpha * math.exp(self.step * u))
+            if self.alpha < self.floor:
+                self.alpha = 0.0
+        return {"alpha": self.alpha, "bias": bias, "normalizer": self.normalizer, "states": states}
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything, the episode in progress and the window's samples included: a resumed run's
+        controller makes the straight run's updates."""
+        episode = {key: torch.from_numpy(np.asarray(values)) for key, values in self.episode.items()}
+        samples = None if self.samples is None else {k: torch.from_numpy(v) for k, v in self.samples.items()}
+        return {"alpha": self.alpha, "normalizer": self.normalizer, "next_update": self.next_update,
+                "episode": episode, "samples": samples}  # fmt: skip
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.alpha, self.normalizer, self.next_update = state["alpha"], state["normalizer"], state["next_update"]
+        episode = {key: value.numpy() for key, value in state["episode"].items()}
+        self.episode = {key: list(value) if value.ndim > 1 else value.tolist() for key, value in episode.items()}
+        self.samples = None if state["samples"] is None else {k: v.numpy() for k, v in state["samples"].items()}
+
+
+#OLDER-HEADER
+# Settings added after runs were made, with the value a run from before them has (not today's default).
+SETTINGS_BEFORE = {"sqt_form": "eq11"}
+
+EVAL_COLUMNS_BEFORE_ALPHA = EVAL_COLUMNS[:-1]  # the files of runs made before the alpha column
