@@ -1,24 +1,30 @@
 """What the four SQT scripts share, and nothing algorithm-specific: each `*_sqt.py` reads top to
-bottom with this file as its only companion. Sections, in the order a run uses them:
+bottom with this file as its only companion. First what every script needs, in the order a run uses it:
 
-1. Bad input and the generic flags: ConfigError, Range, RunArgs (seed, device, speed, logging,
-   outputs, checkpoints, evaluation) and `check_args`.
-2. The paper's Appendix tables (alpha, t_switch) and SAC's target entropy.
-3. Seeding and devices.
-4. Environments and evaluation: `make_env`, the training env's `ReplayableEpisode`, `evaluate`
+1. Bad input: ConfigError, Range, and `optional` (the optional sections' entry points).
+2. The generic flags: RunArgs (seed, device, speed, logging, outputs, checkpoints, evaluation,
+   --alpha auto's constants) and `check_args`.
+3. The paper's Appendix tables (alpha, t_switch), --sqt-form, and SAC's target entropy.
+4. Seeding and devices.
+5. Environments and evaluation: `make_env`, the training env's `ReplayableEpisode`, `evaluate`
    (return, Q-bias on states with a nearly complete return), videos.
-5. D4RL scores and offline datasets (D4RL HDF5 files, Minari datasets).
-6. The run: `Run`, a script's train() around its algorithm (checks and --resume, run directory,
+6. D4RL scores and offline datasets (D4RL HDF5 files, Minari datasets).
+7. The run: `Run`, a script's train() around its algorithm (checks and --resume, run directory,
    header and footer, logs, evaluation and checkpoint schedules, the divergence guard, signals,
-   the result), its progress bar (`Progress`), and --alpha auto's `AlphaController`.
-7. The run directory and its outputs (config.json, evaluations.csv).
-8. Checkpoints and --resume (atomic writes, random streams, reading a run back).
-9. Signals and the stop on divergence.
-10. Speed: the denormal flush, the speed flags' checks, `float32_layer` (--bf16), Adam written out
-    (`adam_state`, `adam_step`, `minimize`), `Step`, which --compile and --cuda-graphs wrap around
-    each optimizer step, `HostTransfers` (one host sync per step on CUDA) and `DeviceScalar`.
-11. The command line: `main`, a bad number as one line (`check_numbers`), and --help in boxes
+   the result), and its progress bar (`Progress`).
+8. The run directory and its outputs (config.json, evaluations.csv).
+9. Checkpoints and --resume of this version's runs (atomic writes, random streams, reading a run back).
+10. Signals and the stop on divergence.
+11. Speed every run goes through: the denormal flush, --compile's default, `float32_layer` (--bf16),
+    `minimize`, `Step` (each optimizer step), `HostTransfers` (one host sync per step on CUDA), `DeviceScalar`.
+12. The command line: `main`, a bad number as one line (`check_numbers`), and --help in boxes
     with the flags and Args unchanged (`help_groups`, `parse_args`).
+
+Then the optional sections, last: (a) the speed flags --compile, --cuda-graphs and --bf16, (b) --alpha auto,
+(c) --resume of run directories written by older versions. A copy deletes one with everything below
+it, from its `# === optional: ... ===` line (its header says what that costs). Each ends by registering
+its entry points in OPTIONAL; the rest reaches them only through `optional`, which in a copy without
+the section is None (the default stays eager) or, for a flag that needs it, the one-line error.
 """
 
 from __future__ import annotations
@@ -32,16 +38,13 @@ import functools
 import hashlib
 import inspect
 import json
-import logging
 import math
 import os
 import platform
 import random
 import re
-import shutil
 import signal
 import sys
-import sysconfig
 import textwrap
 import threading
 import time
@@ -76,6 +79,17 @@ def fail(err: ConfigError) -> None:
     """Report a ConfigError the way every script does: one line on stderr, exit code 2."""
     print(f"error: {err}", file=sys.stderr)
     raise SystemExit(2)
+
+
+OPTIONAL: dict[str, types.SimpleNamespace] = {}  # filled by the last line of each optional section
+
+
+def optional(section: str, needed_by: str | None = None) -> Any:
+    """The entry points of an optional section (`# === optional: <section> ... ===`); where this copy
+    of common.py was cut before it, None, or for `needed_by` (what needs it) the one-line error."""
+    if section in OPTIONAL or needed_by is None:
+        return OPTIONAL.get(section)
+    raise ConfigError(f"{needed_by} needs the {section} section of common.py, which this copy does not have")
 
 
 def _number(x: float) -> str:
@@ -219,17 +233,13 @@ def check_args(args: Any) -> None:
         raise ConfigError("--offline needs --dataset (a D4RL HDF5 file or a Minari dataset)")
     if args.dataset is not None and not args.offline:
         raise ConfigError("--dataset is only used with --offline")
-    check_speed_flags(args.compile, args.bf16, args.cuda_graphs, args.cuda)
+    asked = [flag(name) for name in ("compile", "bf16", "cuda_graphs") if getattr(args, name)]
+    if asked:  # --compile's default (None) is decided by Run: eager without the speed flags section
+        optional("speed flags", asked[0]).check_speed_flags(args.compile, args.bf16, args.cuda_graphs, args.cuda)
     if args.sqt_form not in SQT_FORMS:  # the command line's tyro checks it; train(Args(...)) does not
         raise ConfigError(f"--sqt-form takes {' or '.join(SQT_FORMS)}, got {args.sqt_form!r}")
     if args.alpha == "auto":
-        if args.offline:
-            raise ConfigError("--alpha auto is online only: a dataset's returns are its behavior policy's, not the "
-                              "learned policy's, so they measure no bias of the critic")  # fmt: skip
-        if args.alpha_ramp_steps:
-            raise ConfigError("--alpha-ramp-steps does not apply to --alpha auto, which moves alpha gradually itself")
-        if args.auto_floor >= args.auto_max:
-            raise ConfigError(f"--auto-floor {args.auto_floor} must be below --auto-max {args.auto_max}")
+        optional("--alpha auto", "--alpha auto").check_auto_alpha(args)
     if args.capture_video:
         try:
             import moviepy  # noqa: F401
@@ -294,7 +304,8 @@ def resolve_sqt(
     else:
         alpha_source = "command line"
     if t_switch is None and alpha == "auto":
-        t_switch, t_switch_source = AUTO_T_SWITCH, "--alpha auto's default: the controller decides when alpha leaves 0"
+        t_switch = optional("--alpha auto", "--alpha auto").AUTO_T_SWITCH
+        t_switch_source = "--alpha auto's default: the controller decides when alpha leaves 0"
     elif t_switch is None:
         t_switch, t_switch_source = paper_t_switch(algorithm, env_id)
     else:
@@ -812,10 +823,14 @@ class Run:
         self.finished = self.resumed is not None and self.resumed.step == args.total_timesteps
         if self.finished:
             return
-        missing = compile_toolchain_missing(args.cuda and torch.cuda.is_available())
-        if self.resumed is not None:  # as the run started (one from before this default recorded true or false)
+        try:
+            speed = optional("speed flags", "--compile")
+            missing = speed.compile_toolchain_missing(args.cuda and torch.cuda.is_available())
+        except ConfigError as lacking:  # a copy without the speed flags section: eager, as its header says
+            missing = ("this copy of common.py has no speed flags section", str(lacking))
+        if self.resumed is not None:  # as the run started (one from before this default: its flag, no source)
             use, self.compile_reason = bool(self.resumed.config["args"].get("compile")), "as the run started"
-            compile_source = self.resumed.config.get("sources", {}).get("compile", "command line")
+            compile_source = self._source("compile", "command line")
             if use and missing is not None:  # the run compiled where it started; this machine cannot
                 raise ConfigError(missing[1])
         else:
@@ -849,9 +864,10 @@ class Run:
         self.learning_starts = 0 if args.offline else args.learning_starts
         self.controller = None  # --alpha auto's
         if alpha == "auto":
-            self.controller = AlphaController(args.auto_step, args.auto_floor, args.auto_max, args.auto_interval,
-                                              args.auto_window, args.auto_min_states, args.gamma,
-                                              self.t_switch)  # fmt: skip
+            auto = optional("--alpha auto", "--alpha auto")
+            self.controller = auto.AlphaController(args.auto_step, args.auto_floor, args.auto_max, args.auto_interval,
+                                                   args.auto_window, args.auto_min_states, args.gamma,
+                                                   self.t_switch)  # fmt: skip
 
     @property
     def alpha(self) -> float:
@@ -978,7 +994,8 @@ class Run:
             obs = self.env.load_state_dict(loop["episode"])
             self.env.episode_return, self.env.episode_length = loop["episode_return"], loop["episode_length"]
         self.metrics = loop["metrics"]
-        self.trained_alpha = loop.get("trained_alpha", 0.0)  # checkpoints before it: set by the next update
+        self.trained_alpha = loop["trained_alpha"] if "trained_alpha" in loop else optional("older run directories",
+            f"--resume {self.run_dir} of a checkpoint without trained_alpha").TRAINED_ALPHA_BEFORE  # fmt: skip
         if self.controller is not None:
             self.controller.load_state_dict(loop["alpha_controller"])
         if self.loop_state is not None:
@@ -1408,10 +1425,8 @@ def set_rng_state(state: dict[str, Any], generators: dict[str, np.random.Generat
     np.random.set_state(np_state)
     torch.set_rng_state(state["torch"])
     if state["cuda"] and device.type == "cuda":  # a GPU run resumed on a CPU has none to restore
-        # One state (this format), or checkpoints before it: every visible GPU's, the training
-        # device's at its index (the first when that index is gone).
-        index = device.index if device.index is not None else torch.cuda.current_device()
-        saved = state["cuda"][index] if index < len(state["cuda"]) and len(state["cuda"]) > 1 else state["cuda"][0]
+        saved = state["cuda"][0] if len(state["cuda"]) == 1 else optional("older run directories",
+            "a checkpoint with every GPU's CUDA random state").cuda_rng_state(state["cuda"], device)  # fmt: skip
         torch.cuda.set_rng_state(saved, device)
     for name, g in generators.items():
         g.bit_generator.state = state["generators"][name]
@@ -1459,14 +1474,15 @@ def _flag_value(argv: Sequence[str], name: str) -> str | None:
 
 def read_run_config(run_dir: str | Path, script: str) -> dict[str, Any]:
     """config.json of the run in `run_dir`, made by `script`; a setting it lacks that is in
-    SETTINGS_BEFORE has the value the run had."""
+    SETTINGS_BEFORE (older run directories) has the value the run had."""
     path = Path(run_dir) / "config.json"
     if not Path(run_dir).is_dir():
         raise ConfigError(f"--resume {run_dir}: no such directory")
     try:
         config = json.loads(path.read_text())
         config["script"]  # noqa: B018 -- it must be there
-        config["args"] = {**SETTINGS_BEFORE, **config["args"]}
+        older = optional("older run directories")
+        config["args"] = {**(older.SETTINGS_BEFORE if older else {}), **config["args"]}
     except FileNotFoundError:
         raise ConfigError(f"--resume {run_dir}: no config.json there, not a run directory") from None
     except (ValueError, KeyError, TypeError):
@@ -1519,6 +1535,9 @@ def open_resume(args: Any, script: str) -> Resumed:
     run_dir = Path(args.resume)
     config = read_run_config(run_dir, script)
     stored = config["args"]
+    newer = [f.name for f in dataclasses.fields(args) if f.name not in stored]  # a run of an older version's
+    if newer:
+        optional("older run directories", f"--resume {run_dir} of a run without the setting {newer[0]}")
     for f in dataclasses.fields(args):
         value, before = getattr(args, f.name), stored.get(f.name, f.default)
         if f.name == "resume" or value == before:
@@ -1570,13 +1589,14 @@ def _kept_eval_rows(run_dir: Path, state: dict[str, Any]) -> tuple[list[str], in
     except FileNotFoundError:
         raise ConfigError(f"--resume {run_dir}: evaluations.csv is missing") from None
     header = next(csv.reader(lines[:1]), None)
-    upgrade = header == EVAL_COLUMNS_BEFORE_ALPHA
+    older = optional("older run directories")
+    upgrade = older is not None and header == older.EVAL_COLUMNS_BEFORE_ALPHA
     if header != EVAL_COLUMNS and not upgrade:
         raise ConfigError(f"--resume {run_dir}: evaluations.csv has columns {header}, this script's are {EVAL_COLUMNS}")
     if lines[-1:] and not lines[-1].endswith("\n"):
         lines = lines[:-1]  # a row cut off by the kill: written after the checkpoint
-    if upgrade:  # a run from before the alpha column: its rows get an empty cell
-        lines = [",".join(EVAL_COLUMNS) + "\n"] + [line[:-1] + ",\n" for line in lines[1:]]
+    if upgrade:
+        lines = older.with_alpha_column(lines)
     try:
         rows = [(int(line.split(",", 1)[0]), line) for line in lines[1:]]
     except ValueError:
@@ -1734,8 +1754,9 @@ class DivergenceGuard:
 
 
 # ---------------------------------------------------------------------------------------------
-# Speed: what --compile, --cuda-graphs and --bf16 add around the steps eager mode runs
-# (LeanRL's rule: speed wraps, never forks; measurements in docs/speed.md)
+# Speed every run goes through: each optimizer step (`Step`), its Adam step (`minimize`), the host
+# transfers of an environment step; the speed flags wrap around them (LeanRL's rule: speed wraps, never
+# forks; measurements in docs/speed.md), in their section at the end of this file
 # ---------------------------------------------------------------------------------------------
 @contextlib.contextmanager
 def denormals_flushed() -> Iterator[None]:
@@ -1802,7 +1823,7 @@ def minimize(loss: torch.Tensor, optimizer: torch.optim.Adam | AdamState) -> Non
         loss.backward(inputs=optimizer.param_groups[0]["params"])
         optimizer.step()
     else:
-        adam_step(torch.autograd.grad(loss, optimizer[0][0]), optimizer)
+        optional("speed flags", "--compile").adam_step(torch.autograd.grad(loss, optimizer[0][0]), optimizer)
 
 
 class Step:
@@ -1812,12 +1833,9 @@ class Step:
     (`float32_layer`s and `minimize`'s gradients excepted; a step's forwards come before its Adam
     steps, so autocast's cached bfloat16 weights are never stale). Eager (`args.compile` False, or
     None: undecided, as in an agent built outside a Run), `fn` runs as written with the torch
-    optimizers. --compile runs it as one graph, the optimizers passed as their adam_state (read at
-    every call, outside the graph). --cuda-graphs marks each call a new CUDA-graph step and copies
-    its outputs out of the graphs' memory, which the next replay overwrites; `static` are the
-    persistent tensors the step reads or updates in place besides the optimizers' (a DeviceScalar's,
-    TD7's running target bounds): marked static, as CUDA-graph trees replay a graph that updates an
-    input in place only where it is."""
+    optimizers; --compile and --cuda-graphs: `compile_for`, `call_compiled` (the speed flags section).
+    `static` are the persistent tensors the step reads or updates in place besides the optimizers'
+    (a DeviceScalar's, TD7's running target bounds), for --cuda-graphs."""
 
     def __init__(self, fn: Callable[..., Any], optimizers: Sequence[torch.optim.Adam], args: Any,
                  static: Sequence[torch.Tensor] = ()):  # fmt: skip
@@ -1826,25 +1844,13 @@ class Step:
         device = self.optimizers[0].param_groups[0]["params"][0].device
         self.autocast = torch.autocast(device.type, torch.bfloat16) if args.bf16 else contextlib.nullcontext()
         if args.compile:
-            self.compiled = compile_step(fn, args.cuda_graphs, device)
-            if args.cuda_graphs:
-                for tensor in static:
-                    torch._dynamo.mark_static_address(tensor)
-                GRAPH_SKIPS.install()
+            optional("speed flags", "--compile").compile_for(self, device, static)
 
     def __call__(self, *inputs: Any) -> Any:
         with denormals_flushed(), self.autocast:
             if self.compiled is None:
                 return self.fn(*inputs, *self.optimizers)
-            adams = [adam_state(optimizer, self.cuda_graphs) for optimizer in self.optimizers]
-            if not self.cuda_graphs:
-                return self.compiled(*inputs, *adams)
-            torch.compiler.cudagraph_mark_step_begin()  # the previous step's graph outputs are consumed
-            out = _copied(self.compiled(*inputs, *adams))
-            if not self.checked:  # after the first call: compiled, and replayed or skipped
-                self.checked = True
-                GRAPH_SKIPS.warn(getattr(self.fn, "__name__", "a step"))
-            return out
+            return optional("speed flags", "--compile").call_compiled(self, inputs)
 
 
 class HostTransfers:
@@ -2051,7 +2057,16 @@ def main(train: Callable[[Any], dict[str, Any]], args_cls: type, script: str, ar
         raise SystemExit(130) from None
 
 
-#SPEED-HEADER
+# === optional: speed flags (--compile, --cuda-graphs, --bf16) ===
+# What the speed flags add around the steps of every run (docs/speed.md): their checks of this machine,
+# each step compiled whole with Adam written out (`adam_state`, `adam_step`), and its CUDA-graph replays.
+# Deleting it, with everything below it: every run is eager (its header says why: `--compile: off (this
+# copy of common.py has no speed flags section)`), and --compile, --cuda-graphs, --bf16 or --resume of a
+# run that compiled is the one-line error (exit 2) naming this section.
+import logging  # noqa: E402 -- (these three: this section's alone)
+import shutil  # noqa: E402
+import sysconfig  # noqa: E402
+
 # --compile: compiled variants of each step in one process. A step's variants (dynamo's cache
 # entries) are shared by all agents of the process: a critic step has 2-3 per configuration (alpha 0,
 # then alpha dynamic; REDQ's alpha-0 subset-only graph) and 1 more at the first change of the batch
@@ -2193,6 +2208,31 @@ def compile_step(fn: Callable[..., Any], cuda_graphs: bool, device: torch.device
     return torch.compile(fn, fullgraph=True, recompile_limit=limit, options=options)
 
 
+def compile_for(step: Step, device: torch.device, static: Sequence[torch.Tensor]) -> None:
+    """A Step under --compile: its `fn` compiled (`compile_step`); with --cuda-graphs, its `static`
+    tensors marked, as CUDA-graph trees replay a graph that updates an input in place only where it is."""
+    step.compiled = compile_step(step.fn, step.cuda_graphs, device)
+    if step.cuda_graphs:
+        for tensor in static:
+            torch._dynamo.mark_static_address(tensor)
+        GRAPH_SKIPS.install()
+
+
+def call_compiled(step: Step, inputs: tuple[Any, ...]) -> Any:
+    """A compiled Step's call, the optimizers passed as their adam_state (read at every call, outside
+    the graph); --cuda-graphs marks each call a new CUDA-graph step and copies its outputs out of the
+    graphs' memory, which the next replay overwrites."""
+    adams = [adam_state(optimizer, step.cuda_graphs) for optimizer in step.optimizers]
+    if not step.cuda_graphs:
+        return step.compiled(*inputs, *adams)
+    torch.compiler.cudagraph_mark_step_begin()  # the previous step's graph outputs are consumed
+    out = _copied(step.compiled(*inputs, *adams))
+    if not step.checked:  # after the first call: compiled, and replayed or skipped
+        step.checked = True
+        GRAPH_SKIPS.warn(getattr(step.fn, "__name__", "a step"))
+    return out
+
+
 def _copied(out: Any) -> Any:
     if isinstance(out, torch.Tensor):
         return out.clone()
@@ -2227,12 +2267,28 @@ class _GraphSkips(logging.Handler):
 
 
 GRAPH_SKIPS = _GraphSkips()
+OPTIONAL["speed flags"] = types.SimpleNamespace(
+    check_speed_flags=check_speed_flags, compile_toolchain_missing=compile_toolchain_missing, compile_for=compile_for,
+    call_compiled=call_compiled, adam_step=adam_step)
 
 
-
-#AUTO-HEADER
+# === optional: --alpha auto ===
+# SQT's coefficient set online from the critic's measured bias (docs/auto-alpha.md). Deleting it, with
+# everything below it: --alpha auto (or --resume of a run that used it) is the one-line error (exit 2)
+# naming this section; a numeric --alpha, or the paper's, runs as before.
 AUTO_T_SWITCH = 0  # --alpha auto's own t_switch: the controller starts at 0, so none needs setting by hand
 NORMALIZER_DECAY = 0.95  # ACC's running mean of |bias| (Dorka et al., 2021)
+
+
+def check_auto_alpha(args: Any) -> None:
+    """--alpha auto's rules, in `check_args`."""
+    if args.offline:
+        raise ConfigError("--alpha auto is online only: a dataset's returns are its behavior policy's, not the "
+                          "learned policy's, so they measure no bias of the critic")  # fmt: skip
+    if args.alpha_ramp_steps:
+        raise ConfigError("--alpha-ramp-steps does not apply to --alpha auto, which moves alpha gradually itself")
+    if args.auto_floor >= args.auto_max:
+        raise ConfigError(f"--auto-floor {args.auto_floor} must be below --auto-max {args.auto_max}")
 
 
 class AlphaController:
@@ -2317,8 +2373,35 @@ class AlphaController:
         self.samples = None if state["samples"] is None else {k: v.numpy() for k, v in state["samples"].items()}
 
 
-#OLDER-HEADER
+OPTIONAL["--alpha auto"] = types.SimpleNamespace(
+    check_auto_alpha=check_auto_alpha, AUTO_T_SWITCH=AUTO_T_SWITCH, AlphaController=AlphaController)
+
+
+# === optional: older run directories (--resume of a run that an older version of this project wrote) ===
+# What older versions wrote and this one does not, read as this version's: config.json without a setting
+# added since (SETTINGS_BEFORE: the value such a run had, else the default), evaluations.csv without the alpha
+# column, a checkpoint without trained_alpha or with every GPU's CUDA random state. Deleting this section
+# (the end of the file): --resume of such a run is the one-line error (exit 2) naming it, before training;
+# the runs of this version resume as before.
+
 # Settings added after runs were made, with the value a run from before them has (not today's default).
 SETTINGS_BEFORE = {"sqt_form": "eq11"}
-
 EVAL_COLUMNS_BEFORE_ALPHA = EVAL_COLUMNS[:-1]  # the files of runs made before the alpha column
+TRAINED_ALPHA_BEFORE = 0.0  # a checkpoint's from before trained_alpha: set by the next update
+
+
+def with_alpha_column(lines: list[str]) -> list[str]:
+    """evaluations.csv of a run from before the alpha column, with it: its rows get an empty cell."""
+    return [",".join(EVAL_COLUMNS) + "\n"] + [line[:-1] + ",\n" for line in lines[1:]]
+
+
+def cuda_rng_state(saved: list[torch.Tensor], device: torch.device) -> torch.Tensor:
+    """The training device's CUDA random state from a checkpoint of before it was kept alone: every
+    visible GPU's, the device's at its index (the first when that index is gone)."""
+    index = device.index if device.index is not None else torch.cuda.current_device()
+    return saved[index] if index < len(saved) else saved[0]
+
+
+OPTIONAL["older run directories"] = types.SimpleNamespace(
+    SETTINGS_BEFORE=SETTINGS_BEFORE, EVAL_COLUMNS_BEFORE_ALPHA=EVAL_COLUMNS_BEFORE_ALPHA,
+    TRAINED_ALPHA_BEFORE=TRAINED_ALPHA_BEFORE, with_alpha_column=with_alpha_column, cuda_rng_state=cuda_rng_state)
