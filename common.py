@@ -1,30 +1,19 @@
 """What the four SQT scripts share, and nothing algorithm-specific: each `*_sqt.py` reads top to
-bottom with this file as its only companion. First what every script needs, in the order a run uses it:
+bottom with this file as its only companion. First what every script needs, in the order a run uses
+it: bad input (ConfigError, Range, `optional`); the generic flags (RunArgs, `check_args`); the paper's
+tables (alpha, t_switch), --sqt-form, SAC's target entropy; seeding and devices; environments and
+evaluation (`make_env`, `ReplayableEpisode`, `evaluate`: return and Q-bias; videos); D4RL scores and
+offline datasets; the run (`Run`, a script's train() around its algorithm, and `Progress`); the run
+directory and its outputs; checkpoints and --resume of this version's runs; signals and the stop on
+divergence; the speed plumbing every run goes through (the denormal flush, --compile's default,
+`float32_layer`, `minimize`, `Step`, `HostTransfers`, `DeviceScalar`); the command line (`main`,
+`check_numbers`, --help in boxes: `parse_args`).
 
-1. Bad input: ConfigError, Range, and `optional` (the optional sections' entry points).
-2. The generic flags: RunArgs (seed, device, speed, logging, outputs, checkpoints, evaluation,
-   --alpha auto's constants) and `check_args`.
-3. The paper's Appendix tables (alpha, t_switch), --sqt-form, and SAC's target entropy.
-4. Seeding and devices.
-5. Environments and evaluation: `make_env`, the training env's `ReplayableEpisode`, `evaluate`
-   (return, Q-bias on states with a nearly complete return), videos.
-6. D4RL scores and offline datasets (D4RL HDF5 files, Minari datasets).
-7. The run: `Run`, a script's train() around its algorithm (checks and --resume, run directory,
-   header and footer, logs, evaluation and checkpoint schedules, the divergence guard, signals,
-   the result), and its progress bar (`Progress`).
-8. The run directory and its outputs (config.json, evaluations.csv).
-9. Checkpoints and --resume of this version's runs (atomic writes, random streams, reading a run back).
-10. Signals and the stop on divergence.
-11. Speed every run goes through: the denormal flush, --compile's default, `float32_layer` (--bf16),
-    `minimize`, `Step` (each optimizer step), `HostTransfers` (one host sync per step on CUDA), `DeviceScalar`.
-12. The command line: `main`, a bad number as one line (`check_numbers`), and --help in boxes
-    with the flags and Args unchanged (`help_groups`, `parse_args`).
-
-Then the optional sections, last: (a) the speed flags --compile, --cuda-graphs and --bf16, (b) --alpha auto,
-(c) --resume of run directories written by older versions. A copy deletes one with everything below
-it, from its `# === optional: ... ===` line (its header says what that costs). Each ends by registering
-its entry points in OPTIONAL; the rest reaches them only through `optional`, which in a copy without
-the section is None (the default stays eager) or, for a flag that needs it, the one-line error.
+Then the optional sections: (a) the speed flags --compile, --cuda-graphs, --bf16; (b) --alpha auto;
+(c) --resume of run directories that older versions wrote. A copy deletes one with everything below
+it, from its `# === optional: ... ===` line (its header says what that costs). Each ends by
+registering its entry points in OPTIONAL; the rest reaches them only through `optional`: None in a
+copy without the section (--compile's default is then eager), or for what needs it the one-line error.
 """
 
 from __future__ import annotations
@@ -146,10 +135,9 @@ def arg_ranges(args_cls: type) -> dict[str, Range]:
 # ---------------------------------------------------------------------------------------------
 # The flags every script shares, and the checks made before anything starts
 # ---------------------------------------------------------------------------------------------
-# --compile's default: on from this many critic updates in the run (`choose_compile`). Compiling
-# takes up to a minute at the first updates and saves a few ms on every one after; from here it is
-# paid back several times over by each of the four scripts (measured: docs/speed.md, "--compile by
-# default"), and every test and the quickstart stay far below it.
+# --compile's default: on from this many critic updates in the run (`choose_compile`). Compiling takes up
+# to a minute at the first updates and saves a few ms on every one after: paid back several times over from
+# here by each script (docs/speed.md, "--compile by default"); every test and the quickstart stay below it.
 COMPILE_FROM_UPDATES = 100_000
 
 
@@ -218,8 +206,6 @@ class RunArgs:
     """an update with fewer states (with a nearly complete return) is skipped"""
 
 
-
-
 def check_args(args: Any) -> None:
     """Bad input that needs no environment or dataset to see: each numeric field inside its Range
     (None and --alpha auto's word are resolved later), and the generic flags' rules."""
@@ -233,13 +219,19 @@ def check_args(args: Any) -> None:
         raise ConfigError("--offline needs --dataset (a D4RL HDF5 file or a Minari dataset)")
     if args.dataset is not None and not args.offline:
         raise ConfigError("--dataset is only used with --offline")
-    asked = [flag(name) for name in ("compile", "bf16", "cuda_graphs") if getattr(args, name)]
-    if asked:  # --compile's default (None) is decided by Run: eager without the speed flags section
+    if asked := [flag(name) for name in ("compile", "bf16", "cuda_graphs") if getattr(args, name)]:  # None: Run's
         optional("speed flags", asked[0]).check_speed_flags(args.compile, args.bf16, args.cuda_graphs, args.cuda)
     if args.sqt_form not in SQT_FORMS:  # the command line's tyro checks it; train(Args(...)) does not
         raise ConfigError(f"--sqt-form takes {' or '.join(SQT_FORMS)}, got {args.sqt_form!r}")
     if args.alpha == "auto":
-        optional("--alpha auto", "--alpha auto").check_auto_alpha(args)
+        optional("--alpha auto", "--alpha auto")
+        if args.offline:
+            raise ConfigError("--alpha auto is online only: a dataset's returns are its behavior policy's, not the "
+                              "learned policy's, so they measure no bias of the critic")  # fmt: skip
+        if args.alpha_ramp_steps:
+            raise ConfigError("--alpha-ramp-steps does not apply to --alpha auto, which moves alpha gradually itself")
+        if args.auto_floor >= args.auto_max:
+            raise ConfigError(f"--auto-floor {args.auto_floor} must be below --auto-max {args.auto_max}")
     if args.capture_video:
         try:
             import moviepy  # noqa: F401
@@ -286,17 +278,15 @@ def paper_t_switch(algorithm: str, env_id: str) -> tuple[int, str]:
     return T_SWITCH_DEFAULT, "paper Appendix default (t_switch = 100,000)"
 
 
-# Where SQT's penalty enters the target, the scripts' --sqt-form: the SQT authors' code and the
-# paper's eq. 11 differ there (docs/fidelity.md). Runs made before --sqt-form computed eq. 11.
+# --sqt-form, where SQT's penalty enters the target: the SQT authors' code and eq. 11 differ there (docs/fidelity.md).
 SQT_FORMS = {
     "bootstrap": "the authors' code: penalty inside gamma * (1 - done)",
     "eq11": "the paper's eq. 11: penalty outside",
 }
 
 
-def resolve_sqt(
-    algorithm: str, env_id: str, alpha: float | str | None, t_switch: int | None
-) -> tuple[float | str, int, dict[str, str]]:
+def resolve_sqt(algorithm: str, env_id: str, alpha: float | str | None,
+                t_switch: int | None) -> tuple[float | str, int, dict[str, str]]:  # fmt: skip
     """The (alpha, t_switch) a run uses: the user's values, else the paper's, with their sources;
     --alpha auto has a t_switch of its own (AUTO_T_SWITCH)."""
     if alpha is None:
@@ -317,13 +307,8 @@ def resolve_sqt(
 # SAC's target entropy (MaxMin, REDQ): the per-environment table of REDQ's code (from MBPO),
 # matched by family; -action_dim, SAC's usual heuristic, for any other environment.
 # ---------------------------------------------------------------------------------------------
-SAC_TARGET_ENTROPY: dict[str, float] = {
-    "Hopper": -1.0,
-    "HalfCheetah": -3.0,
-    "Walker2d": -3.0,
-    "Ant": -4.0,
-    "Humanoid": -2.0,
-}
+SAC_TARGET_ENTROPY: dict[str, float] = {"Hopper": -1.0, "HalfCheetah": -3.0, "Walker2d": -3.0, "Ant": -4.0,
+                                        "Humanoid": -2.0}  # fmt: skip
 
 
 def target_entropy(env_id: str, act_dim: int) -> float:
@@ -432,15 +417,8 @@ def complete_returns(rewards: Sequence[float], terminated: bool, gamma: float, h
     return returns[: max(0, len(rewards) - needed + 1)]
 
 
-def evaluate(
-    env: gym.Env,
-    policy: Callable[[np.ndarray], np.ndarray],
-    q_value: Callable[[np.ndarray], np.ndarray],
-    seed: int,
-    episodes: int,
-    gamma: float,
-    score_env_id: str | None,
-) -> Evaluation:
+def evaluate(env: gym.Env, policy: Callable[[np.ndarray], np.ndarray], q_value: Callable[[np.ndarray], np.ndarray],
+             seed: int, episodes: int, gamma: float, score_env_id: str | None) -> Evaluation:  # fmt: skip
     """Run `episodes` deterministic episodes on `env`, seeded `seed` once per evaluation (TD3's
     authors re-seed a fresh env with seed + 100 each time). The env is reset exactly `episodes`
     times, once before each episode, so a video trigger counting resets sees every evaluation's
@@ -555,11 +533,8 @@ class ReplayableEpisode(gym.Wrapper):
 # D4RL score normalization (D4RL's reference returns: random policy, expert policy)
 # ---------------------------------------------------------------------------------------------
 D4RL_REF_SCORES: dict[str, tuple[float, float]] = {
-    "hopper": (-20.272305, 3234.3),
-    "halfcheetah": (-280.178953, 12135.0),
-    "walker2d": (1.629008, 4592.3),
-    "ant": (-325.6, 3879.7),
-}
+    "hopper": (-20.272305, 3234.3), "halfcheetah": (-280.178953, 12135.0), "walker2d": (1.629008, 4592.3),
+    "ant": (-325.6, 3879.7)}  # fmt: skip
 
 
 def d4rl_normalized_score(env_id: str, episode_return: float) -> float | None:
@@ -896,9 +871,8 @@ class Run:
 
     def _source(self, name: str, source: str) -> str:
         """Where a resolved setting came from: `source`, or on --resume the run's own (config.json's
-        `sources`). A resumed run's args hold its resolved values as if typed (resume_args), so
-        resolving them again would say "command line" of the paper's alpha; only
-        --total-timesteps may change with --resume, so the run's sources still hold."""
+        `sources`). A resumed run's args hold its resolved values as if typed (resume_args), so resolving
+        them again would say "command line" of the paper's alpha; only --total-timesteps may change, so they hold."""
         if self.resumed is None:
             return source
         return self.resumed.config.get("sources", {}).get(name, source)
@@ -1319,13 +1293,8 @@ def make_run_dir(env_id: str, exp_name: str, seed: int, run_dir: str | Path | No
 def versions() -> dict[str, str]:
     import mujoco
 
-    return {
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "gymnasium": gym.__version__,
-        "mujoco": mujoco.__version__,
-        "numpy": np.__version__,
-    }
+    return {"python": platform.python_version(), "torch": torch.__version__, "gymnasium": gym.__version__,
+            "mujoco": mujoco.__version__, "numpy": np.__version__}  # fmt: skip
 
 
 def write_config(run_dir: Path, config: dict[str, Any]) -> None:
@@ -1348,19 +1317,9 @@ class EvalLog:
         def cell(value: float | None) -> str:
             return "" if value is None else f"{value:.4f}"
 
-        self.writer.writerow(
-            [
-                step,
-                cell(ev.return_mean),
-                cell(ev.return_std),
-                cell(ev.normalized_score),
-                cell(ev.q_estimate),
-                cell(ev.mc_return),
-                f"{wall_time_s:.2f}",
-                ev.bias_states,
-                f"{alpha:.6g}",
-            ]
-        )
+        self.writer.writerow([step, cell(ev.return_mean), cell(ev.return_std), cell(ev.normalized_score),
+                              cell(ev.q_estimate), cell(ev.mc_return), f"{wall_time_s:.2f}", ev.bias_states,
+                              f"{alpha:.6g}"])  # fmt: skip
         self.file.flush()
 
     def close(self) -> None:
@@ -1714,13 +1673,11 @@ def _nonfinite(tree: Any, prefix: str = "") -> list[tuple[str, torch.Tensor]]:
 
 
 class DivergenceGuard:
-    """The stop on NaN or inf. `observe` adds, on the device, each metric an update returned (its
-    losses, Q values and target statistics) into a float64 running sum: NaN and inf carry through a
-    sum, and finite float32 values cannot reach float64's overflow. Two tensor ops, no host sync
-    (under 0.1% of a TD3 update: docs/long-runs.md). `check` reads the sums where the scripts sync
-    anyway: every LOG_EVERY steps, before each evaluation, and before each checkpoint (there with
-    every parameter and optimizer state too). A NaN is so caught within LOG_EVERY steps, and never
-    reaches an evaluation or a checkpoint."""
+    """The stop on NaN or inf. `observe` adds, on the device, each metric an update returned into a
+    float64 running sum (NaN and inf carry through a sum; finite float32 values cannot overflow it):
+    two tensor ops, no host sync (docs/long-runs.md). `check` reads the sums where the scripts sync
+    anyway: every LOG_EVERY steps, before each evaluation and before each checkpoint (there with every
+    parameter and optimizer state too), so a NaN never reaches an evaluation or a checkpoint."""
 
     def __init__(self, step: int, checkpoint_step: int | None):
         self.sums: dict[tuple[str, ...], torch.Tensor] = {}
@@ -1754,22 +1711,19 @@ class DivergenceGuard:
 
 
 # ---------------------------------------------------------------------------------------------
-# Speed every run goes through: each optimizer step (`Step`), its Adam step (`minimize`), the host
-# transfers of an environment step; the speed flags wrap around them (LeanRL's rule: speed wraps, never
-# forks; measurements in docs/speed.md), in their section at the end of this file
+# Speed every run goes through: each optimizer step (`Step`, `minimize`), the host transfers of an environment
+# step; the speed flags wrap around them, in their section at the end (LeanRL's rule: speed wraps, never forks)
 # ---------------------------------------------------------------------------------------------
 @contextlib.contextmanager
 def denormals_flushed() -> Iterator[None]:
     """Flush denormal floats to zero inside, gradual underflow (the IEEE default) again after.
 
-    Why: Adam's first moment of a weight behind a dead ReLU unit decays through float32's denormal
-    range (below 1.2e-38), where x86 CPUs take microcode assists on every operation; in a long TD7
-    run they made the actor's Adam step several times slower. Flushed to zero, a moment moves its
-    weight by less than lr * 1.2e-38 / eps = 4e-34 per update: the same weights up to that, faster.
-    Why only here: the flag is the CPU thread's floating-point mode, not torch's. Left on, it would
-    change every float of the process, Python's and MuJoCo's too (`5e-324 > 0` reads False), so
-    `Step` enters it around each optimizer step only. It covers the calling thread, which does all
-    of a step at the default --torch-threads 1 (on a GPU the step does not run on the CPU)."""
+    Adam's first moment of a weight behind a dead ReLU unit decays through float32's denormal range,
+    where x86 CPUs take microcode assists on every operation (a long TD7 run's actor step was several
+    times slower: docs/speed.md); flushed, it moves its weight by less than lr * 1.2e-38 / eps = 4e-34
+    per update. The flag is the CPU thread's floating-point mode: left on, it would change every float
+    of the process, MuJoCo's too (`5e-324 > 0` reads False), so `Step` enters it around each optimizer
+    step only (the calling thread does all of a step at the default --torch-threads 1)."""
     torch.set_flush_denormal(True)
     try:
         yield
@@ -1810,11 +1764,10 @@ def float32_layer(layer: torch.nn.Module, x: torch.Tensor, *args: Any) -> torch.
 AdamState = tuple[list[list[torch.Tensor]], dict[str, Any]]
 
 def minimize(loss: torch.Tensor, optimizer: torch.optim.Adam | AdamState) -> None:
-    """One Adam step on `loss` for the optimizer's parameters only (the gradients of no other
-    tensor are computed: what freezing the rest would give), inside a Step's function. Eager,
-    `optimizer` is the torch optimizer and this is its fused Adam; compiled, it is the optimizer's
-    adam_state and this is torch.autograd.grad and adam_step, inside the graph (torch.compile
-    breaks a graph at Optimizer.step, at fused Adam, at zero_grad and at requires_grad_)."""
+    """One Adam step on `loss` for the optimizer's parameters only (no other tensor's gradients are
+    computed: what freezing the rest would give), inside a Step's function: eager, the torch optimizer's
+    fused Adam; compiled, torch.autograd.grad and adam_step on its adam_state, inside the graph
+    (torch.compile breaks a graph at Optimizer.step, fused Adam, zero_grad and requires_grad_)."""
     if torch.is_autocast_enabled(loss.device.type):  # --bf16: the gradients in their forwards' dtypes
         with torch.autocast(loss.device.type, enabled=False):
             return minimize(loss, optimizer)
@@ -1831,11 +1784,10 @@ class Step:
     `minimize` per optimizer, then e.g. the Polyak update), and what the speed flags wrap around it:
     each call flushes denormals (`denormals_flushed`), and with --bf16 runs in autocast to bfloat16
     (`float32_layer`s and `minimize`'s gradients excepted; a step's forwards come before its Adam
-    steps, so autocast's cached bfloat16 weights are never stale). Eager (`args.compile` False, or
-    None: undecided, as in an agent built outside a Run), `fn` runs as written with the torch
-    optimizers; --compile and --cuda-graphs: `compile_for`, `call_compiled` (the speed flags section).
-    `static` are the persistent tensors the step reads or updates in place besides the optimizers'
-    (a DeviceScalar's, TD7's running target bounds), for --cuda-graphs."""
+    steps, so autocast's cached bfloat16 weights are never stale). Eager (`args.compile` False, or None
+    as in an agent built outside a Run), `fn` runs as written; --compile: `compile_for`, `call_compiled`.
+    `static`: the persistent tensors it updates in place besides the optimizers' (a DeviceScalar's, TD7's
+    running target bounds), for --cuda-graphs."""
 
     def __init__(self, fn: Callable[..., Any], optimizers: Sequence[torch.optim.Adam], args: Any,
                  static: Sequence[torch.Tensor] = ()):  # fmt: skip
@@ -1855,10 +1807,9 @@ class Step:
 
 class HostTransfers:
     """The copies between the host and the training device that an environment step needs: the
-    observation and the transition to the device, the action back. On CUDA they go through pinned
-    memory without waiting, but for the action, whose wait is the step's one host sync (the
-    environment needs it anyway); the update queued before runs on meanwhile. On a CPU they are
-    the plain conversions (the same values: float32, rounded once)."""
+    observation and the transition to the device, the action back. On CUDA through pinned memory
+    without waiting, but for the action, the step's one host sync (the environment needs it anyway;
+    the update queued before runs on meanwhile); on a CPU the plain conversions (the same values)."""
 
     SLOTS = 2  # pinned buffers per shape, used in turn: one is written again only once its copy is done
 
@@ -2058,21 +2009,18 @@ def main(train: Callable[[Any], dict[str, Any]], args_cls: type, script: str, ar
 
 
 # === optional: speed flags (--compile, --cuda-graphs, --bf16) ===
-# What the speed flags add around the steps of every run (docs/speed.md): their checks of this machine,
-# each step compiled whole with Adam written out (`adam_state`, `adam_step`), and its CUDA-graph replays.
-# Deleting it, with everything below it: every run is eager (its header says why: `--compile: off (this
+# Their checks of this machine, each step compiled whole with Adam written out, its CUDA-graph replays
+# (docs/speed.md). Deleted with everything below it: every run is eager (its header: `--compile: off (this
 # copy of common.py has no speed flags section)`), and --compile, --cuda-graphs, --bf16 or --resume of a
 # run that compiled is the one-line error (exit 2) naming this section.
 import logging  # noqa: E402 -- (these three: this section's alone)
 import shutil  # noqa: E402
 import sysconfig  # noqa: E402
 
-# --compile: compiled variants of each step in one process. A step's variants (dynamo's cache
-# entries) are shared by all agents of the process: a critic step has 2-3 per configuration (alpha 0,
-# then alpha dynamic; REDQ's alpha-0 subset-only graph) and 1 more at the first change of the batch
-# size or of a float hyperparameter. Past dynamo's default limit of 8 (a notebook or sweep building
-# several configurations in one process) it would run the step eagerly, slowly and unannounced; 64
-# holds ~20-60 configurations, and fullgraph makes passing it an error (as it makes a graph break one).
+# --compile: a step's compiled variants (dynamo's cache entries, shared by the process's agents) are 2-3
+# per configuration, 1 more at the first change of the batch size or a float hyperparameter. Past dynamo's
+# default limit of 8 (a sweep building several configurations in one process) the step would run eagerly,
+# unannounced; 64 holds ~20-60 configurations, and fullgraph makes passing it an error (docs/speed.md).
 RECOMPILE_LIMIT = 64
 
 
@@ -2080,10 +2028,9 @@ FORCE_BF16 = "SQT_FORCE_BF16"  # set to 1: --bf16 on a CPU without native bfloat
 
 
 def compile_toolchain_missing(on_gpu: bool) -> tuple[str, str] | None:
-    """What --compile needs of this machine and it lacks, or None: (the reason in a few words, for
-    the header of a run whose default stays eager; the error, where --compile was asked for).
-    On the CPU: a C++ compiler for inductor's kernels; on a GPU: a C compiler for Triton's
-    launchers; both: Python's headers."""
+    """What --compile needs of this machine and it lacks, or None: (the reason in a few words, for the
+    header of a run whose default stays eager; the error, where --compile was asked for). On the CPU a
+    C++ compiler for inductor's kernels, on a GPU a C compiler for Triton's launchers; Python's headers."""
     if on_gpu:
         cc = os.environ.get("CC") or next((c for c in ("cc", "gcc", "clang") if shutil.which(c)), None)
         if cc is None or shutil.which(cc) is None:
@@ -2104,12 +2051,9 @@ def compile_toolchain_missing(on_gpu: bool) -> tuple[str, str] | None:
 
 
 def check_speed_flags(compile_: bool | None, bf16: bool, cuda_graphs: bool, cuda: bool) -> None:
-    """--compile, --bf16 and --cuda-graphs as far as they can be checked before a run: what each
-    needs of this machine. --compile (asked for: True; None, the default, is decided by
-    `choose_compile`): its toolchain (`compile_toolchain_missing`). --bf16: native bfloat16 matmuls
-    (on a CPU, AMX or AVX512-BF16; elsewhere oneDNN emulates them, and a run is several times slower
-    than in float32: docs/speed.md), or bfloat16 support on the GPU. --cuda-graphs: --compile asked
-    for, and a GPU."""
+    """What --compile (asked for: True), --bf16 and --cuda-graphs need of this machine: its toolchain;
+    native bfloat16 matmuls (a CPU's AMX or AVX512-BF16, else oneDNN emulates them, several times slower
+    than float32: docs/speed.md) or a GPU's bfloat16 support; --compile asked for and a GPU."""
     on_gpu = cuda and torch.cuda.is_available()
     missing = compile_toolchain_missing(on_gpu) if compile_ else None
     if missing is not None:
@@ -2148,13 +2092,11 @@ def cpu_bf16_missing(cpuinfo: str | None = None) -> str | None:
 
 
 def adam_state(optimizer: torch.optim.Adam, static: bool = False) -> AdamState:
-    """What `optimizer.step()` reads, for adam_step: parameters, state tensors (exp_avg, exp_avg_sq
-    and step, created as Adam creates them before its first step) and hyperparameters. Read at
-    every update, outside the graph: load_state_dict (--resume) replaces the state tensors, and a
-    graph that read the optimizer object would be tied to that one object (a guard on its id).
-    `static` (--cuda-graphs): CUDA-graph trees replay a graph that updates its inputs in place only
-    where those are static; parameters already are, the moments, step counts and SAC's log entropy
-    coefficient are marked (else inductor skips the graphs: "mutated inputs")."""
+    """What `optimizer.step()` reads, for adam_step: parameters, state tensors (exp_avg, exp_avg_sq and
+    step, created as Adam creates them before its first step) and hyperparameters. Read at every update,
+    outside the graph: load_state_dict (--resume) replaces the state tensors, and a graph that read the
+    optimizer would be tied to that object (a guard on its id). `static` (--cuda-graphs): the moments and
+    step counts marked static too, as parameters are (else inductor skips the graphs: "mutated inputs")."""
     group = optimizer.param_groups[0]
     if group["weight_decay"] or group["amsgrad"] or group["maximize"]:
         raise ValueError("adam_step is Adam without weight decay, amsgrad or maximize (the agent's optimizers)")
@@ -2172,13 +2114,11 @@ def adam_state(optimizer: torch.optim.Adam, static: bool = False) -> AdamState:
 @torch.no_grad()
 def adam_step(grads: Sequence[torch.Tensor], adam: AdamState) -> None:
     """`optimizer.step()` with these gradients, traceable: Adam (Kingma & Ba, 2015, Algorithm 1, as
-    torch.optim.Adam computes it) on the optimizer's own parameters and state (adam_state: it stays
-    their owner, for checkpoints), in foreach ops inductor fuses. Written out rather than calling
-    torch.optim.adam.adam: there each parameter has its own bias corrections (beta ** step of its
-    own step tensor), which inductor computes again for every 16-float vector of its fused kernels.
-    The group's parameters step together, so here they are computed once, as exp(step * log(beta)):
-    inductor keeps a reused exp in a buffer, where it inlines a reused pow. Equal to torch's Adam
-    to float32 round-off: tests/test_speed.py."""
+    torch.optim.Adam computes it) on the optimizer's own parameters and state (it stays their owner,
+    for checkpoints), in foreach ops inductor fuses. Not torch.optim.adam.adam, whose per-parameter
+    bias corrections inductor computes again for every 16-float vector: the group steps together, so
+    here they are computed once, as exp(step * log(beta)) (docs/speed.md). Equal to torch's Adam to
+    float32 round-off: tests/test_speed.py."""
     (params, exp_avgs, exp_avg_sqs, steps), hyper = adam
     (beta1, beta2), eps = hyper["betas"], hyper["eps"]
     torch._foreach_add_(steps, 1)
@@ -2195,12 +2135,10 @@ def adam_step(grads: Sequence[torch.Tensor], adam: AdamState) -> None:
 
 
 def compile_step(fn: Callable[..., Any], cuda_graphs: bool, device: torch.device) -> Callable[..., Any]:
-    """`fn` compiled whole (fullgraph: a graph break is an error, not a slow step).
-
-    trace_autograd_ops: the graph holds the backward (torch.autograd.grad); fallback_random: eager
-    mode's stream of random draws (policy noise, SAC's actions, REDQ's subsets); cpp_wrapper: the
-    CPU kernels are called from C++, not from Python. Compiling only the losses, with Adam, Polyak
-    and autograd's engine left eager around them, was no faster than eager (docs/speed.md)."""
+    """`fn` compiled whole (fullgraph: a graph break is an error, not a slow step). trace_autograd_ops:
+    the graph holds the backward; fallback_random: eager mode's stream of random draws (policy noise,
+    SAC's actions, REDQ's subsets); cpp_wrapper: the CPU kernels are called from C++, not Python.
+    Compiling only the losses was no faster than eager (docs/speed.md)."""
     torch._inductor.config.fallback_random = True
     torch._dynamo.config.trace_autograd_ops = True
     options = {"triton.cudagraphs": cuda_graphs, "cpp_wrapper": device.type == "cpu"}
@@ -2209,8 +2147,8 @@ def compile_step(fn: Callable[..., Any], cuda_graphs: bool, device: torch.device
 
 
 def compile_for(step: Step, device: torch.device, static: Sequence[torch.Tensor]) -> None:
-    """A Step under --compile: its `fn` compiled (`compile_step`); with --cuda-graphs, its `static`
-    tensors marked, as CUDA-graph trees replay a graph that updates an input in place only where it is."""
+    """A Step under --compile: its `fn` compiled; with --cuda-graphs its `static` tensors marked (CUDA-graph
+    trees replay a graph that updates an input in place only where it is static)."""
     step.compiled = compile_step(step.fn, step.cuda_graphs, device)
     if step.cuda_graphs:
         for tensor in static:
@@ -2219,9 +2157,8 @@ def compile_for(step: Step, device: torch.device, static: Sequence[torch.Tensor]
 
 
 def call_compiled(step: Step, inputs: tuple[Any, ...]) -> Any:
-    """A compiled Step's call, the optimizers passed as their adam_state (read at every call, outside
-    the graph); --cuda-graphs marks each call a new CUDA-graph step and copies its outputs out of the
-    graphs' memory, which the next replay overwrites."""
+    """A compiled Step's call, the optimizers as their adam_state; --cuda-graphs marks each call a new
+    CUDA-graph step and copies its outputs out of the graphs' memory, which the next replay overwrites."""
     adams = [adam_state(optimizer, step.cuda_graphs) for optimizer in step.optimizers]
     if not step.cuda_graphs:
         return step.compiled(*inputs, *adams)
@@ -2267,48 +2204,28 @@ class _GraphSkips(logging.Handler):
 
 
 GRAPH_SKIPS = _GraphSkips()
-OPTIONAL["speed flags"] = types.SimpleNamespace(
-    check_speed_flags=check_speed_flags, compile_toolchain_missing=compile_toolchain_missing, compile_for=compile_for,
-    call_compiled=call_compiled, adam_step=adam_step)
+OPTIONAL["speed flags"] = types.SimpleNamespace(check_speed_flags=check_speed_flags, adam_step=adam_step,
+    compile_toolchain_missing=compile_toolchain_missing, compile_for=compile_for, call_compiled=call_compiled)
 
 
 # === optional: --alpha auto ===
-# SQT's coefficient set online from the critic's measured bias (docs/auto-alpha.md). Deleting it, with
-# everything below it: --alpha auto (or --resume of a run that used it) is the one-line error (exit 2)
-# naming this section; a numeric --alpha, or the paper's, runs as before.
+# SQT's coefficient set online from the critic's measured bias (docs/auto-alpha.md). Deleted with everything
+# below it: --alpha auto (or --resume of a run that used it) is the one-line error (exit 2) naming this section.
 AUTO_T_SWITCH = 0  # --alpha auto's own t_switch: the controller starts at 0, so none needs setting by hand
 NORMALIZER_DECAY = 0.95  # ACC's running mean of |bias| (Dorka et al., 2021)
 
 
-def check_auto_alpha(args: Any) -> None:
-    """--alpha auto's rules, in `check_args`."""
-    if args.offline:
-        raise ConfigError("--alpha auto is online only: a dataset's returns are its behavior policy's, not the "
-                          "learned policy's, so they measure no bias of the critic")  # fmt: skip
-    if args.alpha_ramp_steps:
-        raise ConfigError("--alpha-ramp-steps does not apply to --alpha auto, which moves alpha gradually itself")
-    if args.auto_floor >= args.auto_max:
-        raise ConfigError(f"--auto-floor {args.auto_floor} must be below --auto-max {args.auto_max}")
-
-
 class AlphaController:
-    """SQT's alpha, moved every `interval` steps from the online critics' measured bias.
+    """SQT's alpha, moved every `interval` steps from the online critics' measured bias (docs/auto-alpha.md).
 
-    The signal, with no extra environment interaction: over the most recent `window` states of
-    finished training episodes, the mean of Q(s, a) at the action taken (the scripts' `q_taken`,
-    the mean over the critics) minus the mean discounted return that followed, counting only
-    states whose return is nearly complete (`complete_returns`: every state of a terminated
-    episode, states >= H steps before a truncation), so that time limits do not read as
-    overestimation (ACC's flaw). For SAC's critics (MaxMin, REDQ) the return is the soft return
-    they estimate, from the entropy terms recorded when acting. An episode counts when every one of
-    its steps was recorded (the policy acted throughout).
-
-    The rule, from ACC's normalized step: m <- 0.95 m + 0.05 |bias|, u = clip(bias / m, -1, 1),
-    then alpha <- alpha * exp(step * u). Multiplicative, so one setting moves alpha across decades
-    (the paper's 0.01 on Hopper, 1 on HalfCheetah); below `floor` alpha is exactly 0 (the base
-    algorithm), and from 0 an overestimation (u > 0) sets it to `floor`; at most `maximum` (above
-    the paper's largest, 1, so that reaching it shows). With fewer than `min_states` states the
-    update is skipped. The first update is due at `start` (t_switch), each at an episode's end."""
+    The signal: over the most recent `window` states of finished training episodes (every step of
+    which was recorded), the mean of Q(s, a) at the action taken (`q_taken`) minus the mean discounted
+    return that followed (SAC's: the soft return), counting only states whose return is nearly
+    complete (`complete_returns`), so that time limits do not read as overestimation (ACC's flaw).
+    The rule, from ACC's normalized step: m <- 0.95 m + 0.05 |bias|, u = clip(bias / m, -1, 1), alpha
+    <- alpha * exp(step * u); below `floor` alpha is exactly 0, from 0 an overestimation (u > 0) sets
+    it to `floor`; at most `maximum`. With fewer than `min_states` states the update is skipped. The
+    first update is due at `start` (t_switch), each at an episode's end."""
 
     def __init__(self, step: float, floor: float, maximum: float, interval: int, window: int, min_states: int,
                  gamma: float, start: int):  # fmt: skip
@@ -2373,19 +2290,15 @@ class AlphaController:
         self.samples = None if state["samples"] is None else {k: v.numpy() for k, v in state["samples"].items()}
 
 
-OPTIONAL["--alpha auto"] = types.SimpleNamespace(
-    check_auto_alpha=check_auto_alpha, AUTO_T_SWITCH=AUTO_T_SWITCH, AlphaController=AlphaController)
+OPTIONAL["--alpha auto"] = types.SimpleNamespace(AUTO_T_SWITCH=AUTO_T_SWITCH, AlphaController=AlphaController)
 
 
 # === optional: older run directories (--resume of a run that an older version of this project wrote) ===
-# What older versions wrote and this one does not, read as this version's: config.json without a setting
-# added since (SETTINGS_BEFORE: the value such a run had, else the default), evaluations.csv without the alpha
-# column, a checkpoint without trained_alpha or with every GPU's CUDA random state. Deleting this section
-# (the end of the file): --resume of such a run is the one-line error (exit 2) naming it, before training;
-# the runs of this version resume as before.
-
-# Settings added after runs were made, with the value a run from before them has (not today's default).
-SETTINGS_BEFORE = {"sqt_form": "eq11"}
+# What older versions wrote and this one does not: config.json without a setting added since, evaluations.csv
+# without the alpha column, a checkpoint without trained_alpha or with every GPU's CUDA random state. Deleted
+# (the end of the file): --resume of such a run is the one-line error (exit 2) naming this section, before
+# training; this version's runs resume as before.
+SETTINGS_BEFORE = {"sqt_form": "eq11"}  # settings added since runs were made: the value such a run had, not the default
 EVAL_COLUMNS_BEFORE_ALPHA = EVAL_COLUMNS[:-1]  # the files of runs made before the alpha column
 TRAINED_ALPHA_BEFORE = 0.0  # a checkpoint's from before trained_alpha: set by the next update
 
