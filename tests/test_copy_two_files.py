@@ -1,6 +1,8 @@
 """The README's promise: copy a script and common.py into a project and go. Each script runs from a
 folder that holds only those two files, as `python <script>.py`, online and --offline on a small
-D4RL file, and writes its outputs there."""
+D4RL file, and writes its outputs there. A copy of common.py cut before one of its optional sections
+(the speed flags, --alpha auto, resuming older run directories) still runs TD3's default path, and
+what needs a section it cut is the one-line error."""
 
 from __future__ import annotations
 
@@ -50,3 +52,70 @@ def test_a_script_with_common_alone_runs_in_an_empty_folder(name, mode, tmp_path
     config = json.loads((run_dir / "config.json").read_text())
     assert config["script"] == f"{name}.py" and config["args"]["offline"] == (mode == "offline")
     assert (run_dir / "model.pt").is_file() and (run_dir / "checkpoint.pt").is_file()
+
+
+# common.py's optional sections, last in the file in this order, each deletable with everything below it;
+# for each, what a copy cut before its marker refuses, and the one-line error it gives.
+LACKS = "section of common.py, which this copy does not have"
+OPTIONAL = {
+    "speed flags": (["--compile"], f"--compile needs the speed flags {LACKS}"),
+    "--alpha auto": (["--alpha", "auto"], f"--alpha auto needs the --alpha auto {LACKS}"),
+    "older run directories": (["--resume", "runs/old"], "--resume runs/old of a run without the setting sqt_form "
+                              f"needs the older run directories {LACKS}"),
+}  # fmt: skip
+
+
+def cut_before(section: str) -> str:
+    """common.py up to its `# === optional: <section> ... ===` line: the copy of someone who needs none of it."""
+    lines = (ROOT / "common.py").read_text().splitlines()
+    at = [i for i, line in enumerate(lines) if line.startswith(f"# === optional: {section}")]
+    assert len(at) == 1, section
+    return "\n".join(lines[: at[0]]).rstrip() + "\n"
+
+
+def test_the_optional_sections_come_last_in_their_order():
+    markers = [line for line in (ROOT / "common.py").read_text().splitlines() if line.startswith("# === optional: ")]
+    assert [next(s for s in OPTIONAL if m.startswith(f"# === optional: {s}")) for m in markers] == list(OPTIONAL)
+    assert all(m.endswith(" ===") for m in markers)
+
+
+@pytest.mark.parametrize("section", OPTIONAL)
+def test_common_cut_before_an_optional_section_runs_without_it(section, tmp_path, d4rl_hdf5):
+    """td3_sqt.py with common.py cut at an optional section's marker (that section and those after it
+    gone): lint-clean, a new run online (and, cut before all three, offline and --resume of it) as
+    with the whole file, eager; what needs a section that is gone is the one-line error, exit 2."""
+    project = tmp_path / "project"
+    project.mkdir()
+    shutil.copy(ROOT / "td3_sqt.py", project / "td3_sqt.py")
+    (project / "common.py").write_text(cut_before(section))
+    ruff = [sys.executable, "-m", "ruff", "check", "--no-cache", "--config", str(ROOT / "pyproject.toml"), "common.py"]
+    lint = subprocess.run(ruff, cwd=project, capture_output=True, text=True)
+    assert lint.returncode == 0, lint.stdout
+    env = {key: value for key, value in os.environ.items() if key != "PYTHONPATH"}
+
+    def td3(*argv: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-E", "td3_sqt.py", *argv], cwd=project, env=env, capture_output=True,
+                              text=True, timeout=600)  # fmt: skip
+
+    small = [*SIZES["td3_sqt"], "--eval-episodes", "1"]
+    done = td3(*MODES["online"], *small, "--eval-freq", "300", "--run-dir", "runs/new")
+    assert done.returncode == 0, done.stderr[-3000:]
+    with open(project / "runs" / "new" / "evaluations.csv") as f:
+        assert [int(row["step"]) for row in csv.DictReader(f)] == [0, 300]
+    assert (project / "runs" / "new" / "checkpoint.pt").is_file()
+    if section == "speed flags":  # the default's reason, in the header
+        assert "  --compile: off (this copy of common.py has no speed flags section)" in done.stdout.splitlines()
+        resumed = td3("--resume", "runs/new", "--total-timesteps", "400")
+        assert resumed.returncode == 0, resumed.stderr[-3000:]
+        with open(project / "runs" / "new" / "evaluations.csv") as f:
+            assert [int(row["step"]) for row in csv.DictReader(f)] == [0, 300, 400]
+        offline = td3(*MODES["offline"], "--dataset", str(d4rl_hdf5), *small, "--eval-freq", "200")
+        assert offline.returncode == 0, offline.stderr[-3000:]
+    if section == "older run directories":  # the new run as an older version wrote it: no sqt_form
+        shutil.copytree(project / "runs" / "new", project / "runs" / "old")
+        config = json.loads((project / "runs" / "old" / "config.json").read_text())
+        del config["args"]["sqt_form"]
+        (project / "runs" / "old" / "config.json").write_text(json.dumps(config))
+    argv, error = OPTIONAL[section]
+    refused = td3(*argv, "--total-timesteps", "500")
+    assert (refused.returncode, refused.stderr) == (2, f"error: {error}\n")
