@@ -1494,8 +1494,8 @@ def open_resume(args: Any, script: str) -> Resumed:
     run_dir = Path(args.resume)
     config = read_run_config(run_dir, script)
     stored = config["args"]
-    newer = [f.name for f in dataclasses.fields(args) if f.name not in stored]  # a run of an older version's
-    if newer:
+    newer = [f.name for f in dataclasses.fields(args) if f.name not in stored]  # settings added since the run
+    if newer:  # a run of an older version
         optional("older run directories", f"--resume {run_dir} of a run without the setting {newer[0]}")
     for f in dataclasses.fields(args):
         value, before = getattr(args, f.name), stored.get(f.name, f.default)
