@@ -1,24 +1,19 @@
 """What the four SQT scripts share, and nothing algorithm-specific: each `*_sqt.py` reads top to
-bottom with this file as its only companion. Sections, in the order a run uses them:
+bottom with this file as its only companion. First what every script needs, in the order a run uses
+it: bad input (ConfigError, Range, `optional`); the generic flags (RunArgs, `check_args`); the paper's
+tables (alpha, t_switch), --sqt-form, SAC's target entropy; seeding and devices; environments and
+evaluation (`make_env`, `ReplayableEpisode`, `evaluate`: return and Q-bias; videos); D4RL scores and
+offline datasets; the run (`Run`, a script's train() around its algorithm, and `Progress`); the run
+directory and its outputs; checkpoints and --resume of this version's runs; signals and the stop on
+divergence; the speed plumbing every run goes through (the denormal flush, --compile's default,
+`float32_layer`, `minimize`, `Step`, `HostTransfers`, `DeviceScalar`); the command line (`main`,
+`check_numbers`, --help in boxes: `parse_args`).
 
-1. Bad input and the generic flags: ConfigError, Range, RunArgs (seed, device, speed, logging,
-   outputs, checkpoints, evaluation) and `check_args`.
-2. The paper's Appendix tables (alpha, t_switch) and SAC's target entropy.
-3. Seeding and devices.
-4. Environments and evaluation: `make_env`, the training env's `ReplayableEpisode`, `evaluate`
-   (return, Q-bias on states with a nearly complete return), videos.
-5. D4RL scores and offline datasets (D4RL HDF5 files, Minari datasets).
-6. The run: `Run`, a script's train() around its algorithm (checks and --resume, run directory,
-   header and footer, logs, evaluation and checkpoint schedules, the divergence guard, signals,
-   the result), its progress bar (`Progress`), and --alpha auto's `AlphaController`.
-7. The run directory and its outputs (config.json, evaluations.csv).
-8. Checkpoints and --resume (atomic writes, random streams, reading a run back).
-9. Signals and the stop on divergence.
-10. Speed: the denormal flush, the speed flags' checks, `float32_layer` (--bf16), Adam written out
-    (`adam_state`, `adam_step`, `minimize`), `Step`, which --compile and --cuda-graphs wrap around
-    each optimizer step, `HostTransfers` (one host sync per step on CUDA) and `DeviceScalar`.
-11. The command line: `main`, a bad number as one line (`check_numbers`), and --help in boxes
-    with the flags and Args unchanged (`help_groups`, `parse_args`).
+Then the optional sections: (a) the speed flags --compile, --cuda-graphs, --bf16; (b) --alpha auto;
+(c) --resume of run directories that older versions wrote. A copy deletes one with everything below
+it, from its `# === optional: ... ===` line (its header says what that costs). Each ends by
+registering its entry points in OPTIONAL; the rest reaches them only through `optional`: None in a
+copy without the section (--compile's default is then eager), or for what needs it the one-line error.
 """
 
 from __future__ import annotations
@@ -32,16 +27,13 @@ import functools
 import hashlib
 import inspect
 import json
-import logging
 import math
 import os
 import platform
 import random
 import re
-import shutil
 import signal
 import sys
-import sysconfig
 import textwrap
 import threading
 import time
@@ -76,6 +68,17 @@ def fail(err: ConfigError) -> None:
     """Report a ConfigError the way every script does: one line on stderr, exit code 2."""
     print(f"error: {err}", file=sys.stderr)
     raise SystemExit(2)
+
+
+OPTIONAL: dict[str, types.SimpleNamespace] = {}  # filled by the last line of each optional section
+
+
+def optional(section: str, needed_by: str | None = None) -> Any:
+    """The entry points of an optional section (`# === optional: <section> ... ===`); where this copy
+    of common.py was cut before it, None, or for `needed_by` (what needs it) the one-line error."""
+    if section in OPTIONAL or needed_by is None:
+        return OPTIONAL.get(section)
+    raise ConfigError(f"{needed_by} needs the {section} section of common.py, which this copy does not have")
 
 
 def _number(x: float) -> str:
@@ -132,10 +135,9 @@ def arg_ranges(args_cls: type) -> dict[str, Range]:
 # ---------------------------------------------------------------------------------------------
 # The flags every script shares, and the checks made before anything starts
 # ---------------------------------------------------------------------------------------------
-# --compile's default: on from this many critic updates in the run (`choose_compile`). Compiling
-# takes up to a minute at the first updates and saves a few ms on every one after; from here it is
-# paid back several times over by each of the four scripts (measured: docs/speed.md, "--compile by
-# default"), and every test and the quickstart stay far below it.
+# --compile's default: on from this many critic updates in the run (`choose_compile`). Compiling takes up
+# to a minute at the first updates and saves a few ms on every one after: paid back several times over from
+# here by each script (docs/speed.md, "--compile by default"); every test and the quickstart stay below it.
 COMPILE_FROM_UPDATES = 100_000
 
 
@@ -204,8 +206,6 @@ class RunArgs:
     """an update with fewer states (with a nearly complete return) is skipped"""
 
 
-
-
 def check_args(args: Any) -> None:
     """Bad input that needs no environment or dataset to see: each numeric field inside its Range
     (None and --alpha auto's word are resolved later), and the generic flags' rules."""
@@ -219,10 +219,12 @@ def check_args(args: Any) -> None:
         raise ConfigError("--offline needs --dataset (a D4RL HDF5 file or a Minari dataset)")
     if args.dataset is not None and not args.offline:
         raise ConfigError("--dataset is only used with --offline")
-    check_speed_flags(args.compile, args.bf16, args.cuda_graphs, args.cuda)
+    if asked := [flag(name) for name in ("compile", "bf16", "cuda_graphs") if getattr(args, name)]:  # None: Run's
+        optional("speed flags", asked[0]).check_speed_flags(args.compile, args.bf16, args.cuda_graphs, args.cuda)
     if args.sqt_form not in SQT_FORMS:  # the command line's tyro checks it; train(Args(...)) does not
         raise ConfigError(f"--sqt-form takes {' or '.join(SQT_FORMS)}, got {args.sqt_form!r}")
     if args.alpha == "auto":
+        optional("--alpha auto", "--alpha auto")
         if args.offline:
             raise ConfigError("--alpha auto is online only: a dataset's returns are its behavior policy's, not the "
                               "learned policy's, so they measure no bias of the critic")  # fmt: skip
@@ -276,17 +278,15 @@ def paper_t_switch(algorithm: str, env_id: str) -> tuple[int, str]:
     return T_SWITCH_DEFAULT, "paper Appendix default (t_switch = 100,000)"
 
 
-# Where SQT's penalty enters the target, the scripts' --sqt-form: the SQT authors' code and the
-# paper's eq. 11 differ there (docs/fidelity.md). Runs made before --sqt-form computed eq. 11.
+# --sqt-form, where SQT's penalty enters the target: the SQT authors' code and eq. 11 differ there (docs/fidelity.md).
 SQT_FORMS = {
     "bootstrap": "the authors' code: penalty inside gamma * (1 - done)",
     "eq11": "the paper's eq. 11: penalty outside",
 }
 
 
-def resolve_sqt(
-    algorithm: str, env_id: str, alpha: float | str | None, t_switch: int | None
-) -> tuple[float | str, int, dict[str, str]]:
+def resolve_sqt(algorithm: str, env_id: str, alpha: float | str | None,
+                t_switch: int | None) -> tuple[float | str, int, dict[str, str]]:  # fmt: skip
     """The (alpha, t_switch) a run uses: the user's values, else the paper's, with their sources;
     --alpha auto has a t_switch of its own (AUTO_T_SWITCH)."""
     if alpha is None:
@@ -294,7 +294,8 @@ def resolve_sqt(
     else:
         alpha_source = "command line"
     if t_switch is None and alpha == "auto":
-        t_switch, t_switch_source = AUTO_T_SWITCH, "--alpha auto's default: the controller decides when alpha leaves 0"
+        t_switch = optional("--alpha auto", "--alpha auto").AUTO_T_SWITCH
+        t_switch_source = "--alpha auto's default: the controller decides when alpha leaves 0"
     elif t_switch is None:
         t_switch, t_switch_source = paper_t_switch(algorithm, env_id)
     else:
@@ -306,13 +307,8 @@ def resolve_sqt(
 # SAC's target entropy (MaxMin, REDQ): the per-environment table of REDQ's code (from MBPO),
 # matched by family; -action_dim, SAC's usual heuristic, for any other environment.
 # ---------------------------------------------------------------------------------------------
-SAC_TARGET_ENTROPY: dict[str, float] = {
-    "Hopper": -1.0,
-    "HalfCheetah": -3.0,
-    "Walker2d": -3.0,
-    "Ant": -4.0,
-    "Humanoid": -2.0,
-}
+SAC_TARGET_ENTROPY: dict[str, float] = {"Hopper": -1.0, "HalfCheetah": -3.0, "Walker2d": -3.0, "Ant": -4.0,
+                                        "Humanoid": -2.0}  # fmt: skip
 
 
 def target_entropy(env_id: str, act_dim: int) -> float:
@@ -421,15 +417,8 @@ def complete_returns(rewards: Sequence[float], terminated: bool, gamma: float, h
     return returns[: max(0, len(rewards) - needed + 1)]
 
 
-def evaluate(
-    env: gym.Env,
-    policy: Callable[[np.ndarray], np.ndarray],
-    q_value: Callable[[np.ndarray], np.ndarray],
-    seed: int,
-    episodes: int,
-    gamma: float,
-    score_env_id: str | None,
-) -> Evaluation:
+def evaluate(env: gym.Env, policy: Callable[[np.ndarray], np.ndarray], q_value: Callable[[np.ndarray], np.ndarray],
+             seed: int, episodes: int, gamma: float, score_env_id: str | None) -> Evaluation:  # fmt: skip
     """Run `episodes` deterministic episodes on `env`, seeded `seed` once per evaluation (TD3's
     authors re-seed a fresh env with seed + 100 each time). The env is reset exactly `episodes`
     times, once before each episode, so a video trigger counting resets sees every evaluation's
@@ -544,11 +533,8 @@ class ReplayableEpisode(gym.Wrapper):
 # D4RL score normalization (D4RL's reference returns: random policy, expert policy)
 # ---------------------------------------------------------------------------------------------
 D4RL_REF_SCORES: dict[str, tuple[float, float]] = {
-    "hopper": (-20.272305, 3234.3),
-    "halfcheetah": (-280.178953, 12135.0),
-    "walker2d": (1.629008, 4592.3),
-    "ant": (-325.6, 3879.7),
-}
+    "hopper": (-20.272305, 3234.3), "halfcheetah": (-280.178953, 12135.0), "walker2d": (1.629008, 4592.3),
+    "ant": (-325.6, 3879.7)}  # fmt: skip
 
 
 def d4rl_normalized_score(env_id: str, episode_return: float) -> float | None:
@@ -812,10 +798,14 @@ class Run:
         self.finished = self.resumed is not None and self.resumed.step == args.total_timesteps
         if self.finished:
             return
-        missing = compile_toolchain_missing(args.cuda and torch.cuda.is_available())
-        if self.resumed is not None:  # as the run started (one from before this default recorded true or false)
+        try:
+            speed = optional("speed flags", "--compile")
+            missing = speed.compile_toolchain_missing(args.cuda and torch.cuda.is_available())
+        except ConfigError as lacking:  # a copy without the speed flags section: eager, as its header says
+            missing = ("this copy of common.py has no speed flags section", str(lacking))
+        if self.resumed is not None:  # as the run started (one from before this default: its flag, no source)
             use, self.compile_reason = bool(self.resumed.config["args"].get("compile")), "as the run started"
-            compile_source = self.resumed.config.get("sources", {}).get("compile", "command line")
+            compile_source = self._source("compile", "command line")
             if use and missing is not None:  # the run compiled where it started; this machine cannot
                 raise ConfigError(missing[1])
         else:
@@ -849,9 +839,10 @@ class Run:
         self.learning_starts = 0 if args.offline else args.learning_starts
         self.controller = None  # --alpha auto's
         if alpha == "auto":
-            self.controller = AlphaController(args.auto_step, args.auto_floor, args.auto_max, args.auto_interval,
-                                              args.auto_window, args.auto_min_states, args.gamma,
-                                              self.t_switch)  # fmt: skip
+            auto = optional("--alpha auto", "--alpha auto")
+            self.controller = auto.AlphaController(args.auto_step, args.auto_floor, args.auto_max, args.auto_interval,
+                                                   args.auto_window, args.auto_min_states, args.gamma,
+                                                   self.t_switch)  # fmt: skip
 
     @property
     def alpha(self) -> float:
@@ -880,9 +871,8 @@ class Run:
 
     def _source(self, name: str, source: str) -> str:
         """Where a resolved setting came from: `source`, or on --resume the run's own (config.json's
-        `sources`). A resumed run's args hold its resolved values as if typed (resume_args), so
-        resolving them again would say "command line" of the paper's alpha; only
-        --total-timesteps may change with --resume, so the run's sources still hold."""
+        `sources`). A resumed run's args hold its resolved values as if typed (resume_args), so resolving
+        them again would say "command line" of the paper's alpha; only --total-timesteps may change, so they hold."""
         if self.resumed is None:
             return source
         return self.resumed.config.get("sources", {}).get(name, source)
@@ -978,7 +968,8 @@ class Run:
             obs = self.env.load_state_dict(loop["episode"])
             self.env.episode_return, self.env.episode_length = loop["episode_return"], loop["episode_length"]
         self.metrics = loop["metrics"]
-        self.trained_alpha = loop.get("trained_alpha", 0.0)  # checkpoints before it: set by the next update
+        self.trained_alpha = loop["trained_alpha"] if "trained_alpha" in loop else optional("older run directories",
+            f"--resume {self.run_dir} of a checkpoint without trained_alpha").TRAINED_ALPHA_BEFORE  # fmt: skip
         if self.controller is not None:
             self.controller.load_state_dict(loop["alpha_controller"])
         if self.loop_state is not None:
@@ -1257,95 +1248,6 @@ def trained_state(agent: Any) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------------------------------
-# --alpha auto: SQT's coefficient set online from the critic's measured bias (docs/auto-alpha.md)
-# ---------------------------------------------------------------------------------------------
-AUTO_T_SWITCH = 0  # --alpha auto's own t_switch: the controller starts at 0, so none needs setting by hand
-NORMALIZER_DECAY = 0.95  # ACC's running mean of |bias| (Dorka et al., 2021)
-
-
-class AlphaController:
-    """SQT's alpha, moved every `interval` steps from the online critics' measured bias.
-
-    The signal, with no extra environment interaction: over the most recent `window` states of
-    finished training episodes, the mean of Q(s, a) at the action taken (the scripts' `q_taken`,
-    the mean over the critics) minus the mean discounted return that followed, counting only
-    states whose return is nearly complete (`complete_returns`: every state of a terminated
-    episode, states >= H steps before a truncation), so that time limits do not read as
-    overestimation (ACC's flaw). For SAC's critics (MaxMin, REDQ) the return is the soft return
-    they estimate, from the entropy terms recorded when acting. An episode counts when every one of
-    its steps was recorded (the policy acted throughout).
-
-    The rule, from ACC's normalized step: m <- 0.95 m + 0.05 |bias|, u = clip(bias / m, -1, 1),
-    then alpha <- alpha * exp(step * u). Multiplicative, so one setting moves alpha across decades
-    (the paper's 0.01 on Hopper, 1 on HalfCheetah); below `floor` alpha is exactly 0 (the base
-    algorithm), and from 0 an overestimation (u > 0) sets it to `floor`; at most `maximum` (above
-    the paper's largest, 1, so that reaching it shows). With fewer than `min_states` states the
-    update is skipped. The first update is due at `start` (t_switch), each at an episode's end."""
-
-    def __init__(self, step: float, floor: float, maximum: float, interval: int, window: int, min_states: int,
-                 gamma: float, start: int):  # fmt: skip
-        self.step, self.floor, self.maximum = step, floor, maximum
-        self.interval, self.window, self.min_states = interval, window, min_states
-        self.gamma, self.horizon = gamma, complete_return_horizon(gamma)
-        self.alpha, self.normalizer, self.next_update = 0.0, 0.0, start
-        self.episode: dict[str, list[Any]] = {"obs": [], "actions": [], "rewards": [], "entropy": []}
-        self.samples: dict[str, np.ndarray] | None = None  # obs, actions, returns of the window
-
-    def record(self, obs: np.ndarray, action: np.ndarray, reward: float, entropy: float) -> None:
-        for key, value in zip(self.episode, (obs, action, float(reward), float(entropy)), strict=True):
-            self.episode[key].append(value)
-
-    def end_episode(self, length: int, terminated: bool) -> None:
-        """The episode of `length` steps ended: its states with a nearly complete return join the window."""
-        ep = self.episode
-        if len(ep["rewards"]) == length:  # recorded throughout
-            returns = complete_returns(ep["rewards"], terminated, self.gamma, self.horizon, ep["entropy"])
-            new = {"obs": np.asarray(ep["obs"][: len(returns)]), "actions": np.asarray(ep["actions"][: len(returns)]),
-                   "returns": returns}  # fmt: skip
-            if len(returns):
-                old = self.samples or {key: value[:0] for key, value in new.items()}
-                self.samples = {key: np.concatenate([old[key], new[key]])[-self.window :] for key in new}
-        self.episode = {key: [] for key in ep}
-
-    def due(self, step: int) -> bool:
-        return step >= self.next_update
-
-    def update(self, step: int, q_taken: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> dict[str, float]:
-        """The controller's update at `step`: what it measured and set, for the logs."""
-        self.next_update = step + self.interval
-        states = 0 if self.samples is None else len(self.samples["returns"])
-        if states < self.min_states:
-            return {"states": states}
-        bias = float(np.mean(q_taken(self.samples["obs"], self.samples["actions"])) - np.mean(self.samples["returns"]))
-        if self.normalizer == 0.0:
-            self.normalizer = abs(bias)
-        else:
-            self.normalizer = NORMALIZER_DECAY * self.normalizer + (1 - NORMALIZER_DECAY) * abs(bias)
-        u = min(1.0, max(-1.0, bias / self.normalizer)) if self.normalizer > 0 else 0.0
-        if self.alpha == 0.0:
-            self.alpha = self.floor if u > 0 else 0.0
-        else:
-            self.alpha = min(self.maximum, self.alpha * math.exp(self.step * u))
-            if self.alpha < self.floor:
-                self.alpha = 0.0
-        return {"alpha": self.alpha, "bias": bias, "normalizer": self.normalizer, "states": states}
-
-    def state_dict(self) -> dict[str, Any]:
-        """Everything, the episode in progress and the window's samples included: a resumed run's
-        controller makes the straight run's updates."""
-        episode = {key: torch.from_numpy(np.asarray(values)) for key, values in self.episode.items()}
-        samples = None if self.samples is None else {k: torch.from_numpy(v) for k, v in self.samples.items()}
-        return {"alpha": self.alpha, "normalizer": self.normalizer, "next_update": self.next_update,
-                "episode": episode, "samples": samples}  # fmt: skip
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.alpha, self.normalizer, self.next_update = state["alpha"], state["normalizer"], state["next_update"]
-        episode = {key: value.numpy() for key, value in state["episode"].items()}
-        self.episode = {key: list(value) if value.ndim > 1 else value.tolist() for key, value in episode.items()}
-        self.samples = None if state["samples"] is None else {k: v.numpy() for k, v in state["samples"].items()}
-
-
-# ---------------------------------------------------------------------------------------------
 # Run directory and outputs
 # ---------------------------------------------------------------------------------------------
 EVAL_COLUMNS = [
@@ -1359,7 +1261,6 @@ EVAL_COLUMNS = [
     "bias_states",  # states behind q_estimate / mc_return (see `evaluate`); last, so old readers keep working
     "alpha",  # SQT's alpha of the latest update (--alpha auto: the controller's); after bias_states likewise
 ]
-EVAL_COLUMNS_BEFORE_ALPHA = EVAL_COLUMNS[:-1]  # the files of runs made before the alpha column
 
 
 def check_new_run_dir(run_dir: str | Path) -> None:
@@ -1392,13 +1293,8 @@ def make_run_dir(env_id: str, exp_name: str, seed: int, run_dir: str | Path | No
 def versions() -> dict[str, str]:
     import mujoco
 
-    return {
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "gymnasium": gym.__version__,
-        "mujoco": mujoco.__version__,
-        "numpy": np.__version__,
-    }
+    return {"python": platform.python_version(), "torch": torch.__version__, "gymnasium": gym.__version__,
+            "mujoco": mujoco.__version__, "numpy": np.__version__}  # fmt: skip
 
 
 def write_config(run_dir: Path, config: dict[str, Any]) -> None:
@@ -1421,19 +1317,9 @@ class EvalLog:
         def cell(value: float | None) -> str:
             return "" if value is None else f"{value:.4f}"
 
-        self.writer.writerow(
-            [
-                step,
-                cell(ev.return_mean),
-                cell(ev.return_std),
-                cell(ev.normalized_score),
-                cell(ev.q_estimate),
-                cell(ev.mc_return),
-                f"{wall_time_s:.2f}",
-                ev.bias_states,
-                f"{alpha:.6g}",
-            ]
-        )
+        self.writer.writerow([step, cell(ev.return_mean), cell(ev.return_std), cell(ev.normalized_score),
+                              cell(ev.q_estimate), cell(ev.mc_return), f"{wall_time_s:.2f}", ev.bias_states,
+                              f"{alpha:.6g}"])  # fmt: skip
         self.file.flush()
 
     def close(self) -> None:
@@ -1498,10 +1384,8 @@ def set_rng_state(state: dict[str, Any], generators: dict[str, np.random.Generat
     np.random.set_state(np_state)
     torch.set_rng_state(state["torch"])
     if state["cuda"] and device.type == "cuda":  # a GPU run resumed on a CPU has none to restore
-        # One state (this format), or checkpoints before it: every visible GPU's, the training
-        # device's at its index (the first when that index is gone).
-        index = device.index if device.index is not None else torch.cuda.current_device()
-        saved = state["cuda"][index] if index < len(state["cuda"]) and len(state["cuda"]) > 1 else state["cuda"][0]
+        saved = state["cuda"][0] if len(state["cuda"]) == 1 else optional("older run directories",
+            "a checkpoint with every GPU's CUDA random state").cuda_rng_state(state["cuda"], device)  # fmt: skip
         torch.cuda.set_rng_state(saved, device)
     for name, g in generators.items():
         g.bit_generator.state = state["generators"][name]
@@ -1546,20 +1430,18 @@ def _flag_value(argv: Sequence[str], name: str) -> str | None:
     return None
 
 
-# Settings added after runs were made, with the value a run from before them has (not today's default).
-SETTINGS_BEFORE = {"sqt_form": "eq11"}
-
 
 def read_run_config(run_dir: str | Path, script: str) -> dict[str, Any]:
     """config.json of the run in `run_dir`, made by `script`; a setting it lacks that is in
-    SETTINGS_BEFORE has the value the run had."""
+    SETTINGS_BEFORE (older run directories) has the value the run had."""
     path = Path(run_dir) / "config.json"
     if not Path(run_dir).is_dir():
         raise ConfigError(f"--resume {run_dir}: no such directory")
     try:
         config = json.loads(path.read_text())
         config["script"]  # noqa: B018 -- it must be there
-        config["args"] = {**SETTINGS_BEFORE, **config["args"]}
+        older = optional("older run directories")
+        config["args"] = {**(older.SETTINGS_BEFORE if older else {}), **config["args"]}
     except FileNotFoundError:
         raise ConfigError(f"--resume {run_dir}: no config.json there, not a run directory") from None
     except (ValueError, KeyError, TypeError):
@@ -1612,6 +1494,9 @@ def open_resume(args: Any, script: str) -> Resumed:
     run_dir = Path(args.resume)
     config = read_run_config(run_dir, script)
     stored = config["args"]
+    newer = [f.name for f in dataclasses.fields(args) if f.name not in stored]  # settings added since the run
+    if newer:  # a run of an older version
+        optional("older run directories", f"--resume {run_dir} of a run without the setting {newer[0]}")
     for f in dataclasses.fields(args):
         value, before = getattr(args, f.name), stored.get(f.name, f.default)
         if f.name == "resume" or value == before:
@@ -1663,13 +1548,14 @@ def _kept_eval_rows(run_dir: Path, state: dict[str, Any]) -> tuple[list[str], in
     except FileNotFoundError:
         raise ConfigError(f"--resume {run_dir}: evaluations.csv is missing") from None
     header = next(csv.reader(lines[:1]), None)
-    upgrade = header == EVAL_COLUMNS_BEFORE_ALPHA
+    older = optional("older run directories")
+    upgrade = older is not None and header == older.EVAL_COLUMNS_BEFORE_ALPHA
     if header != EVAL_COLUMNS and not upgrade:
         raise ConfigError(f"--resume {run_dir}: evaluations.csv has columns {header}, this script's are {EVAL_COLUMNS}")
     if lines[-1:] and not lines[-1].endswith("\n"):
         lines = lines[:-1]  # a row cut off by the kill: written after the checkpoint
-    if upgrade:  # a run from before the alpha column: its rows get an empty cell
-        lines = [",".join(EVAL_COLUMNS) + "\n"] + [line[:-1] + ",\n" for line in lines[1:]]
+    if upgrade:
+        lines = older.with_alpha_column(lines)
     try:
         rows = [(int(line.split(",", 1)[0]), line) for line in lines[1:]]
     except ValueError:
@@ -1787,13 +1673,11 @@ def _nonfinite(tree: Any, prefix: str = "") -> list[tuple[str, torch.Tensor]]:
 
 
 class DivergenceGuard:
-    """The stop on NaN or inf. `observe` adds, on the device, each metric an update returned (its
-    losses, Q values and target statistics) into a float64 running sum: NaN and inf carry through a
-    sum, and finite float32 values cannot reach float64's overflow. Two tensor ops, no host sync
-    (under 0.1% of a TD3 update: docs/long-runs.md). `check` reads the sums where the scripts sync
-    anyway: every LOG_EVERY steps, before each evaluation, and before each checkpoint (there with
-    every parameter and optimizer state too). A NaN is so caught within LOG_EVERY steps, and never
-    reaches an evaluation or a checkpoint."""
+    """The stop on NaN or inf. `observe` adds, on the device, each metric an update returned into a
+    float64 running sum (NaN and inf carry through a sum; finite float32 values cannot overflow it):
+    two tensor ops, no host sync (docs/long-runs.md). `check` reads the sums where the scripts sync
+    anyway: every LOG_EVERY steps, before each evaluation and before each checkpoint (there with every
+    parameter and optimizer state too), so a NaN never reaches an evaluation or a checkpoint."""
 
     def __init__(self, step: int, checkpoint_step: int | None):
         self.sums: dict[tuple[str, ...], torch.Tensor] = {}
@@ -1827,84 +1711,24 @@ class DivergenceGuard:
 
 
 # ---------------------------------------------------------------------------------------------
-# Speed: what --compile, --cuda-graphs and --bf16 add around the steps eager mode runs
-# (LeanRL's rule: speed wraps, never forks; measurements in docs/speed.md)
+# Speed every run goes through: each optimizer step (`Step`, `minimize`), the host transfers of an environment
+# step; the speed flags wrap around them, in their section at the end (LeanRL's rule: speed wraps, never forks)
 # ---------------------------------------------------------------------------------------------
-# --compile: compiled variants of each step in one process. A step's variants (dynamo's cache
-# entries) are shared by all agents of the process: a critic step has 2-3 per configuration (alpha 0,
-# then alpha dynamic; REDQ's alpha-0 subset-only graph) and 1 more at the first change of the batch
-# size or of a float hyperparameter. Past dynamo's default limit of 8 (a notebook or sweep building
-# several configurations in one process) it would run the step eagerly, slowly and unannounced; 64
-# holds ~20-60 configurations, and fullgraph makes passing it an error (as it makes a graph break one).
-RECOMPILE_LIMIT = 64
-
-
 @contextlib.contextmanager
 def denormals_flushed() -> Iterator[None]:
     """Flush denormal floats to zero inside, gradual underflow (the IEEE default) again after.
 
-    Why: Adam's first moment of a weight behind a dead ReLU unit decays through float32's denormal
-    range (below 1.2e-38), where x86 CPUs take microcode assists on every operation; in a long TD7
-    run they made the actor's Adam step several times slower. Flushed to zero, a moment moves its
-    weight by less than lr * 1.2e-38 / eps = 4e-34 per update: the same weights up to that, faster.
-    Why only here: the flag is the CPU thread's floating-point mode, not torch's. Left on, it would
-    change every float of the process, Python's and MuJoCo's too (`5e-324 > 0` reads False), so
-    `Step` enters it around each optimizer step only. It covers the calling thread, which does all
-    of a step at the default --torch-threads 1 (on a GPU the step does not run on the CPU)."""
+    Adam's first moment of a weight behind a dead ReLU unit decays through float32's denormal range,
+    where x86 CPUs take microcode assists on every operation (a long TD7 run's actor step was several
+    times slower: docs/speed.md); flushed, it moves its weight by less than lr * 1.2e-38 / eps = 4e-34
+    per update. The flag is the CPU thread's floating-point mode: left on, it would change every float
+    of the process, MuJoCo's too (`5e-324 > 0` reads False), so `Step` enters it around each optimizer
+    step only (the calling thread does all of a step at the default --torch-threads 1)."""
     torch.set_flush_denormal(True)
     try:
         yield
     finally:
         torch.set_flush_denormal(False)
-
-
-FORCE_BF16 = "SQT_FORCE_BF16"  # set to 1: --bf16 on a CPU without native bfloat16 matmuls, slow as it is
-
-
-def compile_toolchain_missing(on_gpu: bool) -> tuple[str, str] | None:
-    """What --compile needs of this machine and it lacks, or None: (the reason in a few words, for
-    the header of a run whose default stays eager; the error, where --compile was asked for).
-    On the CPU: a C++ compiler for inductor's kernels; on a GPU: a C compiler for Triton's
-    launchers; both: Python's headers."""
-    if on_gpu:
-        cc = os.environ.get("CC") or next((c for c in ("cc", "gcc", "clang") if shutil.which(c)), None)
-        if cc is None or shutil.which(cc) is None:
-            return (f"no C compiler for Triton: {cc or 'cc, gcc, clang'} not found; or set CC",
-                    f"--compile on a GPU needs a C compiler for Triton: {cc or 'cc, gcc, clang'} not found "
-                    "(or set CC)")  # fmt: skip
-    else:
-        cxx = os.environ.get("CXX", "clang++" if sys.platform == "darwin" else "g++")  # what inductor calls
-        if shutil.which(cxx) is None:
-            return (f"no C++ compiler: {cxx} not found; or set CXX",
-                    f"--compile on the CPU needs a C++ compiler: {cxx} not found (or set CXX)")
-    headers = Path(sysconfig.get_paths()["include"]) / "Python.h"
-    if not headers.is_file():
-        return (f"no Python headers: {headers} not found; Debian, Ubuntu: apt install python3-dev",
-                f"--compile needs Python's headers to build its kernels: {headers} not found (Debian, Ubuntu: apt "
-                "install python3-dev)")  # fmt: skip
-    return None
-
-
-def check_speed_flags(compile_: bool | None, bf16: bool, cuda_graphs: bool, cuda: bool) -> None:
-    """--compile, --bf16 and --cuda-graphs as far as they can be checked before a run: what each
-    needs of this machine. --compile (asked for: True; None, the default, is decided by
-    `choose_compile`): its toolchain (`compile_toolchain_missing`). --bf16: native bfloat16 matmuls
-    (on a CPU, AMX or AVX512-BF16; elsewhere oneDNN emulates them, and a run is several times slower
-    than in float32: docs/speed.md), or bfloat16 support on the GPU. --cuda-graphs: --compile asked
-    for, and a GPU."""
-    on_gpu = cuda and torch.cuda.is_available()
-    missing = compile_toolchain_missing(on_gpu) if compile_ else None
-    if missing is not None:
-        raise ConfigError(missing[1])
-    if bf16 and on_gpu and not torch.cuda.is_bf16_supported():
-        raise ConfigError(f"--bf16: this GPU ({torch.cuda.get_device_name()}) has no bfloat16 support")
-    if bf16 and not on_gpu and os.environ.get(FORCE_BF16) != "1":
-        missing_bf16 = cpu_bf16_missing()
-        if missing_bf16:
-            raise ConfigError(f"--bf16 on this CPU would be slower than float32: it has no native bfloat16 matmuls "
-                              f"({missing_bf16}); {FORCE_BF16}=1 runs it anyway")  # fmt: skip
-    if cuda_graphs and not (compile_ and on_gpu):
-        raise ConfigError("--cuda-graphs needs --compile and a CUDA device (it replays the compiled update)")
 
 
 def expected_updates(total_timesteps: int, learning_starts: int, updates_per_step: int = 1) -> int:
@@ -1927,27 +1751,6 @@ def choose_compile(asked: bool | None, updates: int, missing: str | None) -> tup
     return True, f"{updates:,} critic updates; compiling takes up to a minute at the first ones"
 
 
-def cpu_bf16_missing(cpuinfo: str | None = None) -> str | None:
-    """What this CPU lacks for native bfloat16 matmuls, or None when it has them (or cannot tell):
-    x86 needs AMX (amx_bf16) or AVX512-BF16 (avx512_bf16), ARM the BF16 extension (bf16); Linux's
-    /proc/cpuinfo says which it has."""
-    if cpuinfo is None:
-        try:
-            cpuinfo = Path("/proc/cpuinfo").read_text()
-        except OSError:
-            return None  # not Linux: nothing to read, no refusal
-    flags = set()
-    for line in cpuinfo.splitlines():
-        key, _, value = line.partition(":")
-        if key.strip() in ("flags", "Features"):
-            flags |= set(value.split())
-    if not flags:
-        return None
-    if "avx2" in flags or "sse2" in flags:  # x86
-        return None if flags & {"amx_bf16", "avx512_bf16"} else "neither AMX (amx_bf16) nor AVX512-BF16 (avx512_bf16)"
-    return None if "bf16" in flags else "no BF16 extension (bf16)"
-
-
 def float32_layer(layer: torch.nn.Module, x: torch.Tensor, *args: Any) -> torch.Tensor:
     """`layer(x, *args)`, in float32 also inside --bf16's autocast (which `Step` enters): the output
     layers (Q values, actions, the policy's mean and log-std) are a sliver of the FLOPs and need
@@ -1960,60 +1763,11 @@ def float32_layer(layer: torch.nn.Module, x: torch.Tensor, *args: Any) -> torch.
 
 AdamState = tuple[list[list[torch.Tensor]], dict[str, Any]]
 
-
-def adam_state(optimizer: torch.optim.Adam, static: bool = False) -> AdamState:
-    """What `optimizer.step()` reads, for adam_step: parameters, state tensors (exp_avg, exp_avg_sq
-    and step, created as Adam creates them before its first step) and hyperparameters. Read at
-    every update, outside the graph: load_state_dict (--resume) replaces the state tensors, and a
-    graph that read the optimizer object would be tied to that one object (a guard on its id).
-    `static` (--cuda-graphs): CUDA-graph trees replay a graph that updates its inputs in place only
-    where those are static; parameters already are, the moments, step counts and SAC's log entropy
-    coefficient are marked (else inductor skips the graphs: "mutated inputs")."""
-    group = optimizer.param_groups[0]
-    if group["weight_decay"] or group["amsgrad"] or group["maximize"]:
-        raise ValueError("adam_step is Adam without weight decay, amsgrad or maximize (the agent's optimizers)")
-    for p in group["params"]:
-        if not optimizer.state[p]:
-            optimizer.state[p] = {"step": torch.zeros((), device=p.device), "exp_avg": torch.zeros_like(p),
-                                  "exp_avg_sq": torch.zeros_like(p)}  # fmt: skip
-    tensors = [[optimizer.state[p][key] for p in group["params"]] for key in ("exp_avg", "exp_avg_sq", "step")]
-    if static:
-        for tensor in (t for ts in (group["params"], *tensors) for t in ts):
-            torch._dynamo.mark_static_address(tensor)
-    return [group["params"], *tensors], {"lr": group["lr"], "betas": group["betas"], "eps": group["eps"]}
-
-
-@torch.no_grad()
-def adam_step(grads: Sequence[torch.Tensor], adam: AdamState) -> None:
-    """`optimizer.step()` with these gradients, traceable: Adam (Kingma & Ba, 2015, Algorithm 1, as
-    torch.optim.Adam computes it) on the optimizer's own parameters and state (adam_state: it stays
-    their owner, for checkpoints), in foreach ops inductor fuses. Written out rather than calling
-    torch.optim.adam.adam: there each parameter has its own bias corrections (beta ** step of its
-    own step tensor), which inductor computes again for every 16-float vector of its fused kernels.
-    The group's parameters step together, so here they are computed once, as exp(step * log(beta)):
-    inductor keeps a reused exp in a buffer, where it inlines a reused pow. Equal to torch's Adam
-    to float32 round-off: tests/test_speed.py."""
-    (params, exp_avgs, exp_avg_sqs, steps), hyper = adam
-    (beta1, beta2), eps = hyper["betas"], hyper["eps"]
-    torch._foreach_add_(steps, 1)
-    step = steps[0]
-    step_size = -hyper["lr"] / (1 - torch.exp(step * math.log(beta1)))
-    bias_correction2_sqrt = (1 - torch.exp(step * math.log(beta2))).sqrt()
-    torch._foreach_lerp_(exp_avgs, grads, 1 - beta1)
-    torch._foreach_mul_(exp_avg_sqs, beta2)
-    torch._foreach_addcmul_(exp_avg_sqs, grads, grads, value=1 - beta2)
-    denom = torch._foreach_div(torch._foreach_sqrt(exp_avg_sqs), bias_correction2_sqrt)
-    torch._foreach_add_(denom, eps)
-    torch._foreach_div_(denom, step_size)
-    torch._foreach_addcdiv_(params, exp_avgs, denom)
-
-
 def minimize(loss: torch.Tensor, optimizer: torch.optim.Adam | AdamState) -> None:
-    """One Adam step on `loss` for the optimizer's parameters only (the gradients of no other
-    tensor are computed: what freezing the rest would give), inside a Step's function. Eager,
-    `optimizer` is the torch optimizer and this is its fused Adam; compiled, it is the optimizer's
-    adam_state and this is torch.autograd.grad and adam_step, inside the graph (torch.compile
-    breaks a graph at Optimizer.step, at fused Adam, at zero_grad and at requires_grad_)."""
+    """One Adam step on `loss` for the optimizer's parameters only (no other tensor's gradients are
+    computed: what freezing the rest would give), inside a Step's function: eager, the torch optimizer's
+    fused Adam; compiled, torch.autograd.grad and adam_step on its adam_state, inside the graph
+    (torch.compile breaks a graph at Optimizer.step, fused Adam, zero_grad and requires_grad_)."""
     if torch.is_autocast_enabled(loss.device.type):  # --bf16: the gradients in their forwards' dtypes
         with torch.autocast(loss.device.type, enabled=False):
             return minimize(loss, optimizer)
@@ -2022,7 +1776,7 @@ def minimize(loss: torch.Tensor, optimizer: torch.optim.Adam | AdamState) -> Non
         loss.backward(inputs=optimizer.param_groups[0]["params"])
         optimizer.step()
     else:
-        adam_step(torch.autograd.grad(loss, optimizer[0][0]), optimizer)
+        optional("speed flags", "--compile").adam_step(torch.autograd.grad(loss, optimizer[0][0]), optimizer)
 
 
 class Step:
@@ -2030,14 +1784,10 @@ class Step:
     `minimize` per optimizer, then e.g. the Polyak update), and what the speed flags wrap around it:
     each call flushes denormals (`denormals_flushed`), and with --bf16 runs in autocast to bfloat16
     (`float32_layer`s and `minimize`'s gradients excepted; a step's forwards come before its Adam
-    steps, so autocast's cached bfloat16 weights are never stale). Eager (`args.compile` False, or
-    None: undecided, as in an agent built outside a Run), `fn` runs as written with the torch
-    optimizers. --compile runs it as one graph, the optimizers passed as their adam_state (read at
-    every call, outside the graph). --cuda-graphs marks each call a new CUDA-graph step and copies
-    its outputs out of the graphs' memory, which the next replay overwrites; `static` are the
-    persistent tensors the step reads or updates in place besides the optimizers' (a DeviceScalar's,
-    TD7's running target bounds): marked static, as CUDA-graph trees replay a graph that updates an
-    input in place only where it is."""
+    steps, so autocast's cached bfloat16 weights are never stale). Eager (`args.compile` False, or None
+    as in an agent built outside a Run), `fn` runs as written; --compile: `compile_for`, `call_compiled`.
+    `static`: the persistent tensors it updates in place besides the optimizers' (a DeviceScalar's, TD7's
+    running target bounds), for --cuda-graphs."""
 
     def __init__(self, fn: Callable[..., Any], optimizers: Sequence[torch.optim.Adam], args: Any,
                  static: Sequence[torch.Tensor] = ()):  # fmt: skip
@@ -2046,63 +1796,20 @@ class Step:
         device = self.optimizers[0].param_groups[0]["params"][0].device
         self.autocast = torch.autocast(device.type, torch.bfloat16) if args.bf16 else contextlib.nullcontext()
         if args.compile:
-            self.compiled = compile_step(fn, args.cuda_graphs, device)
-            if args.cuda_graphs:
-                for tensor in static:
-                    torch._dynamo.mark_static_address(tensor)
-                GRAPH_SKIPS.install()
+            optional("speed flags", "--compile").compile_for(self, device, static)
 
     def __call__(self, *inputs: Any) -> Any:
         with denormals_flushed(), self.autocast:
             if self.compiled is None:
                 return self.fn(*inputs, *self.optimizers)
-            adams = [adam_state(optimizer, self.cuda_graphs) for optimizer in self.optimizers]
-            if not self.cuda_graphs:
-                return self.compiled(*inputs, *adams)
-            torch.compiler.cudagraph_mark_step_begin()  # the previous step's graph outputs are consumed
-            out = _copied(self.compiled(*inputs, *adams))
-            if not self.checked:  # after the first call: compiled, and replayed or skipped
-                self.checked = True
-                GRAPH_SKIPS.warn(getattr(self.fn, "__name__", "a step"))
-            return out
-
-
-class _GraphSkips(logging.Handler):
-    """--cuda-graphs can do nothing without a word: inductor logs why it skips a graph on a log
-    channel that is off by default (and counts it). This catches those messages, and `warn` says
-    once per process, after a step's first call, that graphs were skipped, and why."""
-
-    def __init__(self) -> None:
-        super().__init__(logging.WARNING)
-        self.reasons: list[str] = []
-        self.installed = self.warned = False
-
-    def emit(self, record: logging.LogRecord) -> None:
-        self.reasons.append(record.getMessage())
-
-    def install(self) -> None:
-        if not self.installed:
-            from torch._inductor import cudagraph_utils
-
-            cudagraph_utils.cudagraphs_log.addHandler(self)
-            self.installed = True
-
-    def warn(self, step: str) -> None:
-        if self.reasons and not self.warned:
-            self.warned = True
-            print(f"warning: --cuda-graphs: inductor replays no CUDA graph of {step} ({self.reasons[0]}); "
-                  "it runs compiled, without graphs", file=sys.stderr)  # fmt: skip
-
-
-GRAPH_SKIPS = _GraphSkips()
+            return optional("speed flags", "--compile").call_compiled(self, inputs)
 
 
 class HostTransfers:
     """The copies between the host and the training device that an environment step needs: the
-    observation and the transition to the device, the action back. On CUDA they go through pinned
-    memory without waiting, but for the action, whose wait is the step's one host sync (the
-    environment needs it anyway); the update queued before runs on meanwhile. On a CPU they are
-    the plain conversions (the same values: float32, rounded once)."""
+    observation and the transition to the device, the action back. On CUDA through pinned memory
+    without waiting, but for the action, the step's one host sync (the environment needs it anyway;
+    the update queued before runs on meanwhile); on a CPU the plain conversions (the same values)."""
 
     SLOTS = 2  # pinned buffers per shape, used in turn: one is written again only once its copy is done
 
@@ -2157,26 +1864,6 @@ class DeviceScalar:
             self.tensor.fill_(value)
             self.value = value
         return self.tensor
-
-
-def compile_step(fn: Callable[..., Any], cuda_graphs: bool, device: torch.device) -> Callable[..., Any]:
-    """`fn` compiled whole (fullgraph: a graph break is an error, not a slow step).
-
-    trace_autograd_ops: the graph holds the backward (torch.autograd.grad); fallback_random: eager
-    mode's stream of random draws (policy noise, SAC's actions, REDQ's subsets); cpp_wrapper: the
-    CPU kernels are called from C++, not from Python. Compiling only the losses, with Adam, Polyak
-    and autograd's engine left eager around them, was no faster than eager (docs/speed.md)."""
-    torch._inductor.config.fallback_random = True
-    torch._dynamo.config.trace_autograd_ops = True
-    options = {"triton.cudagraphs": cuda_graphs, "cpp_wrapper": device.type == "cpu"}
-    limit = max(RECOMPILE_LIMIT, torch._dynamo.config.recompile_limit)  # or a higher one dynamo was given
-    return torch.compile(fn, fullgraph=True, recompile_limit=limit, options=options)
-
-
-def _copied(out: Any) -> Any:
-    if isinstance(out, torch.Tensor):
-        return out.clone()
-    return tuple(_copied(x) for x in out) if isinstance(out, tuple) else out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -2319,3 +2006,315 @@ def main(train: Callable[[Any], dict[str, Any]], args_cls: type, script: str, ar
     except KeyboardInterrupt:
         print("interrupted: the outputs written so far are kept", file=sys.stderr)
         raise SystemExit(130) from None
+
+
+# === optional: speed flags (--compile, --cuda-graphs, --bf16) ===
+# Their checks of this machine, each step compiled whole with Adam written out, its CUDA-graph replays
+# (docs/speed.md). Deleted with everything below it: every run is eager (its header: `--compile: off (this
+# copy of common.py has no speed flags section)`), and --compile, --cuda-graphs, --bf16 or --resume of a
+# run that compiled is the one-line error (exit 2) naming this section.
+import logging  # noqa: E402 -- (these three: this section's alone)
+import shutil  # noqa: E402
+import sysconfig  # noqa: E402
+
+# --compile: a step's compiled variants (dynamo's cache entries, shared by the process's agents) are 2-3
+# per configuration, 1 more at the first change of the batch size or a float hyperparameter. Past dynamo's
+# default limit of 8 (a sweep building several configurations in one process) the step would run eagerly,
+# unannounced; 64 holds ~20-60 configurations, and fullgraph makes passing it an error (docs/speed.md).
+RECOMPILE_LIMIT = 64
+
+
+FORCE_BF16 = "SQT_FORCE_BF16"  # set to 1: --bf16 on a CPU without native bfloat16 matmuls, slow as it is
+
+
+def compile_toolchain_missing(on_gpu: bool) -> tuple[str, str] | None:
+    """What --compile needs of this machine and it lacks, or None: (the reason in a few words, for the
+    header of a run whose default stays eager; the error, where --compile was asked for). On the CPU a
+    C++ compiler for inductor's kernels, on a GPU a C compiler for Triton's launchers; Python's headers."""
+    if on_gpu:
+        cc = os.environ.get("CC") or next((c for c in ("cc", "gcc", "clang") if shutil.which(c)), None)
+        if cc is None or shutil.which(cc) is None:
+            return (f"no C compiler for Triton: {cc or 'cc, gcc, clang'} not found; or set CC",
+                    f"--compile on a GPU needs a C compiler for Triton: {cc or 'cc, gcc, clang'} not found "
+                    "(or set CC)")  # fmt: skip
+    else:
+        cxx = os.environ.get("CXX", "clang++" if sys.platform == "darwin" else "g++")  # what inductor calls
+        if shutil.which(cxx) is None:
+            return (f"no C++ compiler: {cxx} not found; or set CXX",
+                    f"--compile on the CPU needs a C++ compiler: {cxx} not found (or set CXX)")
+    headers = Path(sysconfig.get_paths()["include"]) / "Python.h"
+    if not headers.is_file():
+        return (f"no Python headers: {headers} not found; Debian, Ubuntu: apt install python3-dev",
+                f"--compile needs Python's headers to build its kernels: {headers} not found (Debian, Ubuntu: apt "
+                "install python3-dev)")  # fmt: skip
+    return None
+
+
+def check_speed_flags(compile_: bool | None, bf16: bool, cuda_graphs: bool, cuda: bool) -> None:
+    """What --compile (asked for: True), --bf16 and --cuda-graphs need of this machine: its toolchain;
+    native bfloat16 matmuls (a CPU's AMX or AVX512-BF16, else oneDNN emulates them, several times slower
+    than float32: docs/speed.md) or a GPU's bfloat16 support; --compile asked for and a GPU."""
+    on_gpu = cuda and torch.cuda.is_available()
+    missing = compile_toolchain_missing(on_gpu) if compile_ else None
+    if missing is not None:
+        raise ConfigError(missing[1])
+    if bf16 and on_gpu and not torch.cuda.is_bf16_supported():
+        raise ConfigError(f"--bf16: this GPU ({torch.cuda.get_device_name()}) has no bfloat16 support")
+    if bf16 and not on_gpu and os.environ.get(FORCE_BF16) != "1":
+        missing_bf16 = cpu_bf16_missing()
+        if missing_bf16:
+            raise ConfigError(f"--bf16 on this CPU would be slower than float32: it has no native bfloat16 matmuls "
+                              f"({missing_bf16}); {FORCE_BF16}=1 runs it anyway")  # fmt: skip
+    if cuda_graphs and not (compile_ and on_gpu):
+        raise ConfigError("--cuda-graphs needs --compile and a CUDA device (it replays the compiled update)")
+
+
+def cpu_bf16_missing(cpuinfo: str | None = None) -> str | None:
+    """What this CPU lacks for native bfloat16 matmuls, or None when it has them (or cannot tell):
+    x86 needs AMX (amx_bf16) or AVX512-BF16 (avx512_bf16), ARM the BF16 extension (bf16); Linux's
+    /proc/cpuinfo says which it has."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            return None  # not Linux: nothing to read, no refusal
+    flags = set()
+    for line in cpuinfo.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() in ("flags", "Features"):
+            flags |= set(value.split())
+    if not flags:
+        return None
+    if "avx2" in flags or "sse2" in flags:  # x86
+        return None if flags & {"amx_bf16", "avx512_bf16"} else "neither AMX (amx_bf16) nor AVX512-BF16 (avx512_bf16)"
+    return None if "bf16" in flags else "no BF16 extension (bf16)"
+
+
+
+def adam_state(optimizer: torch.optim.Adam, static: bool = False) -> AdamState:
+    """What `optimizer.step()` reads, for adam_step: parameters, state tensors (exp_avg, exp_avg_sq and
+    step, created as Adam creates them before its first step) and hyperparameters. Read at every update,
+    outside the graph: load_state_dict (--resume) replaces the state tensors, and a graph that read the
+    optimizer would be tied to that object (a guard on its id). `static` (--cuda-graphs): the moments and
+    step counts marked static too, as parameters are (else inductor skips the graphs: "mutated inputs")."""
+    group = optimizer.param_groups[0]
+    if group["weight_decay"] or group["amsgrad"] or group["maximize"]:
+        raise ValueError("adam_step is Adam without weight decay, amsgrad or maximize (the agent's optimizers)")
+    for p in group["params"]:
+        if not optimizer.state[p]:
+            optimizer.state[p] = {"step": torch.zeros((), device=p.device), "exp_avg": torch.zeros_like(p),
+                                  "exp_avg_sq": torch.zeros_like(p)}  # fmt: skip
+    tensors = [[optimizer.state[p][key] for p in group["params"]] for key in ("exp_avg", "exp_avg_sq", "step")]
+    if static:
+        for tensor in (t for ts in (group["params"], *tensors) for t in ts):
+            torch._dynamo.mark_static_address(tensor)
+    return [group["params"], *tensors], {"lr": group["lr"], "betas": group["betas"], "eps": group["eps"]}
+
+
+@torch.no_grad()
+def adam_step(grads: Sequence[torch.Tensor], adam: AdamState) -> None:
+    """`optimizer.step()` with these gradients, traceable: Adam (Kingma & Ba, 2015, Algorithm 1, as
+    torch.optim.Adam computes it) on the optimizer's own parameters and state (it stays their owner,
+    for checkpoints), in foreach ops inductor fuses. Not torch.optim.adam.adam, whose per-parameter
+    bias corrections inductor computes again for every 16-float vector: the group steps together, so
+    here they are computed once, as exp(step * log(beta)) (docs/speed.md). Equal to torch's Adam to
+    float32 round-off: tests/test_speed.py."""
+    (params, exp_avgs, exp_avg_sqs, steps), hyper = adam
+    (beta1, beta2), eps = hyper["betas"], hyper["eps"]
+    torch._foreach_add_(steps, 1)
+    step = steps[0]
+    step_size = -hyper["lr"] / (1 - torch.exp(step * math.log(beta1)))
+    bias_correction2_sqrt = (1 - torch.exp(step * math.log(beta2))).sqrt()
+    torch._foreach_lerp_(exp_avgs, grads, 1 - beta1)
+    torch._foreach_mul_(exp_avg_sqs, beta2)
+    torch._foreach_addcmul_(exp_avg_sqs, grads, grads, value=1 - beta2)
+    denom = torch._foreach_div(torch._foreach_sqrt(exp_avg_sqs), bias_correction2_sqrt)
+    torch._foreach_add_(denom, eps)
+    torch._foreach_div_(denom, step_size)
+    torch._foreach_addcdiv_(params, exp_avgs, denom)
+
+
+def compile_step(fn: Callable[..., Any], cuda_graphs: bool, device: torch.device) -> Callable[..., Any]:
+    """`fn` compiled whole (fullgraph: a graph break is an error, not a slow step). trace_autograd_ops:
+    the graph holds the backward; fallback_random: eager mode's stream of random draws (policy noise,
+    SAC's actions, REDQ's subsets); cpp_wrapper: the CPU kernels are called from C++, not Python.
+    Compiling only the losses was no faster than eager (docs/speed.md)."""
+    torch._inductor.config.fallback_random = True
+    torch._dynamo.config.trace_autograd_ops = True
+    options = {"triton.cudagraphs": cuda_graphs, "cpp_wrapper": device.type == "cpu"}
+    limit = max(RECOMPILE_LIMIT, torch._dynamo.config.recompile_limit)  # or a higher one dynamo was given
+    return torch.compile(fn, fullgraph=True, recompile_limit=limit, options=options)
+
+
+def compile_for(step: Step, device: torch.device, static: Sequence[torch.Tensor]) -> None:
+    """A Step under --compile: its `fn` compiled; with --cuda-graphs its `static` tensors marked (CUDA-graph
+    trees replay a graph that updates an input in place only where it is static)."""
+    step.compiled = compile_step(step.fn, step.cuda_graphs, device)
+    if step.cuda_graphs:
+        for tensor in static:
+            torch._dynamo.mark_static_address(tensor)
+        GRAPH_SKIPS.install()
+
+
+def call_compiled(step: Step, inputs: tuple[Any, ...]) -> Any:
+    """A compiled Step's call, the optimizers as their adam_state; --cuda-graphs marks each call a new
+    CUDA-graph step and copies its outputs out of the graphs' memory, which the next replay overwrites."""
+    adams = [adam_state(optimizer, step.cuda_graphs) for optimizer in step.optimizers]
+    if not step.cuda_graphs:
+        return step.compiled(*inputs, *adams)
+    torch.compiler.cudagraph_mark_step_begin()  # the previous step's graph outputs are consumed
+    out = _copied(step.compiled(*inputs, *adams))
+    if not step.checked:  # after the first call: compiled, and replayed or skipped
+        step.checked = True
+        GRAPH_SKIPS.warn(getattr(step.fn, "__name__", "a step"))
+    return out
+
+
+def _copied(out: Any) -> Any:
+    if isinstance(out, torch.Tensor):
+        return out.clone()
+    return tuple(_copied(x) for x in out) if isinstance(out, tuple) else out
+
+
+class _GraphSkips(logging.Handler):
+    """--cuda-graphs can do nothing without a word: inductor logs why it skips a graph on a log
+    channel that is off by default (and counts it). This catches those messages, and `warn` says
+    once per process, after a step's first call, that graphs were skipped, and why."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.reasons: list[str] = []
+        self.installed = self.warned = False
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.reasons.append(record.getMessage())
+
+    def install(self) -> None:
+        if not self.installed:
+            from torch._inductor import cudagraph_utils
+
+            cudagraph_utils.cudagraphs_log.addHandler(self)
+            self.installed = True
+
+    def warn(self, step: str) -> None:
+        if self.reasons and not self.warned:
+            self.warned = True
+            print(f"warning: --cuda-graphs: inductor replays no CUDA graph of {step} ({self.reasons[0]}); "
+                  "it runs compiled, without graphs", file=sys.stderr)  # fmt: skip
+
+
+GRAPH_SKIPS = _GraphSkips()
+OPTIONAL["speed flags"] = types.SimpleNamespace(check_speed_flags=check_speed_flags, adam_step=adam_step,
+    compile_toolchain_missing=compile_toolchain_missing, compile_for=compile_for, call_compiled=call_compiled)
+
+
+# === optional: --alpha auto ===
+# SQT's coefficient set online from the critic's measured bias (docs/auto-alpha.md). Deleted with everything
+# below it: --alpha auto (or --resume of a run that used it) is the one-line error (exit 2) naming this section.
+AUTO_T_SWITCH = 0  # --alpha auto's own t_switch: the controller starts at 0, so none needs setting by hand
+NORMALIZER_DECAY = 0.95  # ACC's running mean of |bias| (Dorka et al., 2021)
+
+
+class AlphaController:
+    """SQT's alpha, moved every `interval` steps from the online critics' measured bias (docs/auto-alpha.md).
+
+    The signal: over the most recent `window` states of finished training episodes (every step of
+    which was recorded), the mean of Q(s, a) at the action taken (`q_taken`) minus the mean discounted
+    return that followed (SAC's: the soft return), counting only states whose return is nearly
+    complete (`complete_returns`), so that time limits do not read as overestimation (ACC's flaw).
+    The rule, from ACC's normalized step: m <- 0.95 m + 0.05 |bias|, u = clip(bias / m, -1, 1), alpha
+    <- alpha * exp(step * u); below `floor` alpha is exactly 0, from 0 an overestimation (u > 0) sets
+    it to `floor`; at most `maximum`. With fewer than `min_states` states the update is skipped. The
+    first update is due at `start` (t_switch), each at an episode's end."""
+
+    def __init__(self, step: float, floor: float, maximum: float, interval: int, window: int, min_states: int,
+                 gamma: float, start: int):  # fmt: skip
+        self.step, self.floor, self.maximum = step, floor, maximum
+        self.interval, self.window, self.min_states = interval, window, min_states
+        self.gamma, self.horizon = gamma, complete_return_horizon(gamma)
+        self.alpha, self.normalizer, self.next_update = 0.0, 0.0, start
+        self.episode: dict[str, list[Any]] = {"obs": [], "actions": [], "rewards": [], "entropy": []}
+        self.samples: dict[str, np.ndarray] | None = None  # obs, actions, returns of the window
+
+    def record(self, obs: np.ndarray, action: np.ndarray, reward: float, entropy: float) -> None:
+        for key, value in zip(self.episode, (obs, action, float(reward), float(entropy)), strict=True):
+            self.episode[key].append(value)
+
+    def end_episode(self, length: int, terminated: bool) -> None:
+        """The episode of `length` steps ended: its states with a nearly complete return join the window."""
+        ep = self.episode
+        if len(ep["rewards"]) == length:  # recorded throughout
+            returns = complete_returns(ep["rewards"], terminated, self.gamma, self.horizon, ep["entropy"])
+            new = {"obs": np.asarray(ep["obs"][: len(returns)]), "actions": np.asarray(ep["actions"][: len(returns)]),
+                   "returns": returns}  # fmt: skip
+            if len(returns):
+                old = self.samples or {key: value[:0] for key, value in new.items()}
+                self.samples = {key: np.concatenate([old[key], new[key]])[-self.window :] for key in new}
+        self.episode = {key: [] for key in ep}
+
+    def due(self, step: int) -> bool:
+        return step >= self.next_update
+
+    def update(self, step: int, q_taken: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> dict[str, float]:
+        """The controller's update at `step`: what it measured and set, for the logs."""
+        self.next_update = step + self.interval
+        states = 0 if self.samples is None else len(self.samples["returns"])
+        if states < self.min_states:
+            return {"states": states}
+        bias = float(np.mean(q_taken(self.samples["obs"], self.samples["actions"])) - np.mean(self.samples["returns"]))
+        if self.normalizer == 0.0:
+            self.normalizer = abs(bias)
+        else:
+            self.normalizer = NORMALIZER_DECAY * self.normalizer + (1 - NORMALIZER_DECAY) * abs(bias)
+        u = min(1.0, max(-1.0, bias / self.normalizer)) if self.normalizer > 0 else 0.0
+        if self.alpha == 0.0:
+            self.alpha = self.floor if u > 0 else 0.0
+        else:
+            self.alpha = min(self.maximum, self.alpha * math.exp(self.step * u))
+            if self.alpha < self.floor:
+                self.alpha = 0.0
+        return {"alpha": self.alpha, "bias": bias, "normalizer": self.normalizer, "states": states}
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything, the episode in progress and the window's samples included: a resumed run's
+        controller makes the straight run's updates."""
+        episode = {key: torch.from_numpy(np.asarray(values)) for key, values in self.episode.items()}
+        samples = None if self.samples is None else {k: torch.from_numpy(v) for k, v in self.samples.items()}
+        return {"alpha": self.alpha, "normalizer": self.normalizer, "next_update": self.next_update,
+                "episode": episode, "samples": samples}  # fmt: skip
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.alpha, self.normalizer, self.next_update = state["alpha"], state["normalizer"], state["next_update"]
+        episode = {key: value.numpy() for key, value in state["episode"].items()}
+        self.episode = {key: list(value) if value.ndim > 1 else value.tolist() for key, value in episode.items()}
+        self.samples = None if state["samples"] is None else {k: v.numpy() for k, v in state["samples"].items()}
+
+
+OPTIONAL["--alpha auto"] = types.SimpleNamespace(AUTO_T_SWITCH=AUTO_T_SWITCH, AlphaController=AlphaController)
+
+
+# === optional: older run directories (--resume of a run that an older version of this project wrote) ===
+# What older versions wrote and this one does not: config.json without a setting added since, evaluations.csv
+# without the alpha column, a checkpoint without trained_alpha or with every GPU's CUDA random state. Deleted
+# (the end of the file): --resume of such a run is the one-line error (exit 2) naming this section, before
+# training; this version's runs resume as before.
+SETTINGS_BEFORE = {"sqt_form": "eq11"}  # settings added since runs were made: the value such a run had, not the default
+EVAL_COLUMNS_BEFORE_ALPHA = EVAL_COLUMNS[:-1]  # the files of runs made before the alpha column
+TRAINED_ALPHA_BEFORE = 0.0  # a checkpoint's from before trained_alpha: set by the next update
+
+
+def with_alpha_column(lines: list[str]) -> list[str]:
+    """evaluations.csv of a run from before the alpha column, with it: its rows get an empty cell."""
+    return [",".join(EVAL_COLUMNS) + "\n"] + [line[:-1] + ",\n" for line in lines[1:]]
+
+
+def cuda_rng_state(saved: list[torch.Tensor], device: torch.device) -> torch.Tensor:
+    """The training device's CUDA random state from a checkpoint of before it was kept alone: every
+    visible GPU's, the device's at its index (the first when that index is gone)."""
+    index = device.index if device.index is not None else torch.cuda.current_device()
+    return saved[index] if index < len(saved) else saved[0]
+
+
+OPTIONAL["older run directories"] = types.SimpleNamespace(
+    SETTINGS_BEFORE=SETTINGS_BEFORE, EVAL_COLUMNS_BEFORE_ALPHA=EVAL_COLUMNS_BEFORE_ALPHA,
+    TRAINED_ALPHA_BEFORE=TRAINED_ALPHA_BEFORE, with_alpha_column=with_alpha_column, cuda_rng_state=cuda_rng_state)
