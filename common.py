@@ -454,14 +454,9 @@ def evaluate(env: gym.Env, policy: Callable[[np.ndarray], np.ndarray], q_value: 
     if states:
         q_estimate = float(np.mean(q_value(np.asarray(states, dtype=np.float32))))
         mc_return = float(np.mean(np.concatenate(mc_returns)))
-    return Evaluation(
-        return_mean=return_mean,
-        return_std=float(np.std(returns)),
-        normalized_score=None if score_env_id is None else d4rl_normalized_score(score_env_id, return_mean),
-        q_estimate=q_estimate,
-        mc_return=mc_return,
-        bias_states=len(states),
-    )
+    score = None if score_env_id is None else d4rl_normalized_score(score_env_id, return_mean)
+    return Evaluation(return_mean=return_mean, return_std=float(np.std(returns)), normalized_score=score,
+                      q_estimate=q_estimate, mc_return=mc_return, bias_states=len(states))  # fmt: skip
 
 
 def record_first_episodes(env: gym.Env, video_dir: Path, eval_episodes: int) -> gym.Env:
@@ -521,11 +516,8 @@ class ReplayableEpisode(gym.Wrapper):
         self.env.unwrapped.np_random.bit_generator.state = state["np_random"]
         self.action_space.np_random.bit_generator.state = state["action_space"]
         if not np.array_equal(self.obs, state["obs"].numpy()):
-            print(
-                "warning: replaying the episode in progress gave another observation (is the environment "
-                "deterministic?); the run goes on from the replayed state, not bit for bit",
-                file=sys.stderr,
-            )
+            print("warning: replaying the episode in progress gave another observation (is the environment "
+                  "deterministic?); the run goes on from the replayed state, not bit for bit", file=sys.stderr)
         return self.obs
 
 
@@ -632,14 +624,9 @@ def _load_d4rl_hdf5(path: Path) -> OfflineDataset:
         next_obs = np.concatenate([obs[1:], obs[-1:]])
     if not keep.any():
         raise ConfigError(f"dataset {path}: no transition has a valid next observation")
-    return OfflineDataset(
-        observations=obs[keep],
-        actions=data["actions"][keep],
-        rewards=data["rewards"][keep],
-        next_observations=next_obs[keep],
-        terminals=terminals[keep],
-        source=f"D4RL HDF5 file {path}",
-    )
+    return OfflineDataset(observations=obs[keep], actions=data["actions"][keep], rewards=data["rewards"][keep],
+                          next_observations=next_obs[keep], terminals=terminals[keep],
+                          source=f"D4RL HDF5 file {path}")  # fmt: skip
 
 
 def _load_minari(dataset: str) -> OfflineDataset:
@@ -665,13 +652,8 @@ def _load_minari(dataset: str) -> OfflineDataset:
         ) from None
     except (ValueError, KeyError, OSError) as err:
         raise ConfigError(f"dataset {dataset!r}: not a readable Minari dataset ({err})") from None
-    parts: dict[str, list[np.ndarray]] = {
-        "observations": [],
-        "actions": [],
-        "rewards": [],
-        "next_observations": [],
-        "terminals": [],
-    }
+    parts: dict[str, list[np.ndarray]] = {key: [] for key in ("observations", "actions", "rewards",
+                                                              "next_observations", "terminals")}  # fmt: skip
     for episode in ds.iterate_episodes():
         if not isinstance(episode.observations, np.ndarray):
             raise ConfigError(f"{source}: observations must be flat arrays, not {type(episode.observations)}")
@@ -1195,14 +1177,9 @@ class Run:
             trained = self.args.total_timesteps - max(self.learning_starts, self.start_step)
             seconds = time.time() - self.train_start[0] - (self.eval_time - self.train_start[1])
             train_sps = trained / (seconds + 1e-9)
-        return {
-            "run_dir": self.run_dir,
-            "evaluations": self.evaluations,
-            "metrics": {key: value.item() for key, value in self.metrics.items()},
-            "alpha": self.resolved["alpha"],
-            "t_switch": self.t_switch,
-            "train_sps": train_sps,
-        }
+        return {"run_dir": self.run_dir, "evaluations": self.evaluations,
+                "metrics": {key: value.item() for key, value in self.metrics.items()},
+                "alpha": self.resolved["alpha"], "t_switch": self.t_switch, "train_sps": train_sps}  # fmt: skip
 
 
 class Progress(tqdm):
@@ -1251,13 +1228,7 @@ def trained_state(agent: Any) -> dict[str, Any]:
 # Run directory and outputs
 # ---------------------------------------------------------------------------------------------
 EVAL_COLUMNS = [
-    "step",
-    "return_mean",
-    "return_std",
-    "normalized_score",
-    "q_estimate",
-    "mc_return",
-    "wall_time_s",
+    "step", "return_mean", "return_std", "normalized_score", "q_estimate", "mc_return", "wall_time_s",
     "bias_states",  # states behind q_estimate / mc_return (see `evaluate`); last, so old readers keep working
     "alpha",  # SQT's alpha of the latest update (--alpha auto: the controller's); after bias_states likewise
 ]
