@@ -1983,7 +1983,8 @@ def main(train: Callable[[Any], dict[str, Any]], args_cls: type, script: str, ar
 # Their checks of this machine, each step compiled whole with Adam written out, its CUDA-graph replays
 # (docs/speed.md). Deleted with everything below it: every run is eager (its header: `--compile: off (this
 # copy of common.py has no speed flags section)`), and --compile, --cuda-graphs, --bf16 or --resume of a
-# run that compiled is the one-line error (exit 2) naming this section.
+# run that compiled is the one-line error (exit 2) naming this section. (--help still tells --compile's
+# default as this file has it: edit RunArgs' compile hint too, if the copy's users read it.)
 import logging  # noqa: E402 -- (these three: this section's alone)
 import shutil  # noqa: E402
 import sysconfig  # noqa: E402
