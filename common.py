@@ -1763,17 +1763,18 @@ class Step:
     def __init__(self, fn: Callable[..., Any], optimizers: Sequence[torch.optim.Adam], args: Any,
                  static: Sequence[torch.Tensor] = ()):  # fmt: skip
         self.fn, self.optimizers, self.cuda_graphs = fn, list(optimizers), args.cuda_graphs
-        self.compiled, self.checked = None, not args.cuda_graphs
+        self.compiled, self.checked, self.speed = None, not args.cuda_graphs, None
         device = self.optimizers[0].param_groups[0]["params"][0].device
         self.autocast = torch.autocast(device.type, torch.bfloat16) if args.bf16 else contextlib.nullcontext()
-        if args.compile:
-            optional("speed flags", "--compile").compile_for(self, device, static)
+        if args.compile:  # the speed section looked up once here, not at every call
+            self.speed = optional("speed flags", "--compile")
+            self.speed.compile_for(self, device, static)
 
     def __call__(self, *inputs: Any) -> Any:
         with denormals_flushed(), self.autocast:
             if self.compiled is None:
                 return self.fn(*inputs, *self.optimizers)
-            return optional("speed flags", "--compile").call_compiled(self, inputs)
+            return self.speed.call_compiled(self, inputs)
 
 
 class HostTransfers:

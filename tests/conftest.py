@@ -216,6 +216,16 @@ def assert_cli_error(main, argv: list[str], capsys, expected: str) -> None:
     assert not Path("runs").exists()
 
 
+def one_line_error(main, argv: list[str], capsys) -> str:
+    """A tool's bad input: exit code 2 and one line on stderr, `error: ...`; returns that line."""
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("error: ")
+    return err
+
+
 def read_csv(path: Path) -> list[dict[str, str]]:
     with open(path) as f:
         return list(csv.DictReader(f))

@@ -22,6 +22,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import scipy.stats
+from conftest import one_line_error
 
 ROOT = Path(__file__).resolve().parents[1]
 spec = importlib.util.spec_from_file_location("report", ROOT / "tools" / "report.py")
@@ -326,12 +327,7 @@ def test_ours_beside_theirs(tmp_path: Path, data: pd.DataFrame) -> None:
 
 def test_authors_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     def error(argv: list[str]) -> str:
-        with pytest.raises(SystemExit) as exc:
-            report.main(argv)
-        assert exc.value.code == 2
-        err = capsys.readouterr().err
-        assert err.count("\n") == 1 and err.startswith("error: ")
-        return err
+        return one_line_error(report.main, argv, capsys)
 
     assert "--authors-data /nowhere.csv does not exist" in error(["--authors", "--authors-data", "/nowhere.csv"])
     (tmp_path / "bad.csv").write_text("env,algorithm,seed,step\nHopper-v2,TD3,0,1\n")

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import one_line_error
 from PIL import Image
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -280,12 +281,7 @@ def test_counts_of_one_are_singular(tmp_path: Path, capsys: pytest.CaptureFixtur
 
 
 def expect_error(capsys: pytest.CaptureFixture, argv: list[str]) -> str:
-    with pytest.raises(SystemExit) as exc:
-        report.main(argv)
-    assert exc.value.code == 2
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and err.startswith("error: ")
-    return err
+    return one_line_error(report.main, argv, capsys)
 
 
 def test_cells_that_disagree_are_the_one_line_error(grid: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
