@@ -79,11 +79,12 @@ def test_the_optional_sections_come_last_in_their_order():
     assert all(m.endswith(" ===") for m in markers)
 
 
-@pytest.mark.parametrize("section", OPTIONAL)
-def test_common_cut_before_an_optional_section_runs_without_it(section, tmp_path, d4rl_hdf5):
-    """td3_sqt.py with common.py cut at an optional section's marker (that section and those after it
-    gone): lint-clean, a new run online (and, cut before all three, offline and --resume of it) as
-    with the whole file, eager; what needs a section that is gone is the one-line error, exit 2."""
+SMALL = [*SIZES["td3_sqt"], "--eval-episodes", "1"]
+
+
+def cut_project(section: str, tmp_path):
+    """An empty folder with td3_sqt.py and common.py cut before `section` (checked lint-clean), a 300-step
+    online run made there (runs/new), and a runner of td3_sqt.py in that folder."""
     project = tmp_path / "project"
     project.mkdir()
     shutil.copy(ROOT / "td3_sqt.py", project / "td3_sqt.py")
@@ -97,20 +98,36 @@ def test_common_cut_before_an_optional_section_runs_without_it(section, tmp_path
         return subprocess.run([sys.executable, "-E", "td3_sqt.py", *argv], cwd=project, env=env, capture_output=True,
                               text=True, timeout=600)  # fmt: skip
 
-    small = [*SIZES["td3_sqt"], "--eval-episodes", "1"]
-    done = td3(*MODES["online"], *small, "--eval-freq", "300", "--run-dir", "runs/new")
+    done = td3(*MODES["online"], *SMALL, "--eval-freq", "300", "--run-dir", "runs/new")
     assert done.returncode == 0, done.stderr[-3000:]
     with open(project / "runs" / "new" / "evaluations.csv") as f:
         assert [int(row["step"]) for row in csv.DictReader(f)] == [0, 300]
     assert (project / "runs" / "new" / "checkpoint.pt").is_file()
+    return project, td3, done
+
+
+@pytest.mark.slow
+def test_common_cut_before_all_optional_sections_resumes_and_runs_offline(tmp_path, d4rl_hdf5):
+    """Cut before all three (no speed flags): eager by default, as the header says; --resume of its run
+    and an offline run as with the whole file."""
+    project, td3, done = cut_project("speed flags", tmp_path)
+    assert "  --compile: off (this copy of common.py has no speed flags section)" in done.stdout.splitlines()
+    resumed = td3("--resume", "runs/new", "--total-timesteps", "400")
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    with open(project / "runs" / "new" / "evaluations.csv") as f:
+        assert [int(row["step"]) for row in csv.DictReader(f)] == [0, 300, 400]
+    offline = td3(*MODES["offline"], "--dataset", str(d4rl_hdf5), *SMALL, "--eval-freq", "200")
+    assert offline.returncode == 0, offline.stderr[-3000:]
+
+
+@pytest.mark.parametrize("section", OPTIONAL)
+def test_common_cut_before_an_optional_section_runs_without_it(section, tmp_path):
+    """td3_sqt.py with common.py cut at an optional section's marker (that section and those after it
+    gone): lint-clean, a new run online as with the whole file, eager; what needs a section that is
+    gone is the one-line error, exit 2."""
+    project, td3, done = cut_project(section, tmp_path)
     if section == "speed flags":  # the default's reason, in the header
         assert "  --compile: off (this copy of common.py has no speed flags section)" in done.stdout.splitlines()
-        resumed = td3("--resume", "runs/new", "--total-timesteps", "400")
-        assert resumed.returncode == 0, resumed.stderr[-3000:]
-        with open(project / "runs" / "new" / "evaluations.csv") as f:
-            assert [int(row["step"]) for row in csv.DictReader(f)] == [0, 300, 400]
-        offline = td3(*MODES["offline"], "--dataset", str(d4rl_hdf5), *small, "--eval-freq", "200")
-        assert offline.returncode == 0, offline.stderr[-3000:]
     if section == "older run directories":  # the new run as an older version wrote it: no sqt_form
         shutil.copytree(project / "runs" / "new", project / "runs" / "old")
         config = json.loads((project / "runs" / "old" / "config.json").read_text())
