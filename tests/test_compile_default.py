@@ -65,7 +65,8 @@ def test_what_the_toolchain_lacks_in_a_few_words_and_as_the_error(monkeypatch, t
     monkeypatch.delenv("CXX")
     monkeypatch.setattr(common.sysconfig, "get_paths", lambda: {"include": str(tmp_path)})
     assert common.compile_toolchain_missing(False)[0] == (
-        f"no Python headers: {tmp_path / 'Python.h'} not found; Debian, Ubuntu: apt install python3-dev")
+        f"no Python headers: {tmp_path / 'Python.h'} not found; Debian, Ubuntu: apt install python3-dev"
+    )
     with pytest.raises(common.ConfigError, match="^--cuda-graphs needs --compile"):  # opt-in, and only with --compile
         common.check_speed_flags(None, False, True, True)
 

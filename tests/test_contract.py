@@ -179,8 +179,9 @@ def test_online_run_writes_every_output(script, online_run):
     assert config["args"]["alpha"] == script.smoke_alpha and config["args"]["t_switch"] == SMOKE["t_switch"]
     assert {k: config["args"][k] for k in script.config_args} == script.config_args
     updates = (SMOKE["total_timesteps"] - SMOKE["learning_starts"]) * SMOKE_OVERRIDES[script.name].get("utd_ratio", 1)
-    eager = f"default: {updates:,} critic updates, fewer than the {common.COMPILE_FROM_UPDATES:,} from which " \
-            "compiling pays"
+    eager = (
+        f"default: {updates:,} critic updates, fewer than the {common.COMPILE_FROM_UPDATES:,} from which compiling pays"
+    )
     assert config["sources"] == {"alpha": script.alpha_source, "t_switch": "command line", "env_id": "default",
                                  "compile": eager, **script.extra_sources}  # fmt: skip
     assert config["args"]["compile"] is False

@@ -34,8 +34,10 @@ def test_native_bfloat16_is_read_off_the_cpu_flags():
 def test_bf16_on_a_cpu_without_native_bfloat16_is_the_one_line_error(in_tmp, capsys, monkeypatch):
     monkeypatch.setattr(common, "cpu_bf16_missing", lambda: "neither AMX (amx_bf16) nor AVX512-BF16 (avx512_bf16)")
     for name in SCRIPTS:
-        expected = ("--bf16 on this CPU would be slower than float32: it has no native bfloat16 matmuls (neither "
-                    "AMX (amx_bf16) nor AVX512-BF16 (avx512_bf16)); SQT_FORCE_BF16=1 runs it anyway")
+        expected = (
+            "--bf16 on this CPU would be slower than float32: it has no native bfloat16 matmuls (neither "
+            "AMX (amx_bf16) nor AVX512-BF16 (avx512_bf16)); SQT_FORCE_BF16=1 runs it anyway"
+        )
         assert_cli_error(importlib.import_module(name).main, ["--bf16", "--no-cuda"], capsys, expected)
     monkeypatch.setenv(common.FORCE_BF16, "1")
     common.check_speed_flags(False, True, False, False)  # forced: no error

@@ -255,8 +255,14 @@ def test_no_state_is_a_compiled_step_s_output(algo):
         step.compiled = recording
     train(agent, rb, 4, switch_at=2)
     assert outputs
-    kept = [t for owner in (agent, rb, getattr(rb, "tree", None)) if owner is not None
-            for v in vars(owner).values() for t in (v if isinstance(v, list) else [v]) if isinstance(t, torch.Tensor)]
+    kept = [
+        t
+        for owner in (agent, rb, getattr(rb, "tree", None))
+        if owner is not None
+        for v in vars(owner).values()
+        for t in (v if isinstance(v, list) else [v])
+        if isinstance(t, torch.Tensor)
+    ]
     produced = {t.untyped_storage().data_ptr() for t in outputs if t.numel()}
     assert not [t for t in kept if t.numel() and t.untyped_storage().data_ptr() in produced]
 

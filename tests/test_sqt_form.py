@@ -37,8 +37,12 @@ SUBSET = [0, 2]  # REDQ's: member 3, the lowest, is left out of the min (not of 
 LO, HI = -0.5, 1.2  # TD7's value bounds
 LOG_PI = torch.tensor([[-1.0], [0.5], [2.0], [-0.5], [0.0], [1.5]])  # SAC's log pi(a'|s')
 ENT_COEF = 0.2
-SIZES = {"td3_sqt": dict(batch_size=6), "td7_sqt": dict(hidden_dim=16, zs_dim=8, batch_size=6),
-         "maxmin_sqt": dict(batch_size=6, num_q=3, utd_ratio=2), "redq_sqt": dict(batch_size=6, num_q=5, utd_ratio=2)}
+SIZES = {
+    "td3_sqt": dict(batch_size=6),
+    "td7_sqt": dict(hidden_dim=16, zs_dim=8, batch_size=6),
+    "maxmin_sqt": dict(batch_size=6, num_q=3, utd_ratio=2),
+    "redq_sqt": dict(batch_size=6, num_q=5, utd_ratio=2),
+}
 
 
 @pytest.fixture(params=SCRIPTS, scope="module")

@@ -779,8 +779,10 @@ def fit_titles(fig: Figure) -> None:
             fig.draw_without_rendering()
         texts.append((suptitle, width))
     for text, width in texts:
-        while text.get_text() and text.get_window_extent(renderer).width > width and (
-            text.get_fontsize() > MIN_TITLE_SIZE
+        while (
+            text.get_text()
+            and text.get_window_extent(renderer).width > width
+            and (text.get_fontsize() > MIN_TITLE_SIZE)
         ):
             text.set_fontsize(text.get_fontsize() - 0.5)
 
@@ -1249,8 +1251,14 @@ def authors_table_records(rows: list[Row], paper: pd.DataFrame) -> list[dict[str
                                                                                     p.sqt_pm)):  # fmt: skip
                 scores = side_scores(runs, 1)
                 std = float(np.std(scores, ddof=STD_DDOF))
-                record |= {f"{side}_n": len(scores), f"{side}_mean": float(np.mean(scores)), f"{side}_std": std,
-                           f"{side}_pm": std / len(scores), f"paper_{side}_mean": mean, f"paper_{side}_pm": pm}
+                record |= {
+                    f"{side}_n": len(scores),
+                    f"{side}_mean": float(np.mean(scores)),
+                    f"{side}_std": std,
+                    f"{side}_pm": std / len(scores),
+                    f"paper_{side}_mean": mean,
+                    f"paper_{side}_pm": pm,
+                }
                 record[f"{side}_reproduced"] = (f"{record[f'{side}_mean']:.1f}", f"{record[f'{side}_pm']:.1f}") == (
                     f"{mean:.1f}", f"{pm:.1f}")  # fmt: skip
             value, how = improv_rule(p.improv_printed, p.base_mean, p.sqt_mean)
@@ -1437,6 +1445,7 @@ def authors_report(args: Args, out: Path) -> dict[str, Any]:
         summary["figures"].append(save(plot_aggregates(aggregates[name], f"scores at {what.split(' (')[0]}"),
                                        out / f"authors_aggregates_{name}.png"))  # fmt: skip
     by_key = {(r["algorithm"], r["environment"]): r for r in comparisons if r["statistic"] == "final" and r["in_paper"]}
+
     def sign(r: dict[str, Any]) -> float:
         return float(np.sign(r["sqt_mean"] - r["base_mean"]))
 
@@ -1538,8 +1547,12 @@ def t_switch_between(row: Row, last_equal: int | None, first_different: int | No
 
 
 def authors_checks_markdown(runs: list[Run], departures: list[dict[str, Any]]) -> str:
-    lines = ["# The authors' runs: repeated runs and where SQT acted", "",
-             "## Runs equal to another at every evaluation", ""]
+    lines = [
+        "# The authors' runs: repeated runs and where SQT acted",
+        "",
+        "## Runs equal to another at every evaluation",
+        "",
+    ]
     for group in repeated_runs(runs):
         lines.append(f"- {' = '.join(run_name(run) for run in group)} ({len(group[0].steps)} evaluations)")
     lines += ["", "A base run and its +SQT run of the same seed that are equal at every evaluation mean SQT never "
@@ -1573,8 +1586,10 @@ def authors_checks_markdown(runs: list[Run], departures: list[dict[str, Any]]) -
         reading = "; ".join(f"{r} ({', '.join(str(d['seed']) for d in seeds if d['reading'] == r)})"
                             if len(readings) > 1 else r for r in readings)  # fmt: skip
         name = seeds[0]["source_env"] + ("" if (algorithm, env) not in AUTHORS_NOT_IN_PAPER else " (not in the paper)")
-        lines.append(f"| {algorithm} | {name} | {_short(seeds[0]['sqt_starts'])} "
-                     f"(t_switch {_short(seeds[0]['paper_t_switch'])}) | " + " | ".join(shown) + f" | {reading} |")
+        lines.append(
+            f"| {algorithm} | {name} | {_short(seeds[0]['sqt_starts'])} "
+            f"(t_switch {_short(seeds[0]['paper_t_switch'])}) | " + " | ".join(shown) + f" | {reading} |"
+        )
     kinds = {"as the paper": "SQT acted where the paper's t_switch puts it",
              "not as the paper": "SQT acted with another t_switch than the paper's",
              "unchanged": "+SQT equal to base at every evaluation", "no reading": "no reading"}  # fmt: skip
@@ -1606,9 +1621,11 @@ def ours_vs_theirs(rows: list[Row], theirs: dict[tuple[str, str], Row], window: 
         for who, mine in (("ours", row), ("theirs", cut)):
             for side in ("base", "sqt"):
                 scores = side_scores(getattr(mine, side), window)
-                record |= {f"{who}_{side}_n": len(scores),
-                           f"{who}_{side}_mean": float(np.mean(scores)) if len(scores) else math.nan,
-                           f"{who}_{side}_std": float(np.std(scores, ddof=STD_DDOF)) if len(scores) > 1 else math.nan}
+                record |= {
+                    f"{who}_{side}_n": len(scores),
+                    f"{who}_{side}_mean": float(np.mean(scores)) if len(scores) else math.nan,
+                    f"{who}_{side}_std": float(np.std(scores, ddof=STD_DDOF)) if len(scores) > 1 else math.nan,
+                }
             test = welch(side_scores(mine.base, window), side_scores(mine.sqt, window))
             if who == "theirs" and starts is not None and their_step <= starts:
                 test = f"their SQT starts {'at' if other.offline else '≈'} step {starts:,.0f}: no comparison yet"
@@ -1645,16 +1662,20 @@ def ours_vs_theirs_markdown(records: list[dict[str, Any]], missing: list[str], w
     score = "the last evaluation" if window == 1 else f"the mean of the last {window} evaluations"
     starts = list(dict.fromkeys(r["learning_starts"] for r in records if r["learning_starts"]))
     ours_start = f" (ours after {' or '.join(starts)}: learning_starts in config.json)" if starts else ""
-    lines += ["", f"Each side's score: {score} at or before the step shown (ours: our runs' last evaluation step; "
-              "theirs: their last evaluation at or before it, their step label minus 1, the steps done), mean ± std "
-              "over seeds (ddof=1), n = seeds; +SQT − base of the means with Welch's 95% interval. Their environments "
-              "are Gym's MuJoCo v2 (mujoco-py) and D4RL's medium-v2 datasets, ours the ids shown (Gymnasium's v5 "
-              "online): the same tasks, not the same simulators or datasets. Their runs learn after 25,000 random "
-              f"steps online{ours_start}, with their own code (one TD7-based agent: docs/report.md), and their "
-              "t_switch counts updates."]
+    lines += [
+        "",
+        f"Each side's score: {score} at or before the step shown (ours: our runs' last evaluation step; "
+        "theirs: their last evaluation at or before it, their step label minus 1, the steps done), mean ± std "
+        "over seeds (ddof=1), n = seeds; +SQT − base of the means with Welch's 95% interval. Their environments "
+        "are Gym's MuJoCo v2 (mujoco-py) and D4RL's medium-v2 datasets, ours the ids shown (Gymnasium's v5 "
+        "online): the same tasks, not the same simulators or datasets. Their runs learn after 25,000 random "
+        f"steps online{ours_start}, with their own code (one TD7-based agent: docs/report.md), and their "
+        "t_switch counts updates.",
+    ]
     if missing:
         lines += ["", "The authors have no runs of: " + ", ".join(missing) + "."]
     return "\n".join(lines) + "\n"
+
 
 # ---------------------------------------------------------------------------------------------
 # The command
