@@ -37,6 +37,7 @@ Range = common.Range  # each numeric flag's valid values, checked before a run s
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # SAC's log-std clamp, as in REDQ's code
 LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
 
+
 @dataclass
 class Args(common.RunArgs):
     # The generic flags (seed, device, speed, logging, outputs, checkpoints, evaluation) are
@@ -248,8 +249,13 @@ class ReplayBuffer:
     @classmethod
     def from_dataset(cls, data: common.OfflineDataset, device: torch.device) -> ReplayBuffer:
         rb = cls(data.observations.shape[1], data.actions.shape[1], len(data), device)
-        columns = (data.observations, data.actions, data.rewards[:, None], data.next_observations,
-                   data.terminals[:, None])  # fmt: skip
+        columns = (
+            data.observations,
+            data.actions,
+            data.rewards[:, None],
+            data.next_observations,
+            data.terminals[:, None],
+        )
         for name, column in zip(cls.FIELDS, columns, strict=True):
             getattr(rb, name).copy_(torch.from_numpy(column))
         rb.size = len(data)
@@ -282,8 +288,7 @@ def sqt_coefficient(step: int, alpha: float, t_switch: int, ramp_steps: int) -> 
 class MaxMin:
     """SAC with `num_q` critics whose target is the min over all of them (REDQ with M = N)."""
 
-    def __init__(self, obs_dim: int, act_dim: int, action_low, action_high, args: Args, device,
-                 target_entropy: float):  # fmt: skip
+    def __init__(self, obs_dim: int, act_dim: int, action_low, action_high, args: Args, device, target_entropy: float):
         self.args = args
         self.actor = Actor(obs_dim, act_dim, action_low, action_high).to(device)
         self.qf = Critic(obs_dim, act_dim, args.num_q).to(device)
@@ -378,9 +383,16 @@ class MaxMin:
             self.num_updates += 1
             qf_loss, qs, sqt_std = self.critic_update(obs, actions, rewards, next_obs, dones, alpha_t)
         actor_loss, log_pi, q_pi, ent_coef_loss = self.actor_update(obs, actions)
-        metrics = {"losses/qf1_values": qs[0].mean(), "losses/qf2_values": qs[1].mean(), "losses/qf_loss": qf_loss,
-                   "losses/sqt_std": sqt_std, "losses/sqt_penalty": alpha_t * sqt_std, "losses/actor_loss": actor_loss,
-                   "losses/q_ensemble_mean": q_pi.mean(), "losses/q_ensemble_std": q_pi.std(dim=0).mean()}  # fmt: skip
+        metrics = {
+            "losses/qf1_values": qs[0].mean(),
+            "losses/qf2_values": qs[1].mean(),
+            "losses/qf_loss": qf_loss,
+            "losses/sqt_std": sqt_std,
+            "losses/sqt_penalty": alpha_t * sqt_std,
+            "losses/actor_loss": actor_loss,
+            "losses/q_ensemble_mean": q_pi.mean(),
+            "losses/q_ensemble_std": q_pi.std(dim=0).mean(),
+        }
         if self.autotune:
             self.ent_coef = self.log_ent_coef.detach().exp()
             metrics["losses/ent_coef_loss"] = ent_coef_loss
@@ -390,8 +402,11 @@ class MaxMin:
     SAVED = ("actor", "qf", "qf_target", "actor_optimizer", "q_optimizer", "ent_coef_optimizer")
 
     def state_dict(self) -> dict:
-        return {**{name: getattr(self, name).state_dict() for name in self.SAVED},
-                "log_ent_coef": self.log_ent_coef.detach().clone(), "num_updates": self.num_updates}  # fmt: skip
+        return {
+            **{name: getattr(self, name).state_dict() for name in self.SAVED},
+            "log_ent_coef": self.log_ent_coef.detach().clone(),
+            "num_updates": self.num_updates,
+        }
 
     def load_state_dict(self, state: dict) -> None:
         for name in self.SAVED:
@@ -456,8 +471,9 @@ def train(args: Args) -> dict:
         s = (states - agent.actor.obs_mean) / agent.actor.obs_std
         return agent.qf(s, agent.actor.mode(s) if actions is None else actions).mean(dim=0)
 
-    obs = run.start(agent, None if args.offline else rb, agent.actor.act, q_value,
-                    model={"obs_dim": obs_dim, "act_dim": act_dim})  # fmt: skip
+    obs = run.start(
+        agent, None if args.offline else rb, agent.actor.act, q_value, model={"obs_dim": obs_dim, "act_dim": act_dim}
+    )
     with run:
         for global_step in run.steps():
             if not args.offline:
@@ -479,7 +495,16 @@ def train(args: Args) -> dict:
                 # all utd_ratio critic updates of one step use that step's coefficient.
                 alpha_t = sqt_coefficient(global_step, run.alpha, t_switch, args.alpha_ramp_steps)
                 run.observe(agent.update(rb.sample(args.batch_size * args.utd_ratio), alpha_t))
-            run.end_step()
+
+            step = global_step + 1  # steps done: what the schedule counts
+            if run.log_due(step):
+                run.log(step)
+            if run.evaluation_due(step):
+                run.evaluate(step)
+            if run.stopping:  # SIGTERM or Ctrl-C: a checkpoint, then exit (continue with --resume)
+                run.stop(step)
+            if run.checkpoint_due(step):
+                run.save_checkpoint(step)
     return run.result()
 
 

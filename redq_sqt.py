@@ -38,6 +38,7 @@ Range = common.Range  # each numeric flag's valid values, checked before a run s
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # SAC's log-std clamp, as in REDQ's code
 LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
 
+
 @dataclass
 class Args(common.RunArgs):
     # The generic flags (seed, device, speed, logging, outputs, checkpoints, evaluation) are
@@ -265,8 +266,13 @@ class ReplayBuffer:
     @classmethod
     def from_dataset(cls, data: common.OfflineDataset, device: torch.device) -> ReplayBuffer:
         rb = cls(data.observations.shape[1], data.actions.shape[1], len(data), device)
-        columns = (data.observations, data.actions, data.rewards[:, None], data.next_observations,
-                   data.terminals[:, None])  # fmt: skip
+        columns = (
+            data.observations,
+            data.actions,
+            data.rewards[:, None],
+            data.next_observations,
+            data.terminals[:, None],
+        )
         for name, column in zip(cls.FIELDS, columns, strict=True):
             getattr(rb, name).copy_(torch.from_numpy(column))
         rb.size = len(data)
@@ -299,8 +305,7 @@ def sqt_coefficient(step: int, alpha: float, t_switch: int, ramp_steps: int) -> 
 class REDQ:
     """SAC with `num_q` critics, `utd_ratio` critic updates per step, min over a random subset."""
 
-    def __init__(self, obs_dim: int, act_dim: int, action_low, action_high, args: Args, device,
-                 target_entropy: float):  # fmt: skip
+    def __init__(self, obs_dim: int, act_dim: int, action_low, action_high, args: Args, device, target_entropy: float):
         self.args = args
         self.actor = Actor(obs_dim, act_dim, action_low, action_high).to(device)
         self.qf = Critic(obs_dim, act_dim, args.num_q).to(device)
@@ -332,8 +337,15 @@ class REDQ:
         return torch.randperm(self.args.num_q, device=self.device)[: self.args.num_min]
 
     @torch.no_grad()
-    def target(self, rewards, next_obs, dones, alpha: float | torch.Tensor, subset: torch.Tensor | None = None,
-               need_std: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:  # fmt: skip
+    def target(
+        self,
+        rewards,
+        next_obs,
+        dones,
+        alpha: float | torch.Tensor,
+        subset: torch.Tensor | None = None,
+        need_std: bool = True,
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The SQT target in --sqt-form's form, and std[B], on REDQ's soft target: the min over the
         target critics in `subset` (default: a fresh `sample_subset()`, one for the whole batch) at
         a' ~ pi(s'), minus the entropy term. With alpha 0 and `need_std` False only the subset's
@@ -361,8 +373,9 @@ class REDQ:
             y = rewards + (1.0 - dones) * gamma * q_hat - alpha * std
         return y, std
 
-    def critic_loss(self, obs, actions, rewards, next_obs, dones, alpha: float | torch.Tensor,
-                    need_std: bool = True) -> tuple[torch.Tensor, ...]:  # fmt: skip
+    def critic_loss(
+        self, obs, actions, rewards, next_obs, dones, alpha: float | torch.Tensor, need_std: bool = True
+    ) -> tuple[torch.Tensor, ...]:
         """The critics' MSE to the SQT target, summed over the critics: (loss, Q (N, B, 1), std[B]).
         With --bf16 the networks' hidden layers run in bfloat16; target and loss stay float32."""
         next_q_value, sqt_std = self.target(rewards, next_obs, dones, alpha, need_std=need_std)
@@ -389,8 +402,9 @@ class REDQ:
     # only: the actor's step computes no critic weight gradients. need_std is a Python bool a
     # compiled step is specialized on: while alpha is 0 the critic step is two graphs, the
     # subset-only one and the last update's with all N target critics.
-    def critic_step(self, obs, actions, rewards, next_obs, dones, alpha: torch.Tensor, need_std: bool,
-                    q_optimizer) -> tuple:  # fmt: skip
+    def critic_step(
+        self, obs, actions, rewards, next_obs, dones, alpha: torch.Tensor, need_std: bool, q_optimizer
+    ) -> tuple:
         qf_loss, qs, sqt_std = self.critic_loss(obs, actions, rewards, next_obs, dones, alpha, need_std)
         common.minimize(qf_loss, q_optimizer)
         polyak_update(self.qf_target_params, self.qf_params, self.args.tau)
@@ -423,9 +437,16 @@ class REDQ:
             need_std = alpha > 0 or i == len(slices) - 1
             qf_loss, qs, sqt_std = self.critic_update(obs, actions, rewards, next_obs, dones, alpha_t, need_std)
         actor_loss, log_pi, q_pi, ent_coef_loss = self.actor_update(obs, actions)
-        metrics = {"losses/qf1_values": qs[0].mean(), "losses/qf2_values": qs[1].mean(), "losses/qf_loss": qf_loss,
-                   "losses/sqt_std": sqt_std, "losses/sqt_penalty": alpha_t * sqt_std, "losses/actor_loss": actor_loss,
-                   "losses/q_ensemble_mean": q_pi.mean(), "losses/q_ensemble_std": q_pi.std(dim=0).mean()}  # fmt: skip
+        metrics = {
+            "losses/qf1_values": qs[0].mean(),
+            "losses/qf2_values": qs[1].mean(),
+            "losses/qf_loss": qf_loss,
+            "losses/sqt_std": sqt_std,
+            "losses/sqt_penalty": alpha_t * sqt_std,
+            "losses/actor_loss": actor_loss,
+            "losses/q_ensemble_mean": q_pi.mean(),
+            "losses/q_ensemble_std": q_pi.std(dim=0).mean(),
+        }
         if self.autotune:
             self.ent_coef = self.log_ent_coef.detach().exp()
             metrics["losses/ent_coef_loss"] = ent_coef_loss
@@ -435,8 +456,11 @@ class REDQ:
     SAVED = ("actor", "qf", "qf_target", "actor_optimizer", "q_optimizer", "ent_coef_optimizer")
 
     def state_dict(self) -> dict:
-        return {**{name: getattr(self, name).state_dict() for name in self.SAVED},
-                "log_ent_coef": self.log_ent_coef.detach().clone(), "num_updates": self.num_updates}  # fmt: skip
+        return {
+            **{name: getattr(self, name).state_dict() for name in self.SAVED},
+            "log_ent_coef": self.log_ent_coef.detach().clone(),
+            "num_updates": self.num_updates,
+        }
 
     def load_state_dict(self, state: dict) -> None:
         for name in self.SAVED:
@@ -473,8 +497,13 @@ def train(args: Args) -> dict:
     # --total-timesteps and --t-switch count gradient steps as in the other three scripts.
     utd_default = (1, "offline default (one gradient step per step)") if args.offline else (20, "REDQ's default")
     # checks, --resume, seeds, env or dataset; utd_ratio critic updates per step (--compile's default)
-    run = common.Run(args, ALGORITHM, SCRIPT, check_subset,
-                     updates_per_step=utd_default[0] if args.utd_ratio is None else args.utd_ratio)  # fmt: skip
+    run = common.Run(
+        args,
+        ALGORITHM,
+        SCRIPT,
+        check_subset,
+        updates_per_step=utd_default[0] if args.utd_ratio is None else args.utd_ratio,
+    )
     args = run.args  # with --compile decided
     if run.finished:
         return run.result()
@@ -507,8 +536,9 @@ def train(args: Args) -> dict:
         s = (states - agent.actor.obs_mean) / agent.actor.obs_std
         return agent.qf(s, agent.actor.mode(s) if actions is None else actions).mean(dim=0)
 
-    obs = run.start(agent, None if args.offline else rb, agent.actor.act, q_value,
-                    model={"obs_dim": obs_dim, "act_dim": act_dim})  # fmt: skip
+    obs = run.start(
+        agent, None if args.offline else rb, agent.actor.act, q_value, model={"obs_dim": obs_dim, "act_dim": act_dim}
+    )
     with run:
         for global_step in run.steps():
             if not args.offline:
@@ -530,7 +560,16 @@ def train(args: Args) -> dict:
                 # all utd_ratio critic updates of one step use that step's coefficient.
                 alpha_t = sqt_coefficient(global_step, run.alpha, t_switch, args.alpha_ramp_steps)
                 run.observe(agent.update(rb.sample(args.batch_size * utd_ratio), alpha_t))
-            run.end_step()
+
+            step = global_step + 1  # steps done: what the schedule counts
+            if run.log_due(step):
+                run.log(step)
+            if run.evaluation_due(step):
+                run.evaluate(step)
+            if run.stopping:  # SIGTERM or Ctrl-C: a checkpoint, then exit (continue with --resume)
+                run.stop(step)
+            if run.checkpoint_due(step):
+                run.save_checkpoint(step)
     return run.result()
 
 

@@ -213,8 +213,13 @@ class ReplayBuffer:
     @classmethod
     def from_dataset(cls, data: common.OfflineDataset, device: torch.device) -> ReplayBuffer:
         rb = cls(data.observations.shape[1], data.actions.shape[1], len(data), device)
-        columns = (data.observations, data.actions, data.rewards[:, None], data.next_observations,
-                   data.terminals[:, None])  # fmt: skip
+        columns = (
+            data.observations,
+            data.actions,
+            data.rewards[:, None],
+            data.next_observations,
+            data.terminals[:, None],
+        )
         for name, column in zip(cls.FIELDS, columns, strict=True):
             getattr(rb, name).copy_(torch.from_numpy(column))
         rb.size = len(data)
@@ -318,8 +323,13 @@ class TD3:
         self.num_updates += 1
         alpha_t = self.sqt_alpha.set(alpha)
         qf_loss, qs, sqt_std = self.critic_update(obs, actions, rewards, next_obs, dones, alpha_t)
-        metrics = {"losses/qf1_values": qs[0].mean(), "losses/qf2_values": qs[1].mean(), "losses/qf_loss": qf_loss,
-                   "losses/sqt_std": sqt_std, "losses/sqt_penalty": alpha_t * sqt_std}  # fmt: skip
+        metrics = {
+            "losses/qf1_values": qs[0].mean(),
+            "losses/qf2_values": qs[1].mean(),
+            "losses/qf_loss": qf_loss,
+            "losses/sqt_std": sqt_std,
+            "losses/sqt_penalty": alpha_t * sqt_std,
+        }
         if self.num_updates % self.args.policy_frequency == 0:
             metrics["losses/actor_loss"] = self.actor_update(obs, actions)
         return metrics
@@ -377,8 +387,14 @@ def train(args: Args) -> dict:
         s = (states - agent.actor.obs_mean) / agent.actor.obs_std
         return agent.qf(s, agent.actor(s) if actions is None else actions).mean(dim=0)
 
-    obs = run.start(agent, None if args.offline else rb, agent.actor.act, q_value, rngs={"exploration": rng},
-                    model={"obs_dim": obs_dim, "act_dim": act_dim})  # fmt: skip
+    obs = run.start(
+        agent,
+        None if args.offline else rb,
+        agent.actor.act,
+        q_value,
+        rngs={"exploration": rng},
+        model={"obs_dim": obs_dim, "act_dim": act_dim},
+    )
     with run:
         for global_step in run.steps():
             if not args.offline:
@@ -399,7 +415,16 @@ def train(args: Args) -> dict:
             if global_step >= run.learning_starts:
                 alpha_t = sqt_coefficient(global_step, run.alpha, t_switch, args.alpha_ramp_steps)
                 run.observe(agent.update(rb.sample(args.batch_size), alpha_t))
-            run.end_step()
+
+            step = global_step + 1  # steps done: what the schedule counts
+            if run.log_due(step):
+                run.log(step)
+            if run.evaluation_due(step):
+                run.evaluate(step)
+            if run.stopping:  # SIGTERM or Ctrl-C: a checkpoint, then exit (continue with --resume)
+                run.stop(step)
+            if run.checkpoint_due(step):
+                run.save_checkpoint(step)
     return run.result()
 
 

@@ -35,8 +35,11 @@ import common
 ALGORITHM = "TD7"
 SCRIPT = Path(__file__).name
 Range = common.Range  # each numeric flag's valid values, checked before a run starts
-CHECKPOINT_NOTE = ("TD7 evaluates its checkpoint policy (paper Sec. 5), which changes only when an assessed policy "
-                   "becomes the checkpoint: until the first one, and between two, evaluations repeat the same values")
+CHECKPOINT_NOTE = (
+    "TD7 evaluates its checkpoint policy (paper Sec. 5), which changes only when an assessed policy "
+    "becomes the checkpoint: until the first one, and between two, evaluations repeat the same values"
+)
+
 
 @dataclass
 class Args(common.RunArgs):
@@ -332,10 +335,15 @@ class LAPBuffer:
         """The filled part with the write position, its priorities (the tree's upper levels, small,
         as they are) and the max priority; of a dataset's buffer (offline) only these."""
         fields = {} if self.dataset else {name: common.filled(getattr(self, name), self.size) for name in self.FIELDS}
-        return {"capacity": self.capacity, "size": self.size, "ptr": self.ptr, **fields,
-                "priority": common.filled(self.tree.leaves, self.size),
-                "tree": [level.cpu() for level in self.tree.levels[:-1]],
-                "max_priority": self.max_priority}  # fmt: skip
+        return {
+            "capacity": self.capacity,
+            "size": self.size,
+            "ptr": self.ptr,
+            **fields,
+            "priority": common.filled(self.tree.leaves, self.size),
+            "tree": [level.cpu() for level in self.tree.levels[:-1]],
+            "max_priority": self.max_priority,
+        }
 
     def load_state_dict(self, state: dict) -> None:
         self.size = n = state["size"]
@@ -406,8 +414,9 @@ class Checkpointer:
     ends the assessment early; surviving it makes the current policy the checkpoint. Either way
     training follows: one update per environment step played since the last burst."""
 
-    def __init__(self, max_eps_when_checkpointing: int = 20, steps_before_checkpointing: int = 750_000,
-                 reset_weight: float = 0.9):  # fmt: skip
+    def __init__(
+        self, max_eps_when_checkpointing: int = 20, steps_before_checkpointing: int = 750_000, reset_weight: float = 0.9
+    ):
         self.max_eps_when_checkpointing = max_eps_when_checkpointing
         self.steps_before_checkpointing = steps_before_checkpointing
         self.reset_weight = reset_weight
@@ -466,8 +475,9 @@ class CriticLoss(NamedTuple):
 
 
 class TD7:
-    def __init__(self, obs_dim: int, act_dim: int, action_low, action_high, rb: LAPBuffer, args: Args,
-                 device: torch.device):  # fmt: skip
+    def __init__(
+        self, obs_dim: int, act_dim: int, action_low, action_high, rb: LAPBuffer, args: Args, device: torch.device
+    ):
         self.args, self.rb = args, rb
         zs_dim, hidden_dim = args.zs_dim, args.hidden_dim
         self.encoder = Encoder(obs_dim, act_dim, zs_dim, hidden_dim).to(device)
@@ -578,21 +588,31 @@ class TD7:
         self.training_steps += 1
         encoder_loss = self.encoder_update(obs, actions, next_obs)
         alpha_t = self.sqt_alpha.set(alpha)
-        qf_loss, qs, sqt_std, fixed_zs, zs_term, priority = self.critic_update(obs, actions, rewards, next_obs,
-                                                                               dones, alpha_t)  # fmt: skip
+        qf_loss, qs, sqt_std, fixed_zs, zs_term, priority = self.critic_update(
+            obs, actions, rewards, next_obs, dones, alpha_t
+        )
         self.rb.update_priority(idx, priority)
-        metrics = {"losses/qf1_values": qs[0].mean(), "losses/qf2_values": qs[1].mean(), "losses/qf_loss": qf_loss,
-                   "losses/encoder_loss": encoder_loss, "losses/sqt_std": sqt_std,
-                   "losses/sqt_penalty": alpha_t * sqt_std,
-                   "charts/value_min": self.value_min.clone(),  # clones: the clip's bounds change in place
-                   "charts/value_max": self.value_max.clone()}  # fmt: skip
+        metrics = {
+            "losses/qf1_values": qs[0].mean(),
+            "losses/qf2_values": qs[1].mean(),
+            "losses/qf_loss": qf_loss,
+            "losses/encoder_loss": encoder_loss,
+            "losses/sqt_std": sqt_std,
+            "losses/sqt_penalty": alpha_t * sqt_std,
+            "charts/value_min": self.value_min.clone(),  # clones: the clip's bounds change in place
+            "charts/value_max": self.value_max.clone(),
+        }
         if self.training_steps % args.policy_frequency == 0:
             metrics["losses/actor_loss"] = self.actor_update(obs, actions, fixed_zs, zs_term)
         if self.training_steps % args.target_update_rate == 0:
             # Hard copies, in TD7's order: the fixed target takes the old fixed encoder before the
             # fixed encoder takes the current one.
-            for target, source in ((self.actor_target, self.actor), (self.qf_target, self.qf),
-                                   (self.fixed_encoder_target, self.fixed_encoder), (self.fixed_encoder, self.encoder)):
+            for target, source in (
+                (self.actor_target, self.actor),
+                (self.qf_target, self.qf),
+                (self.fixed_encoder_target, self.fixed_encoder),
+                (self.fixed_encoder, self.encoder),
+            ):
                 hard_update(target, source)
             self.rb.reset_max_priority()
             # Copies, not aliases: a compiled critic step would recompile for inputs that share memory.
@@ -600,13 +620,27 @@ class TD7:
             self.value_max.copy_(self.running_max)
         return metrics
 
-    SAVED = ("encoder", "fixed_encoder", "fixed_encoder_target", "actor", "actor_target", "qf", "qf_target",
-             "checkpoint", "encoder_optimizer", "actor_optimizer", "q_optimizer")  # fmt: skip
+    SAVED = (
+        "encoder",
+        "fixed_encoder",
+        "fixed_encoder_target",
+        "actor",
+        "actor_target",
+        "qf",
+        "qf_target",
+        "checkpoint",
+        "encoder_optimizer",
+        "actor_optimizer",
+        "q_optimizer",
+    )
 
     def state_dict(self) -> dict:
         value_clip = [self.value_min, self.value_max, self.running_min, self.running_max]
-        return {**{name: getattr(self, name).state_dict() for name in self.SAVED},
-                "training_steps": self.training_steps, "value_clip": value_clip}  # fmt: skip
+        return {
+            **{name: getattr(self, name).state_dict() for name in self.SAVED},
+            "training_steps": self.training_steps,
+            "value_clip": value_clip,
+        }
 
     def load_state_dict(self, state: dict) -> None:
         for name in self.SAVED:
@@ -627,8 +661,9 @@ def load_actor(path: str | Path) -> Policy:
     observations: the evaluated actor with its encoder (the checkpoint when checkpoints were on)."""
     ckpt = torch.load(path, map_location="cpu", weights_only=False)
     obs_dim, act_dim, zs_dim, hidden_dim = ckpt["obs_dim"], ckpt["act_dim"], ckpt["zs_dim"], ckpt["hidden_dim"]
-    policy = Policy(Encoder(obs_dim, act_dim, zs_dim, hidden_dim), Actor(obs_dim, act_dim, zs_dim, hidden_dim),
-                    obs_dim, -1.0, 1.0)  # fmt: skip
+    policy = Policy(
+        Encoder(obs_dim, act_dim, zs_dim, hidden_dim), Actor(obs_dim, act_dim, zs_dim, hidden_dim), obs_dim, -1.0, 1.0
+    )
     policy.load_state_dict(ckpt["policy"])
     return policy
 
@@ -649,16 +684,17 @@ class Training:
 
     def train(self, updates: int, alpha: float) -> None:
         """`updates` training steps at SQT coefficient `alpha`, unless a signal stops them."""
-        if self.run.args.compile and self.agent.training_steps == 0 and updates:
-            self.run.status("compiling the update")  # a pause, not a hang
         self.left, self.alpha = updates, alpha
         while self.left and not self.run.stopping:
             self.run.observe(self.agent.update(self.agent.rb.sample(self.run.args.batch_size), alpha))
             self.left -= 1
 
     def state_dict(self) -> dict:
-        return {"allow_train": self.allow_train, "checkpointer": self.checkpointer.state_dict(),
-                "burst": [self.left, self.alpha]}  # fmt: skip
+        return {
+            "allow_train": self.allow_train,
+            "checkpointer": self.checkpointer.state_dict(),
+            "burst": [self.left, self.alpha],
+        }
 
     def load_state_dict(self, loop: dict) -> None:
         self.allow_train, (self.left, self.alpha) = loop["allow_train"], loop["burst"]
@@ -707,14 +743,39 @@ def train(args: Args) -> dict:
     def act(obs: torch.Tensor) -> torch.Tensor:  # one observation, as a batch of one
         return evaluated.act(obs[None])[0]
 
-    obs = run.start(agent, rb, act, q_value, rngs={"exploration": rng}, loop_state=training,
-                    model={"policy": evaluated, "obs_dim": obs_dim, "act_dim": act_dim, "zs_dim": args.zs_dim,
-                           "hidden_dim": args.hidden_dim},
-                    notes=[CHECKPOINT_NOTE] if use_checkpoints else [])  # fmt: skip
+    obs = run.start(
+        agent,
+        rb,
+        act,
+        q_value,
+        rngs={"exploration": rng},
+        loop_state=training,
+        model={
+            "policy": evaluated,
+            "obs_dim": obs_dim,
+            "act_dim": act_dim,
+            "zs_dim": args.zs_dim,
+            "hidden_dim": args.hidden_dim,
+        },
+        notes=[CHECKPOINT_NOTE] if use_checkpoints else [],
+    )
+
+    def end_step(step: int) -> None:  # the schedule, after each step (and after a resumed burst's rest)
+        if training.left:  # a signal cut the burst short: a checkpoint now, its rest and this end on resume
+            run.stop(step)
+        if run.log_due(step):
+            run.log(step)
+        if run.evaluation_due(step):
+            run.evaluate(step)
+        if run.stopping:  # SIGTERM or Ctrl-C: a checkpoint, then exit (continue with --resume)
+            run.stop(step)
+        if run.checkpoint_due(step):
+            run.save_checkpoint(step)
+
     with run:
         if training.left:  # resumed inside a burst a signal cut short: its rest, then the end of its step
             training.train(training.left, training.alpha)
-            run.end_step(unfinished=training.left > 0)
+            end_step(run.start_step)
         for global_step in run.steps():
             # SQT's clock: environment steps online (with checkpoints, the count when a burst
             # starts), gradient steps offline (the same count there).
@@ -742,12 +803,12 @@ def train(args: Args) -> dict:
                         save, updates = ckpt.end_episode(env.episode_length, env.episode_return, agent.training_steps)
                         if save:
                             hard_update(agent.checkpoint, agent.policy)  # the current actor and fixed encoder
-                            run.writer.add_scalar("charts/checkpoint_return", ckpt.best_min_return, global_step + 1)
+                            run.out.writer.add_scalar("charts/checkpoint_return", ckpt.best_min_return, global_step + 1)
                         training.train(updates, alpha_t)
                     if global_step >= run.learning_starts:
                         training.allow_train = True
                     obs, _ = env.reset()
-            run.end_step(unfinished=training.left > 0)  # a signal cut the burst: its rest comes on resume
+            end_step(global_step + 1)
     return run.result()
 
 
