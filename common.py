@@ -774,34 +774,11 @@ LOG_EVERY = 1000  # steps between loss/SPS logs; each log calls .item(), a GPU s
 
 
 class Run:
-    """One training run. `Run(args, ...)` checks the flags, opens --resume, seeds, and makes the
-    environments or loads the dataset; then `start(...)` opens the outputs (on --resume puts every
-    state back), and the script's loop calls, each doing what its name says:
+    """One training run, driven by a script's train() (the README walks through one): `Run(args, ...)`
+    checks the flags, opens --resume, seeds, makes the environments or loads the dataset; `start(...)`
+    opens the outputs (on --resume puts every state back); the loop then calls the schedule's methods."""
 
-        with run:                                  # header, bar, signals; everything closed at the end
-            for global_step in run.steps():        # the steps left, under the bar (a new run: eval at 0)
-                ...                                # act, env.step, rb.add: run.record, run.end_episode
-                run.observe(agent.update(...))     # an update's metrics: the logs and the NaN stop
-                step = global_step + 1             # steps done
-                if run.log_due(step): run.log(step)
-                if run.evaluation_due(step): run.evaluate(step)
-                if run.stopping: run.stop(step)    # SIGTERM, Ctrl-C: a checkpoint, then exit
-                if run.checkpoint_due(step): run.save_checkpoint(step)
-        return run.result()
-
-    After __init__: `args` (with --compile decided), `env` (online: a ReplayableEpisode), `eval_env`,
-    `data` (offline), `device`, `transfers`, `env_id`, `alpha` and `t_switch` (resolved),
-    `learning_starts` (0 offline), `resumed`, `finished`; `resolve` adds a script's own settings."""
-
-    def __init__(
-        self,
-        args: Any,
-        algorithm: str,
-        script: str,
-        check: Callable[[Any], None] | None = None,
-        *,
-        updates_per_step: int = 1,
-    ):
+    def __init__(self, args: Any, algorithm: str, script: str, check: Callable | None = None, *, updates_per_step=1):
         check_args(args)
         if check is not None:
             check(args)
@@ -817,36 +794,15 @@ class Run:
         if args.torch_deterministic and self.device.type == "cuda":
             deterministic_cuda()
         self.transfers = HostTransfers(self.device)  # the loop's copies: one host sync per step on CUDA
-        self.data, self.fingerprint = None, None  # every bad input is found here, before the run directory
-        if args.offline:
-            self.data = load_offline_dataset(args.dataset)
-            self.fingerprint = dataset_fingerprint(self.data)
-            self.env, self.env_id, self.env_kwargs, env_source = make_offline_env(args.env_id, self.data, args.dataset)
-        else:
-            self.env_id, self.env_kwargs = args.env_id or DEFAULT_ENV_ID, {}
-            env_source = "command line" if args.env_id else "default"
-            self.env = ReplayableEpisode(make_env(self.env_id))
-        render = {"render_mode": "rgb_array"} if args.capture_video else {}
-        self.eval_env = make_env(self.env_id, **self.env_kwargs, **render)
+        self.env, self.eval_env, self.data, self.env_id, self.env_kwargs, env_source = make_envs(args)
+        self.fingerprint = None if self.data is None else dataset_fingerprint(self.data)
         alpha, self.t_switch, sources = resolve_sqt(algorithm, self.env_id, args.alpha, args.t_switch)
         self.sources = {name: self._source(name, source) for name, source in sources.items()}
-        self.env_source = self._source("env_id", env_source)
-        self.sources["compile"] = compile_source
+        self.sources["compile"], self.env_source = compile_source, self._source("env_id", env_source)
         self.resolved: dict[str, Any] = {"env_id": self.env_id, "alpha": alpha, "t_switch": self.t_switch}
         self.learning_starts = 0 if args.offline else args.learning_starts
-        self.controller = None  # --alpha auto's
-        if alpha == "auto":
-            a = args
-            self.controller = optional("--alpha auto", "AlphaController", "--alpha auto")(
-                a.auto_step,
-                a.auto_floor,
-                a.auto_max,
-                a.auto_interval,
-                a.auto_window,
-                a.auto_min_states,
-                a.gamma,
-                self.t_switch,
-            )
+        auto = optional("--alpha auto", "alpha_controller", "--alpha auto") if alpha == "auto" else None
+        self.controller = auto and auto(args, self.t_switch)
 
     @property
     def alpha(self) -> float:
@@ -861,11 +817,10 @@ class Run:
 
     @property
     def label(self) -> str:
-        """The name in the header, the bar and the footer; where SQT never acts, says so."""
-        if self.name.endswith("+SQT") and self.t_switch >= self.args.total_timesteps:
-            steps = f"{self.args.total_timesteps:,} steps"
-            return f"{self.name[:-4]} (SQT never acts: t_switch {self.t_switch:,} ≥ {steps})"
-        return self.name
+        """The name in the header, the bar and the footer, saying so where SQT never acts."""
+        if not self.name.endswith("+SQT") or self.t_switch < self.args.total_timesteps:
+            return self.name
+        return f"{self.name[:-4]} (SQT never acts: t_switch {self.t_switch:,} ≥ {self.args.total_timesteps:,} steps)"
 
     def resolve(self, name: str, default: Any, source: str) -> Any:
         """A flag whose None means a value the run works out (SAC's target entropy, REDQ's utd_ratio):
@@ -876,27 +831,25 @@ class Run:
         return value
 
     def _source(self, name: str, source: str) -> str:
-        """`source`, or on --resume the run's own: its args hold its resolved values as if typed."""
+        """`source`, or on --resume the run's own (its args hold its resolved values as if typed)."""
         return source if self.resumed is None else self.resumed.config.get("sources", {}).get(name, source)
 
     def start(
         self,
         agent: Any,
         buffer: Any,
-        act: Callable[[torch.Tensor], torch.Tensor],
-        q_value: Callable[..., torch.Tensor],
+        act: Callable,
+        q_value: Callable,
         *,
-        rngs: dict[str, np.random.Generator] | None = None,
-        model: dict[str, Any] | None = None,
+        rngs: dict | None = None,
+        model: dict | None = None,
         loop_state: Any = None,
         notes: Sequence[str] = (),
     ) -> np.ndarray | None:
-        """Open the outputs and, on --resume, put every state back; returns the first observation
-        (None offline). `agent`, `buffer` (None: the dataset) and `loop_state` (what the script's loop
-        carries) have state dicts; `agent.sqt_alpha.value` is its latest update's SQT coefficient.
-        `act(obs)` and `q_value(states, actions=None)` take device tensors: the evaluated policy's
-        action, and Q(s, pi(s)) or Q(s, a). `rngs`: the script's generators; `model`: what model.pt
-        adds to the agent's state; `notes`: the header's extra lines."""
+        """Open the outputs and, on --resume, put every state back; returns the first observation (None
+        offline). `agent`, `buffer` (None: the dataset) and `loop_state` (what the loop carries) have state
+        dicts; `agent.sqt_alpha.value` is the latest update's alpha. `act(obs)` and `q_value(states,
+        actions=None)` take device tensors; `rngs`: the script's generators; `model`: what model.pt adds."""
         args, resumed = self.args, self.resumed
         self.agent, self.buffer, self._act, self._q_value = agent, buffer, act, q_value
         self.rngs, self.model, self.loop_state, self.notes = rngs or {}, model or {}, loop_state, list(notes)
@@ -916,7 +869,7 @@ class Run:
         self.eval_time, self.start_time, self.start_step, self.trained_from = 0.0, time.time(), 0, None
         self.process_start = self.start_time  # start_time is the whole run's: set back on --resume
         if resumed is not None:
-            obs = self._restore(resumed.state)
+            obs = restore_state(self, resumed.state)
         self.global_step = self.start_step - 1
         self.guard = DivergenceGuard(self.start_step, None if resumed is None else self.start_step)
         self.next_checkpoint = next_checkpoint_step(self.start_step, args.checkpoint_freq, args.total_timesteps)
@@ -933,49 +886,15 @@ class Run:
         as_tensor = functools.partial(torch.as_tensor, dtype=torch.float32, device=self.device)
         return self._q_value(as_tensor(states), None if actions is None else as_tensor(actions)).cpu().numpy()
 
-    def _restore(self, state: dict[str, Any]) -> np.ndarray | None:
-        """The loop's state at the checkpoint: the episode in progress (replayed), the latest metrics,
-        the evaluations so far, the clocks and every random stream."""
-        loop, log, obs = state["loop"], state["log"], None
-        if not self.args.offline:
-            obs = self.env.load_state_dict(loop["episode"])
-            self.env.episode_return, self.env.episode_length = loop["episode_return"], loop["episode_length"]
-        self.metrics, self.trained_alpha = loop["metrics"], loop["trained_alpha"]
-        if self.controller is not None:
-            self.controller.load_state_dict(loop["alpha_controller"])
-        if self.loop_state is not None:
-            self.loop_state.load_state_dict(loop)
-        self.evaluations, self.eval_time = log["evaluations"], log["eval_time_s"]
-        self.start_time = time.time() - log["elapsed_s"]
-        set_rng_state(state["rng"], self.rngs, self.device)
-        self.start_step = state["step"]
-        return obs
-
     def __enter__(self) -> Run:
-        print(header(self), flush=True)
-        if self.label != self.name:
-            print(
-                f"warning: t_switch {self.t_switch:,} ({self.sources['t_switch']}) is not before --total-timesteps "
-                f"{self.args.total_timesteps:,}: SQT never acts in this run (give --t-switch to start it earlier)",
-                file=sys.stderr,
-                flush=True,
-            )
-        total = self.args.total_timesteps
-        self.pbar = Progress(
-            range(self.start_step, total),
-            desc=f"{self.label} {self.env_id}",
-            initial=self.start_step,
-            total=total,
-            dynamic_ncols=True,
-            mininterval=1.0 if sys.stderr.isatty() else 30.0,
-        )
-        self.pbar.set_postfix_str(self._postfix(), refresh=False)
+        print_header(self)
+        self.pbar = Progress(range(self.start_step, self.args.total_timesteps), self, self._postfix())
         self.signals = StopSignals().install()  # SIGTERM, Ctrl-C: recorded; the loop stops at a step's end
         return self
 
     def __exit__(self, exc_type: type | None, exc: BaseException | None, tb: Any) -> None:
-        """However the run ends: the signal handlers back, model.pt (unless it diverged), every output
-        and environment closed."""
+        """However the run ends: the signal handlers back, model.pt (unless it diverged), the footer (if it
+        finished), every output and environment closed."""
         self.signals.restore()
         self.pbar.close()
         if self.args.save_model and not isinstance(exc, Diverged):
@@ -993,7 +912,7 @@ class Run:
             self.evaluate(0)
         for global_step in self.pbar:
             if self.trained_from is None and global_step >= self.learning_starts:
-                self.trained_from = (global_step, time.time(), self.eval_time)
+                self.trained_from = (time.time(), self.eval_time)
                 if self.args.compile:
                     self.pbar.set_postfix_str("compiling the update", refresh=True)  # a pause, not a hang
             self.global_step = global_step
@@ -1001,7 +920,7 @@ class Run:
         self.guard.check(self.args.total_timesteps)
 
     def record(self, obs: np.ndarray, action: np.ndarray, reward: float, entropy: float = 0.0) -> None:
-        """A training step taken by the agent (SAC: with its entropy term -ent_coef * log pi(a|s)):
+        """A training step the agent acted in (SAC: with its entropy term -ent_coef * log pi(a|s)):
         --alpha auto's signal, from learning_starts on. Nothing without --alpha auto."""
         if self.controller is not None and self.global_step >= self.learning_starts:
             self.controller.record(obs, action, reward, entropy)
@@ -1019,8 +938,8 @@ class Run:
                     writer.add_scalar(f"auto_alpha/{key}", value, step)
 
     def observe(self, metrics: dict[str, torch.Tensor]) -> None:
-        """One update's metrics (detached tensors, no host sync): summed by the NaN stop, the latest
-        kept for the logs. The first one ends the bar's compile note and starts its training clock."""
+        """An update's metrics (detached tensors, no host sync): summed by the NaN stop, the latest kept
+        for the logs. The first one to return ends the bar's compile note and starts its training clock."""
         self.guard.observe(metrics)
         self.metrics.update(metrics)
         self.trained_alpha = self.agent.sqt_alpha.value
@@ -1034,18 +953,17 @@ class Run:
     def log(self, step: int) -> None:
         """Steps per second, SQT's alpha and the latest update's metrics to TensorBoard (after the NaN check)."""
         self.guard.check(step)
-        writer = self.out.writer
-        writer.add_scalar("charts/SPS", step / (time.time() - self.start_time), step)
+        self.out.writer.add_scalar("charts/SPS", step / (time.time() - self.start_time), step)
         if self.metrics:
-            writer.add_scalar("charts/sqt_alpha", self.trained_alpha, step)
+            self.out.writer.add_scalar("charts/sqt_alpha", self.trained_alpha, step)
             for key, value in self.metrics.items():
-                writer.add_scalar(key, value.item(), step)
+                self.out.writer.add_scalar(key, value.item(), step)
 
     def evaluation_due(self, step: int) -> bool:
         return step % self.args.eval_freq == 0 or step == self.args.total_timesteps
 
     def evaluate(self, step: int) -> None:
-        """`evaluate` the policy at `step` (never a diverged one), into evaluations.csv, TensorBoard, the bar."""
+        """`evaluate` the policy at `step` (never a diverged one) into evaluations.csv, TensorBoard and the bar."""
         args = self.args
         self.guard.check(step)
         t0 = time.time()
@@ -1082,33 +1000,46 @@ class Run:
     def save_checkpoint(self, step: int) -> None:
         """checkpoint.pt: everything the loop needs to go on from `step` exactly (never a diverged state)."""
         self.guard.check(step, trained_state(self.agent))
-        save_checkpoint(self.run_dir, self.script, step, self.settings, checkpoint_state(self, step))
+        save_checkpoint(self.run_dir, self.script, step, self.settings, checkpoint_state(self))
         self.guard.checkpoint_step = step
         self.next_checkpoint = next_checkpoint_step(step, self.args.checkpoint_freq, self.args.total_timesteps)
 
     def result(self) -> dict[str, Any]:
-        """The run's directory, evaluations, last metrics, resolved alpha and t_switch, and the training
-        phase's steps per second (evaluations not counted; None without training)."""
+        """The run's directory, evaluations, last metrics, alpha and t_switch, and the training phase's
+        steps per second (evaluations not counted; None without training)."""
         if self.finished:
             return finished_run(self.resumed)
         train_sps = None
         if self.trained_from is not None:
             trained = self.args.total_timesteps - max(self.learning_starts, self.start_step)
-            seconds = time.time() - self.trained_from[1] - (self.eval_time - self.trained_from[2])
+            seconds = time.time() - self.trained_from[0] - (self.eval_time - self.trained_from[1])
             train_sps = trained / (seconds + 1e-9)
         metrics = {key: value.item() for key, value in self.metrics.items()}
-        alpha, t_switch = self.resolved["alpha"], self.t_switch
-        return {
-            "run_dir": self.run_dir,
-            "evaluations": self.evaluations,
-            "metrics": metrics,
-            "alpha": alpha,
-            "t_switch": t_switch,
-            "train_sps": train_sps,
-        }
+        return dict(
+            run_dir=self.run_dir,
+            evaluations=self.evaluations,
+            metrics=metrics,
+            alpha=self.resolved["alpha"],
+            t_switch=self.t_switch,
+            train_sps=train_sps,
+        )
 
 
-def checkpoint_state(run: Run, step: int) -> dict[str, Any]:
+def make_envs(args: Any) -> tuple[gym.Env, gym.Env, OfflineDataset | None, str, dict[str, Any], str]:
+    """A run's environments: (training env, evaluation env, dataset, env_id, env_kwargs, where the id
+    came from). Online the training env is a ReplayableEpisode; offline it only gives the spaces."""
+    data = None
+    if args.offline:
+        data = load_offline_dataset(args.dataset)
+        env, env_id, env_kwargs, env_source = make_offline_env(args.env_id, data, args.dataset)
+    else:
+        env_id, env_kwargs, env_source = args.env_id or DEFAULT_ENV_ID, {}, "command line" if args.env_id else "default"
+        env = ReplayableEpisode(make_env(env_id))
+    render = {"render_mode": "rgb_array"} if args.capture_video else {}
+    return env, make_env(env_id, **env_kwargs, **render), data, env_id, env_kwargs, env_source
+
+
+def checkpoint_state(run: Run) -> dict[str, Any]:
     """What checkpoint.pt holds besides its envelope: the agent, the buffer, the loop's state, every
     random stream and the log so far."""
     online, env = not run.args.offline, run.env
@@ -1132,12 +1063,37 @@ def checkpoint_state(run: Run, step: int) -> dict[str, Any]:
     }
 
 
+def restore_state(run: Run, state: dict[str, Any]) -> np.ndarray | None:
+    """The loop's state at the checkpoint back into `run`: the episode in progress (replayed; returns
+    its observation, None offline), the latest metrics, the evaluations, the clocks, every random stream."""
+    loop, log, obs = state["loop"], state["log"], None
+    if not run.args.offline:
+        obs = run.env.load_state_dict(loop["episode"])
+        run.env.episode_return, run.env.episode_length = loop["episode_return"], loop["episode_length"]
+    run.metrics, run.trained_alpha = loop["metrics"], loop["trained_alpha"]
+    if run.controller is not None:
+        run.controller.load_state_dict(loop["alpha_controller"])
+    if run.loop_state is not None:
+        run.loop_state.load_state_dict(loop)
+    run.evaluations, run.eval_time = log["evaluations"], log["eval_time_s"]
+    run.start_time = time.time() - log["elapsed_s"]
+    set_rng_state(state["rng"], run.rngs, run.device)
+    run.start_step = state["step"]
+    return obs
+
+
 class Progress(tqdm):
     """tqdm, with the training phase's rate: no rate or ETA until a training step has returned (the
     random-action steps before it and compiling would mislead), then over the whole phase so far."""
 
     timed_from: tuple[int, float] | None = None
     UNTIMED = "{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]"
+
+    def __init__(self, steps: range, run: Run, postfix: str):
+        interval = 1.0 if sys.stderr.isatty() else 30.0
+        desc, total = f"{run.label} {run.env_id}", run.args.total_timesteps
+        super().__init__(steps, desc=desc, initial=steps.start, total=total, dynamic_ncols=True, mininterval=interval)
+        self.set_postfix_str(postfix, refresh=False)
 
     def time_from(self, step: int) -> None:
         self.timed_from = (step, self._time())
@@ -1159,6 +1115,17 @@ def _duration(seconds: float) -> str:
         return f"{seconds:.1f}s"
     minutes, secs = divmod(int(seconds), 60)
     return f"{minutes}m{secs:02d}s" if minutes < 60 else f"{minutes // 60}h{minutes % 60:02d}m"
+
+
+def print_header(run: Run) -> None:
+    print(header(run), flush=True)
+    if run.label != run.name:
+        print(
+            f"warning: t_switch {run.t_switch:,} ({run.sources['t_switch']}) is not before --total-timesteps "
+            f"{run.args.total_timesteps:,}: SQT never acts in this run (give --t-switch to start it earlier)",
+            file=sys.stderr,
+            flush=True,
+        )
 
 
 def header(run: Run) -> str:
@@ -1237,17 +1204,8 @@ def trained_state(agent: Any) -> dict[str, Any]:
 # ---------------------------------------------------------------------------------------------
 # The run directory and its outputs
 # ---------------------------------------------------------------------------------------------
-EVAL_COLUMNS = [
-    "step",
-    "return_mean",
-    "return_std",
-    "normalized_score",
-    "q_estimate",
-    "mc_return",
-    "wall_time_s",
-    "bias_states",  # states behind q_estimate / mc_return (see `evaluate`); last, so old readers keep working
-    "alpha",  # SQT's alpha of the latest update (--alpha auto: the controller's); after bias_states likewise
-]
+# bias_states: the states behind q_estimate and mc_return (`evaluate`); alpha: SQT's of the latest update.
+EVAL_COLUMNS = "step return_mean return_std normalized_score q_estimate mc_return wall_time_s bias_states alpha".split()
 
 
 def check_new_run_dir(run_dir: str | Path) -> None:
@@ -1294,16 +1252,9 @@ class Outputs:
         self.track = args.track
         if resumed is None:
             dataset = None if data is None else {"source": data.source, "transitions": len(data)}
-            config = {
-                "algorithm": run.name,
-                "script": run.script,
-                "args": run.settings,
-                "sources": {**run.sources, "env_id": run.env_source},
-                "env_kwargs": run.env_kwargs,
-                "dataset": dataset,
-                "device": str(run.device),
-                "versions": versions(),
-            }
+            config = {"algorithm": run.name, "script": run.script, "args": run.settings}
+            config["sources"], config["env_kwargs"] = {**run.sources, "env_id": run.env_source}, run.env_kwargs
+            config.update(dataset=dataset, device=str(run.device), versions=versions())
             with atomic_open(run_dir / "config.json", "w") as f:
                 json.dump(config, f, indent=2, default=str)
         else:
@@ -1318,14 +1269,8 @@ class Outputs:
         if args.track:
             import wandb
 
-            wandb.init(
-                project=args.wandb_project_name,
-                entity=args.wandb_entity,
-                sync_tensorboard=True,
-                config=run.settings,
-                name=run_dir.name,
-                save_code=True,
-            )
+            where = {"project": args.wandb_project_name, "entity": args.wandb_entity, "name": run_dir.name}
+            wandb.init(**where, config=run.settings, sync_tensorboard=True, save_code=True)
         if args.capture_video:
             run.eval_env = record_first_episodes(run.eval_env, run_dir / "videos", args.eval_episodes)
         self.file = open(run_dir / "evaluations.csv", "a" if resumed else "w", newline="")  # a resumed run goes on
@@ -1337,22 +1282,9 @@ class Outputs:
     def evaluation(self, step: int, ev: Evaluation, wall_time_s: float, alpha: float) -> None:
         """An evaluation's row of evaluations.csv and its TensorBoard scalars."""
 
-        def cell(value: float | None) -> str:
-            return "" if value is None else f"{value:.4f}"
-
-        self.csv.writerow(
-            [
-                step,
-                cell(ev.return_mean),
-                cell(ev.return_std),
-                cell(ev.normalized_score),
-                cell(ev.q_estimate),
-                cell(ev.mc_return),
-                f"{wall_time_s:.2f}",
-                ev.bias_states,
-                f"{alpha:.6g}",
-            ]
-        )
+        values = (ev.return_mean, ev.return_std, ev.normalized_score, ev.q_estimate, ev.mc_return)
+        cells = ["" if value is None else f"{value:.4f}" for value in values]
+        self.csv.writerow([step, *cells, f"{wall_time_s:.2f}", ev.bias_states, f"{alpha:.6g}"])
         self.file.flush()
         self.writer.add_scalar("charts/eval_return", ev.return_mean, step)
         if ev.q_estimate is not None:  # None: no state with a nearly complete return (`evaluate`)
@@ -2305,3 +2237,11 @@ class AlphaController:
         episode = {key: value.numpy() for key, value in state["episode"].items()}
         self.episode = {key: list(value) if value.ndim > 1 else value.tolist() for key, value in episode.items()}
         self.samples = None if state["samples"] is None else {k: v.numpy() for k, v in state["samples"].items()}
+
+
+def alpha_controller(args: Any, start: int) -> AlphaController:
+    """--alpha auto's controller, from the run's flags; its first update is due at `start` (t_switch)."""
+    a = args
+    return AlphaController(
+        a.auto_step, a.auto_floor, a.auto_max, a.auto_interval, a.auto_window, a.auto_min_states, a.gamma, start
+    )
