@@ -609,6 +609,9 @@ def arg_ranges(args_cls: type) -> dict[str, Range]:
 # --compile's default: on from this many critic updates, where compiling (up to a minute) pays back
 # several times over (docs/speed.md); every test and the quickstart stay below it.
 COMPILE_FROM_UPDATES = 100_000
+COMPILE_DEFAULT = (
+    f"(default: on from {COMPILE_FROM_UPDATES:,} critic updates, where compiling pays, if this machine can)"
+)
 
 
 @dataclass
@@ -635,16 +638,7 @@ class RunArgs:
     """if toggled, cuda is used when available"""
     torch_threads: Annotated[int, Range(1)] = 1
     """torch CPU threads; 1 is fastest when several runs share a machine"""
-    compile: Annotated[
-        bool | None,
-        tyro.conf.DisallowNone,
-        tyro.conf.arg(
-            help_behavior_hint=(
-                f"(default: on for runs of {COMPILE_FROM_UPDATES:,} critic updates or more, where compiling pays, "
-                "if this machine has the compiler it needs; eager below)"
-            )
-        ),
-    ] = None
+    compile: Annotated[bool | None, tyro.conf.DisallowNone, tyro.conf.arg(help_behavior_hint=COMPILE_DEFAULT)] = None
     """torch.compile each whole step of the update (loss, gradients, Adam, target update) into one graph: eager's
     update to float round-off, not bit for bit (docs/speed.md); --no-compile: eager"""
     bf16: bool = False
@@ -1015,14 +1009,8 @@ class Run:
             seconds = time.time() - self.trained_from[0] - (self.eval_time - self.trained_from[1])
             train_sps = trained / (seconds + 1e-9)
         metrics = {key: value.item() for key, value in self.metrics.items()}
-        return dict(
-            run_dir=self.run_dir,
-            evaluations=self.evaluations,
-            metrics=metrics,
-            alpha=self.resolved["alpha"],
-            t_switch=self.t_switch,
-            train_sps=train_sps,
-        )
+        done = {"run_dir": self.run_dir, "evaluations": self.evaluations, "metrics": metrics}
+        return {**done, "alpha": self.resolved["alpha"], "t_switch": self.t_switch, "train_sps": train_sps}
 
 
 def make_envs(args: Any) -> tuple[gym.Env, gym.Env, OfflineDataset | None, str, dict[str, Any], str]:
@@ -1042,25 +1030,18 @@ def make_envs(args: Any) -> tuple[gym.Env, gym.Env, OfflineDataset | None, str, 
 def checkpoint_state(run: Run) -> dict[str, Any]:
     """What checkpoint.pt holds besides its envelope: the agent, the buffer, the loop's state, every
     random stream and the log so far."""
-    online, env = not run.args.offline, run.env
-    loop = {
-        "episode": env.state_dict() if online else None,
-        "episode_return": env.episode_return if online else 0.0,
-        "episode_length": env.episode_length if online else 0,
-        "metrics": run.metrics,
-        "trained_alpha": run.trained_alpha,
-        **({} if run.loop_state is None else run.loop_state.state_dict()),
-        **({} if run.controller is None else {"alpha_controller": run.controller.state_dict()}),
-    }
+    env = run.env if not run.args.offline else None
+    loop = {"episode": None, "episode_return": 0.0, "episode_length": 0}
+    if env is not None:
+        loop = {"episode": env.state_dict(), "episode_return": env.episode_return, "episode_length": env.episode_length}
+    loop.update(metrics=run.metrics, trained_alpha=run.trained_alpha)
+    loop.update({} if run.loop_state is None else run.loop_state.state_dict())
+    if run.controller is not None:
+        loop["alpha_controller"] = run.controller.state_dict()
     log = {"evaluations": run.evaluations, "elapsed_s": time.time() - run.start_time, "eval_time_s": run.eval_time}
-    return {
-        "agent": run.agent.state_dict(),
-        "buffer": None if run.buffer is None else run.buffer.state_dict(),
-        "dataset": run.fingerprint,
-        "loop": loop,
-        "rng": rng_state(run.rngs, run.device),
-        "log": log,
-    }
+    buffer = None if run.buffer is None else run.buffer.state_dict()
+    state = {"agent": run.agent.state_dict(), "buffer": buffer, "dataset": run.fingerprint, "loop": loop}
+    return {**state, "rng": rng_state(run.rngs, run.device), "log": log}
 
 
 def restore_state(run: Run, state: dict[str, Any]) -> np.ndarray | None:
@@ -1205,7 +1186,8 @@ def trained_state(agent: Any) -> dict[str, Any]:
 # The run directory and its outputs
 # ---------------------------------------------------------------------------------------------
 # bias_states: the states behind q_estimate and mc_return (`evaluate`); alpha: SQT's of the latest update.
-EVAL_COLUMNS = "step return_mean return_std normalized_score q_estimate mc_return wall_time_s bias_states alpha".split()
+EVAL_COLUMNS = ["step", "return_mean", "return_std", "normalized_score", "q_estimate", "mc_return", "wall_time_s",
+                "bias_states", "alpha"]  # fmt: skip
 
 
 def check_new_run_dir(run_dir: str | Path) -> None:
@@ -1566,13 +1548,8 @@ def continue_run(resumed: Resumed, total_timesteps: int, device: torch.device) -
     if total_timesteps != before:
         config = resumed.config
         config["args"]["total_timesteps"] = total_timesteps
-        extension = {
-            "from_total_timesteps": before,
-            "to_total_timesteps": total_timesteps,
-            "at_step": resumed.step,
-            "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        }
-        config.setdefault("extensions", []).append(extension)
+        extension = {"from_total_timesteps": before, "to_total_timesteps": total_timesteps, "at_step": resumed.step}
+        config.setdefault("extensions", []).append({**extension, "time": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
         with atomic_open(resumed.run_dir / "config.json", "w") as f:
             json.dump(config, f, indent=2, default=str)
 
@@ -1582,14 +1559,8 @@ def finished_run(resumed: Resumed) -> dict[str, Any]:
     print(f"{resumed.run_dir} is finished (step {resumed.step}); raise --total-timesteps to extend it", file=sys.stderr)
     args = resumed.config["args"]
     metrics = {key: value.item() for key, value in resumed.state["loop"]["metrics"].items()}
-    return {
-        "run_dir": resumed.run_dir,
-        "evaluations": resumed.state["log"]["evaluations"],
-        "metrics": metrics,
-        "alpha": args["alpha"],
-        "t_switch": args["t_switch"],
-        "train_sps": None,
-    }
+    done = {"run_dir": resumed.run_dir, "evaluations": resumed.state["log"]["evaluations"], "metrics": metrics}
+    return {**done, "alpha": args["alpha"], "t_switch": args["t_switch"], "train_sps": None}
 
 
 @contextlib.contextmanager

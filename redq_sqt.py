@@ -266,13 +266,8 @@ class ReplayBuffer:
     @classmethod
     def from_dataset(cls, data: common.OfflineDataset, device: torch.device) -> ReplayBuffer:
         rb = cls(data.observations.shape[1], data.actions.shape[1], len(data), device)
-        columns = (
-            data.observations,
-            data.actions,
-            data.rewards[:, None],
-            data.next_observations,
-            data.terminals[:, None],
-        )
+        rewards, terminals = data.rewards[:, None], data.terminals[:, None]
+        columns = (data.observations, data.actions, rewards, data.next_observations, terminals)
         for name, column in zip(cls.FIELDS, columns, strict=True):
             getattr(rb, name).copy_(torch.from_numpy(column))
         rb.size = len(data)
@@ -437,16 +432,11 @@ class REDQ:
             need_std = alpha > 0 or i == len(slices) - 1
             qf_loss, qs, sqt_std = self.critic_update(obs, actions, rewards, next_obs, dones, alpha_t, need_std)
         actor_loss, log_pi, q_pi, ent_coef_loss = self.actor_update(obs, actions)
-        metrics = {
-            "losses/qf1_values": qs[0].mean(),
-            "losses/qf2_values": qs[1].mean(),
-            "losses/qf_loss": qf_loss,
-            "losses/sqt_std": sqt_std,
-            "losses/sqt_penalty": alpha_t * sqt_std,
-            "losses/actor_loss": actor_loss,
-            "losses/q_ensemble_mean": q_pi.mean(),
-            "losses/q_ensemble_std": q_pi.std(dim=0).mean(),
-        }
+        metrics = {"losses/qf1_values": qs[0].mean(), "losses/qf2_values": qs[1].mean(), "losses/qf_loss": qf_loss}
+        metrics.update(
+            {"losses/sqt_std": sqt_std, "losses/sqt_penalty": alpha_t * sqt_std, "losses/actor_loss": actor_loss}
+        )
+        metrics.update({"losses/q_ensemble_mean": q_pi.mean(), "losses/q_ensemble_std": q_pi.std(dim=0).mean()})
         if self.autotune:
             self.ent_coef = self.log_ent_coef.detach().exp()
             metrics["losses/ent_coef_loss"] = ent_coef_loss
@@ -456,11 +446,8 @@ class REDQ:
     SAVED = ("actor", "qf", "qf_target", "actor_optimizer", "q_optimizer", "ent_coef_optimizer")
 
     def state_dict(self) -> dict:
-        return {
-            **{name: getattr(self, name).state_dict() for name in self.SAVED},
-            "log_ent_coef": self.log_ent_coef.detach().clone(),
-            "num_updates": self.num_updates,
-        }
+        state = {name: getattr(self, name).state_dict() for name in self.SAVED}
+        return {**state, "log_ent_coef": self.log_ent_coef.detach().clone(), "num_updates": self.num_updates}
 
     def load_state_dict(self, state: dict) -> None:
         for name in self.SAVED:
@@ -536,9 +523,8 @@ def train(args: Args) -> dict:
         s = (states - agent.actor.obs_mean) / agent.actor.obs_std
         return agent.qf(s, agent.actor.mode(s) if actions is None else actions).mean(dim=0)
 
-    obs = run.start(
-        agent, None if args.offline else rb, agent.actor.act, q_value, model={"obs_dim": obs_dim, "act_dim": act_dim}
-    )
+    model = {"obs_dim": obs_dim, "act_dim": act_dim}
+    obs = run.start(agent, None if args.offline else rb, agent.actor.act, q_value, model=model)
     with run:
         for global_step in run.steps():
             if not args.offline:

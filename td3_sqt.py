@@ -213,13 +213,8 @@ class ReplayBuffer:
     @classmethod
     def from_dataset(cls, data: common.OfflineDataset, device: torch.device) -> ReplayBuffer:
         rb = cls(data.observations.shape[1], data.actions.shape[1], len(data), device)
-        columns = (
-            data.observations,
-            data.actions,
-            data.rewards[:, None],
-            data.next_observations,
-            data.terminals[:, None],
-        )
+        rewards, terminals = data.rewards[:, None], data.terminals[:, None]
+        columns = (data.observations, data.actions, rewards, data.next_observations, terminals)
         for name, column in zip(cls.FIELDS, columns, strict=True):
             getattr(rb, name).copy_(torch.from_numpy(column))
         rb.size = len(data)
@@ -323,13 +318,8 @@ class TD3:
         self.num_updates += 1
         alpha_t = self.sqt_alpha.set(alpha)
         qf_loss, qs, sqt_std = self.critic_update(obs, actions, rewards, next_obs, dones, alpha_t)
-        metrics = {
-            "losses/qf1_values": qs[0].mean(),
-            "losses/qf2_values": qs[1].mean(),
-            "losses/qf_loss": qf_loss,
-            "losses/sqt_std": sqt_std,
-            "losses/sqt_penalty": alpha_t * sqt_std,
-        }
+        metrics = {"losses/qf1_values": qs[0].mean(), "losses/qf2_values": qs[1].mean(), "losses/qf_loss": qf_loss}
+        metrics.update({"losses/sqt_std": sqt_std, "losses/sqt_penalty": alpha_t * sqt_std})
         if self.num_updates % self.args.policy_frequency == 0:
             metrics["losses/actor_loss"] = self.actor_update(obs, actions)
         return metrics
@@ -387,13 +377,9 @@ def train(args: Args) -> dict:
         s = (states - agent.actor.obs_mean) / agent.actor.obs_std
         return agent.qf(s, agent.actor(s) if actions is None else actions).mean(dim=0)
 
+    model = {"obs_dim": obs_dim, "act_dim": act_dim}
     obs = run.start(
-        agent,
-        None if args.offline else rb,
-        agent.actor.act,
-        q_value,
-        rngs={"exploration": rng},
-        model={"obs_dim": obs_dim, "act_dim": act_dim},
+        agent, None if args.offline else rb, agent.actor.act, q_value, rngs={"exploration": rng}, model=model
     )
     with run:
         for global_step in run.steps():

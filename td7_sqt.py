@@ -743,22 +743,9 @@ def train(args: Args) -> dict:
     def act(obs: torch.Tensor) -> torch.Tensor:  # one observation, as a batch of one
         return evaluated.act(obs[None])[0]
 
-    obs = run.start(
-        agent,
-        rb,
-        act,
-        q_value,
-        rngs={"exploration": rng},
-        loop_state=training,
-        model={
-            "policy": evaluated,
-            "obs_dim": obs_dim,
-            "act_dim": act_dim,
-            "zs_dim": args.zs_dim,
-            "hidden_dim": args.hidden_dim,
-        },
-        notes=[CHECKPOINT_NOTE] if use_checkpoints else [],
-    )
+    sizes = {"obs_dim": obs_dim, "act_dim": act_dim, "zs_dim": args.zs_dim, "hidden_dim": args.hidden_dim}
+    model, notes = {"policy": evaluated, **sizes}, [CHECKPOINT_NOTE] if use_checkpoints else []
+    obs = run.start(agent, rb, act, q_value, rngs={"exploration": rng}, model=model, loop_state=training, notes=notes)
 
     def end_step(step: int) -> None:  # the schedule, after each step (and after a resumed burst's rest)
         if training.left:  # a signal cut the burst short: a checkpoint now, its rest and this end on resume
