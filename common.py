@@ -13,36 +13,20 @@
 
 from __future__ import annotations
 
-import contextlib
-import copy
-import csv
-import dataclasses
-import difflib
-import functools
-import hashlib
-import json
 import math
 import os
-import platform
 import random
 import re
-import signal
 import sys
-import threading
-import time
-import types
-import typing
 import warnings
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import torch
-import tyro
-from tqdm import tqdm
 
 ALGORITHMS = ("TD3", "TD7", "MaxMin", "REDQ")
 
@@ -536,6 +520,28 @@ def make_offline_env(
 
 
 # === The run toolbox: what each script's train() calls, one thing per call ===
+# (Its own imports here, so that the part above stands alone.)
+import contextlib  # noqa: E402
+import copy  # noqa: E402
+import csv  # noqa: E402
+import dataclasses  # noqa: E402
+import difflib  # noqa: E402
+import functools  # noqa: E402
+import hashlib  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import signal  # noqa: E402
+import threading  # noqa: E402
+import time  # noqa: E402
+import types  # noqa: E402
+import typing  # noqa: E402
+from collections.abc import Iterator  # noqa: E402
+from typing import Annotated  # noqa: E402
+
+import tyro  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+
 def fail(err: ConfigError) -> None:
     """Report a ConfigError as every script does: one line on stderr, exit code 2."""
     print(f"error: {err}", file=sys.stderr)
@@ -882,7 +888,9 @@ class Run:
 
     def __enter__(self) -> Run:
         print_header(self)
-        self.pbar = Progress(range(self.start_step, self.args.total_timesteps), self, self._postfix())
+        total = self.args.total_timesteps
+        self.pbar = Progress(range(self.start_step, total), f"{self.label} {self.env_id}", total)
+        self.pbar.set_postfix_str(self._postfix(), refresh=False)
         self.signals = StopSignals().install()  # SIGTERM, Ctrl-C: recorded; the loop stops at a step's end
         return self
 
@@ -1070,11 +1078,9 @@ class Progress(tqdm):
     timed_from: tuple[int, float] | None = None
     UNTIMED = "{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]"
 
-    def __init__(self, steps: range, run: Run, postfix: str):
-        interval = 1.0 if sys.stderr.isatty() else 30.0
-        desc, total = f"{run.label} {run.env_id}", run.args.total_timesteps
-        super().__init__(steps, desc=desc, initial=steps.start, total=total, dynamic_ncols=True, mininterval=interval)
-        self.set_postfix_str(postfix, refresh=False)
+    def __init__(self, steps: range, desc: str, total: int, **kwargs: Any):
+        kwargs = {"mininterval": 1.0 if sys.stderr.isatty() else 30.0, "dynamic_ncols": True, **kwargs}
+        super().__init__(steps, desc=desc, initial=steps.start, total=total, **kwargs)
 
     def time_from(self, step: int) -> None:
         self.timed_from = (step, self._time())
