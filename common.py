@@ -645,8 +645,7 @@ class RunArgs:
     torch_threads: Annotated[int, Range(1)] = 1
     """torch CPU threads; 1 is fastest when several runs share a machine"""
     compile: Annotated[bool | None, tyro.conf.DisallowNone, tyro.conf.arg(help_behavior_hint=COMPILE_DEFAULT)] = None
-    """torch.compile each whole step of the update (loss, gradients, Adam, target update) into one graph: eager's
-    update to float round-off, not bit for bit (docs/speed.md); --no-compile: eager"""
+    """torch.compile each whole update step into one graph: eager's to float round-off (docs/speed.md)"""
     bf16: bool = False
     """bfloat16 matmuls in the updates (float32 weights, outputs, targets, losses): other numerics (docs/speed.md)"""
     cuda_graphs: bool = False
@@ -1149,12 +1148,12 @@ def footer(run: Run) -> str:
     """What the run did, printed at its end: the wall time (resumed: the whole run's and this
     process's), SQT's alpha at the end, the last evaluation, the outputs."""
     now, args = time.time(), run.args
-    done = f"done: step {args.total_timesteps:,} in {_duration(now - run.start_time)}"
+    done = f"done: {run.label}, step {args.total_timesteps:,} in {_duration(now - run.start_time)}"
     if run.resumed is not None:
         done += (
             f" over the whole run; this process ran {_duration(now - run.process_start)}, from step {run.start_step:,}"
         )
-    lines = [f"{done} ({run.label})"]
+    lines = [done]
     if run.trained_alpha:
         lines.append(f"  SQT acted from step {run.t_switch:,}: alpha {run.trained_alpha:.3g} at the last update")
     if run.evaluations:
@@ -1231,6 +1230,13 @@ def versions() -> dict[str, str]:
     return {**found, "numpy": np.__version__}
 
 
+def eval_row(step: int, ev: Evaluation, wall_time_s: float, alpha: float) -> list[Any]:
+    """An evaluation's row of evaluations.csv, in EVAL_COLUMNS' order; an empty cell for None."""
+    values = (ev.return_mean, ev.return_std, ev.normalized_score, ev.q_estimate, ev.mc_return)
+    cells = ["" if value is None else f"{value:.4f}" for value in values]
+    return [step, *cells, f"{wall_time_s:.2f}", ev.bias_states, f"{alpha:.6g}"]
+
+
 class Outputs:
     """A run's outputs: config.json (a new run's; --resume updates the run's), TensorBoard, W&B, videos
     and evaluations.csv, a row per evaluation, flushed as written so an interrupted run keeps them all."""
@@ -1270,9 +1276,7 @@ class Outputs:
     def evaluation(self, step: int, ev: Evaluation, wall_time_s: float, alpha: float) -> None:
         """An evaluation's row of evaluations.csv and its TensorBoard scalars."""
 
-        values = (ev.return_mean, ev.return_std, ev.normalized_score, ev.q_estimate, ev.mc_return)
-        cells = ["" if value is None else f"{value:.4f}" for value in values]
-        self.csv.writerow([step, *cells, f"{wall_time_s:.2f}", ev.bias_states, f"{alpha:.6g}"])
+        self.csv.writerow(eval_row(step, ev, wall_time_s, alpha))
         self.file.flush()
         self.writer.add_scalar("charts/eval_return", ev.return_mean, step)
         if ev.q_estimate is not None:  # None: no state with a nearly complete return (`evaluate`)

@@ -73,8 +73,7 @@ class Args(common.RunArgs):
 
     # --- SQT ---
     alpha: Annotated[float | Literal["auto"] | None, Range(0)] = None
-    """SQT coefficient; None: the paper's Table 6 value; 0: plain MaxMin; auto: set online from the critic's
-    measured bias (docs/auto-alpha.md)"""
+    """SQT coefficient; None: Table 6's value; 0: plain MaxMin; auto: from the critic's bias (docs/auto-alpha.md)"""
     t_switch: Annotated[int | None, Range(0)] = None
     """step at which SQT starts (environment steps online, not critic updates); None: paper Table 5"""
     alpha_ramp_steps: Annotated[int, Range(0)] = 0

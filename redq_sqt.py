@@ -53,8 +53,7 @@ class Args(common.RunArgs):
     env_id: str | None = None
     """the environment id; None: Hopper-v5 online, the dataset's environment offline"""
     total_timesteps: Annotated[int, Range(1)] = 1_000_000
-    """environment steps online, gradient steps offline (with --utd-ratio n offline: steps of n critic
-    updates and one actor update)"""
+    """environment steps online, gradient steps offline (with --utd-ratio n offline: n critic updates, one actor's)"""
     learning_rate: Annotated[float, Range(0, low_open=True)] = 3e-4
     """Adam learning rate of actor, critics and entropy coefficient"""
     buffer_size: Annotated[int, Range(1)] = 1_000_000
@@ -72,8 +71,7 @@ class Args(common.RunArgs):
     num_min: Annotated[int, Range(1)] = 2  # and <= num_q
     """size M of the random subset of target critics the target takes the min over, one per update"""
     utd_ratio: Annotated[int | None, Range(1)] = None
-    """critic updates per step (the update-to-data ratio; one actor and entropy update per step);
-    None: 20 online (REDQ's), 1 offline (one gradient step per step, as the other three scripts)"""
+    """critic updates per step (one actor and entropy update); None: 20 online (REDQ's), 1 offline"""
     ent_coef: Annotated[float | None, Range(0)] = None
     """SAC's entropy coefficient, fixed; None: tuned automatically from 1 (log_ent_coef = 0)"""
     target_entropy: Annotated[float | None, Range()] = None
@@ -81,8 +79,7 @@ class Args(common.RunArgs):
 
     # --- SQT ---
     alpha: Annotated[float | Literal["auto"] | None, Range(0)] = None
-    """SQT coefficient; None: the paper's Table 6 value; 0: plain REDQ; auto: set online from the critic's
-    measured bias (docs/auto-alpha.md)"""
+    """SQT coefficient; None: Table 6's value; 0: plain REDQ; auto: from the critic's bias (docs/auto-alpha.md)"""
     t_switch: Annotated[int | None, Range(0)] = None
     """step at which SQT starts (environment steps online, not critic updates); None: paper Table 5"""
     alpha_ramp_steps: Annotated[int, Range(0)] = 0

@@ -49,8 +49,7 @@ class Args(common.RunArgs):
     """the name of this experiment, part of the run directory's name"""
     # TD7's steps are slower than TD3's: a checkpoint every 5,000 still costs under 1% (docs/long-runs.md).
     checkpoint_freq: int = 5_000
-    """steps between full-state run checkpoints (checkpoint.pt, for --resume; not TD7's policy checkpoints),
-    also at the end and on SIGTERM/Ctrl-C; 0: none"""
+    """steps between checkpoint.pt's for --resume (not TD7's policy checkpoints), also at the end; 0: none"""
 
     # --- TD7 (authors' hyperparameters) ---
     env_id: str | None = None
@@ -96,8 +95,7 @@ class Args(common.RunArgs):
 
     # --- SQT ---
     alpha: Annotated[float | Literal["auto"] | None, Range(0)] = None
-    """SQT coefficient; None: the paper's Table 6 value; 0: plain TD7; auto: set online from the critic's
-    measured bias (docs/auto-alpha.md)"""
+    """SQT coefficient; None: Table 6's value; 0: plain TD7; auto: from the critic's bias (docs/auto-alpha.md)"""
     t_switch: Annotated[int | None, Range(0)] = None
     """step at which SQT starts (environment steps online, gradient steps offline); None: Table 5"""
     alpha_ramp_steps: Annotated[int, Range(0)] = 0
@@ -107,8 +105,7 @@ class Args(common.RunArgs):
 
     # --- offline (TD7's behavior-cloning variant) ---
     offline: bool = False
-    """train on a fixed dataset instead of interacting, with a behavior-cloning term in the actor loss and
-    without TD7's policy checkpoints (--use-checkpoints is online only)"""
+    """train on a fixed dataset with a behavior-cloning actor loss, without TD7's policy checkpoints (online only)"""
     dataset: str | None = None
     """D4RL HDF5 file, Minari dataset id, or Minari dataset directory"""
     bc_alpha: Annotated[float, Range(0)] = 0.1

@@ -5,6 +5,7 @@ bad input, and the video trigger of --capture-video."""
 
 from __future__ import annotations
 
+import csv
 import json
 
 import gymnasium as gym
@@ -90,9 +91,8 @@ def test_no_complete_return_leaves_the_bias_empty(tmp_path):
     ev = common.evaluate(env, zero_policy, lambda s: np.full((len(s), 1), V), seed=0, episodes=1,
                          gamma=GAMMA, score_env_id=None)  # fmt: skip
     assert (ev.q_estimate, ev.mc_return, ev.bias_states) == (None, None, 0)
-    log = common.EvalLog(tmp_path / "evaluations.csv")
-    log.write(0, ev, 1.0, 0.25)
-    log.close()
+    with open(tmp_path / "evaluations.csv", "w", newline="") as f:
+        csv.writer(f).writerows([common.EVAL_COLUMNS, common.eval_row(0, ev, 1.0, 0.25)])
     (row,) = read_csv(tmp_path / "evaluations.csv")
     # The columns added since the first ones come last, so old readers keep working.
     assert list(row) == common.EVAL_COLUMNS and common.EVAL_COLUMNS[-2:] == ["bias_states", "alpha"]

@@ -45,7 +45,8 @@ def test_header_and_footer_say_what_the_run_does_and_did(in_tmp, capsys):
     assert lines[2] == "  SQT target: bootstrap (the authors' code: penalty inside gamma * (1 - done))"
     assert lines[3] == f"  --compile: off ({eager})"
     assert lines[4] == f"  outputs: {run_dir}"
-    assert lines[-3] == "done: step 300 in " + lines[-3].split(" in ")[-1]
+    assert lines[-4] == "done: TD3+SQT, step 300 in " + lines[-4].split(" in ")[-1]
+    assert lines[-3] == "  SQT acted from step 200: alpha 0.5 at the last update"
     ev = result["evaluations"][-1]
     returns = f"return {ev['return_mean']:.1f} +- {ev['return_std']:.1f} (mean of 2 episodes)"
     if ev["q_estimate"] is None:  # no state with a nearly complete return: no Q-bias to say
@@ -66,8 +67,8 @@ def test_header_and_footer_say_what_the_run_does_and_did(in_tmp, capsys):
     assert f"  resumed at step 300 from {run_dir / common.CHECKPOINT}" in out
     assert "  --compile: off (as the run started)" in out
     # The whole run's time, then this process's: of the 150 steps from the checkpoint on.
-    whole, this = re.fullmatch(r"done: step 450 in (\S+) over the whole run; this process ran (\S+), from step 300",
-                               out[-3]).groups()  # fmt: skip
+    done = r"done: TD3\+SQT, step 450 in (\S+) over the whole run; this process ran (\S+), from step 300"
+    whole, this = re.fullmatch(done, out[-4]).groups()
     assert seconds(whole) > seconds(this) > 0  # the whole run's holds the first process's too
 
 
@@ -103,6 +104,8 @@ def test_the_header_of_an_offline_run_and_of_the_base_algorithm(in_tmp, capsys, 
     out, err, result = run("td3_sqt", capsys, offline=True, dataset=str(d4rl_hdf5), t_switch=10, total_timesteps=20,
                            eval_freq=20)  # fmt: skip
     assert out.startswith("TD3+BC+SQT on D4RL HDF5 file") and "TD3+BC+SQT Hopper-v4" in err
+    # Offline as online: once SQT acts, the bar shows its alpha (paper Table 6's 0.01), and so does the footer.
+    assert ", alpha 0.01]" in err and "  SQT acted from step 10: alpha 0.01 at the last update" in out.splitlines()
     config = json.loads((result["run_dir"] / "config.json").read_text())
     assert config["algorithm"] == "TD3+BC+SQT"
 
@@ -115,7 +118,14 @@ def test_td7_explains_its_repeated_evaluations(in_tmp, capsys):
 
 @pytest.mark.parametrize("name", SCRIPTS)
 def test_a_warning_when_sqt_never_acts(name, in_tmp, capsys):
-    _, err, _ = run(name, capsys, total_timesteps=150, eval_freq=150)  # the paper's t_switch on Hopper: 500k or 100k
+    out, err, result = run(name, capsys, total_timesteps=150, eval_freq=150)  # the paper's t_switch: 500k or 100k
+    algorithm, t_switch = importlib.import_module(name).ALGORITHM, result["t_switch"]
+    label = f"{algorithm} (SQT never acts: t_switch {t_switch:,} ≥ 150 steps)"  # header, bar and footer
+    lines = out.splitlines()
+    assert lines[0] == f"{label} on Hopper-v5, 150 environment steps on cpu" and f"{label} Hopper-v5:" in err
+    assert [line for line in lines if line.startswith("done: ")][0].startswith(f"done: {label}, step 150 in ")
+    config = json.loads((result["run_dir"] / "config.json").read_text())
+    assert config["algorithm"] == f"{algorithm}+SQT"  # config.json keeps its name: the report reads it as before
     (warning,) = [line for line in err.splitlines() if line.startswith("warning:")]
     assert re.fullmatch(r"warning: t_switch [\d,]+ \(paper .*\) is not before --total-timesteps 150: SQT never acts "
                         r"in this run \(give --t-switch to start it earlier\)", warning)  # fmt: skip
@@ -124,18 +134,20 @@ def test_a_warning_when_sqt_never_acts(name, in_tmp, capsys):
         assert "warning" not in err
 
 
-def test_the_bar_s_rate_and_eta_are_the_training_phase_s():
-    """A stubbed clock: 200 random-action steps in 2 s (100 steps/s), then 100 training steps in 10
-    s (10 steps/s). tqdm's own rate mixes the two; from training_from on the bar shows 10 steps/s
-    and the 700 steps left take 70 s."""
+def test_the_bar_shows_no_eta_until_a_training_step_is_timed():
+    """A stubbed clock: 200 random-action steps in 2 s (100 steps/s): no rate and no ETA, which those
+    steps (and compiling) would make up. From the first update's return on (`time_from`), 100
+    training steps in 10 s: the bar shows 10 steps/s, and the 700 steps left take 70 s."""
     now = [0.0]
-    bar = common.Progress(total=1000, file=io.StringIO(), mininterval=0, smoothing=0.3)
+    bar = common.Progress(range(0, 1000), "TD3+SQT Hopper-v5", 1000, file=io.StringIO(), mininterval=0)
     bar._time = lambda: now[0]
     bar.start_t = bar.last_print_t = 0.0
     for _ in range(20):  # 200 steps at 100 steps/s
         now[0] += 0.1
         bar.update(10)
-    bar.training_from(200)
+    assert str(bar).endswith("200/1000 [00:02]")
+    bar.time_from(200)
+    assert str(bar).endswith("200/1000 [00:02]")  # timed from here, but no training step done yet
     for _ in range(10):  # 100 steps at 10 steps/s
         now[0] += 1.0
         bar.update(10)
@@ -173,30 +185,14 @@ def plain(text: str) -> str:
     return re.sub(r"^╰─+╯$", "", text, flags=re.M)
 
 
-def help_boxes(text: str) -> dict[str, list[str]]:
-    """--help's boxes in order: title -> the flags it lists (a bool flag by its first spelling)."""
-    boxes = re.split(r"^ (\S.*?)\s*\n -+\s*$", plain(text), flags=re.M)[1:]
-    titles, bodies = boxes[::2], boxes[1::2]
-    flag_line = re.compile(r"^  (--?[a-z][a-z0-9-]*)", flags=re.M)
-    return {title: flag_line.findall(body) for title, body in zip(titles, bodies, strict=True)}
-
-
 @pytest.mark.parametrize("name", SCRIPTS)
-def test_help_boxes_sqt_first_then_the_algorithm_offline_and_the_run(name, capsys, monkeypatch):
+def test_help_lists_the_basic_flags_first_and_every_flag_once(name, capsys, monkeypatch):
+    """tyro's own flat --help, in Args' field order: RunArgs declares the basic flags first."""
     module = importlib.import_module(name)
-    boxes = help_boxes(help_text(name, capsys, monkeypatch))
-    algorithm = f"{module.ALGORITHM} options"
-    assert list(boxes) == ["options", "SQT options", "auto alpha options", algorithm, "offline options", "run options"]
-    assert boxes["SQT options"][:3] == ["--alpha", "--t-switch", "--alpha-ramp-steps"]
-    assert boxes["auto alpha options"][0] == "--auto-step"
-    assert boxes[algorithm][:2] == ["--env-id", "--total-timesteps"]
-    assert boxes["offline options"] == ["--offline", "--dataset", "--bc-alpha", "--normalize-states"]
-    assert boxes["run options"][:2] == ["--exp-name", "--seed"] and "--resume" in boxes["run options"]
-    listed = [f for flags in boxes.values() for f in flags]
-    fields = [common.flag(f.name) for f in dataclasses.fields(module.Args)]
-    assert sorted(listed) == sorted(["-h", *fields])  # every flag, once
-    groups, _ = common.help_groups(module.Args)
-    assert "other" not in [g.label for g in groups]  # every field under a `# --- label ---` line
+    listed = re.findall(r"^  (--?[a-z][a-z0-9-]*)", plain(help_text(name, capsys, monkeypatch)), flags=re.M)
+    basic = ["--env-id", "--total-timesteps", "--seed", "--alpha", "--t-switch", "--offline", "--dataset"]
+    assert listed[:8] == ["-h", *basic]
+    assert sorted(listed) == sorted(["-h", *(common.flag(f.name) for f in dataclasses.fields(module.Args))])
 
 
 @pytest.mark.parametrize("name", SCRIPTS)
@@ -272,3 +268,27 @@ def test_a_missing_minari_dataset_says_how_to_get_it(in_tmp, capsys, monkeypatch
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
     assert_cli_error(importlib.import_module("td3_sqt").main, ["--offline", "--dataset", "mujoco/hopper/medium-v0"],
                      capsys, "`minari download mujoco/hopper/medium-v0`")  # fmt: skip
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_a_flag_typo_is_one_line_naming_the_flag_meant(name, in_tmp, capsys):
+    main = importlib.import_module(name).main
+    assert_cli_error(main, ["--total-timestep", "5"], capsys,
+                     "error: unknown flag --total-timestep (did you mean --total-timesteps?)")  # fmt: skip
+    assert_cli_error(main, ["--no-sucha-flag"], capsys, "error: unknown flag --no-sucha-flag")
+
+
+def test_a_removed_environment_version_names_the_current_one(in_tmp, capfd):
+    """gymnasium 1.x has no Hopper-v3: one line naming Hopper-v5, and no library warning before it."""
+    with pytest.raises(SystemExit) as exc:
+        importlib.import_module("td3_sqt").main(["--env-id", "Hopper-v3"])
+    assert exc.value.code == 2
+    major = common.gym.__version__.split(".")[0]
+    assert capfd.readouterr().err == f"error: Hopper-v3 is not available in gymnasium {major}.x: use Hopper-v5\n"
+
+
+def test_a_run_that_never_trains_says_so_in_its_header(in_tmp, capsys):
+    out, _, result = run("td3_sqt", capsys, learning_starts=400, total_timesteps=300, eval_freq=300)
+    assert ("  no update: --learning-starts 400 is not below --total-timesteps 300, so this run never trains"
+            in out.splitlines())  # fmt: skip
+    assert result["metrics"] == {} and result["train_sps"] is None
