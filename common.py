@@ -1745,7 +1745,7 @@ def minimize(loss: torch.Tensor, optimizer: torch.optim.Adam | AdamState) -> Non
         loss.backward(inputs=optimizer.param_groups[0]["params"])
         optimizer.step()
     else:
-        optional("speed flags", "adam_step", "--compile")(torch.autograd.grad(loss, optimizer[0][0]), optimizer)
+        adam_step(torch.autograd.grad(loss, optimizer[0][0]), optimizer)  # noqa: F821 -- compiled: the speed section's
 
 
 class Step:

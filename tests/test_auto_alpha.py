@@ -209,9 +209,8 @@ def test_a_resumed_auto_run_is_the_straight_run(name, auto_runs):
     assert read_scalars(extended)["auto_alpha/alpha"] == read_scalars(straight)["auto_alpha/alpha"]
 
 
-def test_an_old_runs_evaluations_csv_gains_the_alpha_column(tmp_path):
-    """A run made before the alpha column resumes: its file is rewritten with an empty alpha cell in
-    the rows before, and goes on with the alpha of the rows after."""
+def test_an_old_runs_evaluations_csv_without_the_alpha_column_is_refused(tmp_path):
+    """A run made before the alpha column: --resume refuses it in one line, and changes nothing."""
     td3_sqt = importlib.import_module("td3_sqt")
     run_dir = tmp_path / "run"
     small = dict(total_timesteps=40, learning_starts=20, eval_freq=20, eval_episodes=1, checkpoint_freq=40,
@@ -221,7 +220,7 @@ def test_an_old_runs_evaluations_csv_gains_the_alpha_column(tmp_path):
     rows = list(csv.reader(path.open()))
     with path.open("w", newline="") as f:
         csv.writer(f).writerows([row[:-1] for row in rows])  # as an older script wrote it
-    td3_sqt.train(common.resume_args(td3_sqt.Args, run_dir, "td3_sqt.py", total_timesteps=60))
-    rows = read_csv(path)
-    assert list(rows[0]) == common.EVAL_COLUMNS
-    assert [(r["step"], r["alpha"]) for r in rows] == [("0", ""), ("20", ""), ("40", ""), ("60", "0.5")]
+    before = path.read_bytes()
+    with pytest.raises(common.ConfigError, match="evaluations.csv has columns .* this script's are"):
+        td3_sqt.train(common.resume_args(td3_sqt.Args, run_dir, "td3_sqt.py", total_timesteps=60))
+    assert path.read_bytes() == before

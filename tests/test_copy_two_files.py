@@ -1,8 +1,9 @@
 """The README's promise: copy a script and common.py into a project and go. Each script runs from a
 folder that holds only those two files, as `python <script>.py`, online and --offline on a small
 D4RL file, and writes its outputs there. A copy of common.py cut before one of its optional sections
-(the speed flags, --alpha auto, resuming older run directories) still runs TD3's default path, and
-what needs a section it cut is the one-line error."""
+(the speed flags, --alpha auto) still runs TD3's default path, and what needs a section it cut is the
+one-line error. Cut before its run toolbox, common.py is the field's helpers alone: lint-clean, and
+they work."""
 
 from __future__ import annotations
 
@@ -60,8 +61,6 @@ LACKS = "section of common.py, which this copy does not have"
 OPTIONAL = {
     "speed flags": (["--compile"], f"--compile needs the speed flags {LACKS}"),
     "--alpha auto": (["--alpha", "auto"], f"--alpha auto needs the --alpha auto {LACKS}"),
-    "older run directories": (["--resume", "runs/old"], "--resume runs/old of a run without the setting sqt_form "
-                              f"needs the older run directories {LACKS}"),
 }  # fmt: skip
 
 
@@ -128,11 +127,41 @@ def test_common_cut_before_an_optional_section_runs_without_it(section, tmp_path
     project, td3, done = cut_project(section, tmp_path)
     if section == "speed flags":  # the default's reason, in the header
         assert "  --compile: off (this copy of common.py has no speed flags section)" in done.stdout.splitlines()
-    if section == "older run directories":  # the new run as an older version wrote it: no sqt_form
-        shutil.copytree(project / "runs" / "new", project / "runs" / "old")
-        config = json.loads((project / "runs" / "old" / "config.json").read_text())
-        del config["args"]["sqt_form"]
-        (project / "runs" / "old" / "config.json").write_text(json.dumps(config))
     argv, error = OPTIONAL[section]
     refused = td3(*argv, "--total-timesteps", "500")
     assert (refused.returncode, refused.stderr) == (2, f"error: {error}\n")
+
+
+PART_ONE = """
+import numpy as np
+import common
+
+assert common.paper_alpha("TD3", "Hopper-v5") == (0.01, "paper Table 6 (TD3, Hopper)")
+assert common.paper_t_switch("REDQ", "Humanoid-v5")[0] == 200_000 and common.target_entropy("Ant-v5", 8) == -4.0
+env = common.make_env("Hopper-v5")
+zero = lambda obs: np.zeros(env.action_space.shape, dtype=np.float32)
+ev = common.evaluate(env, zero, lambda s: np.zeros((len(s), 1)), seed=0, episodes=2, gamma=0.99, score_env_id="Hopper")
+assert ev.q_estimate == 0.0 and ev.bias_states > 0  # a zero critic; a fallen Hopper terminates
+assert ev.normalized_score == common.d4rl_normalized_score("Hopper", ev.return_mean)
+data = common.load_offline_dataset(DATASET)
+env, env_id, _, _ = common.make_offline_env(None, data, DATASET)
+assert env_id == "Hopper-v4" and len(data) > 0
+print("ok")
+"""
+
+
+def test_common_cut_before_its_run_toolbox_is_the_field_s_helpers_alone(tmp_path, d4rl_hdf5):
+    """The lines above `# === The run toolbox` (the paper's tables, seeding, environments, evaluation
+    with the Q-bias, D4RL scores and offline data): lint-clean, importing none of the toolbox's modules,
+    and working on their own."""
+    lines = (ROOT / "common.py").read_text().splitlines()
+    (at,) = [i for i, line in enumerate(lines) if line.startswith("# === The run toolbox")]
+    assert at < 600
+    (tmp_path / "common.py").write_text("\n".join(lines[:at]).rstrip() + "\n")
+    ruff = [sys.executable, "-m", "ruff", "check", "--no-cache", "--config", str(ROOT / "pyproject.toml"), "common.py"]
+    lint = subprocess.run(ruff, cwd=tmp_path, capture_output=True, text=True)
+    assert lint.returncode == 0, lint.stdout
+    script = PART_ONE.replace("DATASET", repr(str(d4rl_hdf5)))
+    env = {key: value for key, value in os.environ.items() if key != "PYTHONPATH"}
+    done = subprocess.run([sys.executable, "-E", "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True)
+    assert (done.returncode, done.stdout) == (0, "ok\n"), done.stderr[-3000:]

@@ -107,20 +107,16 @@ def test_td7_priority_writes_take_each_index_s_last_value():
 
 
 def test_the_checkpoint_keeps_the_training_device_s_cuda_random_state(monkeypatch):
-    """Saved on one GPU, restored on that device, also where fewer GPUs are visible; a checkpoint of
-    before (every visible GPU's state) gives the training device its own."""
+    """Saved on one GPU, restored on that device, also where fewer GPUs are visible."""
     states = {0: torch.tensor([0], dtype=torch.uint8), 1: torch.tensor([1], dtype=torch.uint8)}
     restored = []
     monkeypatch.setattr(torch.cuda, "get_rng_state", lambda device: states[device.index or 0])
     monkeypatch.setattr(torch.cuda, "set_rng_state", lambda state, device: restored.append((int(state), str(device))))
-    monkeypatch.setattr(torch.cuda, "current_device", lambda: 0)
     saved = common.rng_state({}, torch.device("cuda:1"))
     assert [int(s) for s in saved["cuda"]] == [1]
     common.set_rng_state(saved, {}, torch.device("cuda"))  # resumed with one GPU visible
-    old = {**saved, "cuda": [states[0], states[1]]}  # every visible GPU's, as before
-    common.set_rng_state(old, {}, torch.device("cuda:1"))
-    common.set_rng_state(old, {}, torch.device("cuda"))
-    assert restored == [(1, "cuda"), (1, "cuda:1"), (0, "cuda")]
+    common.set_rng_state(saved, {}, torch.device("cuda:1"))
+    assert restored == [(1, "cuda"), (1, "cuda:1")]
     assert common.rng_state({}, torch.device("cpu"))["cuda"] == []
 
 

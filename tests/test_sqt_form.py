@@ -3,7 +3,7 @@ the SQT authors' code) y = r + gamma (1 - d) (Q_hat - alpha std[B]), TD7's clip 
 `eq11` (the paper's eq. 11) y = r + gamma (1 - d) Q_hat - alpha std[B], TD7's clip before it. The
 target by hand on a fixed batch with terminal rows, from target critics whose outputs the test
 fixes; alpha 0 is the base algorithm in both forms, bit for bit; the header, config.json, --resume
-(a run keeps its form; a run from before the flag is eq11) and a bad value."""
+(a run keeps its form; a run from before the flag is refused) and a bad value."""
 
 from __future__ import annotations
 
@@ -248,23 +248,18 @@ def test_resume_keeps_the_form_and_refuses_another(tmp_path, capsys):
                      "--sqt-form bootstrap contradicts the run's sqt_form = eq11 (config.json of ")  # fmt: skip
 
 
-def test_a_run_from_before_the_flag_resumes_as_eq11(tmp_path, capsys):
-    """config.json and checkpoint.pt without sqt_form: the run computed eq. 11, and goes on so."""
+def test_a_run_from_before_the_flag_is_refused_in_one_line(tmp_path, capsys):
+    """config.json without sqt_form: an older version's run, refused before anything changes."""
     td3_sqt = importlib.import_module("td3_sqt")
     run_dir = tiny_run(tmp_path / "old", sqt_form="eq11")
     config = json.loads((run_dir / "config.json").read_text())
     del config["args"]["sqt_form"]
     (run_dir / "config.json").write_text(json.dumps(config))
-    state = torch.load(run_dir / common.CHECKPOINT, weights_only=True)
-    del state["args"]["sqt_form"]
-    torch.save(state, run_dir / common.CHECKPOINT)
+    before = {p.name: p.read_bytes() for p in run_dir.iterdir() if p.is_file()}
     capsys.readouterr()
-    td3_sqt.main(["--resume", str(run_dir), "--total-timesteps", "90"])
-    assert header(capsys.readouterr().out) == ["  SQT target: eq11 (the paper's eq. 11: penalty outside)"]
-    assert json.loads((run_dir / "config.json").read_text())["args"]["sqt_form"] == "eq11"  # now said
-    straight = tiny_run(tmp_path / "straight", sqt_form="eq11", total_timesteps=90)
-    for key, tensor in final_critic(straight).items():
-        assert torch.equal(final_critic(run_dir)[key], tensor), key
+    error = f"--resume {run_dir}: the run was made by an older version of this project (config.json lacks the setting"
+    assert_cli_error(td3_sqt.main, ["--resume", str(run_dir), "--total-timesteps", "90"], capsys, error)
+    assert {p.name: p.read_bytes() for p in run_dir.iterdir() if p.is_file()} == before
 
 
 def test_bad_form_is_one_line(algo, in_tmp, capsys):
