@@ -7,12 +7,15 @@ from __future__ import annotations
 
 import csv
 import json
+import signal
+import subprocess
+import sys
 
 import gymnasium as gym
 import h5py
 import numpy as np
 import pytest
-from conftest import assert_cli_error, read_csv
+from conftest import ROOT, assert_cli_error, read_csv
 
 import common
 import td3_sqt
@@ -286,3 +289,49 @@ def test_minari_loader_reads_episodes(minari_id, episodes):
 def test_minari_dataset_directory_is_accepted(minari_root, episodes):
     data = common.load_offline_dataset(str(minari_root / "sqttest" / "hopper" / "tiny-v0"))
     assert len(data) == sum(len(ep["actions"]) for ep in episodes)
+
+
+# --- no process-wide surprise --------------------------------------------------------------------
+IMPORT_STATE = """
+import signal, sys, warnings
+import gymnasium, numpy, torch, tqdm, tyro  # what the libraries do at import is theirs
+
+def state():
+    handlers = [signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)]
+    return handlers, torch.get_num_threads(), torch.are_deterministic_algorithms_enabled(), len(warnings.filters)
+
+before = state()
+import common, td3_sqt, td7_sqt, maxmin_sqt, redq_sqt
+assert state() == before, (state(), before)
+print("ok")
+"""
+
+
+def test_importing_common_or_a_script_changes_no_process_state():
+    """No signal handler, no torch setting, no warnings filter at import: only a run sets them."""
+    done = subprocess.run([sys.executable, "-c", IMPORT_STATE], cwd=ROOT, capture_output=True, text=True)
+    assert (done.returncode, done.stdout) == (0, "ok\n"), done.stderr[-2000:]
+
+
+def handlers() -> list:
+    return [signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)]
+
+
+@pytest.mark.parametrize("argv", [["--total-timesteps", "30"], ["--gamma", "2"], ["--env-id", "Hopper-v3"]])
+def test_a_run_puts_back_the_signal_handlers_it_replaced_however_it_ends(argv, in_tmp, capsys):
+    """A finished run, and bad input before it starts: the handlers from before main()."""
+    before = handlers()
+    try:
+        td3_sqt.main([*argv, "--learning-starts", "10", "--eval-freq", "30", "--eval-episodes", "1"])
+    except SystemExit as stop:
+        assert stop.code == 2
+    assert handlers() == before
+
+
+def test_versions_record_mujoco_only_where_the_run_imported_it(monkeypatch):
+    monkeypatch.delitem(sys.modules, "mujoco", raising=False)
+    found = common.versions()
+    assert "mujoco" not in found and "mujoco" not in sys.modules and found["torch"] == common.torch.__version__
+    monkeypatch.setitem(sys.modules, "mujoco", type(sys)("mujoco"))
+    sys.modules["mujoco"].__version__ = "3.9.9"
+    assert common.versions()["mujoco"] == "3.9.9"
