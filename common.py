@@ -212,16 +212,12 @@ def evaluate(
     gamma: float,
     score_env_id: str | None,
 ) -> Evaluation:
-    """`episodes` deterministic episodes on `env`, seeded `seed` once per evaluation (TD3's authors
-    re-seed with seed + 100 each time), reset once before each episode (a video trigger sees every
-    evaluation's first episode at a multiple of `episodes`).
-
-    The Q-bias (the TD3 paper's overestimation measurement): the mean of `q_value(states)`, the
-    critic's Q(s, pi(s)) on raw observations, against the mean discounted return collected from the
-    same states. The critic bootstraps through time limits, so only states whose return is nearly
-    complete count: every state of a terminated episode, and those of a truncated one with at least
-    H rewards to go, gamma^H <= 0.01 (`complete_return_horizon`). With none, both are None.
-    `score_env_id` names the environment whose D4RL reference returns normalize the score."""
+    """`episodes` deterministic episodes, `env` seeded `seed` once (TD3's authors re-seed with seed + 100).
+    The Q-bias (TD3's overestimation measurement): the mean of `q_value(states)`, Q(s, pi(s)) on raw
+    observations, against the mean discounted return that followed the same states. The critic bootstraps
+    through time limits, so only states whose return is nearly complete count: every state of a terminated
+    episode, those of a truncated one with H rewards to go, gamma^H <= 0.01; none: both None.
+    `score_env_id`: the environment whose D4RL reference returns normalize the score (offline)."""
     horizon = complete_return_horizon(gamma)
     returns, states, mc_returns = [], [], []
     for episode in range(episodes):
@@ -1920,13 +1916,9 @@ import logging  # noqa: E402 -- (these three: this section's alone)
 import shutil  # noqa: E402
 import sysconfig  # noqa: E402
 
-# --compile: a step's compiled variants (dynamo's cache entries, shared by the process's agents) are 2-3
-# per configuration, 1 more at the first change of the batch size or a float hyperparameter. Past dynamo's
-# default limit of 8 (a sweep building several configurations in one process) the step would run eagerly,
-# unannounced; 64 holds ~20-60 configurations, and fullgraph makes passing it an error (docs/speed.md).
+# Past dynamo's default of 8 compiled variants a step would run eagerly, unannounced; 64 holds a sweep's
+# configurations in one process, and fullgraph makes passing it an error (docs/speed.md).
 RECOMPILE_LIMIT = 64
-
-
 FORCE_BF16 = "SQT_FORCE_BF16"  # set to 1: --bf16 on a CPU without native bfloat16 matmuls, slow as it is
 
 
@@ -2001,11 +1993,9 @@ def cpu_bf16_missing(cpuinfo: str | None = None) -> str | None:
 
 
 def adam_state(optimizer: torch.optim.Adam, static: bool = False) -> AdamState:
-    """What `optimizer.step()` reads, for adam_step: parameters, state tensors (exp_avg, exp_avg_sq and
-    step, created as Adam creates them before its first step) and hyperparameters. Read at every update,
-    outside the graph: load_state_dict (--resume) replaces the state tensors, and a graph that read the
-    optimizer would be tied to that object (a guard on its id). `static` (--cuda-graphs): the moments and
-    step counts marked static too, as parameters are (else inductor skips the graphs: "mutated inputs")."""
+    """What `optimizer.step()` reads, for adam_step, read outside the graph at every update (--resume
+    replaces the state tensors): parameters, moments, step counts (made as Adam makes them), hyperparameters.
+    `static` (--cuda-graphs): the state marked static as parameters are (else inductor skips the graphs)."""
     group = optimizer.param_groups[0]
     if group["weight_decay"] or group["amsgrad"] or group["maximize"]:
         raise ValueError("adam_step is Adam without weight decay, amsgrad or maximize (the agent's optimizers)")
@@ -2025,12 +2015,9 @@ def adam_state(optimizer: torch.optim.Adam, static: bool = False) -> AdamState:
 
 @torch.no_grad()
 def adam_step(grads: Sequence[torch.Tensor], adam: AdamState) -> None:
-    """`optimizer.step()` with these gradients, traceable: Adam (Kingma & Ba, 2015, Algorithm 1, as
-    torch.optim.Adam computes it) on the optimizer's own parameters and state (it stays their owner,
-    for checkpoints), in foreach ops inductor fuses. Not torch.optim.adam.adam, whose per-parameter
-    bias corrections inductor computes again for every 16-float vector: the group steps together, so
-    here they are computed once, as exp(step * log(beta)) (docs/speed.md). Equal to torch's Adam to
-    float32 round-off: tests/test_speed.py."""
+    """`optimizer.step()` with these gradients, traceable: torch's Adam to float32 round-off, on the
+    optimizer's own state, its bias corrections computed once for the group. Under --compile torch's own
+    Adam is slower per update: 1.06x fullgraph, 1.26-1.34x through optimizer.step() (docs/speed.md)."""
     (params, exp_avgs, exp_avg_sqs, steps), hyper = adam
     (beta1, beta2), eps = hyper["betas"], hyper["eps"]
     torch._foreach_add_(steps, 1)
@@ -2047,10 +2034,8 @@ def adam_step(grads: Sequence[torch.Tensor], adam: AdamState) -> None:
 
 
 def compile_step(fn: Callable[..., Any], cuda_graphs: bool, device: torch.device) -> Callable[..., Any]:
-    """`fn` compiled whole (fullgraph: a graph break is an error, not a slow step). trace_autograd_ops:
-    the graph holds the backward; fallback_random: eager mode's stream of random draws (policy noise,
-    SAC's actions, REDQ's subsets); cpp_wrapper: the CPU kernels are called from C++, not Python.
-    Compiling only the losses was no faster than eager (docs/speed.md)."""
+    """`fn` compiled whole (fullgraph: a graph break is an error, not a slow step), the backward in the graph
+    (trace_autograd_ops), eager's stream of random draws (fallback_random), C++ calling the CPU kernels."""
     torch._inductor.config.fallback_random = True
     torch._dynamo.config.trace_autograd_ops = True
     options = {"triton.cudagraphs": cuda_graphs, "cpp_wrapper": device.type == "cpu"}
@@ -2089,9 +2074,8 @@ def _copied(out: Any) -> Any:
 
 
 class _GraphSkips(logging.Handler):
-    """--cuda-graphs can do nothing without a word: inductor logs why it skips a graph on a log
-    channel that is off by default (and counts it). This catches those messages, and `warn` says
-    once per process, after a step's first call, that graphs were skipped, and why."""
+    """Inductor says why it skips a CUDA graph on a log channel that is off by default: `warn` says it once
+    per process, after a step's first call, so that --cuda-graphs never does nothing without a word."""
 
     def __init__(self) -> None:
         super().__init__(logging.WARNING)
