@@ -391,16 +391,14 @@ def _load_d4rl_hdf5(path: Path) -> OfflineDataset:
     except OSError as err:
         raise ConfigError(f"dataset {path}: not a readable HDF5 file ({err})") from None
     obs, terminals = data["observations"], data["terminals"]
-    if "next_observations" in data:
-        keep = np.ones(len(obs), dtype=bool)
-        next_obs = data["next_observations"]
-    else:
-        # D4RL's qlearning_dataset: obs[i + 1] is the next state except after a time limit (and after
-        # the final transition), where it was never recorded; drop those. After a termination obs[i + 1]
-        # is the next episode's start, masked out by done = 1.
+    # The rows of D4RL's qlearning_dataset, which TD3+BC and the SQT authors load: all but the last and
+    # those at a time limit (without timeouts, all). The next state: the file's next_observations, else
+    # obs[i + 1] (after a termination the next episode's start, masked by done = 1).
+    keep = np.ones(len(obs), dtype=bool)
+    if "timeouts" in data:
         keep = data["timeouts"] < 0.5
-        keep[-1] = terminals[-1] > 0.5
-        next_obs = np.concatenate([obs[1:], obs[-1:]])
+        keep[-1] = False
+    next_obs = data["next_observations"] if "next_observations" in data else np.concatenate([obs[1:], obs[-1:]])
     if not keep.any():
         raise ConfigError(f"dataset {path}: no transition has a valid next observation")
     return OfflineDataset(

@@ -265,7 +265,8 @@ def test_d4rl_loader_drops_transitions_after_time_limits(d4rl_hdf5, episodes):
     data = common.load_offline_dataset(str(d4rl_hdf5))
     total = sum(len(ep["actions"]) for ep in episodes)
     timeouts = sum(int(ep["truncations"].sum()) for ep in episodes)
-    assert len(data) == total - timeouts  # a time limit's next state was never recorded
+    # qlearning_dataset's rows: a time limit's next state was never recorded, and the file's last row goes.
+    assert len(data) == total - timeouts - (not episodes[-1]["truncations"][-1])
     assert data.observations.dtype == np.float32 and data.observations.shape[1] == 11
     # Non-terminal transitions have the true next state (after a termination, obs[i + 1] is the
     # next episode's start, masked by done = 1); terminal ones are flagged.
@@ -275,6 +276,21 @@ def test_d4rl_loader_drops_transitions_after_time_limits(d4rl_hdf5, episodes):
     expected = first["observations"][1 : keep + 1][live]
     np.testing.assert_allclose(data.next_observations[:keep][live], expected, rtol=1e-6)
     np.testing.assert_array_equal(data.terminals[:keep], first["terminations"][:keep].astype(np.float32))
+
+
+def test_d4rl_loader_keeps_qlearning_dataset_s_rows_with_next_observations_too(tmp_path):
+    """A file with next_observations and timeouts: D4RL's qlearning_dataset's rows (not those at a time
+    limit, not the last), each with the file's own next state."""
+    obs = np.arange(15, dtype=np.float32).reshape(5, 3)
+    path = tmp_path / "hopper_tiny.hdf5"
+    with h5py.File(path, "w") as f:
+        f["observations"], f["next_observations"] = obs, obs + 100
+        f["actions"], f["rewards"] = np.zeros((5, 1)), np.arange(5.0)
+        f["terminals"], f["timeouts"] = np.array([0, 1, 0, 0, 0]), np.array([0, 0, 1, 0, 0])
+    data = common.load_offline_dataset(str(path))
+    np.testing.assert_array_equal(data.rewards, [0.0, 1.0, 3.0])
+    np.testing.assert_array_equal(data.next_observations, obs[[0, 1, 3]] + 100)
+    np.testing.assert_array_equal(data.terminals, [0.0, 1.0, 0.0])
 
 
 def test_minari_loader_reads_episodes(minari_id, episodes):

@@ -78,8 +78,8 @@ def test_file_goes_through_the_offline_path(dataset: Path, tmp_path: Path) -> No
 
     data = read(dataset)
     loaded = common.load_offline_dataset(str(dataset))
-    # D4RL's reading: a row after which a time limit (or the file's end) cut the episode has no next state.
-    assert len(loaded) == STEPS - int(data["timeouts"].sum())
+    # qlearning_dataset's rows: not those at a time limit, and not the file's last.
+    assert len(loaded) == STEPS - int(data["timeouts"].sum()) - (not data["timeouts"][-1])
     result = td3_sqt.train(td3_sqt.Args(offline=True, dataset=str(dataset), total_timesteps=20, eval_freq=10,
                                         eval_episodes=1, run_dir=str(tmp_path / "run")))  # fmt: skip
     config = json.loads((tmp_path / "run" / "config.json").read_text())
