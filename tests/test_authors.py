@@ -25,10 +25,9 @@ import scipy.stats
 from conftest import one_line_error
 
 ROOT = Path(__file__).resolve().parents[1]
-spec = importlib.util.spec_from_file_location("report", ROOT / "tools" / "report.py")
-report = importlib.util.module_from_spec(spec)
-sys.modules["report"] = report  # dataclasses look their module up here
-spec.loader.exec_module(report)
+sys.path.insert(0, str(ROOT / "tools"))  # report.py, rundata.py and authors.py import each other by name
+import authors  # noqa: E402
+import report  # noqa: E402
 
 DATA = ROOT / "results" / "authors" / "data" / "sqt_authors_runs.csv.gz"
 PAPER_STEP_LABEL = 995_001  # the authors' label of evaluation 200: t + 1 after t = 995,000 steps
@@ -61,7 +60,7 @@ def data() -> pd.DataFrame:
 
 @pytest.fixture(scope="module")
 def authors_runs() -> list:
-    return report.load_authors(str(DATA))
+    return authors.load_authors(str(DATA))
 
 
 def test_the_data_is_the_authors_440_runs(data: pd.DataFrame) -> None:
@@ -113,7 +112,7 @@ def test_the_transcription_carries_the_papers_alpha_and_t_switch() -> None:
         env_id = f"{p.environment.split(' (')[0]}-v5"
         assert common.paper_alpha(p.algorithm, env_id)[0] == p.alpha
         assert common.paper_t_switch(p.algorithm, env_id)[0] == p.t_switch
-    for (algorithm, row), t_switch in report.AUTHORS_NOT_IN_PAPER.items():
+    for (algorithm, row), t_switch in authors.AUTHORS_NOT_IN_PAPER.items():
         assert common.paper_t_switch(algorithm, f"{row.split(' (')[0]}-v5")[0] == t_switch
 
 
@@ -147,7 +146,7 @@ def test_load_authors(authors_runs: list) -> None:
 
 
 def test_the_reports_tables_follow_the_rule(authors_runs: list) -> None:
-    rows = report.build_rows([report.at_step(r, report.PAPER_EVAL_STEP) for r in authors_runs], False, [])
+    rows = report.build_rows([report.at_step(r, authors.PAPER_EVAL_STEP) for r in authors_runs], False, [])
     records = report.authors_table_records(rows, report.load_paper())
     cells = [r for r in records if r["environment"] != "Average"]
     assert len(cells) == 43 and all(r["base_reproduced"] and r["sqt_reproduced"] for r in cells)
@@ -156,7 +155,7 @@ def test_the_reports_tables_follow_the_rule(authors_runs: list) -> None:
     assert sorted(rules.values()).count("cut") == 10
     averages = [r for r in records if r["environment"] == "Average"]
     assert [r["improv_rule"] for r in averages] == ["mean of the printed cells"] * 4
-    text = report.authors_tables_markdown(records)
+    text = authors.authors_tables_markdown(records)
     assert "86 of the 86 mean ± cells reproduce" in text and "30 are the rounded value, 10 the cut one" in text
     assert "Table 1 Ant (MuJoCo) (printed -11%, the rule gives -10.24)" in text
     hopper = "| Hopper (MuJoCo) | 3,376.5 ± 74.7 | 3,376.5 ± 74.7 ✓ | 2,885.4 ± 255.6 | 2,885.4 ± 255.6 ✓ | -15% |"
@@ -174,8 +173,8 @@ def welch_by_hand(base: np.ndarray, sqt: np.ndarray) -> tuple[float, float, floa
 
 
 def test_comparisons_and_their_counts(authors_runs: list, data: pd.DataFrame) -> None:
-    rows = report.build_rows([report.at_step(r, report.PAPER_EVAL_STEP) for r in authors_runs], False, [])
-    records = report.comparison_records(rows, "paper", 1)
+    rows = report.build_rows([report.at_step(r, authors.PAPER_EVAL_STEP) for r in authors_runs], False, [])
+    records = authors.comparison_records(rows, "paper", 1)
     assert len(records) == 44 and [r["environment"] for r in records if not r["in_paper"]] == ["Ant (MuJoCo)"]
     at = data[(data.step == PAPER_STEP_LABEL) & (data.env == "walker2d-medium-v2")]
     base = at[at.algorithm == "MaxMin"].sort_values("seed").score.to_numpy()
@@ -184,16 +183,16 @@ def test_comparisons_and_their_counts(authors_runs: list, data: pd.DataFrame) ->
     assert (r["diff"], r["low"], r["high"], r["p"]) == pytest.approx(welch_by_hand(base, sqt), rel=1e-9)
     assert r["verdict"] == "+SQT higher" and r["low"] > 0
     inside = [r for r in records if r["in_paper"]]
-    assert report.verdict_counts(inside) == "2 / 0 / 41"  # of 43: 2 above 0, none below, 41 hold 0
+    assert authors.verdict_counts(inside) == "2 / 0 / 41"  # of 43: 2 above 0, none below, 41 hold 0
     assert r["base_printed_pm"] == pytest.approx(r["base_std"] / 5)
 
 
 def test_aggregates_reuse_the_reports(authors_runs: list) -> None:
     """TD7 online at evaluation 200 by hand: each run's score over |its task's base mean|, the IQM the
     25% trimmed mean over all 35 runs of the 7 tasks."""
-    rows = report.build_rows([report.at_step(r, report.PAPER_EVAL_STEP) for r in authors_runs], False, [])
+    rows = report.build_rows([report.at_step(r, authors.PAPER_EVAL_STEP) for r in authors_runs], False, [])
     args = report.Args(runs=[], bootstrap_reps=REPS)
-    aggregates = report.compute_aggregates([row for row in rows if report.in_paper(row)], args, [])
+    aggregates = report.compute_aggregates([row for row in rows if authors.in_paper(row)], args, [])
     td7 = next(a for a in aggregates if a.algorithm == "TD7" and a.group == "online")
     online = [row for row in rows if row.algorithm == "TD7" and not row.offline]
     scaled = [np.array([run.score[-1] for run in row.sqt]) / abs(np.mean([run.score[-1] for run in row.base]))
@@ -222,7 +221,7 @@ def test_repeated_runs_and_where_sqt_acted(authors_runs: list, data: pd.DataFram
     """Runs equal at every evaluation (checked here with pandas), and where each +SQT run departs from its
     base seed: MaxMin on Hopper-v2 equal through step 225,000 and different at 230,000 in all 5 seeds, so
     SQT acted from t_switch 199,001-205,000 updates, not the paper's 500,000."""
-    groups = {frozenset(report.run_name(run) for run in group) for group in report.repeated_runs(authors_runs)}
+    groups = {frozenset(report.run_name(run) for run in group) for group in authors.repeated_runs(authors_runs)}
     series = data[data.step <= 1_000_001].groupby(["env", "algorithm", "seed"]).score.apply(tuple)
     by_series: dict[tuple, list] = {}
     for (env, algorithm, seed), scores in series.items():
@@ -231,7 +230,7 @@ def test_repeated_runs_and_where_sqt_acted(authors_runs: list, data: pd.DataFram
     assert groups == {frozenset(names) for names in by_series.values() if len(names) > 1}
     assert frozenset({"Hopper-v2 TD7 seed 0", "Hopper-v2 TD7 seed 3"}) in groups and len(groups) == 8
     rows = report.build_rows(authors_runs, False, [])
-    departures = {(d["algorithm"], d["source_env"], d["seed"]): d for row in rows for d in report.sqt_departure(row)}
+    departures = {(d["algorithm"], d["source_env"], d["seed"]): d for row in rows for d in authors.sqt_departure(row)}
     assert len(departures) == 220
     hopper = [departures[("MaxMin", "Hopper-v2", seed)] for seed in range(5)]
     assert {(d["last_equal"], d["first_different"], d["t_switch_low"], d["t_switch_high"], d["kind"]) for d in hopper} \
@@ -240,7 +239,7 @@ def test_repeated_runs_and_where_sqt_acted(authors_runs: list, data: pd.DataFram
     assert (ant["t_switch_low"], ant["t_switch_high"], ant["kind"]) == (495_001, 500_000, "as the paper")
     assert departures[("REDQ", "Humanoid-v2", 2)]["kind"] == "unchanged"
     assert departures[("TD7", "Hopper-v2", 0)]["kind"] == "no reading"  # differs from step 0
-    text = report.authors_checks_markdown(authors_runs, list(departures.values()))
+    text = authors.authors_checks_markdown(authors_runs, list(departures.values()))
     assert "- Ant-v2 TD3 seed 3 = Humanoid-v2 TD3 seed 3 (201 evaluations)" in text
     assert "Of the 220 +SQT runs: SQT acted where the paper's t_switch puts it: 83; SQT acted with another " \
         "t_switch than the paper's: 34; +SQT equal to base at every evaluation: 5; no reading: 98." in text  # fmt: skip
@@ -315,7 +314,7 @@ def test_ours_beside_theirs(tmp_path: Path, data: pd.DataFrame) -> None:
     assert "| TD3 | Hopper (MuJoCo): Hopper-v5 / Hopper-v2 | 12,000 / 10,000 | 41.5 ± 0.7 (n=2) |" in text
     assert "The authors have no runs of: TD3 on Pendulum (online)." in text
     assert "learn after 25,000 random steps online (ours after 1,000: learning_starts in config.json)" in text
-    theirs = report.build_rows(report.load_authors(str(DATA)), False, [])
+    theirs = report.build_rows(authors.load_authors(str(DATA)), False, [])
     fig = report.plot_rows("TD3", summary["rows"], "score", {row.env: row for row in theirs if row.algorithm == "TD3"})
     ax = next(ax for ax in fig.axes if ax.get_title().startswith("Hopper (MuJoCo)"))
     faint = [line for line in ax.lines if line.get_alpha() == report.AUTHORS_STYLE["base"]["alpha"]]

@@ -9,7 +9,6 @@ last 2 evaluations average to final - 10.
 from __future__ import annotations
 
 import csv
-import importlib.util
 import json
 import math
 import shutil
@@ -19,14 +18,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import scipy.stats
 from conftest import one_line_error
 from PIL import Image
 
 ROOT = Path(__file__).resolve().parents[1]
-spec = importlib.util.spec_from_file_location("report", ROOT / "tools" / "report.py")
-report = importlib.util.module_from_spec(spec)
-sys.modules["report"] = report  # dataclasses look their module up here
-spec.loader.exec_module(report)
+sys.path.insert(0, str(ROOT / "tools"))  # report.py, rundata.py and authors.py import each other by name
+import report  # noqa: E402
+import rundata  # noqa: E402
 
 STEPS = [1000, 2000, 3000]
 REPS = 200  # bootstrap resamples: enough to exercise the code, fast in CI
@@ -591,15 +590,28 @@ def test_aggregates_when_scores_are_identical() -> None:
     assert low < 0.5 < high
 
 
-def test_aggregate_p_matches_rliable_on_every_resample() -> None:
-    """The bootstrap's weighted-pairs P equals rliable's probability_of_improvement on the same resample."""
+def test_aggregate_p_is_mann_whitney_u_on_every_resample() -> None:
+    """The bootstrap's weighted-pairs P equals Mann-Whitney's U / (n_x n_y) of the same resample (the
+    statistic rliable's probability_of_improvement divides), ties counting 1/2."""
     rng = np.random.default_rng(1)
     x, y = rng.normal(size=4), rng.normal(size=3)
     ix, iy = np.array([3, 3, 0, 1]), np.array([2, 0, 0])
     weights_x, weights_y = np.bincount(ix, minlength=4), np.bincount(iy, minlength=3)
     wins = (x[:, None] > y[None, :]) + 0.5 * (x[:, None] == y[None, :])
     ours = weights_x @ wins @ weights_y / 12
-    assert ours == pytest.approx(report.metrics.probability_of_improvement(x[ix][:, None], y[iy][:, None]))
+    u = scipy.stats.mannwhitneyu(x[ix], y[iy], alternative="greater").statistic
+    assert ours == pytest.approx(u / 12, rel=1e-12)
+
+
+def test_aggregate_point_estimates_by_hand() -> None:
+    """IQM: the 25% trimmed mean of all tasks' runs pooled; P: per task the share of (+SQT, base) pairs
+    that +SQT wins, ties 1/2, then the mean over tasks."""
+    base = [np.array([1.0, 2.0, 3.0]), np.array([5.0, 5.0])]
+    sqt = [np.array([2.0, 4.0, 6.0]), np.array([5.0, 7.0])]
+    # pooled +SQT 2, 4, 5, 6, 7: trimming 1 of 5 each side leaves 4, 5, 6
+    assert report._iqm(sqt) == 5.0
+    # task 1: 2 beats 1 and ties 2 (1.5), 4 and 6 beat all (3 each): 7.5 / 9; task 2: 5 ties both (1), 7 beats both (2)
+    assert report._p_improvement(sqt, base) == pytest.approx((7.5 / 9 + 3 / 4) / 2, rel=1e-15)
 
 
 def test_aggregates_normalize_online_by_the_base_mean_and_d4rl_by_100(grid: Path, tmp_path: Path) -> None:
@@ -722,8 +734,8 @@ def test_paper_data_is_the_papers_tables() -> None:
     for table, average in {1: 1.15, 2: 5.59, 3: -1.39, 4: -1.62}.items():
         assert round(rows[rows.table == table].improv_pct.mean(), 2) == average
         assert paper[(paper.table == table) & (paper.environment == "Average")].improv_pct.item() == average
-    assert set(rows.environment) <= {f"{f} (MuJoCo)" for f in report.ONLINE_ORDER} | {
-        f"{f} (D4RL)" for f in report.OFFLINE_ORDER
+    assert set(rows.environment) <= {f"{f} (MuJoCo)" for f in rundata.ONLINE_ORDER} | {
+        f"{f} (D4RL)" for f in rundata.OFFLINE_ORDER
     }
 
 
@@ -739,8 +751,8 @@ def test_paper_data_is_the_papers_tables() -> None:
     ],
 )
 def test_row_names(offline: bool, d4rl: bool, dataset: str | None, name: str) -> None:
-    assert report.row_name("Hopper", offline, d4rl, dataset) == name
-    assert report.row_name("Pendulum", False, False, None) == "Pendulum (online)"
+    assert rundata.row_name("Hopper", offline, d4rl, dataset) == name
+    assert rundata.row_name("Pendulum", False, False, None) == "Pendulum (online)"
 
 
 def test_command_line(grid: Path, tmp_path: Path) -> None:
