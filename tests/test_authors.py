@@ -146,7 +146,7 @@ def test_load_authors(authors_runs: list) -> None:
 
 
 def test_the_reports_tables_follow_the_rule(authors_runs: list) -> None:
-    rows = report.build_rows([report.at_step(r, authors.PAPER_EVAL_STEP) for r in authors_runs], False, [])
+    rows = report.build_rows([authors.at_step(r, authors.PAPER_EVAL_STEP) for r in authors_runs], False, [])
     records = report.authors_table_records(rows, report.load_paper())
     cells = [r for r in records if r["environment"] != "Average"]
     assert len(cells) == 43 and all(r["base_reproduced"] and r["sqt_reproduced"] for r in cells)
@@ -173,7 +173,7 @@ def welch_by_hand(base: np.ndarray, sqt: np.ndarray) -> tuple[float, float, floa
 
 
 def test_comparisons_and_their_counts(authors_runs: list, data: pd.DataFrame) -> None:
-    rows = report.build_rows([report.at_step(r, authors.PAPER_EVAL_STEP) for r in authors_runs], False, [])
+    rows = report.build_rows([authors.at_step(r, authors.PAPER_EVAL_STEP) for r in authors_runs], False, [])
     records = authors.comparison_records(rows, "paper", 1)
     assert len(records) == 44 and [r["environment"] for r in records if not r["in_paper"]] == ["Ant (MuJoCo)"]
     at = data[(data.step == PAPER_STEP_LABEL) & (data.env == "walker2d-medium-v2")]
@@ -190,7 +190,7 @@ def test_comparisons_and_their_counts(authors_runs: list, data: pd.DataFrame) ->
 def test_aggregates_reuse_the_reports(authors_runs: list) -> None:
     """TD7 online at evaluation 200 by hand: each run's score over |its task's base mean|, the IQM the
     25% trimmed mean over all 35 runs of the 7 tasks."""
-    rows = report.build_rows([report.at_step(r, authors.PAPER_EVAL_STEP) for r in authors_runs], False, [])
+    rows = report.build_rows([authors.at_step(r, authors.PAPER_EVAL_STEP) for r in authors_runs], False, [])
     args = report.Args(runs=[], bootstrap_reps=REPS)
     aggregates = report.compute_aggregates([row for row in rows if authors.in_paper(row)], args, [])
     td7 = next(a for a in aggregates if a.algorithm == "TD7" and a.group == "online")
@@ -221,7 +221,7 @@ def test_repeated_runs_and_where_sqt_acted(authors_runs: list, data: pd.DataFram
     """Runs equal at every evaluation (checked here with pandas), and where each +SQT run departs from its
     base seed: MaxMin on Hopper-v2 equal through step 225,000 and different at 230,000 in all 5 seeds, so
     SQT acted from t_switch 199,001-205,000 updates, not the paper's 500,000."""
-    groups = {frozenset(report.run_name(run) for run in group) for group in authors.repeated_runs(authors_runs)}
+    groups = {frozenset(authors.run_name(run) for run in group) for group in authors.repeated_runs(authors_runs)}
     series = data[data.step <= 1_000_001].groupby(["env", "algorithm", "seed"]).score.apply(tuple)
     by_series: dict[tuple, list] = {}
     for (env, algorithm, seed), scores in series.items():

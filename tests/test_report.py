@@ -97,14 +97,16 @@ def test_table_cells_equal_hand_computation(grid: Path, tmp_path: Path) -> None:
     assert md_rows(out) == [
         "| Environment | TD3 | TD3+SQT | Improv. |",
         "| --- | ---: | ---: | ---: |",
-        # std([200, 240], ddof=1) = sqrt(800) = 28.28; (190 - 220) / 220 = -13.64%
-        "| HalfCheetah (MuJoCo) | **220.0** ± 28.3 (n=2) | 190.0 ± 14.1 (n=2) | -13.6% |",
-        # std([100, 110, 120], ddof=1) = 10; (140 - 110) / 110 = +27.27%
+        # std([200, 240], ddof=1) = sqrt(800) = 28.28; (190 - 220) / 220 = -13.64%. Welch: se^2 = 800/2 + 200/2
+        # = 500, df = 500^2 / (400^2 + 100^2) = 1.47, t_0.975(1.47) > 6: the interval -30 +- 140 holds 0
+        "| HalfCheetah (MuJoCo) | 220.0 ± 28.3 (n=2) | 190.0 ± 14.1 (n=2) | -13.6% (n.s.) |",
+        # std([100, 110, 120], ddof=1) = 10; (140 - 110) / 110 = +27.27%. Welch: se = sqrt(100/3 + 100/3) = 8.165,
+        # df = 4, t = 2.776: 30 +- 22.7 excludes 0, so bold
         "| Hopper (MuJoCo) | 110.0 ± 10.0 (n=3) | **140.0** ± 10.0 (n=3) | **+27.3%** |",
-        # std([50, 60], ddof=1) = 7.07; (60 - 55) / 55 = +9.09%
-        "| Hopper (D4RL) | 55.0 ± 7.1 (n=2) | **60.0** ± 7.1 (n=2) | **+9.1%** |",
-        # (300/11 - 150/11 + 100/11) / 3 = 250/33 = 7.5758%
-        "| Average (3 rows) |  |  | **+7.58%** |",
+        # std([50, 60], ddof=1) = 7.07; (60 - 55) / 55 = +9.09%. Welch: se = 7.07, df = 2, t = 4.303: 5 +- 30.4
+        "| Hopper (D4RL) | 55.0 ± 7.1 (n=2) | 60.0 ± 7.1 (n=2) | +9.1% (n.s.) |",
+        # (300/11 - 150/11 + 100/11) / 3 = 250/33 = 7.5758%; a mean of Improv. cells has no interval: no bold
+        "| Average (3 rows) |  |  | +7.58% |",
     ]
     text = (out / "tables.md").read_text()
     assert "std with ddof=1" in text and "final score is its last evaluation" in text
@@ -165,7 +167,7 @@ def test_cells_with_one_seed_are_warned(tmp_path: Path, capsys: pytest.CaptureFi
     rows = md_rows(tmp_path / "out")
     assert rows[2] == "| Hopper (MuJoCo) | 100.0 ± — (n=1) | 120.0 ± — (n=1) | — (n=1: no comparison) |"
     assert rows[3] == "| Average (0 rows) |  |  | — (no row with 2 seeds a side) |"
-    assert "both only where each side has at least 2 seeds" in (tmp_path / "out" / "tables.md").read_text()
+    assert "each side needs at least 2 seeds" in (tmp_path / "out" / "tables.md").read_text()
     row = csv_rows(tmp_path / "out")["Hopper (MuJoCo)"]
     assert (row["improv_pct"], row["better"], row["no_comparison"]) == ("", "", "n=1: no comparison")
     assert summary["aggregates"] == [] and not (tmp_path / "out" / "aggregates.png").exists()
@@ -185,7 +187,7 @@ def test_a_comparison_needs_two_seeds_a_side(grid: Path, tmp_path: Path, capsys:
     summary = run_report(grid, out)
     rows = md_rows(out)
     assert "| Walker2d (MuJoCo) | 310.0 ± 14.1 (n=2) | 400.0 ± — (n=1) | — (+SQT n=1: no comparison) |" in rows
-    assert rows[-1] == "| Average (3 rows) |  |  | **+7.58%** |"  # the grid's three rows, as without Walker2d
+    assert rows[-1] == "| Average (3 rows) |  |  | +7.58% |"  # the grid's three rows, as without Walker2d
     online = next(a for a in summary["aggregates"] if a.group == "online")
     assert online.tasks == ["HalfCheetah (MuJoCo)", "Hopper (MuJoCo)"]
     assert online.task_seeds == [(2, 2), (3, 3)]
@@ -256,7 +258,10 @@ def test_counts_of_one_are_singular(tmp_path: Path, capsys: pytest.CaptureFixtur
     stdout = capsys.readouterr().out.splitlines()
     assert stdout[0] == f"table TD3: 1 row, 4 runs -> {tmp_path / 'out' / 'tables.md'}, tables.csv"
     assert stdout[1] == f"aggregates: 1 row -> {tmp_path / 'out' / 'aggregates.md'}"
-    assert md_rows(tmp_path / "out")[-1] == "| Average (1 row) |  |  | **+20.00%** |"
+    # each side's two seeds score alike: no spread, so no interval and no bold
+    assert md_rows(tmp_path / "out")[2:] == ["| Hopper (MuJoCo) | 100.0 ± 0.0 (n=2) | 120.0 ± 0.0 (n=2) | "
+                                             "+20.0% (no spread over seeds: no interval) |",
+                                             "| Average (1 row) |  |  | +20.00% |"]  # fmt: skip
     assert "stratified bootstrap (1 resample, seed 0;" in (tmp_path / "out" / "aggregates.md").read_text()
     curves = report.plot_rows("TD3", summary["rows"], "score")
     assert curves.axes[0].get_title() == "Hopper (MuJoCo)\nbase 2 seeds, +SQT 2 seeds\nt_switch 2000"
@@ -267,7 +272,7 @@ def test_counts_of_one_are_singular(tmp_path: Path, capsys: pytest.CaptureFixtur
     fig = report.plot_rows("TD3", report.build_rows([report.load_run(d) for d in report.find_run_dirs([str(runs)])],
                                                     include_unfinished=False, warn=[]), "score")  # fmt: skip
     assert fig.axes[0].get_title() == "Hopper (MuJoCo)\nbase 1 seed, +SQT 2 seeds\nt_switch 2000"
-    monkeypatch.setattr(report, "MAX_LISTED_WARNINGS", 1)
+    monkeypatch.setattr(rundata, "MAX_LISTED_WARNINGS", 1)
     write_run(runs, "d", 0, seed=3, steps=[1000], total=3000)
     write_run(runs, "e", 0, seed=4, steps=[1000], total=3000)
     warn: list[str] = []
@@ -705,6 +710,19 @@ def test_each_aggregate_row_has_its_own_iqm_axis(tmp_path: Path) -> None:
     assert td3_p.get_xlim() == td7_p.get_xlim() == (0.0, 1.0)
     assert "† small normalizer" in td3_iqm.get_yticklabels()[0].get_text()
     assert "small normalizer" not in td7_iqm.get_yticklabels()[0].get_text()
+
+
+def test_a_p_only_aggregate_row_draws_no_iqm_panel(grid: Path, tmp_path: Path) -> None:
+    """The grid's "all" row (online and D4RL: no IQM across the two scales) has its P panel and no IQM
+    panel; the IQM axis label sits under the last IQM drawn, and the legend names the IQM markers."""
+    summary = run_report(grid, tmp_path / "out")
+    assert [a.group for a in summary["aggregates"]] == ["online", "offline", "all"]
+    fig = report.plot_aggregates(summary["aggregates"])
+    (_, _), (offline_iqm, _), (all_iqm, all_p) = (fig.axes[i : i + 2] for i in (0, 2, 4))
+    assert not all_iqm.get_visible() and all_p.get_visible()
+    assert all_p.get_yticklabels()[0].get_text() == "TD3 all\n(3 tasks)\nP only (mixed scales)"
+    assert offline_iqm.get_xlabel().startswith("IQM of normalized score")
+    assert [t.get_text() for t in fig.legends[0].get_texts()] == ["base", "+SQT"]
 
 
 def test_iqm_limits() -> None:

@@ -17,7 +17,6 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-import scipy.stats
 from report import (
     Args,
     _interval,
@@ -39,8 +38,9 @@ from rundata import (
     env_family,
     improvement,
     load_paper,
-    no_comparison,
     plural,
+    verdict,
+    welch,
 )
 
 AUTHORS_COLUMNS = ("env", "algorithm", "seed", "step", "score")
@@ -245,26 +245,6 @@ def authors_tables_markdown(records: list[dict[str, Any]]) -> str:
         "Table 4 print no %."
     )
     return "# The paper's Tables 1-4 from the authors' own runs\n\n" + rule + "\n\n" + "\n\n".join(sections) + "\n"
-
-
-def welch(base: np.ndarray, sqt: np.ndarray) -> dict[str, float] | str:
-    """+SQT − base with Welch's 95% interval and two-sided p-value over seeds, or why there is none."""
-    why = no_comparison(len(base), len(sqt))
-    if why is not None:
-        return why.replace("no comparison", "no interval")
-    diff = float(np.mean(sqt) - np.mean(base))
-    if np.std(base) == 0 and np.std(sqt) == 0:
-        return "no spread over seeds: no interval"
-    result = scipy.stats.ttest_ind(sqt, base, equal_var=False)
-    interval = result.confidence_interval(0.95)
-    return dict(diff=diff, low=float(interval.low), high=float(interval.high), p=float(result.pvalue),
-                df=float(result.df))  # fmt: skip
-
-
-def verdict(test: dict[str, float] | str) -> str:
-    if isinstance(test, str):
-        return test
-    return "+SQT higher" if test["low"] > 0 else "+SQT lower" if test["high"] < 0 else "not resolved"
 
 
 def comparison_records(rows: list[Row], statistic: str, window: int) -> list[dict[str, Any]]:

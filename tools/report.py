@@ -51,6 +51,8 @@ from rundata import (
     read_config,
     select_runs,
     summarize,
+    verdict,
+    welch,
 )
 
 PAPER_TABLE_NUMBER = {"TD3": 1, "TD7": 2, "MaxMin": 3, "REDQ": 4}
@@ -134,6 +136,9 @@ def table_records(rows: list[Row], window: int, paper: pd.DataFrame | None) -> l
                           sqt_n=sqt_n, sqt_mean=sqt_mean, sqt_std=sqt_std,
                           improv_pct=improv, better=better, no_comparison=why_not or "",
                           sqt_never_acted=len(row.never_acted))  # fmt: skip
+            # markdown only (tables.csv keeps its columns): a gap counts where Welch's 95% interval excludes 0
+            scores = [np.array([run.final_score(window) for run in side]) for side in (row.base, row.sqt)]
+            record["welch"] = verdict(welch(*scores)) if why_not is None else why_not
             if published is not None:
                 match = published[published.environment == row.env]
                 paper_row = match.iloc[0] if len(match) else None
@@ -177,17 +182,21 @@ def table_markdown(algorithm: str, records: list[dict[str, Any]], args: Args, pa
     lines = ["| " + " | ".join(header) + " |", "| --- |" + " ---: |" * (len(header) - 1)]
     for r in records:
         if r["environment"] == "Average":
-            average = _percent(r["improv_pct"], r["improv_pct"] > 0, 2)
+            average = _percent(r["improv_pct"], False, 2)  # a mean of Improv. cells has no interval: no bold
             if not r["rows_averaged"]:
                 average = f"— (no row with {MIN_SEEDS} seeds a side)"
             cells = [f"Average ({plural(r['rows_averaged'], 'row')})", "", "", average]
             if paper is not None:
                 cells += ["", "", _percent(r["paper_improv_pct"], False, 2)]
         else:
-            improv = _percent(r["improv_pct"], r["improv_pct"] > 0)
+            resolved = r["welch"] in ("+SQT higher", "+SQT lower")
+            improv = _percent(r["improv_pct"], resolved and r["improv_pct"] > 0)
+            if not resolved:
+                improv += " (n.s.)" if r["welch"] == "not resolved" else f" ({r['welch']})"
             improv = f"— ({r['no_comparison']})" if r["no_comparison"] else improv
-            cells = [r["environment"], _value(r["base_mean"], r["base_std"], r["base_n"], r["better"] == "base"),
-                     _value(r["sqt_mean"], r["sqt_std"], r["sqt_n"], r["better"] == "sqt", r["sqt_never_acted"]),
+            better = r["better"] if resolved else ""
+            cells = [r["environment"], _value(r["base_mean"], r["base_std"], r["base_n"], better == "base"),
+                     _value(r["sqt_mean"], r["sqt_std"], r["sqt_n"], better == "sqt", r["sqt_never_acted"]),
                      improv]  # fmt: skip
             if paper is not None:
                 printed = r["paper_improv_printed"]
@@ -207,10 +216,11 @@ def table_markdown(algorithm: str, records: list[dict[str, Any]], args: Args, pa
             else ""
         )
         + f"). Cells: mean ± std over seeds (std with ddof={STD_DDOF}, the sample std), n = seeds. "
-        "Bold: the better mean, and a positive Improv. = (SQT − base) / |base|"
-        + (f", both only where each side has at least {MIN_SEEDS} seeds" if any(r.get("no_comparison") for r in records)
-           else "")
-        + ". Last row: the mean of the rows' Improv., as the paper averages."
+        "Improv. = (SQT − base) / |base|. Bold: the better mean and a positive Improv., only where Welch's 95% "
+        "interval of +SQT − base over seeds excludes 0; (n.s.): it holds 0, so the gap is not told apart from "
+        "seed noise" + (f"; each side needs at least {MIN_SEEDS} seeds" if any(r.get("no_comparison") for r in records)
+                        else "")
+        + ". Last row: the mean of the rows' Improv., as the paper averages (no interval, no bold)."
     )  # fmt: skip
     never = [(r["environment"], r["sqt_never_acted"]) for r in records if r.get("sqt_never_acted")]
     if never:
@@ -246,7 +256,7 @@ def write_tables(rows: list[Row], args: Args, out: Path) -> list[str]:
         messages.append(f"table {algorithm}: {plural(len(mine) - 1, 'row')}, {plural(runs, 'run')} -> "
                         f"{out / 'tables.md'}, tables.csv")  # fmt: skip
     (out / "tables.md").write_text("# Results\n\n" + "\n".join(sections))
-    frame = pd.DataFrame.from_records(records)
+    frame = pd.DataFrame.from_records(records).drop(columns="welch")
     counts = ("base_n", "sqt_n", "sqt_never_acted", "rows_averaged", "paper_table")
     counts = [column for column in counts if column in frame]
     frame[counts] = frame[counts].astype("Int64")  # counts stay integers beside the Average rows' blanks
@@ -665,33 +675,37 @@ def plot_aggregates(aggregates: list[Aggregate], scores: str = "final scores") -
         label = f"{a.algorithm} {a.group}\n({plural(len(a.tasks), 'task')})"
         if a.small_normalizers:
             label += f"\n{SMALL_MARK} small normalizer"
-        if "iqm_base" in a.values:
+        drawn_iqm = "iqm_base" in a.values
+        if drawn_iqm:
             for y, key, side in ((0.15, "iqm_base", "base"), (-0.15, "iqm_sqt", "sqt")):
                 point, low, high = a.values[key]
                 style = CURVE_STYLE[side]
                 iqm_ax.errorbar([point], [y], xerr=[[point - low], [high - point]], fmt=style["marker"],
                                 color=style["color"], mfc=style.get("mfc"), capsize=3)  # fmt: skip
             iqm_ax.set_xlim(*iqm_limits(a.values))
-        else:
-            iqm_ax.text(0.5, 0, "(no IQM across mixed scales)", transform=iqm_ax.get_yaxis_transform(),
-                        ha="center", va="center", color="0.4")  # fmt: skip
-            iqm_ax.set_xticks([])
-        iqm_ax.set_yticks([0], [label])
+        else:  # no IQM across online and D4RL scales: no IQM panel, the row's label beside its P
+            iqm_ax.set_visible(False)
+            label += "\nP only (mixed scales)"
+        (iqm_ax if drawn_iqm else p_ax).set_yticks([0], [label])
         point, low, high = a.values["p_improvement"]
         p_ax.errorbar(
             [point], [0], xerr=[[point - low], [high - point]], fmt="D", color="0.2", capsize=3, clip_on=False
         )  # P = 1.0 (or 0) sits on the frame: draw it whole
         p_ax.axvline(0.5, color="0.6", ls="--", lw=1)
         p_ax.set_xlim(0, 1)
-        p_ax.set_yticks([])
+        if drawn_iqm:
+            p_ax.set_yticks([])
         for ax in (iqm_ax, p_ax):
             ax.set_ylim(-0.5, 0.5)
             ax.grid(axis="x", alpha=0.3)
-    axes[-1, 0].set_xlabel("IQM of normalized score\n(online: ÷ |base mean|; D4RL: score / 100)")
+    shown = [ax for ax in axes[:, 0] if ax.get_visible()]  # the last row may be P only
+    if shown:
+        shown[-1].set_xlabel("IQM of normalized score\n(online: ÷ |base mean|; D4RL: score / 100)")
     axes[-1, 1].set_xlabel("P(+SQT > base)\n(0.5 = no difference)")
     handles = [Line2D([], [], color=CURVE_STYLE[side]["color"], marker=CURVE_STYLE[side]["marker"],
                       mfc=CURVE_STYLE[side].get("mfc"), ls="") for side in ("base", "sqt")]  # fmt: skip
-    fig.legend(handles, ["base", "+SQT"], loc="outside lower center", ncols=2, frameon=False)
+    if any("iqm_base" in a.values for a in aggregates):  # the legend names the IQM markers only where drawn
+        fig.legend(handles, ["base", "+SQT"], loc="outside lower center", ncols=2, frameon=False)
     return fig
 
 

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+import scipy.stats
 
 ALGORITHM_ORDER = ("TD3", "TD7", "MaxMin", "REDQ")
 # The paper's row order: Tables 1-4 list these online, then Walker2d, Ant, HalfCheetah, Hopper offline.
@@ -465,3 +466,23 @@ def no_comparison(base_n: int, sqt_n: int) -> str | None:
 
 def load_paper() -> pd.DataFrame:
     return pd.read_csv(PAPER_TABLES, comment="#", dtype={"improv_printed": str})
+
+
+def welch(base: np.ndarray, sqt: np.ndarray) -> dict[str, float] | str:
+    """+SQT − base with Welch's 95% interval and two-sided p-value over seeds, or why there is none."""
+    why = no_comparison(len(base), len(sqt))
+    if why is not None:
+        return why.replace("no comparison", "no interval")
+    diff = float(np.mean(sqt) - np.mean(base))
+    if np.std(base) == 0 and np.std(sqt) == 0:
+        return "no spread over seeds: no interval"
+    result = scipy.stats.ttest_ind(sqt, base, equal_var=False)
+    interval = result.confidence_interval(0.95)
+    return dict(diff=diff, low=float(interval.low), high=float(interval.high), p=float(result.pvalue),
+                df=float(result.df))  # fmt: skip
+
+
+def verdict(test: dict[str, float] | str) -> str:
+    if isinstance(test, str):
+        return test
+    return "+SQT higher" if test["low"] > 0 else "+SQT lower" if test["high"] < 0 else "not resolved"
