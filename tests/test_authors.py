@@ -147,7 +147,7 @@ def test_load_authors(authors_runs: list) -> None:
 
 def test_the_reports_tables_follow_the_rule(authors_runs: list) -> None:
     rows = report.build_rows([authors.at_step(r, authors.PAPER_EVAL_STEP) for r in authors_runs], False, [])
-    records = report.authors_table_records(rows, report.load_paper())
+    records = authors.authors_table_records(rows, report.load_paper())
     cells = [r for r in records if r["environment"] != "Average"]
     assert len(cells) == 43 and all(r["base_reproduced"] and r["sqt_reproduced"] for r in cells)
     rules = {(r["table"], r["environment"]): r["improv_rule"] for r in cells}
