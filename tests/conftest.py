@@ -1,6 +1,6 @@
-"""Fixtures every algorithm's tests share: tiny offline datasets the tests write themselves (no
-download is possible here), malformed ones, a scratch working directory, the bad-input check,
-readers for a run's outputs, and the smoke run that several test files inspect."""
+"""Fixtures every algorithm's tests share: every test's own scratch working directory, tiny offline
+datasets the tests write themselves (no download is possible here), malformed ones, the bad-input
+check, readers for a run's outputs, and the smoke run that several test files inspect."""
 
 from __future__ import annotations
 
@@ -196,11 +196,28 @@ def minari_id(minari_root, monkeypatch) -> str:
     return MINARI_ID
 
 
-@pytest.fixture
-def in_tmp(tmp_path, monkeypatch) -> Path:
-    """Run in a scratch directory, so `runs/` lands there."""
+@pytest.fixture(scope="session", autouse=True)
+def session_scratch_dir(tmp_path_factory):
+    """The session's fixtures run in a scratch directory too: nothing the suite does reads or
+    writes the checkout's `runs/`, `data/` or `sweeps/`."""
+    old = Path.cwd()
+    os.chdir(tmp_path_factory.mktemp("session_cwd"))
+    yield
+    os.chdir(old)
+
+
+@pytest.fixture(autouse=True)
+def scratch_dir(tmp_path, monkeypatch) -> Path:
+    """Every test runs in its own tmp_path, so a `runs/` or `data/` the user's own runs left in the
+    checkout is neither seen nor written by the suite (tests/test_scratch_dir.py)."""
     monkeypatch.chdir(tmp_path)
     return tmp_path
+
+
+@pytest.fixture
+def in_tmp(scratch_dir) -> Path:
+    """The scratch directory the test runs in, by name, for tests that look at what lands there."""
+    return scratch_dir
 
 
 def assert_cli_error(main, argv: list[str], capsys, expected: str) -> None:
