@@ -178,13 +178,24 @@ def test_run_status_reads_what_the_scripts_write(tmp_path):
 
 def test_eta_weighs_runs_by_their_scripts_speed():
     eta = sweep.Eta()
-    assert eta.left([("td3", 1000, 0.0)], 2) == "eta ?"
-    eta.add("td3", 1000, 10.0, 1000)  # 0.01 s a step
-    eta.add("redq", 100, 100.0, None)  # 1 s a step
-    # (10 + (10 - 4) + 8) s of work on 2 slots; a td3 run of unknown length is as long as the finished one.
-    assert eta.left([("td3", 1000, 0.0), ("td3", None, 4.0), ("redq", 8, 0.0)], 2) == "eta 0:00:12"
-    assert eta.left([("redq", 50, 0.0), ("td7", 10, 0.0)], 2) == "eta > 0:00:50"  # td7's speed unknown yet
-    assert eta.left([("redq", 7200, 0.0), ("td3", 100, 0.0)], 4) == "eta 2:00:00"  # the longest run bounds it
+    assert eta.left([("td3", 1000, 0.0)], 2) == "eta ?"  # no run finished yet
+    eta.add("td3", 1000, 12.0, 1000, stepping=10.0)  # 0.01 s a step, 2 s of start-up
+    eta.add("redq", 100, 101.0, None, stepping=100.0)  # 1 s a step, 1 s of start-up: 1.5 s a run
+    # td3 1.5 + 10; the td3 run of unknown length 1000 steps (its finished run's), 4 s in; redq 1.5 + 8
+    assert eta.left([("td3", 1000, 0.0), ("td3", None, 4.0), ("redq", 8, 0.0)], 2) == "eta 0:00:14"  # 28.5 / 2
+    assert eta.left([("redq", 7200, 0.0), ("td3", 100, 0.0)], 4) == "eta 2:00:01"  # the longest run bounds it
+    # td7 has no finished run: TD3-equivalent 110 s / (1000 + 100 * 60) steps, times td7's 5
+    assert eta.left([("td7", 1000, 0.0)], 1) == "eta ~0:01:20"  # 1.5 + 1000 * 5 * 110 / 7000 = 80.07
+    eta.add("td7", 10, 3.0, None)  # no stepping time known: all of it counts as steps
+    assert eta.left([("td7", 20, 0.0)], 1) == "eta 0:00:07"  # (2 + 1 + 0) / 3 s start-up + 20 * 0.3
+
+
+def test_train_seconds_is_the_wall_time_between_evaluations(tmp_path):
+    (tmp_path / "evaluations.csv").write_text("step,return_mean,wall_time_s\n0,1.0,0.50\n100,2.0,2.50\n200,3.0,4.75\n")
+    assert sweep.train_seconds(tmp_path, 0) == 4.25
+    assert sweep.train_seconds(tmp_path, 100) == 2.25  # a resumed attempt, from the row it resumed at
+    assert sweep.train_seconds(tmp_path, 50) is None and sweep.train_seconds(tmp_path, 200) is None
+    assert sweep.train_seconds(tmp_path / "missing", 0) is None
 
 
 # --- bad input -------------------------------------------------------------------------------
@@ -248,6 +259,28 @@ def test_bad_input_from_the_real_command_line(tmp_path):
 
 
 # --- real sweeps on a local Ray ------------------------------------------------------------
+@pytest.mark.slow
+@pytest.mark.xdist_group("ray")
+def test_ray_s_own_messages_only_with_verbose(tmp_path):
+    """A local Ray started for the sweep, in a home with no Ray token yet (Ray's C++ core then logs
+    that it wrote one to stderr): hidden, the sweep's error is its one line; shown with --verbose."""
+    argv = [sys.executable, str(ROOT / "tools" / "sweep.py"), "--env-ids", "Hopper-v5", "--gpus-per-run", "0.5"]
+    error = "error: --gpus-per-run 0.5, but the Ray cluster has no GPU"
+    for verbose in (False, True):
+        home = tmp_path / f"home_{verbose}"
+        home.mkdir()
+        out = tmp_path / f"out_{verbose}"
+        done = subprocess.run([*argv, "--out", str(out), *(["--verbose"] if verbose else [])], capture_output=True,
+                              text=True, timeout=120, env={**os.environ, "HOME": str(home)})  # fmt: skip
+        assert done.returncode == 2 and not out.exists()
+        assert (home / ".ray" / "auth_token").is_file()  # Ray wrote its token, and said so ...
+        said = "authentication token" in done.stdout + done.stderr
+        assert said == verbose  # ... only when asked
+        if not verbose:
+            assert done.stdout == "" and done.stderr == error + "\n"
+        assert done.stderr.splitlines()[-1] == error
+
+
 # Under xdist (-n 2) the tests that start Ray share one worker: two local Rays of 2 CPUs each, on
 # 2 cores, would change the timing the Ctrl-C test's signal relies on.
 RAY = pytest.mark.xdist_group("ray")

@@ -28,6 +28,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -152,6 +153,9 @@ class Args:
     """the sweep's directory (on a cluster: a path every node shares); default sweeps/<preset>, or sweeps/grid"""
     dry_run: bool = False
     """print the runs, what each would do and its command; run nothing"""
+    verbose: bool = False
+    """show Ray's own messages as it starts and stops (hidden by default: its log lines, e.g. the
+    authentication token it writes, and the output of the Ray processes it starts here)"""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -572,10 +576,13 @@ def run_task(argv: list[str], cwd: str | None, log: str, env: dict[str, str], he
                 proc.kill()
                 code = proc.wait()
         log_file.write(f"=== exit code {code} after {time.time() - start:.1f} s\n")
+    import ray
+
     return {
         "exit_code": code,
         "interrupted": interrupted,
         "node": socket.gethostname(),
+        "node_id": ray.get_runtime_context().get_node_id(),  # hosts can share a name; Ray's nodes cannot
         "wall_s": round(time.time() - start, 1),
     }
 
@@ -607,6 +614,46 @@ def one_line(err: BaseException) -> str:
     return text if len(text) <= 300 else text[:297] + "..."
 
 
+@contextlib.contextmanager
+def ray_output(verbose: bool):
+    """Without --verbose, what Ray writes to this process's stdout and stderr while it starts or stops
+    goes to a temporary file: its C++ core logs past Python's logging level, and the Ray processes it
+    starts here inherit these descriptors for their whole lives."""
+    if verbose:
+        yield
+        return
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = os.dup(1), os.dup(2)
+    with tempfile.TemporaryFile() as sink:
+        os.dup2(sink.fileno(), 1)
+        os.dup2(sink.fileno(), 2)
+        try:
+            yield
+        finally:
+            sys.stdout.flush()
+            sys.stderr.flush()
+            for fd, copy in zip((1, 2), saved, strict=True):
+                os.dup2(copy, fd)
+                os.close(copy)
+
+
+def init(ray: Any, args: Args, grid: Grid) -> None:
+    """ray.init as the sweep needs it; its own log lines at Ray's default level only with --verbose."""
+    import logging
+
+    level = logging.INFO if args.verbose else logging.ERROR
+    if args.address is None:
+        ray.init(address="local", num_cpus=os.cpu_count(), include_dashboard=False, logging_level=level,
+                 log_to_driver=False)  # fmt: skip
+    else:
+        excludes = [".git", ".venv*", "runs/", "sweeps/", "__pycache__"]
+        if grid.out.is_relative_to(ROOT):
+            excludes.append(f"/{grid.out.relative_to(ROOT)}/")
+        ray.init(address=args.address, logging_level=level, log_to_driver=False,
+                 runtime_env={"working_dir": str(ROOT), "excludes": excludes})  # fmt: skip
+
+
 def connect(args: Args, grid: Grid) -> tuple[Any, bool, dict]:
     """ray.init: a new local Ray on loopback without --address, else the cluster, with this project as
     the runtime environment's working directory. Returns (ray, whether we started it, resources)."""
@@ -617,21 +664,12 @@ def connect(args: Args, grid: Grid) -> tuple[Any, bool, dict]:
     if args.address is None:
         # Without this Ray binds a local instance to the machine's network address, not loopback.
         os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
-    import logging
-
     import ray
 
     if not ray.is_initialized():
         try:
-            if args.address is None:
-                ray.init(address="local", num_cpus=os.cpu_count(), include_dashboard=False,
-                         logging_level=logging.ERROR, log_to_driver=False)  # fmt: skip
-            else:
-                excludes = [".git", ".venv*", "runs/", "sweeps/", "__pycache__"]
-                if grid.out.is_relative_to(ROOT):
-                    excludes.append(f"/{grid.out.relative_to(ROOT)}/")
-                ray.init(address=args.address, logging_level=logging.ERROR, log_to_driver=False,
-                         runtime_env={"working_dir": str(ROOT), "excludes": excludes})  # fmt: skip
+            with ray_output(args.verbose):
+                init(ray, args, grid)
         except Exception as err:  # Ray raises ConnectionError, RuntimeError, ValueError, ...
             raise SweepError(f"cannot connect to Ray at {args.address}: {one_line(err)}") from None
         started = True
@@ -649,7 +687,8 @@ def connect(args: Args, grid: Grid) -> tuple[Any, bool, dict]:
                              f"GPUs (at most {resources['max_gpus_per_node']:g})")  # fmt: skip
     except SweepError:
         if started:
-            ray.shutdown()
+            with ray_output(args.verbose):
+                ray.shutdown()
         raise
     return ray, started, resources
 
@@ -657,38 +696,70 @@ def connect(args: Args, grid: Grid) -> tuple[Any, bool, dict]:
 # ---------------------------------------------------------------------------------------------
 # The sweep
 # ---------------------------------------------------------------------------------------------
+# Each script's cost per environment step relative to TD3's at the paper's settings (docs/speed.md's
+# table: Hopper-v5, one thread, eager TD3 143.6, TD7 27.2, MaxMin 67.5, REDQ 2.3 steps/s): until a run
+# of a script has finished, its runs are estimated from the other scripts' finished runs.
+RELATIVE_STEP_COST = {"td3": 1.0, "td7": 5.0, "maxmin": 2.0, "redq": 60.0}
+SCRIPT_DEFAULT_STEPS = 1_000_000  # every script's --total-timesteps default
+
+
+def train_seconds(run_dir: Path, first_step: int) -> float | None:
+    """The run's wall time from its evaluation at `first_step` to its last one (evaluations.csv's
+    wall_time_s): its steps without the start-up, the first evaluation and the last checkpoint."""
+    try:
+        with open(run_dir / "evaluations.csv", newline="") as f:
+            rows = [(int(r["step"]), float(r["wall_time_s"])) for r in csv.DictReader(f)]
+    except (OSError, KeyError, TypeError, ValueError):
+        return None
+    first = next((wall for step, wall in rows if step == first_step), None)
+    if first is None or not rows or rows[-1][0] <= first_step:
+        return None
+    return max(0.0, rows[-1][1] - first)
+
+
 class Eta:
-    """Time left, from the wall time per step of the runs this sweep finished, per script: a REDQ
-    step costs about a hundred TD3 steps, so a count of runs would mislead on the paper's grids."""
+    """Time left, from the runs this sweep finished: per script its wall time per step (a REDQ step
+    costs about sixty TD3 steps, so a count of runs would mislead on the paper's grids), plus each run's
+    start-up. A script none of whose runs has finished yet is estimated from the finished runs of the
+    others, scaled by RELATIVE_STEP_COST, and the ETA says so with a `~`."""
 
     def __init__(self) -> None:
-        self.seconds: dict[str, float] = {}
-        self.steps: dict[str, int] = {}
+        self.seconds: dict[str, float] = {}  # per script: the finished runs' seconds of steps ...
+        self.steps: dict[str, int] = {}  # ... and their steps
+        self.overheads: list[float] = []  # each finished run's wall time besides its steps
         self.totals: dict[str, int] = {}  # a finished run's length, for runs that do not say theirs
 
-    def add(self, script: str, steps: int, seconds: float | None, total: int | None) -> None:
+    def add(self, script: str, steps: int, seconds: float | None, total: int | None,
+            stepping: float | None = None) -> None:  # fmt: skip
+        """A finished run: `steps` run in `seconds` of wall time, `stepping` of them in its steps."""
         if steps > 0 and seconds:
-            self.seconds[script] = self.seconds.get(script, 0.0) + seconds
+            stepping = seconds if stepping is None else min(stepping, seconds)
+            self.seconds[script] = self.seconds.get(script, 0.0) + stepping
             self.steps[script] = self.steps.get(script, 0) + steps
+            self.overheads.append(seconds - stepping)
         if total:
             self.totals[script] = total
 
     def left(self, work: list[tuple[str, int | None, float]], parallel: int) -> str:
         """`work`: (script, steps still to run or None when unknown, seconds it has run already).
         The work shared by `parallel` slots, but never less than the longest run left."""
-        seconds, longest, unknown = 0.0, 0.0, False
-        for script, steps, running_s in work:
-            steps = self.totals.get(script) if steps is None else steps
-            if script not in self.steps or steps is None:
-                unknown = True
-                continue
-            left = max(0.0, steps * self.seconds[script] / self.steps[script] - running_s)
-            seconds, longest = seconds + left, max(longest, left)
-        if unknown and not seconds:
+        if not self.steps:
             return "eta ?"
+        # TD3-equivalent seconds per step over every finished run, for the scripts not measured yet.
+        pooled = sum(self.seconds.values()) / sum(n * RELATIVE_STEP_COST[s] for s, n in self.steps.items())
+        overhead = sum(self.overheads) / len(self.overheads)
+        seconds, longest, estimated = 0.0, 0.0, False
+        for script, steps, running_s in work:
+            steps = self.totals.get(script, SCRIPT_DEFAULT_STEPS) if steps is None else steps
+            if script in self.steps:
+                per_step = self.seconds[script] / self.steps[script]
+            else:
+                per_step, estimated = pooled * RELATIVE_STEP_COST[script], True
+            left = max(0.0, overhead + steps * per_step - running_s)
+            seconds, longest = seconds + left, max(longest, left)
         m, sec = divmod(int(max(seconds / parallel, longest)), 60)
         h, m = divmod(m, 60)
-        return f"eta {'> ' if unknown else ''}{h}:{m:02d}:{sec:02d}"
+        return f"eta {'~' if estimated else ''}{h}:{m:02d}:{sec:02d}"
 
 
 def print_plan(grid: Grid) -> None:
@@ -715,7 +786,8 @@ def execute(args: Args, grid: Grid, argv: list[str], previous: dict) -> int:
         fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:
         if started_ray:
-            ray.shutdown()
+            with ray_output(args.verbose):
+                ray.shutdown()
         raise SweepError(f"another sweep is running in {grid.out}") from None
     if __name__ != "__main__":  # imported (tests, a notebook): ship this module to the workers by value
         ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
@@ -788,11 +860,12 @@ def execute(args: Args, grid: Grid, argv: list[str], previous: dict) -> int:
             result = {"exit_code": None, "interrupted": stopping, "error": one_line(err), "wall_s": None}
         status = read_status(grid.out / run.name)
         fields = {"exit_code": result["exit_code"], "ended": now(), "wall_s": result.get("wall_s"),
-                  "node": result.get("node"), "last_step": status.last_step,
+                  "node": result.get("node"), "node_id": result.get("node_id"), "last_step": status.last_step,
                   "total_timesteps": status.total_steps}  # fmt: skip
         log = grid.out / "logs" / f"{run.name}.log"
         if status.finished(run.requested_steps()):
-            eta.add(run.script, (status.last_step or 0) - first_step, time.time() - started, status.total_steps)
+            eta.add(run.script, (status.last_step or 0) - first_step, time.time() - started, status.total_steps,
+                    train_seconds(grid.out / run.name, first_step))  # fmt: skip
             record.set_run(run, state="done", error=None, **fields)
             counts["done"] += 1
             bar.update(1)
@@ -875,7 +948,8 @@ def execute(args: Args, grid: Grid, argv: list[str], previous: dict) -> int:
         record.write()
         lock.close()
         if started_ray:
-            ray.shutdown()
+            with ray_output(args.verbose):
+                ray.shutdown()
     elapsed = time.time() - start
     print(f"sweep: {states['done']} done, {states['failed']} failed, {states['interrupted']} interrupted, "
           f"{states['pending']} not started, of {len(grid.runs)}, in {elapsed:.0f} s; "
