@@ -338,10 +338,11 @@ def first_sweep(local_ray, tmp_path_factory):
 
 @pytest.mark.slow
 @RAY
-def test_sweep_makes_every_run_with_complete_outputs(first_sweep):
+def test_sweep_makes_every_run_with_complete_outputs(first_sweep, local_ray):
     out, code = first_sweep
     assert code == 0
     record = json.loads((out / "sweep.json").read_text())
+    assert {e["node_id"] for e in record["runs"].values()} == {n["NodeID"] for n in local_ray.nodes()}  # the one
     assert record["status"] == "done" and record["summary"]["done"] == 8
     assert record["grid"]["alphas"] == ["paper", "0"] and record["grid"]["seeds"] == [1, 2]
     assert sorted(record["runs"]) == sorted(NAMES)
