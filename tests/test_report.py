@@ -9,7 +9,6 @@ last 2 evaluations average to final - 10.
 from __future__ import annotations
 
 import csv
-import importlib.util
 import json
 import math
 import shutil
@@ -19,14 +18,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import scipy.stats
 from conftest import one_line_error
 from PIL import Image
 
 ROOT = Path(__file__).resolve().parents[1]
-spec = importlib.util.spec_from_file_location("report", ROOT / "tools" / "report.py")
-report = importlib.util.module_from_spec(spec)
-sys.modules["report"] = report  # dataclasses look their module up here
-spec.loader.exec_module(report)
+sys.path.insert(0, str(ROOT / "tools"))  # report.py, rundata.py and authors.py import each other by name
+import report  # noqa: E402
+import rundata  # noqa: E402
 
 STEPS = [1000, 2000, 3000]
 REPS = 200  # bootstrap resamples: enough to exercise the code, fast in CI
@@ -98,14 +97,16 @@ def test_table_cells_equal_hand_computation(grid: Path, tmp_path: Path) -> None:
     assert md_rows(out) == [
         "| Environment | TD3 | TD3+SQT | Improv. |",
         "| --- | ---: | ---: | ---: |",
-        # std([200, 240], ddof=1) = sqrt(800) = 28.28; (190 - 220) / 220 = -13.64%
-        "| HalfCheetah (MuJoCo) | **220.0** ± 28.3 (n=2) | 190.0 ± 14.1 (n=2) | -13.6% |",
-        # std([100, 110, 120], ddof=1) = 10; (140 - 110) / 110 = +27.27%
+        # std([200, 240], ddof=1) = sqrt(800) = 28.28; (190 - 220) / 220 = -13.64%. Welch: se^2 = 800/2 + 200/2
+        # = 500, df = 500^2 / (400^2 + 100^2) = 1.47, t_0.975(1.47) > 6: the interval -30 +- 140 holds 0
+        "| HalfCheetah (MuJoCo) | 220.0 ± 28.3 (n=2) | 190.0 ± 14.1 (n=2) | -13.6% (n.s.) |",
+        # std([100, 110, 120], ddof=1) = 10; (140 - 110) / 110 = +27.27%. Welch: se = sqrt(100/3 + 100/3) = 8.165,
+        # df = 4, t = 2.776: 30 +- 22.7 excludes 0, so bold
         "| Hopper (MuJoCo) | 110.0 ± 10.0 (n=3) | **140.0** ± 10.0 (n=3) | **+27.3%** |",
-        # std([50, 60], ddof=1) = 7.07; (60 - 55) / 55 = +9.09%
-        "| Hopper (D4RL) | 55.0 ± 7.1 (n=2) | **60.0** ± 7.1 (n=2) | **+9.1%** |",
-        # (300/11 - 150/11 + 100/11) / 3 = 250/33 = 7.5758%
-        "| Average (3 rows) |  |  | **+7.58%** |",
+        # std([50, 60], ddof=1) = 7.07; (60 - 55) / 55 = +9.09%. Welch: se = 7.07, df = 2, t = 4.303: 5 +- 30.4
+        "| Hopper (D4RL) | 55.0 ± 7.1 (n=2) | 60.0 ± 7.1 (n=2) | +9.1% (n.s.) |",
+        # (300/11 - 150/11 + 100/11) / 3 = 250/33 = 7.5758%; a mean of Improv. cells has no interval: no bold
+        "| Average (3 rows) |  |  | +7.58% |",
     ]
     text = (out / "tables.md").read_text()
     assert "std with ddof=1" in text and "final score is its last evaluation" in text
@@ -166,7 +167,7 @@ def test_cells_with_one_seed_are_warned(tmp_path: Path, capsys: pytest.CaptureFi
     rows = md_rows(tmp_path / "out")
     assert rows[2] == "| Hopper (MuJoCo) | 100.0 ± — (n=1) | 120.0 ± — (n=1) | — (n=1: no comparison) |"
     assert rows[3] == "| Average (0 rows) |  |  | — (no row with 2 seeds a side) |"
-    assert "both only where each side has at least 2 seeds" in (tmp_path / "out" / "tables.md").read_text()
+    assert "each side needs at least 2 seeds" in (tmp_path / "out" / "tables.md").read_text()
     row = csv_rows(tmp_path / "out")["Hopper (MuJoCo)"]
     assert (row["improv_pct"], row["better"], row["no_comparison"]) == ("", "", "n=1: no comparison")
     assert summary["aggregates"] == [] and not (tmp_path / "out" / "aggregates.png").exists()
@@ -186,7 +187,7 @@ def test_a_comparison_needs_two_seeds_a_side(grid: Path, tmp_path: Path, capsys:
     summary = run_report(grid, out)
     rows = md_rows(out)
     assert "| Walker2d (MuJoCo) | 310.0 ± 14.1 (n=2) | 400.0 ± — (n=1) | — (+SQT n=1: no comparison) |" in rows
-    assert rows[-1] == "| Average (3 rows) |  |  | **+7.58%** |"  # the grid's three rows, as without Walker2d
+    assert rows[-1] == "| Average (3 rows) |  |  | +7.58% |"  # the grid's three rows, as without Walker2d
     online = next(a for a in summary["aggregates"] if a.group == "online")
     assert online.tasks == ["HalfCheetah (MuJoCo)", "Hopper (MuJoCo)"]
     assert online.task_seeds == [(2, 2), (3, 3)]
@@ -257,7 +258,10 @@ def test_counts_of_one_are_singular(tmp_path: Path, capsys: pytest.CaptureFixtur
     stdout = capsys.readouterr().out.splitlines()
     assert stdout[0] == f"table TD3: 1 row, 4 runs -> {tmp_path / 'out' / 'tables.md'}, tables.csv"
     assert stdout[1] == f"aggregates: 1 row -> {tmp_path / 'out' / 'aggregates.md'}"
-    assert md_rows(tmp_path / "out")[-1] == "| Average (1 row) |  |  | **+20.00%** |"
+    # each side's two seeds score alike: no spread, so no interval and no bold
+    assert md_rows(tmp_path / "out")[2:] == ["| Hopper (MuJoCo) | 100.0 ± 0.0 (n=2) | 120.0 ± 0.0 (n=2) | "
+                                             "+20.0% (no spread over seeds: no interval) |",
+                                             "| Average (1 row) |  |  | +20.00% |"]  # fmt: skip
     assert "stratified bootstrap (1 resample, seed 0;" in (tmp_path / "out" / "aggregates.md").read_text()
     curves = report.plot_rows("TD3", summary["rows"], "score")
     assert curves.axes[0].get_title() == "Hopper (MuJoCo)\nbase 2 seeds, +SQT 2 seeds\nt_switch 2000"
@@ -268,7 +272,7 @@ def test_counts_of_one_are_singular(tmp_path: Path, capsys: pytest.CaptureFixtur
     fig = report.plot_rows("TD3", report.build_rows([report.load_run(d) for d in report.find_run_dirs([str(runs)])],
                                                     include_unfinished=False, warn=[]), "score")  # fmt: skip
     assert fig.axes[0].get_title() == "Hopper (MuJoCo)\nbase 1 seed, +SQT 2 seeds\nt_switch 2000"
-    monkeypatch.setattr(report, "MAX_LISTED_WARNINGS", 1)
+    monkeypatch.setattr(rundata, "MAX_LISTED_WARNINGS", 1)
     write_run(runs, "d", 0, seed=3, steps=[1000], total=3000)
     write_run(runs, "e", 0, seed=4, steps=[1000], total=3000)
     warn: list[str] = []
@@ -591,15 +595,28 @@ def test_aggregates_when_scores_are_identical() -> None:
     assert low < 0.5 < high
 
 
-def test_aggregate_p_matches_rliable_on_every_resample() -> None:
-    """The bootstrap's weighted-pairs P equals rliable's probability_of_improvement on the same resample."""
+def test_aggregate_p_is_mann_whitney_u_on_every_resample() -> None:
+    """The bootstrap's weighted-pairs P equals Mann-Whitney's U / (n_x n_y) of the same resample (the
+    statistic rliable's probability_of_improvement divides), ties counting 1/2."""
     rng = np.random.default_rng(1)
     x, y = rng.normal(size=4), rng.normal(size=3)
     ix, iy = np.array([3, 3, 0, 1]), np.array([2, 0, 0])
     weights_x, weights_y = np.bincount(ix, minlength=4), np.bincount(iy, minlength=3)
     wins = (x[:, None] > y[None, :]) + 0.5 * (x[:, None] == y[None, :])
     ours = weights_x @ wins @ weights_y / 12
-    assert ours == pytest.approx(report.metrics.probability_of_improvement(x[ix][:, None], y[iy][:, None]))
+    u = scipy.stats.mannwhitneyu(x[ix], y[iy], alternative="greater").statistic
+    assert ours == pytest.approx(u / 12, rel=1e-12)
+
+
+def test_aggregate_point_estimates_by_hand() -> None:
+    """IQM: the 25% trimmed mean of all tasks' runs pooled; P: per task the share of (+SQT, base) pairs
+    that +SQT wins, ties 1/2, then the mean over tasks."""
+    base = [np.array([1.0, 2.0, 3.0]), np.array([5.0, 5.0])]
+    sqt = [np.array([2.0, 4.0, 6.0]), np.array([5.0, 7.0])]
+    # pooled +SQT 2, 4, 5, 6, 7: trimming 1 of 5 each side leaves 4, 5, 6
+    assert report._iqm(sqt) == 5.0
+    # task 1: 2 beats 1 and ties 2 (1.5), 4 and 6 beat all (3 each): 7.5 / 9; task 2: 5 ties both (1), 7 beats both (2)
+    assert report._p_improvement(sqt, base) == pytest.approx((7.5 / 9 + 3 / 4) / 2, rel=1e-15)
 
 
 def test_aggregates_normalize_online_by_the_base_mean_and_d4rl_by_100(grid: Path, tmp_path: Path) -> None:
@@ -695,6 +712,19 @@ def test_each_aggregate_row_has_its_own_iqm_axis(tmp_path: Path) -> None:
     assert "small normalizer" not in td7_iqm.get_yticklabels()[0].get_text()
 
 
+def test_a_p_only_aggregate_row_draws_no_iqm_panel(grid: Path, tmp_path: Path) -> None:
+    """The grid's "all" row (online and D4RL: no IQM across the two scales) has its P panel and no IQM
+    panel; the IQM axis label sits under the last IQM drawn, and the legend names the IQM markers."""
+    summary = run_report(grid, tmp_path / "out")
+    assert [a.group for a in summary["aggregates"]] == ["online", "offline", "all"]
+    fig = report.plot_aggregates(summary["aggregates"])
+    (_, _), (offline_iqm, _), (all_iqm, all_p) = (fig.axes[i : i + 2] for i in (0, 2, 4))
+    assert not all_iqm.get_visible() and all_p.get_visible()
+    assert all_p.get_yticklabels()[0].get_text() == "TD3 all\n(3 tasks)\nP only (mixed scales)"
+    assert offline_iqm.get_xlabel().startswith("IQM of normalized score")
+    assert [t.get_text() for t in fig.legends[0].get_texts()] == ["base", "+SQT"]
+
+
 def test_iqm_limits() -> None:
     assert report.iqm_limits({"iqm_base": (1.0, 0.5, 1.5), "iqm_sqt": (2.0, 1.0, 3.0)}) == pytest.approx((0.3, 3.2))
     assert report.iqm_limits({"iqm_base": (2.0, 2.0, 2.0), "iqm_sqt": (2.0, 2.0, 2.0)}) == pytest.approx((1.9, 2.1))
@@ -722,8 +752,8 @@ def test_paper_data_is_the_papers_tables() -> None:
     for table, average in {1: 1.15, 2: 5.59, 3: -1.39, 4: -1.62}.items():
         assert round(rows[rows.table == table].improv_pct.mean(), 2) == average
         assert paper[(paper.table == table) & (paper.environment == "Average")].improv_pct.item() == average
-    assert set(rows.environment) <= {f"{f} (MuJoCo)" for f in report.ONLINE_ORDER} | {
-        f"{f} (D4RL)" for f in report.OFFLINE_ORDER
+    assert set(rows.environment) <= {f"{f} (MuJoCo)" for f in rundata.ONLINE_ORDER} | {
+        f"{f} (D4RL)" for f in rundata.OFFLINE_ORDER
     }
 
 
@@ -739,8 +769,8 @@ def test_paper_data_is_the_papers_tables() -> None:
     ],
 )
 def test_row_names(offline: bool, d4rl: bool, dataset: str | None, name: str) -> None:
-    assert report.row_name("Hopper", offline, d4rl, dataset) == name
-    assert report.row_name("Pendulum", False, False, None) == "Pendulum (online)"
+    assert rundata.row_name("Hopper", offline, d4rl, dataset) == name
+    assert rundata.row_name("Pendulum", False, False, None) == "Pendulum (online)"
 
 
 def test_command_line(grid: Path, tmp_path: Path) -> None:
