@@ -1,6 +1,9 @@
-"""td3_sqt.py: TD3's target with SQT against hand computations, the actor delay, the critic's
-init, and a learning check. What every script promises is in test_contract.py; common.py's own
-parts (the paper's tables, D4RL scores, the offline loaders) are in test_common.py."""
+"""td3_sqt.py: TD3's target with SQT against hand computations, the critic loss, the actor loss and
+TD3+BC's (lambda and the behavior-cloning term), the Polyak update and when in the policy delay it
+moves the targets, the actor's action scaling and state normalization, the critic's members and
+init, the exploration noise of a tiny run, and a learning check. What every script promises is in
+test_contract.py; common.py's own parts (the paper's tables, D4RL scores, the offline loaders) are
+in test_common.py."""
 
 from __future__ import annotations
 
@@ -85,6 +88,155 @@ def test_critic_shapes_and_per_member_init():
     assert first.abs().max().item() <= bound
     assert first[0].std().item() == pytest.approx(bound / math.sqrt(3), rel=0.05)
     assert not torch.equal(first[0], first[1])  # independent members
+
+
+# --- the losses ------------------------------------------------------------------------------
+LOW, HIGH = np.array([-1.0, -2.0]), np.array([1.0, 3.0])  # scale [1, 2.5], bias [0, 0.5]
+
+
+def make_td3(**changes) -> td3_sqt.TD3:
+    torch.manual_seed(0)
+    return td3_sqt.TD3(5, 2, LOW, HIGH, td3_sqt.Args(**changes), torch.device("cpu"))
+
+
+def random_batch(n: int = 16, seed: int = 1) -> tuple[torch.Tensor, ...]:
+    g = torch.Generator().manual_seed(seed)
+    return (torch.randn(n, 5, generator=g), torch.rand(n, 2, generator=g) * 2 - 1, torch.randn(n, 1, generator=g),
+            torch.randn(n, 5, generator=g), (torch.rand(n, 1, generator=g) < 0.3).float())  # fmt: skip
+
+
+def actor_grads(loss: torch.Tensor, agent: td3_sqt.TD3) -> list[torch.Tensor]:
+    return torch.autograd.grad(loss, list(agent.actor.parameters()), retain_graph=True)
+
+
+def test_critic_loss_is_each_critics_mse_to_the_target_summed():
+    agent = make_td3()
+    obs, actions, rewards, next_obs, dones = random_batch()
+    torch.manual_seed(3)
+    loss, qs, std = agent.critic_loss(obs, actions, rewards, next_obs, dones, 0.4)
+    torch.manual_seed(3)  # the same smoothing noise
+    y, hand_std = agent.target(rewards, next_obs, dones, 0.4)
+    with torch.no_grad():
+        q = agent.qf(obs, actions)
+    expected = ((q[0] - y) ** 2).mean() + ((q[1] - y) ** 2).mean()  # summed over critics, averaged over the batch
+    assert loss.item() == pytest.approx(expected.item(), rel=1e-6)
+    assert torch.equal(qs.detach(), q) and torch.equal(std, hand_std)
+
+
+def test_actor_loss_is_minus_q1_of_the_policy():
+    agent = make_td3()
+    obs, actions = random_batch()[:2]
+    loss = agent.actor_loss(obs, actions)
+    with torch.no_grad():
+        q = agent.qf(obs, agent.actor(obs))
+    assert loss.item() == pytest.approx(-q[0].mean().item(), rel=1e-6)
+    assert abs(q[0].mean() - q[1].mean()) > 1e-3 * abs(q[0].mean())  # Q1, not Q2 or their mean, is the loss
+
+
+def test_td3_bc_actor_loss_by_hand():
+    """TD3+BC (Fujimoto & Gu 2021): -lambda * mean Q1(s, pi(s)) + MSE(pi(s), a), lambda = bc_alpha /
+    mean |Q1| with no gradient through lambda. The critic's Q has both signs on this batch, so
+    mean |Q1| is not |mean Q1|."""
+    agent = make_td3(offline=True, dataset="unused", bc_alpha=2.5)
+    obs, actions = random_batch()[:2]
+    pi = agent.actor(obs)
+    with torch.no_grad():  # Q1's output bias shifted to put Q1 on both sides of 0 on this batch
+        agent.qf.layers[-1].bias[0] -= agent.qf(obs, pi)[0].median() - 0.01
+    q1 = agent.qf(obs, pi)[0]
+    assert (q1 > 0).any() and (q1 < 0).any()
+    lmbda = 2.5 / q1.abs().mean().item()  # a float: no gradient through it
+    expected = -lmbda * q1.mean() + ((pi - actions) ** 2).mean()
+    loss = agent.actor_loss(obs, actions)
+    assert loss.item() == pytest.approx(expected.item(), rel=1e-6)
+    for got, want in zip(actor_grads(loss, agent), actor_grads(expected, agent), strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-8)
+    # bc_alpha 0: behavior cloning alone.
+    agent.bc_alpha = 0.0
+    assert agent.actor_loss(obs, actions).item() == pytest.approx(((pi - actions) ** 2).mean().item(), rel=1e-6)
+
+
+# --- the Polyak update and the policy delay --------------------------------------------------
+def clones(params) -> list[torch.Tensor]:
+    return [p.detach().clone() for p in params]
+
+
+def equal(a: list[torch.Tensor], b: list[torch.Tensor]) -> bool:
+    return all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
+
+
+@pytest.mark.parametrize("policy_frequency", [2, 3])
+def test_polyak_update_moves_every_target_by_tau_on_actor_steps_only(policy_frequency):
+    """Over 2 policy delays: on update k with k % policy_frequency == 0, after the actor's step,
+    every target parameter (actor and both critics) moves to target + tau * (online - target), with
+    the online networks as that update left them; on the other updates the critic moves, the actor
+    and every target stay exactly. Targets start away from the online networks, so each Polyak step
+    is a visible move (round-off: float32, a lerp may fuse its multiply-add)."""
+    tau = 0.05
+    agent = make_td3(tau=tau, policy_frequency=policy_frequency)
+    targets = list(agent.actor_target.parameters()) + list(agent.qf_target.parameters())
+    actor = list(agent.actor.parameters())
+    online = actor + list(agent.qf.parameters())
+    assert len(targets) == len(online) == 6 + 6
+    with torch.no_grad():
+        for p in targets:
+            p.add_(0.1 * torch.randn_like(p))
+    batch = random_batch()
+    for k in range(1, 2 * policy_frequency + 1):
+        targets_before, actor_before, critic_before = clones(targets), clones(actor), clones(agent.qf.parameters())
+        metrics = agent.update(batch, 0.1)
+        assert not equal(clones(agent.qf.parameters()), critic_before), k  # the critic steps every update
+        if k % policy_frequency:
+            assert "losses/actor_loss" not in metrics, k
+            assert equal(clones(actor), actor_before), k
+            assert equal(clones(targets), targets_before), k
+            continue
+        assert "losses/actor_loss" in metrics, k
+        assert not equal(clones(actor), actor_before), k
+        for before, target, source in zip(targets_before, targets, online, strict=True):
+            moved = before + tau * (source.detach() - before)
+            torch.testing.assert_close(target.detach(), moved, rtol=1e-6, atol=1e-7)
+            assert (target - source).abs().max() > 10 * tau * 1e-3  # not a copy (tau 1)
+
+
+def test_polyak_update_function_by_hand():
+    targets = [torch.tensor([0.0, 1.0]), torch.tensor([[2.0]])]
+    sources = [torch.tensor([1.0, -1.0]), torch.tensor([[4.0]])]
+    td3_sqt.polyak_update(targets, sources, 0.25)
+    assert torch.equal(targets[0], torch.tensor([0.25, 0.5])) and torch.equal(targets[1], torch.tensor([[2.5]]))
+    assert torch.equal(sources[0], torch.tensor([1.0, -1.0]))  # the online side is left alone
+
+
+# --- the networks ----------------------------------------------------------------------------
+def test_actor_scales_tanh_to_the_bounds_and_act_normalizes_raw_states():
+    torch.manual_seed(0)
+    actor = td3_sqt.Actor(5, 2, LOW, HIGH)
+    obs = torch.randn(7, 5)
+    with torch.no_grad():
+        pre = actor.net[:5](obs)  # the trunk and the output layer, before the tanh
+        assert torch.allclose(actor(obs), torch.tanh(pre) * torch.tensor([1.0, 2.5]) + torch.tensor([0.0, 0.5]))
+        actor.obs_mean.copy_(torch.arange(5.0))
+        actor.obs_std.copy_(torch.tensor([1.0, 2.0, 0.5, 4.0, 3.0]))
+        raw = torch.randn(7, 5) * 3
+        assert torch.equal(actor.act(raw), actor((raw - actor.obs_mean) / actor.obs_std))
+        actor.net[4].bias.copy_(torch.tensor([100.0, -100.0]))  # saturate the tanh: the bounds exactly
+        actor.net[4].weight.zero_()
+        assert torch.equal(actor(obs), torch.tensor([[1.0, -2.0]]).expand(7, 2))
+
+
+def test_critic_members_are_separate_mlps():
+    torch.manual_seed(0)
+    critic = td3_sqt.Critic(5, 2)
+    obs, actions = random_batch()[:2]
+    x = torch.cat([obs, actions], dim=-1)
+    with torch.no_grad():
+        qs = critic(obs, actions)
+        for i in range(2):
+            h = x
+            for j, layer in enumerate(critic.layers):
+                h = h @ layer.weight[i] + layer.bias[i]
+                h = h.relu() if j < 2 else h
+            torch.testing.assert_close(qs[i], h, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(critic(obs, actions, members=slice(0, 1))[0], qs[0], rtol=1e-6, atol=1e-7)
 
 
 # --- a learning check ----------------------------------------------------------------------
