@@ -1,6 +1,8 @@
 """Hopper-v5 with test hooks, as the environment id `sqt_test_envs:HookedHopper-v0` (gymnasium
 imports this module for the id, in a subprocess too when tests/ is on PYTHONPATH); and
-`sqt_test_envs:CostlyHopper-v0`, Hopper-v5 with a cost per step (for --alpha auto).
+`sqt_test_envs:CostlyHopper-v0`, Hopper-v5 with a cost per step (for --alpha auto); and
+`sqt_test_envs:RecordingBox-v0`, a small env with asymmetric action bounds that records every
+action it is given (for the exploration noise of TD3's and TD7's loops).
 
 Without SQT_TEST_HOOK it is Hopper-v5 itself, step for step. SQT_TEST_HOOK="<what>:<step>[:<arg>]"
 acts at that environment step (counted from 1) of the first env made after it is set, the training
@@ -20,6 +22,7 @@ import time
 from pathlib import Path
 
 import gymnasium as gym
+import numpy as np
 
 HOOK = "SQT_TEST_HOOK"
 
@@ -63,5 +66,38 @@ class CostlyHopper(gym.Wrapper):
         return obs, reward - 5.0, terminated, truncated, info
 
 
+class RecordingBox(gym.Env):
+    """Observations [0.3 t - 1, 0.5 (-1)^t, 1] at step t of an episode, reward 0, termination after 5
+    steps; actions in [-1, 1] x [-2, 3] (scale [1, 2.5], bias [0, 0.5]). Every instance appends
+    itself to RECORDED and keeps, for each step, the observation acted on, the action, and whether
+    the episode ended there; `reset_seeds` the seeds its resets were given."""
+
+    RECORDED: list[RecordingBox] = []
+    LOW, HIGH = np.array([-1.0, -2.0]), np.array([1.0, 3.0])
+
+    def __init__(self):
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (3,), np.float32)
+        self.action_space = gym.spaces.Box(self.LOW.astype(np.float32), self.HIGH.astype(np.float32))
+        self.t, self.steps, self.reset_seeds = 0, [], []
+        RecordingBox.RECORDED.append(self)
+
+    def _obs(self) -> np.ndarray:
+        return np.array([0.3 * self.t - 1.0, 0.5 * (-1) ** self.t, 1.0], np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.reset_seeds.append(seed)
+        self.t = 0
+        return self._obs(), {}
+
+    def step(self, action):
+        obs = self._obs()
+        self.t += 1
+        terminated = self.t >= 5
+        self.steps.append((obs, np.array(action, dtype=np.float64), terminated))
+        return self._obs(), 0.0, terminated, False, {}
+
+
+gym.register("RecordingBox-v0", entry_point=RecordingBox)
 gym.register("HookedHopper-v0", entry_point=HookedHopper)
 gym.register("CostlyHopper-v0", entry_point=CostlyHopper)

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 
+import sqt_test_envs
 import td3_sqt
 
 
@@ -237,6 +238,42 @@ def test_critic_members_are_separate_mlps():
                 h = h.relu() if j < 2 else h
             torch.testing.assert_close(qs[i], h, rtol=1e-5, atol=1e-6)
         torch.testing.assert_close(critic(obs, actions, members=slice(0, 1))[0], qs[0], rtol=1e-6, atol=1e-7)
+
+
+
+# --- exploration -----------------------------------------------------------------------------
+def training_env_steps(seed: int) -> list[tuple[np.ndarray, np.ndarray, bool]]:
+    """The steps of the training env of the run just made on RecordingBox: the instance whose
+    first reset took the run's seed (the evaluation env's take seed + 100)."""
+    (env,) = [e for e in sqt_test_envs.RecordingBox.RECORDED if e.reset_seeds[:1] == [seed]]
+    return env.steps
+
+
+def test_exploration_noise_is_gaussian_in_units_of_max_action_then_clipped(in_tmp):
+    """A tiny run on RecordingBox (actions in [-1, 1] x [-2, 3]): from learning_starts each action is
+    clip(pi(s) + N(0, exploration_noise) * (high - low) / 2, low, high), the noise drawn from
+    default_rng(seed). No actor step happens in the run (policy_frequency above its 12 updates), so
+    the saved actor is the one that acted. A noise of 1 makes the clip bind on some steps."""
+    sqt_test_envs.RecordingBox.RECORDED.clear()
+    args = td3_sqt.Args(env_id="sqt_test_envs:RecordingBox-v0", seed=3, total_timesteps=20, learning_starts=8,
+                        batch_size=4, policy_frequency=100, exploration_noise=1.0, alpha=0.0, eval_freq=20,
+                        eval_episodes=1, save_model=True)  # fmt: skip
+    result = td3_sqt.train(args)
+    steps = training_env_steps(3)
+    assert len(steps) == 20
+    actor = td3_sqt.load_actor(result["run_dir"] / "model.pt")
+    rng = np.random.default_rng(3)
+    scale, low, high = np.array([1.0, 2.5]), sqt_test_envs.RecordingBox.LOW, sqt_test_envs.RecordingBox.HIGH
+    clipped = 0
+    for obs, action, _ in steps[8:]:
+        with torch.no_grad():
+            mean = actor.act(torch.as_tensor(obs)).numpy()
+        unclipped = mean + rng.normal(0.0, 1.0, size=2) * scale
+        np.testing.assert_allclose(action, unclipped.clip(low, high), rtol=0, atol=1e-6)
+        clipped += int(((unclipped < low) | (unclipped > high)).any())
+    assert 0 < clipped < 12
+    for _, action, _ in steps[:8]:  # random actions before learning_starts, inside the bounds
+        assert ((low <= action) & (action <= high)).all()
 
 
 # --- a learning check ----------------------------------------------------------------------
