@@ -11,9 +11,9 @@ import math
 
 import numpy as np
 import pytest
+import sqt_test_envs
 import torch
 
-import sqt_test_envs
 import td3_sqt
 
 
@@ -238,7 +238,6 @@ def test_critic_members_are_separate_mlps():
                 h = h.relu() if j < 2 else h
             torch.testing.assert_close(qs[i], h, rtol=1e-5, atol=1e-6)
         torch.testing.assert_close(critic(obs, actions, members=slice(0, 1))[0], qs[0], rtol=1e-6, atol=1e-7)
-
 
 
 # --- exploration -----------------------------------------------------------------------------
