@@ -1,6 +1,8 @@
-"""td7_sqt.py: TD7's parts (AvgL1Norm, LAP loss, priorities and sampling, value clipping, the
-250-step copies, checkpoints, PartsLinear) and its SQT target against hand computations, what only
-TD7's smoke run shows, a run without checkpoints, and the bad input only TD7 takes. What every
+"""td7_sqt.py: TD7's parts (AvgL1Norm, SALE's encoders and loss, the critic's LAP loss on the fixed
+encoder, priorities and sampling, value clipping, the policy delay, the 250-step copies,
+checkpoints, PartsLinear, the policy's action and state maps, the exploration noise of a tiny run)
+and its SQT target against hand computations, what only TD7's smoke run shows, a run without
+checkpoints, and the bad input only TD7 takes. What every
 script promises is in test_contract.py."""
 
 from __future__ import annotations
@@ -10,9 +12,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import sqt_test_envs
 import torch
+import torch.nn.functional as F
 from conftest import assert_cli_error, read_csv, read_scalars
 
+import common
 import td7_sqt
 
 
@@ -191,6 +196,188 @@ def test_actor_loss_mean_of_both_heads_and_offline_bc_term(offline):
         if offline:  # TD7's lambda 0.1 * mean|Q| (detached) * MSE(pi(s), a)
             expected = expected + 0.1 * q.abs().mean() * ((pi - actions) ** 2).mean()
     assert loss.item() == pytest.approx(expected.item(), rel=1e-5)
+
+
+# --- SALE, the critic's loss, priorities and the policy delay ---------------------------------
+def zs_by_hand(enc: td7_sqt.Encoder, obs: torch.Tensor) -> torch.Tensor:
+    """f(s): 3 layers with ELU between, AvgL1Norm on the output (the layers' own weights)."""
+    h = F.elu(obs @ enc.zs1.weight.T + enc.zs1.bias)
+    h = F.elu(h @ enc.zs2.weight.T + enc.zs2.bias)
+    z = h @ enc.zs3.weight.T + enc.zs3.bias
+    return z / z.abs().mean(-1, keepdim=True)
+
+
+def zsa_by_hand(enc: td7_sqt.Encoder, zs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    """g(zs, a): a linear layer on [zs, a], then 2 more with ELU between; not normalized."""
+    h = F.elu(torch.cat([zs, actions], -1) @ torch.cat(list(enc.zsa1.weights), 0) + enc.zsa1.bias)
+    h = F.elu(h @ enc.zsa2.weight.T + enc.zsa2.bias)
+    return h @ enc.zsa3.weight.T + enc.zsa3.bias
+
+
+def moved_encoder(agent: td7_sqt.TD7) -> None:
+    """The current encoder away from the fixed ones, as between two 250-step copies."""
+    with torch.no_grad():
+        for p in agent.encoder.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+
+
+def test_encoder_loss_is_sales_mse_to_the_next_states_embedding():
+    """MSE(g(f(s), a), f(s')), f(s') of the current encoder (not the fixed one) without gradient."""
+    rb = random_buffer()
+    agent = tiny_agent(rb)
+    moved_encoder(agent)
+    obs, actions, _, next_obs, _, _ = rb.sample(16)
+    loss = agent.encoder_loss(obs, actions, next_obs)
+    enc = agent.encoder
+    next_zs = zs_by_hand(enc, next_obs).detach()
+    expected = ((zsa_by_hand(enc, zs_by_hand(enc, obs), actions) - next_zs) ** 2).mean()
+    assert loss.item() == pytest.approx(expected.item(), rel=1e-5)
+    params = list(enc.parameters())
+    grads = torch.autograd.grad(loss, params, allow_unused=True)
+    hand = torch.autograd.grad(expected, params, allow_unused=True)
+    for got, want in zip(grads, hand, strict=True):
+        if want is None:
+            assert got is None or not got.any()
+        else:
+            torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-7)
+
+
+def critic_loss_by_hand(agent: td7_sqt.TD7, obs, actions, rewards, next_obs, dones, alpha, seed):
+    """|Q - y| of both heads on the fixed encoder's zs and zsa, and LAP's Huber loss of it (the
+    target drawn with `seed`)."""
+    torch.manual_seed(seed)
+    y, _ = agent.target(rewards, next_obs, dones, alpha)
+    with torch.no_grad():
+        zs = agent.fixed_encoder.zs(obs)
+        qs = agent.qf(obs, actions, agent.fixed_encoder.zsa(zs, actions), zs)
+    td = (qs - y).abs()
+    huber = torch.where(td < 1.0, 0.5 * td**2, td).sum(0).mean()  # min_priority 1
+    return td, huber
+
+
+def test_critic_loss_is_lap_huber_on_the_fixed_encoder():
+    rb = random_buffer()
+    agent = tiny_agent(rb)
+    moved_encoder(agent)
+    obs, actions, rewards, next_obs, dones, _ = rb.sample(16)
+    torch.manual_seed(4)
+    c = agent.critic_loss(obs, actions, rewards, next_obs, dones, 0.3)
+    td, huber = critic_loss_by_hand(agent, obs, actions, rewards, next_obs, dones, 0.3, seed=4)
+    torch.testing.assert_close(c.td.detach(), td, rtol=1e-6, atol=1e-7)
+    assert c.loss.item() == pytest.approx(huber.item(), rel=1e-6)
+    assert (td < 1).any() and (td >= 1).any()  # both branches of the Huber loss
+    with torch.no_grad():  # the current encoder would give another loss
+        zs = agent.encoder.zs(obs)
+        qs = agent.qf(obs, actions, agent.encoder.zsa(zs, actions), zs)
+    assert not torch.allclose(qs, c.qs.detach(), atol=1e-4)
+
+
+def test_update_sets_the_batchs_lap_priorities_from_its_td():
+    rb = random_buffer()
+    agent = tiny_agent(rb)
+    for _ in range(3):  # priorities away from 1
+        agent.update(rb.sample(16), 0.0)
+    idx = torch.arange(20, 36)  # 16 distinct rows
+    batch = (rb.obs[idx], rb.actions[idx], rb.rewards[idx], rb.next_obs[idx], rb.dones[idx], idx)
+    td, _ = critic_loss_by_hand(agent, *batch[:5], 0.2, seed=6)
+    others = rb.priority.clone()
+    max_before = rb.max_priority.clone()
+    torch.manual_seed(6)  # the same target noise: the encoder step before the critic's draws nothing
+    agent.update(batch, 0.2)
+    expected = td.max(dim=0).values.clamp(min=1.0).pow(0.4).view(-1)
+    torch.testing.assert_close(rb.priority[idx], expected, rtol=1e-6, atol=1e-7)
+    assert (expected > 1).any()
+    rest = torch.ones(len(others), dtype=torch.bool)
+    rest[idx] = False
+    assert torch.equal(rb.priority[rest], others[rest])
+    assert rb.max_priority.item() == max(max_before.item(), expected.max().item())
+
+
+def test_actor_steps_every_policy_frequency_updates_only():
+    rb = random_buffer()
+    agent = tiny_agent(rb, policy_frequency=3)
+    for k in range(1, 7):
+        actor, critic, encoder = snapshot(agent.actor), snapshot(agent.qf), snapshot(agent.encoder)
+        metrics = agent.update(rb.sample(16), 0.0)
+        assert not same(snapshot(agent.qf), critic) and not same(snapshot(agent.encoder), encoder), k
+        assert same(snapshot(agent.actor), actor) == (k % 3 != 0), k
+        assert ("losses/actor_loss" in metrics) == (k % 3 == 0), k
+
+
+# --- the policy's maps, the offline buffer, exploration ----------------------------------------
+def test_policy_maps_raw_states_in_and_actions_out_to_the_bounds():
+    """Policy.act: (raw - mean) / std in, the actor's [-1, 1] action times (high - low) / 2 plus
+    (high + low) / 2 out."""
+    torch.manual_seed(0)
+    enc, actor = td7_sqt.Encoder(3, 2, 8, 16), td7_sqt.Actor(3, 2, 8, 16)
+    policy = td7_sqt.Policy(enc, actor, 3, np.array([-1.0, -2.0]), np.array([1.0, 3.0]))
+    with torch.no_grad():
+        policy.obs_mean.copy_(torch.tensor([1.0, -2.0, 0.5]))
+        policy.obs_std.copy_(torch.tensor([2.0, 0.5, 4.0]))
+        raw = torch.randn(6, 3) * 3
+        s = (raw - policy.obs_mean) / policy.obs_std
+        a = actor(s, enc.zs(s))
+        assert a.abs().max() <= 1
+        expected = a * torch.tensor([1.0, 2.5]) + torch.tensor([0.0, 0.5])
+        torch.testing.assert_close(policy.act(raw), expected, rtol=1e-6, atol=1e-6)
+        torch.testing.assert_close(policy(s), a, rtol=0, atol=0)
+
+
+def test_offline_buffer_starts_every_priority_at_one():
+    n = 40
+    rng = np.random.default_rng(0)
+    f32 = lambda *shape: rng.normal(size=shape).astype(np.float32)  # noqa: E731
+    data = common.OfflineDataset(f32(n, 3), f32(n, 2), f32(n), f32(n, 3), (rng.random(n) < 0.1).astype(np.float32),
+                                 source="test")  # fmt: skip
+    rb = td7_sqt.LAPBuffer(3, 2, n, torch.device("cpu"))
+    actions = data.actions * 0.5
+    rb.fill(data, actions)
+    assert torch.equal(rb.priority, torch.ones(n)) and rb.tree.levels[0].item() == n
+    assert torch.equal(rb.actions, torch.from_numpy(actions)) and torch.equal(
+        rb.obs, torch.from_numpy(data.observations)
+    )
+    assert torch.equal(rb.dones[:, 0], torch.from_numpy(data.terminals))
+
+
+def saved_buffer_actions(run_dir: Path) -> torch.Tensor:
+    """The actions the run's replay buffer holds, from its final checkpoint."""
+    return torch.load(run_dir / common.CHECKPOINT, weights_only=False)["buffer"]["actions"]
+
+
+def test_exploration_noise_in_the_agents_action_space_then_mapped_to_the_bounds(in_tmp):
+    """A tiny run on RecordingBox (actions [-1, 1] x [-2, 3]): once the policy acts (from the first
+    episode end at or after learning_starts), each action the env gets is clip(pi(s) + N(0,
+    exploration_noise), -1, 1) * (high - low) / 2 + (high + low) / 2, the noise from
+    default_rng(seed), and the buffer keeps the [-1, 1] action; random actions are mapped back to
+    [-1, 1] for the buffer. No actor step and no encoder copy happen in the run (policy_frequency
+    and target_update_rate above its updates), so the saved policy is the one that acted."""
+    sqt_test_envs.RecordingBox.RECORDED.clear()
+    args = td7_sqt.Args(env_id="sqt_test_envs:RecordingBox-v0", seed=3, total_timesteps=20, learning_starts=8,
+                        batch_size=4, hidden_dim=16, zs_dim=8, policy_frequency=100, target_update_rate=1000,
+                        exploration_noise=0.8, alpha=0.0, eval_freq=20, eval_episodes=1, save_model=True)  # fmt: skip
+    result = td7_sqt.train(args)
+    (env,) = [e for e in sqt_test_envs.RecordingBox.RECORDED if e.reset_seeds[:1] == [3]]
+    assert len(env.steps) == 20
+    first = next(t for t, (_, _, end) in enumerate(env.steps) if end and t >= 8) + 1  # 10: episodes of 5
+    assert first == 10
+    policy = td7_sqt.load_actor(result["run_dir"] / "model.pt")
+    rng = np.random.default_rng(3)
+    scale, bias = np.array([1.0, 2.5]), np.array([0.0, 0.5])
+    stored = saved_buffer_actions(result["run_dir"]).numpy()
+    clipped = 0
+    for t, (obs, env_action, _) in enumerate(env.steps):
+        if t < first:  # random: inside the bounds, kept in [-1, 1]
+            np.testing.assert_allclose(stored[t], (env_action - bias) / scale, rtol=0, atol=1e-6)
+            continue
+        with torch.no_grad():
+            s = (torch.as_tensor(obs) - policy.obs_mean) / policy.obs_std
+            mean = policy(s[None])[0].numpy()
+        unclipped = mean + rng.normal(0.0, 0.8, size=2)
+        action = unclipped.clip(-1.0, 1.0)
+        np.testing.assert_allclose(env_action, action * scale + bias, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(stored[t], action, rtol=0, atol=1e-6)
+        clipped += int((np.abs(unclipped) > 1).any())
+    assert 0 < clipped < 10
 
 
 # --- checkpoints -----------------------------------------------------------------------------
