@@ -1,8 +1,9 @@
 """maxmin_sqt.py and redq_sqt.py, the two SAC-based scripts: the batched critic ensemble, the
-tanh-Gaussian actor, entropy tuning, the offline BC term, utd_ratio updates and the target around
-t_switch, on both; then MaxMin's target (min over all critics) and REDQ's (min over a random
-subset), and the bad input only these scripts take. What every script promises is in
-test_contract.py."""
+tanh-Gaussian actor, entropy tuning and its loss, the critic loss, the actor loss online and offline
+(lambda and the BC term) by hand, utd_ratio updates with their Polyak steps and the one actor step
+after them, and the target around t_switch, on both; then MaxMin's target (min over all critics)
+and REDQ's (min over a random subset), and the bad input only these scripts take. What every
+script promises is in test_contract.py."""
 
 from __future__ import annotations
 
@@ -223,6 +224,106 @@ def test_update_runs_utd_ratio_critic_steps_each_with_polyak(algo):
         torch.testing.assert_close(t - q, before * 0.9**4, rtol=1e-4, atol=1e-6)
     assert all(torch.isfinite(value) for value in metrics.values())
     assert not any(value.requires_grad for value in metrics.values())
+
+
+# --- the losses by hand ----------------------------------------------------------------------
+def test_critic_loss_is_each_critics_mse_to_the_target_summed(algo):
+    agent = make_agent(algo)
+    obs, actions, rewards, next_obs, dones = make_batch()
+    torch.manual_seed(3)
+    loss, qs, _ = agent.critic_loss(obs, actions, rewards, next_obs, dones, 0.4)
+    torch.manual_seed(3)  # the same a' ~ pi(s') (and REDQ's subset)
+    y, _ = agent.target(rewards, next_obs, dones, 0.4)
+    with torch.no_grad():
+        q = agent.qf(obs, actions)
+    expected = sum(((q[i] - y) ** 2).mean() for i in range(agent.args.num_q))
+    assert loss.item() == pytest.approx(expected.item(), rel=1e-6)
+    assert torch.equal(qs.detach(), q)
+
+
+def sac_actor_loss_by_hand(agent, obs, seed: int):
+    """a~ ~ pi(s) from `seed`, and SAC's loss on the mean of all N critics: (loss, pi, log pi, mode, Q mean)."""
+    torch.manual_seed(seed)
+    pi, log_pi, mode = agent.actor.sample(obs)
+    q_mean = agent.qf(obs, pi).mean(dim=0)  # all N, not the min
+    return (agent.ent_coef * log_pi - q_mean).mean(), pi, log_pi, mode, q_mean
+
+
+def test_actor_loss_is_entropy_term_minus_the_mean_of_all_critics(algo):
+    agent = make_agent(algo)
+    agent.ent_coef = torch.tensor(0.3)
+    obs, actions = make_batch()[:2]
+    torch.manual_seed(5)
+    loss, log_pi, q_pi = agent.actor_loss(obs, actions)
+    expected, _, hand_log_pi, _, q_mean = sac_actor_loss_by_hand(agent, obs, seed=5)
+    assert loss.item() == pytest.approx(expected.item(), rel=1e-6)
+    assert torch.equal(log_pi, hand_log_pi) and q_pi.shape == (agent.args.num_q, len(obs), 1)
+    with torch.no_grad():  # the min (the target's) would give another loss
+        assert (q_pi.min(dim=0).values < q_mean - 1e-4).any()
+
+
+def test_offline_actor_loss_by_hand(algo):
+    """TD3+BC's form: bc_alpha / mean |mean_i Q_i| (no gradient through it) times SAC's loss, plus
+    MSE(tanh(mean(s)), a). The critics' outputs are shifted to put their mean on both sides of 0."""
+    agent = make_agent(algo, offline=True, dataset="unused", bc_alpha=2.5)
+    agent.ent_coef = torch.tensor(0.3)
+    obs, actions = make_batch()[:2]
+    with torch.no_grad():
+        torch.manual_seed(5)
+        pi = agent.actor.sample(obs)[0]
+        agent.qf.layers[-1].bias -= agent.qf(obs, pi).mean(dim=0).median() - 0.01
+    torch.manual_seed(5)
+    loss = agent.actor_loss(obs, actions)[0]
+    sac, _, _, mode, q_mean = sac_actor_loss_by_hand(agent, obs, seed=5)
+    assert (q_mean > 0).any() and (q_mean < 0).any()
+    lmbda = 2.5 / q_mean.abs().mean().item()  # a float: no gradient through it
+    expected = lmbda * sac + ((mode - actions) ** 2).mean()
+    assert loss.item() == pytest.approx(expected.item(), rel=1e-6)
+    params = list(agent.actor.parameters())
+    grads = torch.autograd.grad(loss, params, retain_graph=True)
+    for got, want in zip(grads, torch.autograd.grad(expected, params), strict=True):
+        # float32 round-off of sums over the batch: relative to each gradient's largest element
+        torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-5 * want.abs().max().item())
+
+
+def test_ent_coef_loss_by_hand(algo):
+    """-(log ent_coef * (log pi + target entropy)).mean(), no gradient into log pi."""
+    agent = make_agent(algo, target_entropy=-3.0)
+    with torch.no_grad():
+        agent.log_ent_coef.fill_(0.4)
+    log_pi = torch.tensor([[-1.0], [0.5], [2.5]], requires_grad=True)
+    loss = agent.ent_coef_loss(log_pi)
+    assert loss.item() == pytest.approx(-0.4 * ((-1.0 - 3.0) + (0.5 - 3.0) + (2.5 - 3.0)) / 3, rel=1e-6)
+    grad_coef, grad_log_pi = torch.autograd.grad(loss, [agent.log_ent_coef, log_pi], allow_unused=True)
+    assert grad_coef.item() == pytest.approx(-((-4.0) + (-2.5) + (-0.5)) / 3, rel=1e-6)
+    assert grad_log_pi is None
+
+
+def test_one_actor_step_per_update_on_the_last_slice_after_the_critic_steps(algo):
+    """utd_ratio 3: three critic steps on the three slices, then one actor step on the last slice,
+    with the critics as the third critic step left them. A fixed ent_coef of 0 and a log-std at its
+    floor make the actor's loss deterministic (a~ = tanh(mean) to 1e-8): -mean Q(s, tanh(mean(s)))
+    over all critics; a large critic learning rate makes the critics move visibly."""
+    agent = make_agent(algo, batch_size=16, utd_ratio=3, ent_coef=0.0)
+    with torch.no_grad():
+        agent.actor.fc_logstd.weight.zero_()
+        agent.actor.fc_logstd.bias.fill_(-100.0)  # clamped to -20
+    agent.q_optimizer.param_groups[0]["lr"] = 0.05
+    batch = make_batch(48)
+    slices = [x.split(16) for x in batch[:1]][0]
+    with torch.no_grad():
+        modes = [agent.actor.mode(s) for s in slices]  # the actor does not move before its step
+        before = [-agent.qf(s, m).mean(dim=0).mean().item() for s, m in zip(slices, modes, strict=True)]
+    metrics = agent.update(batch, alpha=0.0)
+    with torch.no_grad():
+        after = [-agent.qf(s, m).mean(dim=0).mean().item() for s, m in zip(slices, modes, strict=True)]
+    loss = metrics["losses/actor_loss"].item()
+    assert loss == pytest.approx(after[2], rel=1e-5, abs=1e-6)
+    assert abs(after[2] - before[2]) > 1e-3 and abs(after[2] - after[0]) > 1e-3  # the other readings differ
+    assert agent.num_updates == 3
+    steps = {int(state["step"]) for state in agent.actor_optimizer.state.values()}
+    assert steps == {1}  # one actor step
+    assert {int(state["step"]) for state in agent.q_optimizer.state.values()} == {3}
 
 
 # --- MaxMin: the min over all critics --------------------------------------------------------
