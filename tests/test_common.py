@@ -1,6 +1,7 @@
 """What common.py measures and chooses for every script: the paper's alpha and t_switch tables, the
-Q-bias over states with a nearly complete Monte Carlo return, D4RL's normalized score, the offline
-loaders (D4RL files, Minari datasets), the v4 environment for D4RL files, environment keywords as
+Q-bias over states with a nearly complete Monte Carlo return (and the returns it compares with, by
+hand), D4RL's normalized score, SAC's target-entropy table, TD3+BC's state normalization, the
+offline loaders (D4RL files, Minari datasets), the v4 environment for D4RL files, environment keywords as
 bad input, and the video trigger of --capture-video."""
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ import gymnasium as gym
 import h5py
 import numpy as np
 import pytest
+import torch
 from conftest import assert_cli_error, read_csv
 
 import common
@@ -98,6 +100,32 @@ def test_no_complete_return_leaves_the_bias_empty(tmp_path):
     assert list(row) == common.EVAL_COLUMNS and common.EVAL_COLUMNS[-2:] == ["bias_states", "alpha"]
     assert (row["q_estimate"], row["mc_return"], row["bias_states"], row["alpha"]) == ("", "", "0", "0.25")
     assert float(row["return_mean"]) == 100.0
+
+
+def test_complete_returns_by_hand():
+    """gamma 0.5, rewards 1, 2, 3, 4: G3 = 4, G2 = 3 + 2 = 5, G1 = 2 + 2.5 = 4.5, G0 = 1 + 2.25 = 3.25.
+    Terminated: all four; truncated with a horizon of 3: the states with 3 or more rewards to go;
+    with SAC's entropy terms, those of the steps after the first: G2 = 3 + 0.5 (4 + 0.4)."""
+    rewards, entropy = [1.0, 2.0, 3.0, 4.0], [0.1, 0.2, 0.3, 0.4]
+    np.testing.assert_allclose(common.complete_returns(rewards, True, 0.5, 3), [3.25, 4.5, 5.0, 4.0], rtol=0, atol=0)
+    np.testing.assert_allclose(common.complete_returns(rewards, False, 0.5, 3), [3.25, 4.5], rtol=0, atol=0)
+    assert len(common.complete_returns(rewards, False, 0.5, None)) == 0
+    g2 = 3 + 0.5 * (4 + 0.4)
+    g1 = 2 + 0.5 * (g2 + 0.3)
+    g0 = 1 + 0.5 * (g1 + 0.2)
+    np.testing.assert_allclose(common.complete_returns(rewards, True, 0.5, 3, entropy), [g0, g1, g2, 4.0], rtol=1e-15)
+
+
+def test_q_bias_is_the_mean_q_minus_the_mean_discounted_return_of_the_same_states():
+    """A critic reading Q(s) = 10 t at step t of 3-step terminated episodes with rewards 1: the
+    estimate is the mean of 0, 10, 20 and the return the mean of 1 + 0.99 + 0.99^2, 1 + 0.99, 1."""
+    env = ConstantRewardEnv(terminate_at=3)
+    ev = common.evaluate(env, zero_policy, lambda s: 10.0 * s, seed=0, episodes=2, gamma=GAMMA, score_env_id=None)
+    assert (ev.return_mean, ev.return_std, ev.bias_states) == (3.0, 0.0, 6)
+    assert ev.q_estimate == pytest.approx(10.0, rel=1e-6)
+    assert ev.mc_return == pytest.approx(((1 + GAMMA + GAMMA**2) + (1 + GAMMA) + 1) / 3, rel=1e-12)
+    scored = common.evaluate(env, zero_policy, lambda s: 10.0 * s, 0, 1, GAMMA, "Hopper-v5")
+    assert scored.normalized_score == pytest.approx(100 * (3 + 20.272305) / (3234.3 + 20.272305), rel=1e-12)
 
 
 class RecordingStandIn(gym.Wrapper):
@@ -255,6 +283,38 @@ def test_d4rl_normalized_score():
     assert common.d4rl_normalized_score("Walker2d-v5", 4592.3) == pytest.approx(100.0)
     assert common.d4rl_normalized_score("Ant-v5", 1777.05) == pytest.approx(50.0)
     assert common.d4rl_normalized_score("Swimmer-v5", 100.0) is None
+
+
+# --- SAC's target entropy --------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("env_id", "act_dim", "expected"),
+    [("Hopper-v5", 3, -1.0), ("HalfCheetah-v5", 6, -3.0), ("Walker2d-v4", 6, -3.0), ("Ant-v5", 8, -4.0),
+     ("Humanoid-v5", 17, -2.0), ("HumanoidStandup-v5", 17, -17.0), ("Swimmer-v5", 2, -2.0),
+     ("sqt_test_envs:RecordingBox-v0", 2, -2.0)],
+)  # fmt: skip
+def test_target_entropy_is_redqs_table_else_minus_the_action_dimension(env_id, act_dim, expected):
+    assert common.target_entropy(env_id, act_dim) == expected
+
+
+# --- TD3+BC's state normalization ------------------------------------------------------------
+def test_normalize_states_by_hand():
+    """States and next states minus the states' per-dimension mean, over their std (ddof 0) + 1e-3;
+    every policy given keeps both, so that it acts on raw observations."""
+    obs = np.array([[0.0, 1.0], [2.0, 1.0], [4.0, 1.0]], np.float32)  # mean (2, 1), std (sqrt(8/3), 0)
+    next_obs = np.array([[1.0, 2.0], [3.0, 0.0], [5.0, 1.0]], np.float32)
+    data = common.OfflineDataset(obs, np.zeros((3, 1), np.float32), np.zeros(3, np.float32), next_obs,
+                                 np.zeros(3, np.float32), source="test")  # fmt: skip
+    actors = [td3_sqt.Actor(2, 1), td3_sqt.Actor(2, 1)]
+    data.normalize_states(*actors)
+    std = np.array([np.sqrt(8 / 3) + 1e-3, 1e-3])
+    np.testing.assert_allclose(data.observations, (obs - [2.0, 1.0]) / std, rtol=1e-6)
+    np.testing.assert_allclose(data.next_observations, (next_obs - [2.0, 1.0]) / std, rtol=1e-6)
+    assert data.next_observations[1, 1] == pytest.approx(-1000.0, rel=1e-4)  # a constant dimension: / 1e-3
+    for actor in actors:
+        np.testing.assert_allclose(actor.obs_mean.numpy(), [2.0, 1.0], rtol=1e-6)
+        np.testing.assert_allclose(actor.obs_std.numpy(), std, rtol=1e-6)
+        raw = torch.as_tensor(next_obs)
+        torch.testing.assert_close(actor.act(raw), actor(torch.as_tensor(data.next_observations)), rtol=1e-5, atol=1e-6)
 
 
 # --- offline data ----------------------------------------------------------------------------
