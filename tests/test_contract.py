@@ -1,6 +1,7 @@
-"""What every script promises, checked on all four: SQT's penalty and schedule, the outputs of an
-online smoke run and of offline runs on D4RL and Minari data, the one-line actor loader,
-determinism, and every bad input (in-process and from a real command line).
+"""What every script promises, checked on all four: SQT's penalty and schedule, the uniform replay
+buffer (TD3, MaxMin, REDQ), the outputs of an online smoke run and of offline runs on D4RL and
+Minari data, the one-line actor loader, determinism, and every bad input (in-process and from a
+real command line).
 
 Where the scripts legitimately differ, the difference is a field of SCRIPTS, not a branch."""
 
@@ -161,6 +162,47 @@ def test_sqt_coefficient_switch_and_ramp(algo):
     for call, expected in COEFFICIENTS:
         # abs=0: the zeros must be exactly 0 (before the switch SQT is off, not nearly off).
         assert algo.sqt_coefficient(*call) == pytest.approx(expected, abs=0), call
+
+
+# --- the uniform replay buffer (TD3, MaxMin, REDQ; TD7's LAP buffer is in test_td7.py) ---------
+@pytest.mark.parametrize("name", ["td3_sqt", "maxmin_sqt", "redq_sqt"])
+def test_replay_buffer_rows_ring_and_uniform_sample(name):
+    """Transition k is obs = k, action = -k, reward = 10 k, next_obs = k + 0.5, done = k odd. A
+    buffer of 4 holds the first 3 in rows 0-2, then after 6 the ring's 4, 5, 2, 3; a sample is the
+    rows at torch.randint(0, size) (uniform over the filled part): replayed from the same seed."""
+    algo = importlib.import_module(name)
+    rb = algo.ReplayBuffer(2, 1, 4, torch.device("cpu"))
+
+    def add(k: int) -> None:
+        rb.add(np.full(2, float(k)), np.array([-float(k)]), 10.0 * k, np.full(2, k + 0.5), bool(k % 2))
+
+    for k in range(3):
+        add(k)
+    torch.manual_seed(7)
+    obs, actions, rewards, next_obs, dones = rb.sample(50)
+    torch.manual_seed(7)
+    rows = torch.randint(0, 3, (50,)).float()
+    assert torch.equal(obs[:, 0], rows) and torch.equal(actions[:, 0], -rows) and torch.equal(rewards[:, 0], 10 * rows)
+    assert torch.equal(next_obs[:, 1], rows + 0.5) and torch.equal(dones[:, 0], rows % 2)
+    assert set(rows.tolist()) == {0.0, 1.0, 2.0}
+    for k in range(3, 6):
+        add(k)
+    assert (rb.size, rb.ptr) == (4, 2)
+    assert rb.obs[:, 0].tolist() == [4.0, 5.0, 2.0, 3.0] and rb.dones[:, 0].tolist() == [0.0, 1.0, 0.0, 1.0]
+    torch.manual_seed(8)
+    obs = rb.sample(50)[0]
+    torch.manual_seed(8)
+    assert torch.equal(obs[:, 0], rb.obs[torch.randint(0, 4, (50,)), 0])
+    # Offline: the dataset's columns, terminals as done.
+    states = np.arange(12.0, dtype=np.float32).reshape(6, 2)
+    data = common.OfflineDataset(observations=states, actions=-np.arange(6.0, dtype=np.float32)[:, None],
+                                 rewards=10 * np.arange(6.0, dtype=np.float32), next_observations=states + 0.5,
+                                 terminals=np.array([0, 0, 1, 0, 0, 1], np.float32), source="test")  # fmt: skip
+    rb = algo.ReplayBuffer.from_dataset(data, torch.device("cpu"))
+    assert (rb.size, rb.capacity) == (6, 6)
+    for name, column in zip(rb.FIELDS, (states, data.actions, data.rewards[:, None], states + 0.5,
+                                         data.terminals[:, None]), strict=True):  # fmt: skip
+        assert torch.equal(getattr(rb, name), torch.from_numpy(column)), name
 
 
 # --- the online smoke run --------------------------------------------------------------------
