@@ -1,7 +1,7 @@
-"""What every script promises, checked on all four: SQT's penalty and schedule, the uniform replay
-buffer (TD3, MaxMin, REDQ), the outputs of an online smoke run and of offline runs on D4RL and
-Minari data, the one-line actor loader, determinism, and every bad input (in-process and from a
-real command line).
+"""What every script promises, checked on all four: SQT's penalty and schedule, the published
+hyperparameters as defaults, the uniform replay buffer (TD3, MaxMin, REDQ), the outputs of an
+online smoke run and of offline runs on D4RL and Minari data, the one-line actor loader,
+determinism, and every bad input (in-process and from a real command line).
 
 Where the scripts legitimately differ, the difference is a field of SCRIPTS, not a branch."""
 
@@ -162,6 +162,33 @@ def test_sqt_coefficient_switch_and_ramp(algo):
     for call, expected in COEFFICIENTS:
         # abs=0: the zeros must be exactly 0 (before the switch SQT is off, not nearly off).
         assert algo.sqt_coefficient(*call) == pytest.approx(expected, abs=0), call
+
+
+# --- the published hyperparameters are the defaults ------------------------------------------
+# What the published implementations use (shared/REFERENCE.md), per script, with the evaluation
+# protocol of TD3's authors and SQT's defaults (None: the paper's tables); REDQ's utd_ratio None is
+# 20 online and 1 offline (test_sac.py::test_redq_utd_ratio_is_one_offline_unless_given).
+EVALUATION = dict(eval_freq=5000, eval_episodes=10, total_timesteps=1_000_000, buffer_size=1_000_000)
+SQT_DEFAULTS = dict(alpha=None, t_switch=None, alpha_ramp_steps=0, sqt_form="bootstrap")
+SAC_DEFAULTS = dict(learning_rate=3e-4, gamma=0.99, tau=0.005, batch_size=256, learning_starts=5000, ent_coef=None,
+                    target_entropy=None, bc_alpha=2.5, normalize_states=True)  # fmt: skip
+PUBLISHED = {
+    "td3_sqt": dict(learning_rate=3e-4, gamma=0.99, tau=0.005, batch_size=256, learning_starts=25_000,
+                    exploration_noise=0.1, policy_noise=0.2, noise_clip=0.5, policy_frequency=2, bc_alpha=2.5,
+                    normalize_states=True),
+    "td7_sqt": dict(learning_rate=3e-4, gamma=0.99, batch_size=256, learning_starts=25_000, exploration_noise=0.1,
+                    policy_noise=0.2, noise_clip=0.5, policy_frequency=2, target_update_rate=250, lap_alpha=0.4,
+                    min_priority=1.0, zs_dim=256, hidden_dim=256, use_checkpoints=True, max_eps_when_checkpointing=20,
+                    steps_before_checkpointing=750_000, reset_weight=0.9, bc_alpha=0.1, normalize_states=False),
+    "maxmin_sqt": dict(SAC_DEFAULTS, num_q=3, utd_ratio=1),
+    "redq_sqt": dict(SAC_DEFAULTS, num_q=10, num_min=2, utd_ratio=None),
+}  # fmt: skip
+
+
+def test_published_hyperparameters_are_the_defaults(script, algo):
+    args = algo.Args()
+    expected = {**PUBLISHED[script.name], **EVALUATION, **SQT_DEFAULTS}
+    assert {name: getattr(args, name) for name in expected} == expected
 
 
 # --- the uniform replay buffer (TD3, MaxMin, REDQ; TD7's LAP buffer is in test_td7.py) ---------
