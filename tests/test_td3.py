@@ -65,6 +65,32 @@ def test_target_from_t_switch_subtracts_exactly_the_penalty(agent_and_batch):
     assert std0.item() == pytest.approx(((q[0] - q[1]).abs() / math.sqrt(2)).mean().item(), rel=1e-6)
 
 
+def perturbed(*modules: torch.nn.Module) -> None:
+    with torch.no_grad():
+        for module in modules:
+            for p in module.parameters():
+                p.add_(0.2 * torch.randn_like(p))
+
+
+def test_target_reads_only_the_target_networks(agent_and_batch):
+    """Moving the online actor and critics leaves the target as it was, bit for bit; moving the
+    target actor or the target critics changes it."""
+    agent, rewards, next_obs, dones = agent_and_batch
+
+    def target() -> torch.Tensor:
+        torch.manual_seed(5)
+        return agent.target(rewards, next_obs, dones, 0.3)[0]
+
+    y = target()
+    perturbed(agent.actor, agent.qf)
+    assert torch.equal(target(), y)
+    perturbed(agent.actor_target)
+    y_actor = target()
+    assert not torch.allclose(y_actor, y, atol=1e-4)
+    perturbed(agent.qf_target)
+    assert not torch.allclose(target(), y_actor, atol=1e-4)
+
+
 def test_update_reports_penalty_and_delays_actor(agent_and_batch):
     agent, rewards, next_obs, dones = agent_and_batch
     obs, actions = torch.randn_like(next_obs), torch.rand(len(next_obs), 2) * 2 - 1

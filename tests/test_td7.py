@@ -478,6 +478,34 @@ def test_target_from_t_switch_subtracts_exactly_the_penalty(agent_with_wide_boun
     assert std1.item() > 0
 
 
+def test_target_reads_only_the_target_networks_and_the_fixed_target_encoder():
+    """Moving the online actor, critic, encoder and fixed encoder leaves the target as it was, bit
+    for bit; moving the target actor, the target critic or the fixed target encoder changes it."""
+    rb = random_buffer()
+    agent = tiny_agent(rb)
+    agent.value_min, agent.value_max = torch.tensor(-100.0), torch.tensor(100.0)  # TD7's [0, 0] would hide Q'
+    _, _, rewards, next_obs, dones, _ = rb.sample(16)
+
+    def target() -> torch.Tensor:
+        torch.manual_seed(5)
+        return agent.target(rewards, next_obs, dones, 0.3)[0]
+
+    def perturb(module: torch.nn.Module) -> None:
+        with torch.no_grad():
+            for p in module.parameters():
+                p.add_(0.2 * torch.randn_like(p))
+
+    y = target()
+    for module in (agent.actor, agent.qf, agent.encoder, agent.fixed_encoder):
+        perturb(module)
+    assert torch.equal(target(), y)
+    for module in (agent.actor_target, agent.qf_target, agent.fixed_encoder_target):
+        perturb(module)
+        moved = target()
+        assert not torch.allclose(moved, y, atol=1e-5)
+        y = moved
+
+
 # --- PartsLinear ---------------------------------------------------------------------------
 def test_parts_linear_equals_one_linear_on_the_concatenation():
     torch.manual_seed(0)
