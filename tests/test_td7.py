@@ -1,9 +1,9 @@
 """td7_sqt.py: TD7's parts (AvgL1Norm, SALE's encoders and loss, the critic's LAP loss on the fixed
 encoder, priorities and sampling, value clipping, the policy delay, the 250-step copies,
-checkpoints, PartsLinear, the policy's action and state maps, the exploration noise of a tiny run)
-and its SQT target against hand computations, what only TD7's smoke run shows, a run without
-checkpoints, and the bad input only TD7 takes. What every
-script promises is in test_contract.py."""
+checkpoints, PartsLinear, the critic and actor layers, the policy's action and state maps, the
+exploration noise of a tiny run) and its SQT target against hand computations, what only TD7's
+smoke run shows, a run without checkpoints, and the bad input only TD7 takes. What every script
+promises is in test_contract.py."""
 
 from __future__ import annotations
 
@@ -302,6 +302,33 @@ def test_actor_steps_every_policy_frequency_updates_only():
         assert not same(snapshot(agent.qf), critic) and not same(snapshot(agent.encoder), encoder), k
         assert same(snapshot(agent.actor), actor) == (k % 3 != 0), k
         assert ("losses/actor_loss" in metrics) == (k % 3 == 0), k
+
+
+def test_critic_and_actor_layers_by_hand():
+    """Critic head i: Linear(s, a) -> AvgL1Norm, concat [that, zsa, zs], ELU, Linear, ELU, Linear.
+    Actor: Linear(s) -> AvgL1Norm, concat [that, zs], ReLU, Linear, ReLU, Linear, tanh."""
+    torch.manual_seed(0)
+    critic, actor = td7_sqt.Critic(5, 2, 8, 16), td7_sqt.Actor(5, 2, 8, 16)
+    obs, actions, zsa, zs = torch.randn(6, 5), torch.rand(6, 2) * 2 - 1, torch.randn(6, 8), torch.randn(6, 8)
+
+    def layer(lin, *parts, i=None):
+        weights = [w if i is None else w[i] for w in lin.weights]
+        return torch.cat(parts, -1) @ torch.cat(weights, 0) + (lin.bias if i is None else lin.bias[i])
+
+    def norm(x):
+        return x / x.abs().mean(-1, keepdim=True)
+
+    with torch.no_grad():
+        qs = critic(obs, actions, zsa, zs)
+        for i in range(2):
+            h = F.elu(layer(critic.q1, norm(layer(critic.q0, obs, actions, i=i)), zsa, zs, i=i))
+            q = layer(critic.q3, F.elu(layer(critic.q2, h, i=i)), i=i)
+            torch.testing.assert_close(qs[i], q, rtol=1e-5, atol=1e-6)
+        h = F.relu(layer(actor.l1, norm(obs @ actor.l0.weight.T + actor.l0.bias), zs))
+        h = F.relu(h @ actor.l2.weight.T + actor.l2.bias)
+        torch.testing.assert_close(
+            actor(obs, zs), torch.tanh(h @ actor.l3.weight.T + actor.l3.bias), rtol=1e-5, atol=1e-6
+        )
 
 
 # --- the policy's maps, the offline buffer, exploration ----------------------------------------
