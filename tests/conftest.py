@@ -257,6 +257,35 @@ def smoke_run(tmp_path_factory):
     return run
 
 
+@pytest.fixture(scope="session")
+def recording_run(tmp_path_factory):
+    """`recording_run(name, **changes)`: script `name` trained on `sqt_test_envs:RecordingBox-v0`
+    (seed 3, 20 steps, learning from 8, one evaluation episode at steps 0 and 20, model.pt saved),
+    once per session for each set of changes, in its own directory. Returns the result, the
+    training env's steps and the evaluation env's (the instances whose first reset took the
+    run's seed, and seed + 100)."""
+    import sqt_test_envs
+
+    results = {}
+
+    def run(name: str, **changes) -> tuple[dict, list, list]:
+        key = (name, tuple(sorted(changes.items())))
+        if key not in results:
+            module = importlib.import_module(name)
+            args = module.Args(**{**dict(env_id="sqt_test_envs:RecordingBox-v0", seed=3, total_timesteps=20,
+                                         learning_starts=8, batch_size=4, alpha=0.0, eval_freq=20, eval_episodes=1,
+                                         save_model=True), **changes})  # fmt: skip
+            sqt_test_envs.RecordingBox.RECORDED.clear()
+            with pytest.MonkeyPatch.context() as mp:
+                mp.chdir(tmp_path_factory.mktemp(f"recording_{name}"))
+                result = module.train(args)
+            envs = {e.reset_seeds[0]: e.steps for e in sqt_test_envs.RecordingBox.RECORDED if e.reset_seeds}
+            results[key] = (result, envs[args.seed], envs[args.seed + 100])
+        return results[key]
+
+    return run
+
+
 # Malformed offline files (all named hopper_*, so the env is inferred as Hopper-v4), with extra
 # command-line arguments and the message each must give.
 BAD_DATASETS = {

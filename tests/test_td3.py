@@ -266,39 +266,51 @@ def test_critic_members_are_separate_mlps():
         torch.testing.assert_close(critic(obs, actions, members=slice(0, 1))[0], qs[0], rtol=1e-6, atol=1e-7)
 
 
-# --- exploration -----------------------------------------------------------------------------
-def training_env_steps(seed: int) -> list[tuple[np.ndarray, np.ndarray, bool]]:
-    """The steps of the training env of the run just made on RecordingBox: the instance whose
-    first reset took the run's seed (the evaluation env's take seed + 100)."""
-    (env,) = [e for e in sqt_test_envs.RecordingBox.RECORDED if e.reset_seeds[:1] == [seed]]
-    return env.steps
+# --- exploration and evaluation on a tiny run ------------------------------------------------
+# No actor step happens in this run (policy_frequency above its 12 updates): the saved actor is the
+# one that acted. An exploration noise of 1 makes the clip bind on some steps.
+RECORDING = dict(policy_frequency=100, exploration_noise=1.0)
+SCALE = np.array([1.0, 2.5])  # RecordingBox's (high - low) / 2
 
 
-def test_exploration_noise_is_gaussian_in_units_of_max_action_then_clipped(in_tmp):
-    """A tiny run on RecordingBox (actions in [-1, 1] x [-2, 3]): from learning_starts each action is
-    clip(pi(s) + N(0, exploration_noise) * (high - low) / 2, low, high), the noise drawn from
-    default_rng(seed). No actor step happens in the run (policy_frequency above its 12 updates), so
-    the saved actor is the one that acted. A noise of 1 makes the clip bind on some steps."""
-    sqt_test_envs.RecordingBox.RECORDED.clear()
-    args = td3_sqt.Args(env_id="sqt_test_envs:RecordingBox-v0", seed=3, total_timesteps=20, learning_starts=8,
-                        batch_size=4, policy_frequency=100, exploration_noise=1.0, alpha=0.0, eval_freq=20,
-                        eval_episodes=1, save_model=True)  # fmt: skip
-    result = td3_sqt.train(args)
-    steps = training_env_steps(3)
+def test_exploration_noise_is_gaussian_in_units_of_max_action_then_clipped(recording_run):
+    """From learning_starts each action is clip(pi(s) + N(0, exploration_noise) * (high - low) / 2,
+    low, high), the noise drawn from default_rng(seed); before it, random actions in the bounds."""
+    result, steps, _ = recording_run("td3_sqt", **RECORDING)
     assert len(steps) == 20
     actor = td3_sqt.load_actor(result["run_dir"] / "model.pt")
     rng = np.random.default_rng(3)
-    scale, low, high = np.array([1.0, 2.5]), sqt_test_envs.RecordingBox.LOW, sqt_test_envs.RecordingBox.HIGH
+    low, high = sqt_test_envs.RecordingBox.LOW, sqt_test_envs.RecordingBox.HIGH
     clipped = 0
     for obs, action, _ in steps[8:]:
         with torch.no_grad():
             mean = actor.act(torch.as_tensor(obs)).numpy()
-        unclipped = mean + rng.normal(0.0, 1.0, size=2) * scale
+        unclipped = mean + rng.normal(0.0, 1.0, size=2) * SCALE
         np.testing.assert_allclose(action, unclipped.clip(low, high), rtol=0, atol=1e-6)
         clipped += int(((unclipped < low) | (unclipped > high)).any())
     assert 0 < clipped < 12
-    for _, action, _ in steps[:8]:  # random actions before learning_starts, inside the bounds
+    for _, action, _ in steps[:8]:
         assert ((low <= action) & (action <= high)).all()
+
+
+def test_evaluation_acts_deterministically_and_its_q_estimate_is_the_critics_mean(recording_run):
+    """The evaluation's actions are pi(s) without noise; the last evaluation's Q estimate is the
+    mean over its 5 states (a terminated episode: all count) of the mean of both critics at
+    (s, pi(s)), with the critics the run ended with; its Monte Carlo return is 0 (rewards 0)."""
+    result, _, eval_steps = recording_run("td3_sqt", **RECORDING)
+    assert len(eval_steps) == 10  # steps 0 and 20, one episode of 5 each
+    ckpt = torch.load(result["run_dir"] / "model.pt", weights_only=False)
+    actor = td3_sqt.load_actor(result["run_dir"] / "model.pt")
+    critic = td3_sqt.Critic(3, 2)
+    critic.load_state_dict(ckpt["qf"])
+    states = torch.as_tensor(np.array([obs for obs, _, _ in eval_steps[5:]]))
+    with torch.no_grad():
+        for obs, action, _ in eval_steps:
+            np.testing.assert_allclose(action, actor.act(torch.as_tensor(obs)).numpy(), rtol=0, atol=1e-6)
+        q = critic(states, actor.act(states)).mean(dim=0).mean().item()
+    last = result["evaluations"][-1]
+    assert (last["step"], last["bias_states"], last["mc_return"]) == (20, 5, 0.0)
+    assert last["q_estimate"] == pytest.approx(q, rel=1e-5, abs=1e-7)
 
 
 # --- a learning check ----------------------------------------------------------------------

@@ -12,7 +12,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import sqt_test_envs
 import torch
 import torch.nn.functional as F
 from conftest import assert_cli_error, read_csv, read_scalars
@@ -371,40 +370,66 @@ def saved_buffer_actions(run_dir: Path) -> torch.Tensor:
     return torch.load(run_dir / common.CHECKPOINT, weights_only=False)["buffer"]["actions"]
 
 
-def test_exploration_noise_in_the_agents_action_space_then_mapped_to_the_bounds(in_tmp):
-    """A tiny run on RecordingBox (actions [-1, 1] x [-2, 3]): once the policy acts (from the first
-    episode end at or after learning_starts), each action the env gets is clip(pi(s) + N(0,
-    exploration_noise), -1, 1) * (high - low) / 2 + (high + low) / 2, the noise from
+# No actor step and no encoder copy happen in this run (policy_frequency and target_update_rate
+# above its updates): the saved policy is the one that acted. Policy checkpoints on (the default).
+RECORDING = dict(hidden_dim=16, zs_dim=8, policy_frequency=100, target_update_rate=1000, exploration_noise=0.8)
+SCALE, BIAS = np.array([1.0, 2.5]), np.array([0.0, 0.5])  # RecordingBox's bounds
+
+
+def test_exploration_noise_in_the_agents_action_space_then_mapped_to_the_bounds(recording_run):
+    """On RecordingBox (actions [-1, 1] x [-2, 3], episodes of 5): once the policy acts (from the
+    first episode end at or after learning_starts, step 10), each action the env gets is clip(pi(s)
+    + N(0, exploration_noise), -1, 1) * (high - low) / 2 + (high + low) / 2, the noise from
     default_rng(seed), and the buffer keeps the [-1, 1] action; random actions are mapped back to
-    [-1, 1] for the buffer. No actor step and no encoder copy happen in the run (policy_frequency
-    and target_update_rate above its updates), so the saved policy is the one that acted."""
-    sqt_test_envs.RecordingBox.RECORDED.clear()
-    args = td7_sqt.Args(env_id="sqt_test_envs:RecordingBox-v0", seed=3, total_timesteps=20, learning_starts=8,
-                        batch_size=4, hidden_dim=16, zs_dim=8, policy_frequency=100, target_update_rate=1000,
-                        exploration_noise=0.8, alpha=0.0, eval_freq=20, eval_episodes=1, save_model=True)  # fmt: skip
-    result = td7_sqt.train(args)
-    (env,) = [e for e in sqt_test_envs.RecordingBox.RECORDED if e.reset_seeds[:1] == [3]]
-    assert len(env.steps) == 20
-    first = next(t for t, (_, _, end) in enumerate(env.steps) if end and t >= 8) + 1  # 10: episodes of 5
+    [-1, 1] for the buffer. Training runs in bursts at episode ends, one update per step played
+    since the last burst: 5 at step 14's end and 5 at step 19's."""
+    result, steps, _ = recording_run("td7_sqt", **RECORDING)
+    assert len(steps) == 20
+    first = next(t for t, (_, _, end) in enumerate(steps) if end and t >= 8) + 1
     assert first == 10
+    ckpt = torch.load(result["run_dir"] / "model.pt", weights_only=False)
+    assert ckpt["training_steps"] == 10
     policy = td7_sqt.load_actor(result["run_dir"] / "model.pt")
     rng = np.random.default_rng(3)
-    scale, bias = np.array([1.0, 2.5]), np.array([0.0, 0.5])
     stored = saved_buffer_actions(result["run_dir"]).numpy()
     clipped = 0
-    for t, (obs, env_action, _) in enumerate(env.steps):
+    for t, (obs, env_action, _) in enumerate(steps):
         if t < first:  # random: inside the bounds, kept in [-1, 1]
-            np.testing.assert_allclose(stored[t], (env_action - bias) / scale, rtol=0, atol=1e-6)
+            np.testing.assert_allclose(stored[t], (env_action - BIAS) / SCALE, rtol=0, atol=1e-6)
             continue
         with torch.no_grad():
             s = (torch.as_tensor(obs) - policy.obs_mean) / policy.obs_std
             mean = policy(s[None])[0].numpy()
         unclipped = mean + rng.normal(0.0, 0.8, size=2)
         action = unclipped.clip(-1.0, 1.0)
-        np.testing.assert_allclose(env_action, action * scale + bias, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(env_action, action * SCALE + BIAS, rtol=0, atol=1e-6)
         np.testing.assert_allclose(stored[t], action, rtol=0, atol=1e-6)
         clipped += int((np.abs(unclipped) > 1).any())
     assert 0 < clipped < 10
+
+
+def test_evaluation_acts_with_the_checkpoint_and_its_q_estimate_is_the_critics_mean(recording_run):
+    """The evaluation's actions are the checkpoint policy's, mapped to the bounds, without noise;
+    the last evaluation's Q estimate is the mean over its 5 states of the mean of both heads at
+    (s, pi_checkpoint(s)) on the fixed encoder's zs and zsa, with the critic the run ended with."""
+    result, _, eval_steps = recording_run("td7_sqt", **RECORDING)
+    assert len(eval_steps) == 10
+    ckpt = torch.load(result["run_dir"] / "model.pt", weights_only=False)
+    assert all(torch.equal(ckpt["policy"][k], v) for k, v in ckpt["checkpoint"].items())
+    policy = td7_sqt.load_actor(result["run_dir"] / "model.pt")
+    critic, fixed = td7_sqt.Critic(3, 2, 8, 16), td7_sqt.Encoder(3, 2, 8, 16)
+    critic.load_state_dict(ckpt["qf"])
+    fixed.load_state_dict(ckpt["fixed_encoder"])
+    states = torch.as_tensor(np.array([obs for obs, _, _ in eval_steps[5:]]))
+    with torch.no_grad():
+        for obs, action, _ in eval_steps:
+            np.testing.assert_allclose(action, policy.act(torch.as_tensor(obs)[None])[0].numpy(), rtol=0, atol=1e-6)
+        a = policy(states)
+        zs = fixed.zs(states)
+        q = critic(states, a, fixed.zsa(zs, a), zs).mean(dim=0).mean().item()
+    last = result["evaluations"][-1]
+    assert (last["step"], last["bias_states"], last["mc_return"]) == (20, 5, 0.0)
+    assert last["q_estimate"] == pytest.approx(q, rel=1e-5, abs=1e-7)
 
 
 # --- checkpoints -----------------------------------------------------------------------------
