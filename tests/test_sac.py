@@ -11,6 +11,7 @@ import importlib
 import json
 import math
 
+import numpy as np
 import pytest
 import torch
 import torch.nn as nn
@@ -324,6 +325,32 @@ def test_one_actor_step_per_update_on_the_last_slice_after_the_critic_steps(algo
     steps = {int(state["step"]) for state in agent.actor_optimizer.state.values()}
     assert steps == {1}  # one actor step
     assert {int(state["step"]) for state in agent.q_optimizer.state.values()} == {3}
+
+
+# --- evaluation on a tiny run ----------------------------------------------------------------
+def test_evaluation_acts_with_tanh_mean_and_its_q_estimate_is_the_critics_mean(algo, recording_run):
+    """A tiny run on RecordingBox (actions [-1, 1] x [-2, 3]): the evaluation's actions are the
+    deterministic tanh(mean(s)) scaled to the bounds; the last evaluation's Q estimate is the mean
+    over its 5 states of the mean of all N critics at (s, that action), with the critics the run
+    ended with; utd_ratio critic updates per step from learning_starts."""
+    result, _, eval_steps = recording_run(algo.__name__, num_q=3, utd_ratio=2)
+    assert len(eval_steps) == 10  # steps 0 and 20, one episode of 5 each
+    ckpt = torch.load(result["run_dir"] / "model.pt", weights_only=False)
+    assert ckpt["num_updates"] == (20 - 8) * 2
+    actor = algo.load_actor(result["run_dir"] / "model.pt")
+    critic = algo.Critic(3, 2, num_q=3)
+    critic.load_state_dict(ckpt["qf"])
+    states = torch.as_tensor(np.array([obs for obs, _, _ in eval_steps[5:]]))
+    with torch.no_grad():
+        assert torch.equal(actor.action_scale, torch.tensor([1.0, 2.5]))
+        for obs, action, _ in eval_steps[5:]:
+            mean = actor(torch.as_tensor(obs)[None])[0][0]
+            expected = torch.tanh(mean) * torch.tensor([1.0, 2.5]) + torch.tensor([0.0, 0.5])
+            np.testing.assert_allclose(action, expected.numpy(), rtol=0, atol=1e-6)
+        q = critic(states, actor.mode(states)).mean(dim=0).mean().item()
+    last = result["evaluations"][-1]
+    assert (last["step"], last["bias_states"], last["mc_return"]) == (20, 5, 0.0)
+    assert last["q_estimate"] == pytest.approx(q, rel=1e-5, abs=1e-7)
 
 
 # --- MaxMin: the min over all critics --------------------------------------------------------
