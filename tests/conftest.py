@@ -286,6 +286,14 @@ def recording_run(tmp_path_factory):
     return run
 
 
+def saved_buffer(run_dir: Path) -> dict:
+    """The replay buffer's filled part (obs, actions, rewards, next_obs, dones) from the run's
+    final checkpoint."""
+    import torch
+
+    return torch.load(run_dir / "checkpoint.pt", weights_only=False)["buffer"]
+
+
 # Malformed offline files (all named hopper_*, so the env is inferred as Hopper-v4), with extra
 # command-line arguments and the message each must give.
 BAD_DATASETS = {

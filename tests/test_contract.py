@@ -1,5 +1,6 @@
 """What every script promises, checked on all four: SQT's penalty and schedule, the published
-hyperparameters as defaults, the uniform replay buffer (TD3, MaxMin, REDQ), the outputs of an
+hyperparameters as defaults, the uniform replay buffer (TD3, MaxMin, REDQ), time limits that are
+not terminal, the outputs of an
 online smoke run and of offline runs on D4RL and Minari data, the one-line actor loader,
 determinism, and every bad input (in-process and from a real command line).
 
@@ -17,7 +18,16 @@ from dataclasses import dataclass, field
 import numpy as np
 import pytest
 import torch
-from conftest import BAD_DATASETS, ROOT, SMOKE, SMOKE_OVERRIDES, assert_cli_error, read_csv, read_scalars
+from conftest import (
+    BAD_DATASETS,
+    ROOT,
+    SMOKE,
+    SMOKE_OVERRIDES,
+    assert_cli_error,
+    read_csv,
+    read_scalars,
+    saved_buffer,
+)
 
 import common
 
@@ -230,6 +240,35 @@ def test_replay_buffer_rows_ring_and_uniform_sample(name):
     for name, column in zip(rb.FIELDS, (states, data.actions, data.rewards[:, None], states + 0.5,
                                          data.terminals[:, None]), strict=True):  # fmt: skip
         assert torch.equal(getattr(rb, name), torch.from_numpy(column)), name
+
+
+# --- time limits are not terminal ------------------------------------------------------------
+TIME_LIMIT_RUN = {
+    "td3_sqt": {},
+    "td7_sqt": dict(hidden_dim=16, zs_dim=8),
+    "maxmin_sqt": dict(num_q=3),
+    "redq_sqt": dict(num_q=3, utd_ratio=1),
+}
+
+
+def test_time_limits_are_not_terminal_and_keep_the_true_final_state(script, recording_run):
+    """On RecordingBoxTimeLimit (even episodes terminate after 5 steps, odd ones run into the limit
+    of 7): the buffer's done is 1 exactly on the terminating steps, 0 on the truncated ones, and
+    every transition's next state is the env's true next observation (t + 1 of its episode), the
+    final one of a truncated episode included, not the next episode's first."""
+    result, steps, _ = recording_run(script.name, env_id="sqt_test_envs:RecordingBoxTimeLimit-v0",
+                                     **TIME_LIMIT_RUN[script.name])  # fmt: skip
+    buffer = saved_buffer(result["run_dir"])
+    assert len(steps) == 20 and buffer["dones"].shape == (20, 1)
+    np.testing.assert_array_equal(buffer["dones"][:, 0].numpy(), [float(end) for _, _, end in steps])
+    ends = [4, 11, 16]  # episodes: 5 steps terminated, 7 truncated, 5 terminated, then 3 of the next
+    assert [t for t, (_, _, end) in enumerate(steps) if end] == [4, 16]
+    for t, (obs, _, _) in enumerate(steps):
+        k = round((obs[0] + 1) / 0.3)  # the step within its episode
+        true_next = np.array([0.3 * (k + 1) - 1, 0.5 * (-1) ** (k + 1), 1.0], np.float32)
+        np.testing.assert_allclose(buffer["obs"][t].numpy(), obs, rtol=0, atol=1e-7)
+        np.testing.assert_allclose(buffer["next_obs"][t].numpy(), true_next, rtol=0, atol=1e-6)
+        assert (k == 0) == (t == 0 or t - 1 in ends)
 
 
 # --- the online smoke run --------------------------------------------------------------------

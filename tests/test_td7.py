@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from conftest import assert_cli_error, read_csv, read_scalars
+from conftest import assert_cli_error, read_csv, read_scalars, saved_buffer
 
 import common
 import td7_sqt
@@ -365,11 +365,6 @@ def test_offline_buffer_starts_every_priority_at_one():
     assert torch.equal(rb.dones[:, 0], torch.from_numpy(data.terminals))
 
 
-def saved_buffer_actions(run_dir: Path) -> torch.Tensor:
-    """The actions the run's replay buffer holds, from its final checkpoint."""
-    return torch.load(run_dir / common.CHECKPOINT, weights_only=False)["buffer"]["actions"]
-
-
 # No actor step and no encoder copy happen in this run (policy_frequency and target_update_rate
 # above its updates): the saved policy is the one that acted. Policy checkpoints on (the default).
 RECORDING = dict(hidden_dim=16, zs_dim=8, policy_frequency=100, target_update_rate=1000, exploration_noise=0.8)
@@ -391,7 +386,7 @@ def test_exploration_noise_in_the_agents_action_space_then_mapped_to_the_bounds(
     assert ckpt["training_steps"] == 10
     policy = td7_sqt.load_actor(result["run_dir"] / "model.pt")
     rng = np.random.default_rng(3)
-    stored = saved_buffer_actions(result["run_dir"]).numpy()
+    stored = saved_buffer(result["run_dir"])["actions"].numpy()
     clipped = 0
     for t, (obs, env_action, _) in enumerate(steps):
         if t < first:  # random: inside the bounds, kept in [-1, 1]
