@@ -158,6 +158,18 @@ def episodes() -> list[dict[str, np.ndarray]]:
 
 
 @pytest.fixture(scope="session")
+def box_hdf5(tmp_path_factory) -> tuple[Path, dict[str, np.ndarray]]:
+    """A D4RL-format file of 30 random transitions with RecordingBox's sizes (3-dim states, 2-dim
+    actions in [-1, 1] x [-2, 3]), one episode that terminates; and that episode."""
+    rng = np.random.default_rng(0)
+    n = 30
+    episode = {"observations": rng.normal(size=(n + 1, 3)), "actions": rng.uniform([-1, -2], [1, 3], (n, 2)),
+               "rewards": rng.normal(size=n), "terminations": np.eye(1, n, n - 1, dtype=bool)[0],
+               "truncations": np.zeros(n, bool)}  # fmt: skip
+    return write_d4rl_hdf5(tmp_path_factory.mktemp("box") / "box.hdf5", [episode]), episode
+
+
+@pytest.fixture(scope="session")
 def d4rl_hdf5(tmp_path_factory, episodes) -> Path:
     """A tiny `hopper_medium-v2.hdf5` in D4RL's format (the name lets scripts infer Hopper-v4)."""
     return write_d4rl_hdf5(tmp_path_factory.mktemp("d4rl") / "hopper_medium-v2.hdf5", episodes)

@@ -13,6 +13,7 @@ import math
 import subprocess
 import sys
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -268,6 +269,41 @@ def test_time_limits_are_not_terminal_and_keep_the_true_final_state(script, reco
         np.testing.assert_allclose(buffer["obs"][t].numpy(), obs, rtol=0, atol=1e-7)
         np.testing.assert_allclose(buffer["next_obs"][t].numpy(), true_next, rtol=0, atol=1e-6)
         assert (k == 0) == (t == 0 or t - 1 in ends)
+
+
+# Steps whose end trains (online): every step from learning_starts; TD7 (policy checkpoints) in
+# bursts at the episode ends after its policy starts acting (step 10: episodes of 5 steps).
+TRAINING_STEPS = {"td7_sqt": [14, 19]}
+
+
+def test_sqt_clock_is_the_environment_step_at_which_an_update_runs(script, algo, recording_run):
+    """t_switch 12, alpha 0.5 ramped over 4 steps, an evaluation after every step: each evaluation's
+    alpha (the latest update's) is sqt_coefficient at the environment step that update ran in,
+    0 before any update; all utd_ratio updates of a step, and all of a TD7 burst, share it."""
+    result, _, _ = recording_run(script.name, t_switch=12, alpha=0.5, alpha_ramp_steps=4, eval_freq=1,
+                                 **TIME_LIMIT_RUN[script.name])  # fmt: skip
+    rows = read_csv(result["run_dir"] / "evaluations.csv")
+    assert [int(r["step"]) for r in rows] == list(range(21))
+    trained = TRAINING_STEPS.get(script.name, list(range(8, 20)))
+    for r in rows:
+        done = [g for g in trained if g < int(r["step"])]
+        expected = algo.sqt_coefficient(done[-1], 0.5, 12, 4) if done else 0.0
+        assert float(r["alpha"]) == expected, r["step"]
+    assert {float(r["alpha"]) for r in rows} >= {0.0, 0.5}
+
+
+def test_sqt_clock_offline_is_the_gradient_step(script, algo, in_tmp, box_hdf5):
+    """Offline (one gradient step per step, from step 0), t_switch 0, alpha 0.5 ramped over 4
+    steps, an evaluation after every step: each evaluation's alpha is sqt_coefficient at the
+    gradient step just made (0.125 after step 1: the updates start at step 0)."""
+    algo.train(algo.Args(offline=True, dataset=str(box_hdf5[0]), env_id="sqt_test_envs:RecordingBox-v0",
+                         total_timesteps=10, t_switch=0, alpha=0.5, alpha_ramp_steps=4, eval_freq=1, eval_episodes=1,
+                         batch_size=4, run_dir="run", **TIME_LIMIT_RUN[script.name]))  # fmt: skip
+    rows = read_csv(Path("run") / "evaluations.csv")
+    assert [int(r["step"]) for r in rows] == list(range(11))
+    for r in rows:
+        k = int(r["step"])
+        assert float(r["alpha"]) == (algo.sqt_coefficient(k - 1, 0.5, 0, 4) if k else 0.0), k
 
 
 # --- the online smoke run --------------------------------------------------------------------

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from conftest import assert_cli_error, read_csv, read_scalars, saved_buffer, write_d4rl_hdf5
+from conftest import assert_cli_error, read_csv, read_scalars, saved_buffer
 
 import common
 import td7_sqt
@@ -427,16 +427,11 @@ def test_evaluation_acts_with_the_checkpoint_and_its_q_estimate_is_the_critics_m
     assert last["q_estimate"] == pytest.approx(q, rel=1e-5, abs=1e-7)
 
 
-def test_offline_actions_are_mapped_to_the_agents_action_space(in_tmp, monkeypatch):
+def test_offline_actions_are_mapped_to_the_agents_action_space(in_tmp, monkeypatch, box_hdf5):
     """Offline on RecordingBox's bounds ([-1, 1] x [-2, 3]; D4RL's Hopper, HalfCheetah, Walker2d
     and Ant are [-1, 1], Minari's Humanoid is [-0.4, 0.4]): the buffer is filled with the dataset's
     actions minus (high + low) / 2, over (high - low) / 2."""
-    rng = np.random.default_rng(0)
-    n = 30
-    episode = {"observations": rng.normal(size=(n + 1, 3)), "actions": rng.uniform([-1, -2], [1, 3], (n, 2)),
-               "rewards": rng.normal(size=n), "terminations": np.eye(1, n, n - 1, dtype=bool)[0],
-               "truncations": np.zeros(n, bool)}  # fmt: skip
-    path = write_d4rl_hdf5(in_tmp / "box.hdf5", [episode])
+    path, episode = box_hdf5
     filled = []
     fill = td7_sqt.LAPBuffer.fill
 
