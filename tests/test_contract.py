@@ -1,7 +1,8 @@
 """What every script promises, checked on all four: SQT's penalty and schedule, the published
 hyperparameters as defaults, the uniform replay buffer (TD3, MaxMin, REDQ), time limits that are
-not terminal, the outputs of an online smoke run and of offline runs on D4RL and Minari data, the
-one-line actor loader, determinism, and every bad input (in-process and from a real command line).
+not terminal, SQT's clock in each loop, the outputs of an online smoke run and of offline runs on
+D4RL and Minari data, the one-line actor loader, determinism, and every bad input (in-process and
+from a real command line).
 
 Where the scripts legitimately differ, the difference is a field of SCRIPTS, not a branch."""
 
