@@ -158,6 +158,18 @@ def episodes() -> list[dict[str, np.ndarray]]:
 
 
 @pytest.fixture(scope="session")
+def box_hdf5(tmp_path_factory) -> tuple[Path, dict[str, np.ndarray]]:
+    """A D4RL-format file of 30 random transitions with RecordingBox's sizes (3-dim states, 2-dim
+    actions in [-1, 1] x [-2, 3]), one episode that terminates; and that episode."""
+    rng = np.random.default_rng(0)
+    n = 30
+    episode = {"observations": rng.normal(size=(n + 1, 3)), "actions": rng.uniform([-1, -2], [1, 3], (n, 2)),
+               "rewards": rng.normal(size=n), "terminations": np.eye(1, n, n - 1, dtype=bool)[0],
+               "truncations": np.zeros(n, bool)}  # fmt: skip
+    return write_d4rl_hdf5(tmp_path_factory.mktemp("box") / "box.hdf5", [episode]), episode
+
+
+@pytest.fixture(scope="session")
 def d4rl_hdf5(tmp_path_factory, episodes) -> Path:
     """A tiny `hopper_medium-v2.hdf5` in D4RL's format (the name lets scripts infer Hopper-v4)."""
     return write_d4rl_hdf5(tmp_path_factory.mktemp("d4rl") / "hopper_medium-v2.hdf5", episodes)
@@ -272,6 +284,43 @@ def smoke_run(tmp_path_factory):
         return results[name]
 
     return run
+
+
+@pytest.fixture(scope="session")
+def recording_run(tmp_path_factory):
+    """`recording_run(name, **changes)`: script `name` trained on `sqt_test_envs:RecordingBox-v0`
+    (seed 3, 20 steps, learning from 8, one evaluation episode at steps 0 and 20, model.pt saved),
+    once per session for each set of changes, in its own directory. Returns the result, the
+    training env's steps and the evaluation env's (the instances whose first reset took the
+    run's seed, and seed + 100)."""
+    import sqt_test_envs
+
+    results = {}
+
+    def run(name: str, **changes) -> tuple[dict, list, list]:
+        key = (name, tuple(sorted(changes.items())))
+        if key not in results:
+            module = importlib.import_module(name)
+            args = module.Args(**{**dict(env_id="sqt_test_envs:RecordingBox-v0", seed=3, total_timesteps=20,
+                                         learning_starts=8, batch_size=4, alpha=0.0, eval_freq=20, eval_episodes=1,
+                                         save_model=True), **changes})  # fmt: skip
+            sqt_test_envs.RecordingBox.RECORDED.clear()
+            with pytest.MonkeyPatch.context() as mp:
+                mp.chdir(tmp_path_factory.mktemp(f"recording_{name}"))
+                result = module.train(args)
+            envs = {e.reset_seeds[0]: e.steps for e in sqt_test_envs.RecordingBox.RECORDED if e.reset_seeds}
+            results[key] = (result, envs[args.seed], envs[args.seed + 100])
+        return results[key]
+
+    return run
+
+
+def saved_buffer(run_dir: Path) -> dict:
+    """The replay buffer's filled part (obs, actions, rewards, next_obs, dones) from the run's
+    final checkpoint."""
+    import torch
+
+    return torch.load(run_dir / "checkpoint.pt", weights_only=False)["buffer"]
 
 
 # Malformed offline files (all named hopper_*, so the env is inferred as Hopper-v4), with extra

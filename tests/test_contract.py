@@ -1,6 +1,8 @@
-"""What every script promises, checked on all four: SQT's penalty and schedule, the outputs of an
-online smoke run and of offline runs on D4RL and Minari data, the one-line actor loader,
-determinism, and every bad input (in-process and from a real command line).
+"""What every script promises, checked on all four: SQT's penalty and schedule, the published
+hyperparameters as defaults, the uniform replay buffer (TD3, MaxMin, REDQ), time limits that are
+not terminal, SQT's clock in each loop, the outputs of an online smoke run and of offline runs on
+D4RL and Minari data, the one-line actor loader, determinism, and every bad input (in-process and
+from a real command line).
 
 Where the scripts legitimately differ, the difference is a field of SCRIPTS, not a branch."""
 
@@ -12,11 +14,21 @@ import math
 import subprocess
 import sys
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from conftest import BAD_DATASETS, ROOT, SMOKE, SMOKE_OVERRIDES, assert_cli_error, read_csv, read_scalars
+from conftest import (
+    BAD_DATASETS,
+    ROOT,
+    SMOKE,
+    SMOKE_OVERRIDES,
+    assert_cli_error,
+    read_csv,
+    read_scalars,
+    saved_buffer,
+)
 
 import common
 
@@ -161,6 +173,138 @@ def test_sqt_coefficient_switch_and_ramp(algo):
     for call, expected in COEFFICIENTS:
         # abs=0: the zeros must be exactly 0 (before the switch SQT is off, not nearly off).
         assert algo.sqt_coefficient(*call) == pytest.approx(expected, abs=0), call
+
+
+# --- the published hyperparameters are the defaults ------------------------------------------
+# What the published implementations use (shared/REFERENCE.md), per script, with the evaluation
+# protocol of TD3's authors and SQT's defaults (None: the paper's tables); REDQ's utd_ratio None is
+# 20 online and 1 offline (test_sac.py::test_redq_utd_ratio_is_one_offline_unless_given).
+EVALUATION = dict(eval_freq=5000, eval_episodes=10, total_timesteps=1_000_000, buffer_size=1_000_000)
+SQT_DEFAULTS = dict(alpha=None, t_switch=None, alpha_ramp_steps=0, sqt_form="bootstrap")
+SAC_DEFAULTS = dict(learning_rate=3e-4, gamma=0.99, tau=0.005, batch_size=256, learning_starts=5000, ent_coef=None,
+                    target_entropy=None, bc_alpha=2.5, normalize_states=True)  # fmt: skip
+PUBLISHED = {
+    "td3_sqt": dict(learning_rate=3e-4, gamma=0.99, tau=0.005, batch_size=256, learning_starts=25_000,
+                    exploration_noise=0.1, policy_noise=0.2, noise_clip=0.5, policy_frequency=2, bc_alpha=2.5,
+                    normalize_states=True),
+    "td7_sqt": dict(learning_rate=3e-4, gamma=0.99, batch_size=256, learning_starts=25_000, exploration_noise=0.1,
+                    policy_noise=0.2, noise_clip=0.5, policy_frequency=2, target_update_rate=250, lap_alpha=0.4,
+                    min_priority=1.0, zs_dim=256, hidden_dim=256, use_checkpoints=True, max_eps_when_checkpointing=20,
+                    steps_before_checkpointing=750_000, reset_weight=0.9, bc_alpha=0.1, normalize_states=False),
+    "maxmin_sqt": dict(SAC_DEFAULTS, num_q=3, utd_ratio=1),
+    "redq_sqt": dict(SAC_DEFAULTS, num_q=10, num_min=2, utd_ratio=None),
+}  # fmt: skip
+
+
+def test_published_hyperparameters_are_the_defaults(script, algo):
+    args = algo.Args()
+    expected = {**PUBLISHED[script.name], **EVALUATION, **SQT_DEFAULTS}
+    assert {name: getattr(args, name) for name in expected} == expected
+
+
+# --- the uniform replay buffer (TD3, MaxMin, REDQ; TD7's LAP buffer is in test_td7.py) ---------
+@pytest.mark.parametrize("name", ["td3_sqt", "maxmin_sqt", "redq_sqt"])
+def test_replay_buffer_rows_ring_and_uniform_sample(name):
+    """Transition k is obs = k, action = -k, reward = 10 k, next_obs = k + 0.5, done = k odd. A
+    buffer of 4 holds the first 3 in rows 0-2, then after 6 the ring's 4, 5, 2, 3; a sample is the
+    rows at torch.randint(0, size) (uniform over the filled part): replayed from the same seed."""
+    algo = importlib.import_module(name)
+    rb = algo.ReplayBuffer(2, 1, 4, torch.device("cpu"))
+
+    def add(k: int) -> None:
+        rb.add(np.full(2, float(k)), np.array([-float(k)]), 10.0 * k, np.full(2, k + 0.5), bool(k % 2))
+
+    for k in range(3):
+        add(k)
+    torch.manual_seed(7)
+    obs, actions, rewards, next_obs, dones = rb.sample(50)
+    torch.manual_seed(7)
+    rows = torch.randint(0, 3, (50,)).float()
+    assert torch.equal(obs[:, 0], rows) and torch.equal(actions[:, 0], -rows) and torch.equal(rewards[:, 0], 10 * rows)
+    assert torch.equal(next_obs[:, 1], rows + 0.5) and torch.equal(dones[:, 0], rows % 2)
+    assert set(rows.tolist()) == {0.0, 1.0, 2.0}
+    for k in range(3, 6):
+        add(k)
+    assert (rb.size, rb.ptr) == (4, 2)
+    assert rb.obs[:, 0].tolist() == [4.0, 5.0, 2.0, 3.0] and rb.dones[:, 0].tolist() == [0.0, 1.0, 0.0, 1.0]
+    torch.manual_seed(8)
+    obs = rb.sample(50)[0]
+    torch.manual_seed(8)
+    assert torch.equal(obs[:, 0], rb.obs[torch.randint(0, 4, (50,)), 0])
+    # Offline: the dataset's columns, terminals as done.
+    states = np.arange(12.0, dtype=np.float32).reshape(6, 2)
+    data = common.OfflineDataset(observations=states, actions=-np.arange(6.0, dtype=np.float32)[:, None],
+                                 rewards=10 * np.arange(6.0, dtype=np.float32), next_observations=states + 0.5,
+                                 terminals=np.array([0, 0, 1, 0, 0, 1], np.float32), source="test")  # fmt: skip
+    rb = algo.ReplayBuffer.from_dataset(data, torch.device("cpu"))
+    assert (rb.size, rb.capacity) == (6, 6)
+    for name, column in zip(rb.FIELDS, (states, data.actions, data.rewards[:, None], states + 0.5,
+                                         data.terminals[:, None]), strict=True):  # fmt: skip
+        assert torch.equal(getattr(rb, name), torch.from_numpy(column)), name
+
+
+# --- time limits are not terminal ------------------------------------------------------------
+TIME_LIMIT_RUN = {
+    "td3_sqt": {},
+    "td7_sqt": dict(hidden_dim=16, zs_dim=8),
+    "maxmin_sqt": dict(num_q=3),
+    "redq_sqt": dict(num_q=3, utd_ratio=1),
+}
+
+
+def test_time_limits_are_not_terminal_and_keep_the_true_final_state(script, recording_run):
+    """On RecordingBoxTimeLimit (even episodes terminate after 5 steps, odd ones run into the limit
+    of 7): the buffer's done is 1 exactly on the terminating steps, 0 on the truncated ones, and
+    every transition's next state is the env's true next observation (t + 1 of its episode), the
+    final one of a truncated episode included, not the next episode's first."""
+    result, steps, _ = recording_run(script.name, env_id="sqt_test_envs:RecordingBoxTimeLimit-v0",
+                                     **TIME_LIMIT_RUN[script.name])  # fmt: skip
+    buffer = saved_buffer(result["run_dir"])
+    assert len(steps) == 20 and buffer["dones"].shape == (20, 1)
+    np.testing.assert_array_equal(buffer["dones"][:, 0].numpy(), [float(end) for _, _, end in steps])
+    ends = [4, 11, 16]  # episodes: 5 steps terminated, 7 truncated, 5 terminated, then 3 of the next
+    assert [t for t, (_, _, end) in enumerate(steps) if end] == [4, 16]
+    for t, (obs, _, _) in enumerate(steps):
+        k = round((obs[0] + 1) / 0.3)  # the step within its episode
+        true_next = np.array([0.3 * (k + 1) - 1, 0.5 * (-1) ** (k + 1), 1.0], np.float32)
+        np.testing.assert_allclose(buffer["obs"][t].numpy(), obs, rtol=0, atol=1e-7)
+        np.testing.assert_allclose(buffer["next_obs"][t].numpy(), true_next, rtol=0, atol=1e-6)
+        assert (k == 0) == (t == 0 or t - 1 in ends)
+
+
+# Steps whose end trains (online): every step from learning_starts; TD7 (policy checkpoints) in
+# bursts at the episode ends after its policy starts acting (step 10: episodes of 5 steps).
+TRAINING_STEPS = {"td7_sqt": [14, 19]}
+
+
+def test_sqt_clock_is_the_environment_step_at_which_an_update_runs(script, algo, recording_run):
+    """t_switch 12, alpha 0.5 ramped over 4 steps, an evaluation after every step: each evaluation's
+    alpha (the latest update's) is sqt_coefficient at the environment step that update ran in,
+    0 before any update; all utd_ratio updates of a step, and all of a TD7 burst, share it."""
+    result, _, _ = recording_run(script.name, t_switch=12, alpha=0.5, alpha_ramp_steps=4, eval_freq=1,
+                                 **TIME_LIMIT_RUN[script.name])  # fmt: skip
+    rows = read_csv(result["run_dir"] / "evaluations.csv")
+    assert [int(r["step"]) for r in rows] == list(range(21))
+    trained = TRAINING_STEPS.get(script.name, list(range(8, 20)))
+    for r in rows:
+        done = [g for g in trained if g < int(r["step"])]
+        expected = algo.sqt_coefficient(done[-1], 0.5, 12, 4) if done else 0.0
+        assert float(r["alpha"]) == expected, r["step"]
+    assert {float(r["alpha"]) for r in rows} >= {0.0, 0.5}
+
+
+def test_sqt_clock_offline_is_the_gradient_step(script, algo, in_tmp, box_hdf5):
+    """Offline (one gradient step per step, from step 0), t_switch 0, alpha 0.5 ramped over 4
+    steps, an evaluation after every step: each evaluation's alpha is sqt_coefficient at the
+    gradient step just made (0.125 after step 1: the updates start at step 0)."""
+    algo.train(algo.Args(offline=True, dataset=str(box_hdf5[0]), env_id="sqt_test_envs:RecordingBox-v0",
+                         total_timesteps=10, t_switch=0, alpha=0.5, alpha_ramp_steps=4, eval_freq=1, eval_episodes=1,
+                         batch_size=4, run_dir="run", **TIME_LIMIT_RUN[script.name]))  # fmt: skip
+    rows = read_csv(Path("run") / "evaluations.csv")
+    assert [int(r["step"]) for r in rows] == list(range(11))
+    for r in rows:
+        k = int(r["step"])
+        assert float(r["alpha"]) == (algo.sqt_coefficient(k - 1, 0.5, 0, 4) if k else 0.0), k
 
 
 # --- the online smoke run --------------------------------------------------------------------

@@ -1,7 +1,9 @@
-"""td7_sqt.py: TD7's parts (AvgL1Norm, LAP loss, priorities and sampling, value clipping, the
-250-step copies, checkpoints, PartsLinear) and its SQT target against hand computations, what only
-TD7's smoke run shows, a run without checkpoints, and the bad input only TD7 takes. What every
-script promises is in test_contract.py."""
+"""td7_sqt.py: TD7's parts (AvgL1Norm, SALE's encoders and loss, the critic's LAP loss on the fixed
+encoder, priorities and sampling, value clipping, the policy delay, the 250-step copies,
+checkpoints, PartsLinear, the critic and actor layers, the policy's action and state maps, the
+exploration noise of a tiny run) and its SQT target against hand computations, what only TD7's
+smoke run shows, a run without checkpoints, and the bad input only TD7 takes. What every script
+promises is in test_contract.py."""
 
 from __future__ import annotations
 
@@ -11,8 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import assert_cli_error, read_csv, read_scalars
+import torch.nn.functional as F
+from conftest import assert_cli_error, read_csv, read_scalars, saved_buffer
 
+import common
 import td7_sqt
 
 
@@ -193,6 +197,257 @@ def test_actor_loss_mean_of_both_heads_and_offline_bc_term(offline):
     assert loss.item() == pytest.approx(expected.item(), rel=1e-5)
 
 
+# --- SALE, the critic's loss, priorities and the policy delay ---------------------------------
+def zs_by_hand(enc: td7_sqt.Encoder, obs: torch.Tensor) -> torch.Tensor:
+    """f(s): 3 layers with ELU between, AvgL1Norm on the output (the layers' own weights)."""
+    h = F.elu(obs @ enc.zs1.weight.T + enc.zs1.bias)
+    h = F.elu(h @ enc.zs2.weight.T + enc.zs2.bias)
+    z = h @ enc.zs3.weight.T + enc.zs3.bias
+    return z / z.abs().mean(-1, keepdim=True)
+
+
+def zsa_by_hand(enc: td7_sqt.Encoder, zs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    """g(zs, a): a linear layer on [zs, a], then 2 more with ELU between; not normalized."""
+    h = F.elu(torch.cat([zs, actions], -1) @ torch.cat(list(enc.zsa1.weights), 0) + enc.zsa1.bias)
+    h = F.elu(h @ enc.zsa2.weight.T + enc.zsa2.bias)
+    return h @ enc.zsa3.weight.T + enc.zsa3.bias
+
+
+def moved_encoder(agent: td7_sqt.TD7) -> None:
+    """The current encoder away from the fixed ones, as between two 250-step copies."""
+    with torch.no_grad():
+        for p in agent.encoder.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+
+
+def test_encoder_loss_is_sales_mse_to_the_next_states_embedding():
+    """MSE(g(f(s), a), f(s')), f(s') of the current encoder (not the fixed one) without gradient."""
+    rb = random_buffer()
+    agent = tiny_agent(rb)
+    moved_encoder(agent)
+    obs, actions, _, next_obs, _, _ = rb.sample(16)
+    loss = agent.encoder_loss(obs, actions, next_obs)
+    enc = agent.encoder
+    next_zs = zs_by_hand(enc, next_obs).detach()
+    expected = ((zsa_by_hand(enc, zs_by_hand(enc, obs), actions) - next_zs) ** 2).mean()
+    assert loss.item() == pytest.approx(expected.item(), rel=1e-5)
+    params = list(enc.parameters())
+    grads = torch.autograd.grad(loss, params, allow_unused=True)
+    hand = torch.autograd.grad(expected, params, allow_unused=True)
+    for got, want in zip(grads, hand, strict=True):
+        if want is None:
+            assert got is None or not got.any()
+        else:
+            torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-7)
+
+
+def critic_loss_by_hand(agent: td7_sqt.TD7, obs, actions, rewards, next_obs, dones, alpha, seed):
+    """|Q - y| of both heads on the fixed encoder's zs and zsa, and LAP's Huber loss of it (the
+    target drawn with `seed`)."""
+    torch.manual_seed(seed)
+    y, _ = agent.target(rewards, next_obs, dones, alpha)
+    with torch.no_grad():
+        zs = agent.fixed_encoder.zs(obs)
+        qs = agent.qf(obs, actions, agent.fixed_encoder.zsa(zs, actions), zs)
+    td = (qs - y).abs()
+    huber = torch.where(td < 1.0, 0.5 * td**2, td).sum(0).mean()  # min_priority 1
+    return td, huber
+
+
+def test_critic_loss_is_lap_huber_on_the_fixed_encoder():
+    rb = random_buffer()
+    agent = tiny_agent(rb)
+    moved_encoder(agent)
+    obs, actions, rewards, next_obs, dones, _ = rb.sample(16)
+    torch.manual_seed(4)
+    c = agent.critic_loss(obs, actions, rewards, next_obs, dones, 0.3)
+    td, huber = critic_loss_by_hand(agent, obs, actions, rewards, next_obs, dones, 0.3, seed=4)
+    torch.testing.assert_close(c.td.detach(), td, rtol=1e-6, atol=1e-7)
+    assert c.loss.item() == pytest.approx(huber.item(), rel=1e-6)
+    assert (td < 1).any() and (td >= 1).any()  # both branches of the Huber loss
+    with torch.no_grad():  # the current encoder would give another loss
+        zs = agent.encoder.zs(obs)
+        qs = agent.qf(obs, actions, agent.encoder.zsa(zs, actions), zs)
+    assert not torch.allclose(qs, c.qs.detach(), atol=1e-4)
+
+
+def test_update_sets_the_batchs_lap_priorities_from_its_td():
+    rb = random_buffer()
+    agent = tiny_agent(rb)
+    for _ in range(3):  # priorities away from 1
+        agent.update(rb.sample(16), 0.0)
+    idx = torch.arange(20, 36)  # 16 distinct rows
+    batch = (rb.obs[idx], rb.actions[idx], rb.rewards[idx], rb.next_obs[idx], rb.dones[idx], idx)
+    td, _ = critic_loss_by_hand(agent, *batch[:5], 0.2, seed=6)
+    others = rb.priority.clone()
+    max_before = rb.max_priority.clone()
+    torch.manual_seed(6)  # the same target noise: the encoder step before the critic's draws nothing
+    agent.update(batch, 0.2)
+    expected = td.max(dim=0).values.clamp(min=1.0).pow(0.4).view(-1)
+    torch.testing.assert_close(rb.priority[idx], expected, rtol=1e-6, atol=1e-7)
+    assert (expected > 1).any()
+    rest = torch.ones(len(others), dtype=torch.bool)
+    rest[idx] = False
+    assert torch.equal(rb.priority[rest], others[rest])
+    assert rb.max_priority.item() == max(max_before.item(), expected.max().item())
+
+
+def test_actor_steps_every_policy_frequency_updates_only():
+    rb = random_buffer()
+    agent = tiny_agent(rb, policy_frequency=3)
+    for k in range(1, 7):
+        actor, critic, encoder = snapshot(agent.actor), snapshot(agent.qf), snapshot(agent.encoder)
+        metrics = agent.update(rb.sample(16), 0.0)
+        assert not same(snapshot(agent.qf), critic) and not same(snapshot(agent.encoder), encoder), k
+        assert same(snapshot(agent.actor), actor) == (k % 3 != 0), k
+        assert ("losses/actor_loss" in metrics) == (k % 3 == 0), k
+
+
+def test_critic_and_actor_layers_by_hand():
+    """Critic head i: Linear(s, a) -> AvgL1Norm, concat [that, zsa, zs], ELU, Linear, ELU, Linear.
+    Actor: Linear(s) -> AvgL1Norm, concat [that, zs], ReLU, Linear, ReLU, Linear, tanh."""
+    torch.manual_seed(0)
+    critic, actor = td7_sqt.Critic(5, 2, 8, 16), td7_sqt.Actor(5, 2, 8, 16)
+    obs, actions, zsa, zs = torch.randn(6, 5), torch.rand(6, 2) * 2 - 1, torch.randn(6, 8), torch.randn(6, 8)
+
+    def layer(lin, *parts, i=None):
+        weights = [w if i is None else w[i] for w in lin.weights]
+        return torch.cat(parts, -1) @ torch.cat(weights, 0) + (lin.bias if i is None else lin.bias[i])
+
+    def norm(x):
+        return x / x.abs().mean(-1, keepdim=True)
+
+    with torch.no_grad():
+        qs = critic(obs, actions, zsa, zs)
+        for i in range(2):
+            h = F.elu(layer(critic.q1, norm(layer(critic.q0, obs, actions, i=i)), zsa, zs, i=i))
+            q = layer(critic.q3, F.elu(layer(critic.q2, h, i=i)), i=i)
+            torch.testing.assert_close(qs[i], q, rtol=1e-5, atol=1e-6)
+        h = F.relu(layer(actor.l1, norm(obs @ actor.l0.weight.T + actor.l0.bias), zs))
+        h = F.relu(h @ actor.l2.weight.T + actor.l2.bias)
+        torch.testing.assert_close(
+            actor(obs, zs), torch.tanh(h @ actor.l3.weight.T + actor.l3.bias), rtol=1e-5, atol=1e-6
+        )
+
+
+# --- the policy's maps, the offline buffer, exploration ----------------------------------------
+def test_policy_maps_raw_states_in_and_actions_out_to_the_bounds():
+    """Policy.act: (raw - mean) / std in, the actor's [-1, 1] action times (high - low) / 2 plus
+    (high + low) / 2 out."""
+    torch.manual_seed(0)
+    enc, actor = td7_sqt.Encoder(3, 2, 8, 16), td7_sqt.Actor(3, 2, 8, 16)
+    policy = td7_sqt.Policy(enc, actor, 3, np.array([-1.0, -2.0]), np.array([1.0, 3.0]))
+    with torch.no_grad():
+        policy.obs_mean.copy_(torch.tensor([1.0, -2.0, 0.5]))
+        policy.obs_std.copy_(torch.tensor([2.0, 0.5, 4.0]))
+        raw = torch.randn(6, 3) * 3
+        s = (raw - policy.obs_mean) / policy.obs_std
+        a = actor(s, enc.zs(s))
+        assert a.abs().max() <= 1
+        expected = a * torch.tensor([1.0, 2.5]) + torch.tensor([0.0, 0.5])
+        torch.testing.assert_close(policy.act(raw), expected, rtol=1e-6, atol=1e-6)
+        torch.testing.assert_close(policy(s), a, rtol=0, atol=0)
+
+
+def test_offline_buffer_starts_every_priority_at_one():
+    n = 40
+    rng = np.random.default_rng(0)
+    f32 = lambda *shape: rng.normal(size=shape).astype(np.float32)  # noqa: E731
+    data = common.OfflineDataset(f32(n, 3), f32(n, 2), f32(n), f32(n, 3), (rng.random(n) < 0.1).astype(np.float32),
+                                 source="test")  # fmt: skip
+    rb = td7_sqt.LAPBuffer(3, 2, n, torch.device("cpu"))
+    actions = data.actions * 0.5
+    rb.fill(data, actions)
+    assert torch.equal(rb.priority, torch.ones(n)) and rb.tree.levels[0].item() == n
+    assert torch.equal(rb.actions, torch.from_numpy(actions)) and torch.equal(
+        rb.obs, torch.from_numpy(data.observations)
+    )
+    assert torch.equal(rb.dones[:, 0], torch.from_numpy(data.terminals))
+
+
+# No actor step and no encoder copy happen in this run (policy_frequency and target_update_rate
+# above its updates): the saved policy is the one that acted. Policy checkpoints on (the default).
+RECORDING = dict(hidden_dim=16, zs_dim=8, policy_frequency=100, target_update_rate=1000, exploration_noise=0.8)
+SCALE, BIAS = np.array([1.0, 2.5]), np.array([0.0, 0.5])  # RecordingBox's bounds
+
+
+def test_exploration_noise_in_the_agents_action_space_then_mapped_to_the_bounds(recording_run):
+    """On RecordingBox (actions [-1, 1] x [-2, 3], episodes of 5): once the policy acts (from the
+    first episode end at or after learning_starts, step 10), each action the env gets is clip(pi(s)
+    + N(0, exploration_noise), -1, 1) * (high - low) / 2 + (high + low) / 2, the noise from
+    default_rng(seed), and the buffer keeps the [-1, 1] action; random actions are mapped back to
+    [-1, 1] for the buffer. Training runs in bursts at episode ends, one update per step played
+    since the last burst: 5 at step 14's end and 5 at step 19's."""
+    result, steps, _ = recording_run("td7_sqt", **RECORDING)
+    assert len(steps) == 20
+    first = next(t for t, (_, _, end) in enumerate(steps) if end and t >= 8) + 1
+    assert first == 10
+    ckpt = torch.load(result["run_dir"] / "model.pt", weights_only=False)
+    assert ckpt["training_steps"] == 10
+    policy = td7_sqt.load_actor(result["run_dir"] / "model.pt")
+    rng = np.random.default_rng(3)
+    stored = saved_buffer(result["run_dir"])["actions"].numpy()
+    clipped = 0
+    for t, (obs, env_action, _) in enumerate(steps):
+        if t < first:  # random: inside the bounds, kept in [-1, 1]
+            np.testing.assert_allclose(stored[t], (env_action - BIAS) / SCALE, rtol=0, atol=1e-6)
+            continue
+        with torch.no_grad():
+            s = (torch.as_tensor(obs) - policy.obs_mean) / policy.obs_std
+            mean = policy(s[None])[0].numpy()
+        unclipped = mean + rng.normal(0.0, 0.8, size=2)
+        action = unclipped.clip(-1.0, 1.0)
+        np.testing.assert_allclose(env_action, action * SCALE + BIAS, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(stored[t], action, rtol=0, atol=1e-6)
+        clipped += int((np.abs(unclipped) > 1).any())
+    assert 0 < clipped < 10
+
+
+def test_evaluation_acts_with_the_checkpoint_and_its_q_estimate_is_the_critics_mean(recording_run):
+    """The evaluation's actions are the checkpoint policy's, mapped to the bounds, without noise;
+    the last evaluation's Q estimate is the mean over its 5 states of the mean of both heads at
+    (s, pi_checkpoint(s)) on the fixed encoder's zs and zsa, with the critic the run ended with."""
+    result, _, eval_steps = recording_run("td7_sqt", **RECORDING)
+    assert len(eval_steps) == 10
+    ckpt = torch.load(result["run_dir"] / "model.pt", weights_only=False)
+    assert all(torch.equal(ckpt["policy"][k], v) for k, v in ckpt["checkpoint"].items())
+    policy = td7_sqt.load_actor(result["run_dir"] / "model.pt")
+    critic, fixed = td7_sqt.Critic(3, 2, 8, 16), td7_sqt.Encoder(3, 2, 8, 16)
+    critic.load_state_dict(ckpt["qf"])
+    fixed.load_state_dict(ckpt["fixed_encoder"])
+    states = torch.as_tensor(np.array([obs for obs, _, _ in eval_steps[5:]]))
+    with torch.no_grad():
+        for obs, action, _ in eval_steps:
+            np.testing.assert_allclose(action, policy.act(torch.as_tensor(obs)[None])[0].numpy(), rtol=0, atol=1e-6)
+        a = policy(states)
+        zs = fixed.zs(states)
+        q = critic(states, a, fixed.zsa(zs, a), zs).mean(dim=0).mean().item()
+    last = result["evaluations"][-1]
+    assert (last["step"], last["bias_states"], last["mc_return"]) == (20, 5, 0.0)
+    assert last["q_estimate"] == pytest.approx(q, rel=1e-5, abs=1e-7)
+
+
+def test_offline_actions_are_mapped_to_the_agents_action_space(in_tmp, monkeypatch, box_hdf5):
+    """Offline on RecordingBox's bounds ([-1, 1] x [-2, 3]; D4RL's Hopper, HalfCheetah, Walker2d
+    and Ant are [-1, 1], Minari's Humanoid is [-0.4, 0.4]): the buffer is filled with the dataset's
+    actions minus (high + low) / 2, over (high - low) / 2."""
+    path, episode = box_hdf5
+    filled = []
+    fill = td7_sqt.LAPBuffer.fill
+
+    def recording_fill(rb, data, actions):
+        filled.append(actions.copy())
+        return fill(rb, data, actions)
+
+    monkeypatch.setattr(td7_sqt.LAPBuffer, "fill", recording_fill)
+    td7_sqt.train(td7_sqt.Args(offline=True, dataset=str(path), env_id="sqt_test_envs:RecordingBox-v0",
+                               total_timesteps=4, eval_freq=4, eval_episodes=1, batch_size=4, hidden_dim=16,
+                               zs_dim=8))  # fmt: skip
+    (actions,) = filled
+    np.testing.assert_allclose(actions, (episode["actions"] - [0.0, 0.5]) / [1.0, 2.5], rtol=1e-6)
+    assert actions.dtype == np.float32 and np.abs(actions).max() <= 1
+
+
 # --- checkpoints -----------------------------------------------------------------------------
 def test_checkpoint_schedule_on_scripted_returns():
     ckpt = td7_sqt.Checkpointer(max_eps_when_checkpointing=3, steps_before_checkpointing=1000, reset_weight=0.9)
@@ -289,6 +544,34 @@ def test_target_from_t_switch_subtracts_exactly_the_penalty(agent_with_wide_boun
     assert torch.equal(y1, base - 0.7 * std1)
     assert std1.item() == pytest.approx(((q[0] - q[1]).abs() / math.sqrt(2)).mean().item(), rel=1e-5)
     assert std1.item() > 0
+
+
+def test_target_reads_only_the_target_networks_and_the_fixed_target_encoder():
+    """Moving the online actor, critic, encoder and fixed encoder leaves the target as it was, bit
+    for bit; moving the target actor, the target critic or the fixed target encoder changes it."""
+    rb = random_buffer()
+    agent = tiny_agent(rb)
+    agent.value_min, agent.value_max = torch.tensor(-100.0), torch.tensor(100.0)  # TD7's [0, 0] would hide Q'
+    _, _, rewards, next_obs, dones, _ = rb.sample(16)
+
+    def target() -> torch.Tensor:
+        torch.manual_seed(5)
+        return agent.target(rewards, next_obs, dones, 0.3)[0]
+
+    def perturb(module: torch.nn.Module) -> None:
+        with torch.no_grad():
+            for p in module.parameters():
+                p.add_(0.2 * torch.randn_like(p))
+
+    y = target()
+    for module in (agent.actor, agent.qf, agent.encoder, agent.fixed_encoder):
+        perturb(module)
+    assert torch.equal(target(), y)
+    for module in (agent.actor_target, agent.qf_target, agent.fixed_encoder_target):
+        perturb(module)
+        moved = target()
+        assert not torch.allclose(moved, y, atol=1e-5)
+        y = moved
 
 
 # --- PartsLinear ---------------------------------------------------------------------------
