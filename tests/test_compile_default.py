@@ -164,7 +164,7 @@ def test_the_command_line_spellings(name, in_tmp, capsys):
         module.main(["--help"])
     text = " ".join(capsys.readouterr().out.split())
     assert "--compile, --no-compile" in text
-    assert f"(default: on for runs of {FROM:,} critic updates or more, where compiling pays, if this" in text
+    assert f"(default: on from {FROM:,} critic updates, where compiling pays, if this machine can)" in text
     assert module.Args().compile is None
 
 

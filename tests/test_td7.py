@@ -444,7 +444,8 @@ def test_offline_actions_are_mapped_to_the_agents_action_space(in_tmp, monkeypat
                                total_timesteps=4, eval_freq=4, eval_episodes=1, batch_size=4, hidden_dim=16,
                                zs_dim=8))  # fmt: skip
     (actions,) = filled
-    np.testing.assert_allclose(actions, (episode["actions"] - [0.0, 0.5]) / [1.0, 2.5], rtol=1e-6)
+    kept = episode["actions"][:-1]  # qlearning_dataset's rows: the file's last goes
+    np.testing.assert_allclose(actions, (kept - [0.0, 0.5]) / [1.0, 2.5], rtol=1e-6)
     assert actions.dtype == np.float32 and np.abs(actions).max() <= 1
 
 
