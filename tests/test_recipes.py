@@ -20,7 +20,8 @@ SECTION = "## Closest with today's flags"
 ALGORITHM = {"td3_sqt": "TD3", "td7_sqt": "TD7", "maxmin_sqt": "MaxMin", "redq_sqt": "REDQ"}
 AUTHORS_LEARNING_STARTS = 25_000  # main.py's timesteps_before_training: their t_switch counts updates after it
 # At smoke scale: a short run that still learns and evaluates; the recipe's other flags stay as written.
-SMOKE = ["--total-timesteps", "300", "--buffer-size", "1000", "--checkpoint-freq", "0"]
+SMOKE = ["--total-timesteps", "300", "--buffer-size", "1000", "--checkpoint-freq", "0", "--eval-episodes", "1",
+         "--batch-size", "32"]  # fmt: skip
 SMOKE_ONLINE = ["--learning-starts", "100"]
 
 
