@@ -547,8 +547,12 @@ def optional(section: str, name: str, needed_by: str | None = None) -> Any:
     or for `needed_by` (what needs it) the one-line error."""
     found = globals().get(name)
     if found is None and needed_by is not None:
-        raise ConfigError(f"{needed_by} needs the {section} section of common.py, which this copy does not have")
+        raise ConfigError(cut_message(needed_by, section))
     return found
+
+
+def cut_message(needed_by: str, section: str) -> str:
+    return f"{needed_by} needs the {section} section of common.py, which this copy does not have"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -744,8 +748,7 @@ def compile_choice(args: Any, resumed: Resumed | None, updates_per_step: int) ->
     resumed run compiles as it started; a new one by --compile, else by `choose_compile`'s default."""
     missing = optional("speed flags", "compile_toolchain_missing")
     if missing is None:  # a copy without the speed flags section: eager, as its header says
-        cut = "--compile needs the speed flags section of common.py, which this copy does not have"
-        lacking = ("this copy of common.py has no speed flags section", cut)
+        lacking = ("this copy of common.py has no speed flags section", cut_message("--compile", "speed flags"))
     else:
         lacking = missing(args.cuda and torch.cuda.is_available())
     if resumed is not None:
