@@ -1,14 +1,12 @@
 """What the four SQT scripts share, and nothing algorithm-specific. Two parts, in this order:
 
 1. The field's common ground: the paper's tables (alpha, t_switch) and SAC's target entropy, seeding,
-   environments and evaluation (the return and the Q-bias), D4RL scores and offline datasets.
-   A copier who wants only these takes the lines above the `# === The run toolbox ===` marker.
+   environments and evaluation with the Q-bias, D4RL scores and offline datasets: a copier who wants
+   only these takes the lines above the `# === The run toolbox ===` marker.
 2. The run toolbox each script's train() calls, one thing per call: the flags and their checks, the
-   run (`Run`: the run directory and its outputs, evaluations, checkpoints and exact --resume, the stops
-   on NaN and on signals, header, footer and progress), the speed plumbing every step goes through and
-   the command line. Last, two optional sections, each deletable with everything below it: the speed
-   flags (--compile, --cuda-graphs, --bf16), then --alpha auto. A copy without one refuses its flag in
-   one line; a copy without the speed flags runs eagerly.
+   run directory and its outputs, checkpoints and exact --resume, the stops on NaN and on signals,
+   header, footer and progress, the command line. Last, two optional sections, each deletable with
+   everything below it: the speed flags, then --alpha auto; a copy without one refuses its flag in one line.
 """
 
 from __future__ import annotations
@@ -35,9 +33,7 @@ class ConfigError(Exception):
     """Bad input from the user: one line on stderr and exit 2, before any run directory exists."""
 
 
-# ---------------------------------------------------------------------------------------------
-# The paper's Appendix: Table 5 (t_switch) and Table 6 (alpha), "otherwise" rows as defaults.
-# ---------------------------------------------------------------------------------------------
+# --- The paper's Appendix: Table 5 (t_switch) and Table 6 (alpha), "otherwise" rows as defaults ---
 ALPHA_DEFAULT = 1.0
 ALPHA_TABLE: dict[str, tuple[frozenset[str], float]] = {
     "Hopper": (frozenset(ALGORITHMS), 0.01),
@@ -79,16 +75,12 @@ SAC_TARGET_ENTROPY = {"Hopper": -1.0, "HalfCheetah": -3.0, "Walker2d": -3.0, "An
 
 
 def target_entropy(env_id: str, act_dim: int) -> float:
-    """SAC's target entropy for `env_id`: the table's value, else -act_dim."""
     return SAC_TARGET_ENTROPY.get(env_family(env_id), -float(act_dim))
 
 
-# ---------------------------------------------------------------------------------------------
-# Seeding and devices
-# ---------------------------------------------------------------------------------------------
+# --- Seeding and devices ---
 def seed_everything(seed: int, torch_deterministic: bool = True, torch_threads: int = 1) -> None:
-    """Seed python, numpy and torch, and pin torch's CPU threads (one is fastest when several runs
-    share a machine: docs/speed.md)."""
+    """Seed python, numpy and torch; pin torch's CPU threads (one is fastest when runs share a machine)."""
     random.seed(seed)
     np.random.seed(seed)
     torch.manual_seed(seed)
@@ -101,63 +93,50 @@ def pick_device(cuda: bool) -> torch.device:
 
 
 def deterministic_cuda() -> None:
-    """--torch-deterministic on CUDA, before the first cuBLAS call: deterministic kernels where torch
-    has them, cuBLAS's fixed workspace, inductor's mode that picks no kernel by timing (docs/long-runs.md)."""
+    """--torch-deterministic on CUDA, before the first cuBLAS call (docs/long-runs.md)."""
     os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
     torch.use_deterministic_algorithms(True, warn_only=True)
     torch._inductor.config.deterministic = True
 
 
-# ---------------------------------------------------------------------------------------------
-# Environments and evaluation
-# ---------------------------------------------------------------------------------------------
-GYM_MAJOR = gym.__version__.split(".")[0]
-
-
-def current_version(env_id: str) -> str | None:
-    """The newest registered version of `env_id`'s environment (`Hopper-v3` -> `Hopper-v5`), or None."""
-    name = env_id.rsplit("-v", 1)[0]
-    versions = [spec.version for spec in gym.registry.values() if spec.name == name.split("/")[-1]]
-    versions = [v for v in versions if v is not None]
-    return f"{name}-v{max(versions)}" if versions else None
-
-
+# --- Environments and evaluation ---
 def make_env(env_id: str, **kwargs: Any) -> gym.Env:
-    """`gym.make` with the checks every script needs: a known id, a flat Box observation and a
-    bounded Box action space."""
+    """`gym.make`, checked: a known id (a removed version names the current one), a flat Box
+    observation and a bounded Box action space."""
     try:
         with warnings.catch_warnings():  # a removed version: our one line, not gymnasium's warning first
             warnings.simplefilter("ignore", DeprecationWarning)
             env = gym.make(env_id, **kwargs)
     except (gym.error.Error, ImportError) as err:  # gymnasium 1.x raises ImportError for Hopper-v3
-        newest = current_version(env_id)
-        if newest is not None and newest != env_id:
-            raise ConfigError(f"{env_id} is not available in gymnasium {GYM_MAJOR}.x: use {newest}") from None
+        name = env_id.rsplit("-v", 1)[0]
+        versions = [s.version for s in gym.registry.values() if s.name == name.split("/")[-1] and s.version]
+        if versions and f"{name}-v{max(versions)}" != env_id:
+            major = gym.__version__.split(".")[0]
+            raise ConfigError(
+                f"{env_id} is not available in gymnasium {major}.x: use {name}-v{max(versions)}"
+            ) from None
         if isinstance(err, ImportError):
             raise ConfigError(f"environment {env_id!r} cannot be made: {err}") from None
         raise ConfigError(f"unknown environment id {env_id!r} ({err})") from None
     except TypeError as err:  # a keyword this version of the environment does not take
         raise ConfigError(f"environment {env_id!r} rejects the keywords {kwargs}: {err}") from None
-    space = env.action_space
-    problem = None
+    space, obs_space = env.action_space, env.observation_space
     if not isinstance(space, gym.spaces.Box):
-        problem = (
-            f"{env_id} has a {type(space).__name__} action space; these algorithms need a continuous Box action space"
-        )
+        problem = f"{env_id} has a {type(space).__name__} action space; these algorithms need a continuous Box"
     elif not (np.isfinite(space.low).all() and np.isfinite(space.high).all()):
         problem = f"{env_id} has an unbounded action space; a bounded Box is needed"
-    elif not isinstance(env.observation_space, gym.spaces.Box) or len(env.observation_space.shape) != 1:
-        problem = f"{env_id} needs a flat Box observation space, got {env.observation_space}"
-    if problem is not None:
-        env.close()
-        raise ConfigError(problem)
-    return env
+    elif not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
+        problem = f"{env_id} needs a flat Box observation space, got {obs_space}"
+    else:
+        return env
+    env.close()
+    raise ConfigError(problem)
 
 
 @dataclass
 class Evaluation:
-    """One row of evaluations.csv. `q_estimate` and `mc_return` are None when no visited state has a
-    nearly complete Monte Carlo return (see `evaluate`); `bias_states` counts the states they average."""
+    """One row of evaluations.csv; `q_estimate` and `mc_return` are None when no state has a nearly
+    complete Monte Carlo return (`evaluate`), `bias_states` counts the states they average."""
 
     return_mean: float
     return_std: float
@@ -168,8 +147,8 @@ class Evaluation:
 
 
 def complete_return_horizon(gamma: float, tail: float = 0.01) -> int | None:
-    """The smallest H with gamma^H <= tail (459 at gamma 0.99): a Monte Carlo return of H or more
-    rewards misses at most `tail` of the discounted weight. None when gamma is 1 (no horizon does)."""
+    """The smallest H with gamma^H <= tail (459 at gamma 0.99): a return of H rewards misses at most
+    `tail` of the discounted weight. None when gamma is 1."""
     if gamma >= 1.0:
         return None
     if gamma <= 0.0:
@@ -189,16 +168,14 @@ def complete_returns(
     horizon: int | None,
     entropy: Sequence[float] | None = None,
 ) -> np.ndarray:
-    """The discounted returns of an episode's first states, those whose return is nearly complete:
-    all of a terminated episode's, and those with at least `horizon` rewards to go before a truncation.
-    With `entropy` (SAC's -ent_coef * log pi of each step's action), the soft return SAC's critics
-    estimate: G_t = r_t + sum_k>=1 gamma^k (r_t+k + entropy_t+k)."""
+    """The discounted returns of the episode's states whose return is nearly complete: all if it
+    terminated, else those `horizon` or more rewards before the truncation. With `entropy` (SAC's
+    -ent_coef * log pi per step) the soft return: G_t = r_t + sum_k>=1 gamma^k (r_t+k + entropy_t+k)."""
     returns = np.zeros(len(rewards))
     running = 0.0  # the return from step t + 1 on, its entropy terms included
     for t in reversed(range(len(rewards))):
         returns[t] = rewards[t] + gamma * running
         running = returns[t] if entropy is None else returns[t] + entropy[t]
-    # State t has len(rewards) - t rewards to go; a terminated episode's returns are all complete.
     needed = 1 if terminated else math.inf if horizon is None else horizon
     return returns[: max(0, len(rewards) - needed + 1)]
 
@@ -212,12 +189,10 @@ def evaluate(
     gamma: float,
     score_env_id: str | None,
 ) -> Evaluation:
-    """`episodes` deterministic episodes, `env` seeded `seed` once (TD3's authors re-seed with seed + 100).
-    The Q-bias (TD3's overestimation measurement): the mean of `q_value(states)`, Q(s, pi(s)) on raw
-    observations, against the mean discounted return that followed the same states. The critic bootstraps
-    through time limits, so only states whose return is nearly complete count: every state of a terminated
-    episode, those of a truncated one with H rewards to go, gamma^H <= 0.01; none: both None.
-    `score_env_id`: the environment whose D4RL reference returns normalize the score (offline)."""
+    """`episodes` deterministic episodes from `env` seeded `seed` once, and the Q-bias (TD3's
+    overestimation measure): mean Q(s, pi(s)) on raw observations against the mean discounted return
+    that followed, over the states whose return is nearly complete (the critic bootstraps through time
+    limits). `score_env_id`: the env whose D4RL reference returns normalize the score (offline)."""
     horizon = complete_return_horizon(gamma)
     returns, states, mc_returns = [], [], []
     for episode in range(episodes):
@@ -237,22 +212,18 @@ def evaluate(
         q_estimate = float(np.mean(q_value(np.asarray(states, dtype=np.float32))))
         mc_return = float(np.mean(np.concatenate(mc_returns)))
     score = None if score_env_id is None else d4rl_normalized_score(score_env_id, return_mean)
-    std = float(np.std(returns))
-    return Evaluation(return_mean, std, score, q_estimate, mc_return, bias_states=len(states))
+    return Evaluation(return_mean, float(np.std(returns)), score, q_estimate, mc_return, len(states))
 
 
 def record_first_episodes(env: gym.Env, video_dir: Path, eval_episodes: int) -> gym.Env:
-    """--capture-video: the first episode of every evaluation. Headless, MuJoCo's rendering needs
-    `MUJOCO_GL=egl` (GPU) or `MUJOCO_GL=osmesa`."""
+    """--capture-video: each evaluation's first episode (headless: MUJOCO_GL=egl or osmesa)."""
     return gym.wrappers.RecordVideo(env, str(video_dir), episode_trigger=lambda ep: ep % eval_episodes == 0)
 
 
 class ReplayableEpisode(gym.Wrapper):
-    """The training environment, keeping what recreates the episode in progress: how it was reset
-    (the seed, or the env's RNG state just before) and the actions since; and the episode's return
-    and length so far. `load_state_dict` replays them on a fresh env, which puts any deterministic
-    environment back exactly where it was (MuJoCo's saved integration state is not exact for
-    Humanoid, whose reward reads positions derived before the last substep)."""
+    """The training env, keeping how the episode in progress was reset (seed, or the RNG state) and its
+    actions, so that `load_state_dict` replays it exactly on a fresh env (MuJoCo's saved state is not
+    exact for Humanoid); also the episode's return and length so far."""
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         self.reset_seed = seed
@@ -300,9 +271,7 @@ class ReplayableEpisode(gym.Wrapper):
         return self.obs
 
 
-# ---------------------------------------------------------------------------------------------
-# D4RL scores and offline datasets (D4RL HDF5 files, Minari datasets)
-# ---------------------------------------------------------------------------------------------
+# --- D4RL scores and offline datasets (D4RL HDF5 files, Minari datasets) ---
 D4RL_REF_SCORES = {  # D4RL's reference returns: (random policy, expert policy)
     "hopper": (-20.272305, 3234.3),
     "halfcheetah": (-280.178953, 12135.0),
@@ -316,11 +285,7 @@ def d4rl_normalized_score(env_id: str, episode_return: float) -> float | None:
     ref = D4RL_REF_SCORES.get(env_family(env_id).lower())
     if ref is None:
         return None
-    random_return, expert_return = ref
-    return 100.0 * (episode_return - random_return) / (expert_return - random_return)
-
-
-D4RL_ANT_OBS_DIM = 111  # D4RL's Ant observations: 27 real dimensions, then 84 zeros (cfrc_ext)
+    return 100.0 * (episode_return - ref[0]) / (ref[1] - ref[0])
 
 
 @dataclass
@@ -339,9 +304,8 @@ class OfflineDataset:
         return len(self.observations)
 
     def normalize_states(self, *policies: torch.nn.Module) -> None:
-        """TD3+BC's state normalization, in place: states and next states by the states' per-dimension
-        mean and std + 1e-3. Each policy keeps both in its `obs_mean` and `obs_std` buffers, so that it
-        acts on raw observations."""
+        """TD3+BC's state normalization in place, by the states' mean and std + 1e-3; each policy keeps
+        both (`obs_mean`, `obs_std`) to act on raw observations."""
         mean, std = self.observations.mean(0), self.observations.std(0) + 1e-3
         self.observations = (self.observations - mean) / std
         self.next_observations = (self.next_observations - mean) / std
@@ -367,10 +331,9 @@ def _checked(arrays: dict[str, np.ndarray], source: str) -> dict[str, np.ndarray
             value = value[:, 0]
         elif value.ndim != 2:
             raise ConfigError(f"dataset {source}: {key!r} must be 2-D, got shape {value.shape}")
-        value = value.astype(np.float32)
-        if not np.isfinite(value).all():
+        out[key] = value.astype(np.float32)
+        if not np.isfinite(out[key]).all():
             raise ConfigError(f"dataset {source}: {key!r} holds NaN or inf")
-        out[key] = value
     return out
 
 
@@ -379,36 +342,27 @@ def _load_d4rl_hdf5(path: Path) -> OfflineDataset:
 
     try:
         with h5py.File(path, "r") as f:
-            keys = set(f.keys())
             required = ["observations", "actions", "rewards", "terminals"]
-            missing = [key for key in required if key not in keys]
-            if missing:
+            if missing := [key for key in required if key not in f]:
                 raise ConfigError(f"dataset {path}: missing required key(s) {missing}")
-            if "next_observations" not in keys and "timeouts" not in keys:
+            if "next_observations" not in f and "timeouts" not in f:
                 raise ConfigError(f"dataset {path}: needs 'timeouts' (or 'next_observations') to find episode ends")
-            names = required + [k for k in ("timeouts", "next_observations") if k in keys]
+            names = required + [k for k in ("timeouts", "next_observations") if k in f]
             data = _checked({key: f[key][()] for key in names}, str(path))
     except OSError as err:
         raise ConfigError(f"dataset {path}: not a readable HDF5 file ({err})") from None
-    obs, terminals = data["observations"], data["terminals"]
-    # The rows of D4RL's qlearning_dataset, which TD3+BC and the SQT authors load: all but the last and
-    # those at a time limit (without timeouts, all). The next state: the file's next_observations, else
-    # obs[i + 1] (after a termination the next episode's start, masked by done = 1).
+    obs = data["observations"]
+    # The rows of D4RL's qlearning_dataset (TD3+BC's and the SQT authors'): all but the last and those at
+    # a time limit (no timeouts: all). Next state: the file's, else obs[i + 1] (masked by done after a termination).
     keep = np.ones(len(obs), dtype=bool)
     if "timeouts" in data:
         keep = data["timeouts"] < 0.5
         keep[-1] = False
-    next_obs = data["next_observations"] if "next_observations" in data else np.concatenate([obs[1:], obs[-1:]])
     if not keep.any():
         raise ConfigError(f"dataset {path}: no transition has a valid next observation")
-    return OfflineDataset(
-        observations=obs[keep],
-        actions=data["actions"][keep],
-        rewards=data["rewards"][keep],
-        next_observations=next_obs[keep],
-        terminals=terminals[keep],
-        source=f"D4RL HDF5 file {path}",
-    )
+    next_obs = data["next_observations"] if "next_observations" in data else np.concatenate([obs[1:], obs[-1:]])
+    arrays = (obs, data["actions"], data["rewards"], next_obs, data["terminals"])
+    return OfflineDataset(*(x[keep] for x in arrays), source=f"D4RL HDF5 file {path}")
 
 
 def _load_minari(dataset: str) -> OfflineDataset:
@@ -420,11 +374,9 @@ def _load_minari(dataset: str) -> OfflineDataset:
     try:
         if path.is_dir():
             data_path = path / "data" if (path / "data").is_dir() else path
-            ds = minari.MinariDataset(str(data_path))
-            source = f"Minari dataset directory {data_path}"
+            ds, source = minari.MinariDataset(str(data_path)), f"Minari dataset directory {data_path}"
         else:
-            ds = minari.load_dataset(dataset, download=False)
-            source = f"Minari dataset {dataset}"
+            ds, source = minari.load_dataset(dataset, download=False), f"Minari dataset {dataset}"
     except FileNotFoundError:
         root = os.environ.get("MINARI_DATASETS_PATH", "~/.minari/datasets")
         raise ConfigError(
@@ -434,25 +386,26 @@ def _load_minari(dataset: str) -> OfflineDataset:
         ) from None
     except (ValueError, KeyError, OSError) as err:
         raise ConfigError(f"dataset {dataset!r}: not a readable Minari dataset ({err})") from None
-    keys = ("observations", "actions", "rewards", "next_observations", "terminals")
-    parts: dict[str, list[np.ndarray]] = {key: [] for key in keys}
-    for episode in ds.iterate_episodes():
-        if not isinstance(episode.observations, np.ndarray):
-            raise ConfigError(f"{source}: observations must be flat arrays, not {type(episode.observations)}")
-        parts["observations"].append(episode.observations[:-1])
-        parts["next_observations"].append(episode.observations[1:])
-        parts["actions"].append(episode.actions)
-        parts["rewards"].append(episode.rewards)
-        parts["terminals"].append(episode.terminations)
-    if not parts["observations"]:
+    episodes = list(ds.iterate_episodes())
+    if not episodes:
         raise ConfigError(f"{source}: holds no episodes")
+    for e in episodes:
+        if not isinstance(e.observations, np.ndarray):
+            raise ConfigError(f"{source}: observations must be flat arrays, not {type(e.observations)}")
+    parts = {
+        "observations": [e.observations[:-1] for e in episodes],
+        "actions": [e.actions for e in episodes],
+        "rewards": [e.rewards for e in episodes],
+        "next_observations": [e.observations[1:] for e in episodes],
+        "terminals": [e.terminations for e in episodes],
+    }
     data = _checked({key: np.concatenate(value) for key, value in parts.items()}, source)
     return OfflineDataset(**data, source=source, env_spec=ds.env_spec)
 
 
 def load_offline_dataset(dataset: str) -> OfflineDataset:
-    """A D4RL-style HDF5 file path, a Minari dataset id (under $MINARI_DATASETS_PATH or
-    ~/.minari/datasets, never downloaded), or a local Minari dataset directory."""
+    """A D4RL-style HDF5 file, a Minari dataset id (under $MINARI_DATASETS_PATH or ~/.minari/datasets,
+    never downloaded), or a local Minari dataset directory."""
     path = Path(dataset)
     if path.is_file():
         return _load_d4rl_hdf5(path)
@@ -462,21 +415,17 @@ def load_offline_dataset(dataset: str) -> OfflineDataset:
 
 
 D4RL_FILE_FAMILIES = {"hopper": "Hopper", "halfcheetah": "HalfCheetah", "walker2d": "Walker2d", "ant": "Ant"}
-# D4RL's v2 datasets were recorded on the mujoco-py v2/v3 environments; gymnasium's v4 runs the same
-# model files, while v5 changed some (Walker2d-v5's foot friction, Ant-v5's contact cost): a D4RL score
-# is only the paper's on the dynamics the data came from.
+# D4RL's v2 data was recorded on mujoco-py's v2/v3 environments; gymnasium's v4 runs the same model files,
+# v5 changed some (Walker2d's friction, Ant's contact cost): a D4RL score is the paper's only on those dynamics.
 D4RL_ENV_VERSION = "v4"
 
 
 def make_offline_env(
     env_id: str | None, data: OfflineDataset, dataset: str
 ) -> tuple[gym.Env, str, dict[str, Any], str]:
-    """The evaluation env of an offline run: (env, env_id, env_kwargs, where the id came from).
-
-    The id is --env-id, else the Minari dataset's own spec (recorded on v5), else the D4RL file
-    name on the v4 environment of its family (`hopper_medium-v2.hdf5` -> Hopper-v4). Sizes are checked
-    against the data. D4RL's 111-dim Ant data (zeros past 27) is cut to Ant-v4's 27 dims; on Ant-v5
-    those need include_cfrc_ext_in_observation=False, a keyword v4 does not take."""
+    """An offline run's evaluation env: (env, env_id, env_kwargs, where the id came from). The id is
+    --env-id, else the Minari dataset's spec, else the D4RL file name's family on v4 (hopper_medium-v2.hdf5
+    -> Hopper-v4); sizes checked against the data. D4RL's 111-dim Ant data (zeros past 27) is cut to 27."""
     env_kwargs: dict[str, Any] = {}
     if env_id is not None:
         env_source = "command line"
@@ -491,11 +440,9 @@ def make_offline_env(
         # A deliberate choice, so gymnasium's "out of date, upgrade to v5" notice for it is noise.
         notice = rf".*The environment {re.escape(env_id)} is out of date"
         warnings.filterwarnings("ignore", message=notice, category=DeprecationWarning)
-    obs_dim = data.observations.shape[1]
-    if env_family(env_id) == "Ant" and obs_dim in (D4RL_ANT_OBS_DIM, 27):
-        if obs_dim == D4RL_ANT_OBS_DIM:
-            tail = max(np.abs(data.observations[:, 27:]).max(), np.abs(data.next_observations[:, 27:]).max())
-            if tail > 0:
+    if env_family(env_id) == "Ant" and data.observations.shape[1] in (111, 27):
+        if data.observations.shape[1] == 111:  # D4RL's Ant: 27 real dimensions, then 84 zeros (cfrc_ext)
+            if np.abs(data.observations[:, 27:]).max() > 0 or np.abs(data.next_observations[:, 27:]).max() > 0:
                 raise ConfigError(f"{data.source}: 111-dim Ant data with non-zero dims past 27")
             data.observations = np.ascontiguousarray(data.observations[:, :27])
             data.next_observations = np.ascontiguousarray(data.next_observations[:, :27])
