@@ -483,62 +483,41 @@ import tyro  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 
-def fail(err: ConfigError) -> None:
-    """Report a ConfigError as every script does: one line on stderr, exit code 2."""
-    print(f"error: {err}", file=sys.stderr)
-    raise SystemExit(2)
-
-
 def optional(section: str, name: str, needed_by: str | None = None) -> Any:
-    """`name` of an optional section at the end of this file. A copy cut before it has none: None,
+    """`name` from an optional section at the end of this file. A copy cut before it has none: None,
     or for `needed_by` (what needs it) the one-line error."""
     found = globals().get(name)
     if found is None and needed_by is not None:
-        raise ConfigError(cut_message(needed_by, section))
+        raise ConfigError(f"{needed_by} needs the {section} section of common.py, which this copy does not have")
     return found
 
 
-def cut_message(needed_by: str, section: str) -> str:
-    return f"{needed_by} needs the {section} section of common.py, which this copy does not have"
-
-
-# ---------------------------------------------------------------------------------------------
-# The flags every script shares, and the checks made before anything starts. Each numeric field is
-# `Annotated[type, Range(...)]` (tests/test_flag_ranges.py walks them all).
-# ---------------------------------------------------------------------------------------------
-def _number(x: float) -> str:
-    return str(int(x)) if float(x).is_integer() else str(x)
-
-
+# --- The flags every script shares, and the checks made before anything starts ---
 @dataclass(frozen=True)
 class Range:
-    """The valid values of a numeric flag: `low <= x <= high` (either end open, or None for none),
-    and finite. `why` is said in the error."""
+    """A numeric flag's valid values: finite, `low <= x` (`low < x` if `low_open`) and `x <= high`, either
+    end None for none; `why` is said in the error. Each is `Annotated[type, Range(...)]` on its field."""
 
     low: float | None = None
     high: float | None = None
     low_open: bool = False
-    high_open: bool = False
     why: str | None = None
 
-    def __contains__(self, value: float) -> bool:
+    def __contains__(self, x: float) -> bool:
         # `not (x >= low)`: NaN, which compares False, is outside every range.
-        if self.low is not None and not (value > self.low if self.low_open else value >= self.low):
-            return False
-        if self.high is not None and not (value < self.high if self.high_open else value <= self.high):
-            return False
-        return math.isfinite(value)
+        above = self.low is None or (x > self.low if self.low_open else x >= self.low)
+        return above and (self.high is None or x <= self.high) and math.isfinite(x)
 
     def describe(self, value: float) -> str:
-        if self.low is not None and self.high is not None:
-            left, right = "(" if self.low_open else "[", ")" if self.high_open else "]"
-            text = f"in {left}{_number(self.low)}, {_number(self.high)}{right}"
-        elif self.low is not None:
-            text = f"{'>' if self.low_open else '>='} {_number(self.low)}"
-        elif self.high is not None:
-            text = f"{'<' if self.high_open else '<='} {_number(self.high)}"
+        low, high = (
+            None if x is None else str(int(x)) if float(x).is_integer() else str(x) for x in (self.low, self.high)
+        )
+        if low is not None and high is not None:
+            text = f"in {'(' if self.low_open else '['}{low}, {high}]"
+        elif low is not None:
+            text = f"{'>' if self.low_open else '>='} {low}"
         else:
-            text = "finite"
+            text = "finite" if high is None else f"<= {high}"
         if math.isinf(value) and text != "finite":
             text = f"finite and {text}"
         return text + (f" ({self.why})" if self.why else "")
@@ -550,8 +529,7 @@ def flag(name: str) -> str:
 
 
 def arg_ranges(args_cls: type) -> dict[str, Range]:
-    """Each field's Range, from its `Annotated[type, Range(...)]` (a subclass that declares a field
-    again without one keeps its base class's)."""
+    """Each field's Range (a subclass that declares a field again without one keeps its base class's)."""
     classes = reversed([c for c in args_cls.__mro__ if dataclasses.is_dataclass(c)])
     hints = [(name, hint) for c in classes for name, hint in typing.get_type_hints(c, include_extras=True).items()]
     return {name: m for name, hint in hints for m in getattr(hint, "__metadata__", ()) if isinstance(m, Range)}
@@ -691,35 +669,32 @@ def resolve_sqt(
 
 
 def compile_choice(args: Any, resumed: Resumed | None, updates_per_step: int) -> tuple[bool, str, str]:
-    """Whether the run compiles its steps, why (the header's words), and the setting's source. A
-    resumed run compiles as it started; a new one by --compile, else by `choose_compile`'s default."""
-    missing = optional("speed flags", "compile_toolchain_missing")
-    if missing is None:  # a copy without the speed flags section: eager, as its header says
-        lacking = ("this copy of common.py has no speed flags section", cut_message("--compile", "speed flags"))
-    else:
-        lacking = missing(args.cuda and torch.cuda.is_available())
+    """Whether the run compiles its steps, why (the header's words), and the setting's source: a resumed
+    run as it started; a new one by --compile, else by `choose_compile`'s default."""
+    toolchain = optional("speed flags", "compile_toolchain_missing")
+    lacking = toolchain and toolchain(args.cuda and torch.cuda.is_available())
     if resumed is not None:
         use = bool(resumed.config["args"].get("compile"))
-        if use and lacking is not None:  # the run compiled where it started; this machine cannot
-            raise ConfigError(lacking[1])
+        if use:  # the run compiled where it started: so must this machine
+            optional("speed flags", "compile_toolchain_missing", "--compile")
+            if lacking:
+                raise ConfigError(f"--compile: {lacking}")
         return use, "as the run started", resumed.config.get("sources", {}).get("compile", "command line")
-    learning_starts = 0 if args.offline else args.learning_starts
-    updates = expected_updates(args.total_timesteps, learning_starts, updates_per_step)
-    use, reason = choose_compile(args.compile, updates, lacking and lacking[0])
+    updates = expected_updates(args.total_timesteps, 0 if args.offline else args.learning_starts, updates_per_step)
+    use, reason = choose_compile(
+        args.compile, updates, lacking if toolchain else "this copy of common.py has no speed flags section"
+    )
     return use, reason, "command line" if args.compile is not None else f"default: {reason}"
 
 
-# ---------------------------------------------------------------------------------------------
-# The run: its settings, outputs, schedule calls and state, in one object a script's train() drives
-# ---------------------------------------------------------------------------------------------
+# --- The run: its settings, outputs, schedule calls and state, in one object a script's train() drives ---
 DEFAULT_ENV_ID = "Hopper-v5"
 LOG_EVERY = 1000  # steps between loss/SPS logs; each log calls .item(), a GPU sync
 
 
 class Run:
-    """One training run, driven by a script's train() (the README walks through one): `Run(args, ...)`
-    checks the flags, opens --resume, seeds, makes the environments or loads the dataset; `start(...)`
-    opens the outputs (on --resume puts every state back); the loop then calls the schedule's methods."""
+    """One training run (the README walks through one): `Run(args, ...)` checks the flags, opens --resume,
+    seeds, makes the envs or loads the dataset; `start` opens the outputs; the loop calls the rest."""
 
     def __init__(self, args: Any, algorithm: str, script: str, check: Callable | None = None, *, updates_per_step=1):
         check_args(args)
@@ -790,9 +765,8 @@ class Run:
         notes: Sequence[str] = (),
     ) -> np.ndarray | None:
         """Open the outputs and, on --resume, put every state back; returns the first observation (None
-        offline). `agent`, `buffer` (None: the dataset) and `loop_state` (what the loop carries) have state
-        dicts; `agent.sqt_alpha.value` is the latest update's alpha. `act(obs)` and `q_value(states,
-        actions=None)` take device tensors; `rngs`: the script's generators; `model`: what model.pt adds."""
+        offline). `agent`, `buffer` (None: the dataset) and `loop_state` have state dicts; `act(obs)` and
+        `q_value(states, actions=None)` take device tensors; `rngs`: the script's; `model`: model.pt's extras."""
         args, resumed = self.args, self.resumed
         self.agent, self.buffer, self._act, self._q_value = agent, buffer, act, q_value
         self.rngs, self.model, self.loop_state, self.notes = rngs or {}, model or {}, loop_state, list(notes)
@@ -830,7 +804,14 @@ class Run:
         return self._q_value(as_tensor(states), None if actions is None else as_tensor(actions)).cpu().numpy()
 
     def __enter__(self) -> Run:
-        print_header(self)
+        print(header(self), flush=True)
+        if self.label != self.name:
+            print(
+                f"warning: t_switch {self.t_switch:,} ({self.sources['t_switch']}) is not before --total-timesteps "
+                f"{self.args.total_timesteps:,}: SQT never acts in this run (give --t-switch to start it earlier)",
+                file=sys.stderr,
+                flush=True,
+            )
         total = self.args.total_timesteps
         self.pbar = Progress(range(self.start_step, total), f"{self.label} {self.env_id}", total)
         self.pbar.set_postfix_str(self._postfix(), refresh=False)
@@ -865,14 +846,12 @@ class Run:
         self.guard.check(self.args.total_timesteps)
 
     def record(self, obs: np.ndarray, action: np.ndarray, reward: float, entropy: float = 0.0) -> None:
-        """A training step the agent acted in (SAC: with its entropy term -ent_coef * log pi(a|s)):
-        --alpha auto's signal, from learning_starts on. Nothing without --alpha auto."""
+        """--alpha auto's signal, a step the agent acted in (SAC: with -ent_coef * log pi(a|s)); else nothing."""
         if self.controller is not None and self.global_step >= self.learning_starts:
             self.controller.record(obs, action, reward, entropy)
 
     def end_episode(self, terminated: bool) -> None:
-        """A training episode ended with this step: its return and length to TensorBoard; with --alpha
-        auto, the controller's update when one is due."""
+        """A training episode ended: its return and length to TensorBoard; --alpha auto's update when due."""
         step, writer = self.global_step + 1, self.out.writer
         writer.add_scalar("charts/episodic_return", self.env.episode_return, step)
         writer.add_scalar("charts/episodic_length", self.env.episode_length, step)
@@ -883,8 +862,8 @@ class Run:
                     writer.add_scalar(f"auto_alpha/{key}", value, step)
 
     def observe(self, metrics: dict[str, torch.Tensor]) -> None:
-        """An update's metrics (detached tensors, no host sync): summed by the NaN stop, the latest kept
-        for the logs. The first one to return ends the bar's compile note and starts its training clock."""
+        """An update's detached metrics (no host sync): summed by the NaN stop, the latest kept for the logs.
+        The first ends the bar's compile note and starts its training clock."""
         self.guard.observe(metrics)
         self.metrics.update(metrics)
         self.trained_alpha = self.agent.sqt_alpha.value
@@ -896,7 +875,7 @@ class Run:
         return step % LOG_EVERY == 0
 
     def log(self, step: int) -> None:
-        """Steps per second, SQT's alpha and the latest update's metrics to TensorBoard (after the NaN check)."""
+        """Steps per second, SQT's alpha and the latest metrics to TensorBoard, after the NaN check."""
         self.guard.check(step)
         self.out.writer.add_scalar("charts/SPS", step / (time.time() - self.start_time), step)
         if self.metrics:
@@ -908,7 +887,7 @@ class Run:
         return step % self.args.eval_freq == 0 or step == self.args.total_timesteps
 
     def evaluate(self, step: int) -> None:
-        """`evaluate` the policy at `step` (never a diverged one) into evaluations.csv, TensorBoard and the bar."""
+        """`evaluate` the policy (never a diverged one) into evaluations.csv, TensorBoard and the bar."""
         args = self.args
         self.guard.check(step)
         t0 = time.time()
@@ -933,8 +912,8 @@ class Run:
         return bool(self.signals.signum)
 
     def stop(self, step: int) -> None:
-        """Stop for the signal that came: a checkpoint of `step` (when checkpoints are on; inside TD7's
-        burst it holds what the step still owes), then Interrupted."""
+        """Stop for the signal: a checkpoint of `step` if checkpoints are on (in TD7's burst it holds what the
+        step still owes), then Interrupted."""
         if self.args.checkpoint_freq:
             self.save_checkpoint(step)
         raise Interrupted(self.signals.signum, step, self.run_dir, self.script, self.args.checkpoint_freq > 0)
@@ -950,8 +929,8 @@ class Run:
         self.next_checkpoint = next_checkpoint_step(step, self.args.checkpoint_freq, self.args.total_timesteps)
 
     def result(self) -> dict[str, Any]:
-        """The run's directory, evaluations, last metrics, alpha and t_switch, and the training phase's
-        steps per second (evaluations not counted; None without training)."""
+        """The run's directory, evaluations, last metrics, alpha, t_switch, and the training phase's steps
+        per second (evaluations not counted; None without training)."""
         if self.finished:
             return finished_run(self.resumed)
         train_sps = None
@@ -965,8 +944,8 @@ class Run:
 
 
 def make_envs(args: Any) -> tuple[gym.Env, gym.Env, OfflineDataset | None, str, dict[str, Any], str]:
-    """A run's environments: (training env, evaluation env, dataset, env_id, env_kwargs, where the id
-    came from). Online the training env is a ReplayableEpisode; offline it only gives the spaces."""
+    """(training env, evaluation env, dataset, env_id, env_kwargs, the id's source). Online the training
+    env is a ReplayableEpisode; offline it only gives the spaces."""
     data = None
     if args.offline:
         data = load_offline_dataset(args.dataset)
@@ -979,12 +958,11 @@ def make_envs(args: Any) -> tuple[gym.Env, gym.Env, OfflineDataset | None, str, 
 
 
 def checkpoint_state(run: Run) -> dict[str, Any]:
-    """What checkpoint.pt holds besides its envelope: the agent, the buffer, the loop's state, every
-    random stream and the log so far."""
-    env = run.env if not run.args.offline else None
+    """checkpoint.pt's contents: the agent, the buffer, the loop's state, every random stream, the log."""
     loop = {"episode": None, "episode_return": 0.0, "episode_length": 0}
-    if env is not None:
-        loop = {"episode": env.state_dict(), "episode_return": env.episode_return, "episode_length": env.episode_length}
+    if not run.args.offline:
+        loop = {"episode": run.env.state_dict(), "episode_return": run.env.episode_return}
+        loop["episode_length"] = run.env.episode_length
     loop.update(metrics=run.metrics, trained_alpha=run.trained_alpha)
     loop.update({} if run.loop_state is None else run.loop_state.state_dict())
     if run.controller is not None:
@@ -996,8 +974,7 @@ def checkpoint_state(run: Run) -> dict[str, Any]:
 
 
 def restore_state(run: Run, state: dict[str, Any]) -> np.ndarray | None:
-    """The loop's state at the checkpoint back into `run`: the episode in progress (replayed; returns
-    its observation, None offline), the latest metrics, the evaluations, the clocks, every random stream."""
+    """The checkpoint's loop state back into `run`; returns the replayed episode's observation (None offline)."""
     loop, log, obs = state["loop"], state["log"], None
     if not run.args.offline:
         obs = run.env.load_state_dict(loop["episode"])
@@ -1015,8 +992,8 @@ def restore_state(run: Run, state: dict[str, Any]) -> np.ndarray | None:
 
 
 class Progress(tqdm):
-    """tqdm, with the training phase's rate: no rate or ETA until a training step has returned (the
-    random-action steps before it and compiling would mislead), then over the whole phase so far."""
+    """tqdm with the training phase's rate: no rate or ETA until a training step has returned (random-action
+    steps and compiling would mislead), then over the whole phase so far."""
 
     timed_from: tuple[int, float] | None = None
     UNTIMED = "{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]"
@@ -1047,32 +1024,21 @@ def _duration(seconds: float) -> str:
     return f"{minutes}m{secs:02d}s" if minutes < 60 else f"{minutes // 60}h{minutes % 60:02d}m"
 
 
-def print_header(run: Run) -> None:
-    print(header(run), flush=True)
-    if run.label != run.name:
-        print(
-            f"warning: t_switch {run.t_switch:,} ({run.sources['t_switch']}) is not before --total-timesteps "
-            f"{run.args.total_timesteps:,}: SQT never acts in this run (give --t-switch to start it earlier)",
-            file=sys.stderr,
-            flush=True,
-        )
-
-
 def header(run: Run) -> str:
-    """What the run is, printed at its start: the algorithm on what, the device, SQT's alpha and t_switch
-    with their sources (and the target's form), whether it trains and compiles, where the outputs go."""
-    args = run.args
+    """The run's start: the algorithm on what, the device, alpha and t_switch with their sources (and the
+    target's form), whether it trains and compiles, where the outputs go."""
+    args, alpha = run.args, run.resolved["alpha"]
     what = run.env_id
     if run.data is not None:
         what = f"{run.data.source} ({len(run.data):,} transitions), evaluated on {run.env_id}"
     unit = "gradient" if args.offline else "environment"
     speed = "".join(f", {flag(name)}" for name in ("bf16", "cuda_graphs") if getattr(args, name))
     lines = [f"{run.label} on {what}, {args.total_timesteps:,} {unit} steps on {run.device}{speed}"]
-    alpha = run.resolved["alpha"]
+    alpha_text = f"{alpha:g} ({run.sources['alpha']})" if run.controller is None else ""
     if run.controller is not None:
         alpha_text = "auto (set online from the critic's measured bias, from 0)"
-    else:
-        alpha_text = f"{alpha:g} ({run.sources['alpha']})" + (": the base algorithm" if alpha == 0 else "")
+    elif alpha == 0:
+        alpha_text += ": the base algorithm"
     lines.append(f"  alpha {alpha_text}; t_switch {run.t_switch:,} ({run.sources['t_switch']})")
     if run.name.endswith("+SQT"):
         lines.append(f"  SQT target: {args.sqt_form} ({SQT_FORMS[args.sqt_form]})")
@@ -1089,8 +1055,8 @@ def header(run: Run) -> str:
 
 
 def footer(run: Run) -> str:
-    """What the run did, printed at its end: the wall time (resumed: the whole run's and this
-    process's), SQT's alpha at the end, the last evaluation, the outputs."""
+    """The run's end: the wall time (resumed: the whole run's and this process's), SQT's alpha at the end,
+    the last evaluation, the outputs."""
     now, args = time.time(), run.args
     done = f"done: {run.label}, step {args.total_timesteps:,} in {_duration(now - run.start_time)}"
     if run.resumed is not None:
@@ -1120,8 +1086,8 @@ def footer(run: Run) -> str:
 
 
 def trained_state(agent: Any) -> dict[str, Any]:
-    """What the NaN stop checks before a checkpoint: the agent's networks, optimizers and trained
-    tensors. Untrained tensors may be infinite on purpose (TD7's running target bounds start at ±inf)."""
+    """What the NaN stop checks before a checkpoint: the agent's networks, optimizers and trained tensors
+    (untrained ones may be infinite on purpose: TD7's target bounds start at ±inf)."""
     state: dict[str, Any] = {}
     for name, value in vars(agent).items():
         if isinstance(value, torch.nn.Module | torch.optim.Optimizer):
@@ -1131,9 +1097,7 @@ def trained_state(agent: Any) -> dict[str, Any]:
     return state
 
 
-# ---------------------------------------------------------------------------------------------
-# The run directory and its outputs
-# ---------------------------------------------------------------------------------------------
+# --- The run directory and its outputs ---
 # bias_states: the states behind q_estimate and mc_return (`evaluate`); alpha: SQT's of the latest update.
 EVAL_COLUMNS = ["step", "return_mean", "return_std", "normalized_score", "q_estimate", "mc_return", "wall_time_s",
                 "bias_states", "alpha"]  # fmt: skip
@@ -1149,8 +1113,7 @@ def check_new_run_dir(run_dir: str | Path) -> None:
 
 
 def make_run_dir(env_id: str, exp_name: str, seed: int, run_dir: str | Path | None = None) -> Path:
-    """`run_dir` if given (made if missing), else `runs/{env_id}__{exp_name}__{seed}__{unix time}/`,
-    made new (a suffix if that name is taken)."""
+    """`run_dir` if given (made if missing), else a new `runs/{env_id}__{exp_name}__{seed}__{unix time}[-n]/`."""
     if run_dir is not None:
         path = Path(run_dir).resolve()
         path.mkdir(parents=True, exist_ok=True)
@@ -1182,8 +1145,8 @@ def eval_row(step: int, ev: Evaluation, wall_time_s: float, alpha: float) -> lis
 
 
 class Outputs:
-    """A run's outputs: config.json (a new run's; --resume updates the run's), TensorBoard, W&B, videos
-    and evaluations.csv, a row per evaluation, flushed as written so an interrupted run keeps them all."""
+    """config.json (a new run's; --resume updates the run's), TensorBoard, W&B, videos, and evaluations.csv,
+    each row flushed as written so an interrupted run keeps them all."""
 
     def __init__(self, run: Run, resumed: Resumed | None):
         args, run_dir, data = run.args, run.run_dir, run.data
@@ -1219,7 +1182,6 @@ class Outputs:
 
     def evaluation(self, step: int, ev: Evaluation, wall_time_s: float, alpha: float) -> None:
         """An evaluation's row of evaluations.csv and its TensorBoard scalars."""
-
         self.csv.writerow(eval_row(step, ev, wall_time_s, alpha))
         self.file.flush()
         self.writer.add_scalar("charts/eval_return", ev.return_mean, step)
@@ -1779,33 +1741,36 @@ class DeviceScalar:
         return self.tensor
 
 
-# ---------------------------------------------------------------------------------------------
-# The command line: every bad input one line, then tyro's flat --help and parsing, then train()
-# ---------------------------------------------------------------------------------------------
+# --- The command line: every bad input one line, then tyro's flat --help and parsing, then train() ---
+def _is_number(text: str, integer: bool) -> bool:
+    try:
+        int(text) if integer else float(text)
+    except ValueError:
+        return False
+    return True
+
+
 def check_flags(args_cls: type, argv: Sequence[str]) -> None:
     """A flag no field has (`--total-timestep`) is the one-line error, with the closest name."""
     names = [flag(f.name) for f in dataclasses.fields(args_cls)]
     known = {*names, *("--no-" + name[2:] for name in names), "-h", "--help"}
     for arg in argv:
         given = arg.split("=", 1)[0]
-        if given.startswith("-") and not _is_number(given, integer=False):
-            name = given[:2] + given[2:].replace("_", "-")  # tyro takes --total_timesteps too
-            if name not in known:
-                close = difflib.get_close_matches(name, names, n=1)
-                raise ConfigError(f"unknown flag {given}" + (f" (did you mean {close[0]}?)" if close else ""))
+        name = given[:2] + given[2:].replace("_", "-")  # tyro takes --total_timesteps too
+        if given.startswith("-") and not _is_number(given, integer=False) and name not in known:
+            close = difflib.get_close_matches(name, names, n=1)
+            raise ConfigError(f"unknown flag {given}" + (f" (did you mean {close[0]}?)" if close else ""))
 
 
 def check_numbers(args_cls: type, argv: Sequence[str]) -> None:
-    """A value that is no number where a flag takes one, or none of the words a flag takes, is the
-    one-line error (tyro's own message is a box of several lines): `--alpha 0.1x`,
-    `--total-timesteps 1e6` (an integer flag), `--sqt-form foo`."""
+    """A value that is no number where a flag takes one, or none of its words, is the one-line error
+    (tyro's is a box): `--alpha 0.1x`, `--total-timesteps 1e6` (an integer flag), `--sqt-form foo`."""
     for name, hint in typing.get_type_hints(args_cls).items():
         union = typing.get_origin(hint) in (typing.Union, types.UnionType)  # `float | Literal[...]` is a Union
         kinds = set(typing.get_args(hint)) if union else {hint}
-        numbers = kinds & {int, float}
-        value = _flag_value(argv, flag(name))
+        numbers, value = kinds & {int, float}, _flag_value(argv, flag(name))
         words = [str(w) for kind in kinds if typing.get_origin(kind) is typing.Literal for w in typing.get_args(kind)]
-        if not (numbers or words) or value is None:
+        if value is None or not (numbers or words):
             continue
         words += ["None"] if type(None) in kinds else []
         if value in words or (numbers and _is_number(value, integer=numbers == {int})):
@@ -1815,25 +1780,15 @@ def check_numbers(args_cls: type, argv: Sequence[str]) -> None:
         raise ConfigError(f"{flag(name)} takes {said}, got {value!r}")
 
 
-def _is_number(text: str, integer: bool) -> bool:
-    try:
-        int(text) if integer else float(text)
-    except ValueError:
-        return False
-    return True
-
-
 def parse_args(args_cls: type, argv: Sequence[str], default: Any) -> Any:
-    """`args_cls` from the command line with tyro, `default` giving each flag's default: one flat --help,
-    the basic flags first (RunArgs declares them first), each field's docstring its help."""
+    """`args_cls` from the command line with tyro's flat --help, `default` giving each flag's default."""
     description = (sys.modules[args_cls.__module__].__doc__ or "").split("\n\n")[0]
     return tyro.cli(args_cls, args=list(argv), default=default, description=description)
 
 
 def main(train: Callable[[Any], dict[str, Any]], args_cls: type, script: str, argv: Sequence[str] | None) -> None:
-    """A script's `main`: its Args from the command line (with --resume, the run's settings as the
-    defaults, so that a flag given is a change), then `train`. Each way a run ends early is one line on
-    stderr and an exit code: 2 bad input, 3 diverged, 128 + the signal's number when stopped."""
+    """A script's `main`: its Args from the command line (with --resume, the run's settings as defaults, so
+    that a flag given is a change), then `train`. Exit codes: 2 bad input, 3 diverged, 128 + signal."""
     argv = sys.argv[1:] if argv is None else list(argv)
     # Until the run takes SIGTERM over (a checkpoint at the end of a step), a kill unwinds like Ctrl-C.
     previous = signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
@@ -1842,7 +1797,8 @@ def main(train: Callable[[Any], dict[str, Any]], args_cls: type, script: str, ar
         check_numbers(args_cls, argv)
         train(parse_args(args_cls, argv, resume_default(args_cls, argv, script)))
     except ConfigError as err:
-        fail(err)
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
     except Interrupted as stop:
         print(stop, file=sys.stderr)
         raise SystemExit(128 + stop.signum) from None
