@@ -37,7 +37,7 @@ def just_outside(valid: common.Range, kind: type) -> list:
     if valid.low is not None:
         out.append(kind(valid.low) if valid.low_open else step(kind(valid.low), -1))
     if valid.high is not None:
-        out.append(kind(valid.high) if valid.high_open else step(kind(valid.high), 1))
+        out.append(step(kind(valid.high), 1))
     return out + ([math.nan, math.inf, -math.inf] if kind is float else [])
 
 
@@ -47,7 +47,7 @@ def just_inside(valid: common.Range, kind: type) -> list:
     if valid.low is not None:
         out.append(step(kind(valid.low), 1) if valid.low_open else kind(valid.low))
     if valid.high is not None:
-        out.append(step(kind(valid.high), -1) if valid.high_open else kind(valid.high))
+        out.append(kind(valid.high))
     return out or [kind(0)]
 
 
