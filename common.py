@@ -181,13 +181,7 @@ def complete_returns(
 
 
 def evaluate(
-    env: gym.Env,
-    policy: Callable[[np.ndarray], np.ndarray],
-    q_value: Callable[[np.ndarray], np.ndarray],
-    seed: int,
-    episodes: int,
-    gamma: float,
-    score_env_id: str | None,
+    env: gym.Env, policy: Callable, q_value: Callable, seed: int, episodes: int, gamma: float, score_env_id: str | None
 ) -> Evaluation:
     """`episodes` deterministic episodes from `env` seeded `seed` once, and the Q-bias (TD3's
     overestimation measure): mean Q(s, pi(s)) on raw observations against the mean discounted return
