@@ -1290,9 +1290,7 @@ class Outputs:
             wandb.finish()
 
 
-# ---------------------------------------------------------------------------------------------
-# Checkpoints and exact --resume (docs/long-runs.md)
-# ---------------------------------------------------------------------------------------------
+# --- Checkpoints and exact --resume (docs/long-runs.md) ---
 CHECKPOINT = "checkpoint.pt"
 CHECKPOINT_FORMAT = "sqt checkpoint"
 CHECKPOINT_VERSION = 1
@@ -1300,8 +1298,7 @@ CHECKPOINT_VERSION = 1
 
 @contextlib.contextmanager
 def atomic_open(path: Path, mode: str = "wb") -> Iterator[Any]:
-    """A file that replaces `path` only once written whole: a temporary file beside it, fsync'd, renamed
-    over `path`, the directory fsync'd. A kill at any moment leaves the previous `path` intact."""
+    """A file that replaces `path` only once written whole and fsync'd: a kill leaves the old one intact."""
     tmp = path.with_name(path.name + ".tmp")
     try:
         with open(tmp, mode) as f:
@@ -1312,22 +1309,18 @@ def atomic_open(path: Path, mode: str = "wb") -> Iterator[Any]:
         tmp.unlink(missing_ok=True)
         raise
     os.replace(tmp, path)
-    fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+    fd = os.open(path.parent, os.O_RDONLY)  # the rename too survives a power cut
+    os.fsync(fd)
+    os.close(fd)
 
 
 def filled(x: torch.Tensor, n: int) -> torch.Tensor:
-    """The first `n` rows of a buffer tensor, as a tensor torch.save writes alone (a view would write
-    its whole storage). No copy when full on CPU."""
+    """A buffer tensor's first `n` rows as a tensor of their own (torch.save writes a view's whole storage)."""
     return x if n == len(x) and x.device.type == "cpu" else x[:n].to("cpu", copy=True)
 
 
 def rng_state(generators: dict[str, np.random.Generator], device: torch.device) -> dict[str, Any]:
-    """Every random stream a run draws from besides its environment's: python's, numpy's global one,
-    the script's `generators`, torch's CPU generator and, on CUDA, the training device's alone."""
+    """Every random stream but the environment's: python's, numpy's, the script's, torch's CPU and CUDA device's."""
     np_state = np.random.get_state(legacy=False)
     np_state["state"]["key"] = np_state["state"]["key"].astype(np.int64).tolist()
     return {
@@ -1352,16 +1345,12 @@ def set_rng_state(state: dict[str, Any], generators: dict[str, np.random.Generat
 
 
 def next_checkpoint_step(step: int, checkpoint_freq: int, total_timesteps: int) -> int:
-    """The step of the next checkpoint after `step`: every checkpoint_freq steps and at the end (so a
-    finished run can be extended); -1 (never) when checkpoints are off."""
-    if checkpoint_freq == 0:
-        return -1
-    return min((step // checkpoint_freq + 1) * checkpoint_freq, total_timesteps)
+    """Every checkpoint_freq steps and at the end (so a finished run can be extended); -1 when off."""
+    return min((step // checkpoint_freq + 1) * checkpoint_freq, total_timesteps) if checkpoint_freq else -1
 
 
 def save_checkpoint(run_dir: Path, script: str, step: int, args: dict[str, Any], state: dict[str, Any]) -> None:
-    """checkpoint.pt, atomically: `state` in an envelope naming the format, the script and the run's
-    settings, so that --resume can tell a foreign file."""
+    """checkpoint.pt, atomically: `state` in an envelope that lets --resume tell a foreign file."""
     envelope = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "script": script, "step": step}
     with atomic_open(run_dir / CHECKPOINT) as f:
         torch.save({**envelope, "args": args, **state}, f)
@@ -1390,170 +1379,112 @@ def _flag_value(argv: Sequence[str], name: str) -> str | None:
     return None
 
 
-def read_run_config(run_dir: str | Path, script: str) -> dict[str, Any]:
-    """config.json of the run in `run_dir`, made by `script`."""
-    path = Path(run_dir) / "config.json"
-    if not Path(run_dir).is_dir():
-        raise ConfigError(f"--resume {run_dir}: no such directory")
+def read_run_config(run_dir: str | Path, script: str, args: Any) -> dict[str, Any]:
+    """config.json in `run_dir`, of a run of `script` with the settings of `args` (an Args class or instance)."""
     try:
-        config = json.loads(path.read_text())
-        config["script"], config["args"]  # noqa: B018 -- they must be there
-    except FileNotFoundError:
-        raise ConfigError(f"--resume {run_dir}: no config.json there, not a run directory") from None
+        config = json.loads((Path(run_dir) / "config.json").read_text())
+        made_by, stored = config["script"], config["args"]
+    except OSError:
+        what = "no config.json there, not a run directory" if Path(run_dir).is_dir() else "no such directory"
+        raise ConfigError(f"--resume {run_dir}: {what}") from None
     except (ValueError, KeyError, TypeError):
         raise ConfigError(f"--resume {run_dir}: config.json is not a run's config") from None
-    if config["script"] != script:
-        raise ConfigError(f"--resume {run_dir}: the run was made by {config['script']}, not {script}")
+    if made_by != script:
+        raise ConfigError(f"--resume {run_dir}: the run was made by {made_by}, not {script}")
+    if differ := sorted(set(stored) ^ {f.name for f in dataclasses.fields(args)}):  # sqt_form: before 0961611
+        raise ConfigError(
+            f"--resume {run_dir}: the run was made by another version of this project (settings differ: {differ})"
+        )
     return config
 
 
-def older_version(run_dir: str | Path, what: str) -> ConfigError:
-    return ConfigError(
-        f"--resume {run_dir}: the run was made by an older version of this project ({what}); "
-        "resume it with the version that made it"
-    )
-
-
 def resume_args(args_cls: type, run_dir: str | Path, script: str, **changes: Any) -> Any:
-    """The settings of the run in `run_dir` (its config.json) as an `args_cls`, with `changes` (only
-    total_timesteps may change) and resume=run_dir: what `train` takes to continue it."""
-    stored = read_run_config(run_dir, script)["args"]
-    names = {f.name for f in dataclasses.fields(args_cls)}
-    if unknown := sorted(set(stored) - names):
-        raise ConfigError(f"--resume {run_dir}: config.json has settings this {script} does not know: {unknown}")
-    if newer := sorted(names - set(stored)):
-        raise older_version(run_dir, f"config.json lacks the setting {newer[0]}")
-    return args_cls(**{**stored, **changes, "resume": str(run_dir)})
+    """The run's settings from its config.json, with `changes` and resume=run_dir: what `train` continues."""
+    return args_cls(**{**read_run_config(run_dir, script, args_cls)["args"], **changes, "resume": str(run_dir)})
 
 
 def resume_default(args_cls: type, argv: Sequence[str], script: str) -> Any:
-    """tyro's `default`: with `--resume DIR` in argv the run's settings, so that the flags then given are
-    exactly those that change them; else `args_cls()`."""
+    """tyro's `default`: with `--resume DIR` the run's settings, so that each flag given is a change."""
     run_dir = _flag_value(argv, "--resume")
     return args_cls() if run_dir is None else resume_args(args_cls, run_dir, script)
 
 
 @dataclass
 class Resumed:
-    """A checked --resume: the run's directory, config, checkpoint and the evaluations.csv lines kept."""
+    """A checked --resume: the run's directory, config and checkpoint, and evaluations.csv's lines to keep."""
 
     run_dir: Path
     config: dict[str, Any]
     state: dict[str, Any]
-    eval_lines: list[str]
-    dropped_rows: int
-
-    @property
-    def step(self) -> int:
-        return self.state["step"]
-
-
-def _changed_setting(args: Any, stored: dict[str, Any], run_dir: Path) -> None:
-    """A flag given with --resume that contradicts the run's settings (only --total-timesteps may rise)."""
-    for f in dataclasses.fields(args):
-        value, before = getattr(args, f.name), stored.get(f.name, f.default)
-        if f.name == "resume" or value == before:
-            continue
-        if f.name == "compile" and value is None:  # the default: what the run started with
-            continue
-        if f.name == "run_dir" and value is not None and Path(value).resolve() == run_dir.resolve():
-            continue
-        if f.name == "total_timesteps" and value > before:
-            continue  # extending the run
-        if f.name == "total_timesteps":
-            raise ConfigError(f"--total-timesteps {value}: with --resume it can only be raised (the run's is {before})")
-        raise ConfigError(
-            f"{flag(f.name)} {value} contradicts the run's {f.name} = {before} (config.json of "
-            f"{run_dir}); only --total-timesteps can change with --resume"
-        )
+    step: int
+    eval_lines: list[bytes]
 
 
 def open_resume(args: Any, script: str) -> Resumed:
-    """Everything --resume reads, checked before anything is changed: config.json, the flags given
-    against it, checkpoint.pt (readable, an sqt checkpoint of this script and run) and evaluations.csv."""
+    """Everything --resume reads, checked before anything changes: config.json, the flags given against
+    it (only --total-timesteps may change, and only rise), checkpoint.pt and evaluations.csv."""
     run_dir = Path(args.resume)
-    config = read_run_config(run_dir, script)
+    config = read_run_config(run_dir, script, args)
     stored = config["args"]
-    if newer := [f.name for f in dataclasses.fields(args) if f.name not in stored]:
-        raise older_version(run_dir, f"config.json lacks the setting {newer[0]}")
-    _changed_setting(args, stored, run_dir)
-    path = run_dir / CHECKPOINT
-    if not path.is_file():
-        raise ConfigError(f"--resume {run_dir}: no {CHECKPOINT} there (run with --checkpoint-freq > 0 to write one)")
-    try:
-        # weights_only: a checkpoint holds only tensors and plain values, so loading runs no code;
-        # mmap: the buffer is read into place from the file, not copied into memory first.
-        state = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    for f in dataclasses.fields(args):
+        value, before = getattr(args, f.name), stored[f.name]
+        if f.name == "total_timesteps" and value < before:
+            raise ConfigError(f"--total-timesteps {value}: with --resume it can only be raised (the run's is {before})")
+        same_dir = f.name == "run_dir" and value is not None and Path(value).resolve() == run_dir.resolve()
+        default = f.name == "compile" and value is None  # --compile's default: as the run started
+        if value != before and f.name not in ("resume", "total_timesteps") and not (same_dir or default):
+            raise ConfigError(
+                f"{flag(f.name)} {value} contradicts the run's {f.name} = {before} (config.json of "
+                f"{run_dir}); only --total-timesteps can change with --resume"
+            )
+    if not (run_dir / CHECKPOINT).is_file():
+        raise ConfigError(f"--resume {run_dir}: no checkpoint.pt there (run with --checkpoint-freq > 0 to write one)")
+    try:  # weights_only: loading runs no code; mmap: the buffer is read in place, not copied into memory first
+        state = torch.load(run_dir / CHECKPOINT, map_location="cpu", weights_only=True, mmap=True)
     except Exception as err:  # a truncated zip, a pickle of other objects, any other file
-        raise ConfigError(f"--resume {run_dir}: {CHECKPOINT} is not a readable checkpoint ({_reason(err)})") from None
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        raise ConfigError(f"--resume {run_dir}: {CHECKPOINT} is not an sqt checkpoint")
-    if state.get("version") != CHECKPOINT_VERSION:
+        raise ConfigError(f"--resume {run_dir}: checkpoint.pt is not a readable checkpoint ({_reason(err)})") from None
+    found = tuple(state.get(key) for key in ("format", "version", "script")) if isinstance(state, dict) else None
+    if found != (CHECKPOINT_FORMAT, CHECKPOINT_VERSION, script):
         raise ConfigError(
-            f"--resume {run_dir}: {CHECKPOINT} has format version {state.get('version')}, "
-            f"this script reads {CHECKPOINT_VERSION}"
+            f"--resume {run_dir}: checkpoint.pt is not a version {CHECKPOINT_VERSION} sqt checkpoint of {script}: "
+            f"it says {found}"
         )
-    if state["script"] != script:
-        raise ConfigError(f"--resume {run_dir}: {CHECKPOINT} was written by {state['script']}, not {script}")
-    if "trained_alpha" not in state["loop"] or len(state["rng"]["cuda"]) > 1:
-        raise older_version(run_dir, f"{CHECKPOINT} is of an older format")
-    # Only the buffer stays mapped from the file, until copied into place; the rest is cloned, so that
-    # nothing keeps the old file mapped (and on disk) once the run writes its next checkpoint.
+    # Only the buffer stays mapped from the file: nothing else keeps it (and its disk space) once replaced.
     state = {key: value if key == "buffer" else copy.deepcopy(value) for key, value in state.items()}
     for name, value in state["args"].items():
-        if name not in ("total_timesteps", "resume", "run_dir") and stored.get(name) != value:  # a run may move
+        if name not in ("total_timesteps", "resume", "run_dir") and stored[name] != value:  # a run may move
             raise ConfigError(
-                f"--resume {run_dir}: {CHECKPOINT} is of another run ({name} = {value}, "
-                f"config.json says {stored.get(name)})"
+                f"--resume {run_dir}: checkpoint.pt is of another run ({name} = {value}, "
+                f"config.json says {stored[name]})"
             )
-    return Resumed(run_dir, config, state, *_kept_eval_rows(run_dir, state))
-
-
-def _kept_eval_rows(run_dir: Path, state: dict[str, Any]) -> tuple[list[str], int]:
-    """evaluations.csv on --resume: the rows up to the checkpoint's step stay (with the header), those
-    written after it go; returns the kept lines and the number dropped."""
     try:
-        lines = (run_dir / "evaluations.csv").read_text().splitlines(keepends=True)
+        lines = (run_dir / "evaluations.csv").read_bytes().splitlines(keepends=True)
     except FileNotFoundError:
         raise ConfigError(f"--resume {run_dir}: evaluations.csv is missing") from None
-    header_row = next(csv.reader(lines[:1]), None)
-    if header_row != EVAL_COLUMNS:
-        raise ConfigError(
-            f"--resume {run_dir}: evaluations.csv has columns {header_row}, this script's are {EVAL_COLUMNS}"
-        )
-    if lines[-1:] and not lines[-1].endswith("\n"):
-        lines = lines[:-1]  # a row cut off by the kill: written after the checkpoint
-    try:
-        rows = [(int(line.split(",", 1)[0]), line) for line in lines[1:]]
+    if (header := next(csv.reader(line.decode() for line in lines[:1]), None)) != EVAL_COLUMNS:
+        raise ConfigError(f"--resume {run_dir}: evaluations.csv has columns {header}, this script's are {EVAL_COLUMNS}")
+    try:  # the rows up to the checkpoint stay; those after it (and one cut off by a kill) go
+        kept = [line for line in lines[1:] if line.endswith(b"\n") and int(line.split(b",")[0]) <= state["step"]]
     except ValueError:
         raise ConfigError(f"--resume {run_dir}: evaluations.csv has a row whose step is not a number") from None
-    kept = [line for step, line in rows if step <= state["step"]]
-    steps = [step for step, _ in rows if step <= state["step"]]
-    expected = [e["step"] for e in state["log"]["evaluations"]]
+    steps, expected = [int(line.split(b",")[0]) for line in kept], [e["step"] for e in state["log"]["evaluations"]]
     if steps != expected:
         raise ConfigError(
             f"--resume {run_dir}: evaluations.csv has rows at steps {steps[-3:]}..., "
-            f"{CHECKPOINT} expects {expected[-3:]}..."
+            f"checkpoint.pt expects {expected[-3:]}..."
         )
-    return lines[:1] + kept, len(lines) - 1 - len(kept)
+    return Resumed(run_dir, config, state, state["step"], lines[:1] + kept)
 
 
 def continue_run(resumed: Resumed, total_timesteps: int, device: torch.device) -> None:
-    """What --resume changes, once every check has passed: evaluations.csv drops the rows written after
-    the checkpoint, and a raised --total-timesteps goes into config.json with a record of the extension
-    (a run is finished when evaluations.csv's last row is at config.json's total_timesteps; tools/ rely on it)."""
-    if str(device) != resumed.config.get("device", str(device)):
-        print(
-            f"warning: the run trained on {resumed.config['device']} and goes on on {device}: it continues "
-            "from the same state, but not bit for bit as it would have there",
-            file=sys.stderr,
-        )
-    if resumed.dropped_rows:
-        with atomic_open(resumed.run_dir / "evaluations.csv", "w") as f:
-            f.writelines(resumed.eval_lines)
-    before = resumed.config["args"]["total_timesteps"]
+    """What --resume changes once every check has passed: evaluations.csv's rows after the checkpoint go,
+    a raised --total-timesteps goes into config.json (tools/ read a run's total_timesteps there)."""
+    if str(device) != resumed.config["device"]:
+        print(f"warning: the run trained on {resumed.config['device']}: on {device} not bit for bit", file=sys.stderr)
+    with atomic_open(resumed.run_dir / "evaluations.csv") as f:
+        f.writelines(resumed.eval_lines)
+    config, before = resumed.config, resumed.config["args"]["total_timesteps"]
     if total_timesteps != before:
-        config = resumed.config
         config["args"]["total_timesteps"] = total_timesteps
         extension = {"from_total_timesteps": before, "to_total_timesteps": total_timesteps, "at_step": resumed.step}
         config.setdefault("extensions", []).append({**extension, "time": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
@@ -1572,32 +1503,25 @@ def finished_run(resumed: Resumed) -> dict[str, Any]:
 
 @contextlib.contextmanager
 def loading_checkpoint(resumed: Resumed, dataset: str | None) -> Iterator[None]:
-    """Loading a checkpoint into the agent (`dataset`: the offline data's fingerprint, None online): a
-    mismatch is the one-line error, not a traceback."""
+    """Loading the checkpoint into the agent (`dataset`: the data's fingerprint, None online): a misfit is one line."""
     if resumed.state["dataset"] != dataset:
         raise ConfigError(f"--resume {resumed.run_dir}: the dataset is not the one the run trained on")
     try:
         yield
     except (KeyError, RuntimeError, ValueError, IndexError) as err:
-        raise ConfigError(f"--resume {resumed.run_dir}: {CHECKPOINT} does not fit this run ({_reason(err)})") from None
+        raise ConfigError(f"--resume {resumed.run_dir}: checkpoint.pt does not fit this run ({_reason(err)})") from None
 
 
-# ---------------------------------------------------------------------------------------------
-# The stops: on signals, and on NaN
-# ---------------------------------------------------------------------------------------------
+# --- The stops: on signals, and on NaN ---
 class Interrupted(Exception):
-    """SIGTERM or SIGINT arrived: the run stopped at the end of a step, after its checkpoint (when
-    checkpoints are on). The scripts exit with 128 + signum: 143, 130."""
+    """SIGTERM or SIGINT stopped the run at a step's end (after a checkpoint when on): exit 128 + signum."""
 
     def __init__(self, signum: int, step: int, run_dir: Path, script: str, checkpointed: bool):
         self.signum = signum
-        name = signal.Signals(signum).name
-        if checkpointed:
-            text = f"interrupted by {name} at step {step}: checkpoint written; continue with "
-            text += f"`python {script} --resume {run_dir}`"
-        else:
-            text = f"interrupted by {name} at step {step} (--checkpoint-freq 0: no checkpoint); the outputs are kept"
-        super().__init__(text)
+        then = f": checkpoint written; continue with `python {script} --resume {run_dir}`"
+        if not checkpointed:
+            then = " (--checkpoint-freq 0: no checkpoint); the outputs are kept"
+        super().__init__(f"interrupted by {signal.Signals(signum).name} at step {step}{then}")
 
 
 class Diverged(Exception):
@@ -1605,13 +1529,11 @@ class Diverged(Exception):
 
 
 class StopSignals:
-    """SIGTERM (a cluster's preemption) and SIGINT (Ctrl-C) only record the signal: the loop looks at
-    `signum` at each step's end, where the state is whole, and stops there with a checkpoint. A second
-    Ctrl-C stops at once, without one. Outside the main thread (no signals there) it does nothing."""
+    """SIGTERM (a preemption) and SIGINT only set `signum`: the loop stops at a step's end, with a
+    checkpoint. A second Ctrl-C stops at once. Off the main thread (no signals) it does nothing."""
 
     def __init__(self) -> None:
-        self.signum = 0
-        self.previous: dict[int, Any] = {}
+        self.signum, self.previous = 0, {}
 
     def _handle(self, signum: int, frame: Any) -> None:
         if self.signum and signum == signal.SIGINT:
@@ -1620,57 +1542,36 @@ class StopSignals:
 
     def install(self) -> StopSignals:
         if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGTERM, signal.SIGINT):
-                self.previous[sig] = signal.signal(sig, self._handle)
+            self.previous = {sig: signal.signal(sig, self._handle) for sig in (signal.SIGTERM, signal.SIGINT)}
         return self
 
     def restore(self) -> None:
-        """The handlers from before `install`."""
         for sig, handler in self.previous.items():
             signal.signal(sig, handler)
         self.previous = {}
 
 
-def _nonfinite(tree: Any, prefix: str = "") -> list[tuple[str, torch.Tensor]]:
-    """(name, is-finite flag) of every floating tensor in nested dicts and lists."""
-    if isinstance(tree, torch.Tensor):
-        return [(prefix, torch.isfinite(tree).all())] if tree.is_floating_point() else []
-    items = tree.items() if isinstance(tree, dict) else enumerate(tree) if isinstance(tree, list | tuple) else ()
-    return [pair for key, value in items for pair in _nonfinite(value, f"{prefix}.{key}" if prefix else str(key))]
-
-
 class DivergenceGuard:
-    """The stop on NaN or inf. `observe` adds each update's metrics, on the device, into float64 running
-    sums (NaN and inf carry through; finite float32 values cannot overflow): no host sync. `check` reads
-    them where the run syncs anyway: at each log, evaluation and checkpoint (there with every parameter
-    and optimizer state too), so a NaN never reaches an evaluation or a checkpoint (docs/long-runs.md)."""
+    """The stop on NaN or inf: `observe` sums each update's metrics on the device in float64 (no host sync);
+    `check` reads the sums, and at a checkpoint the parameters too, where the run syncs anyway."""
 
     def __init__(self, step: int, checkpoint_step: int | None):
         self.sums: dict[tuple[str, ...], torch.Tensor] = {}
-        self.checked_step = step
-        self.checkpoint_step = checkpoint_step
+        self.checked_step, self.checkpoint_step = step, checkpoint_step
 
     def observe(self, metrics: dict[str, torch.Tensor]) -> None:
-        keys = tuple(metrics)
-        values = torch.stack(tuple(metrics.values()))
-        total = self.sums.get(keys)
-        if total is None:
-            self.sums[keys] = values.double()
+        keys, values = tuple(metrics), torch.stack(tuple(metrics.values()))
+        if keys in self.sums:
+            self.sums[keys].add_(values)
         else:
-            total.add_(values)
+            self.sums[keys] = values.double()
 
     def check(self, step: int, tensors: Any = None) -> None:
         """Raise Diverged naming what went non-finite since the last check."""
-        bad = [
-            key
-            for keys, total in self.sums.items()
-            for key, ok in zip(keys, total.isfinite().tolist(), strict=True)
-            if not ok
-        ]
-        if tensors is not None:
-            named = _nonfinite(tensors)
-            if named and not torch.stack([ok for _, ok in named]).all():
-                bad += [name for name, ok in named if not ok]
+        bad = [k for ks, s in self.sums.items() for k, ok in zip(ks, s.isfinite().tolist(), strict=True) if not ok]
+        named = self._finite(tensors)
+        if named and not torch.stack([ok for _, ok in named]).all():
+            bad += [name for name, ok in named if not ok]
         if bad:
             bad = list(dict.fromkeys(bad))  # a metric can be in several key sets (TD3's actor step)
             names = ", ".join(bad[:4]) + (f" and {len(bad) - 4} more" if len(bad) > 4 else "")
@@ -1680,6 +1581,13 @@ class DivergenceGuard:
                 f"stopped at step {step}, keeping {kept} and every output written so far"
             )
         self.checked_step = step
+
+    def _finite(self, tree: Any, prefix: str = "") -> list[tuple[str, torch.Tensor]]:
+        """(name, is-finite flag) of every floating tensor in nested dicts and lists."""
+        if isinstance(tree, torch.Tensor):
+            return [(prefix, torch.isfinite(tree).all())] if tree.is_floating_point() else []
+        items = tree.items() if isinstance(tree, dict) else enumerate(tree) if isinstance(tree, list | tuple) else ()
+        return [pair for key, value in items for pair in self._finite(value, f"{prefix}.{key}" if prefix else str(key))]
 
 
 # ---------------------------------------------------------------------------------------------

@@ -372,7 +372,8 @@ def test_resume_errors_wired_into_every_script(algo, name, tmp_path, capsys, sma
         (lambda d: (d / "checkpoint.pt").write_bytes(os.urandom(1000)), "checkpoint.pt is not a readable checkpoint"),
         (lambda d: (d / "checkpoint.pt").write_bytes(b""), "checkpoint.pt is not a readable checkpoint"),
         # A torch file of something else: the saved model, a pickle of an object.
-        (lambda d: shutil.copy(d / "model.pt", d / "checkpoint.pt"), "checkpoint.pt is not an sqt checkpoint"),
+        (lambda d: shutil.copy(d / "model.pt", d / "checkpoint.pt"),
+         "checkpoint.pt is not a version 1 sqt checkpoint of td3_sqt.py: it says (None, None, None)"),
         (lambda d: torch.save(Path("x"), d / "checkpoint.pt"), "checkpoint.pt is not a readable checkpoint"),
         (lambda d: (d / "config.json").unlink(), "no config.json there, not a run directory"),
         (lambda d: (d / "config.json").write_text("{"), "config.json is not a run's config"),
@@ -392,7 +393,10 @@ def test_resume_of_another_scripts_run_or_checkpoint(capsys, small_runs):
     assert_resume_error(td7_sqt.main, td3_run, capsys, "the run was made by td3_sqt.py, not td7_sqt.py")
     td7_run = small_runs("td7_sqt")
     shutil.copy(td3_run / "checkpoint.pt", td7_run / "checkpoint.pt")
-    assert_resume_error(td7_sqt.main, td7_run, capsys, "checkpoint.pt was written by td3_sqt.py, not td7_sqt.py")
+    expected = (
+        "checkpoint.pt is not a version 1 sqt checkpoint of td7_sqt.py: it says ('sqt checkpoint', 1, 'td3_sqt.py')"
+    )
+    assert_resume_error(td7_sqt.main, td7_run, capsys, expected)
     other_seed = small_runs("td3_sqt", seed=2)
     shutil.copy(other_seed / "checkpoint.pt", td3_run / "checkpoint.pt")
     assert_resume_error(td3_sqt.main, td3_run, capsys, "checkpoint.pt is of another run (seed = 2, config.json says 1)")
