@@ -1421,8 +1421,7 @@ class Resumed:
 
 
 def open_resume(args: Any, script: str) -> Resumed:
-    """Everything --resume reads, checked before anything changes: config.json, the flags given against
-    it (only --total-timesteps may change, and only rise), checkpoint.pt and evaluations.csv."""
+    """What --resume reads, checked before anything changes: config.json, the flags, checkpoint.pt, evaluations.csv."""
     run_dir = Path(args.resume)
     config = read_run_config(run_dir, script, args)
     stored = config["args"]
@@ -1452,21 +1451,19 @@ def open_resume(args: Any, script: str) -> Resumed:
     # Only the buffer stays mapped from the file: nothing else keeps it (and its disk space) once replaced.
     state = {key: value if key == "buffer" else copy.deepcopy(value) for key, value in state.items()}
     for name, value in state["args"].items():
-        if name not in ("total_timesteps", "resume", "run_dir") and stored[name] != value:  # a run may move
+        if name not in ("total_timesteps", "resume", "run_dir") and stored.get(name) != value:  # a run may move
             raise ConfigError(
                 f"--resume {run_dir}: checkpoint.pt is of another run ({name} = {value}, "
-                f"config.json says {stored[name]})"
+                f"config.json says {stored.get(name)})"
             )
-    try:
-        lines = (run_dir / "evaluations.csv").read_bytes().splitlines(keepends=True)
-    except FileNotFoundError:
-        raise ConfigError(f"--resume {run_dir}: evaluations.csv is missing") from None
-    if (header := next(csv.reader(line.decode() for line in lines[:1]), None)) != EVAL_COLUMNS:
-        raise ConfigError(f"--resume {run_dir}: evaluations.csv has columns {header}, this script's are {EVAL_COLUMNS}")
     try:  # the rows up to the checkpoint stay; those after it (and one cut off by a kill) go
+        lines = (run_dir / "evaluations.csv").read_bytes().splitlines(keepends=True)
+        header = next(csv.reader(line.decode() for line in lines[:1]), None)
         kept = [line for line in lines[1:] if line.endswith(b"\n") and int(line.split(b",")[0]) <= state["step"]]
-    except ValueError:
-        raise ConfigError(f"--resume {run_dir}: evaluations.csv has a row whose step is not a number") from None
+    except (OSError, ValueError) as err:  # missing, or a row whose step is no number
+        raise ConfigError(f"--resume {run_dir}: evaluations.csv is not readable ({_reason(err)})") from None
+    if header != EVAL_COLUMNS:
+        raise ConfigError(f"--resume {run_dir}: evaluations.csv has columns {header}, this script's are {EVAL_COLUMNS}")
     steps, expected = [int(line.split(b",")[0]) for line in kept], [e["step"] for e in state["log"]["evaluations"]]
     if steps != expected:
         raise ConfigError(
@@ -1477,8 +1474,8 @@ def open_resume(args: Any, script: str) -> Resumed:
 
 
 def continue_run(resumed: Resumed, total_timesteps: int, device: torch.device) -> None:
-    """What --resume changes once every check has passed: evaluations.csv's rows after the checkpoint go,
-    a raised --total-timesteps goes into config.json (tools/ read a run's total_timesteps there)."""
+    """What --resume changes once all is checked: evaluations.csv loses its rows after the checkpoint, config.json
+    records a raised --total-timesteps (a run is finished at its total_timesteps there, for tools/ too)."""
     if str(device) != resumed.config["device"]:
         print(f"warning: the run trained on {resumed.config['device']}: on {device} not bit for bit", file=sys.stderr)
     with atomic_open(resumed.run_dir / "evaluations.csv") as f:
@@ -1529,8 +1526,7 @@ class Diverged(Exception):
 
 
 class StopSignals:
-    """SIGTERM (a preemption) and SIGINT only set `signum`: the loop stops at a step's end, with a
-    checkpoint. A second Ctrl-C stops at once. Off the main thread (no signals) it does nothing."""
+    """SIGTERM and SIGINT only set `signum`, for the loop to stop at a step's end; a second Ctrl-C stops at once."""
 
     def __init__(self) -> None:
         self.signum, self.previous = 0, {}
@@ -1541,7 +1537,7 @@ class StopSignals:
         self.signum = signum
 
     def install(self) -> StopSignals:
-        if threading.current_thread() is threading.main_thread():
+        if threading.current_thread() is threading.main_thread():  # signals reach the main thread alone
             self.previous = {sig: signal.signal(sig, self._handle) for sig in (signal.SIGTERM, signal.SIGINT)}
         return self
 
@@ -1552,8 +1548,7 @@ class StopSignals:
 
 
 class DivergenceGuard:
-    """The stop on NaN or inf: `observe` sums each update's metrics on the device in float64 (no host sync);
-    `check` reads the sums, and at a checkpoint the parameters too, where the run syncs anyway."""
+    """The NaN stop: `observe` sums metrics on the device (no host sync); `check` reads them where the run syncs."""
 
     def __init__(self, step: int, checkpoint_step: int | None):
         self.sums: dict[tuple[str, ...], torch.Tensor] = {}
@@ -1564,7 +1559,7 @@ class DivergenceGuard:
         if keys in self.sums:
             self.sums[keys].add_(values)
         else:
-            self.sums[keys] = values.double()
+            self.sums[keys] = values.double()  # NaN and inf carry through; finite float32 values cannot overflow
 
     def check(self, step: int, tensors: Any = None) -> None:
         """Raise Diverged naming what went non-finite since the last check."""

@@ -427,6 +427,19 @@ def test_resume_with_flags_that_agree_and_a_larger_total(tmp_path, capsys, small
     assert load(run_dir)["step"] == 90
 
 
+def test_resume_drops_a_row_cut_off_by_the_kill(small_runs):
+    """The kill came while evaluations.csv's row after the checkpoint was written: resuming drops it."""
+    td3_sqt = importlib.import_module("td3_sqt")
+    run_dir = small_runs("td3_sqt")
+    with open(run_dir / "evaluations.csv", "a") as f:
+        f.write("90,-1.25,")
+    td3_sqt.main(["--resume", str(run_dir), "--total-timesteps", "90"])
+    with open(run_dir / "evaluations.csv", newline="") as f:
+        rows = list(csv.reader(f))
+    assert [row[0] for row in rows] == ["step", "0", "30", "60", "90"]
+    assert {len(row) for row in rows} == {len(common.EVAL_COLUMNS)} and "-1.25" not in rows[-1]
+
+
 def test_checkpoint_writes_are_atomic(tmp_path, monkeypatch):
     """A kill while checkpoint.pt is written (here: torch.save failing half-way) leaves the previous
     one whole and no temporary file behind."""
