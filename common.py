@@ -1315,7 +1315,7 @@ def atomic_open(path: Path, mode: str = "wb") -> Iterator[Any]:
 
 
 def filled(x: torch.Tensor, n: int) -> torch.Tensor:
-    """A buffer tensor's first `n` rows as a tensor of their own (torch.save writes a view's whole storage)."""
+    """The first `n` rows, not a view (torch.save writes a view's whole storage); no copy when full on CPU."""
     return x if n == len(x) and x.device.type == "cpu" else x[:n].to("cpu", copy=True)
 
 
@@ -1345,7 +1345,7 @@ def set_rng_state(state: dict[str, Any], generators: dict[str, np.random.Generat
 
 
 def next_checkpoint_step(step: int, checkpoint_freq: int, total_timesteps: int) -> int:
-    """Every checkpoint_freq steps and at the end (so a finished run can be extended); -1 when off."""
+    """The next checkpoint's step: every checkpoint_freq steps and at the end (to extend a finished run); -1: off."""
     return min((step // checkpoint_freq + 1) * checkpoint_freq, total_timesteps) if checkpoint_freq else -1
 
 
