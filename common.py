@@ -1476,8 +1476,8 @@ def open_resume(args: Any, script: str) -> Resumed:
 def continue_run(resumed: Resumed, total_timesteps: int, device: torch.device) -> None:
     """What --resume changes once all is checked: evaluations.csv loses its rows after the checkpoint, config.json
     records a raised --total-timesteps (a run is finished at its total_timesteps there, for tools/ too)."""
-    if str(device) != resumed.config["device"]:
-        print(f"warning: the run trained on {resumed.config['device']}: on {device} not bit for bit", file=sys.stderr)
+    if (trained_on := resumed.config.get("device", str(device))) != str(device):
+        print(f"warning: the run trained on {trained_on}; on {device} it goes on, but not bit for bit", file=sys.stderr)
     with atomic_open(resumed.run_dir / "evaluations.csv") as f:
         f.writelines(resumed.eval_lines)
     config, before = resumed.config, resumed.config["args"]["total_timesteps"]
