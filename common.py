@@ -1682,16 +1682,11 @@ class DivergenceGuard:
         self.checked_step = step
 
 
-# ---------------------------------------------------------------------------------------------
-# Speed every run goes through: each optimizer step (`Step`, `minimize`) and an environment step's host
-# transfers. The speed flags wrap these, in their section at the end (LeanRL: speed wraps, never forks).
-# ---------------------------------------------------------------------------------------------
+# --- The speed every step goes through: Step, minimize, the host transfers (the speed flags wrap them) ---
 @contextlib.contextmanager
 def denormals_flushed() -> Iterator[None]:
-    """Flush denormal floats to zero inside, gradual underflow (the IEEE default) again after. Adam's
-    moments behind a dead ReLU unit decay through float32's denormals, where x86 CPUs take microcode
-    assists on every operation (docs/speed.md); flushed, such a weight moves by under 4e-34 per update.
-    It is the thread's floating-point mode, MuJoCo's too, so `Step` sets it around each step only."""
+    """Denormal floats flushed to zero inside: Adam's moments behind a dead ReLU decay through them, each op a
+    microcode assist on x86 (docs/speed.md). It is the thread's mode, MuJoCo's too: Step sets it per step."""
     torch.set_flush_denormal(True)
     try:
         yield
@@ -1700,15 +1695,12 @@ def denormals_flushed() -> Iterator[None]:
 
 
 def expected_updates(total_timesteps: int, learning_starts: int, updates_per_step: int = 1) -> int:
-    """The critic updates a run will make: `updates_per_step` (MaxMin's and REDQ's utd_ratio) on every
-    step from `learning_starts` (0 offline) to `total_timesteps`."""
+    """The critic updates of a run: `updates_per_step` (utd_ratio) per step from `learning_starts` on."""
     return max(0, total_timesteps - learning_starts) * updates_per_step
 
 
 def choose_compile(asked: bool | None, updates: int, missing: str | None) -> tuple[bool, str]:
-    """Whether a run compiles its steps, and why, in a few words. `asked`: --compile, --no-compile, or
-    None: the default, on from `COMPILE_FROM_UPDATES` critic updates where the toolchain is there
-    (`missing`: what of it is not, or None)."""
+    """Whether a run compiles, and why: as `asked`, else from COMPILE_FROM_UPDATES updates if nothing is `missing`."""
     if asked is not None:
         return asked, "--compile" if asked else "--no-compile"
     if missing is not None:
@@ -1719,21 +1711,16 @@ def choose_compile(asked: bool | None, updates: int, missing: str | None) -> tup
 
 
 def float32_layer(layer: torch.nn.Module, x: torch.Tensor, *args: Any) -> torch.Tensor:
-    """`layer(x, *args)`, in float32 also inside --bf16's autocast: the output layers (Q values, actions,
-    the policy's mean and log-std) are a sliver of the FLOPs and need more than bfloat16's 8 bits."""
+    """`layer(x, *args)` in float32 also in --bf16's autocast: output layers need more than bfloat16's 8 bits."""
     if not torch.is_autocast_enabled(x.device.type):
         return layer(x, *args)
     with torch.autocast(x.device.type, enabled=False):
         return layer(x.float(), *args)
 
 
-AdamState = tuple[list[list[torch.Tensor]], dict[str, Any]]
-
-
-def minimize(loss: torch.Tensor, optimizer: torch.optim.Adam | AdamState) -> None:
-    """One Adam step on `loss` for the optimizer's parameters only (no other tensor's gradients are
-    computed), inside a Step's function. Eager: zero_grad, backward, torch's fused Adam step. Compiled
-    (--compile hands the step `adam_state`s): the gradients and Adam inside the graph (`adam_step`)."""
+def minimize(loss: torch.Tensor, optimizer: torch.optim.Adam | tuple) -> None:
+    """One Adam step on `loss` for the optimizer's parameters only: eager zero_grad, backward, step;
+    compiled (--compile passes `adam_state`s) the gradients and `adam_step`, inside the graph."""
     if torch.is_autocast_enabled(loss.device.type):  # --bf16: the gradients in their forwards' dtypes
         with torch.autocast(loss.device.type, enabled=False):
             return minimize(loss, optimizer)
@@ -1742,85 +1729,44 @@ def minimize(loss: torch.Tensor, optimizer: torch.optim.Adam | AdamState) -> Non
         loss.backward(inputs=optimizer.param_groups[0]["params"])
         optimizer.step()
     else:
-        adam_step(torch.autograd.grad(loss, optimizer[0][0]), optimizer)  # noqa: F821 -- compiled: the speed section's
+        adam_step(torch.autograd.grad(loss, optimizer[0][0]), optimizer)  # noqa: F821 -- the speed section's
 
 
 class Step:
-    """One optimizer step of an agent, written once as `fn(*inputs, *optimizers)` (the loss, then
-    `minimize` per optimizer, then e.g. the Polyak update), and what the speed flags wrap around it:
-    denormals flushed; with --bf16, autocast to bfloat16 (a step's forwards come before its Adam steps,
-    so autocast's cached weights are never stale); with --compile, `fn` compiled (`compile_for`).
-    `static`: persistent tensors it updates in place besides the optimizers', for --cuda-graphs."""
+    """An optimizer step `fn(*inputs, *optimizers)`, run with denormals flushed, in --bf16's autocast, or
+    compiled by --compile. `static`: what `fn` updates in place besides the optimizers (for --cuda-graphs)."""
 
-    def __init__(
-        self,
-        fn: Callable[..., Any],
-        optimizers: Sequence[torch.optim.Adam],
-        args: Any,
-        static: Sequence[torch.Tensor] = (),
-    ):
-        self.fn, self.optimizers, self.cuda_graphs = fn, list(optimizers), args.cuda_graphs
-        self.compiled, self.checked, self.call_compiled = None, not args.cuda_graphs, None
+    def __init__(self, fn: Callable, optimizers: Sequence[torch.optim.Adam], args: Any, static: Sequence = ()):
+        self.fn, self.optimizers, self.cuda_graphs, self.compiled = fn, list(optimizers), args.cuda_graphs, None
         device = self.optimizers[0].param_groups[0]["params"][0].device
+        # Forwards come before a step's Adam steps, so autocast's cached bfloat16 weights are never stale.
         self.autocast = torch.autocast(device.type, torch.bfloat16) if args.bf16 else contextlib.nullcontext()
-        if args.compile:  # looked up once here, not at every call
-            optional("speed flags", "compile_for", "--compile")(self, device, static)
-            self.call_compiled = optional("speed flags", "call_compiled", "--compile")
+        if args.compile:  # the speed section's compile_for sets self.compiled and returns its call
+            self.call_compiled = optional("speed flags", "compile_for", "--compile")(self, device, static)
 
     def __call__(self, *inputs: Any) -> Any:
         with denormals_flushed(), self.autocast:
-            if self.compiled is None:
-                return self.fn(*inputs, *self.optimizers)
-            return self.call_compiled(self, inputs)
+            return self.fn(*inputs, *self.optimizers) if self.compiled is None else self.call_compiled(self, inputs)
 
 
 class HostTransfers:
-    """The copies an environment step needs between the host and the training device: the observation
-    and the transition to it, the action back. On CUDA through pinned memory without waiting, but for
-    the action (the step's one host sync); on a CPU the plain conversions (the same values)."""
-
-    SLOTS = 2  # pinned buffers per shape, used in turn: one is written again only once its copy is done
+    """An environment step's copies between the host and the training device: on CUDA through pinned memory,
+    not waited for (torch's host allocator reuses a block once its copy is done), but for the action back."""
 
     def __init__(self, device: torch.device | str):
         self.device = torch.device(device)
-        self.cuda = self.device.type == "cuda"
-        self.slots: dict[tuple[str, tuple[int, ...]], list[tuple[torch.Tensor, Any]]] = {}
-        self.turns: dict[tuple[str, tuple[int, ...]], int] = {}
-
-    def _slot(self, kind: str, shape: tuple[int, ...]) -> tuple[torch.Tensor, Any]:
-        key = (kind, shape)
-        if key not in self.slots:
-            self.slots[key] = [(torch.empty(shape, pin_memory=True), torch.cuda.Event()) for _ in range(self.SLOTS)]
-            self.turns[key] = 0
-        self.turns[key] = (self.turns[key] + 1) % self.SLOTS
-        return self.slots[key][self.turns[key]]
 
     def to_device(self, array: np.ndarray | Sequence[float]) -> torch.Tensor:
-        """`array` as float32 on the training device (on CUDA: not waited for)."""
-        if not self.cuda:
-            return torch.as_tensor(array, dtype=torch.float32)
-        array = np.asarray(array)
-        pinned, event = self._slot("in", array.shape)
-        event.synchronize()  # the copy from this buffer, SLOTS calls ago: done long since
-        pinned.numpy()[...] = array  # float64 to float32 in numpy: rounded to nearest, as torch rounds
-        out = pinned.to(self.device, non_blocking=True)
-        event.record()
-        return out
+        x = torch.as_tensor(array, dtype=torch.float32)  # float64 rounded to nearest on the host
+        return x.pin_memory().to(self.device, non_blocking=True) if self.device.type == "cuda" else x
 
     def to_host(self, tensor: torch.Tensor) -> np.ndarray:
-        """`tensor` on the host: on CUDA the step's one wait."""
-        if not self.cuda:
-            return tensor.numpy()
-        pinned, event = self._slot("out", tuple(tensor.shape))
-        pinned.copy_(tensor, non_blocking=True)
-        event.record()
-        event.synchronize()
-        return pinned.numpy().copy()
+        return tensor.cpu().numpy()  # on CUDA the step's one wait
 
 
 class DeviceScalar:
-    """A float the steps read from a persistent 0-dim device tensor, set outside the graph when it
-    changes: a compiled step is not recompiled when SQT's alpha moves, and a CUDA graph reads it in place."""
+    """A float the steps read from a persistent 0-dim device tensor, set outside the graph when it changes:
+    a compiled step is not recompiled when SQT's alpha moves, and a CUDA graph reads it in place."""
 
     def __init__(self, device: torch.device | str):
         self.tensor, self.value = torch.zeros((), device=device), 0.0
@@ -1910,103 +1856,68 @@ def main(train: Callable[[Any], dict[str, Any]], args_cls: type, script: str, ar
 
 
 # === optional: speed flags (--compile, --cuda-graphs, --bf16) ===
-# Their checks of this machine, each step compiled whole with Adam written out, its CUDA-graph replays
-# (docs/speed.md). Deleted with everything below it: every run is eager (its header says why), and
-# --compile, --cuda-graphs, --bf16 or --resume of a run that compiled is the one-line error.
-import logging  # noqa: E402 -- (these three: this section's alone)
-import shutil  # noqa: E402
+# Cut with everything below: runs are eager (the header says why); these flags, --resume of a compiled run, refused.
+import shutil  # noqa: E402 -- (these two: this section's alone)
 import sysconfig  # noqa: E402
 
-# Past dynamo's default of 8 compiled variants a step would run eagerly, unannounced; 64 holds a sweep's
-# configurations in one process, and fullgraph makes passing it an error (docs/speed.md).
-RECOMPILE_LIMIT = 64
+RECOMPILE_LIMIT = 64  # a step's variants (dynamo's default 8): a sweep's sizes in one process; past it, an error
 FORCE_BF16 = "SQT_FORCE_BF16"  # set to 1: --bf16 on a CPU without native bfloat16 matmuls, slow as it is
+AdamState = tuple[list[list[torch.Tensor]], dict[str, Any]]  # adam_step's: parameters, moments, steps; lr, betas, eps
 
 
-def compile_toolchain_missing(on_gpu: bool) -> tuple[str, str] | None:
-    """What --compile needs of this machine and it lacks, or None: (the reason in a few words, for the
-    header of a run whose default stays eager; the error, where --compile was asked for). On the CPU a
-    C++ compiler for inductor's kernels, on a GPU a C compiler for Triton's launchers; Python's headers."""
+def compile_toolchain_missing(on_gpu: bool) -> str | None:
+    """What --compile needs and this machine lacks, in a phrase, or None: Python's headers, and a C compiler
+    for Triton's launchers on a GPU, a C++ compiler for inductor's kernels on the CPU."""
     if on_gpu:
         cc = os.environ.get("CC") or next((c for c in ("cc", "gcc", "clang") if shutil.which(c)), None)
         if cc is None or shutil.which(cc) is None:
-            return (
-                f"no C compiler for Triton: {cc or 'cc, gcc, clang'} not found; or set CC",
-                f"--compile on a GPU needs a C compiler for Triton: {cc or 'cc, gcc, clang'} not found (or set CC)",
-            )
+            return f"no C compiler for Triton: {cc or 'cc, gcc, clang'} not found; or set CC"
     else:
         cxx = os.environ.get("CXX", "clang++" if sys.platform == "darwin" else "g++")  # what inductor calls
         if shutil.which(cxx) is None:
-            return (
-                f"no C++ compiler: {cxx} not found; or set CXX",
-                f"--compile on the CPU needs a C++ compiler: {cxx} not found (or set CXX)",
-            )
+            return f"no C++ compiler: {cxx} not found; or set CXX"
     headers = Path(sysconfig.get_paths()["include"]) / "Python.h"
     if not headers.is_file():
-        return (
-            f"no Python headers: {headers} not found; Debian, Ubuntu: apt install python3-dev",
-            f"--compile needs Python's headers to build its kernels: {headers} not found (Debian, Ubuntu: apt "
-            "install python3-dev)",
-        )
+        return f"no Python headers: {headers} not found; Debian, Ubuntu: apt install python3-dev"
     return None
 
 
 def check_speed_flags(compile_: bool | None, bf16: bool, cuda_graphs: bool, cuda: bool) -> None:
-    """What --compile (asked for: True), --bf16 and --cuda-graphs need of this machine: its toolchain;
-    native bfloat16 matmuls (a CPU's AMX or AVX512-BF16, else oneDNN emulates them, several times slower
-    than float32: docs/speed.md) or a GPU's bfloat16 support; --compile asked for and a GPU."""
+    """What --compile (asked for: True), --bf16 and --cuda-graphs need of this machine, or the one-line error."""
     on_gpu = cuda and torch.cuda.is_available()
-    missing = compile_toolchain_missing(on_gpu) if compile_ else None
-    if missing is not None:
-        raise ConfigError(missing[1])
+    if compile_ and (missing := compile_toolchain_missing(on_gpu)):
+        raise ConfigError(f"--compile: {missing}")
     if bf16 and on_gpu and not torch.cuda.is_bf16_supported():
         raise ConfigError(f"--bf16: this GPU ({torch.cuda.get_device_name()}) has no bfloat16 support")
-    if bf16 and not on_gpu and os.environ.get(FORCE_BF16) != "1":
-        missing_bf16 = cpu_bf16_missing()
-        if missing_bf16:
-            raise ConfigError(
-                f"--bf16 on this CPU would be slower than float32: it has no native bfloat16 matmuls "
-                f"({missing_bf16}); {FORCE_BF16}=1 runs it anyway"
-            )
+    if bf16 and not on_gpu and os.environ.get(FORCE_BF16) != "1" and (missing := cpu_bf16_missing()):
+        raise ConfigError(
+            f"--bf16 on this CPU would be slower than float32: it has no native bfloat16 matmuls ({missing}); "
+            f"{FORCE_BF16}=1 runs it anyway"
+        )
     if cuda_graphs and not (compile_ and on_gpu):
         raise ConfigError("--cuda-graphs needs --compile and a CUDA device (it replays the compiled update)")
 
 
-def cpu_bf16_missing(cpuinfo: str | None = None) -> str | None:
-    """What this CPU lacks for native bfloat16 matmuls, or None when it has them (or cannot tell):
-    x86 needs AMX (amx_bf16) or AVX512-BF16 (avx512_bf16), ARM the BF16 extension (bf16); Linux's
-    /proc/cpuinfo says which it has."""
-    if cpuinfo is None:
-        try:
-            cpuinfo = Path("/proc/cpuinfo").read_text()
-        except OSError:
-            return None  # not Linux: nothing to read, no refusal
-    flags = set()
-    for line in cpuinfo.splitlines():
-        key, _, value = line.partition(":")
-        if key.strip() in ("flags", "Features"):
-            flags |= set(value.split())
-    if not flags:
-        return None
-    if "avx2" in flags or "sse2" in flags:  # x86
-        return None if flags & {"amx_bf16", "avx512_bf16"} else "neither AMX (amx_bf16) nor AVX512-BF16 (avx512_bf16)"
-    return None if "bf16" in flags else "no BF16 extension (bf16)"
+def cpu_bf16_missing() -> str | None:
+    """What this CPU lacks for native bfloat16 matmuls (else oneDNN emulates them, slower than float32:
+    docs/speed.md), or None when it has them or is neither x86 nor ARM."""
+    cpu = torch.cpu.get_capabilities()
+    if cpu.get("sse2"):  # x86
+        missing = not (cpu.get("amx_bf16") or cpu.get("avx512_bf16"))
+        return "neither AMX (amx_bf16) nor AVX512-BF16 (avx512_bf16)" if missing else None
+    return None if cpu.get("bf16", True) else "no BF16 extension (bf16)"
 
 
 def adam_state(optimizer: torch.optim.Adam, static: bool = False) -> AdamState:
-    """What `optimizer.step()` reads, for adam_step, read outside the graph at every update (--resume
-    replaces the state tensors): parameters, moments, step counts (made as Adam makes them), hyperparameters.
-    `static` (--cuda-graphs): the state marked static as parameters are (else inductor skips the graphs)."""
+    """What `optimizer.step()` reads, for adam_step, read at each update (--resume replaces the state tensors);
+    `static` (--cuda-graphs): the state marked static as parameters are, else inductor skips the graphs."""
     group = optimizer.param_groups[0]
     if group["weight_decay"] or group["amsgrad"] or group["maximize"]:
         raise ValueError("adam_step is Adam without weight decay, amsgrad or maximize (the agent's optimizers)")
     for p in group["params"]:
-        if not optimizer.state[p]:
-            optimizer.state[p] = {
-                "step": torch.zeros((), device=p.device),
-                "exp_avg": torch.zeros_like(p),
-                "exp_avg_sq": torch.zeros_like(p),
-            }
+        if not optimizer.state[p]:  # made as Adam makes them
+            optimizer.state[p] = {"step": torch.zeros((), device=p.device)}
+            optimizer.state[p] |= {key: torch.zeros_like(p) for key in ("exp_avg", "exp_avg_sq")}
     tensors = [[optimizer.state[p][key] for p in group["params"]] for key in ("exp_avg", "exp_avg_sq", "step")]
     if static:
         for tensor in (t for ts in (group["params"], *tensors) for t in ts):
@@ -2016,9 +1927,8 @@ def adam_state(optimizer: torch.optim.Adam, static: bool = False) -> AdamState:
 
 @torch.no_grad()
 def adam_step(grads: Sequence[torch.Tensor], adam: AdamState) -> None:
-    """`optimizer.step()` with these gradients, traceable: torch's Adam to float32 round-off, on the
-    optimizer's own state, its bias corrections computed once for the group. Under --compile torch's own
-    Adam is slower per update: 1.06x fullgraph, 1.26-1.34x through optimizer.step() (docs/speed.md)."""
+    """`optimizer.step()` with these gradients, traceable, bias corrections once per group. torch's own Adam
+    under --compile is slower per update: 1.06x fullgraph, 1.26-1.34x via optimizer.step() (docs/speed.md)."""
     (params, exp_avgs, exp_avg_sqs, steps), hyper = adam
     (beta1, beta2), eps = hyper["betas"], hyper["eps"]
     torch._foreach_add_(steps, 1)
@@ -2035,8 +1945,8 @@ def adam_step(grads: Sequence[torch.Tensor], adam: AdamState) -> None:
 
 
 def compile_step(fn: Callable[..., Any], cuda_graphs: bool, device: torch.device) -> Callable[..., Any]:
-    """`fn` compiled whole (fullgraph: a graph break is an error, not a slow step), the backward in the graph
-    (trace_autograd_ops), eager's stream of random draws (fallback_random), C++ calling the CPU kernels."""
+    """`fn` compiled whole (fullgraph: a graph break is an error, not a slow step), its backward in the graph
+    (trace_autograd_ops), eager's random draws (fallback_random), C++ calling the CPU kernels."""
     torch._inductor.config.fallback_random = True
     torch._dynamo.config.trace_autograd_ops = True
     options = {"triton.cudagraphs": cuda_graphs, "cpp_wrapper": device.type == "cpu"}
@@ -2044,101 +1954,39 @@ def compile_step(fn: Callable[..., Any], cuda_graphs: bool, device: torch.device
     return torch.compile(fn, fullgraph=True, recompile_limit=limit, options=options)
 
 
-def compile_for(step: Step, device: torch.device, static: Sequence[torch.Tensor]) -> None:
-    """A Step under --compile: its `fn` compiled; with --cuda-graphs its `static` tensors marked (CUDA-graph
-    trees replay a graph that updates an input in place only where it is static)."""
+def compile_for(step: Step, device: torch.device, static: Sequence[torch.Tensor]) -> Callable[..., Any]:
+    """Compiles a Step and returns its call; --cuda-graphs marks `static` (graph trees replay in-place updates of
+    static inputs only) and turns on inductor's log of why it skips a graph, so none is skipped silently."""
     step.compiled = compile_step(step.fn, step.cuda_graphs, device)
     if step.cuda_graphs:
         for tensor in static:
             torch._dynamo.mark_static_address(tensor)
-        GRAPH_SKIPS.install()
+        torch._logging.set_logs(cudagraphs=True)
+    return call_compiled
 
 
 def call_compiled(step: Step, inputs: tuple[Any, ...]) -> Any:
-    """A compiled Step's call, the optimizers as their adam_state; --cuda-graphs marks each call a new
-    CUDA-graph step and copies its outputs out of the graphs' memory, which the next replay overwrites."""
+    """A compiled Step's call, its optimizers as adam_states; under --cuda-graphs each call a new graph step,
+    its outputs copied out of the graphs' memory, which the next replay overwrites."""
     adams = [adam_state(optimizer, step.cuda_graphs) for optimizer in step.optimizers]
     if not step.cuda_graphs:
         return step.compiled(*inputs, *adams)
     torch.compiler.cudagraph_mark_step_begin()  # the previous step's graph outputs are consumed
-    out = _copied(step.compiled(*inputs, *adams))
-    if not step.checked:  # after the first call: compiled, and replayed or skipped
-        step.checked = True
-        GRAPH_SKIPS.warn(getattr(step.fn, "__name__", "a step"))
-    return out
-
-
-def _copied(out: Any) -> Any:
-    if isinstance(out, torch.Tensor):
-        return out.clone()
-    return tuple(_copied(x) for x in out) if isinstance(out, tuple) else out
-
-
-class _GraphSkips(logging.Handler):
-    """Inductor says why it skips a CUDA graph on a log channel that is off by default: `warn` says it once
-    per process, after a step's first call, so that --cuda-graphs never does nothing without a word."""
-
-    def __init__(self) -> None:
-        super().__init__(logging.WARNING)
-        self.reasons: list[str] = []
-        self.installed = self.warned = False
-
-    def emit(self, record: logging.LogRecord) -> None:
-        self.reasons.append(record.getMessage())
-
-    def install(self) -> None:
-        if not self.installed:
-            from torch._inductor import cudagraph_utils
-
-            cudagraph_utils.cudagraphs_log.addHandler(self)
-            self.installed = True
-
-    def warn(self, step: str) -> None:
-        if self.reasons and not self.warned:
-            self.warned = True
-            print(
-                f"warning: --cuda-graphs: inductor replays no CUDA graph of {step} ({self.reasons[0]}); "
-                "it runs compiled, without graphs",
-                file=sys.stderr,
-            )
-
-
-GRAPH_SKIPS = _GraphSkips()
+    return torch.utils._pytree.tree_map_only(torch.Tensor, torch.clone, step.compiled(*inputs, *adams))
 
 
 # === optional: --alpha auto ===
-# SQT's coefficient set online from the critic's measured bias (docs/auto-alpha.md). Deleted with everything
-# below it: --alpha auto (or --resume of a run that used it) is the one-line error (exit 2) naming this section.
+# SQT's alpha set from the critic's measured bias (docs/auto-alpha.md); cut, --alpha auto is the one-line error.
 AUTO_T_SWITCH = 0  # --alpha auto's own t_switch: the controller starts at 0, so none needs setting by hand
 NORMALIZER_DECAY = 0.95  # ACC's running mean of |bias| (Dorka et al., 2021)
 
 
 class AlphaController:
-    """SQT's alpha, moved every `interval` steps from the online critics' measured bias (docs/auto-alpha.md).
+    """SQT's alpha, moved every --auto-interval steps from `start` on by ACC's normalized rule, from the critics'
+    bias on recent training states with a nearly complete return (docs/auto-alpha.md), set by the run's flags."""
 
-    The signal: over the most recent `window` states of finished training episodes (every step of
-    which was recorded), the mean of Q(s, a) at the action taken (`q_taken`) minus the mean discounted
-    return that followed (SAC's: the soft return), counting only states whose return is nearly
-    complete (`complete_returns`), so that time limits do not read as overestimation (ACC's flaw).
-    The rule, from ACC's normalized step: m <- 0.95 m + 0.05 |bias|, u = clip(bias / m, -1, 1), alpha
-    <- alpha * exp(step * u); below `floor` alpha is exactly 0, from 0 an overestimation (u > 0) sets
-    it to `floor`; at most `maximum`. With fewer than `min_states` states the update is skipped. The
-    first update is due at `start` (t_switch), each at an episode's end."""
-
-    def __init__(
-        self,
-        step: float,
-        floor: float,
-        maximum: float,
-        interval: int,
-        window: int,
-        min_states: int,
-        gamma: float,
-        start: int,
-    ):
-        self.step, self.floor, self.maximum = step, floor, maximum
-        self.interval, self.window, self.min_states = interval, window, min_states
-        self.gamma, self.horizon = gamma, complete_return_horizon(gamma)
+    def __init__(self, args: Any, start: int):
+        self.args, self.horizon = args, complete_return_horizon(args.gamma)
         self.alpha, self.normalizer, self.next_update = 0.0, 0.0, start
         self.episode: dict[str, list[Any]] = {"obs": [], "actions": [], "rewards": [], "entropy": []}
         self.samples: dict[str, np.ndarray] | None = None  # obs, actions, returns of the window
@@ -2148,28 +1996,24 @@ class AlphaController:
             self.episode[key].append(value)
 
     def end_episode(self, length: int, terminated: bool) -> None:
-        """The episode of `length` steps ended: its states with a nearly complete return join the window."""
-        ep = self.episode
-        if len(ep["rewards"]) == length:  # recorded throughout
-            returns = complete_returns(ep["rewards"], terminated, self.gamma, self.horizon, ep["entropy"])
-            new = {
-                "obs": np.asarray(ep["obs"][: len(returns)]),
-                "actions": np.asarray(ep["actions"][: len(returns)]),
-                "returns": returns,
-            }
-            if len(returns):
-                old = self.samples or {key: value[:0] for key, value in new.items()}
-                self.samples = {key: np.concatenate([old[key], new[key]])[-self.window :] for key in new}
-        self.episode = {key: [] for key in ep}
+        """The episode of `length` steps ended: if recorded throughout, its nearly complete returns join the window."""
+        ep, self.episode = self.episode, {key: [] for key in self.episode}
+        if len(ep["rewards"]) != length:
+            return
+        returns = complete_returns(ep["rewards"], terminated, self.args.gamma, self.horizon, ep["entropy"])
+        if n := len(returns):
+            new = {"obs": np.asarray(ep["obs"][:n]), "actions": np.asarray(ep["actions"][:n]), "returns": returns}
+            old = self.samples or {key: value[:0] for key, value in new.items()}
+            self.samples = {key: np.concatenate([old[key], new[key]])[-self.args.auto_window :] for key in new}
 
     def due(self, step: int) -> bool:
         return step >= self.next_update
 
     def update(self, step: int, q_taken: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> dict[str, float]:
         """The controller's update at `step`: what it measured and set, for the logs."""
-        self.next_update = step + self.interval
+        a, self.next_update = self.args, step + self.args.auto_interval
         states = 0 if self.samples is None else len(self.samples["returns"])
-        if states < self.min_states:
+        if states < a.auto_min_states:
             return {"states": states}
         bias = float(np.mean(q_taken(self.samples["obs"], self.samples["actions"])) - np.mean(self.samples["returns"]))
         if self.normalizer == 0.0:
@@ -2178,36 +2022,21 @@ class AlphaController:
             self.normalizer = NORMALIZER_DECAY * self.normalizer + (1 - NORMALIZER_DECAY) * abs(bias)
         u = min(1.0, max(-1.0, bias / self.normalizer)) if self.normalizer > 0 else 0.0
         if self.alpha == 0.0:
-            self.alpha = self.floor if u > 0 else 0.0
+            self.alpha = a.auto_floor if u > 0 else 0.0
         else:
-            self.alpha = min(self.maximum, self.alpha * math.exp(self.step * u))
-            if self.alpha < self.floor:
-                self.alpha = 0.0
+            alpha = min(a.auto_max, self.alpha * math.exp(a.auto_step * u))
+            self.alpha = 0.0 if alpha < a.auto_floor else alpha
         return {"alpha": self.alpha, "bias": bias, "normalizer": self.normalizer, "states": states}
 
     def state_dict(self) -> dict[str, Any]:
-        """Everything, the episode in progress and the window's samples included: a resumed run's
-        controller makes the straight run's updates."""
+        """Everything, the episode in progress and the window too: a resumed run makes the straight run's updates."""
+        state = {key: getattr(self, key) for key in ("alpha", "normalizer", "next_update")}
         episode = {key: torch.from_numpy(np.asarray(values)) for key, values in self.episode.items()}
         samples = None if self.samples is None else {k: torch.from_numpy(v) for k, v in self.samples.items()}
-        return {
-            "alpha": self.alpha,
-            "normalizer": self.normalizer,
-            "next_update": self.next_update,
-            "episode": episode,
-            "samples": samples,
-        }
+        return {**state, "episode": episode, "samples": samples}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.alpha, self.normalizer, self.next_update = state["alpha"], state["normalizer"], state["next_update"]
         episode = {key: value.numpy() for key, value in state["episode"].items()}
         self.episode = {key: list(value) if value.ndim > 1 else value.tolist() for key, value in episode.items()}
         self.samples = None if state["samples"] is None else {k: v.numpy() for k, v in state["samples"].items()}
-
-
-def alpha_controller(args: Any, start: int) -> AlphaController:
-    """--alpha auto's controller, from the run's flags; its first update is due at `start` (t_switch)."""
-    a = args
-    return AlphaController(
-        a.auto_step, a.auto_floor, a.auto_max, a.auto_interval, a.auto_window, a.auto_min_states, a.gamma, start
-    )

@@ -85,8 +85,7 @@ def main(cfg: Config) -> None:
         lambda: agent.update(rb.sample(rows), 0.01), max(3, cfg.repeats // (20 if cfg.script == "redq" else 1))
     )
 
-    ctrl = common.AlphaController(args.auto_step, args.auto_floor, args.auto_max, args.auto_interval,
-                                  args.auto_window, args.auto_min_states, args.gamma, 0)  # fmt: skip
+    ctrl = common.AlphaController(args, 0)
     obs, action = rng.normal(size=obs_dim), rng.uniform(-1, 1, act_dim).astype(np.float32)
 
     def one_episode() -> None:

@@ -46,7 +46,7 @@ import td3_sqt  # noqa: E402
 Script = Literal["td3", "td7", "maxmin", "redq"]
 Variant = Literal["eager", "compile", "cuda_graphs"]
 FLAGS = {"eager": ["--no-compile"], "compile": ["--compile"], "cuda_graphs": ["--compile", "--cuda-graphs"]}
-SKIPPED = "warning: --cuda-graphs: inductor replays no CUDA graph"
+SKIPPED = "skipping cudagraph"  # inductor's log of a CUDA graph it skips, which --cuda-graphs turns on
 
 
 @dataclass

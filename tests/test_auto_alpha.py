@@ -13,6 +13,7 @@ import importlib
 import io
 import json
 import math
+import types
 
 import numpy as np
 import pytest
@@ -25,9 +26,9 @@ import common
 GAMMA = 0.5  # H = 7: 0.5^7 = 0.0078 <= 0.01 < 0.5^6
 
 
-def controller(**changes) -> common.AlphaController:
-    settings = dict(step=0.5, floor=0.01, maximum=0.05, interval=10, window=8, min_states=2, gamma=GAMMA, start=5)
-    return common.AlphaController(**{**settings, **changes})
+def controller(start: int = 5, **changes) -> common.AlphaController:
+    settings = dict(auto_step=0.5, auto_floor=0.01, auto_max=0.05, auto_interval=10, auto_window=8, auto_min_states=2)
+    return common.AlphaController(types.SimpleNamespace(**{**settings, "gamma": GAMMA, **changes}), start)
 
 
 def play(ctrl: common.AlphaController, obs: list[float], rewards: list[float], terminated: bool,
@@ -98,11 +99,11 @@ def test_a_small_bias_moves_alpha_less():
 
 
 def test_the_window_keeps_the_most_recent_states_and_too_few_skip():
-    ctrl = controller(window=4)
+    ctrl = controller(auto_window=4)
     play(ctrl, [10, 20, 30], [1.0, 2.0, 3.0], True, entropy=[0.1, 0.2, 0.3])
     play(ctrl, list(range(1, 10)), [1.0] * 9, False)
     np.testing.assert_array_equal(ctrl.samples["obs"][:, 0], [30, 1, 2, 3])
-    few = controller(min_states=7)
+    few = controller(auto_min_states=7)
     play(few, [10, 20, 30], [1.0, 2.0, 3.0], True)
     assert few.update(5, q_of_obs()) == {"states": 3}
     assert few.alpha == 0.0 and few.normalizer == 0.0 and few.next_update == 15

@@ -55,16 +55,14 @@ def test_compile_and_no_compile_force_either():
 
 def test_what_the_toolchain_lacks_in_a_few_words_and_as_the_error(monkeypatch, tmp_path):
     monkeypatch.setenv("CXX", "no-such-g++")
-    assert common.compile_toolchain_missing(False) == (
-        "no C++ compiler: no-such-g++ not found; or set CXX",
-        "--compile on the CPU needs a C++ compiler: no-such-g++ not found (or set CXX)")  # fmt: skip
+    assert common.compile_toolchain_missing(False) == "no C++ compiler: no-such-g++ not found; or set CXX"
     common.check_speed_flags(None, False, False, False)  # the default is not asking for it: no error
     common.check_speed_flags(False, False, False, False)
-    with pytest.raises(common.ConfigError, match=r"^--compile on the CPU needs a C\+\+ compiler: no-such-g\+\+"):
+    with pytest.raises(common.ConfigError, match=r"^--compile: no C\+\+ compiler: no-such-g\+\+ not found"):
         common.check_speed_flags(True, False, False, False)
     monkeypatch.delenv("CXX")
     monkeypatch.setattr(common.sysconfig, "get_paths", lambda: {"include": str(tmp_path)})
-    assert common.compile_toolchain_missing(False)[0] == (
+    assert common.compile_toolchain_missing(False) == (
         f"no Python headers: {tmp_path / 'Python.h'} not found; Debian, Ubuntu: apt install python3-dev"
     )
     with pytest.raises(common.ConfigError, match="^--cuda-graphs needs --compile"):  # opt-in, and only with --compile
@@ -143,7 +141,7 @@ def test_a_long_run_without_the_toolchain_stays_eager_and_says_why(in_tmp, capsy
     assert recorded(config) == (False, "default: no C++ compiler: no-such-g++ not found; or set CXX")
     assert compiled == []
     assert_cli_error(importlib.import_module("td3_sqt").main, ["--compile", "--no-cuda"], capsys,
-                     "--compile on the CPU needs a C++ compiler: no-such-g++ not found (or set CXX)")  # fmt: skip
+                     "--compile: no C++ compiler: no-such-g++ not found; or set CXX")  # fmt: skip
 
 
 def test_compile_forced_on_a_short_run_and_off_a_long_one(in_tmp, capsys, compiled, monkeypatch):
@@ -228,6 +226,6 @@ def test_a_compiled_run_resumed_where_the_toolchain_is_missing_is_the_error(in_t
     td3_sqt = importlib.import_module("td3_sqt")
     args = common.resume_args(td3_sqt.Args, "run", "td3_sqt.py", total_timesteps=90)
     for given in (args, dataclasses.replace(args, compile=None)):  # as recorded, and the default (the run's own)
-        with pytest.raises(common.ConfigError, match=r"^--compile on the CPU needs a C\+\+ compiler: no-such-g\+\+"):
+        with pytest.raises(common.ConfigError, match=r"^--compile: no C\+\+ compiler: no-such-g\+\+"):
             td3_sqt.train(given)
     assert compiled == ["critic_step", "actor_step"]  # the first run's only

@@ -8,27 +8,39 @@ from __future__ import annotations
 
 import importlib
 import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 import torch
-from conftest import SCRIPTS, assert_cli_error
+from conftest import ROOT, SCRIPTS, assert_cli_error
 
 import common
 
-XEON = "processor\t: 0\nflags\t\t: fpu sse2 avx2 avx512f avx512_bf16 amx_bf16 amx_tile\n"
-EPYC = "processor\t: 0\nflags\t\t: fpu sse2 avx avx2 fma\n"
-ARM_BF16 = "processor\t: 0\nFeatures\t: fp asimd sve bf16 i8mm\n"
-ARM = "processor\t: 0\nFeatures\t: fp asimd\n"
+# What torch.cpu.get_capabilities() says (cpuinfo's flags; absent ones are another architecture's).
+X86 = {"architecture": "x86_64", "sse2": True, "avx2": True, "avx512_f": False, "avx512_bf16": False, "amx_bf16": False}
+XEON = {**X86, "avx512_f": True, "avx512_bf16": True, "amx_bf16": True, "amx_tile": True}
+EPYC = X86
+ARM = {"architecture": "arm64", "neon": True, "sve": True, "bf16": False, "i8mm": False}
+ARM_BF16 = {**ARM, "bf16": True, "i8mm": True}
 
 
-def test_native_bfloat16_is_read_off_the_cpu_flags():
-    assert common.cpu_bf16_missing(XEON) is None
-    assert common.cpu_bf16_missing("flags : sse2 avx2 avx512_bf16\n") is None
-    assert common.cpu_bf16_missing(EPYC) == "neither AMX (amx_bf16) nor AVX512-BF16 (avx512_bf16)"
-    assert common.cpu_bf16_missing(ARM_BF16) is None
-    assert common.cpu_bf16_missing(ARM) == "no BF16 extension (bf16)"
-    assert common.cpu_bf16_missing("") is None  # nothing to read: no refusal
+@pytest.mark.parametrize(
+    ("cpu", "missing"),
+    [
+        (XEON, None),
+        ({**X86, "avx512_bf16": True}, None),
+        ({**X86, "amx_bf16": True}, None),
+        (EPYC, "neither AMX (amx_bf16) nor AVX512-BF16 (avx512_bf16)"),
+        (ARM_BF16, None),
+        (ARM, "no BF16 extension (bf16)"),
+        ({"architecture": "ppc64le"}, None),  # another architecture: no refusal
+    ],
+)
+def test_native_bfloat16_is_read_off_the_cpu_flags(cpu, missing, monkeypatch):
+    monkeypatch.setattr(torch.cpu, "get_capabilities", lambda: cpu)
+    assert common.cpu_bf16_missing() == missing
 
 
 def test_bf16_on_a_cpu_without_native_bfloat16_is_the_one_line_error(in_tmp, capsys, monkeypatch):
@@ -50,35 +62,38 @@ def test_compile_on_a_gpu_needs_a_c_compiler_and_python_s_headers(monkeypatch, t
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
     monkeypatch.setattr(common.shutil, "which", lambda name: None)
     monkeypatch.delenv("CC", raising=False)
-    with pytest.raises(common.ConfigError, match="^--compile on a GPU needs a C compiler for Triton: cc, gcc, clang"):
+    with pytest.raises(common.ConfigError, match="^--compile: no C compiler for Triton: cc, gcc, clang not found"):
         common.check_speed_flags(True, False, False, True)
     monkeypatch.setattr(common.shutil, "which", lambda name: f"/usr/bin/{name}")
     common.check_speed_flags(True, False, False, True)
     monkeypatch.setattr(common.sysconfig, "get_paths", lambda: {"include": str(tmp_path)})
-    with pytest.raises(common.ConfigError, match=r"^--compile needs Python's headers to build its kernels: .*\.h"):
+    with pytest.raises(common.ConfigError, match=r"^--compile: no Python headers: .*Python\.h not found"):
         common.check_speed_flags(True, False, False, True)
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
-    with pytest.raises(common.ConfigError, match="^--compile needs Python's headers"):  # inductor's C++ too
+    with pytest.raises(common.ConfigError, match="^--compile: no Python headers"):  # inductor's C++ too
         common.check_speed_flags(True, False, False, False)
 
 
+SKIPS_GRAPHS = """
+import numpy as np, torch, td3_sqt
+args = td3_sqt.Args(batch_size=16, compile=True, cuda_graphs=True)
+agent = td3_sqt.TD3(10, 2, -np.ones(2), np.ones(2), args, torch.device("cpu"))
+rb = td3_sqt.ReplayBuffer(10, 2, 64, torch.device("cpu"))
+rng = np.random.default_rng(0)
+for _ in range(64):
+    rb.add(rng.normal(size=10), rng.uniform(-1, 1, 2), 1.0, rng.normal(size=10), False)
+for _ in range(4):
+    agent.update(rb.sample(16), 0.1)
+"""
+
+
 @pytest.mark.slow
-def test_cuda_graphs_that_inductor_skips_are_said_once_with_the_reason(capsys, monkeypatch):
-    """On a CPU inductor skips every CUDA graph: the first compiled step says so, with the reason, once."""
-    td3_sqt = importlib.import_module("td3_sqt")
-    monkeypatch.setattr(common, "GRAPH_SKIPS", common._GraphSkips())
-    args = td3_sqt.Args(batch_size=16, compile=True, cuda_graphs=True)
-    agent = td3_sqt.TD3(10, 2, -np.ones(2), np.ones(2), args, torch.device("cpu"))  # a size no other test compiles
-    rb = td3_sqt.ReplayBuffer(10, 2, 64, torch.device("cpu"))
-    rng = np.random.default_rng(0)
-    for _ in range(64):
-        rb.add(rng.normal(size=10), rng.uniform(-1, 1, 2), 1.0, rng.normal(size=10), False)
-    for _ in range(4):
-        agent.update(rb.sample(16), 0.1)
-    warnings = [line for line in capsys.readouterr().err.splitlines() if line.startswith("warning: --cuda-graphs")]
-    assert len(warnings) == 1
-    assert warnings[0].startswith("warning: --cuda-graphs: inductor replays no CUDA graph of critic_step (skipping ")
-    assert warnings[0].endswith("); it runs compiled, without graphs")
+def test_cuda_graphs_that_inductor_skips_are_said_with_the_reason():
+    """On a CPU inductor skips every CUDA graph: --cuda-graphs turns on torch's log of why (off by default),
+    so the compiled steps say so, with the reason. In a subprocess: torch's log settings are process-wide."""
+    done = subprocess.run([sys.executable, "-c", SKIPS_GRAPHS], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "skipping cudagraphs due to " in done.stderr, done.stderr[-3000:]
 
 
 def test_torch_deterministic_on_cuda_sets_what_it_says(monkeypatch):

@@ -364,7 +364,7 @@ def test_speed_flags_need_what_they_use(algo, in_tmp, capsys, monkeypatch):
     assert_cli_error(algo.main, ["--cuda-graphs", "--no-cuda"], capsys, "--cuda-graphs needs --compile and a CUDA")
     monkeypatch.setattr(common.shutil, "which", lambda name: None)
     monkeypatch.delenv("CXX", raising=False)
-    assert_cli_error(algo.main, ["--compile", "--no-cuda"], capsys, "--compile on the CPU needs a C++ compiler")
+    assert_cli_error(algo.main, ["--compile", "--no-cuda"], capsys, "--compile: no C++ compiler: g++ not found")
 
 
 # --- denormal floats -------------------------------------------------------------------------
