@@ -1956,12 +1956,11 @@ def compile_step(fn: Callable[..., Any], cuda_graphs: bool, device: torch.device
 
 def compile_for(step: Step, device: torch.device, static: Sequence[torch.Tensor]) -> Callable[..., Any]:
     """Compiles a Step and returns its call; --cuda-graphs marks `static` (graph trees replay in-place updates of
-    static inputs only) and turns on inductor's log of why it skips a graph, so none is skipped silently."""
+    static inputs only). Where inductor still skips a graph, torch's own log says why (on by default)."""
     step.compiled = compile_step(step.fn, step.cuda_graphs, device)
     if step.cuda_graphs:
         for tensor in static:
             torch._dynamo.mark_static_address(tensor)
-        torch._logging.set_logs(cudagraphs=True)
     return call_compiled
 
 

@@ -89,8 +89,8 @@ for _ in range(4):
 
 @pytest.mark.slow
 def test_cuda_graphs_that_inductor_skips_are_said_with_the_reason():
-    """On a CPU inductor skips every CUDA graph: --cuda-graphs turns on torch's log of why (off by default),
-    so the compiled steps say so, with the reason. In a subprocess: torch's log settings are process-wide."""
+    """On a CPU inductor skips every CUDA graph: torch's own log (on by default) says so, with the reason, so
+    --cuda-graphs never does nothing without a word. In a subprocess: what a user sees on stderr."""
     done = subprocess.run([sys.executable, "-c", SKIPS_GRAPHS], cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     assert "skipping cudagraphs due to " in done.stderr, done.stderr[-3000:]
