@@ -713,7 +713,7 @@ class Run:
         self.sources["compile"], self.env_source = compile_source, self._source("env_id", env_source)
         self.resolved: dict[str, Any] = {"env_id": self.env_id, "alpha": alpha, "t_switch": self.t_switch}
         self.learning_starts = 0 if args.offline else args.learning_starts
-        auto = optional("--alpha auto", "alpha_controller", "--alpha auto") if alpha == "auto" else None
+        auto = optional("--alpha auto", "AlphaController", "--alpha auto") if alpha == "auto" else None
         self.controller = auto and auto(args, self.t_switch)
 
     @property
