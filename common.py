@@ -122,7 +122,9 @@ def make_env(env_id: str, **kwargs: Any) -> gym.Env:
         raise ConfigError(f"environment {env_id!r} rejects the keywords {kwargs}: {err}") from None
     space, obs_space = env.action_space, env.observation_space
     if not isinstance(space, gym.spaces.Box):
-        problem = f"{env_id} has a {type(space).__name__} action space; these algorithms need a continuous Box"
+        problem = (
+            f"{env_id} has a {type(space).__name__} action space; these algorithms need a continuous Box action space"
+        )
     elif not (np.isfinite(space.low).all() and np.isfinite(space.high).all()):
         problem = f"{env_id} has an unbounded action space; a bounded Box is needed"
     elif not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
