@@ -1030,11 +1030,10 @@ def header(run: Run) -> str:
     unit = "gradient" if args.offline else "environment"
     speed = "".join(f", {flag(name)}" for name in ("bf16", "cuda_graphs") if getattr(args, name))
     lines = [f"{run.label} on {what}, {args.total_timesteps:,} {unit} steps on {run.device}{speed}"]
-    alpha_text = f"{alpha:g} ({run.sources['alpha']})" if run.controller is None else ""
     if run.controller is not None:
         alpha_text = "auto (set online from the critic's measured bias, from 0)"
-    elif alpha == 0:
-        alpha_text += ": the base algorithm"
+    else:
+        alpha_text = f"{alpha:g} ({run.sources['alpha']})" + (": the base algorithm" if alpha == 0 else "")
     lines.append(f"  alpha {alpha_text}; t_switch {run.t_switch:,} ({run.sources['t_switch']})")
     if run.name.endswith("+SQT"):
         lines.append(f"  SQT target: {args.sqt_form} ({SQT_FORMS[args.sqt_form]})")
