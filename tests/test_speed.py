@@ -215,28 +215,6 @@ def test_compiled_step_matches_eager_from_the_same_state(algo):
     assert_compiled_steps_match_eager(algo, make_agent(algo, compile=True)[0], 152, switch_at=100)
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("algo", WHOLE_STEP, indirect=True)
-def test_alpha_changes_recompile_nothing(algo):
-    """alpha reaches the compiled critic step as a persistent 0-dim tensor (common.DeviceScalar),
-    so its changes (t_switch, a ramp, --alpha auto's controller) compile no new graph. (REDQ's critic
-    step has a variant per `need_std`, true for every update once alpha > 0: where an earlier test's
-    sizes made dynamo's shapes dynamic, that variant meets its first update's batch slice, at
-    offset 0, only then; so REDQ warms up at one alpha > 0 too. In a run of one size it compiles
-    nothing at t_switch either.)"""
-    from torch._dynamo.utils import counters
-
-    agent, rb = make_agent(algo, obs_dim=8, compile=True)  # a size no other test compiles
-    rows = agent.args.batch_size * getattr(agent.args, "utd_ratio", 1)
-    for alpha in (0.0, 0.0, 0.7) if algo.__name__ == "redq_sqt" else (0.0, 0.0):  # every graph: critic, actor
-        agent.update(rb.sample(rows), alpha)
-    graphs = counters["stats"]["unique_graphs"]
-    for alpha in (0.5, 0.25, 0.001, 1.0, 0.0):
-        metrics = agent.update(rb.sample(rows), alpha)
-        assert metrics["losses/sqt_penalty"].item() == pytest.approx(alpha * metrics["losses/sqt_std"].item())
-    assert counters["stats"]["unique_graphs"] == graphs
-
-
 @pytest.mark.parametrize("algo", WHOLE_STEP, indirect=True)
 def test_no_state_is_a_compiled_step_s_output(algo):
     """Under CUDA-graph trees the next step's replay overwrites a graph's outputs: nothing the agent
@@ -301,8 +279,12 @@ def test_cuda_graph_steps_update_only_static_inputs_in_place(algo, monkeypatch):
     static, else inductor skips the graphs ("mutated inputs") and --cuda-graphs does nothing.
     Inductor's own check, run here as on a GPU (its CPU-device and C++-wrapper reasons set aside,
     the check made at compile time): every graph of the steps passes, as adam_state marks the
-    moments, step counts and SAC's log entropy coefficient static (without: 18-39 inputs fail)."""
+    moments, step counts and SAC's log entropy coefficient static (without: 18-39 inputs fail).
+    Then, on the same compiled steps: alpha reaches the critic step as a persistent 0-dim tensor
+    (common.DeviceScalar), so its changes (t_switch, a ramp, --alpha auto) compile no new graph
+    (the warm-up crossed t_switch, so REDQ's variant for alpha > 0, `need_std`, is compiled too)."""
     import torch._inductor.cudagraph_utils as cudagraph_utils
+    from torch._dynamo.utils import counters
 
     verdicts, check = [], cudagraph_utils.check_for_mutation_ignore_cuda_graph_managed_tensor
     monkeypatch.setattr(cudagraph_utils, "check_for_mutation_ignore_cuda_graph_managed_tensor",
@@ -314,7 +296,12 @@ def test_cuda_graph_steps_update_only_static_inputs_in_place(algo, monkeypatch):
     with torch._inductor.config.patch({"triton.cudagraph_support_input_mutation": False, "fx_graph_cache": False}):
         agent, rb = make_agent(algo, obs_dim=9, compile=True, cuda_graphs=True)  # a size no other test compiles
         train(agent, rb, 4, switch_at=2)
-    assert len(verdicts) >= 2 and verdicts == [None] * len(verdicts), verdicts  # at least a critic and an actor step
+        assert len(verdicts) >= 2 and verdicts == [None] * len(verdicts), verdicts  # a critic and an actor step
+        graphs, rows = counters["stats"]["unique_graphs"], agent.args.batch_size * getattr(agent.args, "utd_ratio", 1)
+        for alpha in (0.5, 0.25, 0.001, 1.0, 0.0):
+            metrics = agent.update(rb.sample(rows), alpha)
+            assert metrics["losses/sqt_penalty"].item() == pytest.approx(alpha * metrics["losses/sqt_std"].item())
+        assert counters["stats"]["unique_graphs"] == graphs
 
 
 @pytest.mark.parametrize("algo", WHOLE_STEP, indirect=True)
