@@ -149,12 +149,17 @@ def sigterm_then_resume(name: str, folder: Path) -> dict:
     return out
 
 
+# The real signal and `main` are common.py's, the same for every script: TD3's loop and TD7's (its
+# bursts) take them as subprocesses; each script's own stop is in-process (the Ctrl-C test below).
+SIGTERMED = ["td3_sqt", "td7_sqt"]
+
+
 @pytest.fixture(scope="module")
 def sigterm_runs(tmp_path_factory):
-    """The four scripts' SIGTERM-and-resume subprocesses, started together in threads by the first
-    test that asks for them: they run mostly on the core the in-process tests leave idle."""
+    """The SIGTERM-and-resume subprocesses, started together in threads by the first test that asks
+    for them: they run mostly on the core the in-process tests leave idle."""
     results, threads = {}, []
-    for script in SCRIPTS:
+    for script in SIGTERMED:
         folder = tmp_path_factory.mktemp(f"sigterm_{script}")
 
         def work(script=script, folder=folder):
@@ -162,12 +167,13 @@ def sigterm_runs(tmp_path_factory):
 
         threads.append(threading.Thread(target=work))
         threads[-1].start()
-    yield lambda script: (threads[SCRIPTS.index(script)].join(), results[script])[1]
+    yield lambda script: (threads[SIGTERMED.index(script)].join(), results[script])[1]
     for thread in threads:
         thread.join()
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("name", SIGTERMED)
 def test_sigterm_to_a_subprocess_then_resume_is_the_straight_run(name, sigterm_runs, straight_runs):
     out = sigterm_runs(name)
     assert out["stop_rc"] == 143, out["stop_stderr"]
@@ -186,6 +192,7 @@ def test_sigterm_to_a_subprocess_then_resume_is_the_straight_run(name, sigterm_r
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("name", SIGTERMED)
 def test_the_midpoint_is_inside_an_episode_before_t_switch(name, sigterm_runs):
     state = sigterm_runs(name)["stopped"]
     loop, args = state["loop"], state["args"]
@@ -248,17 +255,17 @@ def test_extending_a_finished_run_is_the_straight_run(name, algo, tmp_path, stra
     ]
 
 
-def test_ctrl_c_writes_a_checkpoint_exits_130_and_resumes_exactly(tmp_path, monkeypatch, capsys, straight_runs):
-    td3_sqt = importlib.import_module("td3_sqt")
-    run_dir = tmp_path / "run"
-    hook(monkeypatch, "signal:333:SIGINT")
+def test_ctrl_c_writes_a_checkpoint_exits_130_and_resumes_exactly(name, algo, tmp_path, monkeypatch, capsys,
+                                                                   straight_runs):  # fmt: skip
+    run_dir, step = tmp_path / "run", half(name) + 33  # after learning starts, inside an episode
+    hook(monkeypatch, f"signal:{step}:SIGINT")
     with pytest.raises(SystemExit) as exc:
-        td3_sqt.main([*as_argv(settings("td3_sqt")), "--run-dir", str(run_dir)])
+        algo.main([*as_argv(settings(name)), "--run-dir", str(run_dir)])
     assert exc.value.code == 130
-    assert capsys.readouterr().err.strip().splitlines()[-1].startswith("interrupted by SIGINT at step 333: ")
-    assert load(run_dir)["step"] == 333
-    td3_sqt.main(["--resume", str(run_dir)])
-    assert_same_run(run_dir, straight_runs("td3_sqt"))
+    assert capsys.readouterr().err.strip().splitlines()[-1].startswith(f"interrupted by SIGINT at step {step}: ")
+    assert load(run_dir)["step"] == step
+    algo.main(["--resume", str(run_dir)])
+    assert_same_run(run_dir, straight_runs(name))
 
 
 def test_td7_sigterm_inside_a_training_burst_resumes_exactly(tmp_path, monkeypatch, straight_runs):
