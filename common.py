@@ -153,13 +153,9 @@ def complete_return_horizon(gamma: float, tail: float = 0.01) -> int | None:
     `tail` of the discounted weight. None when gamma is 1."""
     if gamma >= 1.0:
         return None
-    if gamma <= 0.0:
-        return 1
-    horizon = math.ceil(math.log(tail) / math.log(gamma))
-    while gamma**horizon > tail:  # the logarithms' round-off, either way
+    horizon = 1
+    while gamma**horizon > tail:  # counted, not a logarithm: its round-off could be one step off
         horizon += 1
-    while horizon > 1 and gamma ** (horizon - 1) <= tail:
-        horizon -= 1
     return horizon
 
 
@@ -170,9 +166,8 @@ def complete_returns(
     horizon: int | None,
     entropy: Sequence[float] | None = None,
 ) -> np.ndarray:
-    """The discounted returns of the episode's states whose return is nearly complete: all if it
-    terminated, else those `horizon` or more rewards before the truncation. With `entropy` (SAC's
-    -ent_coef * log pi per step) the soft return: G_t = r_t + sum_k>=1 gamma^k (r_t+k + entropy_t+k)."""
+    """The discounted returns of the states whose return is nearly complete (all if it terminated, else `horizon`
+    or more rewards before the cut); with SAC's `entropy`: G_t = r_t + sum_k>=1 gamma^k (r_t+k + entropy_t+k)."""
     returns = np.zeros(len(rewards))
     running = 0.0  # the return from step t + 1 on, its entropy terms included
     for t in reversed(range(len(rewards))):
@@ -185,10 +180,8 @@ def complete_returns(
 def evaluate(
     env: gym.Env, policy: Callable, q_value: Callable, seed: int, episodes: int, gamma: float, score_env_id: str | None
 ) -> Evaluation:
-    """`episodes` deterministic episodes from `env` seeded `seed` once, and the Q-bias (TD3's
-    overestimation measure): mean Q(s, pi(s)) on raw observations against the mean discounted return
-    that followed, over the states whose return is nearly complete (the critic bootstraps through time
-    limits). `score_env_id`: the env whose D4RL reference returns normalize the score (offline)."""
+    """`episodes` deterministic episodes and the Q-bias (TD3's): mean Q(s, pi(s)) against the discounted return that
+    followed, on states whose return is nearly complete; `score_env_id`'s D4RL returns normalize the score."""
     horizon = complete_return_horizon(gamma)
     returns, states, mc_returns = [], [], []
     for episode in range(episodes):
@@ -217,9 +210,8 @@ def record_first_episodes(env: gym.Env, video_dir: Path, eval_episodes: int) -> 
 
 
 class ReplayableEpisode(gym.Wrapper):
-    """The training env, keeping how the episode in progress was reset (seed, or the RNG state) and its
-    actions, so that `load_state_dict` replays it exactly on a fresh env (MuJoCo's saved state is not
-    exact for Humanoid); also the episode's return and length so far."""
+    """The training env, keeping the episode's reset (seed or RNG state) and actions so that `load_state_dict`
+    replays it exactly (MuJoCo's saved state is not exact for Humanoid), and its return and length so far."""
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         self.reset_seed = seed
@@ -419,9 +411,8 @@ D4RL_ENV_VERSION = "v4"
 def make_offline_env(
     env_id: str | None, data: OfflineDataset, dataset: str
 ) -> tuple[gym.Env, str, dict[str, Any], str]:
-    """An offline run's evaluation env: (env, env_id, env_kwargs, where the id came from). The id is
-    --env-id, else the Minari dataset's spec, else the D4RL file name's family on v4 (hopper_medium-v2.hdf5
-    -> Hopper-v4); sizes checked against the data. D4RL's 111-dim Ant data (zeros past 27) is cut to 27."""
+    """An offline run's evaluation (env, env_id, env_kwargs, the id's source): --env-id, else the Minari spec, else
+    the D4RL file's family on v4 (hopper_medium-v2.hdf5 -> Hopper-v4), sizes checked against the data."""
     env_kwargs: dict[str, Any] = {}
     if env_id is not None:
         env_source = "command line"
@@ -491,8 +482,8 @@ def optional(section: str, name: str, needed_by: str | None = None) -> Any:
 # --- The flags every script shares, and the checks made before anything starts ---
 @dataclass(frozen=True)
 class Range:
-    """A numeric flag's valid values: finite, `low <= x` (`low < x` if `low_open`) and `x <= high`, either
-    end None for none; `why` is said in the error. Each is `Annotated[type, Range(...)]` on its field."""
+    """A numeric flag's valid values: finite, `low <= x` (`low < x` if `low_open`) and `x <= high` (None: no
+    bound, but a `high` needs a `low`); `why` is said in the error. Used as `Annotated[type, Range(...)]`."""
 
     low: float | None = None
     high: float | None = None
@@ -505,16 +496,12 @@ class Range:
         return above and (self.high is None or x <= self.high) and math.isfinite(x)
 
     def describe(self, value: float) -> str:
-        low, high = (
-            None if x is None else str(int(x)) if float(x).is_integer() else str(x) for x in (self.low, self.high)
-        )
-        if low is not None and high is not None:
+        low, high = (int(x) if x is not None and float(x).is_integer() else x for x in (self.low, self.high))
+        if high is not None:
             text = f"in {'(' if self.low_open else '['}{low}, {high}]"
-        elif low is not None:
-            text = f"{'>' if self.low_open else '>='} {low}"
         else:
-            text = "finite" if high is None else f"<= {high}"
-        if math.isinf(value) and text != "finite":
+            text = "finite" if low is None else f"{'>' if self.low_open else '>='} {low}"
+        if math.isinf(value) and low is not None:
             text = f"finite and {text}"
         return text + (f" ({self.why})" if self.why else "")
 
@@ -612,8 +599,11 @@ def check_args(args: Any) -> None:
         value = getattr(args, name)
         if value is not None and not isinstance(value, str) and value not in valid:  # str: --alpha auto
             raise ConfigError(f"{flag(name)} must be {valid.describe(value)}, got {value}")
-    if args.run_dir is not None and args.resume is None:
-        check_new_run_dir(args.run_dir)
+    run_dir = None if args.run_dir is None or args.resume is not None else Path(args.run_dir)  # never another run's
+    if run_dir is not None and run_dir.exists() and not run_dir.is_dir():
+        raise ConfigError(f"--run-dir {args.run_dir} is a file, not a directory")
+    if run_dir is not None and run_dir.is_dir() and any(run_dir.iterdir()):
+        raise ConfigError(f"--run-dir {args.run_dir} already holds files; give a new or empty directory")
     if args.offline and args.dataset is None:
         raise ConfigError("--offline needs --dataset (a D4RL HDF5 file or a Minari dataset)")
     if args.dataset is not None and not args.offline:
@@ -760,9 +750,8 @@ class Run:
         loop_state: Any = None,
         notes: Sequence[str] = (),
     ) -> np.ndarray | None:
-        """Open the outputs and, on --resume, put every state back; returns the first observation (None
-        offline). `agent`, `buffer` (None: the dataset) and `loop_state` have state dicts; `act(obs)` and
-        `q_value(states, actions=None)` take device tensors; `rngs`: the script's; `model`: model.pt's extras."""
+        """Open the outputs, on --resume put every state back; returns the first observation (None offline). `act`
+        and `q_value(states, actions=None)` take device tensors; `model`: model.pt's extras."""
         args, resumed = self.args, self.resumed
         self.agent, self.buffer, self._act, self._q_value = agent, buffer, act, q_value
         self.rngs, self.model, self.loop_state, self.notes = rngs or {}, model or {}, loop_state, list(notes)
@@ -1098,15 +1087,6 @@ EVAL_COLUMNS = ["step", "return_mean", "return_std", "normalized_score", "q_esti
                 "bias_states", "alpha"]  # fmt: skip
 
 
-def check_new_run_dir(run_dir: str | Path) -> None:
-    """`--run-dir` names a directory that is new or empty: a run never writes into another's outputs."""
-    path = Path(run_dir)
-    if path.exists() and not path.is_dir():
-        raise ConfigError(f"--run-dir {run_dir} is a file, not a directory")
-    if path.is_dir() and any(path.iterdir()):
-        raise ConfigError(f"--run-dir {run_dir} already holds files; give a new or empty directory")
-
-
 def make_run_dir(env_id: str, exp_name: str, seed: int, run_dir: str | Path | None = None) -> Path:
     """`run_dir` if given (made if missing), else a new `runs/{env_id}__{exp_name}__{seed}__{unix time}[-n]/`."""
     if run_dir is not None:
@@ -1305,12 +1285,6 @@ def read_run_config(run_dir: str | Path, script: str, args: Any) -> dict[str, An
 def resume_args(args_cls: type, run_dir: str | Path, script: str, **changes: Any) -> Any:
     """The run's settings from its config.json, with `changes` and resume=run_dir: what `train` continues."""
     return args_cls(**{**read_run_config(run_dir, script, args_cls)["args"], **changes, "resume": str(run_dir)})
-
-
-def resume_default(args_cls: type, argv: Sequence[str], script: str) -> Any:
-    """tyro's `default`: with `--resume DIR` the run's settings, so that each flag given is a change."""
-    run_dir = _flag_value(argv, "--resume")
-    return args_cls() if run_dir is None else resume_args(args_cls, run_dir, script)
 
 
 @dataclass
@@ -1639,7 +1613,8 @@ def main(train: Callable[[Any], dict[str, Any]], args_cls: type, script: str, ar
     try:
         check_flags(args_cls, argv)
         check_numbers(args_cls, argv)
-        train(parse_args(args_cls, argv, resume_default(args_cls, argv, script)))
+        run_dir = _flag_value(argv, "--resume")  # its run's settings are the defaults: each flag given is a change
+        train(parse_args(args_cls, argv, args_cls() if run_dir is None else resume_args(args_cls, run_dir, script)))
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         raise SystemExit(2) from None
