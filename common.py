@@ -599,11 +599,12 @@ def check_args(args: Any) -> None:
         value = getattr(args, name)
         if value is not None and not isinstance(value, str) and value not in valid:  # str: --alpha auto
             raise ConfigError(f"{flag(name)} must be {valid.describe(value)}, got {value}")
-    run_dir = None if args.run_dir is None or args.resume is not None else Path(args.run_dir)  # never another run's
-    if run_dir is not None and run_dir.exists() and not run_dir.is_dir():
-        raise ConfigError(f"--run-dir {args.run_dir} is a file, not a directory")
-    if run_dir is not None and run_dir.is_dir() and any(run_dir.iterdir()):
-        raise ConfigError(f"--run-dir {args.run_dir} already holds files; give a new or empty directory")
+    if args.run_dir is not None and args.resume is None:  # new or empty: a run never writes into another's
+        run_dir = Path(args.run_dir)
+        if run_dir.exists() and not run_dir.is_dir():
+            raise ConfigError(f"--run-dir {args.run_dir} is a file, not a directory")
+        if run_dir.is_dir() and any(run_dir.iterdir()):
+            raise ConfigError(f"--run-dir {args.run_dir} already holds files; give a new or empty directory")
     if args.offline and args.dataset is None:
         raise ConfigError("--offline needs --dataset (a D4RL HDF5 file or a Minari dataset)")
     if args.dataset is not None and not args.offline:
