@@ -770,6 +770,7 @@ class Run:
         self.trained_alpha = 0.0  # the alpha of the latest update, the one its logged metrics used
         self.evaluations: list[dict[str, Any]] = []
         self.eval_time, self.start_time, self.start_step, self.trained_from = 0.0, time.time(), 0, None
+        self.compiling = self.updated = False  # the bar's: a compile note, an update in this step
         self.process_start = self.start_time  # start_time is the whole run's: set back on --resume
         if resumed is not None:
             obs = restore_state(self, resumed.state)
@@ -824,11 +825,13 @@ class Run:
             self.evaluate(0)
         for global_step in self.pbar:
             if self.trained_from is None and global_step >= self.learning_starts:
-                self.trained_from = (time.time(), self.eval_time)
-                if self.args.compile:
-                    self.pbar.set_postfix_str("compiling the update", refresh=True)  # a pause, not a hang
+                self.trained_from, self.compiling = (time.time(), self.eval_time), self.args.compile
+                self.pbar.set_postfix_str(self._postfix(), refresh=self.compiling)  # a pause, not a hang
             self.global_step = global_step
             yield global_step
+            if self.updated:  # the bar's clock: the ends of steps that trained (TD7's: of its bursts)
+                self.pbar.step_trained(global_step + 1)
+                self.updated = False
         self.guard.check(self.args.total_timesteps)
 
     def record(self, obs: np.ndarray, action: np.ndarray, reward: float, entropy: float = 0.0) -> None:
@@ -849,12 +852,12 @@ class Run:
 
     def observe(self, metrics: dict[str, torch.Tensor]) -> None:
         """An update's detached metrics (no host sync): summed by the NaN stop, the latest kept for the logs.
-        The first ends the bar's compile note and starts its training clock."""
+        The first ends the bar's compile note."""
         self.guard.observe(metrics)
         self.metrics.update(metrics)
-        self.trained_alpha = self.agent.sqt_alpha.value
-        if self.pbar.timed_from is None:
-            self.pbar.time_from(self.pbar.n)
+        self.trained_alpha, self.updated = self.agent.sqt_alpha.value, True
+        if self.compiling:
+            self.compiling = False
             self.pbar.set_postfix_str(self._postfix(), refresh=False)
 
     def log_due(self, step: int) -> bool:
@@ -888,9 +891,11 @@ class Run:
             self.pbar.set_postfix_str(self._postfix(), refresh=False)
 
     def _postfix(self) -> str:
-        """The bar's note: the last evaluation's return, and SQT's alpha once it acts."""
-        text = f"eval {self.evaluations[-1]['return_mean']:.1f}" if self.evaluations else ""
-        return text + (f", alpha {self.trained_alpha:.3g}" if self.trained_alpha else "")
+        """The bar's note: the last evaluation's return, SQT's alpha once it acts, and under --compile, from the
+        first step that may update until the first update returns, that it compiles."""
+        notes = [f"eval {self.evaluations[-1]['return_mean']:.1f}"] if self.evaluations else []
+        notes += [f"alpha {self.trained_alpha:.3g}"] if self.trained_alpha else []
+        return ", ".join(notes + ["compiling the update"] * self.compiling)
 
     @property
     def stopping(self) -> bool:
@@ -978,25 +983,25 @@ def restore_state(run: Run, state: dict[str, Any]) -> np.ndarray | None:
 
 
 class Progress(tqdm):
-    """tqdm with the training phase's rate: no rate or ETA until a training step has returned (random-action
-    steps and compiling would mislead), then over the whole phase so far."""
+    """tqdm with the training phase's rate, from the end of the first step that trained to the end of the latest
+    (TD7's bursts then count whole); no rate or ETA before two (random-action steps and compiling would mislead)."""
 
-    timed_from: tuple[int, float] | None = None
+    trained: tuple[tuple[int, float], ...] = ()  # (steps done, time) at the first and the latest such end
     UNTIMED = "{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]"
 
     def __init__(self, steps: range, desc: str, total: int, **kwargs: Any):
         kwargs = {"mininterval": 1.0 if sys.stderr.isatty() else 30.0, "dynamic_ncols": True, **kwargs}
         super().__init__(steps, desc=desc, initial=steps.start, total=total, **kwargs)
 
-    def time_from(self, step: int) -> None:
-        self.timed_from = (step, self._time())
+    def step_trained(self, steps_done: int) -> None:
+        self.trained = (*self.trained[:1], (steps_done, self._time()))
 
     @property
     def format_dict(self) -> dict[str, Any]:
         fields = super().format_dict
-        step, since = self.timed_from or (self.n, self._time())
-        if self.n > step and self._time() > since:
-            fields["rate"] = (self.n - step) / (self._time() - since)
+        if len(self.trained) == 2 and self.trained[1][1] > self.trained[0][1]:
+            (first, since), (last, now) = self.trained
+            fields["rate"] = (last - first) / (now - since)
         else:
             fields["bar_format"] = self.UNTIMED
         return fields

@@ -1,7 +1,7 @@
 """What a new user sees: a header and a footer saying what a run does and did, the warning when SQT
-never acts, the progress bar's rate and ETA from the training phase, `--help` with one default per
-flag and no speed figures, and a bad number as one line. Checked on all four scripts where a
-script can differ."""
+never acts, the progress bar's rate and ETA from the training phase and its compile note, `--help`
+with one default per flag and no speed figures, and a bad number as one line. Checked on all four
+scripts where a script can differ."""
 
 from __future__ import annotations
 
@@ -134,26 +134,90 @@ def test_a_warning_when_sqt_never_acts(name, in_tmp, capsys):
         assert "warning" not in err
 
 
-def test_the_bar_shows_no_eta_until_a_training_step_is_timed():
-    """A stubbed clock: 200 random-action steps in 2 s (100 steps/s): no rate and no ETA, which those
-    steps (and compiling) would make up. From the first update's return on (`time_from`), 100
-    training steps in 10 s: the bar shows 10 steps/s, and the 700 steps left take 70 s."""
+def stubbed_bar() -> tuple[common.Progress, list[float]]:
+    """A bar of 1,000 steps on a clock the test moves: `now[0] += seconds`."""
     now = [0.0]
     bar = common.Progress(range(0, 1000), "TD3+SQT Hopper-v5", 1000, file=io.StringIO(), mininterval=0)
     bar._time = lambda: now[0]
     bar.start_t = bar.last_print_t = 0.0
+    return bar, now
+
+
+def test_the_bar_shows_no_eta_until_training_steps_are_timed():
+    """200 random-action steps in 2 s, then a first training step that compiles for 30 s: no rate and
+    no ETA, which those would make up. From that step's end on, 96 training steps of 0.125 s: 8 steps/s,
+    and the 703 steps left take 87.9 s."""
+    bar, now = stubbed_bar()
     for _ in range(20):  # 200 steps at 100 steps/s
         now[0] += 0.1
         bar.update(10)
     assert str(bar).endswith("200/1000 [00:02]")
-    bar.time_from(200)
-    assert str(bar).endswith("200/1000 [00:02]")  # timed from here, but no training step done yet
-    for _ in range(10):  # 100 steps at 10 steps/s
-        now[0] += 1.0
-        bar.update(10)
-    assert bar.format_dict["rate"] == pytest.approx(10.0)
-    assert "300/1000 [00:12<01:10, 10.00it/s]" in str(bar)
+    now[0] += 30.0
+    bar.update(1)
+    bar.step_trained(201)
+    assert str(bar).endswith("201/1000 [00:32]")  # one end of a training step: nothing timed yet
+    for step in range(202, 298):
+        now[0] += 0.125
+        bar.update(1)
+        bar.step_trained(step)
+    assert bar.format_dict["rate"] == 8.0
+    assert str(bar).endswith("297/1000 [00:44<01:27,  8.00it/s]")
     bar.close()
+
+
+def test_the_bar_times_td7_s_bursts_whole():
+    """TD7 trains in bursts at episodes' ends: the rate is from one burst's end to the latest's, so a
+    cycle of 100 fast steps (1 s) and a 100-update burst (9 s) is 10 steps/s, and the steps between two
+    bursts, which run at 100 steps/s, do not make it up: the rate stays, the ETA counts down with the steps."""
+    bar, now = stubbed_bar()
+    now[0] += 5.0
+    bar.update(200)
+    bar.step_trained(200)  # the first burst's end
+    now[0] += 1.0
+    bar.update(100)
+    assert str(bar).endswith("300/1000 [00:06]")  # a burst is due: 100 steps/s would mislead
+    now[0] += 9.0
+    bar.step_trained(300)  # the second burst's end: a whole cycle is timed
+    now[0] += 1.0
+    bar.update(100)
+    assert str(bar).endswith("400/1000 [00:16<01:00, 10.00it/s]")
+    now[0] += 9.0
+    bar.step_trained(400)
+    assert bar.format_dict["rate"] == 10.0 and str(bar).endswith("400/1000 [00:25<01:00, 10.00it/s]")
+    now[0] += 0.5
+    bar.update(50)  # steps between bursts: the rate of whole cycles stays
+    assert str(bar).endswith("450/1000 [00:25<00:55, 10.00it/s]")
+    bar.close()
+
+
+def test_the_compile_note_stays_through_an_evaluation_until_the_first_update_returns(in_tmp, monkeypatch):
+    """TD7 (--compile, compiled as eager: only the bar is looked at) on 5-step episodes, learning from step 8:
+    the note comes at step 8, stays through the evaluation at step 10 (TD7 acts randomly until step 10 and
+    first trains at the episode's end at step 15), and goes when that burst's first update returns."""
+    import td7_sqt
+
+    events = []
+
+    class Recorded(common.Progress):
+        def set_postfix_str(self, s: str = "", refresh: bool = True) -> None:
+            events.append(s)
+            super().set_postfix_str(s, refresh)
+
+    observe = common.Run.observe
+
+    def first_update_marked(run, metrics):
+        if "update" not in events:
+            events.append("update")
+        observe(run, metrics)
+
+    monkeypatch.setattr(common, "Progress", Recorded)
+    monkeypatch.setattr(common.Run, "observe", first_update_marked)
+    monkeypatch.setattr(common, "compile_toolchain_missing", lambda on_gpu: None)
+    monkeypatch.setattr(common, "compile_step", lambda fn, cuda_graphs, device: fn)
+    args = dict(env_id="sqt_test_envs:RecordingBox-v0", total_timesteps=20, learning_starts=8, eval_freq=10)
+    td7_sqt.train(td7_sqt.Args(**args, eval_episodes=1, batch_size=4, hidden_dim=32, zs_dim=32, compile=True))
+    note = "eval 0.0, compiling the update"
+    assert events == ["", "eval 0.0", note, note, "update", "eval 0.0", "eval 0.0"]
 
 
 @pytest.mark.parametrize("name", SCRIPTS)
