@@ -800,7 +800,7 @@ class Run:
                 flush=True,
             )
         total = self.args.total_timesteps
-        self.pbar = Progress(range(self.start_step, total), f"{self.label} {self.env_id}", total)
+        self.pbar = Progress(self.start_step, f"{self.label} {self.env_id}", total)
         self.pbar.set_postfix_str(self._postfix(), refresh=False)
         self.signals = StopSignals().install()  # SIGTERM, Ctrl-C: recorded; the loop stops at a step's end
         return self
@@ -823,15 +823,16 @@ class Run:
         """The steps still to run, under the progress bar; a new run is first evaluated at step 0."""
         if self.resumed is None:
             self.evaluate(0)
-        for global_step in self.pbar:
+        for global_step in range(self.start_step, self.args.total_timesteps):
             if self.trained_from is None and global_step >= self.learning_starts:
                 self.trained_from, self.compiling = (time.time(), self.eval_time), self.args.compile
                 self.pbar.set_postfix_str(self._postfix(), refresh=self.compiling)  # a pause, not a hang
             self.global_step = global_step
             yield global_step
-            if self.updated:  # the bar's clock: the ends of steps that trained (TD7's: of its bursts)
+            if self.updated and not self.compiling:  # the bar's clock: ends of steps that trained (TD7's bursts)
                 self.pbar.step_trained(global_step + 1)
-                self.updated = False
+            self.updated = False
+            self.pbar.update()
         self.guard.check(self.args.total_timesteps)
 
     def record(self, obs: np.ndarray, action: np.ndarray, reward: float, entropy: float = 0.0) -> None:
@@ -852,11 +853,11 @@ class Run:
 
     def observe(self, metrics: dict[str, torch.Tensor]) -> None:
         """An update's detached metrics (no host sync): summed by the NaN stop, the latest kept for the logs.
-        The first ends the bar's compile note."""
+        Under --compile, the first after every Step of the agent has returned ends the bar's compile note."""
         self.guard.observe(metrics)
         self.metrics.update(metrics)
         self.trained_alpha, self.updated = self.agent.sqt_alpha.value, True
-        if self.compiling:
+        if self.compiling and all(s.returned for s in vars(self.agent).values() if isinstance(s, Step)):
             self.compiling = False
             self.pbar.set_postfix_str(self._postfix(), refresh=False)
 
@@ -892,7 +893,7 @@ class Run:
 
     def _postfix(self) -> str:
         """The bar's note: the last evaluation's return, SQT's alpha once it acts, and under --compile, from the
-        first step that may update until the first update returns, that it compiles."""
+        first step that may update until each compiled Step has returned once, that it compiles."""
         notes = [f"eval {self.evaluations[-1]['return_mean']:.1f}"] if self.evaluations else []
         notes += [f"alpha {self.trained_alpha:.3g}"] if self.trained_alpha else []
         return ", ".join(notes + ["compiling the update"] * self.compiling)
@@ -983,15 +984,15 @@ def restore_state(run: Run, state: dict[str, Any]) -> np.ndarray | None:
 
 
 class Progress(tqdm):
-    """tqdm with the training phase's rate, from the end of the first step that trained to the end of the latest
-    (TD7's bursts then count whole); no rate or ETA before two (random-action steps and compiling would mislead)."""
+    """tqdm with the training phase's rate, from the end of the first step that trained (compiling done) to the end
+    of the latest (TD7's bursts then count whole); no rate or ETA before two (random-action steps would mislead)."""
 
     trained: tuple[tuple[int, float], ...] = ()  # (steps done, time) at the first and the latest such end
     UNTIMED = "{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]"
 
-    def __init__(self, steps: range, desc: str, total: int, **kwargs: Any):
+    def __init__(self, start: int, desc: str, total: int, **kwargs: Any):
         kwargs = {"mininterval": 1.0 if sys.stderr.isatty() else 30.0, "dynamic_ncols": True, **kwargs}
-        super().__init__(steps, desc=desc, initial=steps.start, total=total, **kwargs)
+        super().__init__(desc=desc, initial=start, total=total, **kwargs)
 
     def step_trained(self, steps_done: int) -> None:
         self.trained = (*self.trained[:1], (steps_done, self._time()))
@@ -1525,6 +1526,7 @@ class Step:
 
     def __init__(self, fn: Callable, optimizers: Sequence[torch.optim.Adam], args: Any, static: Sequence = ()):
         self.fn, self.optimizers, self.cuda_graphs, self.compiled = fn, list(optimizers), args.cuda_graphs, None
+        self.returned = False  # compiled: whether a call has returned, so compiling it is over (the bar's note)
         device = self.optimizers[0].param_groups[0]["params"][0].device
         # Forwards come before a step's Adam steps, so autocast's cached bfloat16 weights are never stale.
         self.autocast = torch.autocast(device.type, torch.bfloat16) if args.bf16 else contextlib.nullcontext()
@@ -1750,10 +1752,13 @@ def call_compiled(step: Step, inputs: tuple[Any, ...]) -> Any:
     """A compiled Step's call, its optimizers as adam_states; under --cuda-graphs each call a new graph step,
     its outputs copied out of the graphs' memory, which the next replay overwrites."""
     adams = [adam_state(optimizer, step.cuda_graphs) for optimizer in step.optimizers]
-    if not step.cuda_graphs:
-        return step.compiled(*inputs, *adams)
-    torch.compiler.cudagraph_mark_step_begin()  # the previous step's graph outputs are consumed
-    return torch.utils._pytree.tree_map_only(torch.Tensor, torch.clone, step.compiled(*inputs, *adams))
+    if step.cuda_graphs:
+        torch.compiler.cudagraph_mark_step_begin()  # the previous step's graph outputs are consumed
+        out = torch.utils._pytree.tree_map_only(torch.Tensor, torch.clone, step.compiled(*inputs, *adams))
+    else:
+        out = step.compiled(*inputs, *adams)
+    step.returned = True
+    return out
 
 
 # === optional: --alpha auto ===

@@ -137,7 +137,7 @@ def test_a_warning_when_sqt_never_acts(name, in_tmp, capsys):
 def stubbed_bar() -> tuple[common.Progress, list[float]]:
     """A bar of 1,000 steps on a clock the test moves: `now[0] += seconds`."""
     now = [0.0]
-    bar = common.Progress(range(0, 1000), "TD3+SQT Hopper-v5", 1000, file=io.StringIO(), mininterval=0)
+    bar = common.Progress(0, "TD3+SQT Hopper-v5", 1000, file=io.StringIO(), mininterval=0)
     bar._time = lambda: now[0]
     bar.start_t = bar.last_print_t = 0.0
     return bar, now
@@ -190,10 +190,21 @@ def test_the_bar_times_td7_s_bursts_whole():
     bar.close()
 
 
+BOX_RUN = dict(env_id="sqt_test_envs:RecordingBox-v0", total_timesteps=20, learning_starts=8, eval_episodes=1,
+               batch_size=4)  # fmt: skip
+
+
+def compiled_as_eager(monkeypatch) -> None:
+    """--compile's path (adam_step, the Steps' compiled calls) with each step run as eager: no compile's wait."""
+    monkeypatch.setattr(common, "compile_toolchain_missing", lambda on_gpu: None)
+    monkeypatch.setattr(common, "compile_step", lambda fn, cuda_graphs, device: fn)
+
+
 def test_the_compile_note_stays_through_an_evaluation_until_the_first_update_returns(in_tmp, monkeypatch):
     """TD7 (--compile, compiled as eager: only the bar is looked at) on 5-step episodes, learning from step 8:
     the note comes at step 8, stays through the evaluation at step 10 (TD7 acts randomly until step 10 and
-    first trains at the episode's end at step 15), and goes when that burst's first update returns."""
+    first trains in a burst of 5 updates at the episode's end at step 15), and goes when each compiled step
+    has returned once: at the burst's second update, the first with an actor step (every second one)."""
     import td7_sqt
 
     events = []
@@ -205,19 +216,36 @@ def test_the_compile_note_stays_through_an_evaluation_until_the_first_update_ret
 
     observe = common.Run.observe
 
-    def first_update_marked(run, metrics):
-        if "update" not in events:
-            events.append("update")
+    def update_marked(run, metrics):
+        events.append("update")
         observe(run, metrics)
 
     monkeypatch.setattr(common, "Progress", Recorded)
-    monkeypatch.setattr(common.Run, "observe", first_update_marked)
-    monkeypatch.setattr(common, "compile_toolchain_missing", lambda on_gpu: None)
-    monkeypatch.setattr(common, "compile_step", lambda fn, cuda_graphs, device: fn)
-    args = dict(env_id="sqt_test_envs:RecordingBox-v0", total_timesteps=20, learning_starts=8, eval_freq=10)
-    td7_sqt.train(td7_sqt.Args(**args, eval_episodes=1, batch_size=4, hidden_dim=32, zs_dim=32, compile=True))
+    monkeypatch.setattr(common.Run, "observe", update_marked)
+    compiled_as_eager(monkeypatch)
+    td7_sqt.train(td7_sqt.Args(**BOX_RUN, eval_freq=10, hidden_dim=32, zs_dim=32, compile=True))
     note = "eval 0.0, compiling the update"
-    assert events == ["", "eval 0.0", note, note, "update", "eval 0.0", "eval 0.0"]
+    assert events == ["", "eval 0.0", note, note, "update", "update", "eval 0.0", *["update"] * 8, "eval 0.0"]
+
+
+def test_the_bar_s_clock_starts_once_every_compiled_step_has_returned(in_tmp, monkeypatch):
+    """TD3 under --compile learning from step 8: its critic's step first runs at step 8, its actor's at step 9
+    (every second update), so the bar's clock starts at the end of step 9 and neither compile is timed."""
+    import td3_sqt
+
+    bars = []
+
+    class Kept(common.Progress):
+        def __init__(self, *args, **kwargs) -> None:
+            super().__init__(*args, **kwargs)
+            bars.append(self)
+
+    monkeypatch.setattr(common, "Progress", Kept)
+    compiled_as_eager(monkeypatch)
+    td3_sqt.train(td3_sqt.Args(**BOX_RUN, eval_freq=20, compile=True))
+    assert [steps for steps, _ in bars[0].trained] == [10, 20]
+    td3_sqt.train(td3_sqt.Args(**BOX_RUN, eval_freq=20, compile=False))  # eager: from the first step that trained
+    assert [steps for steps, _ in bars[1].trained] == [9, 20]
 
 
 @pytest.mark.parametrize("name", SCRIPTS)
