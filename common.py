@@ -793,12 +793,7 @@ class Run:
     def __enter__(self) -> Run:
         print(header(self), flush=True)
         if self.label != self.name:
-            print(
-                f"warning: t_switch {self.t_switch:,} ({self.sources['t_switch']}) is not before --total-timesteps "
-                f"{self.args.total_timesteps:,}: SQT never acts in this run (give --t-switch to start it earlier)",
-                file=sys.stderr,
-                flush=True,
-            )
+            print(never_acts_warning(self), file=sys.stderr, flush=True)
         total = self.args.total_timesteps
         self.pbar = Progress(self.start_step, f"{self.label} {self.env_id}", total)
         self.pbar.set_postfix_str(self._postfix(), refresh=False)
@@ -1043,6 +1038,14 @@ def header(run: Run) -> str:
         lines.append(f"  resumed at step {run.start_step:,} from {run.run_dir / CHECKPOINT}")
     lines.append(f"  outputs: {run.run_dir}")
     return "\n".join(lines + [f"  {note}" for note in run.notes])
+
+
+def never_acts_warning(run: Run) -> str:
+    """The warning of a run with alpha > 0 whose t_switch comes too late for SQT to act."""
+    return (
+        f"warning: t_switch {run.t_switch:,} ({run.sources['t_switch']}) is not before --total-timesteps "
+        f"{run.args.total_timesteps:,}: SQT never acts in this run (give --t-switch to start it earlier)"
+    )
 
 
 def footer(run: Run) -> str:
