@@ -200,7 +200,7 @@ def compiled_as_eager(monkeypatch) -> None:
     monkeypatch.setattr(common, "compile_step", lambda fn, cuda_graphs, device: fn)
 
 
-def test_the_compile_note_stays_through_an_evaluation_until_the_first_update_returns(in_tmp, monkeypatch):
+def test_the_compile_note_stays_through_an_evaluation_until_every_compiled_step_returned(in_tmp, monkeypatch):
     """TD7 (--compile, compiled as eager: only the bar is looked at) on 5-step episodes, learning from step 8:
     the note comes at step 8, stays through the evaluation at step 10 (TD7 acts randomly until step 10 and
     first trains in a burst of 5 updates at the episode's end at step 15), and goes when each compiled step
