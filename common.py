@@ -336,7 +336,8 @@ def _load_d4rl_hdf5(path: Path) -> OfflineDataset:
         with h5py.File(path, "r") as f:
             required = ["observations", "actions", "rewards", "terminals"]
             if missing := [key for key in required if key not in f]:
-                raise ConfigError(f"dataset {path}: missing required key(s) {missing}")
+                minari = "; a Minari dataset's file? give its directory" if "episode_0" in f else ""
+                raise ConfigError(f"dataset {path}: missing required key(s) {missing}{minari}")
             if "next_observations" not in f and "timeouts" not in f:
                 raise ConfigError(f"dataset {path}: needs 'timeouts' (or 'next_observations') to find episode ends")
             names = required + [k for k in ("timeouts", "next_observations") if k in f]
@@ -362,7 +363,7 @@ def _load_minari(dataset: str) -> OfflineDataset:
         import minari
     except ImportError as err:
         raise ConfigError(f"Minari dataset {dataset!r} needs `pip install minari[hdf5]` ({err})") from None
-    path = Path(dataset)
+    path = Path(dataset).expanduser()
     try:
         if path.is_dir():
             data_path = path / "data" if (path / "data").is_dir() else path
@@ -398,11 +399,13 @@ def _load_minari(dataset: str) -> OfflineDataset:
 def load_offline_dataset(dataset: str) -> OfflineDataset:
     """A D4RL-style HDF5 file, a Minari dataset id (under $MINARI_DATASETS_PATH or ~/.minari/datasets,
     never downloaded), or a local Minari dataset directory."""
-    path = Path(dataset)
+    path = Path(dataset).expanduser()  # `--dataset=~/d4rl/...`: no shell expands that `~`
     if path.is_file():
         return _load_d4rl_hdf5(path)
     if path.suffix in (".hdf5", ".h5"):
-        raise ConfigError(f"dataset file {dataset} does not exist")
+        raise ConfigError(
+            f"dataset file {dataset} does not exist" + ("" if path.is_absolute() else f" in {Path.cwd()}")
+        )
     return _load_minari(dataset)
 
 
@@ -420,6 +423,11 @@ def make_offline_env(
     env_kwargs: dict[str, Any] = {}
     if env_id is not None:
         env_source = "command line"
+        if data.env_spec is not None and data.env_spec.kwargs:  # the data's dynamics may not be the defaults'
+            print(
+                f"warning: --env-id {env_id} runs with its defaults, not the dataset's {data.env_spec.kwargs}",
+                file=sys.stderr,
+            )
     elif data.env_spec is not None:
         env_id, env_kwargs, env_source = data.env_spec.id, dict(data.env_spec.kwargs), "Minari dataset spec"
     else:
@@ -428,9 +436,6 @@ def make_offline_env(
             raise ConfigError(f"cannot tell the environment of {dataset}; pass --env-id")
         env_id = f"{D4RL_FILE_FAMILIES[match.group(1)]}-{D4RL_ENV_VERSION}"
         env_source = f"D4RL file name ({D4RL_ENV_VERSION}: the dynamics D4RL was recorded on)"
-        # A deliberate choice, so gymnasium's "out of date, upgrade to v5" notice for it is noise.
-        notice = rf".*The environment {re.escape(env_id)} is out of date"
-        warnings.filterwarnings("ignore", message=notice, category=DeprecationWarning)
     if env_family(env_id) == "Ant" and data.observations.shape[1] in (111, 27):
         if data.observations.shape[1] == 111:  # D4RL's Ant: 27 real dimensions, then 84 zeros (cfrc_ext)
             if np.abs(data.observations[:, 27:]).max() > 0 or np.abs(data.next_observations[:, 27:]).max() > 0:
@@ -505,7 +510,7 @@ class Range:
             text = f"in {'(' if self.low_open else '['}{low}, {high}]"
         else:
             text = "finite" if low is None else f"{'>' if self.low_open else '>='} {low}"
-        if math.isinf(value) and low is not None:
+        if not math.isfinite(value) and low is not None:
             text = f"finite and {text}"
         return text + (f" ({self.why})" if self.why else "")
 
@@ -614,8 +619,8 @@ def check_args(args: Any) -> None:
     if args.dataset is not None and not args.offline:
         raise ConfigError("--dataset is only used with --offline")
     if asked := [flag(name) for name in ("compile", "bf16", "cuda_graphs") if getattr(args, name)]:
-        check = optional("speed flags", "check_speed_flags", asked[0])
-        check(args.compile, args.bf16, args.cuda_graphs, args.cuda)
+        needed_by = f"--resume of a run made with {asked[0]}" if args.resume else asked[0]
+        optional("speed flags", "check_speed_flags", needed_by)(args.compile, args.bf16, args.cuda_graphs, args.cuda)
     if args.sqt_form not in SQT_FORMS:  # the command line's tyro checks it; train(Args(...)) does not
         raise ConfigError(f"--sqt-form takes {' or '.join(SQT_FORMS)}, got {args.sqt_form!r}")
     if args.alpha == "auto":
@@ -667,7 +672,7 @@ def compile_choice(args: Any, resumed: Resumed | None, updates_per_step: int) ->
     if resumed is not None:
         use = bool(resumed.config["args"].get("compile"))
         if use:  # the run compiled where it started: so must this machine
-            optional("speed flags", "compile_toolchain_missing", "--compile")
+            optional("speed flags", "compile_toolchain_missing", "--resume of a run made with --compile")
             if lacking:
                 raise ConfigError(f"--compile: {lacking}")
         return use, "as the run started", resumed.config.get("sources", {}).get("compile", "command line")
@@ -1029,7 +1034,8 @@ def header(run: Run) -> str:
         alpha_text = "auto (set online from the critic's measured bias, from 0)"
     else:
         alpha_text = f"{alpha:g} ({run.sources['alpha']})" + (": the base algorithm" if alpha == 0 else "")
-    lines.append(f"  alpha {alpha_text}; t_switch {run.t_switch:,} ({run.sources['t_switch']})")
+    t_switch = "" if alpha == 0 else f"; t_switch {run.t_switch:,} ({run.sources['t_switch']})"
+    lines.append(f"  alpha {alpha_text}{t_switch}")
     if run.name.endswith("+SQT"):
         lines.append(f"  SQT target: {args.sqt_form} ({SQT_FORMS[args.sqt_form]})")
     if run.learning_starts >= args.total_timesteps:
@@ -1048,7 +1054,7 @@ def never_acts_warning(run: Run) -> str:
     """The warning of a run with alpha > 0 whose t_switch comes too late for SQT to act."""
     return (
         f"warning: t_switch {run.t_switch:,} ({run.sources['t_switch']}) is not before --total-timesteps "
-        f"{run.args.total_timesteps:,}: SQT never acts in this run (give --t-switch to start it earlier)"
+        f"{run.args.total_timesteps:,}: SQT never acts in this run (a smaller --t-switch starts it)"
     )
 
 
@@ -1062,8 +1068,10 @@ def footer(run: Run) -> str:
             f" over the whole run; this process ran {_duration(now - run.process_start)}, from step {run.start_step:,}"
         )
     lines = [done]
-    if run.trained_alpha:
-        lines.append(f"  SQT acted from step {run.t_switch:,}: alpha {run.trained_alpha:.3g} at the last update")
+    if run.controller is not None:
+        lines.append(f"  --alpha auto: alpha {run.trained_alpha:.3g} at the last update")
+    elif run.trained_alpha:
+        lines.append(f"  SQT acted after step {run.t_switch:,}: alpha {run.trained_alpha:.3g} at the last update")
     if run.evaluations:
         ev = run.evaluations[-1]
         episodes = f"{args.eval_episodes} episode{'s' * (args.eval_episodes != 1)}"
@@ -1284,6 +1292,7 @@ def read_run_config(run_dir: str | Path, script: str, args: Any) -> dict[str, An
         made_by, stored = config["script"], config["args"]
     except OSError:
         what = "no config.json there, not a run directory" if Path(run_dir).is_dir() else "no such directory"
+        what = "a file, not a run directory" if Path(run_dir).is_file() else what
         raise ConfigError(f"--resume {run_dir}: {what}") from None
     except (ValueError, KeyError, TypeError):
         raise ConfigError(f"--resume {run_dir}: config.json is not a run's config") from None
@@ -1323,14 +1332,20 @@ def open_resume(args: Any, script: str) -> Resumed:
         if f.name == "total_timesteps" and value < before:
             raise ConfigError(f"--total-timesteps {value}: with --resume it can only be raised (the run's is {before})")
         same_dir = f.name == "run_dir" and value is not None and Path(value).resolve() == run_dir.resolve()
+        moved_data = f.name == "dataset" and None not in (value, before)  # the same data elsewhere: its hash decides
         default = f.name == "compile" and value is None  # --compile's default: as the run started
-        if value != before and f.name not in ("resume", "total_timesteps") and not (same_dir or default):
+        if value != before and f.name not in ("resume", "total_timesteps") and not (same_dir or moved_data or default):
+            given = f"{flag(f.name)} {value}" if not isinstance(value, bool) else flag(f.name)
+            given = "--no-" + given[2:] if value is False else given
             raise ConfigError(
-                f"{flag(f.name)} {value} contradicts the run's {f.name} = {before} (config.json of "
+                f"{given} contradicts the run's {f.name} = {before} (config.json of "
                 f"{run_dir}); only --total-timesteps can change with --resume"
             )
     if not (run_dir / CHECKPOINT).is_file():
-        raise ConfigError(f"--resume {run_dir}: no checkpoint.pt there (run with --checkpoint-freq > 0 to write one)")
+        why = "run with --checkpoint-freq > 0 to write one"
+        if (first := next_checkpoint_step(0, stored["checkpoint_freq"], stored["total_timesteps"])) > 0:
+            why = f"the run was stopped before its first, due at step {first:,}; start it again in a new directory"
+        raise ConfigError(f"--resume {run_dir}: no checkpoint.pt there ({why})")
     try:  # weights_only: loading runs no code; mmap: the buffer is read in place, not copied into memory first
         state = torch.load(run_dir / CHECKPOINT, map_location="cpu", weights_only=True, mmap=True)
     except Exception as err:  # a truncated zip, a pickle of other objects, any other file
@@ -1344,7 +1359,7 @@ def open_resume(args: Any, script: str) -> Resumed:
     # Only the buffer stays mapped from the file: nothing else keeps it (and its disk space) once replaced.
     state = {key: value if key == "buffer" else copy.deepcopy(value) for key, value in state.items()}
     for name, value in state["args"].items():
-        if name not in ("total_timesteps", "resume", "run_dir") and stored.get(name) != value:  # a run may move
+        if name not in ("total_timesteps", "resume", "run_dir", "dataset") and stored.get(name) != value:  # may move
             raise ConfigError(
                 f"--resume {run_dir}: checkpoint.pt is of another run ({name} = {value}, "
                 f"config.json says {stored.get(name)})"
@@ -1363,7 +1378,7 @@ def open_resume(args: Any, script: str) -> Resumed:
             f"--resume {run_dir}: evaluations.csv has rows at steps {steps[-3:]}..., "
             f"checkpoint.pt expects {expected[-3:]}..."
         )
-    return Resumed(run_dir, config, state, state["step"], lines[:1] + kept)
+    return Resumed(run_dir.resolve(), config, state, state["step"], lines[:1] + kept)
 
 
 def continue_run(resumed: Resumed, total_timesteps: int, device: torch.device) -> None:
@@ -1411,7 +1426,7 @@ class Interrupted(Exception):
         then = f": checkpoint written; continue with `python {script} --resume {run_dir}`"
         if not checkpointed:
             then = " (--checkpoint-freq 0: no checkpoint); the outputs are kept"
-        super().__init__(f"interrupted by {signal.Signals(signum).name} at step {step}{then}")
+        super().__init__(f"interrupted by {signal.Signals(signum).name} at step {step:,}{then}")
 
 
 class Diverged(Exception):
@@ -1584,24 +1599,41 @@ def _is_number(text: str, integer: bool) -> bool:
     return True
 
 
+def _kinds(hint: Any) -> set[Any]:
+    """The types a field's hint allows: `float | str | None` -> {float, str, NoneType}."""
+    return set(typing.get_args(hint)) if typing.get_origin(hint) in (typing.Union, types.UnionType) else {hint}
+
+
 def check_flags(args_cls: type, argv: Sequence[str]) -> None:
-    """A flag no field has (`--total-timestep`) is the one-line error, with the closest name."""
-    names = [flag(f.name) for f in dataclasses.fields(args_cls)]
-    known = {*names, *("--no-" + name[2:] for name in names), "-h", "--help"}
+    """A flag no field has (`--total-timestep`, with the closest name), a flag without its value, or a word
+    where a flag belongs is the one-line error (tyro's is a box)."""
+    hints = {flag(name): hint for name, hint in typing.get_type_hints(args_cls).items()}
+    switches = {p + name[2:] for name, hint in hints.items() if bool in _kinds(hint) for p in ("--", "--no-")}
+    switches |= {"-h", "--help"}
+    wants = None  # the flag whose value comes next
     for arg in argv:
+        if wants is not None and (not arg.startswith("-") or _is_number(arg, integer=False)):
+            wants = None
+            continue
+        if wants is not None:
+            raise ConfigError(f"{wants} needs a value")
         given = arg.split("=", 1)[0]
         name = given[:2] + given[2:].replace("_", "-")  # tyro takes --total_timesteps too
-        if given.startswith("-") and not _is_number(given, integer=False) and name not in known:
-            close = difflib.get_close_matches(name, names, n=1)
+        if not given.startswith("-") or _is_number(given, integer=False):
+            raise ConfigError(f"unexpected argument {arg!r}: the scripts take flags only (--help lists them)")
+        if name not in hints and name not in switches:
+            close = difflib.get_close_matches(name, list(hints), n=1)
             raise ConfigError(f"unknown flag {given}" + (f" (did you mean {close[0]}?)" if close else ""))
+        wants = None if "=" in arg or name in switches else given
+    if wants is not None:
+        raise ConfigError(f"{wants} needs a value")
 
 
 def check_numbers(args_cls: type, argv: Sequence[str]) -> None:
     """A value that is no number where a flag takes one, or none of its words, is the one-line error
     (tyro's is a box): `--alpha 0.1x`, `--total-timesteps 1e6` (an integer flag), `--sqt-form foo`."""
     for name, hint in typing.get_type_hints(args_cls).items():
-        union = typing.get_origin(hint) in (typing.Union, types.UnionType)  # `float | Literal[...]` is a Union
-        kinds = set(typing.get_args(hint)) if union else {hint}
+        kinds = _kinds(hint)
         numbers, value = kinds & {int, float}, _flag_value(argv, flag(name))
         words = [str(w) for kind in kinds if typing.get_origin(kind) is typing.Literal for w in typing.get_args(kind)]
         if value is None or not (numbers or words):

@@ -165,6 +165,7 @@ class Actor(nn.Module):
         """The deterministic action tanh(mean), scaled to the bounds."""
         return self.squash(self(obs)[0])
 
+    @torch.no_grad()
     def act(self, raw_obs: torch.Tensor | np.ndarray, deterministic: bool = True) -> torch.Tensor:
         """tanh(mean) (evaluation) or a sampled action (exploration), from raw observations."""
         raw_obs = torch.as_tensor(raw_obs, dtype=torch.float32, device=self.obs_mean.device)  # a MuJoCo env's float64
@@ -467,7 +468,7 @@ def polyak_update(target_params: list[torch.Tensor], params: list[torch.Tensor],
 
 def load_actor(path: str | Path) -> Actor:
     """`actor = redq_sqt.load_actor("runs/<run>/model.pt")`, then `actor.act(obs)` on raw observations."""
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)
     actor = Actor(ckpt["obs_dim"], ckpt["act_dim"])
     actor.load_state_dict(ckpt["actor"])
     return actor

@@ -115,6 +115,7 @@ class Actor(nn.Module):
         x = relu2(fc2(relu1(fc1(obs))))
         return tanh(common.float32_layer(fc_out, x)) * self.action_scale + self.action_bias
 
+    @torch.no_grad()
     def act(self, raw_obs: torch.Tensor | np.ndarray) -> torch.Tensor:
         raw_obs = torch.as_tensor(raw_obs, dtype=torch.float32, device=self.obs_mean.device)  # a MuJoCo env's float64
         return self((raw_obs - self.obs_mean) / self.obs_std)
@@ -343,7 +344,7 @@ def polyak_update(target_params: list[torch.Tensor], params: list[torch.Tensor],
 
 def load_actor(path: str | Path) -> Actor:
     """`actor = td3_sqt.load_actor("runs/<run>/model.pt")`, then `actor.act(obs)` on raw observations."""
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)
     actor = Actor(ckpt["obs_dim"], ckpt["act_dim"])
     actor.load_state_dict(ckpt["actor"])
     return actor

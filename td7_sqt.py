@@ -228,10 +228,12 @@ class Policy(nn.Module):
         """Buffer-space states -> actions in [-1, 1]."""
         return self.actor(obs, self.encoder.zs(obs))
 
+    @torch.no_grad()
     def act(self, raw_obs: torch.Tensor | np.ndarray) -> torch.Tensor:
-        """Raw observations (B, obs_dim) -> environment actions."""
+        """Raw observations, one (obs_dim,) or a batch (B, obs_dim) -> environment actions."""
         raw_obs = torch.as_tensor(raw_obs, dtype=torch.float32, device=self.obs_mean.device)  # a MuJoCo env's float64
-        return self((raw_obs - self.obs_mean) / self.obs_std) * self.action_scale + self.action_bias
+        actions = self((raw_obs.reshape(-1, raw_obs.shape[-1]) - self.obs_mean) / self.obs_std)  # the layers take 2-D
+        return (actions * self.action_scale + self.action_bias).reshape(*raw_obs.shape[:-1], -1)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -658,7 +660,7 @@ def hard_update(target: nn.Module, source: nn.Module) -> None:
 def load_actor(path: str | Path) -> Policy:
     """`policy = td7_sqt.load_actor("runs/<run>/model.pt")`, then `policy.act(obs)` on raw
     observations: the evaluated actor with its encoder (the checkpoint when checkpoints were on)."""
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)
     obs_dim, act_dim, zs_dim, hidden_dim = ckpt["obs_dim"], ckpt["act_dim"], ckpt["zs_dim"], ckpt["hidden_dim"]
     policy = Policy(
         Encoder(obs_dim, act_dim, zs_dim, hidden_dim), Actor(obs_dim, act_dim, zs_dim, hidden_dim), obs_dim, -1.0, 1.0
@@ -739,12 +741,11 @@ def train(args: Args) -> dict:
         action = run.transfers.to_host(agent.policy(s / agent.policy.obs_std)[0])
         return (action + rng.normal(0.0, args.exploration_noise, size=act_dim)).clip(-1.0, 1.0)
 
-    def act(obs: torch.Tensor) -> torch.Tensor:  # one observation, as a batch of one
-        return evaluated.act(obs[None])[0]
-
     sizes = {"obs_dim": obs_dim, "act_dim": act_dim, "zs_dim": args.zs_dim, "hidden_dim": args.hidden_dim}
     model, notes = {"policy": evaluated, **sizes}, [CHECKPOINT_NOTE] if use_checkpoints else []
-    obs = run.start(agent, rb, act, q_value, rngs={"exploration": rng}, model=model, loop_state=training, notes=notes)
+    obs = run.start(
+        agent, rb, evaluated.act, q_value, rngs={"exploration": rng}, model=model, loop_state=training, notes=notes
+    )
 
     def end_step(step: int) -> None:  # the schedule, after each step (and after a resumed burst's rest)
         if training.left:  # a signal cut the burst short: a checkpoint now, its rest and this end on resume

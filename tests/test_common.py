@@ -7,6 +7,7 @@ bad input, and the video trigger of --capture-video."""
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import signal
 import subprocess
@@ -179,6 +180,18 @@ def test_explicit_env_id_wins_over_the_file_name(in_tmp, d4rl_hdf5):
                                         total_timesteps=20, eval_freq=20, eval_episodes=1, batch_size=16))  # fmt: skip
     config = json.loads((result["run_dir"] / "config.json").read_text())
     assert (config["args"]["env_id"], config["sources"]["env_id"]) == ("Hopper-v5", "command line")
+
+
+def test_a_dataset_spec_s_keywords_apply_without_env_id_and_are_named_when_dropped(d4rl_hdf5, capsys):
+    data = common.load_offline_dataset(str(d4rl_hdf5))
+    data.env_spec = dataclasses.replace(gym.spec("Hopper-v5"), kwargs={"frame_skip": 2})  # as a Minari spec
+    env, env_id, env_kwargs, source = common.make_offline_env(None, data, "x")
+    assert (env_id, env_kwargs, source) == ("Hopper-v5", {"frame_skip": 2}, "Minari dataset spec")
+    assert env.unwrapped.frame_skip == 2 and capsys.readouterr().err == ""
+    env, env_id, env_kwargs, source = common.make_offline_env("Hopper-v5", data, "x")
+    assert (env_kwargs, source, env.unwrapped.frame_skip) == ({}, "command line", 4)  # Hopper's own
+    expected = "warning: --env-id Hopper-v5 runs with its defaults, not the dataset's {'frame_skip': 2}\n"
+    assert capsys.readouterr().err == expected
 
 
 def ant_v4_rows(n: int) -> tuple[np.ndarray, np.ndarray]:

@@ -215,7 +215,7 @@ def test_resuming_with_the_default_or_against_what_the_run_used(in_tmp, capsys, 
     td3_sqt.train(args)  # None: the run's own
     assert "  --compile: off (as the run started)" in capsys.readouterr().out.splitlines()
     assert_cli_error(td3_sqt.main, ["--resume", "run", "--compile"], capsys,
-                     "--compile True contradicts the run's compile = False (config.json of run); only "
+                     "--compile contradicts the run's compile = False (config.json of run); only "
                      "--total-timesteps can change with --resume")  # fmt: skip
     assert compiled == []
 
@@ -229,3 +229,15 @@ def test_a_compiled_run_resumed_where_the_toolchain_is_missing_is_the_error(in_t
         with pytest.raises(common.ConfigError, match=r"^--compile: no C\+\+ compiler: no-such-g\+\+"):
             td3_sqt.train(given)
     assert compiled == ["critic_step", "actor_step"]  # the first run's only
+
+
+def test_a_compiled_run_resumed_in_a_copy_without_the_speed_section_says_why(in_tmp, capsys, compiled, monkeypatch):
+    tiny_run(capsys, run_dir="run", compile=True)
+    for name in ("check_speed_flags", "compile_toolchain_missing"):  # as in a copy cut before the speed flags
+        monkeypatch.delitem(vars(common), name)
+    td3_sqt = importlib.import_module("td3_sqt")
+    expected = "--resume of a run made with --compile needs the speed flags section of common.py"
+    assert_cli_error(td3_sqt.main, ["--resume", "run", "--total-timesteps", "90"], capsys, expected)
+    args = common.resume_args(td3_sqt.Args, "run", "td3_sqt.py", total_timesteps=90)
+    with pytest.raises(common.ConfigError, match=expected):  # --compile's default on resume: the run's own
+        td3_sqt.train(dataclasses.replace(args, compile=None))

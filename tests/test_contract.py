@@ -16,6 +16,7 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import gymnasium
 import numpy as np
 import pytest
 import torch
@@ -368,7 +369,13 @@ def test_saved_model_loads_with_one_line(script, algo, online_run):
     assert action.shape == (4, 3) and action.abs().max() <= 1.0
     obs = np.random.default_rng(0).normal(size=(4, 11))  # float64, as a MuJoCo environment gives it
     assert torch.equal(actor.act(obs), actor.act(torch.as_tensor(obs, dtype=torch.float32)))
-    ckpt = torch.load(online_run["run_dir"] / "model.pt", weights_only=False)
+    # One observation as the environment gives it, straight back into env.step: no batch axis, no gradient.
+    env = gymnasium.make("Hopper-v5")
+    single = actor.act(env.reset(seed=0)[0])
+    assert single.shape == (3,) and not single.requires_grad
+    env.step(single.numpy())
+    torch.testing.assert_close(actor.act(obs[0]), actor.act(obs)[0], rtol=1e-6, atol=1e-6)
+    ckpt = torch.load(online_run["run_dir"] / "model.pt", weights_only=True)
     assert script.ckpt_keys <= set(ckpt)
     assert {k: ckpt[k] for k in script.ckpt_values} == script.ckpt_values
 
@@ -468,7 +475,7 @@ def test_same_seed_gives_identical_evaluations(script, algo, in_tmp):
         (["--env-id", "CartPole-v1"], "Discrete action space"),
         (["--alpha", "-0.1"], "--alpha must be >= 0, got -0.1"),
         (["--alpha", "-1"], "--alpha must be >= 0, got -1.0"),
-        (["--alpha", "nan"], "--alpha must be >= 0, got nan"),
+        (["--alpha", "nan"], "--alpha must be finite and >= 0, got nan"),
         (["--t-switch", "-5"], "--t-switch must be >= 0, got -5"),
         (["--total-timesteps", "0"], "--total-timesteps must be >= 1, got 0"),
         (["--offline"], "--offline needs --dataset"),

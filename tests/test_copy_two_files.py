@@ -107,7 +107,7 @@ def cut_project(section: str, tmp_path):
 
 @pytest.mark.slow
 def test_common_cut_before_all_optional_sections_resumes_and_runs_offline(tmp_path, d4rl_hdf5):
-    """Cut before all three (no speed flags): eager by default, as the header says; --resume of its run
+    """Cut before both optional sections (no speed flags): eager by default, as the header says; --resume of its run
     and an offline run as with the whole file."""
     project, td3, done = cut_project("speed flags", tmp_path)
     assert "  --compile: off (this copy of common.py has no speed flags section)" in done.stdout.splitlines()

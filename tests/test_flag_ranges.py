@@ -91,6 +91,7 @@ def test_the_ranges_are_the_published_ones():
         (["--torch-threads", "0"], "--torch-threads must be >= 1, got 0", SCRIPTS),
         (["--checkpoint-freq", "-1"], "--checkpoint-freq must be >= 0, got -1", SCRIPTS),
         (["--alpha", "inf"], "--alpha must be finite and >= 0, got inf", SCRIPTS),
+        (["--alpha", "nan"], "--alpha must be finite and >= 0, got nan", SCRIPTS),  # not ">= 0": nan is not
         (["--reset-weight", "1.5"], "--reset-weight must be in [0, 1], got 1.5", ["td7_sqt"]),
         (["--min-priority", "0"], "--min-priority must be > 0, got 0.0", ["td7_sqt"]),
         (["--target-entropy", "nan"], "--target-entropy must be finite, got nan", ["maxmin_sqt", "redq_sqt"]),

@@ -366,16 +366,27 @@ def assert_resume_error(main, run_dir: Path, capsys, expected: str, *flags: str)
 
 def test_resume_errors_wired_into_every_script(algo, name, tmp_path, capsys, small_runs):
     assert_resume_error(algo.main, tmp_path / "nothing", capsys, f"--resume {tmp_path / 'nothing'}: no such directory")
+    (tmp_path / "a_file").write_text("")
+    assert_resume_error(algo.main, tmp_path / "a_file", capsys, "a_file: a file, not a run directory")
     run_dir = small_runs(name)
     path = run_dir / common.CHECKPOINT
     path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])  # cut short, as by a full disk
     assert_resume_error(algo.main, run_dir, capsys, "checkpoint.pt is not a readable checkpoint")
 
 
+def test_resume_of_a_run_without_checkpoints_says_so(tmp_path, capsys, small_runs):
+    td3_sqt = importlib.import_module("td3_sqt")
+    expected = "no checkpoint.pt there (run with --checkpoint-freq > 0 to write one)"
+    assert_resume_error(td3_sqt.main, small_runs("td3_sqt", checkpoint_freq=0), capsys, expected)
+
+
 @pytest.mark.parametrize(
     "spoil, expected",
     [
-        (lambda d: (d / "checkpoint.pt").unlink(), "no checkpoint.pt there (run with --checkpoint-freq > 0"),
+        # Killed before its first checkpoint (SIGKILL, a second Ctrl-C): nothing to resume, so start again.
+        (lambda d: (d / "checkpoint.pt").unlink(),
+         "no checkpoint.pt there (the run was stopped before its first, due at step 30; start it again in a new "
+         "directory)"),
         (lambda d: (d / "checkpoint.pt").write_bytes(os.urandom(1000)), "checkpoint.pt is not a readable checkpoint"),
         (lambda d: (d / "checkpoint.pt").write_bytes(b""), "checkpoint.pt is not a readable checkpoint"),
         # A torch file of something else: the saved model, a pickle of an object.
@@ -518,3 +529,25 @@ def test_offline_resume_on_other_data_is_refused(tmp_path, capsys, episodes):
     write_d4rl_hdf5(dataset, episodes[1:])  # the same file name, other transitions
     assert_resume_error(td3_sqt.main, run_dir, capsys, "the dataset is not the one the run trained on",
                         "--total-timesteps", "60")  # fmt: skip
+
+
+def test_offline_resume_from_elsewhere_takes_the_dataset_at_its_new_path(tmp_path, capsys, episodes, monkeypatch):
+    """A relative --dataset is read from where the run starts; resumed from another directory, the data may be
+    given at its path from there: the run goes on if the arrays are the ones it trained on (their hash)."""
+    from conftest import write_d4rl_hdf5
+
+    td3_sqt = importlib.import_module("td3_sqt")
+    (tmp_path / "data").mkdir()
+    write_d4rl_hdf5(tmp_path / "data" / "hopper_medium-v2.hdf5", episodes)
+    write_d4rl_hdf5(tmp_path / "data" / "hopper_other-v2.hdf5", episodes[1:])
+    monkeypatch.chdir(tmp_path)
+    td3_sqt.train(td3_sqt.Args(offline=True, dataset="data/hopper_medium-v2.hdf5", total_timesteps=40, eval_freq=20,
+                               eval_episodes=1, checkpoint_freq=20, run_dir="run"))  # fmt: skip
+    monkeypatch.chdir(tmp_path / "data")
+    expected = f"dataset file data/hopper_medium-v2.hdf5 does not exist in {tmp_path / 'data'}"
+    assert_resume_error(td3_sqt.main, tmp_path / "run", capsys, expected, "--total-timesteps", "60")
+    other = ["--total-timesteps", "60", "--dataset", "hopper_other-v2.hdf5"]
+    assert_resume_error(td3_sqt.main, tmp_path / "run", capsys, "the dataset is not the one the run trained on", *other)
+    td3_sqt.main(["--resume", str(tmp_path / "run"), "--total-timesteps", "60", "--dataset", "hopper_medium-v2.hdf5"])
+    rows = (tmp_path / "run" / "evaluations.csv").read_text().splitlines()
+    assert [row.split(",")[0] for row in rows] == ["step", "0", "20", "40", "60"]

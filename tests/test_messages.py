@@ -46,7 +46,7 @@ def test_header_and_footer_say_what_the_run_does_and_did(in_tmp, capsys):
     assert lines[3] == f"  --compile: off ({eager})"
     assert lines[4] == f"  outputs: {run_dir}"
     assert lines[-4] == "done: TD3+SQT, step 300 in " + lines[-4].split(" in ")[-1]
-    assert lines[-3] == "  SQT acted from step 200: alpha 0.5 at the last update"
+    assert lines[-3] == "  SQT acted after step 200: alpha 0.5 at the last update"
     ev = result["evaluations"][-1]
     returns = f"return {ev['return_mean']:.1f} +- {ev['return_std']:.1f} (mean of 2 episodes)"
     if ev["q_estimate"] is None:  # no state with a nearly complete return: no Q-bias to say
@@ -97,7 +97,7 @@ def test_the_header_of_an_offline_run_and_of_the_base_algorithm(in_tmp, capsys, 
     lines = out.splitlines()
     assert lines[0].startswith(f"TD3+BC on D4RL HDF5 file {d4rl_hdf5} (")
     assert lines[0].endswith("transitions), evaluated on Hopper-v4, 20 gradient steps on cpu")
-    assert lines[1].startswith("  alpha 0 (command line): the base algorithm; t_switch ")
+    assert lines[1] == "  alpha 0 (command line): the base algorithm"  # no t_switch: nothing switches
     assert not any("SQT target" in line for line in lines)  # no form where SQT never acts
     assert "D4RL score" in lines[-2]
     assert "TD3+BC Hopper-v4" in err  # the progress bar names it as the header does
@@ -105,7 +105,7 @@ def test_the_header_of_an_offline_run_and_of_the_base_algorithm(in_tmp, capsys, 
                            eval_freq=20)  # fmt: skip
     assert out.startswith("TD3+BC+SQT on D4RL HDF5 file") and "TD3+BC+SQT Hopper-v4" in err
     # Offline as online: once SQT acts, the bar shows its alpha (paper Table 6's 0.01), and so does the footer.
-    assert ", alpha 0.01]" in err and "  SQT acted from step 10: alpha 0.01 at the last update" in out.splitlines()
+    assert ", alpha 0.01]" in err and "  SQT acted after step 10: alpha 0.01 at the last update" in out.splitlines()
     config = json.loads((result["run_dir"] / "config.json").read_text())
     assert config["algorithm"] == "TD3+BC+SQT"
 
@@ -128,7 +128,7 @@ def test_a_warning_when_sqt_never_acts(name, in_tmp, capsys):
     assert config["algorithm"] == f"{algorithm}+SQT"  # config.json keeps its name: the report reads it as before
     (warning,) = [line for line in err.splitlines() if line.startswith("warning:")]
     assert re.fullmatch(r"warning: t_switch [\d,]+ \(paper .*\) is not before --total-timesteps 150: SQT never acts "
-                        r"in this run \(give --t-switch to start it earlier\)", warning)  # fmt: skip
+                        r"in this run \(a smaller --t-switch starts it\)", warning)  # fmt: skip
     for changes in (dict(alpha=0.0), dict(t_switch=149)):  # the base algorithm; SQT inside the run
         _, err, _ = run(name, capsys, total_timesteps=150, eval_freq=150, **changes)
         assert "warning" not in err
@@ -368,6 +368,12 @@ def test_a_flag_typo_is_one_line_naming_the_flag_meant(name, in_tmp, capsys):
     assert_cli_error(main, ["--total-timestep", "5"], capsys,
                      "error: unknown flag --total-timestep (did you mean --total-timesteps?)")  # fmt: skip
     assert_cli_error(main, ["--no-sucha-flag"], capsys, "error: unknown flag --no-sucha-flag")
+    # A flag without its value, a word where a flag belongs: one line too, not tyro's box.
+    assert_cli_error(main, ["--seed", "2", "--total-timesteps"], capsys, "error: --total-timesteps needs a value")
+    assert_cli_error(main, ["--total-timesteps", "--seed", "2"], capsys, "error: --total-timesteps needs a value")
+    expected = "error: unexpected argument 'Hopper-v5': the scripts take flags only (--help lists them)"
+    assert_cli_error(main, ["Hopper-v5"], capsys, expected)
+    assert_cli_error(main, ["--alpha", "0.1", "0.2"], capsys, "error: unexpected argument '0.2'")
 
 
 def test_a_removed_environment_version_names_the_current_one(in_tmp, capfd):

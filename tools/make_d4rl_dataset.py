@@ -2,7 +2,8 @@
 path (`--offline --dataset FILE`) in a minute, without D4RL's archived package or its data.
 
     python tools/make_d4rl_dataset.py          # 10,000 Hopper-v4 steps -> data/hopper_random-small.hdf5
-    python td3_sqt.py --offline --dataset data/hopper_random-small.hdf5 --total-timesteps 2000 --t-switch 1000
+    python td3_sqt.py --offline --dataset data/hopper_random-small.hdf5 --total-timesteps 2000 \\
+        --t-switch 1000 --eval-freq 1000 --eval-episodes 2    # the command it prints
     python tools/make_d4rl_dataset.py --env-id Walker2d-v4 --steps 5000 --out ~/d4rl/walker2d_random-small.hdf5
     python tools/make_d4rl_dataset.py --env-id Pendulum-v1   # then pass the script --env-id Pendulum-v1 too
 
@@ -99,7 +100,7 @@ def check_args(args: Args) -> Path:
         raise DatasetError(f"--steps must be >= 2 (a transition needs the step after it), got {args.steps}")
     if args.max_episode_steps is not None and args.max_episode_steps < 2:
         raise DatasetError(f"--max-episode-steps must be >= 2 or None, got {args.max_episode_steps}")
-    out = Path(args.out or default_out(args.env_id))
+    out = Path(args.out or default_out(args.env_id)).expanduser()  # `--out=~/d4rl/...`: no shell expands it
     if out.suffix not in (".hdf5", ".h5"):
         raise DatasetError(f"--out {out}: give a file name ending in .hdf5, as D4RL's files")
     if out.is_dir():
