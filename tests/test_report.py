@@ -328,6 +328,21 @@ def test_where_selects_runs_by_their_config(tmp_path: Path, capsys: pytest.Captu
     )
 
 
+def test_a_grid_of_several_alphas_is_reported_one_alpha_with_its_base(tmp_path: Path, capsys) -> None:
+    """A sweep's `--alphas 0 0.5 1`: the error says to keep the base runs (alpha 0) beside one alpha."""
+    runs = tmp_path / "runs"
+    for seed in (1, 2):
+        for alpha, final in ((0.0, 100), (0.5, 120), (1.0, 90)):
+            write_run(runs, f"a{alpha}_s{seed}", final + seed, seed=seed, alpha=alpha)
+    err = expect_error(capsys, [str(runs), "--out", str(tmp_path / "out")])
+    assert "disagree on alpha: " in err
+    assert err.endswith("; select with --where alpha=<value> --where alpha=0 (the base runs), or pass one alpha's runs "
+                        "apart\n")  # fmt: skip
+    run_report(runs, tmp_path / "half", "--where", "alpha=0.5", "--where", "alpha=0")
+    row = csv_rows(tmp_path / "half")["Hopper (MuJoCo)"]
+    assert (row["base_n"], row["sqt_n"], float(row["base_mean"]), float(row["sqt_mean"])) == ("2", "2", 101.5, 121.5)
+
+
 @pytest.mark.parametrize(
     ("where", "message"),
     [
@@ -386,10 +401,13 @@ def test_sqt_runs_must_agree_on_the_target_form(tmp_path: Path, capsys: pytest.C
 
 def test_base_and_sqt_differing_beyond_alpha_is_a_warning(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     runs = tmp_path / "runs"
-    write_run(runs, "a", 100, seed=1, learning_rate=1e-3)
+    write_run(runs, "a", 100, seed=1, learning_rate=1e-3, eval_episodes=2)
     write_run(runs, "b", 110, seed=1, alpha=0.1)
     run_report(runs, tmp_path / "out")
-    assert "base and +SQT runs differ in learning_rate" in capsys.readouterr().err
+    expected = (
+        "base and +SQT runs differ in eval_episodes (2 vs 10), learning_rate (0.001 vs 0.0003); compare with care"
+    )
+    assert expected in capsys.readouterr().err  # every difference, not the first
 
 
 def bad_config(run: Path) -> None:

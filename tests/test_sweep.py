@@ -381,6 +381,19 @@ def test_the_same_command_again_starts_nothing(first_sweep, capsys):
 
 @pytest.mark.slow
 @RAY
+def test_a_run_that_refuses_its_input_fails_once_saying_why(local_ray, tmp_path, capsys):
+    out = tmp_path / "out"
+    argv = ["--scripts", "td3", "--env-ids", "Hopper-v5", "--alphas", "0", "--seeds", "1", "--out", str(out),
+            "--", "--total-timestep", "600"]  # fmt: skip
+    assert sweep.main(argv) == 1  # the default --retries 1 is not spent on it: it would refuse again
+    said = "exit code 2: unknown flag --total-timestep (did you mean --total-timesteps?)"
+    assert f"failed   td3/Hopper-v5/alpha_0/seed_1 ({said}), log: " in capsys.readouterr().out
+    entry = json.loads((out / "sweep.json").read_text())["runs"]["td3/Hopper-v5/alpha_0/seed_1"]
+    assert (entry["state"], entry["attempts"], entry["error"]) == ("failed", 1, said)
+
+
+@pytest.mark.slow
+@RAY
 def test_a_damaged_run_is_repeated_alone(first_sweep, tmp_path, capsys):
     out = tmp_path / "out"
     shutil.copytree(first_sweep[0], out)
@@ -447,7 +460,11 @@ def sqt_processes(marker: str) -> list[int]:
 @pytest.mark.slow
 @RAY
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
-def test_ctrl_c_stops_the_runs_cleanly_and_the_same_command_continues(local_ray, tmp_path, capsys):
+@pytest.mark.parametrize("signum, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["ctrl-c", "sigterm"])
+def test_ctrl_c_or_sigterm_stops_the_runs_cleanly_and_the_same_command_continues(
+    local_ray, tmp_path, capsys, signum, code
+):
+    """Ctrl-C (SIGINT to the terminal's process group) or a scheduler's SIGTERM (to the sweep alone)."""
     out = tmp_path / "out"
     argv = ["--scripts", "td3", "--env-ids", "Hopper-v5", "--alphas", "0", "--seeds", "1", "2", "--out", str(out),
             "--", "--total-timesteps", "1000", *TINY]  # fmt: skip
@@ -465,9 +482,9 @@ def test_ctrl_c_stops_the_runs_cleanly_and_the_same_command_continues(local_ray,
     deadline = time.time() + 120
     while not all(c.exists() and c.read_text().count("\n") >= 2 for c in csvs) and time.time() < deadline:
         time.sleep(0.2)  # both runs evaluated at step 0 and are training
-    os.killpg(proc.pid, signal.SIGINT)
+    os.killpg(proc.pid, signum) if signum == signal.SIGINT else os.kill(proc.pid, signum)
     stdout, stderr = proc.communicate(timeout=180)
-    assert proc.returncode == 130, stderr
+    assert proc.returncode == code and "Traceback" not in stderr, stderr
     assert "stopping 2 running runs" in stdout and "interrupted: run the same command again" in stderr
     assert sqt_processes(str(out)) == []  # no run left behind
     record = json.loads((out / "sweep.json").read_text())

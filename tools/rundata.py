@@ -369,6 +369,10 @@ def check_cell(runs: list[Run]) -> None:
         if key is not None:
             # script and env_kwargs are not args, so --where cannot pick them; name the directories instead.
             how = f"select with --where {key}=<value>" if key not in ("script", "env_kwargs") else "pass the runs apart"
+            if key == "alpha":  # the base runs' alpha is 0: a selection by alpha must keep them too
+                how = (
+                    "select with --where alpha=<value> --where alpha=0 (the base runs), or pass one alpha's runs apart"
+                )
             raise ReportError(
                 f"runs of {cell_name(first)} disagree on {key}: {first.settings.get(key, '<missing>')!r} "
                 f"({first.path}) vs {run.settings.get(key, '<missing>')!r} ({run.path}); {how}"
@@ -425,11 +429,11 @@ def build_rows(runs: list[Run], include_unfinished: bool, warn: list[str]) -> li
             rows[(run.algorithm, run.env)].never_acted.append(run)
     for row in rows.values():
         if row.base and row.sqt:
-            key = first_difference(row.base[0].settings, row.sqt[0].settings, skip=frozenset({"alpha"}) | SQT_SCHEDULE)
-            if key is not None:
+            base, sqt = row.base[0].settings, row.sqt[0].settings
+            keys = sorted((set(base) | set(sqt)) - {"alpha"} - SQT_SCHEDULE)
+            if differ := [f"{k} ({base.get(k)!r} vs {sqt.get(k)!r})" for k in keys if base.get(k) != sqt.get(k)]:
                 warn.append(
-                    f"{row.algorithm} on {row.env}: base and +SQT runs differ in {key} "
-                    f"({row.base[0].settings.get(key)!r} vs {row.sqt[0].settings.get(key)!r}); compare with care"
+                    f"{row.algorithm} on {row.env}: base and +SQT runs differ in {', '.join(differ)}; compare with care"
                 )
     return sorted(rows.values(), key=sort_key)
 

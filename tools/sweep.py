@@ -543,8 +543,8 @@ class Record:
 # ---------------------------------------------------------------------------------------------
 # On Linux the script is started through a two-line launcher that asks the kernel to SIGTERM it if
 # the Ray worker dies (a second Ctrl-C, a lost driver): no orphan keeps training into the run's
-# directory, and the SIGTERM still makes it write its checkpoint. (preexec_fn is not safe in a
-# multi-threaded Ray worker; exec is.)
+# directory. (Ray 2.61 SIGKILLs a dead driver's task processes first: no checkpoint then, docs/sweeps.md.
+# preexec_fn is not safe in a multi-threaded Ray worker; exec is.)
 LAUNCHER = ("import ctypes, os, signal, sys; ctypes.CDLL(None).prctl(1, signal.SIGTERM); "  # 1: PR_SET_PDEATHSIG
             "os.getppid() == int(sys.argv[1]) or sys.exit(143); "  # the worker died before prctl
             "os.execv(sys.executable, [sys.executable, *sys.argv[2:]])")  # fmt: skip
@@ -884,6 +884,10 @@ def execute(args: Args, grid: Grid, argv: list[str], previous: dict) -> int:
                     error += " (is --out on a filesystem every node shares?)"
             else:
                 error = result.get("error") or f"exit code {result['exit_code']}"
+            bad_input = result["exit_code"] == 2 and action != "resume"  # the script's one line: the same each try
+            lines = log.read_text().splitlines() if bad_input and log.is_file() else []
+            if said := [line for line in lines if line.startswith("error: ")]:
+                error += f": {said[-1][len('error: ') :]}"
             if action == "resume" and result["exit_code"] in (0, 2) and run.name not in refused:
                 # The checkpoint does not fit the directory (its evaluations.csv lost rows, say): the
                 # script changed nothing, and only a fresh start can finish the run. Not a retry.
@@ -892,7 +896,7 @@ def execute(args: Args, grid: Grid, argv: list[str], previous: dict) -> int:
                 record.set_run(run, state="pending", error=f"--resume refused ({error}); restarting", **fields)
                 todo.appendleft(run)
                 bar.write(f"restart  {run.name}: its --resume was refused ({error}), log: {log}")
-            elif tries[run.name] <= args.retries:
+            elif tries[run.name] <= args.retries and not bad_input:
                 record.set_run(run, state="pending", error=error, **fields)
                 todo.append(run)
                 bar.write(f"failed   {run.name} ({error}); trying again, log: {log}")
@@ -903,10 +907,10 @@ def execute(args: Args, grid: Grid, argv: list[str], previous: dict) -> int:
         record.write()
         postfix()
 
-    def on_sigterm(*_: Any) -> None:
-        raise Stop
-
-    old_sigterm = signal.signal(signal.SIGTERM, on_sigterm)
+    # SIGTERM only marks the stop, which the loop raises between waits: raised from the handler, it would
+    # surface inside ray.wait's C code, which turns it into a SystemError.
+    sigterm: list[int] = []
+    old_sigterm = signal.signal(signal.SIGTERM, lambda signum, _: sigterm.append(signum))
     code = 0
     try:
         try:
@@ -920,6 +924,8 @@ def execute(args: Args, grid: Grid, argv: list[str], previous: dict) -> int:
                 ready, _ = ray.wait(list(inflight), num_returns=1, timeout=1.0)
                 for ref in ready:
                     finish(ref, stopping=False)
+                if sigterm:
+                    raise Stop
         except (KeyboardInterrupt, Stop) as err:
             code = 130 if isinstance(err, KeyboardInterrupt) else 143
             signal.signal(signal.SIGTERM, signal.SIG_IGN)
