@@ -381,15 +381,19 @@ def test_the_same_command_again_starts_nothing(first_sweep, capsys):
 
 @pytest.mark.slow
 @RAY
-def test_a_run_that_refuses_its_input_fails_once_saying_why(local_ray, tmp_path, capsys):
+def test_a_failing_run_is_retried_and_reported(local_ray, tmp_path, capsys):
+    # A learning rate of 1e30 makes TD3 diverge (exit 3) before its first checkpoint: each try starts again.
     out = tmp_path / "out"
     argv = ["--scripts", "td3", "--env-ids", "Hopper-v5", "--alphas", "0", "--seeds", "1", "--out", str(out),
-            "--", "--total-timestep", "600"]  # fmt: skip
-    assert sweep.main(argv) == 1  # the default --retries 1 is not spent on it: it would refuse again
-    said = "exit code 2: unknown flag --total-timestep (did you mean --total-timesteps?)"
-    assert f"failed   td3/Hopper-v5/alpha_0/seed_1 ({said}), log: " in capsys.readouterr().out
+            "--", "--total-timesteps", "200", *TINY, "--learning-rate", "1e30"]  # fmt: skip
+    assert sweep.main(argv) == 1
+    stdout = capsys.readouterr().out
     entry = json.loads((out / "sweep.json").read_text())["runs"]["td3/Hopper-v5/alpha_0/seed_1"]
-    assert (entry["state"], entry["attempts"], entry["error"]) == ("failed", 1, said)
+    assert (entry["state"], entry["attempts"], entry["exit_code"], entry["error"]) == ("failed", 2, 3, "exit code 3")
+    log = out / entry["log"]
+    assert f"failed   td3/Hopper-v5/alpha_0/seed_1 (exit code 3); trying again, log: {log}" in stdout.splitlines()
+    assert f"  failed: td3/Hopper-v5/alpha_0/seed_1 (exit code 3, 2 attempts), log: {log}" in stdout.splitlines()
+    assert log.read_text().count("=== exit code 3 ") == 2 and log.read_text().count("diverged: ") == 2
 
 
 @pytest.mark.slow
@@ -421,13 +425,16 @@ def test_a_damaged_run_is_repeated_alone(first_sweep, tmp_path, capsys):
 def test_rerun_with_other_arguments_is_refused(first_sweep, capsys):
     out, _ = first_sweep
     assert sweep.main(["--dry-run", *grid_argv(out, "--gamma", "0.9")]) == 2
-    assert_one_line_error(capsys.readouterr().err, "was run with other arguments")
+    err = capsys.readouterr().err
+    assert_one_line_error(err, "was run with other arguments (then: ")
+    assert "; now: " in err and "--gamma 0.9)" in err  # both, to compare
 
 
 @pytest.mark.slow
 @RAY
-def test_a_failing_run_is_retried_and_reported(local_ray, tmp_path, capsys):
-    # --num-q exists in maxmin_sqt.py, not in td3_sqt.py: td3's run fails at its command line (exit 2).
+def test_a_run_that_refuses_its_input_fails_once_saying_why_and_the_others_go_on(local_ray, tmp_path, capsys):
+    # --num-q exists in maxmin_sqt.py, not in td3_sqt.py: td3's run fails at its command line (exit 2), which
+    # a retry would repeat, so the default --retries 1 is not spent on it.
     out = tmp_path / "out"
     argv = ["--scripts", "td3", "maxmin", "--env-ids", "Hopper-v5", "--alphas", "0", "--seeds", "1",
             "--out", str(out), "--", "--total-timesteps", "200", *TINY, "--num-q", "2"]  # fmt: skip
@@ -435,12 +442,13 @@ def test_a_failing_run_is_retried_and_reported(local_ray, tmp_path, capsys):
     stdout = capsys.readouterr().out
     record = json.loads((out / "sweep.json").read_text())
     td3, maxmin = record["runs"]["td3/Hopper-v5/alpha_0/seed_1"], record["runs"]["maxmin/Hopper-v5/alpha_0/seed_1"]
-    assert (td3["state"], td3["attempts"], td3["exit_code"], td3["error"]) == ("failed", 2, 2, "exit code 2")
+    said = "exit code 2: unknown flag --num-q"
+    assert (td3["state"], td3["attempts"], td3["exit_code"], td3["error"]) == ("failed", 1, 2, said)
     assert (maxmin["state"], maxmin["attempts"], maxmin["exit_code"]) == ("done", 1, 0)
     assert record["status"] == "failed" and record["summary"]["failed"] == 1 and record["summary"]["done"] == 1
     log = out / td3["log"]
-    assert f"  failed: td3/Hopper-v5/alpha_0/seed_1 (exit code 2, 2 attempts), log: {log}" in stdout.splitlines()
-    assert log.read_text().count("=== exit code 2 ") == 2 and "--num-q" in log.read_text()
+    assert f"  failed: td3/Hopper-v5/alpha_0/seed_1 ({said}, 1 attempt), log: {log}" in stdout.splitlines()
+    assert log.read_text().count("=== exit code 2 ") == 1 and "--num-q" in log.read_text()
     assert not (out / "td3").exists()  # the script stopped before making its run directory
     assert [int(r["step"]) for r in read_csv(out / "maxmin/Hopper-v5/alpha_0/seed_1/evaluations.csv")] == [0, 100, 200]
 

@@ -493,8 +493,8 @@ def check_same_runs(grid: Grid, previous: dict) -> None:
         old = previous.get("runs", {}).get(run.name)
         changed = old and old.get("args") is not None and key(shlex.split(old["args"])) != key(run.args())
         if changed and read_status(grid.out / run.name).files:
-            raise SweepError(f"{grid.out / run.name} was run with other arguments ({old['args']}); "
-                             "give the same arguments or another --out")  # fmt: skip
+            raise SweepError(f"{grid.out / run.name} was run with other arguments (then: {old['args']}; now: "
+                             f"{shlex.join(run.args())}); give the same arguments or another --out")  # fmt: skip
 
 
 class Record:
