@@ -468,6 +468,33 @@ def sqt_processes(marker: str) -> list[int]:
 @pytest.mark.slow
 @RAY
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_a_run_whose_ray_worker_dies_is_resumed_from_the_checkpoint_of_its_sigterm(local_ray, tmp_path):
+    """`kill -9` of the Ray worker under a run: the kernel SIGTERMs the run (PR_SET_PDEATHSIG), which writes its
+    checkpoint; the retry waits for it to end (it holds the run's lock file) and resumes, not starts over."""
+    out = tmp_path / "out"
+    argv = ["--scripts", "td3", "--env-ids", "Hopper-v5", "--alphas", "0", "--seeds", "1", "--out", str(out),
+            "--", "--total-timesteps", "2000", *TINY, "--checkpoint-freq", "100000"]  # fmt: skip
+    command = [sys.executable, str(ROOT / "tools" / "sweep.py"), *argv]
+    proc = subprocess.Popen(command, cwd=tmp_path, start_new_session=True, stdout=subprocess.PIPE, text=True)
+    csv = out / "td3/Hopper-v5/alpha_0/seed_1/evaluations.csv"
+    deadline = time.time() + 120
+    while not (csv.exists() and csv.read_text().count("\n") >= 3) and time.time() < deadline:
+        time.sleep(0.2)  # evaluated at steps 0 and 100: training
+    (script,) = [pid for pid in sqt_processes(str(out)) if b"td3_sqt.py" in Path(f"/proc/{pid}/cmdline").read_bytes()]
+    worker = int(Path(f"/proc/{script}/stat").read_text().rsplit(")", 1)[1].split()[1])  # the script's parent
+    os.kill(worker, signal.SIGKILL)
+    stdout, _ = proc.communicate(timeout=240)
+    assert proc.returncode == 0, stdout
+    entry = json.loads((out / "sweep.json").read_text())["runs"]["td3/Hopper-v5/alpha_0/seed_1"]
+    assert (entry["state"], entry["attempts"], entry["action"]) == ("done", 2, "resume")
+    log = (out / entry["log"]).read_text()
+    assert "interrupted by SIGTERM at step " in log and "checkpoint written" in log
+    assert [int(r["step"]) for r in read_csv(csv)] == list(range(0, 2001, 100))  # no row repeated or lost
+
+
+@pytest.mark.slow
+@RAY
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 @pytest.mark.parametrize("signum, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["ctrl-c", "sigterm"])
 def test_ctrl_c_or_sigterm_stops_the_runs_cleanly_and_the_same_command_continues(
     local_ray, tmp_path, capsys, signum, code

@@ -541,13 +541,45 @@ class Record:
 # ---------------------------------------------------------------------------------------------
 # One run, inside a Ray task
 # ---------------------------------------------------------------------------------------------
-# On Linux the script is started through a two-line launcher that asks the kernel to SIGTERM it if
-# the Ray worker dies (a second Ctrl-C, a lost driver): no orphan keeps training into the run's
-# directory. (Ray 2.61 SIGKILLs a dead driver's task processes first: no checkpoint then, docs/sweeps.md.
-# preexec_fn is not safe in a multi-threaded Ray worker; exec is.)
-LAUNCHER = ("import ctypes, os, signal, sys; ctypes.CDLL(None).prctl(1, signal.SIGTERM); "  # 1: PR_SET_PDEATHSIG
-            "os.getppid() == int(sys.argv[1]) or sys.exit(143); "  # the worker died before prctl
-            "os.execv(sys.executable, [sys.executable, *sys.argv[2:]])")  # fmt: skip
+# On Linux the script is started through a small launcher that asks the kernel to SIGTERM it if the
+# Ray worker dies (a second Ctrl-C, a lost driver): no orphan keeps training into the run's directory.
+# (Ray 2.61 SIGKILLs a dead driver's task processes first: no checkpoint then, docs/sweeps.md.) It also
+# takes the run's lock file, which the script holds until it exits however it ends, so that a retry
+# waits for an orphan still writing its checkpoint (`orphan_running`). preexec_fn is not safe in a
+# multi-threaded Ray worker; exec is.
+LAUNCHER = """
+import ctypes, fcntl, os, signal, sys
+ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # 1: PR_SET_PDEATHSIG
+os.getppid() == int(sys.argv[1]) or sys.exit(143)  # the worker died before prctl
+lock = os.open(sys.argv[2], os.O_WRONLY | os.O_CREAT)
+try:
+    fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+except OSError:  # held by a lingering process, or a filesystem without locks: the run goes on regardless
+    pass
+os.set_inheritable(lock, True)
+os.execv(sys.executable, [sys.executable, *sys.argv[3:]])
+"""
+
+
+def lock_path(log: Path) -> Path:
+    return log.with_suffix(".lock")
+
+
+def orphan_running(log: Path) -> bool:
+    """Whether an earlier attempt's script, its Ray worker dead, still runs (it holds the run's lock file)."""
+    if not sys.platform.startswith("linux") or not lock_path(log).exists():
+        return False
+    import fcntl
+
+    with open(lock_path(log), "a") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return True
+        except OSError:  # no locks on this filesystem: nothing to tell
+            return False
+        fcntl.flock(f, fcntl.LOCK_UN)
+    return False
 
 
 def run_task(argv: list[str], cwd: str | None, log: str, env: dict[str, str], header: str) -> dict:
@@ -556,7 +588,7 @@ def run_task(argv: list[str], cwd: str | None, log: str, env: dict[str, str], he
     start = time.time()
     Path(log).parent.mkdir(parents=True, exist_ok=True)
     full_env = {**os.environ, "PYTHONUNBUFFERED": "1", **env}
-    launch = ["-c", LAUNCHER, str(os.getpid())] if sys.platform.startswith("linux") else []
+    launch = ["-c", LAUNCHER, str(os.getpid()), str(lock_path(Path(log)))] if sys.platform.startswith("linux") else []
     interrupted = False
     with open(log, "a") as log_file:
         log_file.write(f"=== {header} on {socket.gethostname()} at {now()}\n=== python {shlex.join(argv)}\n")
@@ -817,6 +849,7 @@ def execute(args: Args, grid: Grid, argv: list[str], previous: dict) -> int:
     env.update({k: os.environ[k] for k in ("MINARI_DATASETS_PATH",) if k in os.environ})
     tries = {run.name: 0 for run in todo}
     refused: set[str] = set()  # runs whose --resume the script refused (exit 2): restarted once instead
+    orphaned: dict[str, float] = {}  # runs whose Ray worker died under them, and when
     inflight: dict[Any, tuple[Run, str, int | None, int, float]] = {}  # run, action, steps, first step, start
     counts = {"done": len(grid.runs) - len(todo), "failed": 0}
     start = time.time()
@@ -861,6 +894,7 @@ def execute(args: Args, grid: Grid, argv: list[str], previous: dict) -> int:
             result = ray.get(ref)
         except Exception as err:  # the worker or its node died, or the task was cancelled before it ran
             result = {"exit_code": None, "interrupted": stopping, "error": one_line(err), "wall_s": None}
+            orphaned[run.name] = time.time()  # its script may still be writing its checkpoint (the SIGTERM)
         status = read_status(grid.out / run.name)
         fields = {"exit_code": result["exit_code"], "ended": now(), "wall_s": result.get("wall_s"),
                   "node": result.get("node"), "node_id": result.get("node_id"), "last_step": status.last_step,
@@ -907,6 +941,14 @@ def execute(args: Args, grid: Grid, argv: list[str], previous: dict) -> int:
         record.write()
         postfix()
 
+    def orphan_waits(run: Run) -> bool:
+        """An earlier attempt's script, orphaned by its dead worker, still runs: the retry waits for it to end
+        (for STOP_TIMEOUT_S at most), or it would find no checkpoint yet, start over and race it."""
+        since = orphaned.get(run.name)
+        if since is None or time.time() - since > STOP_TIMEOUT_S:
+            return False
+        return orphan_running(grid.out / "logs" / f"{run.name}.log")
+
     # SIGTERM only marks the stop, which the loop raises between waits: raised from the handler, it would
     # surface inside ray.wait's C code, which turns it into a SystemError.
     sigterm: list[int] = []
@@ -915,9 +957,17 @@ def execute(args: Args, grid: Grid, argv: list[str], previous: dict) -> int:
     try:
         try:
             while todo or inflight:
-                while todo and len(inflight) < capacity:
-                    submit(todo.popleft())
-                    record.write()
+                for run in [todo.popleft() for _ in range(len(todo))]:  # in order, those that can start now
+                    if len(inflight) < capacity and not orphan_waits(run):
+                        submit(run)
+                        record.write()
+                    else:
+                        todo.append(run)
+                if not inflight:  # only orphans to wait for
+                    time.sleep(1.0)
+                    if sigterm:
+                        raise Stop
+                    continue
                 postfix()
                 if tty:
                     bar.refresh()
