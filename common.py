@@ -562,7 +562,7 @@ class RunArgs:
     compile: Annotated[bool | None, tyro.conf.DisallowNone, tyro.conf.arg(help_behavior_hint=COMPILE_DEFAULT)] = None
     """torch.compile each whole update step into one graph: eager's to float round-off (docs/speed.md)"""
     bf16: bool = False
-    """bfloat16 matmuls in the updates (float32 weights, outputs, targets, losses): other numerics (docs/speed.md)"""
+    """bfloat16 matmuls in updates: other numerics (float32 weights, output layers, targets, losses; docs/speed.md)"""
     cuda_graphs: bool = False
     """with --compile on CUDA, replay each compiled step as a CUDA graph (inductor's reduce-overhead; docs/speed.md)"""
     track: bool = False
@@ -1093,7 +1093,7 @@ def footer(run: Run) -> str:
 
 def trained_state(agent: Any) -> dict[str, Any]:
     """What the NaN stop checks before a checkpoint: the agent's networks, optimizers and trained tensors
-    (untrained ones may be infinite on purpose: TD7's target bounds start at ±inf)."""
+    (untrained ones may be infinite on purpose: TD7's running target min and max start at ±inf)."""
     state: dict[str, Any] = {}
     for name, value in vars(agent).items():
         if isinstance(value, torch.nn.Module | torch.optim.Optimizer):
@@ -1545,7 +1545,8 @@ def minimize(loss: torch.Tensor, optimizer: torch.optim.Adam | tuple) -> None:
 
 class Step:
     """An optimizer step `fn(*inputs, *optimizers)`, run with denormals flushed, in --bf16's autocast, or
-    compiled by --compile. `static`: what `fn` updates in place besides the optimizers (for --cuda-graphs)."""
+    compiled by --compile. `static`: what `fn` reads or updates in place at a fixed address besides the
+    optimizers' tensors (SQT's alpha, TD7's running min and max), marked static for --cuda-graphs."""
 
     def __init__(self, fn: Callable, optimizers: Sequence[torch.optim.Adam], args: Any, static: Sequence = ()):
         self.fn, self.optimizers, self.cuda_graphs, self.compiled = fn, list(optimizers), args.cuda_graphs, None

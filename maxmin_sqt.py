@@ -8,7 +8,7 @@ with a TD3+BC-style behavior-cloning term (Fujimoto & Gu, 2021) in the actor los
 
 std[B] is over all N target critics. The penalty sits inside the bootstrap, as in the SQT authors'
 code, so a terminal transition carries none. `--sqt-form eq11` is the paper's eq. 11,
-alpha * std[B] subtracted outside gamma * (1 - done) (with the (1 - done) eq. 11 leaves out).
+alpha * std[B] subtracted outside gamma * (1 - done) (adding the (1 - done) that eq. 11 leaves out).
 
 Online:      python maxmin_sqt.py --env-id Hopper-v5         (alpha, t_switch from the paper's tables)
 Plain MaxMin: python maxmin_sqt.py --env-id Hopper-v5 --alpha 0
@@ -313,8 +313,8 @@ class MaxMin:
 
     @torch.no_grad()
     def target(self, rewards, next_obs, dones, alpha: float | torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The SQT target in --sqt-form's form, and std[B], on MaxMin's soft target (eq. 9): the min
-        over all N target critics at a' ~ pi(s'), minus the entropy term."""
+        """The SQT target in --sqt-form's form, and std[B], on MaxMin's target (eq. 9) in SAC's form: the
+        min over all N target critics at a' ~ pi(s'), minus SAC's entropy term (not in eq. 9)."""
         next_actions, next_log_pi, _ = self.actor.sample(next_obs)
         next_qs = self.qf_target(next_obs, next_actions)  # (N, B, 1): every target critic, one call
         q_hat = next_qs.min(dim=0).values - self.ent_coef * next_log_pi
@@ -414,7 +414,7 @@ def polyak_update(target_params: list[torch.Tensor], params: list[torch.Tensor],
 
 
 def load_actor(path: str | Path) -> Actor:
-    """`actor = maxmin_sqt.load_actor("runs/<run>/model.pt")`, then `actor.act(obs)` on raw observations."""
+    """`actor = maxmin_sqt.load_actor("runs/<run>/model.pt")`, then `env.step(actor.act(obs).numpy())`."""
     ckpt = torch.load(path, map_location="cpu", weights_only=True)
     actor = Actor(ckpt["obs_dim"], ckpt["act_dim"])
     actor.load_state_dict(ckpt["actor"])

@@ -9,7 +9,7 @@ Q-function Disagreement"; offline, the same with a TD3+BC-style behavior-cloning
 
 std[B] is over all N target critics. The penalty sits inside the bootstrap, as in the SQT authors'
 code, so a terminal transition carries none. `--sqt-form eq11` is the paper's eq. 11,
-alpha * std[B] subtracted outside gamma * (1 - done) (with the (1 - done) eq. 11 leaves out).
+alpha * std[B] subtracted outside gamma * (1 - done) (adding the (1 - done) that eq. 11 leaves out).
 
 Online:     python redq_sqt.py --env-id Hopper-v5           (alpha, t_switch from the paper's tables)
 Plain REDQ: python redq_sqt.py --env-id Hopper-v5 --alpha 0
@@ -467,7 +467,7 @@ def polyak_update(target_params: list[torch.Tensor], params: list[torch.Tensor],
 
 
 def load_actor(path: str | Path) -> Actor:
-    """`actor = redq_sqt.load_actor("runs/<run>/model.pt")`, then `actor.act(obs)` on raw observations."""
+    """`actor = redq_sqt.load_actor("runs/<run>/model.pt")`, then `env.step(actor.act(obs).numpy())`."""
     ckpt = torch.load(path, map_location="cpu", weights_only=True)
     actor = Actor(ckpt["obs_dim"], ckpt["act_dim"])
     actor.load_state_dict(ckpt["actor"])

@@ -5,7 +5,7 @@ Learning by Q-function Disagreement"; offline, TD3+BC (Fujimoto & Gu, 2021) with
 
 std[B] is the batch mean of the std across the two target critics (paper eq. 10). The penalty sits
 inside the bootstrap, as in the SQT authors' code, so a terminal transition carries none.
-`--sqt-form eq11` is the paper's eq. 11, the penalty outside (with the (1 - done) eq. 11 leaves out):
+`--sqt-form eq11` is the paper's eq. 11, the penalty outside (adding the (1 - done) that eq. 11 leaves out):
 y = r + gamma * (1 - done) * min_i Q'_i(s', a') - alpha * std[B].
 
 Online:   python td3_sqt.py --env-id Hopper-v5            (alpha, t_switch from the paper's tables)
@@ -343,7 +343,7 @@ def polyak_update(target_params: list[torch.Tensor], params: list[torch.Tensor],
 
 
 def load_actor(path: str | Path) -> Actor:
-    """`actor = td3_sqt.load_actor("runs/<run>/model.pt")`, then `actor.act(obs)` on raw observations."""
+    """`actor = td3_sqt.load_actor("runs/<run>/model.pt")`, then `env.step(actor.act(obs).numpy())`."""
     ckpt = torch.load(path, map_location="cpu", weights_only=True)
     actor = Actor(ckpt["obs_dim"], ckpt["act_dim"])
     actor.load_state_dict(ckpt["actor"])

@@ -5,9 +5,9 @@ behavior-cloning variant with the same target.
     y = r + gamma * (1 - done) * clip(min_i Q'_i(s', a') - alpha * std[B], lo, hi)   (--sqt-form bootstrap)
 
 std[B] (paper eq. 10) comes from the two target heads at the same (s', a'). The penalty sits inside
-the bootstrap and before TD7's clip (eq. 7), as in the SQT authors' code, so a terminal transition
-carries none; the running min/max that set the next [lo, hi] track this final target.
-`--sqt-form eq11` is the paper's eq. 11, the penalty outside (with the (1 - done) eq. 11 leaves out)
+the bootstrap and before TD7's value clip (not in the paper's eq. 7), as in the SQT authors' code, so
+a terminal transition carries none; the running min/max that set the next [lo, hi] track this final target.
+`--sqt-form eq11` is the paper's eq. 11, the penalty outside (adding the (1 - done) that eq. 11 leaves out)
 and after the clip:
 y = r + gamma * (1 - done) * clip(min_i Q'_i(s', a'), lo, hi) - alpha * std[B].
 
@@ -50,7 +50,7 @@ class Args(common.RunArgs):
     """the name of this experiment, part of the run directory's name"""
     # TD7's steps are slower than TD3's: a checkpoint every 5,000 still costs under 1% (docs/long-runs.md).
     checkpoint_freq: int = 5_000
-    """steps between checkpoint.pt's for --resume (not TD7's policy checkpoints), also at the end; 0: none"""
+    """steps between checkpoint.pt's (not TD7's policy checkpoints), also at the end and on SIGTERM/Ctrl-C; 0: none"""
 
     # --- TD7 (authors' hyperparameters) ---
     env_id: str | None = None
@@ -66,7 +66,7 @@ class Args(common.RunArgs):
     batch_size: Annotated[int, Range(1)] = 256
     """minibatch size"""
     learning_starts: Annotated[int, Range(0)] = 25_000
-    """random-action steps before training starts (online; training starts at the next episode end)"""
+    """random-action steps; the policy acts from the next episode end (with checkpoints, trains from the one after)"""
     exploration_noise: Annotated[float, Range(0)] = 0.1
     """std of the Gaussian exploration noise, in the agent's [-1, 1] action space (units of max_action)"""
     policy_noise: Annotated[float, Range(0)] = 0.2
@@ -515,7 +515,7 @@ class TD7:
     @torch.no_grad()
     def target(self, rewards, next_obs, dones, alpha: float | torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The SQT target in --sqt-form's form, and std[B] of the two target heads at (s', a'), on
-        TD7's clipped target (eq. 7, with the fixed target encoder)."""
+        TD7's target (paper eq. 7, with the fixed target encoder) and its value clip."""
         next_zs = self.fixed_encoder_target.zs(next_obs)
         noise = torch.randn((len(next_obs), self.actor.l3.out_features), device=next_obs.device)
         noise = (noise * self.args.policy_noise).clamp(-self.args.noise_clip, self.args.noise_clip)
@@ -658,8 +658,8 @@ def hard_update(target: nn.Module, source: nn.Module) -> None:
 
 
 def load_actor(path: str | Path) -> Policy:
-    """`policy = td7_sqt.load_actor("runs/<run>/model.pt")`, then `policy.act(obs)` on raw
-    observations: the evaluated actor with its encoder (the checkpoint when checkpoints were on)."""
+    """`policy = td7_sqt.load_actor("runs/<run>/model.pt")`, then `env.step(policy.act(obs).numpy())`:
+    the evaluated actor with its encoder (the checkpoint when checkpoints were on)."""
     ckpt = torch.load(path, map_location="cpu", weights_only=True)
     obs_dim, act_dim, zs_dim, hidden_dim = ckpt["obs_dim"], ckpt["act_dim"], ckpt["zs_dim"], ckpt["hidden_dim"]
     policy = Policy(
