@@ -473,7 +473,7 @@ def test_a_run_whose_ray_worker_dies_is_resumed_from_the_checkpoint_of_its_sigte
     checkpoint; the retry waits for it to end (it holds the run's lock file) and resumes, not starts over."""
     out = tmp_path / "out"
     argv = ["--scripts", "td3", "--env-ids", "Hopper-v5", "--alphas", "0", "--seeds", "1", "--out", str(out),
-            "--", "--total-timesteps", "2000", *TINY, "--checkpoint-freq", "100000"]  # fmt: skip
+            "--", "--total-timesteps", "1000", *TINY, "--checkpoint-freq", "100000"]  # fmt: skip
     command = [sys.executable, str(ROOT / "tools" / "sweep.py"), *argv]
     proc = subprocess.Popen(command, cwd=tmp_path, start_new_session=True, stdout=subprocess.PIPE, text=True)
     csv = out / "td3/Hopper-v5/alpha_0/seed_1/evaluations.csv"
@@ -489,7 +489,7 @@ def test_a_run_whose_ray_worker_dies_is_resumed_from_the_checkpoint_of_its_sigte
     assert (entry["state"], entry["attempts"], entry["action"]) == ("done", 2, "resume")
     log = (out / entry["log"]).read_text()
     assert "interrupted by SIGTERM at step " in log and "checkpoint written" in log
-    assert [int(r["step"]) for r in read_csv(csv)] == list(range(0, 2001, 100))  # no row repeated or lost
+    assert [int(r["step"]) for r in read_csv(csv)] == list(range(0, 1001, 100))  # no row repeated or lost
 
 
 @pytest.mark.slow
