@@ -79,9 +79,9 @@ class Args(common.RunArgs):
 
     # --- SQT ---
     alpha: Annotated[float | Literal["auto"] | None, Range(0)] = None
-    """SQT coefficient; None: Table 6's value; 0: plain REDQ; auto: from the critic's bias (docs/auto-alpha.md)"""
+    """SQT coefficient; None: Table 6's, else 1; 0: plain REDQ; auto: from the critic's bias (docs/auto-alpha.md)"""
     t_switch: Annotated[int | None, Range(0)] = None
-    """step at which SQT starts (environment steps online, not critic updates); None: paper Table 5 (--alpha auto: 0)"""
+    """environment step at which SQT starts (offline: gradient step); None: Table 5's, else 100,000 (--alpha auto: 0)"""
     alpha_ramp_steps: Annotated[int, Range(0)] = 0
     """ramp alpha linearly from 0 over this many steps after t_switch; 0 jumps, as in the paper"""
     sqt_form: Literal["bootstrap", "eq11"] = "bootstrap"
@@ -93,7 +93,7 @@ class Args(common.RunArgs):
     dataset: str | None = None
     """D4RL HDF5 file, Minari dataset id, or Minari dataset directory"""
     bc_alpha: Annotated[float, Range(0)] = 2.5
-    """TD3+BC's alpha: actor loss bc_alpha / mean|Q| * SAC loss + (pi_mean(s) - a)^2"""
+    """TD3+BC's alpha: actor loss bc_alpha / mean|Q| * SAC loss + (tanh(mean(s)) - a)^2"""
     normalize_states: bool = True
     """normalize states by the dataset's mean and std (offline)"""
 

@@ -68,9 +68,9 @@ class Args(common.RunArgs):
 
     # --- SQT ---
     alpha: Annotated[float | Literal["auto"] | None, Range(0)] = None
-    """SQT coefficient; None: Table 6's value; 0: plain TD3; auto: from the critic's bias (docs/auto-alpha.md)"""
+    """SQT coefficient; None: Table 6's, else 1; 0: plain TD3; auto: from the critic's bias (docs/auto-alpha.md)"""
     t_switch: Annotated[int | None, Range(0)] = None
-    """step at which SQT starts (gradient steps offline); None: the paper's Table 5 value (--alpha auto: 0)"""
+    """environment step at which SQT starts (offline: gradient step); None: Table 5's, else 100,000 (--alpha auto: 0)"""
     alpha_ramp_steps: Annotated[int, Range(0)] = 0
     """ramp alpha linearly from 0 over this many steps after t_switch; 0 jumps, as in the paper"""
     sqt_form: Literal["bootstrap", "eq11"] = "bootstrap"
