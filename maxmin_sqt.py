@@ -181,7 +181,7 @@ class VectorizedLinear(nn.Module):
             x = x.expand(len(self.weight), *x.shape)
         # bmm, then the bias: compiled, the add fuses into the ReLU that follows, where baddbmm first
         # copies the broadcast bias into its output for the GEMM to read back (docs/speed.md); eager,
-        # the same values. The bias in the product's dtype keeps --bf16's activations in bfloat16.
+        # the same values but for the last bits. The bias in the product's dtype keeps --bf16's activations bfloat16.
         out = torch.bmm(x, self.weight)
         return out + self.bias.to(out.dtype)
 

@@ -67,10 +67,9 @@ def test_recipe_flags_are_the_authors_setting(script: str, argv: list[str]) -> N
         assert args.bc_alpha == (0.1 if algorithm == "TD7" else 10.0)
     else:
         assert args.env_id == "Hopper-v5" and args.learning_starts == AUTHORS_LEARNING_STARTS
-        # their TD7 updates about twice per step from step 26,000 (1,000-step episodes); the others once from 25,000
+        # from about step 25,000 (Hopper's random episodes are short) their TD7 updates twice per step, the others once
         per_step = 2 if algorithm == "TD7" else 1
-        start = AUTHORS_LEARNING_STARTS + (1000 if algorithm == "TD7" else 0)
-        assert args.t_switch == start + t_switch // per_step
+        assert args.t_switch == AUTHORS_LEARNING_STARTS + t_switch // per_step
     if algorithm in ("MaxMin", "REDQ"):
         assert args.num_q == 3
     if algorithm == "REDQ":
