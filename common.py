@@ -182,10 +182,16 @@ def complete_returns(
 
 
 def evaluate(
-    env: gym.Env, policy: Callable, q_value: Callable, seed: int, episodes: int, gamma: float, score_env_id: str | None
+    env: gym.Env,
+    policy: Callable,
+    q_value: Callable | None,
+    seed: int,
+    episodes: int,
+    gamma: float,
+    score_env_id: str | None = None,
 ) -> Evaluation:
-    """`episodes` deterministic episodes and the Q-bias (TD3's): mean Q(s, pi(s)) against the discounted return that
-    followed, on states whose return is nearly complete; `score_env_id`'s D4RL returns normalize the score."""
+    """`episodes` deterministic episodes and the Q-bias (TD3's; None: none): mean Q(s, pi(s)) against the discounted
+    return that followed, on states whose return is nearly complete; `score_env_id`'s D4RL returns give the score."""
     horizon = complete_return_horizon(gamma)
     returns, states, mc_returns = [], [], []
     for episode in range(episodes):
@@ -202,8 +208,9 @@ def evaluate(
     return_mean = float(np.mean(returns))
     q_estimate = mc_return = None
     if states:
-        q_estimate = float(np.mean(q_value(np.asarray(states, dtype=np.float32))))
         mc_return = float(np.mean(np.concatenate(mc_returns)))
+        if q_value is not None:
+            q_estimate = float(np.mean(q_value(np.asarray(states, dtype=np.float32))))
     score = None if score_env_id is None else d4rl_normalized_score(score_env_id, return_mean)
     return Evaluation(return_mean, float(np.std(returns)), score, q_estimate, mc_return, len(states))
 
@@ -602,8 +609,11 @@ class RunArgs:
 
 
 def check_args(args: Any) -> None:
-    """Bad input that needs no environment or dataset to see: each numeric field inside its Range
-    (None and --alpha auto's word are resolved later), and the generic flags' rules."""
+    """Bad input that needs no environment or dataset to see: each field of its type (the command line's
+    tyro checks that; train(Args(...)) does not), each number inside its Range, the generic flags' rules."""
+    for name, hint in typing.get_type_hints(type(args)).items():
+        if not _fits(value := getattr(args, name), kinds := _kinds(hint)):
+            raise ConfigError(f"{flag(name)} takes {_said(kinds)}, got {value!r}")
     for name, valid in arg_ranges(type(args)).items():
         value = getattr(args, name)
         if value is not None and not isinstance(value, str) and value not in valid:  # str: --alpha auto
@@ -621,8 +631,6 @@ def check_args(args: Any) -> None:
     if asked := [flag(name) for name in ("compile", "bf16", "cuda_graphs") if getattr(args, name)]:
         needed_by = f"--resume of a run made with {asked[0]}" if args.resume else asked[0]
         optional("speed flags", "check_speed_flags", needed_by)(args.compile, args.bf16, args.cuda_graphs, args.cuda)
-    if args.sqt_form not in SQT_FORMS:  # the command line's tyro checks it; train(Args(...)) does not
-        raise ConfigError(f"--sqt-form takes {' or '.join(SQT_FORMS)}, got {args.sqt_form!r}")
     if args.alpha == "auto":
         optional("--alpha auto", "AlphaController", "--alpha auto")
         if args.offline:
@@ -811,17 +819,18 @@ class Run:
 
     def __exit__(self, exc_type: type | None, exc: BaseException | None, tb: Any) -> None:
         """However the run ends: the signal handlers back, model.pt (unless it diverged), the footer (if it
-        finished), every output and environment closed."""
+        finished), every output and environment closed (a second Ctrl-C in model.pt's write too)."""
         self.signals.restore()
         self.pbar.close()
-        if self.args.save_model and not isinstance(exc, Diverged):
-            model = {name: v.state_dict() if isinstance(v, torch.nn.Module) else v for name, v in self.model.items()}
-            torch.save({**self.agent.state_dict(), **model, "args": self.settings}, self.run_dir / "model.pt")
-        if exc is None:
-            print(footer(self), flush=True)
-        self.out.close()
-        self.env.close()
-        self.eval_env.close()
+        try:
+            if self.args.save_model and not isinstance(exc, Diverged):
+                save_model(self)
+            if exc is None:
+                print(footer(self), flush=True)
+        finally:
+            self.out.close()
+            self.env.close()
+            self.eval_env.close()
 
     def steps(self) -> Iterator[int]:
         """The steps still to run, under the progress bar; a new run is first evaluated at step 0."""
@@ -937,6 +946,13 @@ class Run:
         metrics = {key: value.item() for key, value in self.metrics.items()}
         done = {"run_dir": self.run_dir, "evaluations": self.evaluations, "metrics": metrics}
         return {**done, "alpha": self.resolved["alpha"], "t_switch": self.t_switch, "train_sps": train_sps}
+
+
+def save_model(run: Run) -> None:
+    """model.pt: the agent, the script's extras (`model`) and the settings, written whole or not at all."""
+    model = {name: v.state_dict() if isinstance(v, torch.nn.Module) else v for name, v in run.model.items()}
+    with atomic_open(run.run_dir / "model.pt") as f:
+        torch.save({**run.agent.state_dict(), **model, "args": run.settings}, f)
 
 
 def make_envs(args: Any) -> tuple[gym.Env, gym.Env, OfflineDataset | None, str, dict[str, Any], str]:
@@ -1605,6 +1621,28 @@ def _kinds(hint: Any) -> set[Any]:
     return set(typing.get_args(hint)) if typing.get_origin(hint) in (typing.Union, types.UnionType) else {hint}
 
 
+def _words(kinds: set[Any]) -> list[Any]:
+    return [word for kind in kinds if typing.get_origin(kind) is typing.Literal for word in typing.get_args(kind)]
+
+
+def _fits(value: Any, kinds: set[Any]) -> bool:
+    """Whether `value` is of a field's kinds: an int for int (not a bool), any real number for float, a path
+    for str, a word."""
+    integer = isinstance(value, int | np.integer) and not isinstance(value, bool)
+    real = integer or isinstance(value, float | np.floating)
+    types_ = [(str, os.PathLike) if kind is str else typing.get_origin(kind) or kind for kind in kinds - {int, float}]
+    other = any(isinstance(value, kind) for kind in types_ if isinstance(kind, type | tuple))  # list[str]: list
+    return (integer and int in kinds) or (real and float in kinds) or other or value in _words(kinds)
+
+
+def _said(kinds: set[Any]) -> str:
+    """What a field of these kinds takes, in words: `an integer`, `a number, auto or None`."""
+    numbers = ["an integer" if int in kinds and float not in kinds else "a number"] if kinds & {int, float} else []
+    more = ["a string"] * (str in kinds) + ["True or False"] * (bool in kinds) + ["None"] * (type(None) in kinds)
+    choices = numbers + [str(word) for word in _words(kinds)] + more
+    return choices[0] if len(choices) == 1 else ", ".join(choices[:-1]) + " or " + choices[-1]
+
+
 def check_flags(args_cls: type, argv: Sequence[str]) -> None:
     """A flag no field has (`--total-timestep`, with the closest name), a flag without its value, or a word
     where a flag belongs is the one-line error (tyro's is a box)."""
@@ -1636,15 +1674,13 @@ def check_numbers(args_cls: type, argv: Sequence[str]) -> None:
     for name, hint in typing.get_type_hints(args_cls).items():
         kinds = _kinds(hint)
         numbers, value = kinds & {int, float}, _flag_value(argv, flag(name))
-        words = [str(w) for kind in kinds if typing.get_origin(kind) is typing.Literal for w in typing.get_args(kind)]
+        words = [str(word) for word in _words(kinds)]
         if value is None or not (numbers or words):
             continue
         words += ["None"] if type(None) in kinds else []
         if value in words or (numbers and _is_number(value, integer=numbers == {int})):
             continue
-        choices = (["an integer" if numbers == {int} else "a number"] if numbers else []) + words
-        said = choices[0] if len(choices) == 1 else ", ".join(choices[:-1]) + " or " + choices[-1]
-        raise ConfigError(f"{flag(name)} takes {said}, got {value!r}")
+        raise ConfigError(f"{flag(name)} takes {_said(kinds)}, got {value!r}")
 
 
 def parse_args(args_cls: type, argv: Sequence[str], default: Any) -> Any:

@@ -8,6 +8,7 @@ import importlib
 import math
 import types
 import typing
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -100,3 +101,36 @@ def test_the_ranges_are_the_published_ones():
 def test_out_of_range_flags_from_the_command_line(argv, expected, scripts, in_tmp, capsys):
     for name in scripts:
         assert_cli_error(importlib.import_module(name).main, argv, capsys, expected)
+
+
+@pytest.mark.parametrize(
+    "changes, expected",
+    [
+        (dict(alpha="bogus"), "--alpha takes a number, auto or None, got 'bogus'"),
+        (dict(alpha="Auto"), "--alpha takes a number, auto or None, got 'Auto'"),
+        (dict(total_timesteps="2000"), "--total-timesteps takes an integer, got '2000'"),
+        (dict(total_timesteps=2000.0), "--total-timesteps takes an integer, got 2000.0"),
+        (dict(eval_freq=True), "--eval-freq takes an integer, got True"),
+        (dict(learning_rate="3e-4"), "--learning-rate takes a number, got '3e-4'"),
+        (dict(t_switch=1.5), "--t-switch takes an integer or None, got 1.5"),
+        (dict(offline=1), "--offline takes True or False, got 1"),
+        (dict(env_id=5), "--env-id takes a string or None, got 5"),
+        (dict(sqt_form="foo"), "--sqt-form takes bootstrap or eq11, got 'foo'"),
+    ],
+)
+def test_train_from_python_refuses_a_value_of_the_wrong_type_in_one_line(changes, expected, in_tmp):
+    """tyro checks the command line's types; train(Args(...)) gets the same check before anything is made."""
+    for name in SCRIPTS:
+        module = importlib.import_module(name)
+        with pytest.raises(common.ConfigError) as err:
+            module.train(module.Args(**changes))
+        assert str(err.value) == expected
+    assert list(in_tmp.iterdir()) == []
+
+
+def test_train_from_python_takes_numpy_numbers_and_paths():
+    """What a driver script passes: numpy's integers and floats, a Path for a directory or a dataset."""
+    for name in SCRIPTS:
+        args = importlib.import_module(name).Args
+        common.check_args(args(seed=np.int64(3), alpha=np.float64(0.1), learning_rate=1, run_dir=Path("new")))
+        common.check_args(args(offline=True, dataset=Path("data.hdf5")))

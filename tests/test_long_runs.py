@@ -12,6 +12,7 @@ policy assessment; `test_the_midpoint_is_inside_an_episode_before_t_switch` chec
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import importlib
 import json
@@ -551,3 +552,28 @@ def test_offline_resume_from_elsewhere_takes_the_dataset_at_its_new_path(tmp_pat
     td3_sqt.main(["--resume", str(tmp_path / "run"), "--total-timesteps", "60", "--dataset", "hopper_medium-v2.hdf5"])
     rows = (tmp_path / "run" / "evaluations.csv").read_text().splitlines()
     assert [row.split(",")[0] for row in rows] == ["step", "0", "20", "40", "60"]
+
+
+def test_a_second_ctrl_c_while_model_pt_is_written_leaves_no_torn_model_pt(tmp_path, monkeypatch):
+    """Ctrl-C again in `--save-model`'s write (the run's signal handlers are back by then): model.pt is
+    written whole or not at all, and the run's outputs are still closed complete."""
+    td3_sqt, save = importlib.import_module("td3_sqt"), torch.save
+
+    def interrupted_save(obj, f, *args, **kwargs):
+        if str(getattr(f, "name", f)).endswith(("model.pt", "model.pt.tmp")):
+            with open(f, "wb") if isinstance(f, str | Path) else contextlib.nullcontext(f) as out:
+                out.write(b"PK\x03\x04 a part of the file")
+            raise KeyboardInterrupt
+        return save(obj, f, *args, **kwargs)
+
+    monkeypatch.setattr(torch, "save", interrupted_save)
+    run_dir = tmp_path / "run"
+    args = dict(total_timesteps=60, learning_starts=20, eval_freq=30, eval_episodes=1, checkpoint_freq=30)
+    with pytest.raises(KeyboardInterrupt):
+        td3_sqt.train(td3_sqt.Args(**settings("td3_sqt", **args), save_model=True, run_dir=str(run_dir)))
+    assert sorted(p.name for p in run_dir.iterdir() if not p.name.startswith("events.")) == [
+        "checkpoint.pt",
+        "config.json",
+        "evaluations.csv",
+    ]
+    assert [row["step"] for row in csv.DictReader(open(run_dir / "evaluations.csv"))] == ["0", "30", "60"]
