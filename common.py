@@ -472,6 +472,7 @@ import dataclasses  # noqa: E402
 import difflib  # noqa: E402
 import functools  # noqa: E402
 import hashlib  # noqa: E402
+import importlib  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
 import signal  # noqa: E402
@@ -573,7 +574,7 @@ class RunArgs:
     cuda_graphs: bool = False
     """with --compile on CUDA, replay each compiled step as a CUDA graph (inductor's reduce-overhead; docs/speed.md)"""
     track: bool = False
-    """if toggled, the run is tracked with Weights and Biases"""
+    """if toggled, the run is tracked with Weights and Biases (needs wandb)"""
     wandb_project_name: str = "sqt"
     """the wandb project name"""
     wandb_entity: str | None = None
@@ -642,11 +643,11 @@ def check_args(args: Any) -> None:
             raise ConfigError("--alpha-ramp-steps does not apply to --alpha auto, which moves alpha gradually itself")
         if args.auto_floor >= args.auto_max:
             raise ConfigError(f"--auto-floor {args.auto_floor} must be below --auto-max {args.auto_max}")
-    if args.capture_video:
+    for name, module in (("capture_video", "moviepy"), ("track", "wandb")):  # neither is in requirements.txt
         try:
-            import moviepy  # noqa: F401
+            getattr(args, name) and importlib.import_module(module)
         except ImportError:
-            raise ConfigError("--capture-video needs moviepy: pip install moviepy") from None
+            raise ConfigError(f"{flag(name)} needs {module}: pip install {module}") from None
 
 
 # --sqt-form, where SQT's penalty enters the target: the SQT authors' code and eq. 11 differ there (docs/fidelity.md).

@@ -10,6 +10,7 @@ import importlib
 import io
 import json
 import re
+import sys
 import typing
 
 import pytest
@@ -354,6 +355,14 @@ def test_a_bad_number_is_one_line(name, in_tmp, capsys):
     assert_cli_error(main, ["--alpha", "0.1x"], capsys, "--alpha takes a number, auto or None, got '0.1x'")
     assert_cli_error(main, ["--total-timesteps", "1e6"], capsys, "--total-timesteps takes an integer, got '1e6'")
     assert_cli_error(main, ["--gamma", "high"], capsys, "--gamma takes a number, got 'high'")
+
+
+@pytest.mark.parametrize("flag, module", [("--track", "wandb"), ("--capture-video", "moviepy")])
+def test_a_flag_whose_package_is_missing_is_one_line(flag, module, in_tmp, capsys, monkeypatch):
+    """W&B and moviepy are not in requirements.txt: without them the flag is refused before a run directory exists."""
+    monkeypatch.setitem(sys.modules, module, None)  # what `import` then raises: ImportError
+    expected = f"{flag} needs {module}: pip install {module}"
+    assert_cli_error(importlib.import_module("td3_sqt").main, [flag], capsys, expected)
 
 
 def test_a_missing_minari_dataset_says_how_to_get_it(in_tmp, capsys, monkeypatch, tmp_path):
