@@ -59,10 +59,13 @@ SCRIPTS = list(BLOCK_STEPS)
 class Config:
     scripts: list[Literal["td3", "td7", "maxmin", "redq"]] = field(default_factory=lambda: list(SCRIPTS))
     """which scripts to time: td3, td7, maxmin, redq"""
-    variants: list[str] = field(default_factory=lambda: ["eager", "alpha0", "compile", "bf16", "bf16_compile"])
+    variants: list[Literal["eager", "alpha0", "compile", "bf16", "bf16_compile"]] = field(
+        default_factory=lambda: ["eager", "alpha0", "compile", "bf16", "bf16_compile"]
+    )
     """script variants timed beside the reference: eager (the default), alpha0 (--alpha 0), compile
-    (--compile), bf16 (--bf16), bf16_compile (--bf16 --compile); those a script lacks are skipped"""
-    starts: list[str] = field(default_factory=lambda: ["fresh", "state"])
+    (--compile), bf16 (--bf16), bf16_compile (--bf16 --compile); those a script lacks are skipped, and
+    the bf16 ones where the scripts refuse --bf16 (a CPU without native bfloat16: SQT_FORCE_BF16=1 times them)"""
+    starts: list[Literal["fresh", "state"]] = field(default_factory=lambda: ["fresh", "state"])
     """fresh (a new agent) and/or state (runs/bench_state/<script>/state_final.pt)"""
     pairs: int = 5
     """rounds of alternating blocks"""
@@ -294,6 +297,20 @@ def time_algo(algo: str, start: str, cfg: Config) -> list[str]:
 
 def main(cfg: Config) -> None:
     global DEVICE
+    if cfg.pairs < 1 or cfg.block_scale <= 0:
+        raise common.ConfigError(
+            f"--pairs must be at least 1 and --block-scale above 0, got {cfg.pairs}, {cfg.block_scale}"
+        )
+    if cfg.device == "cuda" and not torch.cuda.is_available():
+        raise common.ConfigError("--device cuda: torch sees no CUDA device here")
+    for word, flags in (("compile", {"compile_": True}), ("bf16", {"bf16": True})):
+        try:  # a variant the scripts would refuse on this machine is skipped, in their words
+            if any(word in v for v in cfg.variants):
+                common.check_speed_flags(**{"compile_": None, "bf16": False, "cuda_graphs": False, **flags},
+                                         cuda=cfg.device == "cuda")  # fmt: skip
+        except common.ConfigError as err:
+            print(f"{word} variants skipped: {err}", flush=True)
+            cfg = dataclasses.replace(cfg, variants=[v for v in cfg.variants if word not in v])
     DEVICE = torch.device(cfg.device)
     torch.set_default_device(DEVICE)  # the references' tensors, as their own code's .to(device)
     torch.set_num_threads(cfg.torch_threads)
@@ -315,4 +332,8 @@ def main(cfg: Config) -> None:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Config))
+    try:
+        main(tyro.cli(Config))
+    except common.ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
