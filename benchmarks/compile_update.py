@@ -35,9 +35,13 @@ from typing import Literal
 
 import numpy as np
 import torch
-import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import run_state  # noqa: E402
+
+import common  # noqa: E402
 
 
 @dataclass
@@ -89,6 +93,11 @@ def rows(agent) -> int:
 
 
 def main(cfg: Config) -> None:
+    common.check_speed_flags(True, cfg.bf16, False, False)  # what the scripts refuse, in their words
+    if cfg.rounds < 1 or cfg.block_updates < 1:
+        raise common.ConfigError(
+            f"--rounds and --block-updates must be at least 1, got {cfg.rounds}, {cfg.block_updates}"
+        )
     torch.set_num_threads(cfg.torch_threads)
     torch.manual_seed(0)
     variants = {"eager": make(cfg, False), "--compile": make(cfg, True)}
@@ -140,4 +149,4 @@ def main(cfg: Config) -> None:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Config))
+    run_state.cli(main, Config)

@@ -23,7 +23,6 @@ from typing import Literal
 
 import numpy as np
 import torch
-import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -52,6 +51,9 @@ def main(cfg: Config) -> None:
     torch.set_num_threads(1)
     directory = run_state.STATE_DIR / cfg.script
     names = cfg.snapshots or sorted(p.name for p in directory.glob("state_*.pt"))
+    if not names or (missing := [n for n in names if not (directory / n).is_file()]):
+        what = f"{', '.join(missing)} not in {directory}" if names else f"no snapshots in {directory}"
+        raise common.ConfigError(f"{what}: benchmarks/run_state.py --script {cfg.script} makes them")
     print(f"load: {' '.join(f'{x:.2f}' for x in os.getloadavg())}; {cfg.script}, {cfg.rounds} rounds of {cfg.block}")
     print("| snapshot | updates | denormal share: params / grads / exp_avg / exp_avg_sq | ms/update, IEEE "
           "| ms/update, flushed | IEEE / flushed, median (range) |")  # fmt: skip
@@ -83,4 +85,4 @@ def main(cfg: Config) -> None:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Config))
+    run_state.cli(main, Config)

@@ -29,7 +29,6 @@ from typing import Literal
 
 import numpy as np
 import torch
-import tyro
 from torch.profiler import ProfilerActivity, profile
 from torch.utils.flop_counter import FlopCounterMode
 
@@ -49,7 +48,7 @@ OPTIMIZER = {"aten::_fused_adam_", "aten::lerp_", "aten::_foreach_lerp_", "Optim
 class Config:
     script: Literal["td3", "td7", "maxmin", "redq"] = "td3"
     """the script profiled: td3, td7, maxmin or redq"""
-    start: str = "fresh"
+    start: Literal["fresh", "state"] = "fresh"
     """fresh or state (a snapshot of benchmarks/run_state.py)"""
     snapshot: str = "state_final.pt"
     """with --start state: the snapshot in runs/bench_state/<script>/"""
@@ -64,6 +63,7 @@ class Config:
 
 
 def main(cfg: Config) -> None:
+    throughput.common.check_speed_flags(cfg.compile or None, cfg.bf16, False, False)  # as the scripts refuse them
     torch.set_num_threads(1)
     if not cfg.flush_denormal:  # common.Step flushes around each step: gradual underflow there too
         throughput.common.denormals_flushed = contextlib.nullcontext
@@ -143,4 +143,4 @@ def main(cfg: Config) -> None:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Config))
+    run_state.cli(main, Config)

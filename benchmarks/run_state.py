@@ -20,15 +20,18 @@ import dataclasses
 import importlib
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import torch
 import tyro
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+import common  # noqa: E402
 
 STATE_DIR = ROOT / "runs" / "bench_state"
 AGENT_CLASS = {"td3": "TD3", "td7": "TD7", "maxmin": "MaxMin", "redq": "REDQ"}
@@ -146,6 +149,8 @@ def load_state(path: str | Path, device: torch.device | None = None, **overrides
     `overrides` replace Args fields (e.g. compile=True, utd_ratio=20). The agent is built by the
     script's own class, then given the snapshot's networks, optimizer states, counters and buffer."""
     device = torch.device("cpu") if device is None else device
+    if not Path(path).is_file():
+        raise common.ConfigError(f"no snapshot {path}: benchmarks/run_state.py makes them (--script, --out)")
     state = torch.load(path, map_location=device, weights_only=False)
     algo = state["algo"]
     module = importlib.import_module(f"{algo}_sqt")
@@ -243,5 +248,14 @@ def main(cfg: Config) -> None:
     print(f"saved {out}/state_final.pt after {agent._calls} updates", flush=True)
 
 
+def cli(main: Callable[[Any], Any], config: type) -> None:
+    """A benchmark's command line: tyro's, and bad input (common.ConfigError) one line on stderr, exit 2."""
+    try:
+        raise SystemExit(main(tyro.cli(config)))
+    except common.ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
 if __name__ == "__main__":
-    main(tyro.cli(Config))
+    cli(main, Config)
