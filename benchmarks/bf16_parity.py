@@ -27,10 +27,14 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-import tyro
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import run_state  # noqa: E402
+
+import common  # noqa: E402
 
 # Per environment: steps, random steps first, evaluation interval, SQT's alpha and t_switch.
 SETTINGS = {
@@ -71,6 +75,10 @@ def last_evaluations(run_dir: Path, n: int = 3) -> tuple[float, float]:
 
 
 def main(cfg: Config) -> None:
+    if unknown := [env_id for env_id in cfg.envs if env_id not in SETTINGS]:
+        raise common.ConfigError(f"--envs {' '.join(unknown)}: not in SETTINGS ({', '.join(SETTINGS)})")
+    # Before any run: a refused --bf16 would otherwise end the sweep at its first bf16 run, in a traceback.
+    common.check_speed_flags(cfg.compile, "bf16" in cfg.precisions, False, False)
     module = importlib.import_module(f"{cfg.script}_sqt")
     out = cfg.out if cfg.script == "td3" else cfg.out / cfg.script  # TD3's runs where they always were
     out.mkdir(parents=True, exist_ok=True)
@@ -107,4 +115,4 @@ def main(cfg: Config) -> None:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Config))
+    run_state.cli(main, Config)
