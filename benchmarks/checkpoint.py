@@ -23,9 +23,11 @@ from typing import Literal
 import gymnasium as gym
 import numpy as np
 import torch
-import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import run_state  # noqa: E402
 
 import common  # noqa: E402
 
@@ -161,6 +163,8 @@ def per_step_overhead(cfg: Config) -> None:
 
 
 def main(cfg: Config) -> None:
+    if cfg.folder is not None and not Path(cfg.folder).is_dir():
+        raise common.ConfigError(f"--folder {cfg.folder}: not a directory")
     torch.set_num_threads(1)
     env = gym.make(cfg.env_id)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
@@ -176,4 +180,4 @@ def main(cfg: Config) -> None:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Config))
+    run_state.cli(main, Config)
