@@ -163,6 +163,15 @@ def main(cfg: Config) -> int:
     name = torch.cuda.get_device_name() if cuda else "no CUDA device: the CPU"
     print(f"device check on {name}; torch {torch.__version__}", flush=True)
     variants = [v for v in cfg.variants if cuda or v != "cuda_graphs"]
+    if cfg.jobs < 1 or cfg.steps < 9 or cfg.resume_steps < 16:
+        print(f"error: --jobs must be at least 1, --steps 9, --resume-steps 16; got {cfg.jobs}, {cfg.steps}, "
+              f"{cfg.resume_steps}", file=sys.stderr)  # fmt: skip
+        return 2
+    if not variants and not cfg.resume:
+        print(
+            f"error: nothing to check: --variants {' '.join(cfg.variants)} needs CUDA, and --no-resume", file=sys.stderr
+        )
+        return 2
     if not cuda:
         print("  no CUDA device: the CUDA parts are skipped (--cuda-graphs runs, the graphs in the equality "
               "check); the rest runs on the CPU", flush=True)  # fmt: skip
@@ -174,6 +183,8 @@ def main(cfg: Config) -> int:
             results = list(pool.map(lambda job: run_script(*job, cfg.steps, device_flag, folder), jobs))
         lines += ["| script | variant | steps | steps/s (last third) | wall s | result |",
                   "|---|---|---:|---:|---:|---|"]  # fmt: skip
+        if not jobs:
+            lines.append(f"| (none: --variants {' '.join(cfg.variants)} needs CUDA) | | | | | |")
         for r in results:
             rate = f"{r['rate']:.1f}" if "rate" in r else ""
             lines.append(f"| {r['script']}_sqt.py | {r['variant']} | {r['steps']} | {rate} | {r['wall_s']:.0f} | "
