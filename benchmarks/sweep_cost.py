@@ -19,6 +19,7 @@ import sys
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import h5py
 import numpy as np
@@ -30,7 +31,6 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 sys.path.insert(0, str(ROOT / "tools"))
 
 import sweep  # noqa: E402
-import throughput  # noqa: E402
 
 # Timed steps per run: about 10 seconds each at the README's rates (REDQ makes 20 updates a step), but
 # TD7 trains in bursts at episode ends (its checkpoints), so its window holds two whole 1000-step
@@ -47,7 +47,7 @@ D4RL_SIZES = {"walker2d": (17, 6), "ant": (111, 8), "halfcheetah": (17, 6), "hop
 
 @dataclass
 class Config:
-    scripts: list[str] = field(default_factory=lambda: list(STEPS))
+    scripts: list[Literal["td3", "td7", "maxmin", "redq"]] = field(default_factory=lambda: list(STEPS))
     """which scripts to time"""
     learning_starts: int = 1000
     """online: random warm-up steps before timing starts"""
@@ -71,6 +71,16 @@ def random_d4rl_file(path: Path, obs_dim: int, act_dim: int, n: int = 20_000) ->
     return path
 
 
+def online_sps(script: str, env_id: str, steps: int, learning_starts: int) -> float:
+    """Train steps per second of a short online run, eager on the CPU, SQT on from the first update:
+    `learning_starts` random steps, then `steps` timed ones (train's own train_sps)."""
+    module = importlib.import_module(f"{script}_sqt")
+    args = module.Args(env_id=env_id, total_timesteps=learning_starts + steps, learning_starts=learning_starts,
+                       alpha=0.01, t_switch=0, eval_freq=10**9, eval_episodes=1, torch_threads=1, cuda=False,
+                       compile=False)  # fmt: skip
+    return module.train(args)["train_sps"]
+
+
 def offline_sps(script: str, dataset: Path, steps: int) -> float:
     module = importlib.import_module(f"{script}_sqt")
     args = module.Args(offline=True, dataset=str(dataset), total_timesteps=steps, alpha=0.01, t_switch=0,
@@ -84,15 +94,14 @@ def main(cfg: Config) -> None:
         os.chdir(scratch)  # the runs' outputs are not kept
         for script in cfg.scripts:
             starts = LEARNING_STARTS.get(script, cfg.learning_starts)
-            bench = throughput.Config(steps=STEPS[script], learning_starts=starts)
-            first = throughput.measure(script, bench, 0.01)
-            rates = {env: throughput.measure(script, throughput.Config(**{**vars(bench), "env_id": env}), 0.01)
+            first = online_sps(script, "Hopper-v5", STEPS[script], starts)
+            rates = {env: online_sps(script, env, STEPS[script], starts)
                      for env in sweep.PAPER_ONLINE[script] if env != "Hopper-v5"}  # fmt: skip
             if cfg.offline:
                 for family, (obs_dim, act_dim) in D4RL_SIZES.items():
                     path = random_d4rl_file(Path(scratch) / sweep.D4RL_FILE.format(family), obs_dim, act_dim)
                     rates[path.stem] = offline_sps(script, path, STEPS[script])
-            last = throughput.measure(script, bench, 0.01)
+            last = online_sps(script, "Hopper-v5", STEPS[script], starts)
             hopper = (first + last) / 2
             print(f"{script}: Hopper-v5 {first:.1f} then {last:.1f} steps/s", flush=True)
             rows.append((script, "Hopper-v5", hopper, 1.0))
