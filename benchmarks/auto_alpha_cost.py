@@ -22,10 +22,12 @@ from typing import Literal
 
 import numpy as np
 import torch
-import tyro
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import run_state  # noqa: E402
 
 import common  # noqa: E402
 
@@ -51,6 +53,7 @@ def cpu_seconds(fn, repeats: int) -> float:
 
 
 def main(cfg: Config) -> None:
+    run_state.at_least_one(cfg, "repeats", "episode_length")
     torch.set_num_threads(1)
     module = importlib.import_module(f"{cfg.script}_sqt")
     obs_dim, act_dim, cpu = 11, 3, torch.device("cpu")
@@ -119,4 +122,4 @@ def platform_cpu() -> str:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Config))
+    run_state.cli(main, Config)

@@ -163,6 +163,7 @@ def per_step_overhead(cfg: Config) -> None:
 
 
 def main(cfg: Config) -> None:
+    run_state.at_least_one(cfg, "repeats", "transitions", "overhead_blocks")
     if cfg.folder is not None and not Path(cfg.folder).is_dir():
         raise common.ConfigError(f"--folder {cfg.folder}: not a directory")
     torch.set_num_threads(1)

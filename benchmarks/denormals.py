@@ -48,6 +48,7 @@ class Config:
 
 
 def main(cfg: Config) -> None:
+    run_state.at_least_one(cfg, "rounds", "block")
     torch.set_num_threads(1)
     directory = run_state.STATE_DIR / cfg.script
     names = cfg.snapshots or sorted(p.name for p in directory.glob("state_*.pt"))

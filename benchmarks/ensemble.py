@@ -17,9 +17,11 @@ from pathlib import Path
 
 import torch
 import torch.nn as nn
-import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import run_state  # noqa: E402
 
 import redq_sqt  # noqa: E402
 
@@ -94,6 +96,7 @@ def bench(critic: nn.Module, cfg: Config, device: torch.device) -> tuple[float, 
 
 
 def main(cfg: Config) -> None:
+    run_state.at_least_one(cfg, "reps", "batch_size", "obs_dim", "act_dim")
     torch.set_num_threads(cfg.torch_threads)
     device = torch.device("cuda" if cfg.cuda and torch.cuda.is_available() else "cpu")
     print(f"device {device}, batch {cfg.batch_size}, {cfg.torch_threads} thread(s); ms per call")
@@ -109,4 +112,4 @@ def main(cfg: Config) -> None:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Config))
+    run_state.cli(main, Config)

@@ -63,6 +63,7 @@ class Config:
 
 
 def main(cfg: Config) -> None:
+    run_state.at_least_one(cfg, "steps")
     throughput.common.check_speed_flags(cfg.compile or None, cfg.bf16, False, False)  # as the scripts refuse them
     torch.set_num_threads(1)
     if not cfg.flush_denormal:  # common.Step flushes around each step: gradual underflow there too

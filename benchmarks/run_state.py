@@ -173,6 +173,7 @@ def load_state(path: str | Path, device: torch.device | None = None, **overrides
 
 
 def main(cfg: Config) -> None:
+    at_least_one(cfg, "total_timesteps", "snapshot_every")
     algo = cfg.script
     module = importlib.import_module(f"{algo}_sqt")
     out = cfg.out or STATE_DIR / algo
@@ -246,6 +247,13 @@ def main(cfg: Config) -> None:
     save_state(out / "state_final.pt", algo, agent, rb, captured["ctor"], agent.args)
     log.close()
     print(f"saved {out}/state_final.pt after {agent._calls} updates", flush=True)
+
+
+def at_least_one(cfg: Any, *names: str) -> None:
+    """Each named count of a benchmark's Config at least 1, or the one-line error naming its flag."""
+    for name in names:
+        if (value := getattr(cfg, name)) < 1:
+            raise common.ConfigError(f"--{name.replace('_', '-')} must be at least 1, got {value}")
 
 
 def cli(main: Callable[[Any], Any], config: type) -> None:

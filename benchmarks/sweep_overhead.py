@@ -76,6 +76,9 @@ def with_sweep(cfg: Config, out: Path) -> tuple[float, float]:
 
 
 def main(cfg: Config) -> None:
+    if cfg.rounds < 1 or cfg.parallel < 1:  # the one-line error, as the other benchmarks' (not importing torch here)
+        print(f"error: --rounds and --parallel must be at least 1, got {cfg.rounds}, {cfg.parallel}", file=sys.stderr)
+        raise SystemExit(2)
     loops, sweeps, phases = [], [], []
     with tempfile.TemporaryDirectory() as scratch:
         for r in range(cfg.rounds):

@@ -23,12 +23,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import references  # noqa: E402
+import run_state  # noqa: E402
 
 import td7_sqt  # noqa: E402
 
@@ -80,6 +80,7 @@ def ours(cfg: Config, compile_: bool):
 
 
 def main(cfg: Config) -> None:
+    run_state.at_least_one(cfg, "blocks", "block_updates", "buffer")
     torch.set_num_threads(cfg.torch_threads)
     torch.manual_seed(0)
     torch.set_flush_denormal(True)  # as the scripts' updates run; fresh networks have none anyway
@@ -107,4 +108,4 @@ def main(cfg: Config) -> None:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Config))
+    run_state.cli(main, Config)

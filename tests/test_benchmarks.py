@@ -10,13 +10,16 @@ from conftest import ROOT
 
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
+import auto_alpha_cost  # noqa: E402
 import bf16_parity  # noqa: E402
 import checkpoint  # noqa: E402
 import compile_update  # noqa: E402
 import denormals  # noqa: E402
+import ensemble  # noqa: E402
 import gpu_check  # noqa: E402
 import profile_update  # noqa: E402
 import run_state  # noqa: E402
+import td7_update  # noqa: E402
 import throughput  # noqa: E402
 
 import common  # noqa: E402
@@ -87,3 +90,12 @@ def test_gpu_check_and_checkpoint_refuse_what_they_cannot_run(tmp_path, monkeypa
                     "nothing to check: --variants cuda_graphs needs CUDA, and --no-resume")  # fmt: skip
     missing = tmp_path / "missing"
     assert_one_line(checkpoint, ["--folder", str(missing)], monkeypatch, capsys, f"--folder {missing}: not a directory")
+
+
+@pytest.mark.parametrize(
+    ("module", "flag"),
+    [(ensemble, "--reps"), (auto_alpha_cost, "--repeats"), (checkpoint, "--repeats"), (profile_update, "--steps"),
+     (td7_update, "--block-updates"), (run_state, "--snapshot-every"), (denormals, "--rounds")],
+)  # fmt: skip
+def test_a_count_of_zero_is_one_line(module, flag, monkeypatch, capsys):
+    assert_one_line(module, [flag, "0"], monkeypatch, capsys, f"{flag} must be at least 1, got 0")
