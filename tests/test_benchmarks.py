@@ -6,6 +6,7 @@ from __future__ import annotations
 import sys
 
 import pytest
+import torch
 from conftest import ROOT
 
 sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -86,8 +87,9 @@ def test_a_missing_snapshot_is_one_line(tmp_path, monkeypatch, capsys):
 def test_gpu_check_and_checkpoint_refuse_what_they_cannot_run(tmp_path, monkeypatch, capsys):
     assert_one_line(gpu_check, ["--jobs", "0"], monkeypatch, capsys,
                     "--jobs must be at least 1, --steps 9, --resume-steps 16; got 0, 3000, 1200")  # fmt: skip
-    assert_one_line(gpu_check, ["--variants", "cuda_graphs", "--no-resume"], monkeypatch, capsys,
-                    "nothing to check: --variants cuda_graphs needs CUDA, and --no-resume")  # fmt: skip
+    if not torch.cuda.is_available():  # with CUDA this check has work to do
+        assert_one_line(gpu_check, ["--variants", "cuda_graphs", "--no-resume"], monkeypatch, capsys,
+                        "nothing to check: --variants cuda_graphs needs CUDA, and --no-resume")  # fmt: skip
     missing = tmp_path / "missing"
     assert_one_line(checkpoint, ["--folder", str(missing)], monkeypatch, capsys, f"--folder {missing}: not a directory")
 
