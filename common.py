@@ -643,6 +643,10 @@ def check_args(args: Any) -> None:
             raise ConfigError("--alpha-ramp-steps does not apply to --alpha auto, which moves alpha gradually itself")
         if args.auto_floor >= args.auto_max:
             raise ConfigError(f"--auto-floor {args.auto_floor} must be below --auto-max {args.auto_max}")
+    elif given := [
+        f.name for f in dataclasses.fields(RunArgs) if f.name[:5] == "auto_" and getattr(args, f.name) != f.default
+    ]:
+        raise ConfigError(f"{flag(given[0])} applies only with --alpha auto, which this run does not use")
     for name, module in (("capture_video", "moviepy"), ("track", "wandb")):  # neither is in requirements.txt
         try:
             getattr(args, name) and importlib.import_module(module)

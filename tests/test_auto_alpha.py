@@ -151,6 +151,10 @@ def test_the_one_line_errors(name, in_tmp, capsys, d4rl_hdf5):
     assert_cli_error(main, ["--alpha", "auto", "--auto-floor", "2", "--auto-max", "1"], capsys,
                      "--auto-floor 2.0 must be below --auto-max 1.0")  # fmt: skip
     assert_cli_error(main, ["--alpha", "autox"], capsys, "--alpha")
+    # without --alpha auto an --auto-* flag was ignored: the run went on with the paper's alpha (here: 1 step)
+    for argv in (["--auto-step", "0.1"], ["--alpha", "0.5", "--auto-window", "10"]):
+        assert_cli_error(main, [*argv, "--total-timesteps", "1", "--eval-episodes", "1"], capsys,
+                         f"error: {argv[-2]} applies only with --alpha auto, which this run does not use")  # fmt: skip
 
 
 @pytest.fixture(scope="module")

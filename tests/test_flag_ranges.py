@@ -62,8 +62,10 @@ def test_every_numeric_flag_has_its_range_checked(name):
         for value in just_outside(valid, kind):  # train() checks before anything starts
             with pytest.raises(common.ConfigError, match=f"^{common.flag(field)} must be "):
                 algo.train(algo.Args(**{field: value}))
-        for value in just_inside(valid, kind):
-            common.check_args(algo.Args(**{field: value}))
+        for value in just_inside(valid, kind):  # an --auto-* flag with --alpha auto, else it is refused
+            args = algo.Args(**{field: value}, **({"alpha": "auto"} if field.startswith("auto_") else {}))
+            if field != "auto_max" or value > args.auto_floor:  # not the floor-below-max error
+                common.check_args(args)
 
 
 def test_the_ranges_are_the_published_ones():
