@@ -486,6 +486,8 @@ from typing import Annotated  # noqa: E402
 import tyro  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
+fcntl = importlib.import_module("fcntl") if os.name == "posix" else None  # the run directory's lock (hold_run_dir)
+
 
 def optional(section: str, name: str, needed_by: str | None = None) -> Any:
     """`name` from an optional section at the end of this file. A copy cut before it has none: None,
@@ -784,6 +786,7 @@ class Run:
                 if buffer is not None:
                     buffer.load_state_dict(resumed.state.pop("buffer"))  # popped: the file's mapping goes
         self.run_dir = resumed.run_dir if resumed else make_run_dir(self.env_id, args.exp_name, args.seed, args.run_dir)
+        self.lock = hold_run_dir(self.run_dir)  # released by __exit__
         self.settings = {**dataclasses.asdict(args), "run_dir": str(self.run_dir), **self.resolved}
         self.out = Outputs(self, resumed)
         obs, _ = self.env.reset(seed=args.seed)
@@ -836,6 +839,7 @@ class Run:
             self.out.close()
             self.env.close()
             self.eval_env.close()
+            self.lock is not None and os.close(self.lock)
 
     def steps(self) -> Iterator[int]:
         """The steps still to run, under the progress bar; a new run is first evaluated at step 0."""
@@ -1343,10 +1347,28 @@ class Resumed:
     eval_lines: list[bytes]
 
 
+def hold_run_dir(run_dir: Path) -> int | None:
+    """An exclusive flock on the run directory, held while a run writes it (None without locks), so that --resume of
+    a run still going in another process is refused: both would write its files, each over the other's."""
+    if fcntl is None:
+        return None
+    fd = os.open(run_dir, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return fd
+    except OSError as err:  # BlockingIOError: held; another: a filesystem without locks
+        os.close(fd)
+        if isinstance(err, BlockingIOError):
+            raise ConfigError(f"--resume {run_dir}: the run is still going in another process; stop it first") from None
+    return None
+
+
 def open_resume(args: Any, script: str) -> Resumed:
     """What --resume reads, checked before anything changes: config.json, the flags, checkpoint.pt, evaluations.csv."""
     run_dir = Path(args.resume)
     config = read_run_config(run_dir, script, args)
+    if (fd := hold_run_dir(run_dir)) is not None:  # free: this process takes it in Run.start
+        os.close(fd)
     stored = config["args"]
     for f in dataclasses.fields(args):
         value, before = getattr(args, f.name), stored[f.name]

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import fcntl
 import importlib
 import json
 import os
@@ -444,6 +445,35 @@ def test_resume_with_flags_that_agree_and_a_larger_total(tmp_path, capsys, small
     td3_sqt.main(["--resume", str(run_dir), "--gamma", "0.99", "--run-dir", str(run_dir), "--total-timesteps", "90"])
     assert [int(r["step"]) for r in eval_rows(run_dir)] == [0, 30, 60, 90]
     assert load(run_dir)["step"] == 90
+
+
+def test_resume_of_a_run_still_going_is_refused(small_runs, capsys, monkeypatch):
+    """A --resume of a run still going in another process wrote its files over the first's (evaluations.csv lost
+    the first's later rows): a run holds a lock on its directory while it runs, and --resume refuses a held one."""
+    td3_sqt = importlib.import_module("td3_sqt")
+    run_dir = small_runs("td3_sqt")
+    fd = os.open(run_dir, os.O_RDONLY)  # as the running process holds it
+    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    try:
+        expected = f"error: --resume {run_dir}: the run is still going in another process; stop it first"
+        assert_resume_error(td3_sqt.main, run_dir, capsys, expected, "--total-timesteps", "90")
+    finally:
+        os.close(fd)
+    held, evaluate = [], common.Run.evaluate
+
+    def held_while_running(run, step):
+        fd = os.open(run.run_dir, os.O_RDONLY)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            held.append(step)
+        os.close(fd)
+        evaluate(run, step)
+
+    monkeypatch.setattr(common.Run, "evaluate", held_while_running)
+    for total in (90, 120):  # the second: the first run let it go at its end
+        td3_sqt.main(["--resume", str(run_dir), "--total-timesteps", str(total)])
+    assert held == [90, 120] and [int(r["step"]) for r in eval_rows(run_dir)] == [0, 30, 60, 90, 120]
 
 
 def test_resume_drops_a_row_cut_off_by_the_kill(small_runs):
