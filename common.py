@@ -786,7 +786,6 @@ class Run:
                 if buffer is not None:
                     buffer.load_state_dict(resumed.state.pop("buffer"))  # popped: the file's mapping goes
         self.run_dir = resumed.run_dir if resumed else make_run_dir(self.env_id, args.exp_name, args.seed, args.run_dir)
-        self.lock = hold_run_dir(self.run_dir)  # released by __exit__
         self.settings = {**dataclasses.asdict(args), "run_dir": str(self.run_dir), **self.resolved}
         self.out = Outputs(self, resumed)
         obs, _ = self.env.reset(seed=args.seed)
@@ -839,7 +838,6 @@ class Run:
             self.out.close()
             self.env.close()
             self.eval_env.close()
-            self.lock is not None and os.close(self.lock)
 
     def steps(self) -> Iterator[int]:
         """The steps still to run, under the progress bar; a new run is first evaluated at step 0."""
@@ -1172,7 +1170,7 @@ class Outputs:
 
     def __init__(self, run: Run, resumed: Resumed | None):
         args, run_dir, data = run.args, run.run_dir, run.data
-        self.track = args.track
+        self.track, self.lock = args.track, hold_run_dir(run_dir)  # before a resumed run's files change
         if resumed is None:
             dataset = None if data is None else {"source": data.source, "transitions": len(data)}
             config = {"algorithm": run.name, "script": run.script, "args": run.settings}
@@ -1219,6 +1217,8 @@ class Outputs:
             import wandb
 
             wandb.finish()
+        if self.lock is not None:
+            os.close(self.lock)
 
 
 # --- Checkpoints and exact --resume (docs/long-runs.md) ---
@@ -1367,7 +1367,7 @@ def open_resume(args: Any, script: str) -> Resumed:
     """What --resume reads, checked before anything changes: config.json, the flags, checkpoint.pt, evaluations.csv."""
     run_dir = Path(args.resume)
     config = read_run_config(run_dir, script, args)
-    if (fd := hold_run_dir(run_dir)) is not None:  # free: this process takes it in Run.start
+    if (fd := hold_run_dir(run_dir)) is not None:  # free: this process takes it in Outputs
         os.close(fd)
     stored = config["args"]
     for f in dataclasses.fields(args):
