@@ -119,7 +119,7 @@ def make_env(env_id: str, **kwargs: Any) -> gym.Env:
             raise ConfigError(
                 f"{env_id} is not available in gymnasium {major}.x: use {name}-v{max(versions)}"
             ) from None
-        if isinstance(err, ImportError):
+        if isinstance(err, (ImportError, gym.error.DependencyNotInstalled)):  # Box2D's, MuJoCo's: not unknown
             raise ConfigError(f"environment {env_id!r} cannot be made: {err}") from None
         raise ConfigError(f"unknown environment id {env_id!r} ({err})") from None
     except TypeError as err:  # a keyword this version of the environment does not take
@@ -130,9 +130,9 @@ def make_env(env_id: str, **kwargs: Any) -> gym.Env:
             f"{env_id} has a {type(space).__name__} action space; these algorithms need a continuous Box action space"
         )
     elif not (np.isfinite(space.low).all() and np.isfinite(space.high).all()):
-        problem = f"{env_id} has an unbounded action space; a bounded Box is needed"
+        problem = f"{env_id} has an unbounded action space {space}; give its Box the finite low and high it acts in"
     elif not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
-        problem = f"{env_id} needs a flat Box observation space, got {obs_space}"
+        problem = f"{env_id} needs a flat Box observation, got {obs_space}: wrap it in gymnasium's FlattenObservation"
     else:
         return env
     env.close()

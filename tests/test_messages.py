@@ -12,7 +12,9 @@ import json
 import re
 import sys
 import typing
+from pathlib import Path
 
+import numpy as np
 import pytest
 from conftest import SCRIPTS, assert_cli_error
 
@@ -392,6 +394,51 @@ def test_a_removed_environment_version_names_the_current_one(in_tmp, capfd):
     assert exc.value.code == 2
     major = common.gym.__version__.split(".")[0]
     assert capfd.readouterr().err == f"error: Hopper-v3 is not available in gymnasium {major}.x: use Hopper-v5\n"
+
+
+class _NeedsBox2D(common.gym.Env):
+    def __init__(self):  # what gymnasium's Box2D environments raise without box2d
+        raise common.gym.error.DependencyNotInstalled('Box2D is not installed, run `pip install "gymnasium[box2d]"`')
+
+
+class _Spaces(common.gym.Env):
+    def __init__(self, action_space, observation_space):
+        self.action_space, self.observation_space = action_space, observation_space
+
+
+def test_an_environment_the_scripts_cannot_run_is_one_line_saying_what_to_do(in_tmp, capsys):
+    """A missing dependency is not an unknown id; an unbounded action Box and a Dict or image
+    observation say what would make them runnable (before: "a bounded Box is needed", no hint)."""
+    box, flat = common.gym.spaces.Box, common.gym.spaces.Box(-1, 1, (3,))
+    envs = {
+        "NeedsBox2D-v0": (_NeedsBox2D, {}),
+        "UnboundedAction-v0": (_Spaces, dict(action_space=box(-np.inf, np.inf, (2,)), observation_space=flat)),
+        "DictObservation-v0": (_Spaces, dict(action_space=flat, observation_space=common.gym.spaces.Dict(a=flat))),
+        "ImageObservation-v0": (_Spaces, dict(action_space=flat, observation_space=box(0, 255, (4, 4, 3), np.uint8))),
+    }
+    for env_id, (entry_point, kwargs) in envs.items():
+        common.gym.register(env_id, entry_point=entry_point, kwargs=kwargs)
+    try:
+        main = importlib.import_module("td3_sqt").main
+        expected = {
+            "NeedsBox2D-v0": "error: environment 'NeedsBox2D-v0' cannot be made: Box2D is not installed, run "
+            '`pip install "gymnasium[box2d]"`',
+            "UnboundedAction-v0": "error: UnboundedAction-v0 has an unbounded action space Box(-inf, inf, (2,), "
+            "float32); give its Box the finite low and high it acts in",
+            "DictObservation-v0": "error: DictObservation-v0 needs a flat Box observation, got Dict('a': Box(-1.0, "
+            "1.0, (3,), float32)): wrap it in gymnasium's FlattenObservation",
+            "ImageObservation-v0": "error: ImageObservation-v0 needs a flat Box observation, got Box(0, 255, (4, 4, "
+            "3), uint8): wrap it in gymnasium's FlattenObservation",
+        }
+        for env_id, line in expected.items():
+            with pytest.raises(SystemExit) as exc:
+                main(["--env-id", env_id, "--run-dir", "run"])
+            assert exc.value.code == 2
+            assert capsys.readouterr().err == line + "\n"
+            assert not Path("run").exists()
+    finally:
+        for env_id in envs:
+            del common.gym.registry[env_id]
 
 
 def test_a_run_that_never_trains_says_so_in_its_header(in_tmp, capsys):
