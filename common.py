@@ -428,8 +428,12 @@ def make_offline_env(
     """An offline run's evaluation (env, env_id, env_kwargs, the id's source): --env-id, else the Minari spec, else
     the D4RL file's family on v4 (hopper_medium-v2.hdf5 -> Hopper-v4), sizes checked against the data."""
     env_kwargs: dict[str, Any] = {}
+    match = re.match(r"(hopper|halfcheetah|walker2d|ant)[_-]", Path(dataset).name.lower())
+    recorded_on = data.env_spec.id if data.env_spec is not None else match and D4RL_FILE_FAMILIES[match.group(1)]
     if env_id is not None:
         env_source = "command line"
+        if recorded_on and env_family(recorded_on) != env_family(env_id):  # sizes can match (Walker2d's, HalfCheetah's)
+            print(f"warning: --env-id {env_id} is not the dataset's task ({recorded_on})", file=sys.stderr)
         if data.env_spec is not None and data.env_spec.kwargs:  # the data's dynamics may not be the defaults'
             print(
                 f"warning: --env-id {env_id} runs with its defaults, not the dataset's {data.env_spec.kwargs}",
@@ -437,11 +441,10 @@ def make_offline_env(
             )
     elif data.env_spec is not None:
         env_id, env_kwargs, env_source = data.env_spec.id, dict(data.env_spec.kwargs), "Minari dataset spec"
+    elif match is None:
+        raise ConfigError(f"cannot tell the environment of {dataset}; pass --env-id")
     else:
-        match = re.match(r"(hopper|halfcheetah|walker2d|ant)[_-]", Path(dataset).name.lower())
-        if match is None:
-            raise ConfigError(f"cannot tell the environment of {dataset}; pass --env-id")
-        env_id = f"{D4RL_FILE_FAMILIES[match.group(1)]}-{D4RL_ENV_VERSION}"
+        env_id = f"{recorded_on}-{D4RL_ENV_VERSION}"
         env_source = f"D4RL file name ({D4RL_ENV_VERSION}: the dynamics D4RL was recorded on)"
     if env_family(env_id) == "Ant" and data.observations.shape[1] in (111, 27):
         if data.observations.shape[1] == 111:  # D4RL's Ant: 27 real dimensions, then 84 zeros (cfrc_ext)

@@ -194,6 +194,21 @@ def test_a_dataset_spec_s_keywords_apply_without_env_id_and_are_named_when_dropp
     assert capsys.readouterr().err == expected
 
 
+def test_an_env_id_of_another_task_than_the_dataset_s_is_named(d4rl_hdf5, capsys):
+    """Sizes alone let Walker2d data run on HalfCheetah (17/6 both): a family other than the file
+    name's or the Minari spec's is one warning line (before: silent); the same family is not."""
+    data = common.load_offline_dataset(str(d4rl_hdf5))
+    common.make_offline_env("Hopper-v5", data, "data/hopper_medium-v2.hdf5")
+    common.make_offline_env("Hopper-v5", data, "data/my_own.hdf5")  # a name that names no family
+    assert capsys.readouterr().err == ""
+    env, env_id, _, source = common.make_offline_env("Hopper-v5", data, "data/walker2d_medium-v2.hdf5")
+    assert (env_id, source) == ("Hopper-v5", "command line")
+    assert capsys.readouterr().err == "warning: --env-id Hopper-v5 is not the dataset's task (Walker2d)\n"
+    data.env_spec = gym.spec("Walker2d-v5")  # as a Minari spec
+    common.make_offline_env("Hopper-v4", data, "x")
+    assert capsys.readouterr().err == "warning: --env-id Hopper-v4 is not the dataset's task (Walker2d-v5)\n"
+
+
 def ant_v4_rows(n: int) -> tuple[np.ndarray, np.ndarray]:
     env = gym.make("Ant-v4")
     env.action_space.seed(0)
