@@ -129,8 +129,8 @@ def make_env(env_id: str, **kwargs: Any) -> gym.Env:
         problem = (
             f"{env_id} has a {type(space).__name__} action space; these algorithms need a continuous Box action space"
         )
-    elif not (np.isfinite(space.low).all() and np.isfinite(space.high).all()):
-        problem = f"{env_id} has an unbounded action space {space}; give its Box the finite low and high it acts in"
+    elif len(space.shape) != 1 or not (np.isfinite(space.low).all() and np.isfinite(space.high).all()):
+        problem = f"{env_id} has the action space {space}; these algorithms need a flat Box with finite low and high"
     elif not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
         problem = f"{env_id} needs a flat Box observation, got {obs_space}: wrap it in gymnasium's FlattenObservation"
     else:

@@ -407,12 +407,13 @@ class _Spaces(common.gym.Env):
 
 
 def test_an_environment_the_scripts_cannot_run_is_one_line_saying_what_to_do(in_tmp, capsys):
-    """A missing dependency is not an unknown id; an unbounded action Box and a Dict or image
-    observation say what would make them runnable (before: "a bounded Box is needed", no hint)."""
+    """A missing dependency is not an unknown id; an unbounded or 2-D action Box (before: a traceback
+    from the actor) and a Dict or image observation say what the scripts need."""
     box, flat = common.gym.spaces.Box, common.gym.spaces.Box(-1, 1, (3,))
     envs = {
         "NeedsBox2D-v0": (_NeedsBox2D, {}),
         "UnboundedAction-v0": (_Spaces, dict(action_space=box(-np.inf, np.inf, (2,)), observation_space=flat)),
+        "MatrixAction-v0": (_Spaces, dict(action_space=box(-1, 1, (2, 2)), observation_space=flat)),
         "DictObservation-v0": (_Spaces, dict(action_space=flat, observation_space=common.gym.spaces.Dict(a=flat))),
         "ImageObservation-v0": (_Spaces, dict(action_space=flat, observation_space=box(0, 255, (4, 4, 3), np.uint8))),
     }
@@ -423,8 +424,10 @@ def test_an_environment_the_scripts_cannot_run_is_one_line_saying_what_to_do(in_
         expected = {
             "NeedsBox2D-v0": "error: environment 'NeedsBox2D-v0' cannot be made: Box2D is not installed, run "
             '`pip install "gymnasium[box2d]"`',
-            "UnboundedAction-v0": "error: UnboundedAction-v0 has an unbounded action space Box(-inf, inf, (2,), "
-            "float32); give its Box the finite low and high it acts in",
+            "UnboundedAction-v0": "error: UnboundedAction-v0 has the action space Box(-inf, inf, (2,), float32); "
+            "these algorithms need a flat Box with finite low and high",
+            "MatrixAction-v0": "error: MatrixAction-v0 has the action space Box(-1.0, 1.0, (2, 2), float32); these "
+            "algorithms need a flat Box with finite low and high",
             "DictObservation-v0": "error: DictObservation-v0 needs a flat Box observation, got Dict('a': Box(-1.0, "
             "1.0, (3,), float32)): wrap it in gymnasium's FlattenObservation",
             "ImageObservation-v0": "error: ImageObservation-v0 needs a flat Box observation, got Box(0, 255, (4, 4, "
