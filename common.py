@@ -432,8 +432,6 @@ def make_offline_env(
     recorded_on = data.env_spec.id if data.env_spec is not None else match and D4RL_FILE_FAMILIES[match.group(1)]
     if env_id is not None:
         env_source = "command line"
-        if recorded_on and env_family(recorded_on) != env_family(env_id):  # sizes can match (Walker2d's, HalfCheetah's)
-            print(f"warning: --env-id {env_id} is not the dataset's task ({recorded_on})", file=sys.stderr)
         if data.env_spec is not None and data.env_spec.kwargs:  # the data's dynamics may not be the defaults'
             print(
                 f"warning: --env-id {env_id} runs with its defaults, not the dataset's {data.env_spec.kwargs}",
@@ -463,6 +461,8 @@ def make_offline_env(
             f"{data.source}: observation/action sizes {sizes[0]}/{sizes[1]} do not match "
             f"{env_id}'s {env_sizes[0]}/{env_sizes[1]}"
         )
+    if recorded_on and env_family(recorded_on) != env_family(env_id):  # sizes can match (Walker2d's, HalfCheetah's)
+        print(f"warning: --env-id {env_id} is not the dataset's task ({recorded_on})", file=sys.stderr)
     return env, env_id, env_kwargs, env_source
 
 
