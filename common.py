@@ -112,9 +112,9 @@ def make_env(env_id: str, **kwargs: Any) -> gym.Env:
             warnings.simplefilter("ignore", DeprecationWarning)
             env = gym.make(env_id, **kwargs)
     except (gym.error.Error, ImportError) as err:  # gymnasium 1.x raises ImportError for Hopper-v3
-        name = env_id.rsplit("-v", 1)[0]
+        name, _, version = env_id.rpartition("-v")  # a version that is no number ('5 '): not a removed version
         versions = [s.version for s in gym.registry.values() if s.name == name.split("/")[-1] and s.version]
-        if versions and f"{name}-v{max(versions)}" != env_id:
+        if versions and version.isdigit() and f"{name}-v{max(versions)}" != env_id:
             major = gym.__version__.split(".")[0]
             raise ConfigError(
                 f"{env_id} is not available in gymnasium {major}.x: use {name}-v{max(versions)}"
@@ -973,7 +973,8 @@ def make_envs(args: Any) -> tuple[gym.Env, gym.Env, OfflineDataset | None, str, 
         data = load_offline_dataset(args.dataset)
         env, env_id, env_kwargs, env_source = make_offline_env(args.env_id, data, args.dataset)
     else:
-        env_id, env_kwargs, env_source = args.env_id or DEFAULT_ENV_ID, {}, "command line" if args.env_id else "default"
+        env_kwargs, env_source = {}, "default" if args.env_id is None else "command line"
+        env_id = DEFAULT_ENV_ID if args.env_id is None else args.env_id  # "" (an unset shell variable): not Hopper-v5
         env = ReplayableEpisode(make_env(env_id))
     render = {"render_mode": "rgb_array"} if args.capture_video else {}
     return env, make_env(env_id, **env_kwargs, **render), data, env_id, env_kwargs, env_source

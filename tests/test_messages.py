@@ -408,7 +408,9 @@ class _Spaces(common.gym.Env):
 
 def test_an_environment_the_scripts_cannot_run_is_one_line_saying_what_to_do(in_tmp, capsys):
     """A missing dependency is not an unknown id; an unbounded or 2-D action Box (before: a traceback
-    from the actor) and a Dict or image observation say what the scripts need."""
+    from the actor) and a Dict or image observation say what the scripts need; a trailing space is
+    not 'use Hopper-v5' (before: "Hopper-v5  is not available ...: use Hopper-v5"), and an empty
+    --env-id is not the default Hopper-v5 (before: a Hopper run)."""
     box, flat = common.gym.spaces.Box, common.gym.spaces.Box(-1, 1, (3,))
     envs = {
         "NeedsBox2D-v0": (_NeedsBox2D, {}),
@@ -433,6 +435,13 @@ def test_an_environment_the_scripts_cannot_run_is_one_line_saying_what_to_do(in_
             "ImageObservation-v0": "error: ImageObservation-v0 needs a flat Box observation, got Box(0, 255, (4, 4, "
             "3), uint8): wrap it in gymnasium's FlattenObservation",
         }
+        malformed = (
+            "(Malformed environment ID: {}. (Currently all IDs must be of the form [namespace/](env-name)-v(version). "
+        )
+        expected["Hopper-v5 "] = (
+            "error: unknown environment id 'Hopper-v5 ' " + malformed.format("Hopper-v5 ") + "(namespace is optional)))"
+        )
+        expected[""] = "error: unknown environment id '' " + malformed.format("") + "(namespace is optional)))"
         for env_id, line in expected.items():
             with pytest.raises(SystemExit) as exc:
                 main(["--env-id", env_id, "--run-dir", "run"])
