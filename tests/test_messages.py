@@ -453,6 +453,22 @@ def test_an_environment_the_scripts_cannot_run_is_one_line_saying_what_to_do(in_
             del common.gym.registry[env_id]
 
 
+def test_an_environment_without_a_time_limit_is_named(capsys):
+    """Registered without max_episode_steps, an episode ends only when the environment ends it: one
+    that never does hung the first evaluation, where a SIGTERM waits for the step's end (before: no word)."""
+    flat = common.gym.spaces.Box(-1, 1, (3,))
+    common.gym.register("NoTimeLimit-v0", entry_point=_Spaces, kwargs=dict(action_space=flat, observation_space=flat))
+    try:
+        td3_sqt = importlib.import_module("td3_sqt")
+        common.make_envs(td3_sqt.Args(env_id="Pendulum-v1"))
+        assert capsys.readouterr().err == ""
+        common.make_envs(td3_sqt.Args(env_id="NoTimeLimit-v0"))
+        expected = "warning: NoTimeLimit-v0 has no time limit: episodes end only when it ends them\n"
+        assert capsys.readouterr().err == expected
+    finally:
+        del common.gym.registry["NoTimeLimit-v0"]
+
+
 def test_a_run_that_never_trains_says_so_in_its_header(in_tmp, capsys):
     out, _, result = run("td3_sqt", capsys, learning_starts=400, total_timesteps=300, eval_freq=300)
     assert ("  no update: --learning-starts 400 is not below --total-timesteps 300, so this run never trains"
