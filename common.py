@@ -976,7 +976,7 @@ def make_envs(args: Any) -> tuple[gym.Env, gym.Env, OfflineDataset | None, str, 
         env_kwargs, env_source = {}, "default" if args.env_id is None else "command line"
         env_id = DEFAULT_ENV_ID if args.env_id is None else args.env_id  # "" (an unset shell variable): not Hopper-v5
         env = ReplayableEpisode(make_env(env_id))
-        if env.spec is not None and env.spec.max_episode_steps is None:  # one that never ends hangs the evaluation
+        if not env.has_wrapper_attr("_max_episode_steps"):  # no TimeLimit: one that never ends hangs the evaluation
             print(f"warning: {env_id} has no time limit: episodes end only when it ends them", file=sys.stderr)
     render = {"render_mode": "rgb_array"} if args.capture_video else {}
     return env, make_env(env_id, **env_kwargs, **render), data, env_id, env_kwargs, env_source
