@@ -422,6 +422,32 @@ def test_a_damaged_run_is_repeated_alone(first_sweep, tmp_path, capsys):
 
 @pytest.mark.slow
 @RAY
+def test_a_resume_refused_as_still_going_never_empties_the_run(first_sweep, tmp_path, capsys):
+    """An earlier attempt's script still holds the run (an orphan past STOP_TIMEOUT_S): its --resume is refused,
+    and the restart that a refused checkpoint gets would empty the directory under it. It fails instead."""
+    import fcntl
+
+    out = tmp_path / "out"
+    shutil.copytree(first_sweep[0], out)
+    held = "td3/Hopper-v5/alpha_0/seed_1"
+    csv = out / held / "evaluations.csv"
+    csv.write_text("".join(csv.read_text().splitlines(keepends=True)[:-1]))  # unfinished: the sweep resumes it
+    before = {k: v for k, v in snapshot(out).items() if not k.startswith("logs/")}
+    fd = os.open(out / held, os.O_RDONLY)  # as the orphaned script holds it
+    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    try:
+        assert sweep.main(["--retries", "0", *grid_argv(out)]) == 1
+    finally:
+        os.close(fd)
+    assert runs_touched(before, {k: v for k, v in snapshot(out).items() if not k.startswith("logs/")}) == set()
+    entry = json.loads((out / "sweep.json").read_text())["runs"][held]
+    assert (entry["state"], entry["action"], entry["exit_code"]) == ("failed", "resume", 2)
+    assert entry["error"] == (f"exit code 2: --resume {out / held}: the run is still going in another process; "
+                              "stop it first")  # fmt: skip
+
+
+@pytest.mark.slow
+@RAY
 def test_rerun_with_other_arguments_is_refused(first_sweep, capsys):
     out, _ = first_sweep
     assert sweep.main(["--dry-run", *grid_argv(out, "--gamma", "0.9")]) == 2

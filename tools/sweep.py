@@ -919,10 +919,11 @@ def execute(args: Args, grid: Grid, argv: list[str], previous: dict) -> int:
             else:
                 error = result.get("error") or f"exit code {result['exit_code']}"
             bad_input = result["exit_code"] == 2 and action != "resume"  # the script's one line: the same each try
-            lines = log.read_text().splitlines() if bad_input and log.is_file() else []
+            lines = log.read_text().splitlines() if result["exit_code"] == 2 and log.is_file() else []
             if said := [line for line in lines if line.startswith("error: ")]:
                 error += f": {said[-1][len('error: ') :]}"
-            if action == "resume" and result["exit_code"] in (0, 2) and run.name not in refused:
+            still_going = "still going in another process" in error  # an orphan past STOP_TIMEOUT_S: never rmtree it
+            if action == "resume" and result["exit_code"] in (0, 2) and run.name not in refused and not still_going:
                 # The checkpoint does not fit the directory (its evaluations.csv lost rows, say): the
                 # script changed nothing, and only a fresh start can finish the run. Not a retry.
                 refused.add(run.name)
