@@ -625,11 +625,7 @@ def check_args(args: Any) -> None:
         if value is not None and not isinstance(value, str) and value not in valid:  # str: --alpha auto
             raise ConfigError(f"{flag(name)} must be {valid.describe(value)}, got {value}")
     if args.run_dir is not None and args.resume is None:  # new or empty: a run never writes into another's
-        run_dir = Path(args.run_dir)
-        if run_dir.exists() and not run_dir.is_dir():
-            raise ConfigError(f"--run-dir {args.run_dir} is a file, not a directory")
-        if run_dir.is_dir() and any(run_dir.iterdir()):
-            raise ConfigError(f"--run-dir {args.run_dir} already holds files; give a new or empty directory")
+        check_new_run_dir(args.run_dir)
     if args.offline and args.dataset is None:
         raise ConfigError("--offline needs --dataset (a D4RL HDF5 file or a Minari dataset)")
     if args.dataset is not None and not args.offline:
@@ -657,6 +653,28 @@ def check_args(args: Any) -> None:
             getattr(args, name) and importlib.import_module(module)
         except ImportError:
             raise ConfigError(f"{flag(name)} needs {module}: pip install {module}") from None
+
+
+def check_new_run_dir(run_dir: str) -> None:
+    """--run-dir, before anything is made: a new or empty directory that this process can make and write into."""
+    if not run_dir.isprintable():  # a newline: every line that names the directory would break
+        raise ConfigError(f"--run-dir {run_dir!r}: the name has a newline or another control character")
+    path = Path(run_dir).absolute()
+    try:
+        if path.exists() and not path.is_dir():
+            raise ConfigError(f"--run-dir {run_dir} is a file, not a directory")
+        if path.is_dir() and any(path.iterdir()):
+            raise ConfigError(f"--run-dir {run_dir} already holds files; give a new or empty directory")
+        there = next(p for p in (path, *path.parents) if p.exists())  # what exists of it: the rest is to be made
+        longest = os.pathconf(there, "PC_NAME_MAX")
+    except OSError as err:  # a name too long, a directory that cannot be read
+        raise ConfigError(f"--run-dir {run_dir}: {err.strerror}") from None
+    if not there.is_dir():
+        raise ConfigError(f"--run-dir {run_dir}: {there} is a file, not a directory")
+    if not os.access(there, os.W_OK | os.X_OK):
+        raise ConfigError(f"--run-dir {run_dir}: {there} is not writable (its permissions, or a read-only filesystem)")
+    if any(len(os.fsencode(name)) > longest for name in path.relative_to(there).parts):
+        raise ConfigError(f"--run-dir {run_dir}: a name in it is longer than this filesystem's {longest} bytes")
 
 
 # --sqt-form, where SQT's penalty enters the target: the SQT authors' code and eq. 11 differ there (docs/fidelity.md).

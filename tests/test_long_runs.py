@@ -489,6 +489,43 @@ def test_resume_drops_a_row_cut_off_by_the_kill(small_runs):
     assert {len(row) for row in rows} == {len(common.EVAL_COLUMNS)} and "-1.25" not in rows[-1]
 
 
+SMALL_TD3 = ["--env-id", ENV_ID, "--total-timesteps", "60", "--learning-starts", "20", "--eval-freq", "30",
+             "--eval-episodes", "1", "--checkpoint-freq", "30", "--batch-size", "64", "--no-compile"]  # fmt: skip
+
+
+def assert_cli_exit(main, argv: list[str], capsys, code: int, expected: str) -> None:
+    """`main(argv)` exits `code`, its stderr's last line `expected` and no traceback."""
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    err = capsys.readouterr().err
+    assert exc.value.code == code and "Traceback" not in err, err
+    assert err.replace("\r", "\n").strip().splitlines()[-1] == expected, err
+
+
+def test_a_run_dir_that_cannot_be_made_is_one_line_before_anything(tmp_path, capsys, monkeypatch):
+    """A --run-dir through a file, with a name too long for the filesystem, in a directory this process cannot
+    write or with a newline in it was a traceback (from mkdir, exists() or the first write) after the environments
+    were made, or (the newline) a run whose every line naming its directory broke: now one line, exit 2."""
+    td3_sqt = importlib.import_module("td3_sqt")
+    (tmp_path / "afile").write_text("")
+    long, nested = "x" * 300, tmp_path / "new" / ("y" * 300)
+    cases = {
+        f"{tmp_path}/afile/run": f"--run-dir {tmp_path}/afile/run: {tmp_path}/afile is a file, not a directory",
+        f"{tmp_path}/{long}": f"--run-dir {tmp_path}/{long}: File name too long",
+        str(nested): f"--run-dir {nested}: a name in it is longer than this filesystem's 255 bytes",
+        f"{tmp_path}/new\nline": f"--run-dir '{tmp_path}/new\\nline': the name has a newline or another control "
+        "character",
+    }  # fmt: skip
+    for run_dir, expected in cases.items():
+        assert_cli_exit(td3_sqt.main, [*SMALL_TD3, "--run-dir", run_dir], capsys, 2, f"error: {expected}")
+    monkeypatch.setattr(common.os, "access", lambda path, mode: False)  # as chmod 555 does to a user (not root)
+    expected = f"error: --run-dir {tmp_path}/ro/run: {tmp_path} is not writable (its permissions, or a read-only "
+    expected += "filesystem)"
+    assert_cli_exit(td3_sqt.main, [*SMALL_TD3, "--run-dir", f"{tmp_path}/ro/run"], capsys, 2, expected)
+    assert [p.name for p in tmp_path.iterdir()] == ["afile"]  # nothing made
+
+
 def test_checkpoint_writes_are_atomic(tmp_path, monkeypatch):
     """A kill while checkpoint.pt is written (here: torch.save failing half-way) leaves the previous
     one whole and no temporary file behind."""
