@@ -1194,7 +1194,7 @@ class Outputs:
 
     def __init__(self, run: Run, resumed: Resumed | None):
         args, run_dir, data = run.args, run.run_dir, run.data
-        self.track, self.lock = args.track, hold_run_dir(run_dir)  # before a resumed run's files change
+        self.track, self.lock = args.track, hold_run_dir(run_dir, resumed is None)  # before any file changes
         if resumed is None:
             dataset = None if data is None else {"source": data.source, "transitions": len(data)}
             config = {"algorithm": run.name, "script": run.script, "args": run.settings}
@@ -1371,20 +1371,25 @@ class Resumed:
     eval_lines: list[bytes]
 
 
-def hold_run_dir(run_dir: Path) -> int | None:
+def hold_run_dir(run_dir: Path, new: bool = False) -> int | None:
     """An exclusive flock on the run directory, held while a run writes it (None without locks), so that --resume of
-    a run still going in another process is refused: both would write its files, each over the other's."""
+    a run still going in another process is refused: both would write its files, each over the other's. A `new` run
+    holding it finds the directory still empty, or another run started in it at the same time."""
     if fcntl is None:
         return None
     fd = os.open(run_dir, os.O_RDONLY)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        return fd
+        if not (new and any(run_dir.iterdir())):
+            return fd
     except OSError as err:  # BlockingIOError: held; another: a filesystem without locks
-        os.close(fd)
-        if isinstance(err, BlockingIOError):
-            raise ConfigError(f"--resume {run_dir}: the run is still going in another process; stop it first") from None
-    return None
+        if not isinstance(err, BlockingIOError):
+            os.close(fd)
+            return None
+    os.close(fd)
+    if new:
+        raise ConfigError(f"--run-dir {run_dir}: another run started in it at the same time; give each its own")
+    raise ConfigError(f"--resume {run_dir}: the run is still going in another process; stop it first")
 
 
 def open_resume(args: Any, script: str) -> Resumed:

@@ -526,6 +526,32 @@ def test_a_run_dir_that_cannot_be_made_is_one_line_before_anything(tmp_path, cap
     assert [p.name for p in tmp_path.iterdir()] == ["afile"]  # nothing made
 
 
+def test_two_new_runs_in_one_run_dir_at_once(tmp_path, capsys, monkeypatch):
+    """Two runs started at once with the same new --run-dir both found it empty; the second was then refused
+    as `--resume DIR: the run is still going` (it had no --resume), or, when the first had already written and
+    let go, wrote its files over the first's. Now a new run takes the lock, then finds the directory still empty."""
+    td3_sqt = importlib.import_module("td3_sqt")
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    fd = os.open(run_dir, os.O_RDONLY)  # as the other run, starting, holds it
+    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    expected = f"error: --run-dir {run_dir}: another run started in it at the same time; give each its own"
+    try:
+        assert_cli_exit(td3_sqt.main, [*SMALL_TD3, "--run-dir", str(run_dir)], capsys, 2, expected)
+    finally:
+        os.close(fd)
+    assert list(run_dir.iterdir()) == []
+    make_run_dir = common.make_run_dir
+
+    def the_other_ran_meanwhile(*args):  # it wrote its files and let go while this one made its environments
+        (made := make_run_dir(*args)).joinpath("config.json").write_text("{}")
+        return made
+
+    monkeypatch.setattr(common, "make_run_dir", the_other_ran_meanwhile)
+    assert_cli_exit(td3_sqt.main, [*SMALL_TD3, "--run-dir", str(run_dir)], capsys, 2, expected)
+    assert [(p.name, p.read_text()) for p in run_dir.iterdir()] == [("config.json", "{}")]
+
+
 def test_checkpoint_writes_are_atomic(tmp_path, monkeypatch):
     """A kill while checkpoint.pt is written (here: torch.save failing half-way) leaves the previous
     one whole and no temporary file behind."""
