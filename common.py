@@ -1260,8 +1260,11 @@ def atomic_open(path: Path, mode: str = "wb") -> Iterator[Any]:
             yield f
             f.flush()
             os.fsync(f.fileno())
-    except BaseException:
+    except BaseException as err:
         tmp.unlink(missing_ok=True)
+        cause = err.__context__ if isinstance(err, RuntimeError) else err  # torch.save's error around a write's
+        if isinstance(cause, OSError) and cause.filename is None:  # a full disk: name the file
+            raise OSError(cause.errno, cause.strerror, str(path)) from None
         raise
     os.replace(tmp, path)
     fd = os.open(path.parent, os.O_RDONLY)  # the rename too survives a power cut
@@ -1768,6 +1771,9 @@ def main(train: Callable[[Any], dict[str, Any]], args_cls: type, script: str, ar
     except KeyboardInterrupt:
         print("interrupted: the outputs written so far are kept", file=sys.stderr)
         raise SystemExit(130) from None
+    except OSError as err:  # a write that failed (a full disk): the files stay as last written whole
+        print(f"error: {err}; the run stopped, its files kept as last written whole", file=sys.stderr)
+        raise SystemExit(1) from None
     finally:
         signal.signal(signal.SIGTERM, previous)
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import errno
 import fcntl
 import importlib
 import json
@@ -550,6 +551,36 @@ def test_two_new_runs_in_one_run_dir_at_once(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(common, "make_run_dir", the_other_ran_meanwhile)
     assert_cli_exit(td3_sqt.main, [*SMALL_TD3, "--run-dir", str(run_dir)], capsys, 2, expected)
     assert [(p.name, p.read_text()) for p in run_dir.iterdir()] == [("config.json", "{}")]
+
+
+def test_a_full_disk_at_a_checkpoint_stops_with_one_line_and_resumes_exactly(tmp_path, capsys, monkeypatch):
+    """The disk filled up while checkpoint.pt was written: the run ended in a traceback whose last line was
+    torch's `RuntimeError: [enforce fail at inline_container.cc:672] . unexpected pos ...`. Now one line naming the
+    file and the cause, exit 1; the previous checkpoint is whole and --resume goes on as the straight run."""
+    td3_sqt = importlib.import_module("td3_sqt")
+    save, saves = torch.save, []
+
+    def full_disk_at_the_second(obj, f):
+        saves.append(obj["step"])
+        if len(saves) < 2:
+            return save(obj, f)
+        try:
+            f.write(b"PK\x03\x04 part of a zip")
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        except OSError:  # what torch.save raises then, the OSError as its context
+            raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 3468608 vs 3468544")  # noqa: B904
+
+    monkeypatch.setattr(torch, "save", full_disk_at_the_second)
+    run_dir = tmp_path / "full"
+    expected = (f"error: [Errno 28] No space left on device: '{run_dir / 'checkpoint.pt'}'; the run stopped, its files "
+                "kept as last written whole")  # fmt: skip
+    assert_cli_exit(td3_sqt.main, [*SMALL_TD3, "--run-dir", str(run_dir)], capsys, 1, expected)
+    assert saves == [30, 60] and load(run_dir)["step"] == 30 and not (run_dir / "checkpoint.pt.tmp").exists()
+    assert [r["step"] for r in eval_rows(run_dir)] == ["0", "30", "60"]
+    monkeypatch.setattr(torch, "save", save)
+    td3_sqt.main(["--resume", str(run_dir)])
+    td3_sqt.main([*SMALL_TD3, "--run-dir", str(tmp_path / "straight")])
+    assert eval_rows(run_dir) == eval_rows(tmp_path / "straight")
 
 
 def test_checkpoint_writes_are_atomic(tmp_path, monkeypatch):
