@@ -655,10 +655,10 @@ def check_args(args: Any) -> None:
             raise ConfigError(f"{flag(name)} needs {module}: pip install {module}") from None
 
 
-def check_new_run_dir(run_dir: str) -> None:
+def check_new_run_dir(run_dir: str | Path) -> None:
     """--run-dir, before anything is made: a new or empty directory that this process can make and write into."""
-    if not run_dir.isprintable():  # a newline: every line that names the directory would break
-        raise ConfigError(f"--run-dir {run_dir!r}: the name has a newline or another control character")
+    if not str(run_dir).isprintable():  # a newline: every line that names the directory would break
+        raise ConfigError(f"--run-dir {str(run_dir)!r}: the name has a newline or another control character")
     path = Path(run_dir).absolute()
     try:
         if path.exists() and not path.is_dir():
