@@ -478,6 +478,7 @@ import hashlib  # noqa: E402
 import importlib  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
+import shlex  # noqa: E402
 import signal  # noqa: E402
 import threading  # noqa: E402
 import time  # noqa: E402
@@ -1498,7 +1499,7 @@ class Interrupted(Exception):
 
     def __init__(self, signum: int, step: int, run_dir: Path, script: str, checkpointed: bool):
         self.signum = signum
-        then = f": checkpoint written; continue with `python {script} --resume {run_dir}`"
+        then = f": checkpoint written; continue with `python {script} --resume {shlex.quote(str(run_dir))}`"
         if not checkpointed:
             then = " (--checkpoint-freq 0: no checkpoint); the outputs are kept"
         super().__init__(f"interrupted by {signal.Signals(signum).name} at step {step:,}{then}")

@@ -448,6 +448,13 @@ def test_resume_with_flags_that_agree_and_a_larger_total(tmp_path, capsys, small
     assert load(run_dir)["step"] == 90
 
 
+def test_the_resume_hint_pastes_a_path_with_spaces_whole():
+    """The interrupt line's command is copied into a shell: a run directory with a space is quoted."""
+    said = str(common.Interrupted(signal.SIGTERM, 5, Path("/tmp/my runs/x"), "td3_sqt.py", True))
+    assert said.endswith("continue with `python td3_sqt.py --resume '/tmp/my runs/x'`")
+    assert str(common.Interrupted(signal.SIGTERM, 5, Path("/tmp/x"), "td3_sqt.py", True)).endswith("--resume /tmp/x`")
+
+
 def test_resume_of_a_run_still_going_is_refused(small_runs, capsys, monkeypatch):
     """A --resume of a run still going in another process wrote its files over the first's (evaluations.csv lost
     the first's later rows): a run holds a lock on its directory while it runs, and --resume refuses a held one."""
