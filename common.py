@@ -473,6 +473,7 @@ import copy  # noqa: E402
 import csv  # noqa: E402
 import dataclasses  # noqa: E402
 import difflib  # noqa: E402
+import errno  # noqa: E402
 import functools  # noqa: E402
 import hashlib  # noqa: E402
 import importlib  # noqa: E402
@@ -662,16 +663,14 @@ def check_new_run_dir(run_dir: str | Path) -> None:
         raise ConfigError(f"--run-dir {str(run_dir)!r}: the name has a newline or another control character")
     path = Path(run_dir).absolute()
     try:
-        if path.exists() and not path.is_dir():
-            raise ConfigError(f"--run-dir {run_dir} is a file, not a directory")
         if path.is_dir() and any(path.iterdir()):
             raise ConfigError(f"--run-dir {run_dir} already holds files; give a new or empty directory")
         there = next(p for p in (path, *path.parents) if p.exists())  # what exists of it: the rest is to be made
+        if not there.is_dir():
+            raise ConfigError(f"--run-dir {run_dir}{'' if there == path else f': {there}'} is a file, not a directory")
         longest = os.pathconf(there, "PC_NAME_MAX")
     except OSError as err:  # a name too long, a directory that cannot be read
         raise ConfigError(f"--run-dir {run_dir}: {err.strerror}") from None
-    if not there.is_dir():
-        raise ConfigError(f"--run-dir {run_dir}: {there} is a file, not a directory")
     if not os.access(there, os.W_OK | os.X_OK):
         raise ConfigError(f"--run-dir {run_dir}: {there} is not writable (its permissions, or a read-only filesystem)")
     if any(len(os.fsencode(name)) > longest for name in path.relative_to(there).parts):
@@ -1384,12 +1383,14 @@ def hold_run_dir(run_dir: Path, new: bool = False) -> int | None:
     fd = os.open(run_dir, os.O_RDONLY)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        if not (new and any(run_dir.iterdir())):
+    except BlockingIOError:  # another process holds it
+        pass
+    except OSError:  # a filesystem without locks
+        os.close(fd)
+        return None
+    else:
+        if not (new and any(run_dir.iterdir())):  # a new run's, held: still empty
             return fd
-    except OSError as err:  # BlockingIOError: held; another: a filesystem without locks
-        if not isinstance(err, BlockingIOError):
-            os.close(fd)
-            return None
     os.close(fd)
     if new:
         raise ConfigError(f"--run-dir {run_dir}: another run started in it at the same time; give each its own")
@@ -1772,7 +1773,9 @@ def main(train: Callable[[Any], dict[str, Any]], args_cls: type, script: str, ar
     except KeyboardInterrupt:
         print("interrupted: the outputs written so far are kept", file=sys.stderr)
         raise SystemExit(130) from None
-    except OSError as err:  # a write that failed (a full disk): the files stay as last written whole
+    except OSError as err:  # a write the disk refused: the files stay as last written whole (atomic_open)
+        if err.errno not in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
+            raise
         print(f"error: {err}; the run stopped, its files kept as last written whole", file=sys.stderr)
         raise SystemExit(1) from None
     finally:
