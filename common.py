@@ -1189,7 +1189,7 @@ def make_run_dir(env_id: str, exp_name: str, seed: int, run_dir: str | Path | No
         path = Path(run_dir).resolve()
         path.mkdir(parents=True, exist_ok=True)
         return path
-    base = Path("runs").resolve() / f"{env_id.replace('/', '_')}__{exp_name}__{seed}__{int(time.time())}"
+    base = Path("runs").resolve() / (f"{env_id}__{exp_name}".replace("/", "_") + f"__{seed}__{int(time.time())}")
     path, n = base, 1
     while True:
         try:
@@ -1357,13 +1357,14 @@ def _reason(err: BaseException) -> str:
     return (text if len(text) <= 200 else text[:200].rsplit(" ", 1)[0] + " ...") or type(err).__name__
 
 
-def _flag_value(argv: Sequence[str], name: str) -> str | None:
+def _flag_values(argv: Sequence[str], name: str) -> list[str]:
+    """Every value given to the flag `name` (tyro takes the last): `--a-b x`, `--a-b=x`, `--a_b x`."""
+    values = []
     for i, arg in enumerate(argv):
-        if arg == name and i + 1 < len(argv):
-            return argv[i + 1]
-        if arg.startswith(name + "="):
-            return arg[len(name) + 1 :]
-    return None
+        given, equals, value = arg.partition("=")
+        if given.replace("_", "-") == name and (equals or i + 1 < len(argv)):
+            values.append(value if equals else argv[i + 1])
+    return values
 
 
 def read_run_config(run_dir: str | Path, script: str, args: Any) -> dict[str, Any]:
@@ -1774,14 +1775,11 @@ def check_numbers(args_cls: type, argv: Sequence[str]) -> None:
     (tyro's is a box): `--alpha 0.1x`, `--total-timesteps 1e6` (an integer flag), `--sqt-form foo`."""
     for name, hint in typing.get_type_hints(args_cls).items():
         kinds = _kinds(hint)
-        numbers, value = kinds & {int, float}, _flag_value(argv, flag(name))
-        words = [str(word) for word in _words(kinds)]
-        if value is None or not (numbers or words):
-            continue
-        words += ["None"] if type(None) in kinds else []
-        if value in words or (numbers and _is_number(value, integer=numbers == {int})):
-            continue
-        raise ConfigError(f"{flag(name)} takes {_said(kinds)}, got {value!r}")
+        numbers, words = kinds & {int, float}, [str(word) for word in _words(kinds)]
+        words += ["None"] if type(None) in kinds and (numbers or words) else []
+        for value in _flag_values(argv, flag(name)) if numbers or words else ():
+            if value not in words and not (numbers and _is_number(value, integer=numbers == {int})):
+                raise ConfigError(f"{flag(name)} takes {_said(kinds)}, got {value!r}")
 
 
 def parse_args(args_cls: type, argv: Sequence[str], default: Any) -> Any:
@@ -1800,8 +1798,8 @@ def main(train: Callable[[Any], dict[str, Any]], args_cls: type, script: str, ar
     try:
         check_flags(args_cls, argv)
         check_numbers(args_cls, argv)
-        run_dir = _flag_value(argv, "--resume")  # its run's settings are the defaults: each flag given is a change
-        train(parse_args(args_cls, argv, args_cls() if run_dir is None else resume_args(args_cls, run_dir, script)))
+        run_dir = _flag_values(argv, "--resume")[-1:]  # its run's settings are the defaults: a flag given is a change
+        train(parse_args(args_cls, argv, resume_args(args_cls, run_dir[0], script) if run_dir else args_cls()))
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         raise SystemExit(2) from None

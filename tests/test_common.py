@@ -12,6 +12,7 @@ import json
 import signal
 import subprocess
 import sys
+from pathlib import Path
 
 import gymnasium as gym
 import h5py
@@ -62,6 +63,14 @@ def test_complete_return_horizon():
     for gamma in (0.5, 0.95, 0.999, 0.999999, 1 - 1e-12, 0.01, 0.011):
         h = common.complete_return_horizon(gamma)
         assert gamma**h <= 0.01 and (h == 1 or gamma ** (h - 1) > 0.01), gamma  # the smallest such h
+
+
+def test_a_run_directory_s_name_has_no_subdirectory(in_tmp, monkeypatch):
+    """`--exp-name a/b` as `--env-id gymnasium/X` already was: one directory under runs/, not a nested one."""
+    monkeypatch.setattr(common.time, "time", lambda: 1700000000.5)
+    made = common.make_run_dir("gymnasium/Hopper-v5", "sweep/a", 3)
+    assert made == Path("runs").resolve() / "gymnasium_Hopper-v5__sweep_a__3__1700000000" and made.is_dir()
+    assert common.make_run_dir("gymnasium/Hopper-v5", "sweep/a", 3).name.endswith("__1700000000-2")
 
 
 def test_durations_as_the_footer_writes_them():

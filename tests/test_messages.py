@@ -358,6 +358,9 @@ def test_a_bad_number_is_one_line(name, in_tmp, capsys):
     assert_cli_error(main, ["--alpha", "0.1x"], capsys, "--alpha takes a number, auto or None, got '0.1x'")
     assert_cli_error(main, ["--total-timesteps", "1e6"], capsys, "--total-timesteps takes an integer, got '1e6'")
     assert_cli_error(main, ["--gamma", "high"], capsys, "--gamma takes a number, got 'high'")
+    # tyro takes a repeated flag's last value and `--a_b` as `--a-b`: each spelling and value is checked
+    assert_cli_error(main, ["--seed", "1", "--seed=x"], capsys, "--seed takes an integer, got 'x'")
+    assert_cli_error(main, ["--total_timesteps", "1e6"], capsys, "--total-timesteps takes an integer, got '1e6'")
 
 
 @pytest.mark.parametrize("flag, module", [("--track", "wandb"), ("--capture-video", "moviepy")])
