@@ -1010,7 +1010,13 @@ def make_envs(args: Any) -> tuple[gym.Env, gym.Env, OfflineDataset | None, str, 
     env is a ReplayableEpisode; offline it only gives the spaces."""
     data = None
     if args.offline:
-        data = load_offline_dataset(args.dataset)
+        try:
+            data = load_offline_dataset(args.dataset)
+        except ConfigError as err:  # config.json holds the path as given, from where the run started
+            moved = (
+                args.resume and Path(args.dataset).suffix in (".hdf5", ".h5") and not Path(args.dataset).is_absolute()
+            )
+            raise ConfigError(f"{err}{'; give --dataset its path from here' if moved else ''}") from None
         env, env_id, env_kwargs, env_source = make_offline_env(args.env_id, data, args.dataset)
     else:
         env_kwargs, env_source = {}, "default" if args.env_id is None else "command line"
