@@ -1102,9 +1102,10 @@ def header(run: Run) -> str:
     """The run's start: the algorithm on what, the device, alpha and t_switch with their sources (and the
     target's form), whether it trains and compiles, where the outputs go."""
     args, alpha = run.args, run.resolved["alpha"]
-    what = run.env_id
+    kwargs = ", ".join(f"{key}={value!r}" for key, value in run.env_kwargs.items())  # as gym.make takes them
+    what = run.env_id + (f"({kwargs})" if kwargs else "")
     if run.data is not None:
-        what = f"{run.data.source} ({len(run.data):,} transitions), evaluated on {run.env_id}"
+        what = f"{run.data.source} ({len(run.data):,} transitions), evaluated on {what}"
     unit = "gradient" if args.offline else "environment"
     speed = "".join(f", {flag(name)}" for name in ("bf16", "cuda_graphs") if getattr(args, name))
     lines = [f"{run.label} on {what}, {args.total_timesteps:,} {unit} steps on {run.device}{speed}"]

@@ -284,12 +284,17 @@ def test_d4rl_ant_111_dims_evaluate_on_ant_v4(d4rl_ant):
     assert env_kwargs == {"include_cfrc_ext_in_observation": False} and env.observation_space.shape == (27,)
 
 
-def test_d4rl_ant_trains_and_evaluates_on_ant_v4(in_tmp, d4rl_ant):
+def test_d4rl_ant_trains_and_evaluates_on_ant_v4(in_tmp, d4rl_ant, capsys):
     result = td3_sqt.train(td3_sqt.Args(offline=True, dataset=d4rl_ant[0], total_timesteps=20, eval_freq=20,
                                         eval_episodes=1, batch_size=16))  # fmt: skip
     config = json.loads((result["run_dir"] / "config.json").read_text())
     assert config["args"]["env_id"] == "Ant-v4" and config["env_kwargs"] == {}
     assert [int(r["step"]) for r in read_csv(result["run_dir"] / "evaluations.csv")] == [0, 20]
+    capsys.readouterr()
+    td3_sqt.train(td3_sqt.Args(offline=True, dataset=d4rl_ant[0], env_id="Ant-v5", total_timesteps=20, eval_freq=20,
+                               eval_episodes=1, batch_size=16))  # fmt: skip
+    header = capsys.readouterr().out.splitlines()[0]  # the keyword the evaluation runs with, as config.json has it
+    assert header.endswith("evaluated on Ant-v5(include_cfrc_ext_in_observation=False), 20 gradient steps on cpu")
 
 
 def test_an_environment_keyword_it_rejects_is_bad_input():
