@@ -179,7 +179,7 @@ class Encoder(nn.Module):
 
 
 class Actor(nn.Module):
-    """pi(s, zs): Linear(s) -> AvgL1Norm, concat zs, 256-256 ReLU, tanh; actions in [-1, 1]."""
+    """pi(s, zs): Linear(s) -> AvgL1Norm, concat zs, 2 ReLU layers of hidden_dim (256), tanh; actions in [-1, 1]."""
 
     def __init__(self, obs_dim: int, act_dim: int, zs_dim: int, hidden_dim: int):
         super().__init__()
@@ -194,8 +194,8 @@ class Actor(nn.Module):
 
 
 class Critic(nn.Module):
-    """TD7's two critic heads in one call: Linear(s, a) -> AvgL1Norm, concat [zsa, zs], 256-256
-    ELU, 1. Output (2, B, 1), heads on dim 0 (the layout `sqt_std` takes)."""
+    """TD7's two critic heads in one call: Linear(s, a) -> AvgL1Norm, concat [zsa, zs], 2 ELU layers
+    of hidden_dim (256), 1. Output (2, B, 1), heads on dim 0 (the layout `sqt_std` takes)."""
 
     def __init__(self, obs_dim: int, act_dim: int, zs_dim: int, hidden_dim: int, num_q: int = 2):
         super().__init__()
