@@ -369,10 +369,11 @@ def test_sweep_makes_every_run_with_complete_outputs(first_sweep, local_ray):
 
 @pytest.mark.slow
 @RAY
-def test_the_same_command_again_starts_nothing(first_sweep, capsys):
+def test_the_same_command_again_starts_nothing(first_sweep, capsys, monkeypatch):
     out, _ = first_sweep
     before = snapshot(out)
     capsys.readouterr()
+    monkeypatch.setattr(sweep, "connect", lambda *_: pytest.fail("Ray started for a sweep with nothing to run"))
     assert sweep.main(grid_argv(out)) == 0
     assert "8 runs (8 already done)" in capsys.readouterr().out
     assert snapshot(out) == before
