@@ -533,7 +533,10 @@ def test_ctrl_c_or_sigterm_stops_the_runs_cleanly_and_the_same_command_continues
     # Its own process group, as a terminal's foreground job: Ctrl-C is SIGINT to the whole group. A
     # handled SIGINT here resets to the default in the child: were this pytest started in the
     # background (`pytest &` ignores SIGINT), the sweep would inherit the ignoring and never see it.
-    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    # The SIGTERM case is a scheduler's batch script, which starts the sweep in the background, SIGINT ignored
+    # (and so in Ray's workers, where ray.cancel's interrupt then did nothing: the runs trained on to the end).
+    handler = signal.default_int_handler if signum == signal.SIGINT else signal.SIG_IGN
+    previous = signal.signal(signal.SIGINT, handler)
     try:
         proc = subprocess.Popen([sys.executable, str(ROOT / "tools" / "sweep.py"), *argv], cwd=tmp_path,
                                 start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE,

@@ -586,6 +586,8 @@ def run_task(argv: list[str], cwd: str | None, log: str, env: dict[str, str], he
     """Run `python <argv>` with its output in `log`; on cancellation (the sweep stopping) SIGTERM it so
     it checkpoints, and wait for it. Returns its exit code and whether it was stopped."""
     start = time.time()
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:  # a sweep started in the background (`sweep.py &`):
+        signal.signal(signal.SIGINT, signal.default_int_handler)  # ray.cancel's interrupt needs a Python handler
     Path(log).parent.mkdir(parents=True, exist_ok=True)
     full_env = {**os.environ, "PYTHONUNBUFFERED": "1", **env}
     launch = ["-c", LAUNCHER, str(os.getpid()), str(lock_path(Path(log)))] if sys.platform.startswith("linux") else []
