@@ -1544,7 +1544,8 @@ class Interrupted(Exception):
 
     def __init__(self, signum: int, step: int, run_dir: Path, script: str, checkpointed: bool):
         self.signum = signum
-        then = f": checkpoint written; continue with `python {script} --resume {shlex.quote(str(run_dir))}`"
+        started = shlex.quote(sys.argv[0] if Path(sys.argv[0]).name == script else script)  # as started: from anywhere
+        then = f": checkpoint written; continue with `python {started} --resume {shlex.quote(str(run_dir))}`"
         if not checkpointed:
             then = " (--checkpoint-freq 0: no checkpoint); the outputs are kept"
         super().__init__(f"interrupted by {signal.Signals(signum).name} at step {step:,}{then}")

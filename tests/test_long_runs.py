@@ -453,10 +453,14 @@ def test_resume_with_flags_that_agree_and_a_larger_total(tmp_path, capsys, small
     assert load(run_dir)["step"] == 90
 
 
-def test_the_resume_hint_pastes_a_path_with_spaces_whole():
-    """The interrupt line's command is copied into a shell: a run directory with a space is quoted."""
+def test_the_resume_hint_pastes_a_path_with_spaces_whole(monkeypatch):
+    """The interrupt line's command is copied into a shell: a run directory with a space is quoted, and the
+    script is named as it was started (from another directory, `td3_sqt.py` alone is not there)."""
     said = str(common.Interrupted(signal.SIGTERM, 5, Path("/tmp/my runs/x"), "td3_sqt.py", True))
     assert said.endswith("continue with `python td3_sqt.py --resume '/tmp/my runs/x'`")
+    monkeypatch.setattr(sys, "argv", ["../my sqt/td3_sqt.py", "--seed", "2"])  # started from another directory
+    said = str(common.Interrupted(signal.SIGTERM, 5, Path("/tmp/x"), "td3_sqt.py", True))
+    assert said.endswith("continue with `python '../my sqt/td3_sqt.py' --resume /tmp/x`")
     assert str(common.Interrupted(signal.SIGTERM, 5, Path("/tmp/x"), "td3_sqt.py", True)).endswith("--resume /tmp/x`")
 
 
