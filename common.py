@@ -1773,6 +1773,9 @@ def check_flags(args_cls: type, argv: Sequence[str]) -> None:
         if name not in hints and name not in switches:
             close = difflib.get_close_matches(name, list(hints), n=1)
             raise ConfigError(f"unknown flag {given}" + (f" (did you mean {close[0]}?)" if close else ""))
+        if "=" in arg and name in switches - {"-h", "--help"}:  # `--compile=False`: a switch takes no value
+            on = "--" + name.removeprefix("--no-").removeprefix("--")
+            raise ConfigError(f"{given} takes no value: give {on} or --no-{on[2:]}")
         wants, more = None if "=" in arg or name in switches else given, name in lists
     if wants is not None:
         raise ConfigError(f"{wants} needs a value")

@@ -389,6 +389,11 @@ def test_a_flag_typo_is_one_line_naming_the_flag_meant(name, in_tmp, capsys):
     expected = "error: unexpected argument 'Hopper-v5': the scripts take flags only (--help lists them)"
     assert_cli_error(main, ["Hopper-v5"], capsys, expected)
     assert_cli_error(main, ["--alpha", "0.1", "0.2"], capsys, "error: unexpected argument '0.2'")
+    # A switch with a value (tyro's box before): the two ways to give it.
+    assert_cli_error(
+        main, ["--compile=False"], capsys, "error: --compile takes no value: give --compile or --no-compile"
+    )
+    assert_cli_error(main, ["--no-save_model=1"], capsys, "--no-save_model takes no value: give --save-model or --no-")
 
 
 def test_a_removed_environment_version_names_the_current_one(in_tmp, capfd):
