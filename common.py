@@ -1192,17 +1192,15 @@ EVAL_COLUMNS = ["step", "return_mean", "return_std", "normalized_score", "q_esti
 
 def make_run_dir(env_id: str, exp_name: str, seed: int, run_dir: str | Path | None = None) -> Path:
     """`run_dir` if given (made if missing), else a new `runs/{env_id}__{exp_name}__{seed}__{unix time}[-n]/`."""
-    if run_dir is not None:
-        path = Path(run_dir).resolve()
-        path.mkdir(parents=True, exist_ok=True)
-        return path
     base = Path("runs").resolve() / (f"{env_id}__{exp_name}".replace("/", "_") + f"__{seed}__{int(time.time())}")
-    path, n = base, 1
+    path, n = base if run_dir is None else Path(run_dir).resolve(), 1
     while True:
         try:
-            path.mkdir(parents=True)
+            path.mkdir(parents=True, exist_ok=run_dir is not None)
             return path
-        except FileExistsError:
+        except OSError as err:  # where check_new_run_dir could not tell (/proc, a read-only working directory)
+            if not isinstance(err, FileExistsError) or run_dir is not None:
+                raise ConfigError(f"cannot make the run directory {path}: {err.strerror}") from None
             n += 1
             path = base.with_name(f"{base.name}-{n}")
 

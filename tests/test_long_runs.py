@@ -546,6 +546,25 @@ def test_a_run_dir_that_cannot_be_made_is_one_line_before_anything(tmp_path, cap
     assert [p.name for p in tmp_path.iterdir()] == ["afile"]  # nothing made
 
 
+def test_a_run_directory_mkdir_refuses_is_one_line(tmp_path, capsys, monkeypatch):
+    """Where check_new_run_dir cannot foresee it (root's --run-dir /proc/x, a read-only working directory's runs/),
+    mkdir's refusal was a traceback, exit 1."""
+    td3_sqt = importlib.import_module("td3_sqt")
+
+    def refuse(self, *args, **kwargs):
+        raise PermissionError(errno.EACCES, "Permission denied", str(self))
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(common.Path, "mkdir", refuse)
+    expected = f"error: cannot make the run directory {tmp_path}/new: Permission denied"
+    assert_cli_exit(td3_sqt.main, [*SMALL_TD3, "--run-dir", f"{tmp_path}/new"], capsys, 2, expected)
+    with pytest.raises(SystemExit) as exc:
+        td3_sqt.main(SMALL_TD3)
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and err.startswith(f"error: cannot make the run directory {tmp_path}/runs/"), err
+    assert err.endswith(": Permission denied\n") and err.count("\n") == 1 and not list(tmp_path.iterdir())
+
+
 def test_two_new_runs_in_one_run_dir_at_once(tmp_path, capsys, monkeypatch):
     """Two runs started at once with the same new --run-dir both found it empty; the second was then refused
     as `--resume DIR: the run is still going` (it had no --resume), or, when the first had already written and
