@@ -566,3 +566,16 @@ def test_ctrl_c_or_sigterm_stops_the_runs_cleanly_and_the_same_command_continues
         entry = record["runs"][f"td3/Hopper-v5/alpha_0/{csv.parent.name}"]
         assert (entry["state"], entry["attempts"], entry["action"]) == ("done", 2, "resume")
         assert [int(r["step"]) for r in read_csv(csv)] == list(range(0, 1001, 100))  # no row repeated or lost
+
+
+def test_a_dry_run_into_a_pipe_closed_early_exits_without_a_traceback(tmp_path):
+    """`sweep.py --dry-run | head -3`: head leaves, and the rest of the plan met a BrokenPipeError traceback."""
+    read, write = os.pipe()
+    os.close(read)  # the reader has gone before the first write: every write fails
+    try:
+        command = [sys.executable, str(ROOT / "tools" / "sweep.py"), "--preset", "smoke", "--dry-run", "--out",
+                   str(tmp_path / "out")]  # fmt: skip
+        done = subprocess.run(command, stdout=write, stderr=subprocess.PIPE, text=True, timeout=120)
+    finally:
+        os.close(write)
+    assert (done.returncode, done.stderr) == (1, "")
