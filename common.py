@@ -1788,7 +1788,9 @@ def check_numbers(args_cls: type, argv: Sequence[str]) -> None:
         words += ["None"] if type(None) in kinds and (numbers or words) else []
         for value in _flag_values(argv, flag(name)) if numbers or words else ():
             if value not in words and not (numbers and _is_number(value, integer=numbers == {int})):
-                raise ConfigError(f"{flag(name)} takes {_said(kinds)}, got {value!r}")
+                whole = numbers and _is_number(value, integer=False) and float(value).is_integer()  # `1e6`
+                hint = f" (write {float(value):.0f})" if whole else ""
+                raise ConfigError(f"{flag(name)} takes {_said(kinds)}, got {value!r}{hint}")
 
 
 def parse_args(args_cls: type, argv: Sequence[str], default: Any) -> Any:

@@ -356,7 +356,8 @@ def test_every_flag_name_is_still_accepted(name):
 def test_a_bad_number_is_one_line(name, in_tmp, capsys):
     main = importlib.import_module(name).main
     assert_cli_error(main, ["--alpha", "0.1x"], capsys, "--alpha takes a number, auto or None, got '0.1x'")
-    assert_cli_error(main, ["--total-timesteps", "1e6"], capsys, "--total-timesteps takes an integer, got '1e6'")
+    expected = "--total-timesteps takes an integer, got '1e6' (write 1000000)"
+    assert_cli_error(main, ["--total-timesteps", "1e6"], capsys, expected)
     assert_cli_error(main, ["--gamma", "high"], capsys, "--gamma takes a number, got 'high'")
     # tyro takes a repeated flag's last value and `--a_b` as `--a-b`: each spelling and value is checked
     assert_cli_error(main, ["--seed", "1", "--seed=x"], capsys, "--seed takes an integer, got 'x'")
