@@ -110,6 +110,7 @@ def make_env(env_id: str, **kwargs: Any) -> gym.Env:
     try:
         with warnings.catch_warnings():  # a removed version: our one line, not gymnasium's warning first
             warnings.simplefilter("ignore", DeprecationWarning)
+            warnings.filterwarnings("ignore", ".*Using the latest versioned environment")  # the header names the version
             env = gym.make(env_id, **kwargs)
     except (gym.error.Error, ImportError) as err:  # gymnasium 1.x raises ImportError for Hopper-v3
         name, _, version = env_id.rpartition("-v")  # a version that is no number ('5 '): not a removed version

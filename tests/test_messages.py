@@ -483,10 +483,11 @@ def test_an_unversioned_environment_id_is_recorded_with_the_version_gymnasium_to
     """`--env-id Pendulum` runs gymnasium's latest Pendulum: config.json and the run directory name it (before:
     `Pendulum`, which names another environment once gymnasium adds a version)."""
     td3_sqt = importlib.import_module("td3_sqt")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # gymnasium's own: it takes the latest version
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         env, eval_env, _, env_id, _, _ = common.make_envs(td3_sqt.Args(env_id="Pendulum"))
     assert env_id == "Pendulum-v1" == eval_env.spec.id
+    assert not [w for w in caught if "latest versioned" in str(w.message)]  # gymnasium's: the header says it
     env.close(), eval_env.close()
     for given, recorded in (
         ("sqt_test_envs:HookedHopper-v0", "sqt_test_envs:HookedHopper-v0"),  # as given: the
