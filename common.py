@@ -110,7 +110,9 @@ def make_env(env_id: str, **kwargs: Any) -> gym.Env:
     try:
         with warnings.catch_warnings():  # a removed version: our one line, not gymnasium's warning first
             warnings.simplefilter("ignore", DeprecationWarning)
-            warnings.filterwarnings("ignore", ".*Using the latest versioned environment")  # the header names the version
+            warnings.filterwarnings(
+                "ignore", ".*Using the latest versioned environment"
+            )  # the header names the version
             env = gym.make(env_id, **kwargs)
     except (gym.error.Error, ImportError) as err:  # gymnasium 1.x raises ImportError for Hopper-v3
         name, _, version = env_id.rpartition("-v")  # a version that is no number ('5 '): not a removed version
@@ -1825,7 +1827,7 @@ def main(train: Callable[[Any], dict[str, Any]], args_cls: type, script: str, ar
         print(f"diverged: {err}", file=sys.stderr)
         raise SystemExit(3) from None
     except KeyboardInterrupt:
-        print("interrupted: the outputs written so far are kept", file=sys.stderr)
+        print("interrupted at once: the outputs and the last checkpoint, if any, are kept", file=sys.stderr)
         raise SystemExit(130) from None
     except BrokenPipeError:  # `--help | head`: the reader has gone, and so goes the rest of the output
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # else the exit's flush fails again
