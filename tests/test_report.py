@@ -175,6 +175,8 @@ def test_cells_with_one_seed_are_warned(tmp_path: Path, capsys: pytest.CaptureFi
     assert rows[2] == "| Hopper (MuJoCo) | 100.0 ± — (n=1) | 120.0 ± — (n=1) | — (n=1: no comparison) |"
     assert rows[3] == "| Average (0 rows) |  |  | — (no row with 2 seeds a side) |"
     assert "each side needs at least 2 seeds" in (tmp_path / "out" / "tables.md").read_text()
+    run_report(tmp_path / "runs", tmp_path / "paper", "--paper")  # the paper's Average over the same 0 rows
+    assert md_rows(tmp_path / "paper")[3] == "| Average (0 rows) |  |  | — (no row with 2 seeds a side) |  |  | — |"
     row = csv_rows(tmp_path / "out")["Hopper (MuJoCo)"]
     assert (row["improv_pct"], row["better"], row["no_comparison"]) == ("", "", "n=1: no comparison")
     assert summary["aggregates"] == [] and not (tmp_path / "out" / "aggregates.png").exists()

@@ -229,6 +229,11 @@ BAD_INPUT = [
     (["--env-ids", "Hopper-v5", "--", "--seed", "3"], "--seed after -- : the sweep sets it for each run (--seeds)"),
     (["--env-ids", "Hopper-v5", "--", "--run_dir=x"], "--run-dir after -- : the sweep sets it for each run"),
     ([], "nothing to run: give --preset, or --env-ids and/or --datasets"),
+    # The scripts check what goes after -- before any run starts (each run failed on it alone before).
+    (["--scripts", "td3", "redq", "--env-ids", "Hopper-v5", "--", "--total-timestep", "5"],
+     "td3_sqt.py refuses the arguments after --: unknown flag --total-timestep (did you mean --total-timesteps?)"),
+    (["--scripts", "redq", "--env-ids", "Hopper-v5", "--dry-run", "--", "--utd-ratio", "x"],
+     "redq_sqt.py refuses the arguments after --: --utd-ratio takes an integer or None, got 'x'"),
     (["--env-ids", "Hopper-v5", "--address", "127.0.0.1:{port}"],
      "cannot reach a Ray cluster at 127.0.0.1:{port}: connection refused"),
     (["--env-ids", "Hopper-v5", "--address", "nowhere"], "--address must be auto, host:port or ray://host:port"),
@@ -459,25 +464,29 @@ def test_rerun_with_other_arguments_is_refused(first_sweep, capsys):
 
 @pytest.mark.slow
 @RAY
-def test_a_run_that_refuses_its_input_fails_once_saying_why_and_the_others_go_on(local_ray, tmp_path, capsys):
-    # --num-q exists in maxmin_sqt.py, not in td3_sqt.py: td3's run fails at its command line (exit 2), which
-    # a retry would repeat, so the default --retries 1 is not spent on it.
-    out = tmp_path / "out"
-    argv = ["--scripts", "td3", "maxmin", "--env-ids", "Hopper-v5", "--alphas", "0", "--seeds", "1",
-            "--out", str(out), "--", "--total-timesteps", "200", *TINY, "--num-q", "2"]  # fmt: skip
+def test_a_run_that_refuses_its_input_fails_once_saying_why_and_the_others_go_on(local_ray, tmp_path, capsys,
+                                                                                 d4rl_hdf5):  # fmt: skip
+    # A dataset file that is not HDF5 passes the sweep's checks (it is there, and the flags after -- are
+    # good) and fails its run at the start (exit 2), which a retry would repeat: the default --retries 1
+    # is not spent on it. (A flag a script does not take is the sweep's own one line now, before any run.)
+    broken, out = tmp_path / "hopper_broken-v2.hdf5", tmp_path / "out"
+    broken.write_text("not HDF5")
+    argv = ["--scripts", "td3", "--datasets", str(d4rl_hdf5), str(broken), "--alphas", "0", "--seeds", "1",
+            "--out", str(out), "--", "--total-timesteps", "200", *TINY]  # fmt: skip
     assert sweep.main(argv) == 1
     stdout = capsys.readouterr().out
     record = json.loads((out / "sweep.json").read_text())
-    td3, maxmin = record["runs"]["td3/Hopper-v5/alpha_0/seed_1"], record["runs"]["maxmin/Hopper-v5/alpha_0/seed_1"]
-    said = "exit code 2: unknown flag --num-q"
-    assert (td3["state"], td3["attempts"], td3["exit_code"], td3["error"]) == ("failed", 1, 2, said)
-    assert (maxmin["state"], maxmin["attempts"], maxmin["exit_code"]) == ("done", 1, 0)
+    bad, good = (record["runs"][f"td3/{name}/alpha_0/seed_1"] for name in ("hopper_broken-v2", "hopper_medium-v2"))
+    said = f"exit code 2: dataset {broken}: not a readable HDF5 file"
+    assert (bad["state"], bad["attempts"], bad["exit_code"]) == ("failed", 1, 2) and bad["error"].startswith(said)
+    assert (good["state"], good["attempts"], good["exit_code"]) == ("done", 1, 0)
     assert record["status"] == "failed" and record["summary"]["failed"] == 1 and record["summary"]["done"] == 1
-    log = out / td3["log"]
-    assert f"  failed: td3/Hopper-v5/alpha_0/seed_1 ({said}, 1 attempt), log: {log}" in stdout.splitlines()
-    assert log.read_text().count("=== exit code 2 ") == 1 and "--num-q" in log.read_text()
-    assert not (out / "td3").exists()  # the script stopped before making its run directory
-    assert [int(r["step"]) for r in read_csv(out / "maxmin/Hopper-v5/alpha_0/seed_1/evaluations.csv")] == [0, 100, 200]
+    log = out / bad["log"]
+    assert f"  failed: td3/hopper_broken-v2/alpha_0/seed_1 ({bad['error']}, 1 attempt), log: {log}" in stdout
+    assert log.read_text().count("=== exit code 2 ") == 1 and "not a readable HDF5 file" in log.read_text()
+    assert not (out / "td3/hopper_broken-v2").exists()  # the script stopped before making its run directory
+    assert [int(r["step"]) for r in read_csv(out / "td3/hopper_medium-v2/alpha_0/seed_1/evaluations.csv")] == [
+        0, 100, 200]  # fmt: skip
 
 
 def sqt_processes(marker: str) -> list[int]:

@@ -154,7 +154,9 @@ def table_records(rows: list[Row], window: int, paper: pd.DataFrame | None) -> l
         average = dict(algorithm=algorithm, environment="Average", rows_averaged=len(improvs),
                        improv_pct=float(np.mean(improvs)) if improvs else math.nan)  # fmt: skip
         if published is not None:
-            shown = [r["paper_improv_pct"] for r in records[-len(mine) :] if not math.isnan(r["paper_improv_pct"])]
+            # the paper's Average over the rows ours averages, so that the two compare
+            shown = [r["paper_improv_pct"] for r in records[-len(mine) :] if not math.isnan(r["paper_improv_pct"])
+                     and not math.isnan(r["improv_pct"])]  # fmt: skip
             average["paper_improv_pct"] = float(np.mean(shown)) if shown else math.nan
         records.append(average)
     return records
@@ -248,7 +250,7 @@ def table_markdown(algorithm: str, records: list[dict[str, Any]], args: Args, pa
                 "std over seeds divided by 5 (their plot.py), not a std: times 5 it compares with the std here. "
                 "Their algorithms are variants of one TD7-based agent (docs/fidelity.md), not this project's: "
                 "the same tasks, not the same experiment. "
-                f"Its Average is over the rows shown here, its own over all its rows is "
+                f"Its Average is over the rows ours averages, its own over all its rows is "
                 f"{published.iloc[0]['improv_printed']}."
             )
         else:

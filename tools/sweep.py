@@ -474,6 +474,25 @@ def load_sweep(out: Path) -> dict:
         raise SweepError(f"{path} is not a sweep's record; give another --out") from None
 
 
+def check_pass_through(grid: Grid) -> None:
+    """The arguments after `--`, checked by each script before any run starts (with `--help` after them, the
+    script checks its flags and exits): a mistyped flag or a value that is no number is its one line here,
+    not a failure of every run. The checks that need the environment or the data stay the runs' own."""
+    if not grid.extra:
+        return
+    firsts: dict[str, Run] = {}
+    for run in grid.runs:  # the first run of each script
+        firsts.setdefault(run.script, run)
+    checks = {script: subprocess.Popen([sys.executable, SCRIPTS[script], *run.args(), "--help"], cwd=ROOT,
+                                       stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+              for script, run in firsts.items()}  # fmt: skip
+    for script, check in checks.items():
+        said = [line for line in check.communicate(timeout=300)[1].splitlines() if line.startswith("error: ")]
+        if check.returncode != 0:
+            why = said[-1][len("error: ") :] if said else f"exit code {check.returncode}"
+            raise SweepError(f"{SCRIPTS[script]} refuses the arguments after --: {why}")
+
+
 def check_same_runs(grid: Grid, previous: dict) -> None:
     """A run directory already made by this sweep must be the same run: same arguments, save a longer
     --total-timesteps (which extends it)."""
@@ -1051,6 +1070,7 @@ def main(argv: list[str] | None = None) -> int:
         grid = expand(args, extra)
         previous = load_sweep(grid.out)
         check_same_runs(grid, previous)
+        check_pass_through(grid)
         if args.dry_run:
             print_plan(grid)
             return 0
