@@ -110,9 +110,7 @@ def make_env(env_id: str, **kwargs: Any) -> gym.Env:
     try:
         with warnings.catch_warnings():  # a removed version: our one line, not gymnasium's warning first
             warnings.simplefilter("ignore", DeprecationWarning)
-            warnings.filterwarnings(
-                "ignore", ".*Using the latest versioned environment"
-            )  # the header names the version
+            warnings.filterwarnings("ignore", ".*latest versioned environment")  # `Pendulum`: the header names v1
             env = gym.make(env_id, **kwargs)
     except (gym.error.Error, ImportError) as err:  # gymnasium 1.x raises ImportError for Hopper-v3
         name, _, version = env_id.rpartition("-v")  # a version that is no number ('5 '): not a removed version
@@ -1016,9 +1014,7 @@ def make_envs(args: Any) -> tuple[gym.Env, gym.Env, OfflineDataset | None, str, 
         try:
             data = load_offline_dataset(args.dataset)
         except ConfigError as err:  # config.json holds the path as given, from where the run started
-            moved = (
-                args.resume and Path(args.dataset).suffix in (".hdf5", ".h5") and not Path(args.dataset).is_absolute()
-            )
+            moved = args.resume and Path(args.dataset).suffix in (".hdf5", ".h5") and not os.path.isabs(args.dataset)
             raise ConfigError(f"{err}{'; give --dataset its path from here' if moved else ''}") from None
         env, env_id, env_kwargs, env_source = make_offline_env(args.env_id, data, args.dataset)
     else:
