@@ -334,8 +334,9 @@ def test_authors_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture) -> Non
     (tmp_path / "odd.csv").write_text("env,algorithm,seed,step,score\nHopper-v2,SAC,0,1,5.0\n")
     assert "SAC on Hopper-v2 is not a run of the paper's tables" in error(
         ["--authors", "--authors-data", str(tmp_path / "odd.csv")])  # fmt: skip
-    assert "--where need RUNS (they select your runs or add to their tables)" in error(
+    assert "--where needs RUNS (they select your runs or add to their tables)" in error(
         ["--authors", "--where", "seed=1"]
     )
+    assert "--where, --paper need RUNS" in error(["--authors", "--where", "seed=1", "--paper"])
     assert "or --authors for the SQT authors' own runs" in error([])
     assert not (tmp_path / "report").exists()

@@ -740,7 +740,8 @@ def check_args(args: Args) -> Path:
         given = [flag for flag, on in (("--where", args.where), ("--paper", args.paper),
                                        ("--include-unfinished", args.include_unfinished)) if on]  # fmt: skip
         if given:
-            raise ReportError(f"{', '.join(given)} need RUNS (they select your runs or add to their tables); "
+            need = "needs" if len(given) == 1 else "need"
+            raise ReportError(f"{', '.join(given)} {need} RUNS (they select your runs or add to their tables); "
                               "--authors alone always shows the paper's numbers beside the authors' runs")  # fmt: skip
     if args.final_window < 1:
         raise ReportError(f"--final-window must be >= 1, got {args.final_window}")
