@@ -1489,14 +1489,10 @@ def open_resume(args: Any, script: str) -> Resumed:
     if header != EVAL_COLUMNS:
         raise ConfigError(f"--resume {run_dir}: evaluations.csv has columns {header}, this script's are {EVAL_COLUMNS}")
     steps, expected = [int(line.split(b",")[0]) for line in kept], [e["step"] for e in state["log"]["evaluations"]]
-    if steps != expected:  # the first row that differs, or the first one missing
-        pairs = enumerate(zip(steps, expected, strict=False))
-        i = next((i for i, (a, b) in pairs if a != b), min(len(steps), len(expected)))
-        at = [f"step {x[i]:,}" if i < len(x) else "none" for x in (steps, expected)]
-        raise ConfigError(
-            f"--resume {run_dir}: evaluations.csv does not match checkpoint.pt: its evaluation {i + 1} is at {at[0]} "
-            f"there, {at[1]} in the checkpoint ({len(steps)} and {len(expected)} up to step {state['step']:,})"
-        )
+    if steps != expected:  # the first evaluation that differs, or is missing from one
+        i = next(i for i in range(len(steps) + 1) if steps[i : i + 1] != expected[i : i + 1])
+        at = [f"is at step {x[i]:,}" if i < len(x) else "is missing" for x in (steps, expected)]
+        raise ConfigError(f"--resume {run_dir}: evaluations.csv's evaluation {i + 1} {at[0]}, checkpoint.pt's {at[1]}")
     return Resumed(run_dir.resolve(), config, state, state["step"], lines[:1] + kept)
 
 

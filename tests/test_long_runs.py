@@ -406,8 +406,7 @@ def test_resume_of_a_run_without_checkpoints_says_so(tmp_path, capsys, small_run
         (lambda d: (d / "evaluations.csv").write_text("step\n0\n"), "evaluations.csv has columns ['step']"),
         # A row lost (an editor, a copy cut short): the first evaluation that differs, and the counts.
         (lambda d: (d / "evaluations.csv").write_text("".join(open(d / "evaluations.csv").readlines()[:-1])),
-         "evaluations.csv does not match checkpoint.pt: its evaluation 3 is at none there, step 60 in the checkpoint "
-         "(2 and 3 up to step 60)"),
+         "evaluations.csv's evaluation 3 is missing, checkpoint.pt's is at step 60"),
     ],
 )  # fmt: skip
 def test_resume_of_a_broken_run_directory(tmp_path, capsys, small_runs, spoil, expected):

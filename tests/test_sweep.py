@@ -423,7 +423,9 @@ def test_a_damaged_run_is_repeated_alone(first_sweep, tmp_path, capsys):
     log = (out / entry["log"]).read_text()
     assert [line.split(" on ")[0] for line in log.splitlines() if line.startswith("=== attempt ")] == [
         "=== attempt 1 (new)", "=== attempt 2 (resume)", "=== attempt 3 (restart)"]  # fmt: skip
-    assert "=== exit code 2 " in log and "evaluations.csv does not match checkpoint.pt" in log
+    assert (
+        "=== exit code 2 " in log and "evaluations.csv's evaluation 3 is missing, checkpoint.pt's is at step 200" in log
+    )
 
 
 @pytest.mark.slow
