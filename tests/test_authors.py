@@ -339,4 +339,5 @@ def test_authors_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture) -> Non
     )
     assert "--where, --paper need RUNS" in error(["--authors", "--where", "seed=1", "--paper"])
     assert "or --authors for the SQT authors' own runs" in error([])
+    assert "unknown flag --pape (did you mean --paper?)" in error(["--authors", "--pape"])  # tyro's box before
     assert not (tmp_path / "report").exists()

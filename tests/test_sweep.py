@@ -229,6 +229,7 @@ BAD_INPUT = [
     (["--env-ids", "Hopper-v5", "--", "--seed", "3"], "--seed after -- : the sweep sets it for each run (--seeds)"),
     (["--env-ids", "Hopper-v5", "--", "--run_dir=x"], "--run-dir after -- : the sweep sets it for each run"),
     ([], "nothing to run: give --preset, or --env-ids and/or --datasets"),
+    (["--sedes", "1", "--env-ids", "Hopper-v5"], "unknown flag --sedes (did you mean --seeds?)"),  # tyro's box before
     # The scripts check what goes after -- before any run starts (each run failed on it alone before).
     (["--scripts", "td3", "redq", "--env-ids", "Hopper-v5", "--", "--total-timestep", "5"],
      "td3_sqt.py refuses the arguments after --: unknown flag --total-timestep (did you mean --total-timesteps?)"),

@@ -15,6 +15,7 @@ output and its statistics.
 
 from __future__ import annotations
 
+import difflib
 import math
 import sys
 import textwrap
@@ -815,8 +816,12 @@ def report(args: Args) -> dict[str, Any]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    args = tyro.cli(Args, args=argv)
+    args, unknown = tyro.cli(Args, args=argv, return_unknown_args=True)
     try:
+        if unknown:  # one line, as every other bad input (tyro's is a box)
+            given = unknown[0].split("=", 1)[0]
+            close = difflib.get_close_matches(given, ["--" + name.replace("_", "-") for name in vars(args)], n=1)
+            raise ReportError(f"unknown flag {given}" + (f" (did you mean {close[0]}?)" if close else ""))
         report(args)
     except ReportError as err:
         print(f"error: {err}", file=sys.stderr)

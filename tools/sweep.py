@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import difflib
 import json
 import math
 import os
@@ -1056,17 +1057,21 @@ def execute(args: Args, grid: Grid, argv: list[str], previous: dict) -> int:
 
 
 def parse(argv: list[str]) -> tuple[Args, list[str]]:
-    """tyro for the sweep's own flags; everything after the first `--` goes to every run."""
-    if "--" in argv:
-        i = argv.index("--")
-        return tyro.cli(Args, args=argv[:i], prog="tools/sweep.py"), argv[i + 1 :]
-    return tyro.cli(Args, args=argv, prog="tools/sweep.py"), []
+    """tyro for the sweep's own flags; everything after the first `--` goes to every run. A flag the sweep
+    does not have is one line (tyro's is a box)."""
+    i = argv.index("--") if "--" in argv else len(argv)
+    args, unknown = tyro.cli(Args, args=argv[:i], prog="tools/sweep.py", return_unknown_args=True)
+    if unknown:
+        given = unknown[0].split("=", 1)[0]
+        close = difflib.get_close_matches(given.replace("_", "-"), [flag_name(f"--{f}") for f in vars(Args())], n=1)
+        raise SweepError(f"unknown flag {given}" + (f" (did you mean {close[0]}?)" if close else ""))
+    return args, argv[i + 1 :]
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    args, extra = parse(argv)
     try:
+        args, extra = parse(argv)
         grid = expand(args, extra)
         previous = load_sweep(grid.out)
         check_same_runs(grid, previous)
