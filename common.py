@@ -1735,7 +1735,8 @@ def _fits(value: Any, kinds: set[Any]) -> bool:
     for str, a word."""
     integer = isinstance(value, int | np.integer) and not isinstance(value, bool)
     real = integer or isinstance(value, float | np.floating)
-    types_ = [(str, os.PathLike) if kind is str else typing.get_origin(kind) or kind for kind in kinds - {int, float}]
+    alike = {str: (str, os.PathLike), bool: (bool, np.bool_)}  # a Path for a str, numpy's bool (`x > 0`) for a bool
+    types_ = [alike.get(kind) or typing.get_origin(kind) or kind for kind in kinds - {int, float}]
     other = any(isinstance(value, kind) for kind in types_ if isinstance(kind, type | tuple))  # list[str]: list
     return (integer and int in kinds) or (real and float in kinds) or other or value in _words(kinds)
 

@@ -718,9 +718,10 @@ def test_a_run_given_numpy_numbers_and_paths_resumes_exactly(tmp_path, d4rl_hdf5
         td3_sqt.Args(**offline, dataset=str(d4rl_hdf5), alpha=0.5, total_timesteps=120, run_dir=str(straight))
     )
     numpy_values = dict(dataset=d4rl_hdf5, alpha=np.float64(0.5), total_timesteps=np.int64(60), run_dir=given)
-    td3_sqt.train(td3_sqt.Args(**offline, **numpy_values))
+    td3_sqt.train(td3_sqt.Args(**offline, **numpy_values, normalize_states=np.True_))  # `x > 0`'s bool too
     config = json.loads((given / "config.json").read_text())["args"]
-    assert [type(config[name]) for name in ("dataset", "alpha", "total_timesteps", "run_dir")] == [str, float, int, str]
+    names = ("dataset", "alpha", "total_timesteps", "run_dir", "normalize_states")
+    assert [type(config[name]) for name in names] == [str, float, int, str, bool]
     td3_sqt.train(common.resume_args(td3_sqt.Args, given, "td3_sqt.py", total_timesteps=120))
     assert_same_run(given, straight)
 
