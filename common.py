@@ -1006,6 +1006,14 @@ def save_model(run: Run) -> None:
         torch.save({**run.agent.state_dict(), **model, "args": run.settings}, f)
 
 
+def load_model(path: str | Path) -> dict[str, Any]:
+    """model.pt as a script's `load_actor` reads it (weights only: loading runs no code); a checkpoint.pt is refused."""
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    if isinstance(state, dict) and state.get("format") == CHECKPOINT_FORMAT:  # the run's whole state
+        raise ValueError(f"{path} is a run's checkpoint.pt (for --resume), not the model.pt of --save-model")
+    return state
+
+
 def make_envs(args: Any) -> tuple[gym.Env, gym.Env, OfflineDataset | None, str, dict[str, Any], str]:
     """(training env, evaluation env, dataset, env_id, env_kwargs, the id's source). Online the training
     env is a ReplayableEpisode; offline it only gives the spaces."""

@@ -415,7 +415,7 @@ def polyak_update(target_params: list[torch.Tensor], params: list[torch.Tensor],
 
 def load_actor(path: str | Path) -> Actor:
     """`actor = maxmin_sqt.load_actor("runs/<run>/model.pt")`, then `env.step(actor.act(obs).numpy())`."""
-    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    ckpt = common.load_model(path)
     actor = Actor(ckpt["obs_dim"], ckpt["act_dim"])
     actor.load_state_dict(ckpt["actor"])
     return actor

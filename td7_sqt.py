@@ -660,7 +660,7 @@ def hard_update(target: nn.Module, source: nn.Module) -> None:
 def load_actor(path: str | Path) -> Policy:
     """`policy = td7_sqt.load_actor("runs/<run>/model.pt")`, then `env.step(policy.act(obs).numpy())`:
     the evaluated actor with its encoder (the checkpoint when checkpoints were on)."""
-    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    ckpt = common.load_model(path)
     obs_dim, act_dim, zs_dim, hidden_dim = ckpt["obs_dim"], ckpt["act_dim"], ckpt["zs_dim"], ckpt["hidden_dim"]
     policy = Policy(
         Encoder(obs_dim, act_dim, zs_dim, hidden_dim), Actor(obs_dim, act_dim, zs_dim, hidden_dim), obs_dim, -1.0, 1.0

@@ -365,6 +365,10 @@ def test_online_run_logs_losses_and_penalty_switch(script, online_run):
 
 def test_saved_model_loads_with_one_line(script, algo, online_run):
     actor = algo.load_actor(online_run["run_dir"] / "model.pt")
+    with pytest.raises(
+        ValueError, match=r"is a run's checkpoint.pt \(for --resume\), not the model.pt of --save-model"
+    ):
+        algo.load_actor(online_run["run_dir"] / "checkpoint.pt")  # KeyError: 'obs_dim' before
     action = actor.act(torch.randn(4, 11))
     assert action.shape == (4, 3) and action.abs().max() <= 1.0
     obs = np.random.default_rng(0).normal(size=(4, 11))  # float64, as a MuJoCo environment gives it
