@@ -1170,6 +1170,8 @@ def footer(run: Run) -> str:
                 f", Q-bias {ev['q_estimate'] - ev['mc_return']:+.1f} (Q {ev['q_estimate']:.1f} vs the "
                 f"discounted MC return {ev['mc_return']:.1f} over {ev['bias_states']:,} states)"
             )
+        elif not ev["bias_states"]:  # `evaluate`'s rule: H more rewards before a time limit, or a termination
+            text += ", no Q-bias: no evaluated state had a nearly complete return (docs/usage.md, the Q-bias rule)"
         lines.append(text)
     files = ["evaluations.csv", "config.json", "TensorBoard events"]
     files += [name for name in (CHECKPOINT, "model.pt") if (run.run_dir / name).exists()]

@@ -500,6 +500,16 @@ def test_an_unversioned_environment_id_is_recorded_with_the_version_gymnasium_to
         env.close(), eval_env.close()
 
 
+def test_a_footer_without_a_q_bias_says_why(in_tmp, capsys):
+    """Pendulum's 200-step episodes never terminate, and 200 < 459 rewards: no state's return is nearly complete,
+    and the footer's Q-bias was gone without a word."""
+    out, _, _ = run("td3_sqt", capsys, env_id="Pendulum-v1", total_timesteps=20, learning_starts=10, eval_freq=20)
+    assert out.splitlines()[-2].endswith(
+        "(mean of 1 episode), no Q-bias: no evaluated state had a nearly complete return (docs/usage.md, the Q-bias "
+        "rule)"
+    )
+
+
 def test_a_run_that_never_trains_says_so_in_its_header(in_tmp, capsys):
     out, _, result = run("td3_sqt", capsys, learning_starts=400, total_timesteps=300, eval_freq=300)
     assert ("  no update: --learning-starts 400 is not below --total-timesteps 300, so this run never trains"
