@@ -1550,7 +1550,8 @@ class Interrupted(Exception):
 
     def __init__(self, signum: int, step: int, run_dir: Path, script: str, checkpointed: bool):
         self.signum = signum
-        started = shlex.quote(sys.argv[0] if Path(sys.argv[0]).name == script else script)  # as started: from anywhere
+        files = [sys.argv[0], *(getattr(m, "__file__", None) or "" for m in list(sys.modules.values()))]
+        started = shlex.quote(next((f for f in files if Path(f).name == script), script))  # as started, or its module
         then = f": checkpoint written; continue with `python {started} --resume {shlex.quote(str(run_dir))}`"
         if not checkpointed:
             then = " (--checkpoint-freq 0: no checkpoint); the outputs are kept"

@@ -19,6 +19,7 @@ import fcntl
 import importlib
 import json
 import os
+import shlex
 import shutil
 import signal
 import subprocess
@@ -183,7 +184,7 @@ def test_sigterm_to_a_subprocess_then_resume_is_the_straight_run(name, sigterm_r
     assert out["stop_rc"] == 143, out["stop_stderr"]
     assert out["stop_stderr"].strip().splitlines()[-1] == (
         f"interrupted by SIGTERM at step {half(name)}: checkpoint written; continue with "
-        f"`python {name}.py --resume {out['run_dir']}`"
+        f"`python {shlex.quote(str(ROOT / f'{name}.py'))} --resume {out['run_dir']}`"  # the script as started
     )
     assert out["stopped"]["step"] == half(name)  # the step the signal came in, not a periodic one
     assert out["resume_rc"] == 0, out["resume_stderr"]
@@ -459,8 +460,12 @@ def test_resume_with_flags_that_agree_and_a_larger_total(tmp_path, capsys, small
 def test_the_resume_hint_pastes_a_path_with_spaces_whole(monkeypatch):
     """The interrupt line's command is copied into a shell: a run directory with a space is quoted, and the
     script is named as it was started (from another directory, `td3_sqt.py` alone is not there)."""
-    said = str(common.Interrupted(signal.SIGTERM, 5, Path("/tmp/my runs/x"), "td3_sqt.py", True))
-    assert said.endswith("continue with `python td3_sqt.py --resume '/tmp/my runs/x'`")
+    said = str(common.Interrupted(signal.SIGTERM, 5, Path("/tmp/my runs/x"), "my_sqt.py", True))
+    assert said.endswith("continue with `python my_sqt.py --resume '/tmp/my runs/x'`")
+    # From Python (sys.argv[0] is the driver's): the script's module, where it was imported from.
+    module_file = importlib.import_module("td3_sqt").__file__
+    said = str(common.Interrupted(signal.SIGTERM, 5, Path("/tmp/x"), "td3_sqt.py", True))
+    assert said.endswith(f"continue with `python {module_file} --resume /tmp/x`")
     monkeypatch.setattr(sys, "argv", ["../my sqt/td3_sqt.py", "--seed", "2"])  # started from another directory
     said = str(common.Interrupted(signal.SIGTERM, 5, Path("/tmp/x"), "td3_sqt.py", True))
     assert said.endswith("continue with `python '../my sqt/td3_sqt.py' --resume /tmp/x`")
