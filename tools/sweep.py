@@ -482,8 +482,9 @@ def check_pass_through(grid: Grid) -> None:
     if not grid.extra:
         return
     firsts: dict[str, Run] = {}
-    for run in grid.runs:  # the first run of each script
-        firsts.setdefault(run.script, run)
+    for run in grid.runs:  # the first run of each script that is to start (a done one takes no arguments)
+        if plan(run, read_status(grid.out / run.name)) != "done":
+            firsts.setdefault(run.script, run)
     checks = {script: subprocess.Popen([sys.executable, SCRIPTS[script], *run.args(), "--help"], cwd=ROOT,
                                        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
               for script, run in firsts.items()}  # fmt: skip
