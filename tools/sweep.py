@@ -475,15 +475,16 @@ def load_sweep(out: Path) -> dict:
         raise SweepError(f"{path} is not a sweep's record; give another --out") from None
 
 
-def check_pass_through(grid: Grid) -> None:
+def check_pass_through(grid: Grid, previous: dict) -> None:
     """The arguments after `--`, checked by each script before any run starts (with `--help` after them, the
     script checks its flags and exits): a mistyped flag or a value that is no number is its one line here,
     not a failure of every run. The checks that need the environment or the data stay the runs' own."""
     if not grid.extra:
         return
     firsts: dict[str, Run] = {}
-    for run in grid.runs:  # the first run of each script that is to start (a done one takes no arguments)
-        if plan(run, read_status(grid.out / run.name)) != "done":
+    recorded = previous.get("runs", {})  # started before with these arguments (check_same_runs): checked then
+    for run in grid.runs:  # the first run of each script that is to start for the first time
+        if run.name not in recorded and plan(run, read_status(grid.out / run.name)) != "done":
             firsts.setdefault(run.script, run)
     checks = {script: subprocess.Popen([sys.executable, SCRIPTS[script], *run.args(), "--help"], cwd=ROOT,
                                        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
@@ -1076,7 +1077,7 @@ def main(argv: list[str] | None = None) -> int:
         grid = expand(args, extra)
         previous = load_sweep(grid.out)
         check_same_runs(grid, previous)
-        check_pass_through(grid)
+        check_pass_through(grid, previous)
         if args.dry_run:
             print_plan(grid)
             return 0
