@@ -1795,8 +1795,10 @@ def check_numbers(args_cls: type, argv: Sequence[str]) -> None:
     for name, hint in typing.get_type_hints(args_cls).items():
         kinds = _kinds(hint)
         numbers, words = kinds & {int, float}, [str(word) for word in _words(kinds)]
-        words += ["None"] if type(None) in kinds and (numbers or words) else []
-        for value in _flag_values(argv, flag(name)) if numbers or words else ():
+        if not (numbers or words):  # a string or a switch: anything goes, or check_flags said
+            continue
+        words += ["None"] if type(None) in kinds else []
+        for value in _flag_values(argv, flag(name)):
             if value not in words and not (numbers and _is_number(value, integer=numbers == {int})):
                 whole = numbers and _is_number(value, integer=False) and float(value).is_integer()  # `1e6`
                 hint = f" (write {float(value):.0f})" if whole else ""

@@ -837,12 +837,9 @@ def execute(args: Args, grid: Grid, argv: list[str], previous: dict) -> int:
     from tqdm import tqdm
 
     recorded = {name: entry.get("state") for name, entry in previous.get("runs", {}).items()}
-    done = [
-        run
-        for run in grid.runs
-        if recorded.get(run.name) == "done" and plan(run, read_status(grid.out / run.name)) == "done"
-    ]
-    if len(done) == len(grid.runs):
+    if all(
+        recorded.get(run.name) == "done" and plan(run, read_status(grid.out / run.name)) == "done" for run in grid.runs
+    ):
         print(f"sweep: {plural(len(grid.runs), 'run')} ({len(grid.runs)} already done) in {grid.out}; nothing to start")
         return 0  # the same command again: no Ray to start, nothing to record
     ray, started_ray, resources = connect(args, grid)
