@@ -1122,6 +1122,8 @@ def header(run: Run) -> str:
         alpha_text = f"{alpha:g} ({run.sources['alpha']})" + (": the base algorithm" if alpha == 0 else "")
     t_switch = "" if alpha == 0 else f"; t_switch {run.t_switch:,} ({run.sources['t_switch']})"
     lines.append(f"  alpha {alpha_text}{t_switch}")
+    if worked_out := [name for name in run.resolved if name in run.sources and name not in ("alpha", "t_switch")]:
+        lines.append("  " + "; ".join(f"{flag(n)} {run.resolved[n]} ({run.sources[n]})" for n in worked_out))
     if run.name.endswith("+SQT"):
         lines.append(f"  SQT target: {args.sqt_form} ({SQT_FORMS[args.sqt_form]})")
     if run.learning_starts >= args.total_timesteps:

@@ -92,6 +92,12 @@ class Args(common.RunArgs):
     """normalize states by the dataset's mean and std + 1e-3 (offline; TD3+BC's)"""
 
 
+def check_entropy(args: Args) -> None:
+    """--target-entropy steers SAC's tuning of ent_coef, which a fixed --ent-coef turns off."""
+    if args.ent_coef is not None and args.target_entropy is not None and not args.resume:  # resumed: as recorded
+        raise common.ConfigError("--target-entropy applies only when ent_coef is tuned, not with a fixed --ent-coef")
+
+
 # ---------------------------------------------------------------------------------------------
 # Networks
 # ---------------------------------------------------------------------------------------------
@@ -428,14 +434,15 @@ def train(args: Args) -> dict:
     """Train MaxMin+SQT (or MaxMin+BC+SQT with --offline); returns the run's directory and results.
     With `args.resume` (see common.resume_args), continue that run from its checkpoint."""
     # checks, --resume, seeds, env or dataset; utd_ratio critic updates per step (--compile's default)
-    run = common.Run(args, ALGORITHM, SCRIPT, updates_per_step=args.utd_ratio)
+    run = common.Run(args, ALGORITHM, SCRIPT, check_entropy, updates_per_step=args.utd_ratio)
     args = run.args  # with --compile decided
     if run.finished:
         return run.result()
     env, data, device, t_switch = run.env, run.data, run.device, run.t_switch
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     low, high = env.action_space.low, env.action_space.high
-    target_entropy = run.resolve("target_entropy", *common.target_entropy(run.env_id, act_dim))
+    tuned = args.ent_coef is None  # a fixed ent_coef has no target entropy
+    target_entropy = run.resolve("target_entropy", *common.target_entropy(run.env_id, act_dim)) if tuned else None
     agent = MaxMin(obs_dim, act_dim, low, high, args, device, target_entropy)
     if data is None:
         rb = ReplayBuffer(obs_dim, act_dim, min(args.buffer_size, args.total_timesteps), device)

@@ -98,10 +98,13 @@ class Args(common.RunArgs):
     """normalize states by the dataset's mean and std + 1e-3 (offline; TD3+BC's)"""
 
 
-def check_subset(args: Args) -> None:
-    """REDQ's subset is drawn from the ensemble (common.Run checks the ranges first)."""
+def check_settings(args: Args) -> None:
+    """REDQ's subset is drawn from the ensemble (common.Run checks the ranges first); --target-entropy steers
+    SAC's tuning of ent_coef, which a fixed --ent-coef turns off."""
     if args.num_min > args.num_q:
         raise common.ConfigError(f"--num-min must be in [1, --num-q = {args.num_q}], got {args.num_min}")
+    if args.ent_coef is not None and args.target_entropy is not None and not args.resume:  # resumed: as recorded
+        raise common.ConfigError("--target-entropy applies only when ent_coef is tuned, not with a fixed --ent-coef")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -489,7 +492,7 @@ def train(args: Args) -> dict:
         args,
         ALGORITHM,
         SCRIPT,
-        check_subset,
+        check_settings,
         updates_per_step=utd_default[0] if args.utd_ratio is None else args.utd_ratio,
     )
     args = run.args  # with --compile decided
@@ -498,7 +501,8 @@ def train(args: Args) -> dict:
     env, data, device, t_switch = run.env, run.data, run.device, run.t_switch
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     low, high = env.action_space.low, env.action_space.high
-    target_entropy = run.resolve("target_entropy", *common.target_entropy(run.env_id, act_dim))
+    tuned = args.ent_coef is None  # a fixed ent_coef has no target entropy
+    target_entropy = run.resolve("target_entropy", *common.target_entropy(run.env_id, act_dim)) if tuned else None
     utd_ratio = run.resolve("utd_ratio", *utd_default)
     agent = REDQ(obs_dim, act_dim, low, high, args, device, target_entropy)
     if data is None:

@@ -17,6 +17,7 @@ import torch
 import torch.nn as nn
 from conftest import assert_cli_error
 
+import common
 import maxmin_sqt
 import redq_sqt
 
@@ -479,3 +480,40 @@ def test_redq_utd_ratio_is_one_offline_unless_given(in_tmp, d4rl_hdf5, offline, 
 )
 def test_bad_redq_num_min(argv, expected, in_tmp, capsys):
     assert_cli_error(redq_sqt.main, argv, capsys, expected)
+
+
+@pytest.mark.parametrize("name", ["maxmin_sqt", "redq_sqt"])
+def test_target_entropy_with_a_fixed_ent_coef_is_refused(name, in_tmp, capsys):
+    """A fixed --ent-coef turns SAC's tuning off, so a --target-entropy beside it would be silently unused."""
+    main = importlib.import_module(name).main
+    expected = "error: --target-entropy applies only when ent_coef is tuned, not with a fixed --ent-coef"
+    assert_cli_error(main, ["--ent-coef", "0.1", "--target-entropy", "-2"], capsys, expected)
+
+
+@pytest.mark.parametrize("name", ["maxmin_sqt", "redq_sqt"])
+def test_the_header_names_the_settings_the_script_worked_out(name, in_tmp, capsys):
+    """SAC's target entropy (and REDQ's utd_ratio) with their sources in the header; a fixed ent_coef has no
+    target entropy: none in the header, null in config.json, and a run that recorded one still resumes."""
+    module = importlib.import_module(name)
+    tiny = dict(total_timesteps=20, learning_starts=10, eval_freq=20, eval_episodes=1, batch_size=8, run_dir="tuned")
+    module.train(module.Args(**tiny, utd_ratio=2))
+    lines = capsys.readouterr().out.splitlines()
+    redq = "; --utd-ratio 2 (command line)" if name == "redq_sqt" else ""
+    assert lines[2] == f"  --target-entropy -1.0 (REDQ's table){redq}"  # Hopper's
+    result = module.train(module.Args(**{**tiny, "run_dir": "fixed"}, utd_ratio=2, ent_coef=0.1))
+    lines = capsys.readouterr().out.splitlines()
+    if redq:
+        assert lines[2] == "  --utd-ratio 2 (command line)"
+    else:
+        assert lines[2].startswith("  SQT target: ")
+    run_dir = result["run_dir"]
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["args"]["target_entropy"] is None and "target_entropy" not in config["sources"]
+    # Before, a fixed-ent_coef run recorded REDQ's table's value too: its resume is not refused.
+    config["args"]["target_entropy"] = -1.0
+    (run_dir / "config.json").write_text(json.dumps(config))
+    checkpoint = torch.load(run_dir / common.CHECKPOINT, weights_only=True)
+    checkpoint["args"]["target_entropy"] = -1.0
+    torch.save(checkpoint, run_dir / common.CHECKPOINT)
+    resumed = module.train(common.resume_args(module.Args, run_dir, module.SCRIPT, total_timesteps=30))
+    assert resumed["evaluations"][-1]["step"] == 30
