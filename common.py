@@ -744,7 +744,7 @@ def compile_choice(args: Any, resumed: Resumed | None, updates_per_step: int) ->
 
 # --- The run: its settings, outputs, schedule calls and state, in one object a script's train() drives ---
 DEFAULT_ENV_ID = "Hopper-v5"
-LOG_EVERY = 1000  # steps between loss/SPS logs; each log calls .item(), a GPU sync
+LOG_EVERY = 1000  # steps between loss/SPS logs (and the last step); each log calls .item(), a GPU sync
 
 
 class Run:
@@ -926,7 +926,7 @@ class Run:
             self.pbar.set_postfix_str(self._postfix(), refresh=False)
 
     def log_due(self, step: int) -> bool:
-        return step % LOG_EVERY == 0
+        return step % LOG_EVERY == 0 or step == self.args.total_timesteps  # a short run's losses too
 
     def log(self, step: int) -> None:
         """Steps per second, SQT's alpha and the latest metrics to TensorBoard, after the NaN check."""

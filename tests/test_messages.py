@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import SCRIPTS, assert_cli_error
+from conftest import SCRIPTS, assert_cli_error, read_scalars
 
 import common
 
@@ -74,6 +74,9 @@ def test_header_and_footer_say_what_the_run_does_and_did(in_tmp, capsys):
     done = r"done: TD3\+SQT, step 450 in (\S+) over the whole run; this process ran (\S+), from step 300"
     whole, this = re.fullmatch(done, out[-4]).groups()
     assert seconds(whole) > seconds(this) > 0  # the whole run's holds the first process's too
+    # Shorter than LOG_EVERY: the losses are logged at the last step, each part's (the resume's too).
+    logged = read_scalars(run_dir)["losses/qf_loss"]
+    assert sorted(logged) == [300, 450] and logged[300] == pytest.approx(result["metrics"]["losses/qf_loss"])
 
 
 def test_a_resumed_run_s_header_gives_the_sources_it_started_with(in_tmp, capsys):
