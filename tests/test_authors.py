@@ -145,7 +145,7 @@ def test_load_authors(authors_runs: list) -> None:
     assert len(redq_ant) == 10 and all(r.t_switch == 500_000 for r in redq_ant)
 
 
-def test_the_reports_tables_follow_the_rule(authors_runs: list) -> None:
+def test_the_reports_tables_follow_the_rule(authors_runs: list, data: pd.DataFrame) -> None:
     rows = report.build_rows([authors.at_step(r, authors.PAPER_EVAL_STEP) for r in authors_runs], False, [])
     records = authors.authors_table_records(rows, report.load_paper())
     cells = [r for r in records if r["environment"] != "Average"]
@@ -155,6 +155,18 @@ def test_the_reports_tables_follow_the_rule(authors_runs: list) -> None:
     assert sorted(rules.values()).count("cut") == 10
     averages = [r for r in records if r["environment"] == "Average"]
     assert [r["improv_rule"] for r in averages] == ["mean of the printed cells"] * 4
+    # each last row's Improv. of the runs' unrounded means: the mean over its table's rows, from the data by pandas
+    at = data[data.step == PAPER_STEP_LABEL].groupby(["env", "algorithm"]).score.mean()
+    for average in averages:
+        rows_of = paper_rows()[paper_rows().table == average["table"]]
+        improvs = []
+        for p in rows_of.itertuples():
+            base, sqt = (
+                at[(authors_name(p.environment), p.algorithm)],
+                at[(authors_name(p.environment), f"{p.algorithm}+SQT")],
+            )
+            improvs.append(100 * (sqt - base) / abs(base))
+        assert average["improv_pct"] == pytest.approx(np.mean(improvs), rel=1e-9)
     text = authors.authors_tables_markdown(records)
     assert "86 of the 86 mean ± cells reproduce" in text and "30 are the rounded value, 10 the cut one" in text
     assert "Table 1 Ant (MuJoCo) (printed -11%, the rule gives -10.24)" in text
@@ -243,6 +255,42 @@ def test_repeated_runs_and_where_sqt_acted(authors_runs: list, data: pd.DataFram
     assert "- Ant-v2 TD3 seed 3 = Humanoid-v2 TD3 seed 3 (201 evaluations)" in text
     assert "Of the 220 +SQT runs: SQT acted where the paper's t_switch puts it: 83; SQT acted with another " \
         "t_switch than the paper's: 34; +SQT equal to base at every evaluation: 5; no reading: 98." in text  # fmt: skip
+
+
+def test_t_switch_between_by_hand(authors_runs: list) -> None:
+    """Offline t_switch in (last equal, first different]; online (one update a step after the first episode end at
+    or after 25,000 steps, episodes of at most 1,000) in [last equal - 25,999, first different - 25,000]; their TD7,
+    whose updates per step vary, gives none."""
+    rows = {(row.algorithm, row.env): row for row in report.build_rows(authors_runs, False, [])}
+    assert authors.t_switch_between(rows[("TD3", "Hopper (D4RL)")], 495_000, 500_000) == (495_001, 500_000)
+    assert authors.t_switch_between(rows[("TD3", "Hopper (MuJoCo)")], 225_000, 230_000) == (199_001, 205_000)
+    assert authors.t_switch_between(rows[("TD7", "Hopper (MuJoCo)")], 225_000, 230_000) == (None, None)
+    assert authors.t_switch_between(rows[("TD7", "Hopper (D4RL)")], 495_000, 500_000) == (None, None)
+    assert authors.t_switch_between(rows[("TD3", "Hopper (D4RL)")], None, 500_000) == (None, None)
+
+
+def test_ours_beside_theirs_at_our_earliest_last_step(authors_runs: list) -> None:
+    """Ours on Hopper (D4RL), base to step 505,000 and +SQT to 500,000: both compared at 500,000, the earlier, where
+    their SQT (t_switch 500,000 updates from step 0) starts, so theirs has no comparison yet; at 505,000 it has."""
+    theirs = {(row.algorithm, row.env): row for row in report.build_rows(authors_runs, False, [])}
+
+    def ours(base_end: int, sqt_end: int) -> list:
+        row = report.Row("TD3", "Hopper (D4RL)")
+        for seed in (1, 2):
+            for side, end in ((row.base, base_end), (row.sqt, sqt_end)):
+                final = 50.0 + seed + 5 * (side is row.sqt)
+                side.append(report.Run(Path(f"{end}/{seed}"), "TD3", side is row.sqt, row.env, True, True, seed, end,
+                                       500_000, {}, np.array([0, end]), np.array([1.0, final]),
+                                       np.full(2, np.nan)))  # fmt: skip
+        return [row]
+
+    (record,) = authors.ours_vs_theirs(ours(505_000, 500_000), theirs, 1)
+    assert (record["step"], record["their_step"]) == (500_000, 500_000)
+    assert record["theirs_verdict"] == "their SQT starts at step 500,000: no comparison yet"
+    (record,) = authors.ours_vs_theirs(ours(505_000, 505_000), theirs, 1)
+    assert (record["step"], record["their_step"]) == (505_000, 505_000)
+    assert record["theirs_verdict"] in ("+SQT higher", "+SQT lower", "not resolved")
+    assert (record["ours_base_mean"], record["ours_sqt_mean"]) == (51.5, 56.5)
 
 
 @pytest.mark.slow

@@ -34,8 +34,9 @@ REPS = 200  # bootstrap resamples: enough to exercise the code, fast in CI
 def write_run(root: Path, name: str, final: float, *, seed: int, alpha: float = 0.0, env_id: str = "Hopper-v5",
               offline: bool = False, steps: list[int] = STEPS, total: int | None = None,
               q: list[str] | None = None, mc: list[str] | None = None, bias_states: bool = False,
-              base_algorithm: str = "TD3", **settings: object) -> Path:  # fmt: skip
-    """A run directory as the scripts write it; scores final - 40, final - 20, final (last 3)."""
+              base_algorithm: str = "TD3", scored: bool | None = None, **settings: object) -> Path:  # fmt: skip
+    """A run directory as the scripts write it; scores final - 40, final - 20, final (last 3). Offline runs
+    have a D4RL normalized score unless `scored` is False (a dataset without D4RL's reference scores)."""
     run = root / name
     run.mkdir(parents=True)
     args = {
@@ -54,7 +55,7 @@ def write_run(root: Path, name: str, final: float, *, seed: int, alpha: float = 
         writer = csv.writer(f)
         writer.writerow(header + (["bias_states"] if bias_states else []))
         for i, (step, score) in enumerate(zip(steps, scores, strict=True)):
-            ret, norm = (30 * score, f"{score:.4f}") if offline else (score, "")
+            ret, norm = (30 * score, f"{score:.4f}" if scored is not False else "") if offline else (score, "")
             q_i = q[i] if q else f"{score + 5:.4f}"
             mc_i = mc[i] if mc else f"{score:.4f}"
             row = [step, f"{ret:.4f}", "0.0", norm, q_i, mc_i, "1.0"]
@@ -135,6 +136,35 @@ def test_final_window_averages_the_last_k_evaluations(grid: Path, tmp_path: Path
     assert float(rows["Hopper (MuJoCo)"]["base_std"]) == pytest.approx(10.0, rel=1e-12)
     assert rows["Hopper (MuJoCo)"]["final_window"] == "2"
     assert "the mean of its last 2 evaluations" in (out / "tables.md").read_text()
+
+
+def test_a_final_window_is_the_mean_of_the_last_k_scores(tmp_path: Path) -> None:
+    """The mean, not another average: scores 0, 10, 50, 60 give 60, 55, 40 (the median would be 50) and, for a
+    window longer than the run, the mean of all four, 30."""
+    run = write_run(tmp_path, "r", 0, seed=1, steps=[1000, 2000, 3000, 4000])
+    lines = (run / "evaluations.csv").read_text().splitlines()
+    rows = [line.split(",") for line in lines[1:]]
+    for row, score in zip(rows, ["0", "10", "50", "60"], strict=True):
+        row[1] = score
+    (run / "evaluations.csv").write_text("\n".join([lines[0], *(",".join(row) for row in rows)]) + "\n")
+    loaded = report.load_run(run)
+    assert [loaded.final_score(k) for k in (1, 2, 3, 4, 10)] == [60.0, 55.0, 40.0, 30.0, 30.0]
+
+
+def test_a_window_longer_than_a_run_is_warned_and_averages_what_it_has(grid: Path, tmp_path: Path) -> None:
+    """The grid's runs have 3 evaluations: a window of 3 uses them all, silently (final - 20); a window of 4 gives
+    the same scores, and says so once per row. Cells of 2 or 3 seeds warn nothing else."""
+    summary = run_report(grid, tmp_path / "three", "--final-window", "3")
+    assert summary["warnings"] == []
+    rows = csv_rows(tmp_path / "three")
+    assert [float(rows[env]["base_mean"]) for env in ("HalfCheetah (MuJoCo)", "Hopper (MuJoCo)", "Hopper (D4RL)")] \
+        == [200.0, 90.0, 35.0]  # fmt: skip
+    summary = run_report(grid, tmp_path / "four", "--final-window", "4")
+    assert summary["warnings"] == [
+        f"TD3 on {env}: a run has fewer than 4 evaluations; its final score averages those it has"
+        for env in ("HalfCheetah (MuJoCo)", "Hopper (MuJoCo)", "Hopper (D4RL)")
+    ]
+    assert csv_rows(tmp_path / "four")["Hopper (MuJoCo)"]["base_mean"] == rows["Hopper (MuJoCo)"]["base_mean"]
 
 
 def test_unfinished_runs_are_left_out_and_warned(grid: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
@@ -438,6 +468,24 @@ def ragged_row(run: Path) -> None:
         f.write("4000,5.0\n")
 
 
+def repeated_step(run: Path) -> None:
+    with open(run / "evaluations.csv", "a") as f:
+        f.write("3000,5.0,0.0,,1.0,1.0,1.0\n")
+
+
+def not_finite(run: Path) -> None:
+    (run / "evaluations.csv").write_text(
+        "step,return_mean,return_std,normalized_score,q_estimate,mc_return,wall_time_s\n1000,nan,0,,1,1,1\n"
+    )
+
+
+def partly_scored(run: Path) -> None:
+    (run / "evaluations.csv").write_text(
+        "step,return_mean,return_std,normalized_score,q_estimate,mc_return,wall_time_s\n"
+        "1000,5.0,0,,1,1,1\n2000,6.0,0,0.2,1,1,1\n3000,7.0,0,0.3,1,1,1\n"
+    )
+
+
 def no_alpha(run: Path) -> None:
     config = json.loads((run / "config.json").read_text())
     del config["args"]["alpha"]
@@ -452,6 +500,9 @@ def no_alpha(run: Path) -> None:
         (missing_column, "evaluations.csv: malformed evaluations.csv (missing column(s) normalized_score, q_estimate"),
         (not_a_number, "evaluations.csv: malformed evaluations.csv (line 2: return_mean is 'abc')"),
         (ragged_row, "malformed evaluations.csv (line 5 has 2 fields, the header 7)"),
+        (repeated_step, "malformed evaluations.csv (steps are not increasing whole numbers)"),  # 3000 twice
+        (not_finite, "malformed evaluations.csv (line 2: return_mean is 'nan')"),
+        (partly_scored, "malformed evaluations.csv (normalized_score is empty in some rows and not in others)"),
     ],
 )
 def test_malformed_run_files_are_named(tmp_path: Path, capsys: pytest.CaptureFixture, damage, message: str) -> None:
@@ -470,6 +521,7 @@ def test_other_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     (tmp_path / "file").write_text("")
     assert "--out" in expect_error(capsys, [str(runs), "--out", str(tmp_path / "file")])
     assert "--final-window must be >= 1" in expect_error(capsys, [str(runs), "--final-window", "0"])
+    assert "--bootstrap-reps must be >= 1, got 0" in expect_error(capsys, [str(runs), "--bootstrap-reps", "0"])
     write_run(runs, "copy", 100, seed=1)
     assert "repeat seed 1" in expect_error(capsys, [str(runs), "--out", str(tmp_path / "o")])
     assert not (tmp_path / "o").exists()
@@ -824,3 +876,103 @@ def test_a_task_whose_base_mean_is_negative_keeps_higher_scores_higher() -> None
     assert base.tolist() == pytest.approx([1 - 10 / 290, 1 + 10 / 290]) and sqt.tolist() == pytest.approx(
         [1 + 90 / 290, 1 + 40 / 290]
     )
+
+
+def test_an_offline_run_without_a_d4rl_score_is_scored_by_its_return(tmp_path: Path) -> None:
+    """An offline dataset without D4RL's reference scores: evaluations.csv's normalized_score is empty, so the row is
+    the dataset's return row, scored by the return (30 x score here) and normalized by its base mean."""
+    for seed, (base, sqt) in enumerate([(50, 55), (60, 65)], start=1):
+        write_run(tmp_path / "runs", f"base/{seed}", base, seed=seed, offline=True, scored=False)
+        write_run(tmp_path / "runs", f"sqt/{seed}", sqt, seed=seed, offline=True, scored=False, alpha=1.0)
+    summary = run_report(tmp_path / "runs", tmp_path / "out")
+    (row,) = summary["rows"]
+    assert (row.env, row.offline, row.d4rl) == ("Hopper (offline medium, return)", True, False)
+    record = csv_rows(tmp_path / "out")["Hopper (offline medium, return)"]
+    assert (record["score"], float(record["base_mean"]), float(record["sqt_mean"])) == ("return", 1650.0, 1800.0)
+    (offline,) = summary["aggregates"]
+    # normalized by the base mean 1650, not by 100: +SQT 1650 / 1650 and 1950 / 1650, the IQM of two is their mean
+    assert offline.group == "offline" and offline.values["iqm_sqt"][0] == pytest.approx(1800 / 1650, rel=1e-12)
+
+
+def test_improvement_by_hand() -> None:
+    """(SQT - base) / |base|: a negative base that +SQT raises is a positive Improv.; none for a base of 0 or NaN."""
+    assert rundata.improvement(200.0, 250.0) == 25.0
+    assert rundata.improvement(-200.0, -150.0) == 25.0 and rundata.improvement(-200.0, -250.0) == -25.0
+    assert math.isnan(rundata.improvement(0.0, 5.0)) and math.isnan(rundata.improvement(math.nan, 5.0))
+
+
+@pytest.mark.filterwarnings("error")  # scipy's precision-loss warning, on the side without spread, is not the user's
+def test_welch_with_one_side_without_spread_still_has_its_interval() -> None:
+    """Base 100, 100 (no spread), +SQT 110, 130: se = sqrt(0 + 200 / 2) = 10, Welch-Satterthwaite df = 100^2 /
+    (100^2 / 1) = 1, so the interval is 20 +- t_0.975(1) * 10; only both sides without spread have none."""
+    test = rundata.welch(np.array([100.0, 100.0]), np.array([110.0, 130.0]))
+    half = scipy.stats.t.ppf(0.975, 1) * 10
+    assert (test["diff"], test["df"]) == (20.0, pytest.approx(1.0, rel=1e-12))
+    assert (test["low"], test["high"]) == (pytest.approx(20 - half, rel=1e-12), pytest.approx(20 + half, rel=1e-12))
+    assert test["p"] == pytest.approx(2 * scipy.stats.t.sf(2.0, 1), rel=1e-12)
+    assert rundata.welch(np.array([100.0, 100.0]), np.array([120.0, 120.0])) == "no spread over seeds: no interval"
+
+
+def test_a_resolved_loss_bolds_the_base_mean_and_not_the_improvement(tmp_path: Path) -> None:
+    """+SQT 50, 60, 70 against base 100, 110, 120: Welch's interval -50 +- 22.7 excludes 0, so base's mean is the bold
+    one and the negative Improv. (60 - 110) / 110 = -45.45% is not bold."""
+    for seed, (base, sqt) in enumerate([(100, 50), (110, 60), (120, 70)], start=1):
+        write_run(tmp_path / "runs", f"base/{seed}", base, seed=seed)
+        write_run(tmp_path / "runs", f"sqt/{seed}", sqt, seed=seed, alpha=0.01)
+    run_report(tmp_path / "runs", tmp_path / "out")
+    assert md_rows(tmp_path / "out")[2] == "| Hopper (MuJoCo) | **110.0** ± 10.0 (n=3) | 60.0 ± 10.0 (n=3) | -45.5% |"
+    assert csv_rows(tmp_path / "out")["Hopper (MuJoCo)"]["better"] == "base"
+
+
+def test_bootstrap_intervals_are_the_percentiles_of_the_stratified_resamples() -> None:
+    """The bootstrap written out by brute force: the same generator draws each task's base resamples, then each
+    task's +SQT resamples; each resample's IQM is the trimmed mean of the resampled runs pooled over tasks, its P
+    the mean over tasks of the share of resampled pairs +SQT wins (ties 1/2), its ratio IQM(+SQT) / IQM(base);
+    each CI the 2.5th and 97.5th percentiles over resamples."""
+    base = [np.array([1.0, 2.0, 3.0, 4.0]), np.array([5.0, 6.0])]
+    sqt = [np.array([2.0, 2.0, 5.0]), np.array([4.0, 6.0, 8.0])]
+    reps = 50
+    values = report.bootstrap_aggregates(base, sqt, reps, seed=3)
+    rng = np.random.default_rng(3)
+    draws = [[rng.integers(0, len(x), size=(reps, len(x))) for x in side] for side in (base, sqt)]
+    samples: dict[str, list[float]] = {"iqm_base": [], "iqm_sqt": [], "iqm_ratio": [], "p_improvement": []}
+    for r in range(reps):
+        b = [x[i[r]] for x, i in zip(base, draws[0], strict=True)]
+        q = [x[i[r]] for x, i in zip(sqt, draws[1], strict=True)]
+        iqm_b, iqm_q = (scipy.stats.trim_mean(np.concatenate(side), 0.25) for side in (b, q))
+        shares = [
+            np.mean([1.0 if u > v else 0.5 if u == v else 0.0 for u in x for v in y]) for x, y in zip(q, b, strict=True)
+        ]
+        for key, value in (("iqm_base", iqm_b), ("iqm_sqt", iqm_q), ("iqm_ratio", iqm_q / iqm_b),
+                           ("p_improvement", np.mean(shares))):  # fmt: skip
+            samples[key].append(value)
+    for key, resampled in samples.items():
+        low, high = np.percentile(resampled, [2.5, 97.5])
+        assert values[key][1:] == (pytest.approx(low, rel=1e-12), pytest.approx(high, rel=1e-12)), key
+    # constant tasks: every resample is the same, so every interval is its point
+    values = report.bootstrap_aggregates([np.ones(3)], [np.full(3, 2.0)], reps, seed=0)
+    assert values["iqm_ratio"] == (2.0, 2.0, 2.0) and values["iqm_base"] == (1.0, 1.0, 1.0)
+
+
+def test_a_base_mean_of_zero_has_no_improvement_and_no_aggregate(tmp_path: Path) -> None:
+    """Base finals -10 and 10 average 0: no Improv. (no division by 0) and no normalizer, so the row is named and
+    left out of the aggregates; the other row stays in both."""
+    for seed, (base, sqt) in enumerate([(-10, 5), (10, 15)], start=1):
+        write_run(tmp_path / "runs", f"hopper/base/{seed}", base, seed=seed)
+        write_run(tmp_path / "runs", f"hopper/sqt/{seed}", sqt, seed=seed, alpha=0.01)
+    for seed, (base, sqt) in enumerate([(200, 180), (240, 200)], start=1):
+        write_run(tmp_path / "runs", f"cheetah/base/{seed}", base, seed=seed, env_id="HalfCheetah-v5")
+        write_run(tmp_path / "runs", f"cheetah/sqt/{seed}", sqt, seed=seed, env_id="HalfCheetah-v5", alpha=1.0)
+    summary = run_report(tmp_path / "runs", tmp_path / "out")
+    assert "TD3 on Hopper (MuJoCo): base mean final score is 0, left out of aggregates.md" in summary["warnings"]
+    (online,) = summary["aggregates"]
+    assert online.tasks == ["HalfCheetah (MuJoCo)"]
+    rows = csv_rows(tmp_path / "out")
+    assert (rows["Hopper (MuJoCo)"]["improv_pct"], float(rows["Hopper (MuJoCo)"]["base_mean"])) == ("", 0.0)
+    assert rows["Average"]["rows_averaged"] == "1"
+    assert float(rows["Average"]["improv_pct"]) == pytest.approx(-300 / 22, rel=1e-12)  # HalfCheetah's alone
+    assert md_rows(tmp_path / "out")[3] == "| Hopper (MuJoCo) | 0.0 ± 14.1 (n=2) | 10.0 ± 7.1 (n=2) | — (base mean 0) |"
+    # (std over seeds, ddof 1) Hopper alone: no row has an Improv. to average, though each side has its 2 seeds
+    shutil.rmtree(tmp_path / "runs" / "cheetah")
+    run_report(tmp_path / "runs", tmp_path / "hopper")
+    assert md_rows(tmp_path / "hopper")[3] == "| Average (0 rows) |  |  | — (each row's base mean is 0) |"

@@ -198,6 +198,42 @@ def test_train_seconds_is_the_wall_time_between_evaluations(tmp_path):
     assert sweep.train_seconds(tmp_path / "missing", 0) is None
 
 
+def test_the_last_value_of_a_flag_counts_in_either_spelling():
+    """tyro keeps a flag's last value, in `--flag value` or `--flag=value`, dashes or underscores: so do the sweep's
+    reading of --total-timesteps and its merge of a preset's arguments with those after `--`."""
+    tokens = ["--total-timesteps", "100", "--eval-freq", "5", "--total_timesteps=300"]
+    assert sweep.flag_value(tokens, "--total-timesteps") == "300" and sweep.flag_value(tokens, "--seed") is None
+    assert sweep.flag_value(tokens[:4] + ["--total-timesteps", "200"], "--total-timesteps") == "200"
+    run = sweep.Run("td3", sweep.Setting("Hopper-v5", "Hopper-v5"), "0", 1, tuple(tokens))
+    assert run.requested_steps() == 300
+    preset = ("--total-timesteps", "300", "--eval-freq", "100")
+    assert sweep.merge_args(preset, ("--total_timesteps=5000",)) == ("--eval-freq", "100", "--total_timesteps=5000")
+    assert sweep.merge_args(preset, ("--eval-freq", "7")) == ("--total-timesteps", "300", "--eval-freq", "7")
+
+
+def test_a_rerun_may_extend_total_timesteps_but_change_nothing_else(tmp_path):
+    """check_same_runs against sweep.json's record of a run whose directory has files: the same arguments with
+    another --total-timesteps (either spelling) extend it; any other change is refused in one line."""
+    argv = ["--scripts", "td3", "--env-ids", "Hopper-v5", "--alphas", "0", "--seeds", "1", "--out", str(tmp_path)]
+    name = "td3/Hopper-v5/alpha_0/seed_1"
+    (tmp_path / name).mkdir(parents=True)
+    (tmp_path / name / "config.json").write_text("{}")
+
+    def recorded(*extra: str) -> dict:
+        (run,) = sweep.expand(*sweep.parse([*argv, "--", *extra])).runs
+        return {"runs": {name: {"args": shlex.join(run.args())}}}
+
+    for then, now in ((["--total-timesteps", "300"], ["--total-timesteps", "600"]),
+                      (["--total-timesteps=300", "--gamma", "0.99"], ["--total_timesteps", "600", "--gamma", "0.99"]),
+                      ([], ["--total-timesteps", "600"])):  # fmt: skip
+        sweep.check_same_runs(sweep.expand(*sweep.parse([*argv, "--", *now])), recorded(*then))
+    grid = sweep.expand(*sweep.parse([*argv, "--", "--total-timesteps", "600", "--gamma", "0.9"]))
+    with pytest.raises(sweep.SweepError, match="was run with other arguments"):
+        sweep.check_same_runs(grid, recorded("--total-timesteps", "300"))
+    shutil.rmtree(tmp_path / name)  # nothing in its directory: nothing to protect, any arguments go
+    sweep.check_same_runs(grid, recorded("--total-timesteps", "300"))
+
+
 # --- bad input -------------------------------------------------------------------------------
 def closed_port() -> int:
     with socket.socket() as s:
@@ -220,12 +256,16 @@ BAD_INPUT = [
     (["--preset", "paper"], "unknown preset 'paper' (choose from paper-online, paper-offline, smoke)"),
     (["--env-ids", "Hopper-v5", "--seeds", "1", "2", "1"], "--seeds lists 1 twice"),
     (["--env-ids", "Hopper-v5", "--seeds", "-1"], "--seeds must be in [0, 2**32), got -1"),
+    (["--env-ids", "Hopper-v5", "--seeds", "4294967296"], "--seeds must be in [0, 2**32), got 4294967296"),
     (["--env-ids", "Hopper-v5", "--alphas", "0", "0.0"], "--alphas lists 0 twice"),
     (["--env-ids", "Hopper-v5", "--alphas", "paper", "-1"], "--alphas takes `paper`, `auto` or numbers >= 0, got '-1'"),
     (["--env-ids", "Hopper-v5", "--alphas", "nan"], "--alphas takes `paper`, `auto` or numbers >= 0, got 'nan'"),
     (["--env-ids", "Hopper-v5", "--retries", "-1"], "--retries must be >= 0, got -1"),
     (["--env-ids", "Hopper-v5", "--max-parallel", "0"], "--max-parallel must be >= 1, got 0"),
     (["--env-ids", "Hopper-v5", "--gpus-per-run", "1.5"], "--gpus-per-run above 1 must be a whole number"),
+    (["--env-ids", "Hopper-v5", "--gpus-per-run", "-1"], "--gpus-per-run must be >= 0, got -1.0"),
+    (["--preset", "smoke", "--datasets", "hopper_medium-v2.hdf5"],
+     "--datasets makes a grid of its own; --preset smoke has its datasets"),
     (["--env-ids", "Hopper-v5", "--", "--seed", "3"], "--seed after -- : the sweep sets it for each run (--seeds)"),
     (["--env-ids", "Hopper-v5", "--", "--run_dir=x"], "--run-dir after -- : the sweep sets it for each run"),
     ([], "nothing to run: give --preset, or --env-ids and/or --datasets"),

@@ -191,8 +191,9 @@ def table_markdown(algorithm: str, records: list[dict[str, Any]], args: Args, pa
     for r in records:
         if r["environment"] == "Average":
             average = _percent(r["improv_pct"], False, 2)  # a mean of Improv. cells has no interval: no bold
-            if not r["rows_averaged"]:
-                average = f"— (no row with {MIN_SEEDS} seeds a side)"
+            if not r["rows_averaged"]:  # each compared row's base mean is 0 (no Improv.), or no row is compared
+                compared = any(not x["no_comparison"] for x in records if x["environment"] != "Average")
+                average = "— (each row's base mean is 0)" if compared else f"— (no row with {MIN_SEEDS} seeds a side)"
             cells = [f"Average ({plural(r['rows_averaged'], 'row')})", "", "", average]
             if paper is not None:
                 cells += ["", "", _percent(r["paper_improv_pct"], False, 2)]
@@ -201,6 +202,8 @@ def table_markdown(algorithm: str, records: list[dict[str, Any]], args: Args, pa
             improv = _percent(r["improv_pct"], resolved and r["improv_pct"] > 0)
             if not resolved:
                 improv += " (n.s.)" if r["welch"] == "not resolved" else f" ({r['welch']})"
+            if math.isnan(r["improv_pct"]) and not r["no_comparison"]:  # no Improv. of a base mean of 0
+                improv = "— (base mean 0)"
             improv = f"— ({r['no_comparison']})" if r["no_comparison"] else improv
             better = r["better"] if resolved else ""
             cells = [r["environment"],

@@ -13,6 +13,7 @@ import json
 import math
 import os
 import re
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -480,7 +481,9 @@ def welch(base: np.ndarray, sqt: np.ndarray) -> dict[str, float] | str:
     diff = float(np.mean(sqt) - np.mean(base))
     if np.std(base) == 0 and np.std(sqt) == 0:
         return "no spread over seeds: no interval"
-    result = scipy.stats.ttest_ind(sqt, base, equal_var=False)
+    with warnings.catch_warnings():  # one side without spread: scipy warns of a precision loss its result lacks
+        warnings.filterwarnings("ignore", "Precision loss occurred", RuntimeWarning)
+        result = scipy.stats.ttest_ind(sqt, base, equal_var=False)
     interval = result.confidence_interval(0.95)
     return dict(diff=diff, low=float(interval.low), high=float(interval.high), p=float(result.pvalue),
                 df=float(result.df))  # fmt: skip
