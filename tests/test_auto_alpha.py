@@ -44,8 +44,8 @@ def q_of_obs(offset: float = 0.0):
     return lambda states, actions: states[:, 0] + 100.0 * actions[:, 0] + offset
 
 
-def scripted() -> common.AlphaController:
-    ctrl = controller()
+def scripted(**changes) -> common.AlphaController:
+    ctrl = controller(**changes)
     # Terminated: every state's return is complete; soft returns with the later steps' entropy terms.
     play(ctrl, [10, 20, 30], [1.0, 2.0, 3.0], True, entropy=[0.1, 0.2, 0.3])
     # Truncated after 9 steps: only states with >= 7 rewards to go (the first 3) count.
@@ -109,6 +109,14 @@ def test_the_window_keeps_the_most_recent_states_and_too_few_skip():
     assert few.alpha == 0.0 and few.normalizer == 0.0 and few.next_update == 15
 
 
+def test_an_update_with_exactly_the_least_states_is_made():
+    """--auto-min-states is the least an update uses: with exactly that many states it updates (from 0 an
+    overestimation sets the floor), with one fewer it is skipped."""
+    out = scripted(auto_min_states=6).update(5, q_of_obs())
+    assert out["states"] == 6 and out["alpha"] == 0.01 and out["bias"] == pytest.approx(BIAS, rel=1e-12)
+    assert scripted(auto_min_states=7).update(5, q_of_obs()) == {"states": 6}
+
+
 def test_the_controller_state_goes_through_a_checkpoint():
     ctrl = scripted()
     ctrl.update(5, q_of_obs())
@@ -155,6 +163,30 @@ def test_the_one_line_errors(name, in_tmp, capsys, d4rl_hdf5):
     for argv in (["--auto-step", "0.1"], ["--alpha", "0.5", "--auto-window", "10"]):
         assert_cli_error(main, [*argv, "--total-timesteps", "1", "--eval-episodes", "1"], capsys,
                          f"error: {argv[-2]} applies only with --alpha auto, which this run does not use")  # fmt: skip
+
+
+def test_a_floor_not_below_the_maximum_is_refused(in_tmp, capsys):
+    assert_cli_error(importlib.import_module("td3_sqt").main, ["--alpha", "auto", "--auto-floor", "0.5",
+                     "--auto-max", "0.5"], capsys, "--auto-floor 0.5 must be below --auto-max 0.5")  # fmt: skip
+
+
+def test_a_run_gives_the_controller_every_step_the_agent_acts_in(in_tmp):
+    """A tiny run (RecordingBox's 5-step episodes, each terminated, reward 0; learning from step 10): the controller
+    records the steps from learning_starts on, as they were played, so the episodes of steps 10-14 and 15-19 join
+    its window whole; its updates at the episodes' ends (every 5 steps) see 0, 0, 5 and 10 states."""
+    import sqt_test_envs
+
+    td3_sqt = importlib.import_module("td3_sqt")
+    sqt_test_envs.RecordingBox.RECORDED.clear()
+    td3_sqt.train(td3_sqt.Args(env_id="sqt_test_envs:RecordingBox-v0", seed=3, total_timesteps=20, learning_starts=10,
+                               batch_size=4, eval_freq=20, eval_episodes=1, alpha="auto", auto_interval=5,
+                               auto_min_states=10, checkpoint_freq=20, run_dir="run"))  # fmt: skip
+    (played,) = [env.steps for env in sqt_test_envs.RecordingBox.RECORDED if env.reset_seeds[:1] == [3]]
+    samples = load(in_tmp / "run")["loop"]["alpha_controller"]["samples"]
+    np.testing.assert_array_equal(samples["obs"].numpy(), np.stack([obs for obs, _, _ in played[10:20]]))
+    np.testing.assert_array_equal(samples["actions"].numpy(), np.stack([action for _, action, _ in played[10:20]]))
+    assert samples["returns"].tolist() == [0.0] * 10
+    assert read_scalars(in_tmp / "run")["auto_alpha/states"] == {5: 0.0, 10: 0.0, 15: 5.0, 20: 10.0}
 
 
 @pytest.fixture(scope="module")

@@ -12,6 +12,8 @@ import json
 import signal
 import subprocess
 import sys
+import threading
+import types
 from pathlib import Path
 
 import gymnasium as gym
@@ -473,6 +475,35 @@ def test_a_run_puts_back_the_signal_handlers_it_replaced_however_it_ends(argv, i
     except SystemExit as stop:
         assert stop.code == 2
     assert handlers() == before
+
+
+def test_a_run_in_another_thread_installs_no_handlers_and_trains(in_tmp):
+    """signal.signal works in the main thread only (a ValueError elsewhere): a run a driver starts in a thread
+    leaves the process's handlers alone and trains to its end."""
+    before, results = handlers(), []
+    small = dict(env_id="sqt_test_envs:RecordingBox-v0", total_timesteps=20, learning_starts=8, batch_size=4,
+                 alpha=0.0, eval_freq=10, eval_episodes=1)  # fmt: skip
+    thread = threading.Thread(target=lambda: results.append(td3_sqt.train(td3_sqt.Args(**small))))
+    thread.start()
+    thread.join()
+    assert [e["step"] for e in results[0]["evaluations"]] == [0, 10, 20]
+    assert handlers() == before
+
+
+def test_the_training_phase_s_steps_per_second(monkeypatch):
+    """train_sps: the steps from learning_starts (a resumed run: from its checkpoint's step) over the time since the
+    first of them, less the evaluations' time since then."""
+    monkeypatch.setattr(common.time, "time", lambda: 1035.0)
+    run = types.SimpleNamespace(finished=False, args=types.SimpleNamespace(total_timesteps=450), learning_starts=100,
+                                trained_from=(1000.0, 2.0), eval_time=7.0, metrics={}, run_dir=Path("r"),
+                                evaluations=[], resolved={"alpha": 0.5}, t_switch=200)  # fmt: skip
+    for start_step, trained in ((0, 350), (60, 350), (300, 150)):  # new; resumed before learning starts; after
+        run.start_step = start_step
+        result = common.Run.result(run)
+        assert result["train_sps"] == pytest.approx(trained / 30.0, rel=1e-9)  # 35 s less 5 s of evaluations
+        assert (result["alpha"], result["t_switch"], result["metrics"]) == (0.5, 200, {})
+    run.trained_from = None  # no step trained
+    assert common.Run.result(run)["train_sps"] is None
 
 
 def test_versions_record_mujoco_only_where_the_run_imported_it(monkeypatch):

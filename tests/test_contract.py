@@ -471,6 +471,16 @@ def test_same_seed_gives_identical_evaluations(script, algo, in_tmp):
     assert other["metrics"] != first["metrics"]
 
 
+def test_the_last_step_is_evaluated_whatever_the_eval_freq(script, algo, in_tmp):
+    """An evaluation at step 0, every eval_freq steps, and at the end when eval_freq does not divide the run: the
+    footer's and a report's last evaluation is of the final policy."""
+    result = algo.train(algo.Args(env_id="sqt_test_envs:RecordingBox-v0", total_timesteps=20, learning_starts=8,
+                                  batch_size=4, eval_freq=15, eval_episodes=1, run_dir="run",
+                                  **TIME_LIMIT_RUN[script.name]))  # fmt: skip
+    assert [int(r["step"]) for r in read_csv(Path("run") / "evaluations.csv")] == [0, 15, 20]
+    assert [e["step"] for e in result["evaluations"]] == [0, 15, 20]
+
+
 # --- bad input -------------------------------------------------------------------------------
 @pytest.mark.parametrize(
     ("argv", "expected"),

@@ -25,6 +25,7 @@ import signal
 import subprocess
 import sys
 import threading
+import types
 from pathlib import Path
 
 import numpy as np
@@ -417,6 +418,19 @@ def test_resume_of_a_broken_run_directory(tmp_path, capsys, small_runs, spoil, e
     assert_resume_error(td3_sqt.main, run_dir, capsys, expected)
 
 
+def test_resume_of_a_checkpoint_that_does_not_fit_the_networks(capsys, small_runs):
+    """Networks of another size than the checkpoint's (a copier's edit of the layers): the line names the tensor."""
+    td3_sqt = importlib.import_module("td3_sqt")
+    run_dir = small_runs("td3_sqt")
+    state = load(run_dir)
+    actor = {**state["agent"]["actor"], "net.0.weight": torch.zeros(64, 17)}  # 64 units where the script has 256
+    torch.save({**state, "agent": {**state["agent"], "actor": actor}}, run_dir / common.CHECKPOINT)
+    expected = ("checkpoint.pt does not fit this run (Error(s) in loading state_dict for Actor: size mismatch for "
+                "net.0.weight: copying a param with shape torch.Size([64, 17]) from checkpoint, the shape in current "
+                "model is torch.Size([256, 11]).)")  # fmt: skip
+    assert_resume_error(td3_sqt.main, run_dir, capsys, expected, "--total-timesteps", "90")
+
+
 def test_resume_of_another_scripts_run_or_checkpoint(capsys, small_runs):
     td3_sqt, td7_sqt = importlib.import_module("td3_sqt"), importlib.import_module("td7_sqt")
     td3_run = small_runs("td3_sqt")
@@ -441,6 +455,9 @@ def test_resume_of_another_scripts_run_or_checkpoint(capsys, small_runs):
         (["--checkpoint-freq", "10"], "--checkpoint-freq 10 contradicts the run's checkpoint_freq = 30"),
         (["--total-timesteps", "59"], "--total-timesteps 59: with --resume it can only be raised (the run's is 60)"),
         (["--run-dir", "elsewhere"], "--run-dir elsewhere contradicts the run's run_dir = "),
+        # A switch as it would be typed: --no-X against the run's True, --X against its False.
+        (["--no-torch-deterministic"], "--no-torch-deterministic contradicts the run's torch_deterministic = True"),
+        (["--save-model"], "--save-model contradicts the run's save_model = False"),
         (["--gamma", "2"], "--gamma must be in [0, 1], got 2.0"),  # and the ranges still hold
     ],
 )
@@ -816,3 +833,255 @@ def test_the_nan_stop_sees_every_metric_as_one_number():
     guard.observe({})  # an update that reports nothing: nothing to check
     with pytest.raises(ValueError, match=r"one number each: \{'a': \(3,\), 'b': \(3,\)\}"):
         guard.observe({"a": torch.tensor([1.0, float("nan"), 2.0]), "b": torch.ones(3)})
+
+
+# --- what else a run keeps, says and refuses -------------------------------------------------------
+BOX = dict(env_id="sqt_test_envs:RecordingBox-v0", total_timesteps=20, learning_starts=8, batch_size=4, alpha=0.0,
+           eval_freq=10, eval_episodes=1)  # fmt: skip
+
+
+def test_each_evaluation_row_is_on_disk_when_written(tmp_path, monkeypatch):
+    """evaluations.csv is flushed row by row: a run killed outright (SIGKILL, a power cut) keeps every evaluation
+    made before the kill, not only what a buffer had passed on."""
+    td3_sqt = importlib.import_module("td3_sqt")
+    on_disk, evaluate = [], common.Run.evaluate
+
+    def read_back(run, step):
+        evaluate(run, step)
+        with open(run.run_dir / "evaluations.csv") as f:  # a reader of its own, as after a kill
+            on_disk.append([row["step"] for row in csv.DictReader(f)])
+
+    monkeypatch.setattr(common.Run, "evaluate", read_back)
+    td3_sqt.train(td3_sqt.Args(**BOX, run_dir=str(tmp_path / "run")))
+    assert on_disk == [["0"], ["0", "10"], ["0", "10", "20"]]
+
+
+def test_atomic_open_syncs_the_whole_file_before_the_rename_and_the_directory_after(tmp_path, monkeypatch):
+    """A power cut after the rename must find the new file's data (fsync'd before os.replace), and the rename
+    itself (the directory fsync'd after it)."""
+    calls, fsync, replace = [], os.fsync, os.replace
+
+    def fsync_recorded(fd):
+        path = Path(os.readlink(f"/proc/self/fd/{fd}"))
+        calls.append(("fsync", path.name, path.read_bytes() if path.is_file() else None))
+        fsync(fd)
+
+    def replace_recorded(src, dst):
+        calls.append(("replace", Path(src).name, Path(dst).name))
+        replace(src, dst)
+
+    monkeypatch.setattr(common.os, "fsync", fsync_recorded)
+    monkeypatch.setattr(common.os, "replace", replace_recorded)
+    with common.atomic_open(tmp_path / "config.json", "w") as f:
+        f.write("{}" * 1000)
+    assert calls == [("fsync", "config.json.tmp", b"{}" * 1000), ("replace", "config.json.tmp", "config.json"),
+                     ("fsync", tmp_path.name, None)]  # fmt: skip
+    assert (tmp_path / "config.json").read_text() == "{}" * 1000
+
+
+def test_a_signal_is_recorded_and_a_ctrl_c_after_one_stops_at_once():
+    """SIGTERM and a first Ctrl-C only set signum (the loop stops at the step's end), a repeated SIGTERM too; a
+    Ctrl-C after either raises KeyboardInterrupt at once; restore puts the handlers back."""
+    before = [signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)]
+    for first in (signal.SIGTERM, signal.SIGINT):
+        stops = common.StopSignals().install()
+        try:
+            os.kill(os.getpid(), first)
+            assert stops.signum == first
+            if first == signal.SIGTERM:
+                os.kill(os.getpid(), signal.SIGTERM)
+                assert stops.signum == signal.SIGTERM
+            with pytest.raises(KeyboardInterrupt):
+                os.kill(os.getpid(), signal.SIGINT)
+                threading.Event().wait(1)  # the handler runs here at the latest
+        finally:
+            stops.restore()
+        assert [signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)] == before
+
+
+def test_a_second_ctrl_c_in_a_step_stops_at_once_with_exit_130(tmp_path, monkeypatch, capsys):
+    """Ctrl-C twice (the first waits for the step's end): the run stops at once, exit 130, and says what it keeps."""
+    td3_sqt = importlib.import_module("td3_sqt")
+    update, calls = td3_sqt.TD3.update, []
+
+    def update_then_ctrl_c_twice(self, *args):
+        calls.append(1)
+        if len(calls) == 3:
+            os.kill(os.getpid(), signal.SIGINT)
+            os.kill(os.getpid(), signal.SIGINT)
+        return update(self, *args)
+
+    monkeypatch.setattr(td3_sqt.TD3, "update", update_then_ctrl_c_twice)
+    run_dir = tmp_path / "run"
+    argv = [*as_argv({**BOX, "checkpoint_freq": 5}), "--run-dir", str(run_dir)]
+    expected = "interrupted at once: the outputs and the last checkpoint, if any, are kept"
+    assert_cli_exit(td3_sqt.main, argv, capsys, 130, expected)
+    assert len(calls) == 3 and load(run_dir)["step"] == 10  # the last checkpoint: before the step of the Ctrl-Cs
+    assert [r["step"] for r in eval_rows(run_dir)] == ["0", "10"]
+
+
+def test_ctrl_c_without_checkpoints_writes_none_and_says_so(tmp_path, monkeypatch):
+    """--checkpoint-freq 0: a Ctrl-C stops the run at the step's end without a checkpoint.pt, and the line says so."""
+    td3_sqt = importlib.import_module("td3_sqt")
+    update, calls = td3_sqt.TD3.update, []
+
+    def update_then_ctrl_c(self, *args):
+        calls.append(1)
+        if len(calls) == 3:  # the update of step 11 (updates from step 9, learning_starts 8)
+            os.kill(os.getpid(), signal.SIGINT)
+        return update(self, *args)
+
+    monkeypatch.setattr(td3_sqt.TD3, "update", update_then_ctrl_c)
+    run_dir = tmp_path / "run"
+    with pytest.raises(common.Interrupted) as stop:
+        td3_sqt.train(td3_sqt.Args(**BOX, checkpoint_freq=0, run_dir=str(run_dir)))
+    assert str(stop.value) == (
+        "interrupted by SIGINT at step 11 (--checkpoint-freq 0: no checkpoint); the outputs are kept"
+    )
+    assert not (run_dir / common.CHECKPOINT).exists()
+    assert [r["step"] for r in eval_rows(run_dir)] == ["0", "10"]
+
+
+def test_the_nan_stop_names_four_and_counts_the_rest():
+    """Many metrics go NaN together: the first four named, the rest counted; four are named without a count."""
+    for count, names in ((6, "m0, m1, m2, m3 and 2 more"), (4, "m0, m1, m2, m3")):
+        guard = common.DivergenceGuard(step=0, checkpoint_step=None)
+        guard.observe({"ok": torch.tensor(1.0), **{f"m{i}": torch.tensor(float("nan")) for i in range(count)}})
+        with pytest.raises(common.Diverged) as err:
+            guard.check(1000)
+        assert str(err.value) == (
+            f"{names} became NaN or inf between steps 1 and 1000; stopped at step 1000, keeping no checkpoint and "
+            "every output written so far"
+        )
+
+
+@pytest.mark.parametrize(
+    "raised, code, said",
+    [
+        (KeyboardInterrupt(), 130, "interrupted at once: the outputs and the last checkpoint, if any, are kept"),
+        (OSError(errno.EDQUOT, os.strerror(errno.EDQUOT), "/r/checkpoint.pt"), 1,
+         f"error: [Errno {errno.EDQUOT}] {os.strerror(errno.EDQUOT)}: '/r/checkpoint.pt'; the run stopped, its files "
+         "kept as last written whole"),
+        (OSError(errno.EFBIG, os.strerror(errno.EFBIG), "/r/checkpoint.pt"), 1,
+         f"error: [Errno {errno.EFBIG}] {os.strerror(errno.EFBIG)}: '/r/checkpoint.pt'; the run stopped, its files "
+         "kept as last written whole"),
+    ],
+    ids=["ctrl-c-at-once", "quota", "file-too-large"],
+)  # fmt: skip
+def test_main_s_exit_codes_for_what_stops_a_run_from_outside(raised, code, said, capsys):
+    """A Ctrl-C the run could not wait for: 130; a disk quota or file size limit at a write, as a full disk: 1; each
+    one line. Another OSError is a bug's traceback, not a line."""
+    td3_sqt = importlib.import_module("td3_sqt")
+
+    def train(args):
+        raise raised
+
+    with pytest.raises(SystemExit) as exc:
+        common.main(train, td3_sqt.Args, "td3_sqt.py", [])
+    assert exc.value.code == code and capsys.readouterr().err == said + "\n"
+
+    def denied(args):
+        raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), "/r/checkpoint.pt")
+
+    with pytest.raises(PermissionError):
+        common.main(denied, td3_sqt.Args, "td3_sqt.py", [])
+
+
+def test_the_dataset_fingerprint_covers_every_array():
+    """A resumed offline run must train on the same data: the same arrays give the same fingerprint, one value
+    changed in any of them (a terminal flag too) another."""
+    rng = np.random.default_rng(0)
+    arrays = dict(observations=rng.normal(size=(6, 3)), actions=rng.normal(size=(6, 2)), rewards=rng.normal(size=6),
+                  next_observations=rng.normal(size=(6, 3)), terminals=np.zeros(6, np.float32))  # fmt: skip
+    fingerprint = common.dataset_fingerprint(types.SimpleNamespace(**arrays))
+    assert common.dataset_fingerprint(types.SimpleNamespace(**{k: v.copy() for k, v in arrays.items()})) == fingerprint
+    for name in arrays:
+        changed = {k: v.copy() for k, v in arrays.items()}
+        changed[name].flat[-1] += 1.0
+        assert common.dataset_fingerprint(types.SimpleNamespace(**changed)) != fingerprint, name
+
+
+def test_a_run_resumed_on_another_device_is_warned_of(capsys, small_runs):
+    """A run trained on another device goes on, but not bit for bit: said once, as a warning; on its own, nothing."""
+    td3_sqt = importlib.import_module("td3_sqt")
+    moved, stayed = small_runs("td3_sqt"), small_runs("td3_sqt")
+    config = json.loads((moved / "config.json").read_text())
+    (moved / "config.json").write_text(json.dumps({**config, "device": "cuda:0"}))
+    capsys.readouterr()
+    td3_sqt.train(common.resume_args(td3_sqt.Args, moved, "td3_sqt.py", total_timesteps=90))
+    warnings = [line for line in capsys.readouterr().err.splitlines() if line.startswith("warning: the run")]
+    assert warnings == ["warning: the run trained on cuda:0; on cpu it goes on, but not bit for bit"]
+    td3_sqt.train(common.resume_args(td3_sqt.Args, stayed, "td3_sqt.py", total_timesteps=90))
+    assert "warning: the run" not in capsys.readouterr().err
+
+
+def test_train_on_a_finished_run_returns_its_results(small_runs, capsys):
+    """train() of a finished run trains nothing and returns what the run had: its evaluations, last metrics, alpha
+    and t_switch (what a driver, tools/sweep.py's too, reads), no steps per second."""
+    td3_sqt = importlib.import_module("td3_sqt")
+    run_dir = small_runs("td3_sqt")
+    state = load(run_dir)
+    result = td3_sqt.train(common.resume_args(td3_sqt.Args, run_dir, "td3_sqt.py"))
+    assert result["run_dir"] == run_dir.resolve()
+    assert [e["step"] for e in result["evaluations"]] == [0, 30, 60]
+    assert result["evaluations"] == state["log"]["evaluations"]
+    assert result["metrics"] == {key: value.item() for key, value in state["loop"]["metrics"].items()}
+    assert "losses/qf_loss" in result["metrics"]
+    assert (result["alpha"], result["t_switch"], result["train_sps"]) == (0.5, 400, None)
+
+
+def test_tensorboard_shows_each_step_once_after_a_crash_and_resume(tmp_path, monkeypatch):
+    """What the crashed run logged after its checkpoint (the evaluation at step 15, the episode ending there) is
+    purged when the resumed run logs again: TensorBoard has every point once, not the crashed run's beside the
+    resumed run's."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    td3_sqt = importlib.import_module("td3_sqt")
+    update, calls = td3_sqt.TD3.update, []
+
+    def update_then_crash(self, *args):
+        calls.append(1)
+        if len(calls) == 8:  # step 16's update, after the evaluation at step 15
+            raise RuntimeError("crash")
+        return update(self, *args)
+
+    monkeypatch.setattr(td3_sqt.TD3, "update", update_then_crash)
+    run_dir = tmp_path / "run"
+    with pytest.raises(RuntimeError, match="crash"):
+        td3_sqt.train(td3_sqt.Args(**{**BOX, "eval_freq": 5}, checkpoint_freq=10, run_dir=str(run_dir)))
+    assert load(run_dir)["step"] == 10 and [r["step"] for r in eval_rows(run_dir)] == ["0", "5", "10", "15"]
+    monkeypatch.setattr(td3_sqt.TD3, "update", update)
+    td3_sqt.train(common.resume_args(td3_sqt.Args, run_dir, "td3_sqt.py"))
+    events = EventAccumulator(str(run_dir))
+    events.Reload()
+    assert [e.step for e in events.Scalars("charts/eval_return")] == [0, 5, 10, 15, 20]
+    assert [e.step for e in events.Scalars("charts/episodic_return")] == [5, 10, 15, 20]
+
+
+def test_tensorboard_s_evaluation_charts_are_the_evaluations(tmp_path):
+    """charts/eval_return is each evaluation's mean return and charts/q_bias its Q estimate less its discounted
+    return (RecordingBox's episodes terminate, so every state's return is complete), at the evaluation's step."""
+    td3_sqt = importlib.import_module("td3_sqt")
+    result = td3_sqt.train(td3_sqt.Args(**BOX, run_dir=str(tmp_path / "run")))
+    scalars = read_scalars(tmp_path / "run")
+    evaluations = result["evaluations"]
+    assert [e["step"] for e in evaluations] == [0, 10, 20] and all(e["q_estimate"] is not None for e in evaluations)
+    assert scalars["charts/eval_return"] == {e["step"]: pytest.approx(e["return_mean"], rel=1e-6) for e in evaluations}
+    assert scalars["charts/q_bias"] == {
+        e["step"]: pytest.approx(e["q_estimate"] - e["mc_return"], rel=1e-6, abs=1e-6) for e in evaluations
+    }
+
+
+def test_a_filesystem_without_locks_runs_and_resumes_unlocked(tmp_path, monkeypatch):
+    """flock refused (ENOLCK: a network filesystem without locks): the run goes on without the lock, its --resume
+    too."""
+    td3_sqt = importlib.import_module("td3_sqt")
+
+    def no_locks(fd, operation):
+        raise OSError(errno.ENOLCK, os.strerror(errno.ENOLCK))
+
+    monkeypatch.setattr(common.fcntl, "flock", no_locks)
+    run_dir = tmp_path / "run"
+    td3_sqt.train(td3_sqt.Args(**BOX, checkpoint_freq=10, run_dir=str(run_dir)))
+    td3_sqt.train(common.resume_args(td3_sqt.Args, run_dir, "td3_sqt.py", total_timesteps=30))
+    assert [r["step"] for r in eval_rows(run_dir)] == ["0", "10", "20", "30"] and load(run_dir)["step"] == 30

@@ -197,6 +197,23 @@ def test_the_bar_times_td7_s_bursts_whole():
     bar.close()
 
 
+def test_two_ends_of_training_steps_at_one_clock_reading_time_nothing():
+    """A coarse clock can read the same at two ends of training steps: no rate (their steps over 0 s) until
+    it has moved, then the rate from the first end: 2 steps in 0.5 s."""
+    bar, now = stubbed_bar()
+    now[0] += 2.0
+    bar.update(200)
+    bar.step_trained(200)
+    bar.update(1)
+    bar.step_trained(201)  # the same reading
+    assert str(bar).endswith("201/1000 [00:02]")
+    now[0] += 0.5
+    bar.update(1)
+    bar.step_trained(202)
+    assert bar.format_dict["rate"] == 4.0
+    bar.close()
+
+
 BOX_RUN = dict(env_id="sqt_test_envs:RecordingBox-v0", total_timesteps=20, learning_starts=8, eval_episodes=1,
                batch_size=4)  # fmt: skip
 
@@ -365,6 +382,18 @@ def test_a_bad_number_is_one_line(name, in_tmp, capsys):
     # tyro takes a repeated flag's last value and `--a_b` as `--a-b`: each spelling and value is checked
     assert_cli_error(main, ["--seed", "1", "--seed=x"], capsys, "--seed takes an integer, got 'x'")
     assert_cli_error(main, ["--total_timesteps", "1e6"], capsys, "--total-timesteps takes an integer, got '1e6'")
+
+
+def test_none_is_a_value_of_the_flags_that_take_it(in_tmp, capsys):
+    """`--alpha None`, `--t-switch None`: the paper's value (a driver's command line resets a flag so); a flag
+    without None among its values still refuses it in one line."""
+    td3_sqt = importlib.import_module("td3_sqt")
+    argv = ["--alpha", "None", "--t-switch", "None"]
+    common.check_numbers(td3_sqt.Args, argv)
+    args = common.parse_args(td3_sqt.Args, argv, td3_sqt.Args(alpha=0.5, t_switch=10))
+    assert (args.alpha, args.t_switch) == (None, None)
+    expected = "--total-timesteps takes an integer, got 'None'"
+    assert_cli_error(td3_sqt.main, ["--total-timesteps", "None"], capsys, expected)
 
 
 @pytest.mark.parametrize("flag, module", [("--track", "wandb"), ("--capture-video", "moviepy")])
@@ -550,4 +579,65 @@ def test_a_registered_version_that_cannot_be_made_is_not_called_removed(monkeypa
     assert (
         str(err.value)
         == "environment 'Hopper-v4' cannot be made: MuJoCo is not installed, run `pip install gymnasium[mujoco]`"
+    )
+
+
+def test_sqt_switched_on_at_the_last_step_s_end_never_acts_and_says_so(in_tmp, capsys):
+    """t_switch equal to --total-timesteps: the last update runs at step total - 1, before the switch, so SQT never
+    acts, and the label and the warning say so; with t_switch one step earlier the last update is SQT's."""
+    td3_sqt = importlib.import_module("td3_sqt")
+    capsys.readouterr()
+    td3_sqt.train(td3_sqt.Args(**BOX_RUN, eval_freq=20, alpha=0.5, t_switch=20))
+    out, err = capsys.readouterr()
+    label = "TD3 (SQT never acts: t_switch 20 ≥ 20 steps)"
+    assert out.splitlines()[0] == f"{label} on sqt_test_envs:RecordingBox-v0, 20 environment steps on cpu"
+    assert [line for line in out.splitlines() if line.startswith("done: ")][0].startswith(f"done: {label}, step 20 in ")
+    (warning,) = [line for line in err.splitlines() if line.startswith("warning: t_switch")]
+    assert warning == ("warning: t_switch 20 (command line) is not before --total-timesteps 20: SQT never acts in "
+                       "this run (a smaller --t-switch starts it)")  # fmt: skip
+    td3_sqt.train(td3_sqt.Args(**BOX_RUN, eval_freq=20, alpha=0.5, t_switch=19))
+    out, err = capsys.readouterr()
+    assert out.splitlines()[0] == "TD3+SQT on sqt_test_envs:RecordingBox-v0, 20 environment steps on cpu"
+    assert "warning: t_switch" not in err
+    assert "  SQT acted after step 19: alpha 0.5 at the last update" in out.splitlines()
+
+
+def test_a_run_whose_learning_starts_at_its_total_never_trains_and_says_so(in_tmp, capsys):
+    """--learning-starts equal to --total-timesteps: no step trains (the first would be step total), as the header
+    says; one step earlier, the last step trains and no such line is written."""
+    td3_sqt = importlib.import_module("td3_sqt")
+    never = "  no update: --learning-starts 20 is not below --total-timesteps 20, so this run never trains"
+    capsys.readouterr()
+    result = td3_sqt.train(td3_sqt.Args(**{**BOX_RUN, "learning_starts": 20}, eval_freq=20))
+    assert never in capsys.readouterr().out.splitlines()
+    assert result["metrics"] == {} and result["train_sps"] is None
+    result = td3_sqt.train(td3_sqt.Args(**{**BOX_RUN, "learning_starts": 19}, eval_freq=20))
+    assert not any("no update" in line for line in capsys.readouterr().out.splitlines())
+    assert result["metrics"] and result["train_sps"] > 0
+
+
+def test_a_run_that_fails_writes_no_footer(in_tmp, capsys, monkeypatch):
+    """The footer ("done: ...") is a finished run's: a run an exception stops says nothing of the kind."""
+    td3_sqt = importlib.import_module("td3_sqt")
+
+    def fail(self, *args):
+        raise RuntimeError("an update failed")
+
+    monkeypatch.setattr(td3_sqt.TD3, "update", fail)
+    capsys.readouterr()
+    with pytest.raises(RuntimeError, match="an update failed"):
+        td3_sqt.train(td3_sqt.Args(**BOX_RUN, eval_freq=20, alpha=0.0))
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("TD3 on sqt_test_envs:RecordingBox-v0, 20 environment steps on cpu")
+    assert not any(line.startswith("done: ") or "last evaluation" in line for line in lines), lines
+
+
+def test_the_header_names_the_speed_flags_that_change_numerics(in_tmp, capsys, monkeypatch):
+    """--bf16 (here forced on a CPU without native bfloat16) is named in the header's first line."""
+    monkeypatch.setenv(common.FORCE_BF16, "1")
+    td3_sqt = importlib.import_module("td3_sqt")
+    capsys.readouterr()
+    td3_sqt.train(td3_sqt.Args(**BOX_RUN, eval_freq=20, alpha=0.0, bf16=True, cuda=False))
+    assert capsys.readouterr().out.splitlines()[0] == (
+        "TD3 on sqt_test_envs:RecordingBox-v0, 20 environment steps on cpu, --bf16"
     )
