@@ -522,6 +522,8 @@ def test_other_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     assert "--out" in expect_error(capsys, [str(runs), "--out", str(tmp_path / "file")])
     assert "--final-window must be >= 1" in expect_error(capsys, [str(runs), "--final-window", "0"])
     assert "--bootstrap-reps must be >= 1, got 0" in expect_error(capsys, [str(runs), "--bootstrap-reps", "0"])
+    assert "--bootstrap-reps takes an integer, got '1e4'" in expect_error(capsys, [str(runs), "--bootstrap-reps=1e4"])
+    assert "--final-window takes an integer, got 'last'" in expect_error(capsys, [str(runs), "--final-window", "last"])
     write_run(runs, "copy", 100, seed=1)
     assert "repeat seed 1" in expect_error(capsys, [str(runs), "--out", str(tmp_path / "o")])
     assert not (tmp_path / "o").exists()

@@ -20,6 +20,7 @@ from pathlib import Path
 import pytest
 from conftest import ROOT, read_csv
 
+sys.path.insert(0, str(ROOT / "tools"))  # sweep.py and report.py import cli.py by name
 SPEC = importlib.util.spec_from_file_location("sweep", ROOT / "tools" / "sweep.py")
 sweep = importlib.util.module_from_spec(SPEC)
 sys.modules["sweep"] = sweep
@@ -270,6 +271,10 @@ BAD_INPUT = [
     (["--env-ids", "Hopper-v5", "--", "--run_dir=x"], "--run-dir after -- : the sweep sets it for each run"),
     ([], "nothing to run: give --preset, or --env-ids and/or --datasets"),
     (["--sedes", "1", "--env-ids", "Hopper-v5"], "unknown flag --sedes (did you mean --seeds?)"),  # tyro's box before
+    # A number that is none: tyro's box before. Each value of a list, each of a repeated flag, either spelling.
+    (["--env-ids", "Hopper-v5", "--seeds", "1", "1.5"], "--seeds takes an integer or None, got '1.5'"),
+    (["--env-ids", "Hopper-v5", "--retries", "2", "--retries=x"], "--retries takes an integer, got 'x'"),
+    (["--env-ids", "Hopper-v5", "--gpus_per_run", "half"], "--gpus_per_run takes a number, got 'half'"),
     # The scripts check what goes after -- before any run starts (each run failed on it alone before).
     (["--scripts", "td3", "redq", "--env-ids", "Hopper-v5", "--", "--total-timestep", "5"],
      "td3_sqt.py refuses the arguments after --: unknown flag --total-timestep (did you mean --total-timesteps?)"),

@@ -15,7 +15,6 @@ output and its statistics.
 
 from __future__ import annotations
 
-import difflib
 import math
 import sys
 import textwrap
@@ -24,6 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any
 
+import cli
 import matplotlib
 
 matplotlib.use("Agg")  # files only, never a window
@@ -819,12 +819,12 @@ def report(args: Args) -> dict[str, Any]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    args, unknown = tyro.cli(Args, args=argv, return_unknown_args=True)
     try:
-        if unknown:  # one line, as every other bad input (tyro's is a box)
-            given = unknown[0].split("=", 1)[0]
-            close = difflib.get_close_matches(given, ["--" + name.replace("_", "-") for name in vars(args)], n=1)
-            raise ReportError(f"unknown flag {given}" + (f" (did you mean {close[0]}?)" if close else ""))
+        if bad := cli.bad_number(Args, sys.argv[1:] if argv is None else argv):  # one line, not tyro's box
+            raise ReportError(bad)
+        args, unknown = tyro.cli(Args, args=argv, return_unknown_args=True)
+        if unknown:
+            raise ReportError(cli.unknown_flag(unknown[0], Args))
         report(args)
     except ReportError as err:
         print(f"error: {err}", file=sys.stderr)

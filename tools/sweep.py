@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import contextlib
 import csv
-import difflib
 import json
 import math
 import os
@@ -37,6 +36,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+import cli
 import tyro
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -1057,13 +1057,13 @@ def execute(args: Args, grid: Grid, argv: list[str], previous: dict) -> int:
 
 def parse(argv: list[str]) -> tuple[Args, list[str]]:
     """tyro for the sweep's own flags; everything after the first `--` goes to every run. A flag the sweep
-    does not have is one line (tyro's is a box)."""
+    does not have, or a number that is none, is one line (tyro's is a box)."""
     i = argv.index("--") if "--" in argv else len(argv)
+    if bad := cli.bad_number(Args, argv[:i]):
+        raise SweepError(bad)
     args, unknown = tyro.cli(Args, args=argv[:i], prog="tools/sweep.py", return_unknown_args=True)
     if unknown:
-        given = unknown[0].split("=", 1)[0]
-        close = difflib.get_close_matches(given.replace("_", "-"), [flag_name(f"--{f}") for f in vars(Args())], n=1)
-        raise SweepError(f"unknown flag {given}" + (f" (did you mean {close[0]}?)" if close else ""))
+        raise SweepError(cli.unknown_flag(unknown[0], Args))
     return args, argv[i + 1 :]
 
 
