@@ -316,6 +316,34 @@ def recording_run(tmp_path_factory):
     return run
 
 
+@pytest.fixture(scope="session")
+def offline_recording_run(tmp_path_factory, box_hdf5):
+    """`offline_recording_run(name, **changes)`: script `name` trained offline on `box_hdf5` (seed 3,
+    10 gradient steps, batch 4, states normalized by the data's mean and std), evaluated on
+    `sqt_test_envs:RecordingBox-v0` (one episode at steps 0 and 10, model.pt saved), once per session
+    for each set of changes. Returns the result and the evaluation env's steps."""
+    import sqt_test_envs
+
+    results = {}
+
+    def run(name: str, **changes) -> tuple[dict, list]:
+        key = (name, tuple(sorted(changes.items())))
+        if key not in results:
+            module = importlib.import_module(name)
+            args = module.Args(**{**dict(offline=True, dataset=str(box_hdf5[0]), env_id="sqt_test_envs:RecordingBox-v0",
+                                         seed=3, total_timesteps=10, batch_size=4, normalize_states=True,
+                                         eval_freq=10, eval_episodes=1, save_model=True), **changes})  # fmt: skip
+            sqt_test_envs.RecordingBox.RECORDED.clear()
+            with pytest.MonkeyPatch.context() as mp:
+                mp.chdir(tmp_path_factory.mktemp(f"offline_recording_{name}"))
+                result = module.train(args)
+            envs = {e.reset_seeds[0]: e.steps for e in sqt_test_envs.RecordingBox.RECORDED if e.reset_seeds}
+            results[key] = (result, envs[args.seed + 100])
+        return results[key]
+
+    return run
+
+
 def saved_buffer(run_dir: Path) -> dict:
     """The replay buffer's filled part (obs, actions, rewards, next_obs, dones) from the run's
     final checkpoint."""

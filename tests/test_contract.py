@@ -19,6 +19,7 @@ from pathlib import Path
 import gymnasium
 import numpy as np
 import pytest
+import sqt_test_envs
 import torch
 from conftest import (
     BAD_DATASETS,
@@ -271,6 +272,25 @@ def test_time_limits_are_not_terminal_and_keep_the_true_final_state(script, reco
         np.testing.assert_allclose(buffer["obs"][t].numpy(), obs, rtol=0, atol=1e-7)
         np.testing.assert_allclose(buffer["next_obs"][t].numpy(), true_next, rtol=0, atol=1e-6)
         assert (k == 0) == (t == 0 or t - 1 in ends)
+
+
+# The first step the policy acts in (online): learning_starts; TD7 the step after the first episode
+# end at or after it (episodes of 5 steps: the end at step 9).
+POLICY_FROM = {"td7_sqt": 10}
+
+
+def test_random_actions_until_the_policy_acts_are_the_seeded_action_spaces_samples(script, recording_run):
+    """Before the policy acts (learning_starts 8) each action is the training env's action space's
+    next sample, that space seeded with the run's seed (3); the step the policy takes over is not."""
+    _, steps, _ = recording_run(script.name, **TIME_LIMIT_RUN[script.name])
+    space = gymnasium.spaces.Box(sqt_test_envs.RecordingBox.LOW.astype(np.float32),
+                                 sqt_test_envs.RecordingBox.HIGH.astype(np.float32))  # fmt: skip
+    space.seed(3)
+    samples = [space.sample() for _ in range(len(steps))]
+    first = POLICY_FROM.get(script.name, 8)
+    for t in range(first):
+        np.testing.assert_array_equal(steps[t][1], samples[t].astype(np.float64))
+    assert not np.array_equal(steps[first][1], samples[first].astype(np.float64))
 
 
 # Steps whose end trains (online): every step from learning_starts; TD7 (policy checkpoints) in

@@ -297,6 +297,83 @@ def test_td7_sigterm_inside_a_training_burst_resumes_exactly(tmp_path, monkeypat
     assert_same_run(run_dir, straight_runs("td7_sqt"))
 
 
+# --- on RecordingBox (episodes of 5 steps, evaluations at each episode's end): a buffer that wrapped,
+# a stop at an evaluation step, a TD7 burst under SQT cut short ------------------------------------
+WRAPPING_BOX = dict(env_id="sqt_test_envs:RecordingBox-v0", seed=3, total_timesteps=20, learning_starts=8,
+                    batch_size=4, buffer_size=6, alpha=0.5, t_switch=0, eval_freq=5, eval_episodes=1,
+                    checkpoint_freq=20)  # fmt: skip
+WRAPPING_BOX_SIZES = {"td3_sqt": {}, "td7_sqt": dict(hidden_dim=16, zs_dim=8), "maxmin_sqt": dict(num_q=3),
+                      "redq_sqt": dict(num_q=3, utd_ratio=2)}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def box_straight_runs(tmp_path_factory):
+    """`box_straight_runs(name)`: the run dir of script `name`'s straight WRAPPING_BOX run, made once."""
+    made = {}
+
+    def run(name: str) -> Path:
+        if name not in made:
+            made[name] = tmp_path_factory.mktemp("box_straight") / name
+            module = importlib.import_module(name)
+            module.train(module.Args(**WRAPPING_BOX, **WRAPPING_BOX_SIZES[name], run_dir=str(made[name])))
+        return made[name]
+
+    return run
+
+
+def test_a_signal_at_an_evaluation_step_with_a_wrapped_buffer_resumes_exactly(name, algo, tmp_path, monkeypatch,
+                                                                              box_straight_runs):  # fmt: skip
+    """A SIGINT arriving in the 10th environment step: step 10's evaluation is made before the stop's
+    checkpoint, and the buffer of 6 has wrapped there (its write position 4, not its size); resumed,
+    the run is the straight run bit for bit."""
+    import sqt_test_envs
+
+    run_dir, step = tmp_path / "run", sqt_test_envs.RecordingBox.step
+
+    def step_then_signal(env, action):
+        out = step(env, action)
+        if env.reset_seeds[0] == WRAPPING_BOX["seed"] and len(env.steps) == 10:  # the training env's 10th step
+            os.kill(os.getpid(), signal.SIGINT)
+        return out
+
+    with monkeypatch.context() as mp:
+        mp.setattr(sqt_test_envs.RecordingBox, "step", step_then_signal)
+        with pytest.raises(common.Interrupted):
+            algo.train(algo.Args(**WRAPPING_BOX, **WRAPPING_BOX_SIZES[name], run_dir=str(run_dir)))
+    state = load(run_dir)
+    assert state["step"] == 10 and (len(state["buffer"]["obs"]), state["buffer"]["ptr"]) == (6, 4)
+    assert [int(r["step"]) for r in eval_rows(run_dir)] == [0, 5, 10]
+    algo.train(common.resume_args(algo.Args, run_dir, f"{name}.py"))
+    assert_same_run(run_dir, box_straight_runs(name))
+
+
+def test_td7_signal_inside_a_burst_under_sqt_resumes_its_alpha_and_its_steps_end(tmp_path, monkeypatch,
+                                                                                 box_straight_runs):  # fmt: skip
+    """The burst at step 15's end (5 updates, alpha 0.5 from t_switch 0) stopped after its 3rd update:
+    the checkpoint holds the 2 updates left and their alpha, and step 15's evaluation is not made
+    before them; resumed, they run at that alpha, then step 15's end (its evaluation), and the run is
+    the straight run bit for bit."""
+    td7_sqt = importlib.import_module("td7_sqt")
+    run_dir, update, calls = tmp_path / "run", td7_sqt.TD7.update, []
+
+    def update_then_signal(self, batch, alpha):
+        calls.append(alpha)
+        if len(calls) == 3:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return update(self, batch, alpha)
+
+    with monkeypatch.context() as mp:
+        mp.setattr(td7_sqt.TD7, "update", update_then_signal)
+        with pytest.raises(common.Interrupted):
+            td7_sqt.train(td7_sqt.Args(**WRAPPING_BOX, **WRAPPING_BOX_SIZES["td7_sqt"], run_dir=str(run_dir)))
+    state = load(run_dir)
+    assert (state["step"], state["agent"]["training_steps"], state["loop"]["burst"]) == (15, 3, [2, 0.5])
+    assert calls == [0.5] * 3
+    assert [int(r["step"]) for r in eval_rows(run_dir)] == [0, 5, 10]
+    td7_sqt.train(common.resume_args(td7_sqt.Args, run_dir, "td7_sqt.py"))
+    assert_same_run(run_dir, box_straight_runs("td7_sqt"))
+
+
 def test_resuming_a_finished_run_changes_nothing(algo, name, tmp_path, capsys, straight_runs):
     run_dir = tmp_path / "run"
     shutil.copytree(straight_runs(name), run_dir)

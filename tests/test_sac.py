@@ -354,6 +354,31 @@ def test_evaluation_acts_with_tanh_mean_and_its_q_estimate_is_the_critics_mean(a
     assert last["q_estimate"] == pytest.approx(q, rel=1e-5, abs=1e-7)
 
 
+def test_offline_evaluation_and_q_estimate_normalize_the_raw_states(algo, offline_recording_run, box_hdf5):
+    """Offline, states normalized by the dataset's mean and std (+ 1e-3): the last evaluation acts
+    with tanh(mean((s - m) / std)) scaled to the bounds on the raw states the env gives, and its Q
+    estimate is the mean of all N critics at ((s - m) / std, that action), as the run ended them."""
+    result, eval_steps = offline_recording_run(algo.__name__, num_q=3)
+    assert len(eval_steps) == 10  # steps 0 and 10, one episode of 5 each
+    data = common.load_offline_dataset(str(box_hdf5[0]))
+    mean, std = data.observations.mean(0), data.observations.std(0) + 1e-3
+    assert np.abs(mean).min() > 0.01 and np.abs(std - 1).min() > 0.01  # the map is not the identity
+    ckpt = torch.load(result["run_dir"] / "model.pt", weights_only=False)
+    actor, critic = algo.load_actor(result["run_dir"] / "model.pt"), algo.Critic(3, 2, num_q=3)
+    critic.load_state_dict(ckpt["qf"])
+    np.testing.assert_allclose(actor.obs_mean.numpy(), mean, rtol=1e-6)
+    np.testing.assert_allclose(actor.obs_std.numpy(), std, rtol=1e-6)
+    states = torch.as_tensor(np.array([obs for obs, _, _ in eval_steps[5:]]))  # the last evaluation's
+    normalized = (states - torch.as_tensor(mean)) / torch.as_tensor(std)
+    with torch.no_grad():
+        actions = torch.tanh(actor(normalized)[0]) * torch.tensor([1.0, 2.5]) + torch.tensor([0.0, 0.5])
+        np.testing.assert_allclose(np.array([a for _, a, _ in eval_steps[5:]]), actions.numpy(), rtol=0, atol=1e-6)
+        q = critic(normalized, actions).mean(dim=0).mean().item()
+    last = result["evaluations"][-1]
+    assert (last["step"], last["bias_states"]) == (10, 5)
+    assert last["q_estimate"] == pytest.approx(q, rel=1e-5, abs=1e-7)
+
+
 # --- MaxMin: the min over all critics --------------------------------------------------------
 def test_maxmin_target_is_min_over_all_critics_minus_entropy_and_sqt():
     agent = make_agent(maxmin_sqt, num_q=3, sqt_form="eq11")

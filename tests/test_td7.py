@@ -10,8 +10,10 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
+import sqt_test_envs
 import torch
 import torch.nn.functional as F
 from conftest import assert_cli_error, read_csv, read_scalars, saved_buffer
@@ -84,6 +86,31 @@ def test_sum_tree_parents_are_sums_after_duplicate_writes():
     for upper, lower in zip(tree.levels[:-1], tree.levels[1:], strict=True):
         assert torch.allclose(upper, lower.view(-1, 4).sum(1))
     assert tree.levels[0].item() == 300 - 3 + 5 + 2 + 9
+
+
+def test_a_buffer_resumed_into_a_deeper_tree_samples_as_if_it_had_been_that_size():
+    """An extended run's buffer (capacity min(buffer_size, total_timesteps)) can need a deeper sum
+    tree than the checkpoint's: 100 transitions of a buffer of 100 (one level of 128 leaves) loaded
+    into one of 200 (two levels) give the tree, write position, max priority and samples of a buffer
+    of 200 that took the same transitions and priorities."""
+    rng = np.random.default_rng(0)
+    rows = [(rng.normal(size=3), rng.uniform(-1, 1, 2), rng.normal(), rng.normal(size=3), False) for _ in range(100)]
+    idx, priority = torch.arange(0, 100, 3), torch.from_numpy(rng.uniform(0.5, 4.0, 34).astype(np.float32))
+    small, large = (td7_sqt.LAPBuffer(3, 2, n, torch.device("cpu")) for n in (100, 200))
+    for rb in (small, large):
+        for row in rows:
+            rb.add(*row)
+        rb.update_priority(idx, priority)
+    assert [len(level) for level in small.tree.levels] == [1, 128]
+    resumed = td7_sqt.LAPBuffer(3, 2, 200, torch.device("cpu"))
+    resumed.load_state_dict(small.state_dict())
+    assert [len(level) for level in resumed.tree.levels] == [1, 128, 16384]
+    assert all(torch.equal(a, b) for a, b in zip(resumed.tree.levels, large.tree.levels, strict=True))
+    assert (resumed.size, resumed.ptr, resumed.max_priority.item()) == (100, 100, large.max_priority.item())
+    torch.manual_seed(5)
+    got = resumed.sample(64)[-1]
+    torch.manual_seed(5)
+    assert torch.equal(got, large.sample(64)[-1])
 
 
 @pytest.mark.parametrize("branching", [128, 3])
@@ -369,6 +396,7 @@ def test_offline_buffer_starts_every_priority_at_one():
 # above its updates): the saved policy is the one that acted. Policy checkpoints on (the default).
 RECORDING = dict(hidden_dim=16, zs_dim=8, policy_frequency=100, target_update_rate=1000, exploration_noise=0.8)
 SCALE, BIAS = np.array([1.0, 2.5]), np.array([0.0, 0.5])  # RecordingBox's bounds
+SCALE_T, BIAS_T = torch.tensor([1.0, 2.5]), torch.tensor([0.0, 0.5])
 
 
 def test_exploration_noise_in_the_agents_action_space_then_mapped_to_the_bounds(recording_run):
@@ -403,6 +431,64 @@ def test_exploration_noise_in_the_agents_action_space_then_mapped_to_the_bounds(
     assert 0 < clipped < 10
 
 
+@pytest.mark.parametrize("learning_starts, first", [(9, 10), (10, 15)])
+def test_the_policy_acts_from_the_first_episode_end_at_or_after_learning_starts(recording_run, learning_starts,
+                                                                                first):  # fmt: skip
+    """Episodes of 5 steps end at steps 4, 9, 14, 19 (counted from 0): with learning_starts 9 the end at
+    step 9 is the first at or after it, with 10 the end at step 14; until then every action is the env's
+    action space's sample (seeded with the run's seed), from the next step the policy's. Training then
+    runs a burst at each later episode end, one update per step played: 20 - first updates in all."""
+    result, steps, _ = recording_run("td7_sqt", **RECORDING, learning_starts=learning_starts)
+    space = gym.spaces.Box(sqt_test_envs.RecordingBox.LOW.astype(np.float32),
+                           sqt_test_envs.RecordingBox.HIGH.astype(np.float32))  # fmt: skip
+    space.seed(3)
+    samples = [space.sample().astype(np.float64) for _ in range(20)]
+    assert all(np.array_equal(steps[t][1], samples[t]) for t in range(first))
+    assert not np.array_equal(steps[first][1], samples[first])
+    assert torch.load(result["run_dir"] / "model.pt", weights_only=False)["training_steps"] == 20 - first
+
+
+# Policy checkpoints on, and a policy that changes with every update (an actor step each update, the
+# fixed encoder copied every 2): what the checkpoint holds is visible.
+CHANGING = dict(hidden_dim=16, zs_dim=8, policy_frequency=1, target_update_rate=2)
+
+
+def policy_state(ckpt: dict) -> dict:
+    """model.pt's actor and fixed encoder, under the names of a Policy's state dict."""
+    return {**{f"actor.{k}": v for k, v in ckpt["actor"].items()},
+            **{f"encoder.{k}": v for k, v in ckpt["fixed_encoder"].items()}}  # fmt: skip
+
+
+def test_the_checkpoint_is_the_policy_of_the_last_assessment_that_held(recording_run):
+    """RecordingBox's returns are all 0: each assessment (one episode) ties the checkpoint's minimum
+    return, which keeps the assessed policy (TD7 ends an assessment early only below it). So the
+    20-step run's checkpoint, which model.pt saves and the evaluation acts with, is the policy as it
+    was at step 19's episode end, before its burst: the final policy of the same run stopped at 15
+    steps (bursts at the ends of steps 14 and 19, 5 updates each)."""
+    result, _, _ = recording_run("td7_sqt", **CHANGING)
+    shorter, _, _ = recording_run("td7_sqt", **CHANGING, total_timesteps=15)
+    ckpt = torch.load(result["run_dir"] / "model.pt", weights_only=False)
+    at_15 = torch.load(shorter["run_dir"] / "model.pt", weights_only=False)
+    assert (ckpt["training_steps"], at_15["training_steps"]) == (10, 5)
+    expected = policy_state(at_15)
+    assert all(torch.equal(ckpt["policy"][k], v) for k, v in expected.items())
+    assert not all(torch.equal(policy_state(ckpt)[k], v) for k, v in expected.items())  # the last burst moved it
+
+
+def test_without_checkpoints_the_policy_trains_every_step_and_is_evaluated_and_saved(recording_run):
+    """--no-use-checkpoints: one update per environment step from the step after the first episode end
+    at or after learning_starts (steps 10-19: 10 updates), and the evaluated and saved policy is the
+    current actor with the fixed encoder, not the (never updated) checkpoint."""
+    result, _, eval_steps = recording_run("td7_sqt", **CHANGING, use_checkpoints=False)
+    ckpt = torch.load(result["run_dir"] / "model.pt", weights_only=False)
+    assert ckpt["training_steps"] == 10
+    assert all(torch.equal(ckpt["policy"][k], v) for k, v in policy_state(ckpt).items())
+    policy = td7_sqt.load_actor(result["run_dir"] / "model.pt")
+    with torch.no_grad():
+        for obs, action, _ in eval_steps[5:]:  # the evaluation at step 20
+            np.testing.assert_allclose(action, policy.act(torch.as_tensor(obs)).numpy(), rtol=0, atol=1e-6)
+
+
 def test_evaluation_acts_with_the_checkpoint_and_its_q_estimate_is_the_critics_mean(recording_run):
     """The evaluation's actions are the checkpoint policy's, mapped to the bounds, without noise;
     the last evaluation's Q estimate is the mean over its 5 states of the mean of both heads at
@@ -424,6 +510,36 @@ def test_evaluation_acts_with_the_checkpoint_and_its_q_estimate_is_the_critics_m
         q = critic(states, a, fixed.zsa(zs, a), zs).mean(dim=0).mean().item()
     last = result["evaluations"][-1]
     assert (last["step"], last["bias_states"], last["mc_return"]) == (20, 5, 0.0)
+    assert last["q_estimate"] == pytest.approx(q, rel=1e-5, abs=1e-7)
+
+
+def test_offline_evaluation_and_q_estimate_normalize_the_raw_states(offline_recording_run, box_hdf5):
+    """Offline with --normalize-states (no policy checkpoints offline): the last evaluation acts with
+    the current actor and fixed encoder at (s - mean) / std (mean and std + 1e-3 of the dataset's
+    states), mapped to the bounds, on the raw states the env gives; its Q estimate is the mean of both
+    heads at ((s - mean) / std, that [-1, 1] action) on the fixed encoder's zs and zsa."""
+    result, eval_steps = offline_recording_run("td7_sqt", hidden_dim=16, zs_dim=8)
+    assert len(eval_steps) == 10  # steps 0 and 10, one episode of 5 each
+    data = common.load_offline_dataset(str(box_hdf5[0]))
+    mean, std = data.observations.mean(0), data.observations.std(0) + 1e-3
+    assert np.abs(mean).min() > 0.01 and np.abs(std - 1).min() > 0.01  # the map is not the identity
+    ckpt = torch.load(result["run_dir"] / "model.pt", weights_only=False)
+    actor, critic, fixed = td7_sqt.Actor(3, 2, 8, 16), td7_sqt.Critic(3, 2, 8, 16), td7_sqt.Encoder(3, 2, 8, 16)
+    for module, key in ((actor, "actor"), (critic, "qf"), (fixed, "fixed_encoder")):
+        module.load_state_dict(ckpt[key])
+    policy = td7_sqt.load_actor(result["run_dir"] / "model.pt")
+    np.testing.assert_allclose(policy.obs_mean.numpy(), mean, rtol=1e-6)
+    np.testing.assert_allclose(policy.obs_std.numpy(), std, rtol=1e-6)
+    states = torch.as_tensor(np.array([obs for obs, _, _ in eval_steps[5:]]))  # the last evaluation's
+    s = (states - torch.as_tensor(mean)) / torch.as_tensor(std)
+    with torch.no_grad():
+        zs = fixed.zs(s)
+        a = actor(s, zs)
+        np.testing.assert_allclose(np.array([x for _, x, _ in eval_steps[5:]]), (a * SCALE_T + BIAS_T).numpy(),
+                                   rtol=0, atol=1e-6)  # fmt: skip
+        q = critic(s, a, fixed.zsa(zs, a), zs).mean(dim=0).mean().item()
+    last = result["evaluations"][-1]
+    assert (last["step"], last["bias_states"]) == (10, 5)
     assert last["q_estimate"] == pytest.approx(q, rel=1e-5, abs=1e-7)
 
 
