@@ -9,6 +9,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import random
 import signal
 import subprocess
 import sys
@@ -153,6 +154,50 @@ def test_q_bias_is_the_mean_q_minus_the_mean_discounted_return_of_the_same_state
     assert scored.normalized_score == pytest.approx(100 * (3 + 20.272305) / (3234.3 + 20.272305), rel=1e-12)
 
 
+class EpisodesOfLengths(ConstantRewardEnv):
+    """ConstantRewardEnv whose k-th episode (from 0) terminates after lengths[k % len(lengths)] steps; it records
+    the seed of every reset."""
+
+    def __init__(self, lengths: list[int]):
+        super().__init__()
+        self.lengths, self.seeds = lengths, []
+
+    def reset(self, *, seed=None, options=None):
+        self.terminate_at = self.lengths[len(self.seeds) % len(self.lengths)]
+        self.seeds.append(seed)
+        return super().reset(seed=seed, options=options)
+
+
+def test_only_each_evaluation_s_first_episode_is_seeded():
+    """The first episode takes the seed (every evaluation starts alike), the others go on from its random stream
+    (seeded alike, every episode would start from the same state)."""
+    env = EpisodesOfLengths([3])
+    for _ in range(2):
+        common.evaluate(env, zero_policy, None, seed=5, episodes=3, gamma=GAMMA, score_env_id=None)
+    assert env.seeds == [5, None, None, 5, None, None]
+
+
+def test_evaluation_of_episodes_of_unequal_length_weighs_states_alike():
+    """Terminated episodes of 1, 2 and 6 rewards of 1 and a critic Q(s) = t: the return's mean 3 and std
+    (ddof 0) sqrt(14/3); Q's mean over the 9 states (0; 0, 1; 0..5) is 16/9, and the Monte Carlo return's
+    mean is over the same 9 states, (1 - gamma^(T - t)) / (1 - gamma) each, not the mean of the episodes' means."""
+    ev = common.evaluate(EpisodesOfLengths([1, 2, 6]), zero_policy, lambda s: s, 0, 3, GAMMA, None)
+    assert (ev.return_mean, ev.bias_states) == (3.0, 9)
+    assert ev.return_std == pytest.approx(np.sqrt(14 / 3), rel=1e-12)
+    assert ev.q_estimate == pytest.approx(16 / 9, rel=1e-6)
+    to_go = np.array([1, 2, 1, 6, 5, 4, 3, 2, 1])
+    assert ev.mc_return == pytest.approx(np.mean((1 - GAMMA**to_go) / (1 - GAMMA)), rel=1e-12)
+
+
+def test_q_bias_under_a_time_limit_reads_the_first_states():
+    """A 460-step limit at gamma 0.99 (horizon 459): the states at t = 0 and 1 have 460 and 459 rewards to go,
+    the only complete returns; Q(s) = t reads exactly those, mean 0.5."""
+    env = gym.wrappers.TimeLimit(ConstantRewardEnv(), max_episode_steps=460)
+    ev = common.evaluate(env, zero_policy, lambda s: s, seed=0, episodes=1, gamma=GAMMA, score_env_id=None)
+    assert (ev.bias_states, ev.q_estimate) == (2, 0.5)
+    assert ev.mc_return == pytest.approx(((1 - GAMMA**460) + (1 - GAMMA**459)) / 2 / (1 - GAMMA), rel=1e-12)
+
+
 class RecordingStandIn(gym.Wrapper):
     """Counts episodes the way gymnasium's RecordVideo does (one per reset, from 0) and keeps, for
     each episode the trigger picked, how many frames it would hold (the reset's frame + one per
@@ -183,6 +228,56 @@ def test_capture_video_records_the_first_episode_of_each_evaluation(monkeypatch,
         common.evaluate(env, zero_policy, lambda s: np.zeros((len(s), 1)), 0, 3, GAMMA, None)
     assert env.episode_id == 4 * 3 - 1  # one reset per episode, none after the last
     assert env.recorded == {0: 8, 3: 8, 6: 8, 9: 8}  # every evaluation's first episode, whole
+
+
+class RandomStartEnv(ConstantRewardEnv):
+    """ConstantRewardEnv whose reset draws its start from np_random; each state is start + t + the actions so far
+    + `offset`, and it keeps the dtype of every action it was given."""
+
+    def __init__(self, offset: float = 0.0):
+        super().__init__()
+        self.offset, self.dtypes = offset, []
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.start = float(self.np_random.uniform())
+        return np.array([self.start + self.offset], np.float32), {}
+
+    def step(self, action):
+        self.dtypes.append(np.asarray(action).dtype)
+        self.start += float(action[0])
+        obs, *rest = super().step(action)
+        return obs + self.start + self.offset, *rest
+
+
+def test_a_replayed_episode_is_the_episode_and_its_random_streams_go_on_as_they_would_have(capsys):
+    """--resume's replay of an episode whose reset took no seed (the second): the reset's random state, every
+    action with its dtype, the observation, return and length, and both random streams as they were saved, so the
+    next random action is the one the run would have taken; an environment that replays otherwise is warned of."""
+    env = common.ReplayableEpisode(RandomStartEnv())
+    env.action_space.seed(0)
+    env.reset(seed=3)
+    env.step(np.ones(1, np.float32))
+    env.reset()  # the second episode: np_random's state goes on from the first
+    for _ in range(2):
+        env.step(env.action_space.sample())
+    saved = env.state_dict()
+    next_action = env.action_space.sample()
+    replay = common.ReplayableEpisode(RandomStartEnv())
+    replay.reset(seed=99)
+    obs = replay.load_state_dict(saved)
+    np.testing.assert_array_equal(obs, env.obs)
+    assert (env.episode_return, env.episode_length) == (replay.episode_return, replay.episode_length) == (2.0, 2)
+    assert replay.unwrapped.dtypes[-2:] == [np.dtype(np.float32)] * 2  # each action as it was passed
+    np.testing.assert_array_equal(replay.action_space.sample(), next_action)
+    assert replay.unwrapped.np_random.bit_generator.state == env.unwrapped.np_random.bit_generator.state
+    assert capsys.readouterr().err == ""
+    other = common.ReplayableEpisode(RandomStartEnv(offset=1.0))  # not the environment the episode ran on
+    np.testing.assert_array_equal(other.load_state_dict(saved), env.obs + 1)  # goes on from its own state
+    assert capsys.readouterr().err == (
+        "warning: replaying the episode in progress gave another observation (is the environment deterministic?); "
+        "the run goes on from the replayed state, not bit for bit\n"
+    )
 
 
 # --- D4RL files on the dynamics they were recorded on --------------------------------------------
@@ -245,6 +340,56 @@ def test_an_env_id_of_another_task_than_the_dataset_s_is_named(d4rl_hdf5, capsys
     data.env_spec = gym.spec("Walker2d-v5")  # as a Minari spec
     common.make_offline_env("Hopper-v4", data, "x")
     assert capsys.readouterr().err == "warning: --env-id Hopper-v4 is not the dataset's task (Walker2d-v5)\n"
+
+
+def _zeros_data(obs_dim: int, act_dim: int, actions: np.ndarray | None = None) -> common.OfflineDataset:
+    obs, n = np.zeros((4, obs_dim), np.float32), 4
+    actions = np.zeros((n, act_dim), np.float32) if actions is None else np.asarray(actions, np.float32)
+    rewards, terminals = np.zeros(n, np.float32), np.zeros(n, np.float32)
+    return common.OfflineDataset(obs, actions, rewards, obs.copy(), terminals, "test data")
+
+
+def test_the_environment_of_a_d4rl_file_is_its_name_s_first_word_else_asked_for():
+    """hopper_medium-v2.hdf5 and hopper-medium-v2.hdf5 are Hopper's; a name that does not start with a family is
+    not guessed at, even one that holds a family's name later."""
+    for name in ("data/hopper_medium-v2.hdf5", "data/Hopper-medium-v2.hdf5"):
+        assert common.make_offline_env(None, _zeros_data(11, 3), name)[1] == "Hopper-v4"
+    for name in ("data/my_own.hdf5", "data/my_hopper_medium-v2.hdf5"):
+        with pytest.raises(common.ConfigError) as err:
+            common.make_offline_env(None, _zeros_data(11, 3), name)
+        assert str(err.value) == f"cannot tell the environment of {name}; pass --env-id"
+
+
+def test_data_the_environment_cannot_take_is_refused_and_actions_beyond_its_box_are_named(capsys):
+    """An action size of its own (the observation's matching) is refused like an observation size; actions
+    within 1e-3 of the Box are rounding, not warned of; below the low bound, as above the high one, they are."""
+    with pytest.raises(common.ConfigError) as err:
+        common.make_offline_env("Hopper-v4", _zeros_data(11, 2), "x")
+    assert str(err.value) == "test data: observation/action sizes 11/2 do not match Hopper-v4's 11/3"
+    common.make_offline_env("Hopper-v4", _zeros_data(11, 3, actions=np.full((4, 3), 1.0005)), "x")
+    common.make_offline_env("Hopper-v4", _zeros_data(11, 3, actions=np.full((4, 3), -1.0005)), "x")
+    assert capsys.readouterr().err == ""
+    common.make_offline_env("Hopper-v4", _zeros_data(11, 3, actions=np.full((4, 3), -1.5)), "x")
+    said = "warning: test data: actions outside Hopper-v4's bounds (the data scaled otherwise?)\n"
+    assert capsys.readouterr().err == said
+
+
+@pytest.mark.parametrize("array", ["observations", "next_observations"])
+def test_111_dim_ant_data_with_a_non_zero_dimension_past_27_is_refused(array):
+    """D4RL's 111-dim Ant rows are 27 real dimensions and 84 zeros; a non-zero one past 27 is other data, not
+    cut to 27 dimensions without a word."""
+    data = _zeros_data(111, 8)
+    getattr(data, array)[2, 60] = 0.5
+    with pytest.raises(common.ConfigError) as err:
+        common.make_offline_env(None, data, "ant_medium-v2.hdf5")
+    assert str(err.value) == "test data: 111-dim Ant data with non-zero dims past 27"
+
+
+def test_27_dim_ant_data_on_ant_v5_takes_v5_s_27_dim_observation():
+    """Ant data already cut to its 27 real dimensions: Ant-v5 evaluates it without cfrc_ext (v5's default is 105)."""
+    env, env_id, env_kwargs, _ = common.make_offline_env("Ant-v5", _zeros_data(27, 8), "ant_medium-v2.hdf5")
+    assert (env_id, env_kwargs) == ("Ant-v5", {"include_cfrc_ext_in_observation": False})
+    assert env.observation_space.shape == (27,)
 
 
 def ant_v4_rows(n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -348,6 +493,33 @@ def test_command_line_values_override_the_tables():
     assert common.env_family("HumanoidStandup-v5") == "HumanoidStandup"
 
 
+def test_the_tables_read_the_family_of_a_namespaced_or_many_digit_id_and_name_their_source():
+    """`gymnasium/Ant-v4` is Ant, `Hopper-v10` Hopper (env_family's docstring); each value names its row."""
+    assert [common.env_family(e) for e in ("gymnasium/Ant-v4", "Hopper-v10", "Swimmer")] == ["Ant", "Hopper", "Swimmer"]
+    assert common.paper_alpha("REDQ", "gymnasium/Ant-v4") == (0.1, "paper Table 6 (REDQ, Ant)")
+    assert common.paper_t_switch("MaxMin", "gymnasium/Humanoid-v5") == (200_000, "paper Table 5 (MaxMin, Humanoid)")
+    assert common.paper_alpha("TD7", "Ant-v5") == (1.0, "paper Appendix default (alpha = 1)")
+    assert common.paper_t_switch("TD7", "Hopper-v5") == (100_000, "paper Appendix default (t_switch = 100,000)")
+    assert common.target_entropy("gymnasium/Ant-v4", 8) == (-4.0, "REDQ's table")
+
+
+def test_seed_everything_seeds_python_numpy_and_torch_and_sets_torch_s_cpu_options():
+    saved = (random.getstate(), np.random.get_state(), torch.get_rng_state())
+    threads, cudnn = torch.get_num_threads(), torch.backends.cudnn.deterministic
+    try:
+        common.seed_everything(7, torch_deterministic=False, torch_threads=2)
+        drawn = (random.random(), np.random.rand(), torch.rand(1).item())
+        assert (torch.get_num_threads(), torch.backends.cudnn.deterministic) == (2, False)
+        random.seed(7), np.random.seed(7), torch.manual_seed(7)
+        assert drawn == (random.random(), np.random.rand(), torch.rand(1).item())
+        common.seed_everything(7)  # the defaults: deterministic cuDNN, one thread
+        assert (torch.get_num_threads(), torch.backends.cudnn.deterministic) == (1, True)
+    finally:
+        random.setstate(saved[0]), np.random.set_state(saved[1]), torch.set_rng_state(saved[2])
+        torch.set_num_threads(threads)
+        torch.backends.cudnn.deterministic = cudnn
+
+
 # --- D4RL score normalization ----------------------------------------------------------------
 def test_d4rl_normalized_score():
     assert common.d4rl_normalized_score("Hopper-v5", 3234.3) == pytest.approx(100.0)
@@ -357,6 +529,23 @@ def test_d4rl_normalized_score():
     assert common.d4rl_normalized_score("Walker2d-v5", 4592.3) == pytest.approx(100.0)
     assert common.d4rl_normalized_score("Ant-v5", 1777.05) == pytest.approx(50.0)
     assert common.d4rl_normalized_score("Swimmer-v5", 100.0) is None
+
+
+# D4RL's reference returns (d4rl/infos.py, REF_MIN_SCORE and REF_MAX_SCORE): the random and the expert policy's.
+D4RL_REFERENCE = {"Hopper": (-20.272305, 3234.3), "HalfCheetah": (-280.178953, 12135.0),
+                  "Walker2d": (1.629008, 4592.3), "Ant": (-325.6, 3879.7)}  # fmt: skip
+
+
+@pytest.mark.parametrize("family", list(D4RL_REFERENCE))
+def test_d4rl_score_is_0_at_d4rl_s_random_return_and_100_at_its_expert_s(family):
+    """Each of D4RL's two reference returns, for each family: 0 and 100 to 1e-9 (the midpoint
+    above checks only their sum)."""
+    random_return, expert_return = D4RL_REFERENCE[family]
+    assert common.d4rl_normalized_score(f"{family}-v4", random_return) == pytest.approx(0.0, abs=1e-9)
+    assert common.d4rl_normalized_score(f"{family}-v2", expert_return) == pytest.approx(100.0, abs=1e-9)
+    assert common.d4rl_normalized_score(f"{family}-v5", 0.0) == pytest.approx(
+        -100 * random_return / (expert_return - random_return), rel=1e-12
+    )
 
 
 # --- SAC's target entropy --------------------------------------------------------------------
@@ -424,6 +613,69 @@ def test_d4rl_loader_keeps_qlearning_dataset_s_rows_with_next_observations_too(t
     np.testing.assert_array_equal(data.rewards, [0.0, 1.0, 3.0])
     np.testing.assert_array_equal(data.next_observations, obs[[0, 1, 3]] + 100)
     np.testing.assert_array_equal(data.terminals, [0.0, 1.0, 0.0])
+    with h5py.File(path, "a") as f:  # without timeouts every row has its next state, the last one too
+        del f["timeouts"]
+    data = common.load_offline_dataset(str(path))
+    np.testing.assert_array_equal(data.rewards, np.arange(5.0))
+    np.testing.assert_array_equal(data.next_observations, obs + 100)
+
+
+def _tiny_file(path: Path, **replace) -> Path:
+    """Three rows (2-dim states, 1-dim actions), the last at a time limit; `replace` swaps or (None) drops a key,
+    or (a group's name mapped to "group") adds an HDF5 group."""
+    data = {"observations": np.zeros((3, 2)), "actions": np.zeros((3, 1)), "rewards": np.zeros(3),
+            "terminals": np.zeros(3), "timeouts": np.array([0.0, 0.0, 1.0])}  # fmt: skip
+    data.update(replace)
+    with h5py.File(path, "w") as f:
+        for key, value in data.items():
+            if isinstance(value, str):
+                f.create_group(key)
+            elif value is not None:
+                f[key] = value
+    return path
+
+
+NAN_OBSERVATIONS = np.array([[0.0, 0.0], [np.nan, 0.0], [0.0, 0.0]])
+BAD_FILES = {  # what `replace` makes of the tiny file, and the message after "dataset <path>: "
+    "two_rewards_a_row": ({"rewards": np.zeros((3, 2))}, "'rewards' must hold one value per transition"),
+    "flat_observations": ({"observations": np.zeros(3)}, "'observations' must be 2-D, got shape (3,)"),
+    "empty": ({k: np.zeros((0, 1)) for k in ("observations", "actions", "rewards", "terminals", "timeouts")},
+              "holds no transitions"),
+    "nan_observation": ({"observations": NAN_OBSERVATIONS}, "'observations' holds NaN or inf"),
+    "no_episode_ends": ({"timeouts": None}, "needs 'timeouts' (or 'next_observations') to find episode ends"),
+    "all_time_limits": ({"timeouts": np.ones(3)}, "no transition has a valid next observation"),
+    "minari_file": ({"actions": None, "rewards": None, "episode_0": "group"},
+                    "missing required key(s) ['actions', 'rewards']; a Minari dataset's file? give its directory"),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", list(BAD_FILES))
+def test_a_d4rl_file_the_loader_cannot_use_is_one_line_naming_why(name, tmp_path):
+    replace, said = BAD_FILES[name]
+    path = _tiny_file(tmp_path / f"hopper_{name}.hdf5", **replace)
+    with pytest.raises(common.ConfigError) as err:
+        common.load_offline_dataset(str(path))
+    assert str(err.value) == f"dataset {path}: {said}"
+
+
+def test_a_file_that_is_not_hdf5_is_one_line(tmp_path):
+    (path := tmp_path / "hopper_text.hdf5").write_text("not HDF5")
+    with pytest.raises(common.ConfigError, match=r"^dataset .*hopper_text.hdf5: not a readable HDF5 file \("):
+        common.load_offline_dataset(str(path))
+
+
+def test_a_dataset_path_s_tilde_is_home_and_a_missing_file_is_named_whatever_its_suffix(tmp_path, monkeypatch):
+    """`--dataset=~/d4rl/...` (no shell expands that `~`) is under $HOME; a missing .hdf5 or .h5 file is one
+    line, naming the working directory only for a relative path (not a Minari id's message)."""
+    monkeypatch.setenv("HOME", str(tmp_path))
+    _tiny_file(tmp_path / "hopper_tiny.hdf5")
+    assert len(common.load_offline_dataset("~/hopper_tiny.hdf5")) == 2  # the last row, at a time limit, dropped
+    absolute = tmp_path / "gone.hdf5"
+    for given, said in (("gone.h5", f"dataset file gone.h5 does not exist in {Path.cwd()}"),
+                        (str(absolute), f"dataset file {absolute} does not exist")):  # fmt: skip
+        with pytest.raises(common.ConfigError) as err:
+            common.load_offline_dataset(given)
+        assert str(err.value) == said
 
 
 def test_minari_loader_reads_episodes(minari_id, episodes):
@@ -431,7 +683,9 @@ def test_minari_loader_reads_episodes(minari_id, episodes):
     assert len(data) == sum(len(ep["actions"]) for ep in episodes)
     assert data.env_spec.id == "Hopper-v5"
     n = len(episodes[0]["actions"])
+    np.testing.assert_allclose(data.observations[:n], episodes[0]["observations"][:-1], rtol=1e-6)
     np.testing.assert_allclose(data.next_observations[:n], episodes[0]["observations"][1:], rtol=1e-6)
+    np.testing.assert_array_equal(data.rewards, np.concatenate([ep["rewards"] for ep in episodes]).astype(np.float32))
     np.testing.assert_array_equal(data.terminals[:n], episodes[0]["terminations"].astype(np.float32))
 
 

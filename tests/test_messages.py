@@ -582,6 +582,29 @@ def test_a_registered_version_that_cannot_be_made_is_not_called_removed(monkeypa
     )
 
 
+def test_the_latest_version_that_fails_to_import_is_not_called_removed_and_a_box_unbounded_below_is_refused():
+    """An environment whose latest (only) version cannot be imported is not "not available ...: use" itself; an
+    action Box with a finite high but an infinite low is refused as an unbounded one is."""
+    flat = common.gym.spaces.Box(-1, 1, (3,))
+    half_open = dict(action_space=common.gym.spaces.Box(np.float32([-np.inf, -1]), np.float32([1, 1])),
+                     observation_space=flat)  # fmt: skip
+    common.gym.register("BrokenImport-v1", entry_point="no_such_module_of_the_tests:Env")
+    common.gym.register("HalfOpenAction-v0", entry_point=_Spaces, kwargs=half_open)
+    try:
+        with pytest.raises(common.ConfigError) as err:
+            common.make_env("BrokenImport-v1")
+        said = "environment 'BrokenImport-v1' cannot be made: No module named 'no_such_module_of_the_tests'"
+        assert str(err.value) == said
+        with pytest.raises(common.ConfigError) as err:
+            common.make_env("HalfOpenAction-v0")
+        assert str(err.value) == (
+            "HalfOpenAction-v0 has the action space Box([-inf  -1.], 1.0, (2,), float32); these algorithms need a "
+            "flat Box with finite low and high"
+        )
+    finally:
+        del common.gym.registry["BrokenImport-v1"], common.gym.registry["HalfOpenAction-v0"]
+
+
 def test_sqt_switched_on_at_the_last_step_s_end_never_acts_and_says_so(in_tmp, capsys):
     """t_switch equal to --total-timesteps: the last update runs at step total - 1, before the switch, so SQT never
     acts, and the label and the warning say so; with t_switch one step earlier the last update is SQT's."""
