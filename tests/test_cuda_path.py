@@ -200,9 +200,10 @@ def test_an_environment_step_moves_data_once_each_way(name, in_tmp, monkeypatch)
                  batch_size=16, alpha=0.3, t_switch=200)  # fmt: skip
     small |= {"td7_sqt": dict(hidden_dim=16, zs_dim=8), "redq_sqt": dict(num_q=3, utd_ratio=2)}.get(name, {})
     mode = HostReads()
-    # Left out: the evaluations (the first and the last here), the divergence guard's reads (at
-    # evaluations and log steps) and the result's metrics, read once at the end.
-    for owner, method in ((common.Run, "evaluate"), (common.Run, "result"), (common.DivergenceGuard, "check")):
+    # Left out: the evaluations (the first and the last here), the log (at the last step here), the
+    # divergence guard's reads (at evaluations and log steps) and the result's metrics, read once at the end.
+    run, guard = common.Run, common.DivergenceGuard
+    for owner, method in ((run, "evaluate"), (run, "log"), (run, "result"), (guard, "check")):
         original = getattr(owner, method)
 
         def outside(*args, original=original, **kwargs):
