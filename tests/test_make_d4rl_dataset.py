@@ -22,6 +22,7 @@ from conftest import ROOT, read_csv
 
 import common
 
+sys.path.insert(0, str(ROOT / "tools"))  # the tool imports cli.py by name
 SPEC = importlib.util.spec_from_file_location("make_d4rl_dataset", ROOT / "tools" / "make_d4rl_dataset.py")
 tool = importlib.util.module_from_spec(SPEC)
 sys.modules["make_d4rl_dataset"] = tool  # dataclasses look their module up here
@@ -155,6 +156,9 @@ def test_default_output_and_its_report(tmp_path: Path, monkeypatch, capsys) -> N
         (["--env-id", "NoSuchEnv-v0"], "--env-id NoSuchEnv-v0: unknown or unavailable environment"),
         (["--env-id", "CartPole-v1"], "--env-id CartPole-v1 has action space Discrete(2); the scripts need a bounded"),
         (["--out", "taken.hdf5"], "--out taken.hdf5 exists; --overwrite replaces it"),
+        (["--steps", "1e5"], "--steps takes an integer, got '1e5'"),  # tyro's box before, as for the two below
+        (["--max_episode_steps=x"], "--max_episode_steps takes an integer or None, got 'x'"),
+        (["--step", "500"], "unknown flag --step (did you mean --steps?)"),
     ],
 )
 def test_bad_input(argv: list[str], expected: str, tmp_path: Path, monkeypatch, capsys) -> None:

@@ -1,5 +1,6 @@
-"""The tools' command lines: tyro parses them, and what it would answer with a box (a flag the tool does not
-have, a number that is none) is one line here first, as every other bad input. No script imports this."""
+"""The tools' command lines (sweep.py, report.py, make_d4rl_dataset.py): tyro parses them, and what it would
+answer with a box (a flag the tool does not have, a number that is none) is one line here first, as every other
+bad input. No script imports this."""
 
 from __future__ import annotations
 

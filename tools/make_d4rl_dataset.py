@@ -29,6 +29,7 @@ import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
+import cli
 import gymnasium as gym
 import h5py
 import numpy as np
@@ -191,8 +192,12 @@ def make_dataset(args: Args) -> Path:
 
 
 def main(argv: list[str] | None = None) -> None:
-    args = tyro.cli(Args, args=argv)
     try:
+        if bad := cli.bad_number(Args, sys.argv[1:] if argv is None else argv):  # one line, not tyro's box
+            raise DatasetError(bad)
+        args, unknown = tyro.cli(Args, args=argv, return_unknown_args=True)
+        if unknown:
+            raise DatasetError(cli.unknown_flag(unknown[0], Args))
         make_dataset(args)
     except DatasetError as err:
         print(f"error: {err}", file=sys.stderr)
