@@ -344,6 +344,24 @@ def offline_recording_run(tmp_path_factory, box_hdf5):
     return run
 
 
+def last_evaluation_normalized(policy, eval_steps: list, dataset: Path) -> tuple:
+    """An offline_recording_run's last evaluation (its second episode of 5 steps): the raw states it was given,
+    normalized by the dataset's mean and std + 1e-3 (TD3+BC's, which the saved `policy` must hold and which
+    must not be the identity), as a tensor, and the actions it played."""
+    import torch
+
+    import common
+
+    assert len(eval_steps) == 10  # steps 0 and 10, one episode of 5 each
+    data = common.load_offline_dataset(str(dataset))
+    mean, std = data.observations.mean(0), data.observations.std(0) + 1e-3
+    assert np.abs(mean).min() > 0.01 and np.abs(std - 1).min() > 0.01  # the map is not the identity
+    np.testing.assert_allclose(policy.obs_mean.numpy(), mean, rtol=1e-6)
+    np.testing.assert_allclose(policy.obs_std.numpy(), std, rtol=1e-6)
+    states = torch.as_tensor(np.array([obs for obs, _, _ in eval_steps[5:]]))
+    return (states - torch.as_tensor(mean)) / torch.as_tensor(std), np.array([a for _, a, _ in eval_steps[5:]])
+
+
 def saved_buffer(run_dir: Path) -> dict:
     """The replay buffer's filled part (obs, actions, rewards, next_obs, dones) from the run's
     final checkpoint."""

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 import sqt_test_envs
 import torch
+from conftest import last_evaluation_normalized
 
-import common
 import td3_sqt
 
 
@@ -319,20 +319,13 @@ def test_offline_evaluation_and_q_estimate_normalize_the_raw_states(offline_reco
     evaluation acts with pi((s - mean) / std) on the raw states the env gives, and its Q estimate is
     the critics' mean at ((s - mean) / std, that action), with the critics the run ended with."""
     result, eval_steps = offline_recording_run("td3_sqt")
-    assert len(eval_steps) == 10  # steps 0 and 10, one episode of 5 each
-    data = common.load_offline_dataset(str(box_hdf5[0]))
-    mean, std = data.observations.mean(0), data.observations.std(0) + 1e-3
-    assert np.abs(mean).min() > 0.01 and np.abs(std - 1).min() > 0.01  # the map is not the identity
     ckpt = torch.load(result["run_dir"] / "model.pt", weights_only=False)
     actor, critic = td3_sqt.load_actor(result["run_dir"] / "model.pt"), td3_sqt.Critic(3, 2)
     critic.load_state_dict(ckpt["qf"])
-    np.testing.assert_allclose(actor.obs_mean.numpy(), mean, rtol=1e-6)
-    np.testing.assert_allclose(actor.obs_std.numpy(), std, rtol=1e-6)
-    states = torch.as_tensor(np.array([obs for obs, _, _ in eval_steps[5:]]))  # the last evaluation's
-    normalized = (states - torch.as_tensor(mean)) / torch.as_tensor(std)
+    normalized, played = last_evaluation_normalized(actor, eval_steps, box_hdf5[0])
     with torch.no_grad():
         actions = actor(normalized)
-        np.testing.assert_allclose(np.array([a for _, a, _ in eval_steps[5:]]), actions.numpy(), rtol=0, atol=1e-6)
+        np.testing.assert_allclose(played, actions.numpy(), rtol=0, atol=1e-6)
         q = critic(normalized, actions).mean(dim=0).mean().item()
     last = result["evaluations"][-1]
     assert (last["step"], last["bias_states"]) == (10, 5)

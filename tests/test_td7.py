@@ -16,7 +16,7 @@ import pytest
 import sqt_test_envs
 import torch
 import torch.nn.functional as F
-from conftest import assert_cli_error, read_csv, read_scalars, saved_buffer
+from conftest import assert_cli_error, last_evaluation_normalized, read_csv, read_scalars, saved_buffer
 
 import common
 import td7_sqt
@@ -519,24 +519,16 @@ def test_offline_evaluation_and_q_estimate_normalize_the_raw_states(offline_reco
     states), mapped to the bounds, on the raw states the env gives; its Q estimate is the mean of both
     heads at ((s - mean) / std, that [-1, 1] action) on the fixed encoder's zs and zsa."""
     result, eval_steps = offline_recording_run("td7_sqt", hidden_dim=16, zs_dim=8)
-    assert len(eval_steps) == 10  # steps 0 and 10, one episode of 5 each
-    data = common.load_offline_dataset(str(box_hdf5[0]))
-    mean, std = data.observations.mean(0), data.observations.std(0) + 1e-3
-    assert np.abs(mean).min() > 0.01 and np.abs(std - 1).min() > 0.01  # the map is not the identity
     ckpt = torch.load(result["run_dir"] / "model.pt", weights_only=False)
     actor, critic, fixed = td7_sqt.Actor(3, 2, 8, 16), td7_sqt.Critic(3, 2, 8, 16), td7_sqt.Encoder(3, 2, 8, 16)
     for module, key in ((actor, "actor"), (critic, "qf"), (fixed, "fixed_encoder")):
         module.load_state_dict(ckpt[key])
     policy = td7_sqt.load_actor(result["run_dir"] / "model.pt")
-    np.testing.assert_allclose(policy.obs_mean.numpy(), mean, rtol=1e-6)
-    np.testing.assert_allclose(policy.obs_std.numpy(), std, rtol=1e-6)
-    states = torch.as_tensor(np.array([obs for obs, _, _ in eval_steps[5:]]))  # the last evaluation's
-    s = (states - torch.as_tensor(mean)) / torch.as_tensor(std)
+    s, played = last_evaluation_normalized(policy, eval_steps, box_hdf5[0])
     with torch.no_grad():
         zs = fixed.zs(s)
         a = actor(s, zs)
-        np.testing.assert_allclose(np.array([x for _, x, _ in eval_steps[5:]]), (a * SCALE_T + BIAS_T).numpy(),
-                                   rtol=0, atol=1e-6)  # fmt: skip
+        np.testing.assert_allclose(played, (a * SCALE_T + BIAS_T).numpy(), rtol=0, atol=1e-6)
         q = critic(s, a, fixed.zsa(zs, a), zs).mean(dim=0).mean().item()
     last = result["evaluations"][-1]
     assert (last["step"], last["bias_states"]) == (10, 5)
