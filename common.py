@@ -1074,13 +1074,14 @@ def restore_state(run: Run, state: dict[str, Any]) -> np.ndarray | None:
 
 class Progress(tqdm):
     """tqdm with the training phase's rate, from the end of the first step that trained (compiling done) to the end
-    of the latest (TD7's bursts then count whole); no rate or ETA before two (random-action steps would mislead)."""
+    of the latest (TD7's bursts then count whole); no rate or ETA before two (random-action steps would mislead).
+    miniters 1: tqdm's adaptive count, learnt on the fast random steps, would leave slow training steps unshown."""
 
     trained: tuple[tuple[int, float], ...] = ()  # (steps done, time) at the first and the latest such end
     UNTIMED = "{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]"
 
     def __init__(self, start: int, desc: str, total: int, **kwargs: Any):
-        kwargs = {"mininterval": 1.0 if sys.stderr.isatty() else 30.0, "dynamic_ncols": True, **kwargs}
+        kwargs = {"mininterval": 1.0 if sys.stderr.isatty() else 30.0, "miniters": 1, "dynamic_ncols": True, **kwargs}
         super().__init__(desc=desc, initial=start, total=total, **kwargs)
 
     def step_trained(self, steps_done: int) -> None:

@@ -197,6 +197,25 @@ def test_the_bar_times_td7_s_bursts_whole():
     bar.close()
 
 
+def test_the_bar_shows_slow_training_steps_after_fast_random_ones():
+    """2,000 random-action steps of 2^-10 s, then training steps of 0.5 s: the bar is redrawn every
+    mininterval (1 s) at the step it has reached, 2 steps apart, where tqdm's adaptive miniters, learnt
+    on the fast steps, would wait for ~800 more steps (a frozen bar as training starts)."""
+    out, now = io.StringIO(), [0.0]
+    bar = common.Progress(0, "TD3+SQT Hopper-v5", 5000, file=out, mininterval=1.0)
+    bar._time = lambda: now[0]
+    bar.start_t = bar.last_print_t = 0.0
+    for _ in range(2000):
+        now[0] += 2**-10  # exact in binary: the clock's readings are too
+        bar.update(1)
+    for _ in range(10):
+        now[0] += 0.5
+        bar.update(1)
+    frames = [frame.split("|")[-1].split(" [")[0].strip() for frame in out.getvalue().split("\r") if "|" in frame]
+    assert frames[-5:] == ["2001/5000", "2003/5000", "2005/5000", "2007/5000", "2009/5000"]
+    bar.close()
+
+
 def test_two_ends_of_training_steps_at_one_clock_reading_time_nothing():
     """A coarse clock can read the same at two ends of training steps: no rate (their steps over 0 s) until
     it has moved, then the rate from the first end: 2 steps in 0.5 s."""
