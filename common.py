@@ -414,8 +414,10 @@ def load_offline_dataset(dataset: str) -> OfflineDataset:
     if path.is_file():
         return _load_d4rl_hdf5(path)
     if path.suffix in (".hdf5", ".h5"):
+        where = "" if path.is_absolute() else f" in {Path.cwd()}"
         raise ConfigError(
-            f"dataset file {dataset} does not exist" + ("" if path.is_absolute() else f" in {Path.cwd()}")
+            f"dataset file {dataset} does not exist{where} (none is downloaded at run time: docs/offline.md, "
+            "Getting the data; tools/make_d4rl_dataset.py writes a small one to try)"
         )
     return _load_minari(dataset)
 

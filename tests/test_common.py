@@ -671,11 +671,13 @@ def test_a_dataset_path_s_tilde_is_home_and_a_missing_file_is_named_whatever_its
     _tiny_file(tmp_path / "hopper_tiny.hdf5")
     assert len(common.load_offline_dataset("~/hopper_tiny.hdf5")) == 2  # the last row, at a time limit, dropped
     absolute = tmp_path / "gone.hdf5"
+    hint = " (none is downloaded at run time: docs/offline.md, Getting the data; tools/make_d4rl_dataset.py writes"
+    hint += " a small one to try)"
     for given, said in (("gone.h5", f"dataset file gone.h5 does not exist in {Path.cwd()}"),
                         (str(absolute), f"dataset file {absolute} does not exist")):  # fmt: skip
         with pytest.raises(common.ConfigError) as err:
             common.load_offline_dataset(given)
-        assert str(err.value) == said
+        assert str(err.value) == said + hint
 
 
 def test_minari_loader_reads_episodes(minari_id, episodes):

@@ -851,7 +851,9 @@ def test_offline_resume_from_elsewhere_takes_the_dataset_at_its_new_path(tmp_pat
     td3_sqt.train(td3_sqt.Args(offline=True, dataset="data/hopper_medium-v2.hdf5", total_timesteps=40, eval_freq=20,
                                eval_episodes=1, checkpoint_freq=20, run_dir="run"))  # fmt: skip
     monkeypatch.chdir(tmp_path / "data")
-    expected = f"dataset file data/hopper_medium-v2.hdf5 does not exist in {tmp_path / 'data'}; give --dataset its path"
+    expected = f"dataset file data/hopper_medium-v2.hdf5 does not exist in {tmp_path / 'data'} (none is downloaded"
+    expected += " at run time: docs/offline.md, Getting the data; tools/make_d4rl_dataset.py writes a small one to try)"
+    expected += "; give --dataset its path"
     assert_resume_error(td3_sqt.main, tmp_path / "run", capsys, expected, "--total-timesteps", "60")
     other = ["--total-timesteps", "60", "--dataset", "hopper_other-v2.hdf5"]
     assert_resume_error(td3_sqt.main, tmp_path / "run", capsys, "the dataset is not the one the run trained on", *other)
