@@ -1769,10 +1769,11 @@ def check_flags(args_cls: type, argv: Sequence[str]) -> None:
     """A flag no field has (`--total-timestep`, with the closest name), a flag without its value, or a word
     where a flag belongs is the one-line error (tyro's is a box)."""
     hints = {flag(name): hint for name, hint in typing.get_type_hints(args_cls).items()}
-    switches = {p + name[2:] for name, hint in hints.items() if bool in _kinds(hint) for p in ("--", "--no-")}
-    switches |= {"-h", "--help"}
+    bools = [name for name, hint in hints.items() if bool in _kinds(hint)]
+    choice = {p + n[2:]: f"give {n} or --no-{n[2:]}" for n in bools for p in ("--", "--no-")}  # a switch's two forms
+    switches = set(choice) | {"-h", "--help"}
     lists = {name for name, hint in hints.items() if {typing.get_origin(k) for k in _kinds(hint)} & {list, tuple}}
-    wants, more = None, False  # the flag whose value comes next; a list flag's, whose further values may follow
+    wants, more, switch = None, False, None  # the flag whose value comes next; a list flag's; the switch just given
     for arg in argv:
         if (wants is not None or more) and (not arg.startswith("-") or _is_number(arg, integer=False)):
             wants = None
@@ -1782,14 +1783,18 @@ def check_flags(args_cls: type, argv: Sequence[str]) -> None:
         given = arg.split("=", 1)[0]
         name = given[:2] + given[2:].replace("_", "-")  # tyro takes --total_timesteps too
         if not given.startswith("-") or _is_number(given, integer=False):
+            if switch is not None:  # `--compile False`, as argparse's type=bool takes it
+                raise ConfigError(f"{switch} takes no value, got {arg!r}: {choice[switch]}")
             raise ConfigError(f"unexpected argument {arg!r}: the scripts take flags only (--help lists them)")
-        if name not in hints and name not in switches:
-            close = difflib.get_close_matches(name, list(hints), n=1)
-            raise ConfigError(f"unknown flag {given}" + (f" (did you mean {close[0]}?)" if close else ""))
-        if "=" in arg and name in switches - {"-h", "--help"}:  # `--compile=False`: a switch takes no value
-            on = "--" + name.removeprefix("--no-").removeprefix("--")
-            raise ConfigError(f"{given} takes no value: give {on} or --no-{on[2:]}")
+        if name not in hints and name not in switches:  # the one flag it begins, else the closest beyond the "--"
+            known = [*hints, *sorted(set(choice) - set(hints))]
+            close = [k for k in known if k.startswith(name)]
+            close = close if len(close) == 1 else difflib.get_close_matches(name[2:], [k[2:] for k in known], n=1)
+            raise ConfigError(f"unknown flag {given}" + (f" (did you mean --{close[0].lstrip('-')}?)" if close else ""))
+        if "=" in arg and name in choice:  # `--compile=False`: a switch takes no value
+            raise ConfigError(f"{given} takes no value: {choice[name]}")
         wants, more = None if "=" in arg or name in switches else given, name in lists
+        switch = name if name in choice else None
     if wants is not None:
         raise ConfigError(f"{wants} needs a value")
 

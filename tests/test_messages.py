@@ -446,6 +446,32 @@ def test_a_flag_typo_is_one_line_naming_the_flag_meant(name, in_tmp, capsys):
         main, ["--compile=False"], capsys, "error: --compile takes no value: give --compile or --no-compile"
     )
     assert_cli_error(main, ["--no-save_model=1"], capsys, "--no-save_model takes no value: give --save-model or --no-")
+    # Or after it, as argparse's `type=bool` takes one (`--cuda False`; before: "unexpected argument").
+    said = "error: --offline takes no value, got 'true': give --offline or --no-offline"
+    assert_cli_error(main, ["--offline", "true", "--seed", "2"], capsys, said)
+    assert_cli_error(
+        main, ["--no-cuda", "0"], capsys, "error: --no-cuda takes no value, got '0': give --cuda or --no-cuda"
+    )
+
+
+@pytest.mark.parametrize(
+    "given, meant",
+    [
+        ("--total", "--total-timesteps"),  # the one flag it begins (before: --tau, the closest by letters)
+        ("--no-compiles", "--no-compile"),  # a switch's --no- form (before: --compile)
+        ("--bad", None),  # nothing close once the "--" is left out (before: --tau)
+        ("--device", None),  # (before: --env-id)
+        ("--eval-frq", "--eval-freq"),
+    ],
+)
+def test_a_flag_typo_names_a_flag_only_where_one_is_meant(given, meant, in_tmp, capsys):
+    with pytest.raises(SystemExit) as exc:
+        importlib.import_module("td3_sqt").main([given, "1"])
+    assert exc.value.code == 2
+    assert (
+        capsys.readouterr().err
+        == f"error: unknown flag {given}" + (f" (did you mean {meant}?)" if meant else "") + "\n"
+    )
 
 
 def test_a_removed_environment_version_names_the_current_one(in_tmp, capfd):
