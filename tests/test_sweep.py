@@ -108,6 +108,43 @@ def test_paper_offline_preset_on_d4rl_files_and_minari_ids(capsys, tmp_path, mon
     }  # fmt: skip
 
 
+def test_paper_offline_narrowed_by_env_ids_needs_only_the_datasets_it_picks(capsys, tmp_path, monkeypatch, d4rl_hdf5):
+    """--env-ids Hopper-v5 picks the Hopper dataset, the only one that must exist (D4RL file or Minari id); a picked
+    one missing is its one line, an id the preset lacks is named before any dataset is looked for."""
+    d4rl = tmp_path / "d4rl"
+    d4rl.mkdir()
+    shutil.copy(d4rl_hdf5, d4rl / "hopper_medium-v2.hdf5")
+    argv = ["--preset", "paper-offline", "--env-ids", "Hopper-v5", "--scripts", "td3", "--seeds", "1"]
+    runs = dry_run(capsys, [*argv, "--d4rl-dir", str(d4rl), "--out", str(tmp_path / "o")])
+    flags = ["--offline", "--dataset", str(d4rl / "hopper_medium-v2.hdf5")]
+    assert runs == [("new", f"td3/hopper_medium-v2/alpha_{alpha}/seed_1",
+                     fresh_command("td3", flags, 1, alpha, ["--total-timesteps", "1000000"],
+                                   tmp_path / "o" / f"td3/hopper_medium-v2/alpha_{alpha}/seed_1"))
+                    for alpha in ("paper", "0")]  # fmt: skip
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    (tmp_path / "minari" / "mujoco" / "hopper" / "medium-v0" / "data").mkdir(parents=True)
+    runs = dry_run(capsys, [*argv, "--minari", "--out", str(tmp_path / "m")])
+    flags = ["--offline", "--dataset", "mujoco/hopper/medium-v0"]
+    assert runs == [("new", f"td3/mujoco_hopper_medium-v0/alpha_{alpha}/seed_1",
+                     fresh_command("td3", flags, 1, alpha, ["--total-timesteps", "1000000"],
+                                   tmp_path / "m" / f"td3/mujoco_hopper_medium-v0/alpha_{alpha}/seed_1"))
+                    for alpha in ("paper", "0")]  # fmt: skip
+
+    for more, expected in (
+        (["--env-ids", "Walker2d-v5", "--d4rl-dir", str(d4rl)],
+         f"error: dataset file {d4rl / 'walker2d_medium-v2.hdf5'} does not exist"),
+        (["--env-ids", "Ant-v5", "--minari"],
+         f"error: dataset 'mujoco/ant/medium-v0' is neither a file, a directory, nor a Minari dataset under "
+         f"{tmp_path / 'minari'} (download it with `minari download mujoco/ant/medium-v0`)"),
+        (["--env-ids", "Swimmer-v5", "--d4rl-dir", str(tmp_path / "empty")],
+         "error: Swimmer-v5 is not in --preset paper-offline for td3 (its ids: Ant-v5, HalfCheetah-v5, Hopper-v5, "
+         "Walker2d-v5)"),
+    ):  # fmt: skip
+        assert sweep.main(["--preset", "paper-offline", "--scripts", "td3", "--dry-run", *more]) == 2
+        assert capsys.readouterr().err == expected + "\n"
+
+
 def test_any_grid_alphas_seeds_and_pass_through_land_in_the_commands(capsys, tmp_path, d4rl_hdf5):
     extra = ["--total-timesteps", "300", "--eval-freq", "100"]
     runs = dry_run(capsys, ["--scripts", "td3", "redq_sqt.py", "--env-ids", "Walker2d-v5",

@@ -302,10 +302,18 @@ class Grid:
     out: Path
 
 
-def preset_settings(args: Args, preset: Preset, script: str) -> list[Setting]:
-    settings = [Setting(name=env, env_id=env) for env in preset.online.get(script, ())]
+def preset_env_ids(preset: Preset, script: str) -> list[str]:
+    """The environment ids of a preset's settings for `script` (an offline row's: the one it is evaluated on)."""
+    return [*preset.online.get(script, ()), *(PAPER_OFFLINE[family] for family in preset.offline.get(script, ()))]
+
+
+def preset_settings(args: Args, preset: Preset, script: str, env_ids: list[str]) -> list[Setting]:
+    """The preset's settings for `script`, only those on `env_ids` when given: only their datasets must exist."""
+    settings = [Setting(name=env, env_id=env) for env in preset.online.get(script, ()) if not env_ids or env in env_ids]
     for family in preset.offline.get(script, ()):
         env_id = PAPER_OFFLINE[family]
+        if env_ids and env_id not in env_ids:
+            continue
         if args.minari:
             settings.append(dataset_setting(MINARI_ID.format(family), env_id))
         else:
@@ -356,17 +364,14 @@ def expand(args: Args, extra: list[str]) -> Grid:
 
     per_script: dict[str, list[Setting]] = {}
     if preset is not None:
-        for script in scripts:
-            settings = preset_settings(args, preset, script)
-            if env_ids:  # narrow the preset to these environments
-                settings = [s for s in settings if s.env_id in env_ids]
-            per_script[script] = settings
+        known = sorted({env_id for script in scripts for env_id in preset_env_ids(preset, script)})
         for env_id in env_ids:
-            if not any(s.env_id == env_id for settings in per_script.values() for s in settings):
-                known = sorted({s.env_id for script in scripts for s in preset_settings(args, preset, script)})
+            if env_id not in known:
                 raise SweepError(
                     f"{env_id} is not in --preset {args.preset} for {' '.join(scripts)} (its ids: {', '.join(known)})"
                 )
+        # Narrowed to --env-ids before the datasets are checked: those left out need not be here.
+        per_script = {script: preset_settings(args, preset, script, env_ids) for script in scripts}
         preset_args = preset.args
     else:
         datasets = list(args.datasets or [])
