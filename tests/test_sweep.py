@@ -193,6 +193,30 @@ def test_a_grid_of_one_run_is_counted_singular(capsys, tmp_path):
     assert lines[1] == f"1 run in {tmp_path.resolve()}: 1 new, 0 resume, 0 restart, 0 done"
 
 
+def test_an_env_id_without_its_version_is_the_latest_one_as_the_scripts_take_it(capsys, tmp_path):
+    """`Hopper` is Hopper-v5 (gymnasium.make's choice, which each run records): its runs are named and given that
+    id, and the same sweep with `Hopper-v5` is the same runs, a finished one found done; presets narrow by it."""
+    argv = ["--scripts", "td3", "--alphas", "0", "--seeds", "1", "--out", str(tmp_path)]
+    name = "td3/Hopper-v5/alpha_0/seed_1"
+    expected = [("new", name, fresh_command("td3", ["--env-id", "Hopper-v5"], 1, "0", [], tmp_path / name))]
+    assert dry_run(capsys, [*argv, "--env-ids", "Hopper"]) == expected
+    assert dry_run(capsys, [*argv, "--env-ids", "Hopper-v5"]) == expected
+
+    (run,) = sweep.expand(*sweep.parse([*argv, "--env-ids", "Hopper-v5"])).runs
+    (tmp_path / name).mkdir(parents=True)
+    (tmp_path / name / "config.json").write_text(json.dumps({"args": {"total_timesteps": 200}}))
+    (tmp_path / name / "evaluations.csv").write_text("step,return_mean\n0,1.0\n200,2.0\n")
+    (tmp_path / "sweep.json").write_text(json.dumps({"runs": {name: {"args": shlex.join(run.args())}}}))
+    assert dry_run(capsys, [*argv, "--env-ids", "Hopper"]) == [("done", name, [])]
+
+    runs = dry_run(capsys, ["--preset", "paper-online", "--scripts", "td3", "--env-ids", "Swimmer", "--seeds", "1",
+                            "--out", str(tmp_path / "p")])  # fmt: skip
+    assert [name for _, name, _ in runs] == ["td3/Swimmer-v5/alpha_paper/seed_1", "td3/Swimmer-v5/alpha_0/seed_1"]
+
+    assert sweep.main([*argv, "--env-ids", "Hopper", "Hopper-v5", "--dry-run"]) == 2
+    assert capsys.readouterr().err == "error: --env-ids lists Hopper-v5 twice (Hopper and Hopper-v5)\n"
+
+
 def test_run_status_reads_what_the_scripts_write(tmp_path):
     run = sweep.Run("td3", sweep.Setting("Hopper-v5", "Hopper-v5"), "0", 1, ("--total-timesteps", "200"))
     assert sweep.plan(run, sweep.read_status(tmp_path / "missing")) == "new"

@@ -130,7 +130,8 @@ class Args:
     scripts: tuple[str, ...] | None = None
     """td3 td7 maxmin redq (default: all four); with a preset, the part of it to run"""
     env_ids: tuple[str, ...] | None = None
-    """online environments, e.g. Hopper-v5 Walker2d-v5; with a preset, the part of it to run"""
+    """online environments, e.g. Hopper-v5 Walker2d-v5 (Hopper: its latest version, as the scripts take it);
+    with a preset, the part of it to run"""
     datasets: tuple[str, ...] | None = None
     """offline datasets: D4RL HDF5 files, Minari dataset ids or Minari dataset directories"""
     d4rl_dir: str | None = None
@@ -257,13 +258,20 @@ def canonical_script(name: str) -> str:
     return short
 
 
-def check_env_id(env_id: str) -> None:
+def resolve_env_id(env_id: str) -> str:
+    """The id checked against Gymnasium's registry, as the scripts record it: one without its version (`Hopper`)
+    is the latest one gymnasium.make takes (`Hopper-v5`), so its runs are named and found as that one's."""
     import gymnasium as gym
+    from gymnasium.envs.registration import find_highest_version, get_env_id, parse_env_id
 
     try:
-        gym.spec(env_id)
+        namespace, name, version = parse_env_id(env_id)
+        latest = find_highest_version(namespace, name) if version is None else None
+        resolved = env_id if latest is None else get_env_id(namespace, name, latest)
+        gym.spec(resolved)
     except gym.error.Error as err:
         raise SweepError(f"unknown environment id {env_id!r} ({err})") from None
+    return resolved
 
 
 def minari_root() -> Path:
@@ -359,8 +367,13 @@ def expand(args: Args, extra: list[str]) -> Grid:
             raise SweepError(f"--seeds must be in [0, 2**32), got {seed}")
     env_ids = list(args.env_ids or [])
     no_duplicates("--env-ids", env_ids)
+    given: dict[str, str] = {}  # resolved -> as given
     for env_id in env_ids:
-        check_env_id(env_id)
+        resolved = resolve_env_id(env_id)
+        if resolved in given:
+            raise SweepError(f"--env-ids lists {resolved} twice ({given[resolved]} and {env_id})")
+        given[resolved] = env_id
+    env_ids = list(given)
 
     per_script: dict[str, list[Setting]] = {}
     if preset is not None:
