@@ -372,6 +372,30 @@ def test_bad_input_from_the_real_command_line(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
+def test_address_auto_without_a_cluster_says_what_to_do(capsys, tmp_path, monkeypatch):
+    """ray.init(address="auto") with no Ray running here raises Ray's ConnectionError (its text in Ray 2.61, which
+    names its own CLI's --address): the sweep's line keeps it and says how to get a cluster, or to go without."""
+    said = ("Could not find any running Ray instance. Please specify the one to connect to by setting `--address` "
+            "flag or `RAY_ADDRESS` environment variable.")  # fmt: skip
+
+    def init(**kwargs):
+        assert kwargs["address"] == "auto"
+        raise ConnectionError(said)
+
+    # A stand-in for ray: a real `auto` would join any Ray running on this machine (another test's, say).
+    fake = type(sys)("ray")
+    fake.is_initialized, fake.init = lambda: False, init
+    monkeypatch.setitem(sys.modules, "ray", fake)
+    for name in ("RAY_USAGE_STATS_ENABLED", "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"):  # connect's setdefault: undone
+        monkeypatch.setenv(name, os.environ.get(name, "0"))
+    argv = ["--address", "auto", "--scripts", "td3", "--env-ids", "Hopper-v5", "--alphas", "0", "--seeds", "1",
+            "--out", str(tmp_path / "out")]  # fmt: skip
+    assert sweep.main(argv) == 2
+    assert capsys.readouterr().err == (f"error: cannot connect to Ray at auto: {said} (start one with `ray start "
+                                       "--head`, or leave out --address for a local Ray)\n")  # fmt: skip
+    assert not (tmp_path / "out").exists()
+
+
 # --- real sweeps on a local Ray ------------------------------------------------------------
 @pytest.mark.slow
 @pytest.mark.xdist_group("ray")

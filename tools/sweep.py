@@ -748,7 +748,11 @@ def connect(args: Args, grid: Grid) -> tuple[Any, bool, dict]:
             with ray_output(args.verbose):
                 init(ray, args, grid)
         except Exception as err:  # Ray raises ConnectionError, RuntimeError, ValueError, ...
-            raise SweepError(f"cannot connect to Ray at {args.address}: {one_line(err)}") from None
+            # `auto` finds no cluster: Ray's own advice names its CLI's --address, not what to do here.
+            hint = ""
+            if args.address == "auto" and isinstance(err, ConnectionError):
+                hint = " (start one with `ray start --head`, or leave out --address for a local Ray)"
+            raise SweepError(f"cannot connect to Ray at {args.address}: {one_line(err)}{hint}") from None
         started = True
     try:
         nodes = [n["Resources"] for n in ray.nodes() if n.get("Alive")]
