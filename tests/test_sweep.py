@@ -347,6 +347,15 @@ BAD_INPUT = [
 ]  # fmt: skip
 
 
+def test_an_unknown_flag_is_named_a_tool_flag_only_where_one_is_meant(capsys, tmp_path):
+    """The one flag it begins, else the closest by its letters beyond the "--" every flag shares, if any is close:
+    `--max` is --max-parallel (it said --minari), `--auth` none (it said --out)."""
+    for given, line in (("--max", "error: unknown flag --max (did you mean --max-parallel?)\n"),
+                        ("--auth", "error: unknown flag --auth\n")):  # fmt: skip
+        assert sweep.main(["--out", str(tmp_path / "out"), given, "1"]) == 2
+        assert capsys.readouterr().err == line
+
+
 def assert_one_line_error(err: str, expected: str) -> None:
     lines = [line for line in err.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith("error: ") and expected in lines[0], err

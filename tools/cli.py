@@ -17,11 +17,13 @@ def flag(name: str) -> str:
 
 
 def unknown_flag(given: str, args_cls: type) -> str:
-    """The line for a flag `args_cls` does not have, with the closest one it has."""
+    """The line for a flag `args_cls` does not have, with the one flag it begins, else the closest by its
+    letters beyond the "--" (which every flag shares), if any is close."""
     given = given.split("=", 1)[0]
-    names = [flag(name) for name in typing.get_type_hints(args_cls)]
-    close = difflib.get_close_matches(given.replace("_", "-"), names, n=1)
-    return f"unknown flag {given}" + (f" (did you mean {close[0]}?)" if close else "")
+    name, names = given.replace("_", "-"), [flag(name) for name in typing.get_type_hints(args_cls)]
+    close = [known for known in names if known.startswith(name)]
+    close = close if len(close) == 1 else difflib.get_close_matches(name[2:], [known[2:] for known in names], n=1)
+    return f"unknown flag {given}" + (f" (did you mean --{close[0].lstrip('-')}?)" if close else "")
 
 
 def _leaves(hint: typing.Any) -> set[typing.Any]:
