@@ -317,14 +317,90 @@ def test_counts_of_one_are_singular(tmp_path: Path, capsys: pytest.CaptureFixtur
     warn: list[str] = []
     report.build_rows([report.load_run(d) for d in report.find_run_dirs([str(runs)])], False, warn)
     assert warn[1] == "... and 1 more unfinished run"
-    lone = tmp_path / "lone"
-    write_run(lone, "x", 0, seed=1, steps=[1000], total=3000)
-    err = expect_error(capsys, [str(lone), "--out", str(tmp_path / "o")])
-    assert err.endswith("error: no run has finished (1 run found); --include-unfinished uses them as they are\n")
 
 
 def expect_error(capsys: pytest.CaptureFixture, argv: list[str]) -> str:
     return one_line_error(report.main, argv, capsys)
+
+
+def no_row_error(capsys: pytest.CaptureFixture, runs: Path, *flags: str) -> list[str]:
+    """A report left without a row: exit code 2, nothing written; its stderr's lines (the warnings, then the error)."""
+    out = runs.parent / "out"
+    with pytest.raises(SystemExit) as exc:
+        report.main([str(runs), "--out", str(out), *flags])
+    assert exc.value.code == 2 and not out.exists()
+    return capsys.readouterr().err.splitlines()
+
+
+NEVER_ACTED_HINT = "(rerun with a --t-switch below --total-timesteps, or pass its base runs too)"
+
+
+def test_no_row_of_unfinished_runs_says_so(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """Only unfinished runs: each warned, then the error whose --include-unfinished makes the row; with the flag,
+    a run that has not evaluated yet is all that is left, and the flag is not suggested again."""
+    runs = tmp_path / "runs"
+    write_run(runs, "x", 0, seed=1, steps=[1000], total=3000)
+    assert no_row_error(capsys, runs) == [
+        f"warning: {runs / 'x'}: unfinished (evaluated up to step 1000 of 3000); left out",
+        "error: no run has finished (1 run found); --include-unfinished uses them as they are",
+    ]
+    (runs / "x" / "evaluations.csv").unlink()  # stopped before its first evaluation
+    assert no_row_error(capsys, runs, "--include-unfinished") == [
+        f"warning: {runs / 'x'}: unfinished (no evaluation yet); left out",
+        "error: no run left to report (1 run found): 1 run with no evaluation yet",
+    ]
+
+
+def test_no_row_of_runs_in_which_sqt_never_acted_says_so(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """Finished +SQT runs in which SQT never acted: the warning saying why, then an error that counts them and
+    suggests no --include-unfinished; a smaller --t-switch only where their t_switch is why."""
+    runs = tmp_path / "runs"
+    write_never_acted(runs, "a", 100, seed=1, t_switch=3000)
+    assert no_row_error(capsys, runs) == [
+        f"warning: {runs / 'a'}: SQT never acted (t_switch 3,000 >= its last evaluated step 3,000); not counted as "
+        "+SQT",
+        f"error: no run left to report (1 run found): 1 +SQT run in which SQT never acted, not counted as +SQT "
+        f"{NEVER_ACTED_HINT}",
+    ]
+    auto = write_never_acted(tmp_path / "auto", "b", 100, seed=1, t_switch=1500)  # --alpha auto kept alpha at 0
+    lines = (auto / "evaluations.csv").read_text().splitlines()
+    (auto / "evaluations.csv").write_text("\n".join([lines[0] + ",alpha"] + [f"{line},0" for line in lines[1:]]))
+    assert no_row_error(capsys, tmp_path / "auto") == [
+        f"warning: {auto}: SQT never acted (alpha 0 at every evaluation after t_switch); not counted as +SQT",
+        "error: no run left to report (1 run found): 1 +SQT run in which SQT never acted, not counted as +SQT "
+        "(pass its base runs too)",
+    ]
+
+
+def test_no_row_of_a_mix_counts_each_reason(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """An unfinished base run, a finished +SQT run in which SQT never acted, and a run --where leaves out: each
+    counted with its hint, and --include-unfinished then makes the row its hint promises. An unfinished +SQT run
+    whose t_switch is past its last evaluation would not act if used: no --include-unfinished for it."""
+    runs = tmp_path / "runs"
+    write_run(runs, "base", 100, seed=1, steps=[1000, 2000], total=3000)
+    write_never_acted(runs, "sqt", 120, seed=1, t_switch=3000)
+    write_run(runs, "quick", 100, seed=2, eval_episodes=2)
+    where = ("--where", "eval_episodes=10")
+    assert no_row_error(capsys, runs, *where) == [
+        f"warning: {runs / 'base'}: unfinished (evaluated up to step 2000 of 3000); left out",
+        f"warning: {runs / 'sqt'}: SQT never acted (t_switch 3,000 >= its last evaluated step 3,000); not counted as "
+        "+SQT",
+        "error: no run left to report (3 runs found, 1 left out by --where eval_episodes=10): 1 unfinished run "
+        f"(--include-unfinished uses it as it is); 1 +SQT run in which SQT never acted, not counted as +SQT "
+        f"{NEVER_ACTED_HINT}",
+    ]
+    summary = run_report(runs, tmp_path / "used", *where, "--include-unfinished")
+    assert [(row.env, len(row.base), len(row.sqt), len(row.never_acted)) for row in summary["rows"]] == [
+        ("Hopper (MuJoCo)", 1, 0, 1)
+    ]
+    capsys.readouterr()
+    shutil.rmtree(runs / "base")
+    write_never_acted(runs, "late", 120, seed=2, t_switch=3000, steps=[1000, 2000], total=3000)
+    (write_run(runs, "new", 0, seed=3) / "evaluations.csv").unlink()
+    assert no_row_error(capsys, runs, *where)[-1] == (
+        "error: no run left to report (4 runs found, 1 left out by --where eval_episodes=10): 1 unfinished run; "
+        f"1 run with no evaluation yet; 1 +SQT run in which SQT never acted, not counted as +SQT {NEVER_ACTED_HINT}"
+    )
 
 
 def test_cells_that_disagree_are_the_one_line_error(grid: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:

@@ -49,6 +49,7 @@ from rundata import (
     load_paper,
     load_run,
     no_comparison,
+    no_rows,
     plural,
     read_config,
     select_runs,
@@ -757,6 +758,11 @@ def check_args(args: Args) -> Path:
     return out
 
 
+def print_warnings(warn: list[str]) -> None:
+    for line in warn:
+        print(f"warning: {line}", file=sys.stderr)
+
+
 def report(args: Args) -> dict[str, Any]:
     """Everything the command does; returns what it wrote (tests read this) and its warnings."""
     out = check_args(args)
@@ -765,17 +771,20 @@ def report(args: Args) -> dict[str, Any]:
 
         return authors.authors_report(args, out)
     configs = {run_dir: read_config(run_dir / "config.json") for run_dir in find_run_dirs(args.runs)}
+    found = f"{plural(len(configs), 'run')} found"
     selection = []
     if args.where:
         selected = select_runs(configs, args.where)
         selection.append(f"--where {' '.join(args.where)}: kept {len(selected)} of {plural(len(configs), 'run')}")
+        if len(selected) < len(configs):
+            found += f", {len(configs) - len(selected)} left out by --where {' '.join(args.where)}"
         configs = selected
     runs = [load_run(run_dir, config) for run_dir, config in configs.items()]
     warn: list[str] = []
     rows = build_rows(runs, args.include_unfinished, warn)
-    if not rows:
-        raise ReportError(f"no run has finished ({plural(len(runs), 'run')} found); "
-                          "--include-unfinished uses them as they are")  # fmt: skip
+    if not rows:  # the warnings name each run left out: they come first, the error counts them
+        print_warnings(warn)
+        raise ReportError(no_rows(runs, args.include_unfinished, found))
     short = [row for row in rows if any(len(run.score) < args.final_window for run in row.base + row.sqt)]
     for row in short:
         warn.append(f"{row.algorithm} on {row.env}: a run has fewer than {args.final_window} evaluations; "
@@ -788,8 +797,7 @@ def report(args: Args) -> dict[str, Any]:
         theirs = authors.their_rows(args.authors_data)
     left_out = aggregate_left_out(rows)
     warn += [f"{line}: left out of aggregates.md" for line in left_out]
-    for line in warn:
-        print(f"warning: {line}", file=sys.stderr)
+    print_warnings(warn)
     out.mkdir(parents=True, exist_ok=True)
     summary: dict[str, Any] = {"warnings": warn, "rows": rows, "figures": [], "aggregates": aggregates}
     not_used = [

@@ -395,6 +395,11 @@ def sort_key(row: Row) -> tuple:
     return (algo, row.algorithm, row.offline, position, row.env)
 
 
+def in_use(run: Run, include_unfinished: bool) -> bool:
+    """Whether build_rows reads a run at all: finished, or evaluated and --include-unfinished."""
+    return run.finished or (include_unfinished and len(run.steps) > 0)
+
+
 def build_rows(runs: list[Run], include_unfinished: bool, warn: list[str]) -> list[Row]:
     unfinished = [run for run in runs if not run.finished]
     for run in unfinished[:MAX_LISTED_WARNINGS]:
@@ -406,7 +411,7 @@ def build_rows(runs: list[Run], include_unfinished: bool, warn: list[str]) -> li
         warn.append(f"{run.path}: unfinished ({where}); {fate}")
     if len(unfinished) > MAX_LISTED_WARNINGS:
         warn.append(f"... and {plural(len(unfinished) - MAX_LISTED_WARNINGS, 'more unfinished run')}")
-    used = [run for run in runs if run.finished or (include_unfinished and len(run.steps))]
+    used = [run for run in runs if in_use(run, include_unfinished)]
     never = [run for run in used if run.sqt and run.never_acted]
     for run in never[:MAX_LISTED_WARNINGS]:
         warn.append(f"{run.path}: SQT never acted ({run.never_acted}); not counted as +SQT")
@@ -437,6 +442,32 @@ def build_rows(runs: list[Run], include_unfinished: bool, warn: list[str]) -> li
                     f"{row.algorithm} on {row.env}: base and +SQT runs differ in {', '.join(differ)}; compare with care"
                 )
     return sorted(rows.values(), key=sort_key)
+
+
+def no_rows(runs: list[Run], include_unfinished: bool, found: str) -> str:
+    """Why build_rows left no row, for the error: what it dropped, counted, each with the hint that fits;
+    `found` counts the runs found (and those --where left out)."""
+    dropped = [run for run in runs if not in_use(run, include_unfinished)]
+    never = [run for run in runs if in_use(run, include_unfinished) and run.sqt and run.never_acted]
+    # --include-unfinished fits only where it makes a row: an evaluated base run, or +SQT with SQT acting
+    fits = not include_unfinished and any(len(run.steps) and not (run.sqt and run.never_acted) for run in dropped)
+    if fits and not never:
+        return f"no run has finished ({found}); --include-unfinished uses them as they are"
+    parts = []
+    if evaluated := [run for run in dropped if len(run.steps)]:
+        uses = "it as it is" if len(evaluated) == 1 else "them as they are"
+        hint = f" (--include-unfinished uses {uses})" if fits else ""
+        parts.append(plural(len(evaluated), "unfinished run") + hint)
+    if waiting := [run for run in dropped if not len(run.steps)]:
+        parts.append(f"{plural(len(waiting), 'run')} with no evaluation yet")
+    if never:
+        its = "its" if len(never) == 1 else "their"
+        # only a t_switch at or after the last evaluation is cured by a smaller one (not --alpha auto's alpha 0)
+        switch = any(run.never_acted.startswith("t_switch") for run in never if run.never_acted)
+        rerun = "rerun with a --t-switch below --total-timesteps, or " if switch else ""
+        parts.append(f"{plural(len(never), '+SQT run')} in which SQT never acted, not counted as +SQT "
+                     f"({rerun}pass {its} base runs too)")  # fmt: skip
+    return f"no run left to report ({found}): " + "; ".join(parts)
 
 
 # ---------------------------------------------------------------------------------------------
