@@ -923,6 +923,12 @@ def test_paper_data_is_the_papers_tables() -> None:
         (True, True, "/d/hopper_medium_replay-v2.hdf5", "Hopper (D4RL medium-replay)"),
         (True, False, "/d/swimmer_expert.hdf5", "Hopper (offline expert, return)"),
         (True, True, "/d/my_data.hdf5", "Hopper (D4RL my_data)"),  # never guessed to be the paper's medium
+        (True, True, "/d/hopper_random-v2.hdf5", "Hopper (D4RL random)"),  # D4RL's own random file
+        (True, True, "mujoco/hopper/expert-v0", "Hopper (D4RL expert)"),
+        # tools/make_d4rl_dataset.py's file: what the name adds after its quality is kept, so it is not D4RL's
+        (True, True, "data/hopper_random-small.hdf5", "Hopper (D4RL random-small)"),
+        (True, True, "/d/hopper_medium-small.hdf5", "Hopper (D4RL medium-small)"),  # nor the paper's medium
+        (True, False, "data/pendulum_random-small.hdf5", "Hopper (offline random-small, return)"),
     ],
 )
 def test_row_names(offline: bool, d4rl: bool, dataset: str | None, name: str) -> None:

@@ -127,9 +127,13 @@ def row_name(family: str, offline: bool, d4rl: bool, dataset: str | None) -> str
     """The table row of a run, spelled like the paper's rows so --paper lines up."""
     if not offline:
         return f"{family} (MuJoCo)" if family in MUJOCO_FAMILIES else f"{family} (online)"
-    name = Path(dataset or "data").name.lower()
-    match = DATASET_QUALITY.search(name)
-    quality = match.group(1).replace("_", "-") if match else Path(name).stem  # no quality: the file's name
+    stem = Path(Path(dataset or "data").name.lower()).stem
+    match = DATASET_QUALITY.search(stem)
+    quality = stem  # no quality: the file's name
+    if match:
+        # what the name adds after its quality but a version stays: make_d4rl_dataset.py's hopper_random-small
+        # is not D4RL's hopper_random-v2
+        quality = match.group(1).replace("_", "-") + re.sub(r"-v\d+$", "", stem[match.end() :])
     if not d4rl:
         return f"{family} (offline {quality}, return)"
     return f"{family} (D4RL)" if quality == "medium" else f"{family} (D4RL {quality})"
