@@ -1475,7 +1475,7 @@ def open_resume(args: Any, script: str) -> Resumed:
     if not (run_dir / CHECKPOINT).exists():  # a directory there: torch.load says so
         why = "it ran with --checkpoint-freq 0: start it again in a new directory to have them"
         if (first := next_checkpoint_step(0, stored["checkpoint_freq"], stored["total_timesteps"])) > 0:
-            why = f"the run was stopped before its first, due at step {first:,}; start it again in a new directory"
+            why = f"stopped or diverged before its first, due at step {first:,}; start it again in a new directory"
         raise ConfigError(f"--resume {run_dir}: no checkpoint.pt there ({why})")
     try:  # weights_only: loading runs no code; mmap: the buffer is read in place, not copied into memory first
         state = torch.load(run_dir / CHECKPOINT, map_location="cpu", weights_only=True, mmap=True)

@@ -470,7 +470,7 @@ def test_resume_of_a_run_without_checkpoints_says_so(tmp_path, capsys, small_run
     [
         # Killed before its first checkpoint (SIGKILL, a second Ctrl-C): nothing to resume, so start again.
         (lambda d: (d / "checkpoint.pt").unlink(),
-         "no checkpoint.pt there (the run was stopped before its first, due at step 30; start it again in a new "
+         "no checkpoint.pt there (stopped or diverged before its first, due at step 30; start it again in a new "
          "directory)"),
         (lambda d: (d / "checkpoint.pt").write_bytes(os.urandom(1000)), "checkpoint.pt is not a readable checkpoint"),
         (lambda d: (d / "checkpoint.pt").write_bytes(b""), "checkpoint.pt is not a readable checkpoint"),
