@@ -486,7 +486,7 @@ def train(args: Args) -> dict:
     # Offline there is no sample efficiency to buy with 20 critic updates per actor update, and the
     # paper ran 1e6 offline iterations for every algorithm: one critic update per step, so
     # --total-timesteps and --t-switch count gradient steps as in the other three scripts.
-    utd_default = (1, "offline default (one gradient step per step)") if args.offline else (20, "REDQ's default")
+    utd_default = (1, "offline default: one gradient step per step") if args.offline else (20, "REDQ's default")
     # checks, --resume, seeds, env or dataset; utd_ratio critic updates per step (--compile's default)
     run = common.Run(
         args,

@@ -472,7 +472,7 @@ def test_bad_sac_input(algo, argv, expected, in_tmp, capsys):
 @pytest.mark.parametrize(
     ("offline", "utd_ratio", "expected", "source"),
     [
-        (True, None, 1, "offline default (one gradient step per step)"),
+        (True, None, 1, "offline default: one gradient step per step"),
         (True, 3, 3, "command line"),
         (False, None, 20, "REDQ's default"),
     ],
