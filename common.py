@@ -378,7 +378,7 @@ def _load_minari(dataset: str) -> OfflineDataset:
     try:
         if path.is_dir():
             data_path = path / "data" if (path / "data").is_dir() else path
-            ds, source = minari.MinariDataset(str(data_path)), f"Minari dataset directory {data_path}"
+            ds, source = minari.MinariDataset(str(data_path)), f"Minari dataset directory {path}"  # as given
         else:
             ds, source = minari.load_dataset(dataset, download=False), f"Minari dataset {dataset}"
     except FileNotFoundError:

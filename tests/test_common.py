@@ -692,8 +692,10 @@ def test_minari_loader_reads_episodes(minari_id, episodes):
 
 
 def test_minari_dataset_directory_is_accepted(minari_root, episodes):
-    data = common.load_offline_dataset(str(minari_root / "sqttest" / "hopper" / "tiny-v0"))
+    directory = minari_root / "sqttest" / "hopper" / "tiny-v0"  # the folder holding data/
+    data = common.load_offline_dataset(str(directory))
     assert len(data) == sum(len(ep["actions"]) for ep in episodes)
+    assert data.source == f"Minari dataset directory {directory}"  # the header's: as given, not its data/ inside
 
 
 # --- no process-wide surprise --------------------------------------------------------------------
