@@ -449,7 +449,10 @@ def make_offline_env(
         if registered is not None and limit not in (None, registered.max_episode_steps):  # the data's time limit
             env_kwargs["max_episode_steps"] = limit
     elif match is None:
-        raise ConfigError(f"cannot tell the environment of {dataset}; pass --env-id")
+        raise ConfigError(
+            f"cannot tell the environment of {dataset} (a D4RL file's name starts hopper_, halfcheetah_, walker2d_ "
+            "or ant_); pass --env-id"
+        )
     else:
         env_id = f"{recorded_on}-{D4RL_ENV_VERSION}"
         env_source = f"D4RL file name ({D4RL_ENV_VERSION}: the dynamics D4RL was recorded on)"

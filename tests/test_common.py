@@ -357,7 +357,8 @@ def test_the_environment_of_a_d4rl_file_is_its_name_s_first_word_else_asked_for(
     for name in ("data/my_own.hdf5", "data/my_hopper_medium-v2.hdf5"):
         with pytest.raises(common.ConfigError) as err:
             common.make_offline_env(None, _zeros_data(11, 3), name)
-        assert str(err.value) == f"cannot tell the environment of {name}; pass --env-id"
+        rule = "a D4RL file's name starts hopper_, halfcheetah_, walker2d_ or ant_"
+        assert str(err.value) == f"cannot tell the environment of {name} ({rule}); pass --env-id"
 
 
 def test_data_the_environment_cannot_take_is_refused_and_actions_beyond_its_box_are_named(capsys):

@@ -152,7 +152,7 @@ def test_default_output_and_its_report(tmp_path: Path, monkeypatch, capsys) -> N
     [
         (["--steps", "1"], "--steps must be >= 2"),
         (["--max-episode-steps", "1"], "--max-episode-steps must be >= 2"),
-        (["--out", "data.txt"], "--out data.txt: give a file name ending in .hdf5"),
+        (["--out", "data.txt"], "--out data.txt: give a file name ending in .hdf5 (as D4RL's files) or .h5"),
         (["--env-id", "NoSuchEnv-v0"], "--env-id NoSuchEnv-v0: unknown or unavailable environment"),
         (["--env-id", "CartPole-v1"], "--env-id CartPole-v1 has action space Discrete(2); the scripts need a bounded"),
         (["--out", "taken.hdf5"], "--out taken.hdf5 exists; --overwrite replaces it"),

@@ -105,7 +105,7 @@ def check_args(args: Args) -> Path:
         raise DatasetError(f"--max-episode-steps must be >= 2 or None, got {args.max_episode_steps}")
     out = Path(args.out or default_out(args.env_id)).expanduser()  # `--out=~/d4rl/...`: no shell expands it
     if out.suffix not in (".hdf5", ".h5"):
-        raise DatasetError(f"--out {out}: give a file name ending in .hdf5, as D4RL's files")
+        raise DatasetError(f"--out {out}: give a file name ending in .hdf5 (as D4RL's files) or .h5")
     if out.is_dir():
         raise DatasetError(f"--out {out} is a directory; give a file name")
     if out.exists() and not args.overwrite:
