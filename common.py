@@ -638,7 +638,8 @@ def check_args(args: Any) -> None:
     tyro checks that; train(Args(...)) does not), each number inside its Range, the generic flags' rules."""
     for name, hint in typing.get_type_hints(type(args)).items():
         if not _fits(value := getattr(args, name), kinds := _kinds(hint)):
-            raise ConfigError(f"{flag(name)} takes {_said(kinds)}, got {value!r}")
+            text = f" (a string: give {value} unquoted)" if isinstance(value, str) and _is_number(value, False) else ""
+            raise ConfigError(f"{flag(name)} takes {_said(kinds)}, got {value!r}{text}")
     numbers = {name: Range() for name, hint in typing.get_type_hints(type(args)).items() if _kinds(hint) & {int, float}}
     for name, valid in (numbers | arg_ranges(type(args))).items():  # a number without a Range: finite
         value = getattr(args, name)

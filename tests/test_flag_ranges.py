@@ -112,10 +112,11 @@ def test_out_of_range_flags_from_the_command_line(argv, expected, scripts, in_tm
     [
         (dict(alpha="bogus"), "--alpha takes a number, auto or None, got 'bogus'"),
         (dict(alpha="Auto"), "--alpha takes a number, auto or None, got 'Auto'"),
-        (dict(total_timesteps="2000"), "--total-timesteps takes an integer, got '2000'"),
+        (dict(alpha="0.1"), "--alpha takes a number, auto or None, got '0.1' (a string: give 0.1 unquoted)"),
+        (dict(total_timesteps="2000"), "--total-timesteps takes an integer, got '2000' (a string: give 2000 unquoted)"),
         (dict(total_timesteps=2000.0), "--total-timesteps takes an integer, got 2000.0"),
         (dict(eval_freq=True), "--eval-freq takes an integer, got True"),
-        (dict(learning_rate="3e-4"), "--learning-rate takes a number, got '3e-4'"),
+        (dict(learning_rate="3e-4"), "--learning-rate takes a number, got '3e-4' (a string: give 3e-4 unquoted)"),
         (dict(t_switch=1.5), "--t-switch takes an integer or None, got 1.5"),
         (dict(offline=1), "--offline takes True or False, got 1"),
         (dict(env_id=5), "--env-id takes a string or None, got 5"),
