@@ -1397,7 +1397,9 @@ def read_run_config(run_dir: str | Path, script: str, args: Any) -> dict[str, An
         made_by, stored = config["script"], config["args"]
     except OSError:
         what = "no config.json there, not a run directory" if Path(run_dir).is_dir() else "no such directory"
-        what = "a file, not a run directory" if Path(run_dir).is_file() else what
+        if Path(run_dir).is_file():  # its checkpoint.pt or config.json given for the run: name the run
+            run = Path(run_dir).parent
+            what = "a file, not a run directory" + (f"; its run is {run}" if (run / "config.json").is_file() else "")
         raise ConfigError(f"--resume {run_dir}: {what}") from None
     except (ValueError, KeyError, TypeError):
         raise ConfigError(f"--resume {run_dir}: config.json is not a run's config") from None

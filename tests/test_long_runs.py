@@ -453,6 +453,7 @@ def test_resume_errors_wired_into_every_script(algo, name, tmp_path, capsys, sma
     assert_resume_error(algo.main, tmp_path / "a_file", capsys, "a_file: a file, not a run directory")
     run_dir = small_runs(name)
     path = run_dir / common.CHECKPOINT
+    assert_resume_error(algo.main, path, capsys, f"checkpoint.pt: a file, not a run directory; its run is {run_dir}")
     path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])  # cut short, as by a full disk
     assert_resume_error(algo.main, run_dir, capsys, "checkpoint.pt is not a readable checkpoint")
 
