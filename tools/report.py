@@ -85,7 +85,11 @@ AUTHORS_DATA = Path(__file__).resolve().parents[1] / "results" / "authors" / "da
 
 @dataclass
 class Args:
-    runs: Annotated[list[str], tyro.conf.Positional, tyro.conf.arg(metavar="RUNS...")] = field(default_factory=list)
+    runs: Annotated[
+        list[str],
+        tyro.conf.Positional,
+        tyro.conf.arg(metavar="RUNS...", help_behavior_hint="(required unless --authors)"),
+    ] = field(default_factory=list)
     """run directories, or folders searched (recursively) for directories holding a config.json"""
     out: str = "report"
     """the folder the tables and figures are written into (made if missing)"""

@@ -34,7 +34,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import cli
 import tyro
@@ -127,22 +127,23 @@ class Args:
     preset: str | None = None
     """a ready-made grid: paper-online (Tables 1-4, MuJoCo), paper-offline (Tables 1-4, D4RL medium),
     smoke (every script on Hopper-v5, 2 seeds, 300 steps)"""
-    scripts: tuple[str, ...] | None = None
-    """td3 td7 maxmin redq (default: all four); with a preset, the part of it to run"""
+    # A help_behavior_hint where None means a default of its own (tyro would print "(default: None)").
+    scripts: Annotated[tuple[str, ...] | None, tyro.conf.arg(help_behavior_hint="(default: all four)")] = None
+    """td3 td7 maxmin redq; with a preset, the part of it to run"""
     env_ids: tuple[str, ...] | None = None
-    """online environments, e.g. Hopper-v5 Walker2d-v5 (Hopper: its latest version, as the scripts take it);
-    with a preset, the part of it to run"""
+    """online environments, e.g. Hopper-v5 Walker2d-v5 (Hopper: its latest version); with a preset, the part to run"""
     datasets: tuple[str, ...] | None = None
     """offline datasets: D4RL HDF5 files, Minari dataset ids or Minari dataset directories"""
     d4rl_dir: str | None = None
     """paper-offline: the folder holding walker2d_medium-v2.hdf5, ant_medium-v2.hdf5, halfcheetah_... , hopper_..."""
     minari: bool = False
     """paper-offline: the Minari datasets mujoco/<env>/medium-v0 instead of D4RL files"""
-    alphas: tuple[str, ...] | None = None
-    """`paper` (the script's own Table 6 value: no --alpha passed), `auto` (set online from the
-    critic's bias: --alpha auto) and numbers (0: the base algorithm); default paper 0"""
-    seeds: tuple[int, ...] | None = None
-    """seeds of every setting; default 1 2 3 4 5 (five, as the paper; smoke: 1 2)"""
+    alphas: Annotated[tuple[str, ...] | None, tyro.conf.arg(help_behavior_hint="(default: paper 0)")] = None
+    """`paper` (Table 6's value: no --alpha passed), `auto` (--alpha auto) and numbers (0: the base algorithm)"""
+    seeds: Annotated[tuple[int, ...] | None, tyro.conf.arg(help_behavior_hint="(default: 1 2 3 4 5; smoke: 1 2)")] = (
+        None
+    )
+    """seeds of every setting (five, as the paper)"""
     address: str | None = None
     """a running Ray cluster: auto, host:port or ray://host:port; None starts a local Ray on this machine"""
     max_parallel: int | None = None
@@ -151,8 +152,8 @@ class Args:
     """GPUs each run reserves (fractions share one); 0: runs are CPU runs and see no GPU"""
     retries: int = 1
     """times a failed run is started again before it is reported failed"""
-    out: str | None = None
-    """the sweep's directory (on a cluster: a path every node shares); default sweeps/<preset>, or sweeps/grid"""
+    out: Annotated[str | None, tyro.conf.arg(help_behavior_hint="(default: sweeps/<preset>, or sweeps/grid)")] = None
+    """the sweep's directory (on a cluster: a path every node shares)"""
     dry_run: bool = False
     """print the runs, what each would do and its command; run nothing"""
     verbose: bool = False
