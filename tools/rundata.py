@@ -131,8 +131,8 @@ def row_name(family: str, offline: bool, d4rl: bool, dataset: str | None) -> str
     match = DATASET_QUALITY.search(stem)
     quality = stem  # no quality: the file's name
     if match:
-        # what the name adds after its quality but a version stays: make_d4rl_dataset.py's hopper_random-small
-        # is not D4RL's hopper_random-v2
+        # the rest of the name after its quality stays, less a -vN version: make_d4rl_dataset.py's
+        # hopper_random-small is not D4RL's hopper_random-v2
         quality = match.group(1).replace("_", "-") + re.sub(r"-v\d+$", "", stem[match.end() :])
     if not d4rl:
         return f"{family} (offline {quality}, return)"
