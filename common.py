@@ -559,8 +559,8 @@ def arg_ranges(args_cls: type) -> dict[str, Range]:
     return {name: m for name, hint in hints for m in getattr(hint, "__metadata__", ()) if isinstance(m, Range)}
 
 
-# --compile's default: on from this many critic updates, where compiling (up to a minute) pays back
-# several times over (docs/speed.md); every test and the quickstart stay below it.
+# --compile's default: on from this many critic updates, where compiling pays back its cost (docs/speed.md);
+# every test and the quickstart stay below it.
 COMPILE_FROM_UPDATES = 100_000
 COMPILE_DEFAULT = (
     f"(default: on from {COMPILE_FROM_UPDATES:,} critic updates, where compiling pays, if this machine can)"
@@ -586,9 +586,9 @@ class RunArgs:
     exp_name: str = "sqt"
     """the name of this experiment, part of the run directory's name"""
     torch_deterministic: bool = True
-    """if toggled, deterministic CUDA kernels (docs/long-runs.md); a CPU run is deterministic either way"""
+    """deterministic CUDA kernels (docs/long-runs.md; --no-torch-deterministic: off); a CPU run is so either way"""
     cuda: bool = True
-    """if toggled, cuda is used when available"""
+    """use CUDA when available (--no-cuda: the CPU)"""
     torch_threads: Annotated[int, Range(1)] = 1
     """torch CPU threads; 1 is fastest when several runs share a machine"""
     compile: Annotated[bool | None, tyro.conf.DisallowNone, tyro.conf.arg(help_behavior_hint=COMPILE_DEFAULT)] = None
@@ -614,13 +614,13 @@ class RunArgs:
     resume: str | None = None
     """continue the run in this directory from its checkpoint.pt, exactly, with its config.json's settings"""
     eval_freq: Annotated[int, Range(1)] = 5000
-    """steps between evaluations (and one at step 0)"""
+    """steps between evaluations (and one at step 0 and at the last step)"""
     eval_episodes: Annotated[int, Range(1)] = 10
     """deterministic episodes per evaluation"""
 
     # --alpha auto's controller (AlphaController, docs/auto-alpha.md).
     auto_step: Annotated[float, Range(0, low_open=True)] = 0.2
-    """--alpha auto: alpha's step per update, alpha *= exp(auto_step * clip(bias / mean |bias|, -1, 1))"""
+    """--alpha auto: alpha's step per update, alpha *= exp(auto_step * clip(bias / m, -1, 1)), m: running mean |bias|"""
     auto_floor: Annotated[float, Range(0, low_open=True)] = 0.001
     """--alpha auto: alpha's least value but 0; below it alpha is 0 (the base algorithm)"""
     auto_max: Annotated[float, Range(0, low_open=True)] = 10.0
@@ -628,7 +628,7 @@ class RunArgs:
     auto_interval: Annotated[int, Range(1)] = 1000
     """--alpha auto: environment steps between updates (each at an episode's end)"""
     auto_window: Annotated[int, Range(1)] = 5000
-    """--alpha auto: the most recent states of finished training episodes the critic's bias is measured on"""
+    """--alpha auto: the most recent states with a nearly complete return the critic's bias is measured on"""
     auto_min_states: Annotated[int, Range(1)] = 500
     """--alpha auto: an update with fewer states (with a nearly complete return) is skipped"""
 

@@ -45,7 +45,7 @@ class Args(common.RunArgs):
     # common.RunArgs'; here the script's defaults of some, then the algorithm's, SQT's and offline's.
     exp_name: str = "redq_sqt"
     """the name of this experiment, part of the run directory's name"""
-    # A REDQ step is 20 updates: a checkpoint every 1,000 steps still costs under 1% (docs/long-runs.md).
+    # An online REDQ step is 20 updates, so checkpoints can come more often (what one costs: docs/long-runs.md).
     checkpoint_freq: int = 1_000
     """steps between full-state checkpoints (checkpoint.pt, also at the end and on SIGTERM/Ctrl-C); 0: none"""
 

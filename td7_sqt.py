@@ -48,7 +48,7 @@ class Args(common.RunArgs):
     # common.RunArgs'; here the script's defaults of some, then the algorithm's, SQT's and offline's.
     exp_name: str = "td7_sqt"
     """the name of this experiment, part of the run directory's name"""
-    # TD7's steps are slower than TD3's: a checkpoint every 5,000 still costs under 1% (docs/long-runs.md).
+    # TD7's steps are slower than TD3's, so checkpoints can come more often (what one costs: docs/long-runs.md).
     checkpoint_freq: int = 5_000
     """steps between checkpoint.pt's (not TD7's policy checkpoints), also at the end and on SIGTERM/Ctrl-C; 0: none"""
 
@@ -112,7 +112,7 @@ class Args(common.RunArgs):
     bc_alpha: Annotated[float, Range(0)] = 0.1
     """TD7's lambda: the actor loss adds bc_alpha * mean|Q| (detached) * (pi(s) - a)^2"""
     normalize_states: bool = False
-    """normalize states by the dataset's mean and std (offline; TD7's authors do not)"""
+    """normalize states by the dataset's mean and std + 1e-3 (offline; TD3+BC's; TD7's authors do not)"""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -748,7 +748,7 @@ def train(args: Args) -> dict:
     )
 
     def end_step(step: int) -> None:  # the schedule, after each step (and after a resumed burst's rest)
-        if training.left:  # a signal cut the burst short: a checkpoint now, its rest and this end on resume
+        if training.left:  # a signal cut the burst short: a checkpoint (if on); its rest and this end on resume
             run.stop(step)
         if run.log_due(step):
             run.log(step)
