@@ -1040,8 +1040,19 @@ def make_envs(args: Any) -> tuple[gym.Env, gym.Env, OfflineDataset | None, str, 
             env_id = f"{module}{colon}{env.spec.id}"
         if not env.has_wrapper_attr("_max_episode_steps"):  # no TimeLimit: one that never ends hangs the evaluation
             print(f"warning: {env_id} has no time limit: episodes end only when it ends them", file=sys.stderr)
-    render = {"render_mode": "rgb_array"} if args.capture_video else {}
-    return env, make_env(env_id, **env_kwargs, **render), data, env_id, env_kwargs, env_source
+    eval_env = make_env(env_id, **env_kwargs, **({"render_mode": "rgb_array"} if args.capture_video else {}))
+    if args.capture_video:  # its first frame now, not at the first evaluation, with the run directory made
+        try:
+            with warnings.catch_warnings(action="ignore"):  # GLFW's warnings before its error
+                eval_env.reset(seed=args.seed)
+                eval_env.render()
+        except Exception as err:
+            eval_env.close()
+            raise ConfigError(
+                f"--capture-video: {env_id} cannot render here ({_reason(err)}); on a machine without a display "
+                "set MUJOCO_GL=egl or MUJOCO_GL=osmesa (docs/usage.md, Videos)"
+            ) from None
+    return env, eval_env, data, env_id, env_kwargs, env_source
 
 
 def checkpoint_state(run: Run) -> dict[str, Any]:
@@ -1183,7 +1194,7 @@ def footer(run: Run) -> str:
             text += ", no Q-bias: no evaluated state had a nearly complete return (docs/usage.md, the Q-bias rule)"
         lines.append(text)
     files = ["evaluations.csv", "config.json", "TensorBoard events"]
-    files += [name for name in (CHECKPOINT, "model.pt") if (run.run_dir / name).exists()]
+    files += [name for name in (CHECKPOINT, "model.pt", "videos/") if (run.run_dir / name).exists()]
     lines.append(
         f"  outputs in {run.run_dir}: {', '.join(files)} (tensorboard --logdir {shlex.quote(str(run.run_dir))})"
     )
@@ -1680,7 +1691,7 @@ def minimize(loss: torch.Tensor, optimizer: torch.optim.Adam | tuple) -> None:
             return minimize(loss, optimizer)
     if isinstance(optimizer, torch.optim.Optimizer):
         optimizer.zero_grad()
-        loss.backward(inputs=optimizer.param_groups[0]["params"])
+        loss.backward(inputs=[p for group in optimizer.param_groups for p in group["params"]])
         optimizer.step()
     else:
         adam_step(torch.autograd.grad(loss, optimizer[0][0]), optimizer)  # noqa: F821 -- the speed section's
@@ -1916,12 +1927,23 @@ def cpu_bf16_missing() -> str | None:
     return None if cpu.get("bf16", True) else "no BF16 extension (bf16)"
 
 
+def check_adam(optimizer: torch.optim.Optimizer) -> None:
+    """What adam_step computes, else the one-line error: torch's Adam, one parameter group, none of its options."""
+    groups = optimizer.param_groups
+    given = [key for key in ("weight_decay", "amsgrad", "maximize") if groups[0].get(key)]
+    given += [f"{len(groups)} parameter groups"] if len(groups) > 1 else []
+    if type(optimizer) is not torch.optim.Adam or given:
+        got = type(optimizer).__name__ + (f" with {', '.join(given)}" if given else "")
+        raise ConfigError(
+            "--compile's steps take torch.optim.Adam with one parameter group and no weight_decay, amsgrad or "
+            f"maximize, not {got}; --no-compile runs it eagerly"
+        )
+
+
 def adam_state(optimizer: torch.optim.Adam, static: bool = False) -> AdamState:
     """What `optimizer.step()` reads, for adam_step, read at each update (--resume replaces the state tensors);
     `static` (--cuda-graphs): the state marked static as parameters are, else inductor skips the graphs."""
     group = optimizer.param_groups[0]
-    if group["weight_decay"] or group["amsgrad"] or group["maximize"]:
-        raise ValueError("adam_step is Adam without weight decay, amsgrad or maximize (the agent's optimizers)")
     for p in group["params"]:
         if not optimizer.state[p]:  # made as Adam makes them
             optimizer.state[p] = {"step": torch.zeros((), device=p.device)}
@@ -1965,6 +1987,8 @@ def compile_step(fn: Callable[..., Any], cuda_graphs: bool, device: torch.device
 def compile_for(step: Step, device: torch.device, static: Sequence[torch.Tensor]) -> Callable[..., Any]:
     """Compiles a Step and returns its call; --cuda-graphs marks `static` (graph trees replay in-place updates of
     static inputs only). Where inductor still skips a graph, torch's own log says why (on by default)."""
+    for optimizer in step.optimizers:  # before any run directory, not at the first update
+        check_adam(optimizer)
     step.compiled = compile_step(step.fn, step.cuda_graphs, device)
     if step.cuda_graphs:
         for tensor in static:

@@ -11,6 +11,7 @@ import io
 import json
 import re
 import sys
+import types
 import typing
 import warnings
 from pathlib import Path
@@ -421,6 +422,24 @@ def test_a_flag_whose_package_is_missing_is_one_line(flag, module, in_tmp, capsy
     monkeypatch.setitem(sys.modules, module, None)  # what `import` then raises: ImportError
     expected = f"{flag} needs {module}: pip install {module}"
     assert_cli_error(importlib.import_module("td3_sqt").main, [flag], capsys, expected)
+
+
+def test_capture_video_where_mujoco_cannot_render_is_one_line_before_the_run(in_tmp, capsys, monkeypatch):
+    """A machine without a display (MUJOCO_GL unset) fails at the first frame, with GLFW's warnings first: that is
+    found when the environments are made, one line with the way out, not a traceback at the step-0 evaluation."""
+    from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
+
+    def no_display(self):
+        warnings.warn("X11: The DISPLAY environment variable is missing", UserWarning, stacklevel=1)
+        raise RuntimeError("an OpenGL platform library has not been loaded into this process, this most likely ...")
+
+    monkeypatch.setitem(sys.modules, "moviepy", types.ModuleType("moviepy"))
+    monkeypatch.setattr(MujocoEnv, "render", no_display)
+    expected = (
+        "error: --capture-video: Hopper-v5 cannot render here (an OpenGL platform library has not been loaded into "
+        "this process, this most likely ...); on a machine without a display set MUJOCO_GL=egl"
+    )
+    assert_cli_error(importlib.import_module("td3_sqt").main, ["--capture-video"], capsys, expected)
 
 
 def test_a_missing_minari_dataset_says_how_to_get_it(in_tmp, capsys, monkeypatch, tmp_path):

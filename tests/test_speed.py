@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import importlib
+import types
 
 import numpy as np
 import pytest
@@ -197,12 +198,35 @@ def test_adam_step_is_torch_s_adam(compiled):
         assert optimizer.state[q]["step"] == torch_adam.state[p]["step"] == 1000
 
 
-@pytest.mark.parametrize("option", [{"weight_decay": 0.01}, {"amsgrad": True}, {"maximize": True}])
-def test_adam_step_refuses_what_it_does_not_compute(option):
-    """adam_step is Adam's default form (the agents' optimizers): an optimizer with weight decay,
-    amsgrad or maximize is an error, not a step that ignores them."""
-    with pytest.raises(ValueError, match="weight decay, amsgrad or maximize"):
-        common.adam_state(torch.optim.Adam([torch.zeros(3, requires_grad=True)], **option))
+@pytest.mark.parametrize("make, got", [
+    (lambda p: torch.optim.Adam([p], weight_decay=0.01), "Adam with weight_decay"),
+    (lambda p: torch.optim.Adam([p], amsgrad=True, maximize=True), "Adam with amsgrad, maximize"),
+    (lambda p: torch.optim.Adam([{"params": [p]}, {"params": [torch.zeros(1, requires_grad=True)]}]),
+     "Adam with 2 parameter groups"),
+    (lambda p: torch.optim.AdamW([p]), "AdamW with weight_decay"),
+    (lambda p: torch.optim.SGD([p], lr=0.1), "SGD"),
+])  # fmt: skip
+def test_a_compiled_step_refuses_an_optimizer_adam_step_does_not_compute(make, got):
+    """adam_step is Adam's default form (the agents' optimizers). A copier's other optimizer, or
+    Adam with an option, is the one-line error when the compiled Step is made (before any run
+    directory, not at the first update of a real run, which compiles by default), not a step that
+    ignores what it does not compute; eager mode takes it."""
+    optimizer = make(torch.zeros(3, requires_grad=True))
+    args = types.SimpleNamespace(compile=True, cuda_graphs=False, bf16=False)
+    with pytest.raises(
+        common.ConfigError, match=f"^--compile's steps take torch.optim.Adam .*, not {got}; --no-compile"
+    ):
+        common.Step(lambda *_: None, [optimizer], args)
+    common.Step(lambda *_: None, [optimizer], types.SimpleNamespace(compile=False, cuda_graphs=False, bf16=False))
+
+
+def test_minimize_steps_every_parameter_group_and_only_the_optimizer_s_parameters():
+    """Eager `minimize` is zero_grad, backward and step over all of the optimizer's parameter groups
+    (a copier's per-layer learning rates), leaving the gradients of tensors it does not own alone."""
+    a, b, other = (torch.ones(2, requires_grad=True) for _ in range(3))
+    optimizer = torch.optim.SGD([{"params": [a]}, {"params": [b], "lr": 0.5}], lr=0.25)
+    common.minimize(((a + 2 * b) * other).sum(), optimizer)
+    assert a.tolist() == [0.75, 0.75] and b.tolist() == [0.0, 0.0] and other.grad is None
 
 
 @pytest.mark.parametrize("algo", WHOLE_STEP, indirect=True)
