@@ -372,6 +372,20 @@ def test_no_row_of_runs_in_which_sqt_never_acted_says_so(tmp_path: Path, capsys:
     ]
 
 
+def test_an_unfinished_sqt_run_before_its_t_switch_is_not_told_to_lower_it(tmp_path: Path, capsys) -> None:
+    """Mid-sweep, with --include-unfinished: a +SQT run whose t_switch (2,500) is below its total (3,000) but not
+    yet reached has not acted so far; it is said so, and no smaller --t-switch is suggested: it will act."""
+    runs = tmp_path / "runs"
+    write_never_acted(runs, "sqt", 120, seed=1, t_switch=2500, steps=[1000, 2000], total=3000)
+    assert no_row_error(capsys, runs, "--include-unfinished") == [
+        f"warning: {runs / 'sqt'}: unfinished (evaluated up to step 2000 of 3000); used (--include-unfinished)",
+        f"warning: {runs / 'sqt'}: SQT never acted (t_switch 2,500 >= its last evaluated step 2,000 of 3,000: not "
+        "reached yet); not counted as +SQT",
+        "error: no run left to report (1 run found): 1 +SQT run in which SQT never acted, not counted as +SQT "
+        "(pass its base runs too)",
+    ]
+
+
 def test_no_row_of_a_mix_counts_each_reason(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     """An unfinished base run, a finished +SQT run in which SQT never acted, and a run --where leaves out: each
     counted with its hint, and --include-unfinished then makes the row its hint promises. An unfinished +SQT run

@@ -381,6 +381,18 @@ def test_bad_input_from_the_real_command_line(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
+def test_a_local_ray_has_the_cores_the_sweep_may_use(monkeypatch):
+    """A cluster job given 4 cores of a 64-core node (its CPU affinity): the local Ray has 4 CPUs, so 4 runs at
+    once, not 64 on those 4 cores."""
+    got = {}
+    fake = type(sys)("ray")
+    fake.init = lambda **kwargs: got.update(kwargs)
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 5, 6, 7}, raising=False)
+    monkeypatch.setattr(os, "cpu_count", lambda: 64)
+    sweep.init(fake, sweep.Args(), None)
+    assert (got["address"], got["num_cpus"]) == ("local", 4)
+
+
 def test_address_auto_without_a_cluster_says_what_to_do(capsys, tmp_path, monkeypatch):
     """ray.init(address="auto") with no Ray running here raises Ray's ConnectionError (its text in Ray 2.61, which
     names its own CLI's --address): the sweep's line keeps it and says how to get a cluster, or to go without."""

@@ -258,7 +258,10 @@ def sqt_never_acted(args: dict[str, Any], steps: np.ndarray, alphas: np.ndarray 
         return None
     last = int(steps[-1])
     if args["t_switch"] >= last:
-        return f"t_switch {args['t_switch']:,} >= its last evaluated step {last:,}"
+        later = (
+            f" of {args['total_timesteps']:,}: not reached yet" if args["t_switch"] < args["total_timesteps"] else ""
+        )
+        return f"t_switch {args['t_switch']:,} >= its last evaluated step {last:,}{later}"
     logged = alphas[steps > args["t_switch"]] if alphas is not None else np.zeros(0)
     logged = logged[~np.isnan(logged)]
     if len(logged) and not (logged > 0).any():
@@ -466,8 +469,9 @@ def no_rows(runs: list[Run], include_unfinished: bool, found: str) -> str:
         parts.append(f"{plural(len(waiting), 'run')} with no evaluation yet")
     if never:
         its = "its" if len(never) == 1 else "their"
-        # only a t_switch at or after the last evaluation is cured by a smaller one (not --alpha auto's alpha 0)
-        switch = any(run.never_acted.startswith("t_switch") for run in never if run.never_acted)
+        # only a t_switch at or after the run's end is cured by a smaller one (not --alpha auto's alpha 0, nor an
+        # unfinished run's t_switch still to come)
+        switch = any(run.t_switch >= run.total_timesteps and run.never_acted.startswith("t_switch") for run in never)
         rerun = "rerun with a --t-switch below --total-timesteps, or " if switch else ""
         parts.append(f"{plural(len(never), '+SQT run')} in which SQT never acted, not counted as +SQT "
                      f"({rerun}pass {its} base runs too)")  # fmt: skip

@@ -721,8 +721,9 @@ def init(ray: Any, args: Args, grid: Grid) -> None:
     import logging
 
     level = logging.INFO if args.verbose else logging.ERROR
-    if args.address is None:
-        ray.init(address="local", num_cpus=os.cpu_count(), include_dashboard=False, logging_level=level,
+    if args.address is None:  # the cores this process may use (a cluster job's share of a node), not the node's
+        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+        ray.init(address="local", num_cpus=cpus, include_dashboard=False, logging_level=level,
                  log_to_driver=False)  # fmt: skip
     else:
         excludes = [".git", ".venv*", "runs/", "sweeps/", "__pycache__"]
