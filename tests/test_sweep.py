@@ -310,7 +310,8 @@ BAD_INPUT = [
     (["--datasets", "no/such/hopper_medium-v2.hdf5"], "dataset file no/such/hopper_medium-v2.hdf5 does not exist"),
     (["--datasets", "nobody/nothing-v0"], "'nobody/nothing-v0' is neither a file, a directory, nor a Minari dataset"),
     (["--preset", "paper-offline"], "--preset paper-offline needs --d4rl-dir DIR (D4RL files) or --minari"),
-    (["--preset", "paper-offline", "--d4rl-dir", "."], "walker2d_medium-v2.hdf5 does not exist"),
+    (["--preset", "paper-offline", "--d4rl-dir", "."], "walker2d_medium-v2.hdf5 does not exist; --env-ids runs only "
+     "the datasets you have (e.g. --env-ids Hopper-v5)"),
     (["--preset", "smoke", "--minari"], "--d4rl-dir and --minari choose the datasets of --preset paper-offline"),
     (["--preset", "paper-online", "--env-ids", "Pusher-v5"], "Pusher-v5 is not in --preset paper-online for td3 td7 "
      "maxmin redq (its ids: Ant-v5, HalfCheetah-v5, Hopper-v5, Humanoid-v5, HumanoidStandup-v5, Swimmer-v5, "

@@ -319,15 +319,20 @@ def preset_env_ids(preset: Preset, script: str) -> list[str]:
 def preset_settings(args: Args, preset: Preset, script: str, env_ids: list[str]) -> list[Setting]:
     """The preset's settings for `script`, only those on `env_ids` when given: only their datasets must exist."""
     settings = [Setting(name=env, env_id=env) for env in preset.online.get(script, ()) if not env_ids or env in env_ids]
-    for family in preset.offline.get(script, ()):
-        env_id = PAPER_OFFLINE[family]
-        if env_ids and env_id not in env_ids:
-            continue
-        if args.minari:
-            settings.append(dataset_setting(MINARI_ID.format(family), env_id))
-        else:
-            settings.append(dataset_setting(str(Path(str(args.d4rl_dir)).expanduser() / D4RL_FILE.format(family)),
-                                            env_id))  # fmt: skip
+    try:
+        for family in preset.offline.get(script, ()):
+            env_id = PAPER_OFFLINE[family]
+            if env_ids and env_id not in env_ids:
+                continue
+            if args.minari:
+                settings.append(dataset_setting(MINARI_ID.format(family), env_id))
+            else:
+                settings.append(dataset_setting(str(Path(str(args.d4rl_dir)).expanduser() / D4RL_FILE.format(family)),
+                                                env_id))  # fmt: skip
+    except SweepError as err:  # a first download is one dataset: say how to sweep what is there
+        if env_ids:
+            raise
+        raise SweepError(f"{err}; --env-ids runs only the datasets you have (e.g. --env-ids Hopper-v5)") from None
     return settings
 
 
