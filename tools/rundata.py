@@ -471,7 +471,7 @@ def no_rows(runs: list[Run], include_unfinished: bool, found: str) -> str:
         its = "its" if len(never) == 1 else "their"
         # only a t_switch at or after the run's end is cured by a smaller one (not --alpha auto's alpha 0, nor an
         # unfinished run's t_switch still to come)
-        switch = any(run.t_switch >= run.total_timesteps and run.never_acted.startswith("t_switch") for run in never)
+        switch = any(run.t_switch >= run.total_timesteps for run in never)
         rerun = "rerun with a --t-switch below --total-timesteps, or " if switch else ""
         parts.append(f"{plural(len(never), '+SQT run')} in which SQT never acted, not counted as +SQT "
                      f"({rerun}pass {its} base runs too)")  # fmt: skip
