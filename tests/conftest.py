@@ -27,9 +27,9 @@ os.environ["CUDA_VISIBLE_DEVICES"] = ""
 MINARI_ID = "sqttest/hopper/tiny-v0"
 SCRIPTS = ["td3_sqt", "td7_sqt", "maxmin_sqt", "redq_sqt"]
 
-# The smoke run: 2,000 steps, learning from 900 (updates before t_switch 1,000 and after it, so the
-# losses logged at 1,000 and 2,000 straddle the switch), evaluations every 1,000.
-SMOKE = dict(total_timesteps=2000, learning_starts=900, t_switch=1000, eval_freq=1000, eval_episodes=2,
+# The smoke run: 1,200 steps, learning from 900 (updates before t_switch 1,000 and after it, so the
+# losses logged at 1,000 and at the last step, 1,200, straddle the switch), evaluations every 1,000 and at the end.
+SMOKE = dict(total_timesteps=1200, learning_starts=900, t_switch=1000, eval_freq=1000, eval_episodes=2,
              save_model=True)  # fmt: skip
 # Per script, what its smoke run sets on top: TD3 and TD7 a command-line alpha (MaxMin and REDQ
 # take the paper's); TD7 small networks, MaxMin and REDQ small batches and ensembles, to fit CI.

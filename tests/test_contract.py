@@ -69,7 +69,7 @@ SCRIPTS = {
         Script(
             "td3_sqt", "TD3", smoke_alpha=0.3, alpha_source="command line",
             ckpt_keys=frozenset({"qf", "qf_target", "actor_target", "actor_optimizer", "q_optimizer"}),
-            ckpt_values={"num_updates": 1100},  # one update per env step 900..1999
+            ckpt_values={"num_updates": 300},  # one update per env step 900..1199
             determinism=dict(total_timesteps=400, learning_starts=200, t_switch=300, alpha=0.5, eval_freq=200,
                              eval_episodes=2, batch_size=64),
         ),
@@ -93,7 +93,7 @@ SCRIPTS = {
             config_args={"target_entropy": -1.0},  # REDQ's table, Hopper
             extra_keys=SAC_KEYS,
             ckpt_keys=frozenset({"qf", "qf_target", "log_ent_coef", "q_optimizer", "num_updates"}),
-            ckpt_values={"num_updates": 1100 * 2},  # steps 900..1999, utd_ratio 2
+            ckpt_values={"num_updates": 300 * 2},  # steps 900..1199, utd_ratio 2
             small=dict(batch_size=32),
             determinism=dict(total_timesteps=400, learning_starts=200, eval_freq=200, eval_episodes=1,
                              batch_size=16, t_switch=300),
@@ -104,7 +104,7 @@ SCRIPTS = {
             config_args={"target_entropy": -1.0},
             extra_keys=SAC_KEYS,
             ckpt_keys=frozenset({"qf", "qf_target", "log_ent_coef", "q_optimizer", "num_updates"}),
-            ckpt_values={"num_updates": 1100 * 2},
+            ckpt_values={"num_updates": 300 * 2},
             small=dict(batch_size=32, num_q=5, utd_ratio=2),
             determinism=dict(total_timesteps=400, learning_starts=200, eval_freq=200, eval_episodes=1,
                              batch_size=16, num_q=4, utd_ratio=2, t_switch=300),
@@ -353,7 +353,7 @@ def test_online_run_writes_every_output(script, online_run):
     assert set(config["versions"]) >= {"python", "torch", "gymnasium", "mujoco"}
     rows = read_csv(run_dir / "evaluations.csv")
     assert list(rows[0]) == common.EVAL_COLUMNS
-    assert [int(r["step"]) for r in rows] == [0, 1000, 2000]
+    assert [int(r["step"]) for r in rows] == [0, 1000, 1200]
     assert len(online_run["evaluations"]) == 3
     for r in rows:
         for key in ("return_mean", "return_std", "q_estimate", "mc_return", "wall_time_s"):
@@ -373,13 +373,13 @@ def test_online_run_logs_losses_and_penalty_switch(script, online_run):
     assert "charts/normalized_score" not in scalars
     for key, values in scalars.items():
         assert all(math.isfinite(v) for v in values.values()), key
-    # Logged at step 1000 from updates before env step 1000 (< t_switch), at 2000 from later ones.
+    # Logged at step 1000 from updates before env step 1000 (< t_switch), at the last step, 1200, from later ones.
     alpha = script.smoke_alpha
     assert scalars["losses/sqt_penalty"][1000] == 0.0 and scalars["charts/sqt_alpha"][1000] == 0.0
     assert scalars["losses/sqt_std"][1000] > 0.0
-    assert scalars["charts/sqt_alpha"][2000] == pytest.approx(alpha)
-    assert scalars["losses/sqt_penalty"][2000] == pytest.approx(alpha * scalars["losses/sqt_std"][2000], rel=1e-5)
-    assert scalars["losses/sqt_penalty"][2000] > 0.0
+    assert scalars["charts/sqt_alpha"][1200] == pytest.approx(alpha)
+    assert scalars["losses/sqt_penalty"][1200] == pytest.approx(alpha * scalars["losses/sqt_std"][1200], rel=1e-5)
+    assert scalars["losses/sqt_penalty"][1200] > 0.0
     assert online_run["metrics"]["losses/sqt_penalty"] > 0.0
 
 

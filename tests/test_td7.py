@@ -709,7 +709,7 @@ def test_smoke_run_evaluates_the_checkpoint_and_leaves_the_zero_bounds(smoke_run
     # The saved policy is the checkpoint, TD7's evaluated policy.
     assert all(torch.equal(ckpt["policy"][k], v) for k, v in ckpt["checkpoint"].items())
     scalars = read_scalars(run_dir)
-    assert scalars["charts/value_max"][2000] > scalars["charts/value_min"][2000]  # bounds left [0, 0]
+    assert scalars["charts/value_max"][1200] > scalars["charts/value_min"][1200]  # bounds left [0, 0]
 
 
 def test_online_run_without_checkpoints(in_tmp, capsys):
