@@ -713,14 +713,14 @@ def test_smoke_run_evaluates_the_checkpoint_and_leaves_the_zero_bounds(smoke_run
 
 
 def test_online_run_without_checkpoints(in_tmp, capsys):
-    td7_sqt.main(["--total-timesteps", "1000", "--learning-starts", "300", "--t-switch", "500",
-                  "--eval-freq", "500", "--eval-episodes", "1", "--no-use-checkpoints", "--hidden-dim", "16",
+    td7_sqt.main(["--total-timesteps", "600", "--learning-starts", "300", "--t-switch", "500",
+                  "--eval-freq", "300", "--eval-episodes", "1", "--no-use-checkpoints", "--hidden-dim", "16",
                   "--zs-dim", "16", "--batch-size", "16"])  # fmt: skip
     (run_dir,) = Path("runs").iterdir()
     scalars = read_scalars(run_dir)
     assert "charts/checkpoint_return" not in scalars
-    assert math.isfinite(scalars["losses/qf_loss"][1000])
-    assert [int(r["step"]) for r in read_csv(run_dir / "evaluations.csv")] == [0, 500, 1000]
+    assert math.isfinite(scalars["losses/qf_loss"][600])
+    assert [int(r["step"]) for r in read_csv(run_dir / "evaluations.csv")] == [0, 300, 600]
 
 
 # --- bad input only TD7 takes ----------------------------------------------------------------
