@@ -697,7 +697,7 @@ def check_new_run_dir(run_dir: str | Path) -> None:
         there = next(p for p in (path, *path.parents) if p.exists())  # what exists of it: the rest is to be made
         if not there.is_dir():
             raise ConfigError(f"--run-dir {run_dir}{'' if there == path else f': {there}'} is a file, not a directory")
-        longest = os.pathconf(there, "PC_NAME_MAX")
+        longest = os.pathconf(there, "PC_NAME_MAX") if hasattr(os, "pathconf") else math.inf  # Windows: no query
     except OSError as err:  # a name too long, a directory that cannot be read
         raise ConfigError(f"--run-dir {run_dir}: {err.strerror}") from None
     if not os.access(there, os.W_OK | os.X_OK):
@@ -1328,7 +1328,10 @@ def atomic_open(path: Path, mode: str = "wb") -> Iterator[Any]:
             raise OSError(cause.errno, cause.strerror, str(path)) from None
         raise
     os.replace(tmp, path)
-    fd = os.open(path.parent, os.O_RDONLY)  # the rename too survives a power cut
+    try:
+        fd = os.open(path.parent, os.O_RDONLY)  # the rename too survives a power cut
+    except PermissionError:  # Windows opens no directory (NTFS journals the rename)
+        return
     os.fsync(fd)
     os.close(fd)
 

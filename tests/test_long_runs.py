@@ -959,6 +959,30 @@ def test_atomic_open_syncs_the_whole_file_before_the_rename_and_the_directory_af
     assert (tmp_path / "config.json").read_text() == "{}" * 1000
 
 
+def test_a_run_and_its_resume_where_no_directory_opens(tmp_path, monkeypatch):
+    """As on Windows: os.open refuses a directory, os has no pathconf and there is no fcntl (no lock). A run
+    writes its outputs, and a --resume extending it is the straight run; only the directory's fsync after a
+    rename and --run-dir's name-length check are left out."""
+    td3_sqt, os_open, refused = importlib.import_module("td3_sqt"), os.open, []
+    td3_sqt.train(td3_sqt.Args(**{**BOX, "total_timesteps": 30}, run_dir=str(tmp_path / "straight"), save_model=True))
+
+    def no_directory(path, flags, *args):
+        if os.path.isdir(path):
+            refused.append(Path(path).name)
+            raise PermissionError(13, "Permission denied", str(path))
+        return os_open(path, flags, *args)
+
+    monkeypatch.setattr(common.os, "open", no_directory)
+    monkeypatch.delattr(common.os, "pathconf")
+    monkeypatch.setattr(common, "fcntl", None)
+    run_dir = tmp_path / "run"
+    td3_sqt.train(td3_sqt.Args(**BOX, run_dir=str(run_dir), save_model=True))
+    assert {"config.json", "evaluations.csv", common.CHECKPOINT, "model.pt"} <= {p.name for p in run_dir.iterdir()}
+    td3_sqt.train(common.resume_args(td3_sqt.Args, run_dir, "td3_sqt.py", total_timesteps=30))
+    assert_same_run(run_dir, tmp_path / "straight")
+    assert set(refused) == {"run"}  # each atomic write's directory fsync, tried and left out
+
+
 def test_a_signal_is_recorded_and_a_ctrl_c_after_one_stops_at_once():
     """SIGTERM and a first Ctrl-C only set signum (the loop stops at the step's end), a repeated SIGTERM too; a
     Ctrl-C after either raises KeyboardInterrupt at once; restore puts the handlers back."""
