@@ -1221,7 +1221,8 @@ EVAL_COLUMNS = ["step", "return_mean", "return_std", "normalized_score", "q_esti
 
 def make_run_dir(env_id: str, exp_name: str, seed: int, run_dir: str | Path | None = None) -> Path:
     """`run_dir` if given (made if missing), else a new `runs/{env_id}__{exp_name}__{seed}__{unix time}[-n]/`."""
-    base = Path("runs").resolve() / (f"{env_id}__{exp_name}".replace("/", "_") + f"__{seed}__{int(time.time())}")
+    name = re.sub(r"[/:]", "_", f"{env_id}__{exp_name}")  # `gymnasium/X`, `mymodule:X` (a colon Windows refuses)
+    base = Path("runs").resolve() / f"{name}__{seed}__{int(time.time())}"
     path, n = base if run_dir is None else Path(run_dir).resolve(), 1
     while True:
         try:

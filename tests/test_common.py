@@ -69,11 +69,16 @@ def test_complete_return_horizon():
 
 
 def test_a_run_directory_s_name_has_no_subdirectory(in_tmp, monkeypatch):
-    """`--exp-name a/b` as `--env-id gymnasium/X` already was: one directory under runs/, not a nested one."""
+    """`--exp-name a/b` as `--env-id gymnasium/X` already was: one directory under runs/, not a nested one; a
+    module's `:` (`--env-id mymodule:X`) goes too, as Windows refuses it in a name."""
     monkeypatch.setattr(common.time, "time", lambda: 1700000000.5)
     made = common.make_run_dir("gymnasium/Hopper-v5", "sweep/a", 3)
     assert made == Path("runs").resolve() / "gymnasium_Hopper-v5__sweep_a__3__1700000000" and made.is_dir()
     assert common.make_run_dir("gymnasium/Hopper-v5", "sweep/a", 3).name.endswith("__1700000000-2")
+    assert (
+        common.make_run_dir("sqt_test_envs:RecordingBox-v0", "a:b", 3).name
+        == "sqt_test_envs_RecordingBox-v0__a_b__3__1700000000"
+    )
 
 
 def test_durations_as_the_footer_writes_them():
