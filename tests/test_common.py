@@ -670,6 +670,18 @@ def test_a_file_that_is_not_hdf5_is_one_line(tmp_path):
         common.load_offline_dataset(str(path))
 
 
+def test_a_folder_of_d4rl_files_is_one_line_naming_one(tmp_path):
+    """`--dataset data/`, the folder a D4RL file is in, is read as a Minari dataset's directory, which it is not:
+    the line names a file in it to give instead."""
+    (tmp_path / "data").mkdir()
+    _tiny_file(tmp_path / "data" / "walker2d_medium-v2.hdf5")
+    _tiny_file(tmp_path / "data" / "hopper_medium-v2.hdf5")
+    with pytest.raises(common.ConfigError) as err:
+        common.load_offline_dataset(f"{tmp_path}/data/")
+    said = f"dataset '{tmp_path}/data/': not a readable Minari dataset (No data found in data path {tmp_path}/data)"
+    assert str(err.value) == f"{said}; a D4RL file is given itself: --dataset {tmp_path}/data/hopper_medium-v2.hdf5"
+
+
 def test_a_dataset_path_s_tilde_is_home_and_a_missing_file_is_named_whatever_its_suffix(tmp_path, monkeypatch):
     """`--dataset=~/d4rl/...` (no shell expands that `~`) is under $HOME; a missing .hdf5 or .h5 file is one
     line, naming the working directory only for a relative path (not a Minari id's message)."""
