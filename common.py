@@ -389,7 +389,7 @@ def _load_minari(dataset: str) -> OfflineDataset:
             "where it is looked for), or see docs/offline.md"
         ) from None
     except (ValueError, KeyError, OSError) as err:
-        files = sorted(p for p in path.iterdir() if p.suffix in (".hdf5", ".h5")) if path.is_dir() else []
+        files = sorted(p for p in path.glob("*.h*5") if p.suffix in (".hdf5", ".h5"))  # glob: none if unreadable
         hint = f"; a D4RL file is given itself: --dataset {files[0]}" if files else ""  # `--dataset data/`
         raise ConfigError(f"dataset {dataset!r}: not a readable Minari dataset ({err}){hint}") from None
     episodes = list(ds.iterate_episodes())
