@@ -161,6 +161,16 @@ def test_any_grid_alphas_seeds_and_pass_through_land_in_the_commands(capsys, tmp
     ]  # fmt: skip
 
 
+def test_an_environment_of_one_s_own_module(capsys, tmp_path):
+    """`mymodule:MyEnv` as the scripts take it: the module imported (tests/ is on the path here), the id
+    resolved to its latest version with the prefix kept, and the run named without the colon."""
+    runs = dry_run(capsys, ["--scripts", "td3", "--env-ids", "sqt_test_envs:RecordingBox", "--alphas", "0",
+                            "--seeds", "1", "--out", str(tmp_path)])  # fmt: skip
+    name = "td3/sqt_test_envs_RecordingBox-v0/alpha_0/seed_1"
+    assert runs == [("new", name, fresh_command("td3", ["--env-id", "sqt_test_envs:RecordingBox-v0"], 1, "0", [],
+                                                tmp_path / name))]  # fmt: skip
+
+
 def test_preset_narrowed_and_its_arguments_overridden(capsys, tmp_path):
     runs = dry_run(capsys, ["--preset", "paper-online", "--scripts", "redq", "td7", "--env-ids", "Ant-v5",
                             "Hopper-v5", "--seeds", "1", "--out", str(tmp_path), "--", "--total-timesteps", "5000",
@@ -306,6 +316,7 @@ def closed_port() -> int:
 BAD_INPUT = [
     (["--scripts", "td4"], "unknown script 'td4' (choose from td3, td7, maxmin, redq)"),
     (["--env-ids", "NoSuchEnv-v0"], "unknown environment id 'NoSuchEnv-v0'"),
+    (["--env-ids", "nosuchmodule:X-v0"], "--env-ids nosuchmodule:X-v0: cannot import nosuchmodule (No module named"),
     (["--env-ids", "Hopper-v5", "Hopper-v5"], "--env-ids lists Hopper-v5 twice"),
     (["--datasets", "no/such/hopper_medium-v2.hdf5"], "dataset file no/such/hopper_medium-v2.hdf5 does not exist"),
     (["--datasets", "nobody/nothing-v0"], "'nobody/nothing-v0' is neither a file, a directory, nor a Minari dataset"),

@@ -261,18 +261,26 @@ def canonical_script(name: str) -> str:
 
 def resolve_env_id(env_id: str) -> str:
     """The id checked against Gymnasium's registry, as the scripts record it: one without its version (`Hopper`)
-    is the latest one gymnasium.make takes (`Hopper-v5`), so its runs are named and found as that one's."""
+    is the latest one gymnasium.make takes (`Hopper-v5`), so its runs are named and found as that one's. A
+    `mymodule:MyEnv-v0` imports mymodule first, as gymnasium.make does, and keeps its prefix."""
+    import importlib
+
     import gymnasium as gym
     from gymnasium.envs.registration import find_highest_version, get_env_id, parse_env_id
 
+    module, colon, env_name = env_id.rpartition(":")
     try:
-        namespace, name, version = parse_env_id(env_id)
+        if module:
+            importlib.import_module(module)
+        namespace, name, version = parse_env_id(env_name)
         latest = find_highest_version(namespace, name) if version is None else None
-        resolved = env_id if latest is None else get_env_id(namespace, name, latest)
+        resolved = env_name if latest is None else get_env_id(namespace, name, latest)
         gym.spec(resolved)
+    except ImportError as err:  # the runs import it too: it must be on their PYTHONPATH (docs/usage.md)
+        raise SweepError(f"--env-ids {env_id}: cannot import {module} ({err})") from None
     except gym.error.Error as err:
         raise SweepError(f"unknown environment id {env_id!r} ({err})") from None
-    return resolved
+    return f"{module}{colon}{resolved}"
 
 
 def minari_root() -> Path:
@@ -395,7 +403,7 @@ def expand(args: Args, extra: list[str]) -> Grid:
     else:
         datasets = list(args.datasets or [])
         no_duplicates("--datasets", datasets)
-        settings = [Setting(name=e.replace("/", "_"), env_id=e) for e in env_ids]
+        settings = [Setting(name=e.replace("/", "_").replace(":", "_"), env_id=e) for e in env_ids]
         settings += [dataset_setting(d) for d in datasets]
         if not settings:
             raise SweepError("nothing to run: give --preset, or --env-ids and/or --datasets")
