@@ -276,7 +276,7 @@ def resolve_env_id(env_id: str) -> str:
         latest = find_highest_version(namespace, name) if version is None else None
         resolved = env_name if latest is None else get_env_id(namespace, name, latest)
         gym.spec(resolved)
-    except ImportError as err:  # the runs import it too: it must be on their PYTHONPATH (docs/usage.md)
+    except ImportError as err:  # the runs import it too: it must be on their PYTHONPATH (docs/sweeps.md)
         raise SweepError(f"--env-ids {env_id}: cannot import {module} ({err})") from None
     except gym.error.Error as err:
         raise SweepError(f"unknown environment id {env_id!r} ({err})") from None
