@@ -1898,7 +1898,7 @@ def compile_toolchain_missing(on_gpu: bool) -> str | None:
         if cc is None or shutil.which(cc) is None:
             return f"no C compiler for Triton: {cc or 'cc, gcc, clang'} not found; or set CC"
     else:
-        cxx = os.environ.get("CXX", "clang++" if sys.platform == "darwin" else "g++")  # what inductor calls
+        cxx = os.environ.get("CXX", {"darwin": "clang++", "win32": "cl"}.get(sys.platform, "g++"))  # inductor's
         if shutil.which(cxx) is None:
             return f"no C++ compiler: {cxx} not found; or set CXX"
     headers = Path(sysconfig.get_paths()["include"]) / "Python.h"

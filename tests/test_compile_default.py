@@ -69,6 +69,18 @@ def test_what_the_toolchain_lacks_in_a_few_words_and_as_the_error(monkeypatch, t
         common.check_speed_flags(None, False, True, True)
 
 
+def test_the_cpp_compiler_looked_for_is_the_one_inductor_calls_on_each_platform(monkeypatch):
+    monkeypatch.delenv("CXX", raising=False)
+    found = set()
+    monkeypatch.setattr(common.shutil, "which", lambda name: name if name in found else None)
+    for platform, cxx in (("linux", "g++"), ("darwin", "clang++"), ("win32", "cl")):  # MSVC's on Windows
+        monkeypatch.setattr(common.sys, "platform", platform)
+        found.clear()
+        assert common.compile_toolchain_missing(False) == f"no C++ compiler: {cxx} not found; or set CXX"
+        found.add(cxx)
+        assert common.compile_toolchain_missing(False) is None
+
+
 @pytest.mark.parametrize(("name", "changes", "expected"), [
     ("td3_sqt", {}, 1), ("td7_sqt", {}, 1), ("maxmin_sqt", {}, 1), ("maxmin_sqt", {"utd_ratio": 3}, 3),
     ("redq_sqt", {}, 20), ("redq_sqt", {"utd_ratio": 5}, 5), ("redq_sqt", {"offline": True, "dataset": "d"}, 1),
