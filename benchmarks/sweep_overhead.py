@@ -12,7 +12,6 @@ Run it on an otherwise idle machine: the figures are wall-clock times.
 
 from __future__ import annotations
 
-import importlib.util
 import re
 import shlex
 import statistics
@@ -26,10 +25,9 @@ from pathlib import Path
 import tyro
 
 ROOT = Path(__file__).resolve().parents[1]
-SPEC = importlib.util.spec_from_file_location("sweep", ROOT / "tools" / "sweep.py")
-sweep = importlib.util.module_from_spec(SPEC)
-sys.modules["sweep"] = sweep
-SPEC.loader.exec_module(sweep)
+sys.path.insert(0, str(ROOT / "tools"))  # sweep.py imports its neighbour cli.py
+
+import sweep  # noqa: E402
 
 
 @dataclass

@@ -3,6 +3,7 @@ anything is timed or written, as the scripts' own (no timing here)."""
 
 from __future__ import annotations
 
+import subprocess
 import sys
 
 import pytest
@@ -101,3 +102,10 @@ def test_gpu_check_and_checkpoint_refuse_what_they_cannot_run(tmp_path, monkeypa
 )  # fmt: skip
 def test_a_count_of_zero_is_one_line(module, flag, monkeypatch, capsys):
     assert_one_line(module, [flag, "0"], monkeypatch, capsys, f"{flag} must be at least 1, got 0")
+
+
+def test_sweep_overhead_runs_as_a_script_and_refuses_zero_rounds_in_one_line():
+    """In a fresh interpreter, as docs/sweeps.md runs it: tools/sweep.py imports its neighbour cli.py."""
+    script = ROOT / "benchmarks" / "sweep_overhead.py"
+    done = subprocess.run([sys.executable, str(script), "--rounds", "0"], capture_output=True, text=True)
+    assert (done.returncode, done.stderr) == (2, "error: --rounds and --parallel must be at least 1, got 0, 2\n")
