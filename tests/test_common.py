@@ -682,6 +682,29 @@ def test_a_folder_of_d4rl_files_is_one_line_naming_one(tmp_path):
     assert str(err.value) == f"{said}; a D4RL file is given itself: --dataset {tmp_path}/data/hopper_medium-v2.hdf5"
 
 
+def test_a_folder_holding_only_an_h5_d4rl_file_names_it(tmp_path):
+    """`.h5` is a D4RL file's other suffix (load_offline_dataset takes it): a folder holding only one names it."""
+    (tmp_path / "data").mkdir()
+    _tiny_file(tmp_path / "data" / "hopper_medium-v2.h5")
+    with pytest.raises(common.ConfigError) as err:
+        common.load_offline_dataset(f"{tmp_path}/data/")
+    assert str(err.value).endswith(f"; a D4RL file is given itself: --dataset {tmp_path}/data/hopper_medium-v2.h5")
+
+
+def test_capture_video_renders_one_rgb_array_frame_of_the_evaluation_env_only(monkeypatch):
+    """--capture-video's first frame when the environments are made: the evaluation env's alone, in rgb_array."""
+    from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
+
+    rendered = []
+    monkeypatch.setattr(MujocoEnv, "render", lambda self: rendered.append(self.render_mode) or np.zeros((4, 4, 3)))
+    env, eval_env, *_ = common.make_envs(td3_sqt.Args(capture_video=True))
+    assert (env.unwrapped.render_mode, eval_env.unwrapped.render_mode, rendered) == (None, "rgb_array", ["rgb_array"])
+    env.close(), eval_env.close()
+    env, eval_env, *_ = common.make_envs(td3_sqt.Args())
+    assert (eval_env.unwrapped.render_mode, rendered) == (None, ["rgb_array"])  # no --capture-video: no frame
+    env.close(), eval_env.close()
+
+
 def test_a_dataset_path_s_tilde_is_home_and_a_missing_file_is_named_whatever_its_suffix(tmp_path, monkeypatch):
     """`--dataset=~/d4rl/...` (no shell expands that `~`) is under $HOME; a missing .hdf5 or .h5 file is one
     line, naming the working directory only for a relative path (not a Minari id's message)."""

@@ -450,7 +450,7 @@ def assert_resume_error(main, run_dir: Path, capsys, expected: str, *flags: str)
 def test_resume_errors_wired_into_every_script(algo, name, tmp_path, capsys, small_runs):
     assert_resume_error(algo.main, tmp_path / "nothing", capsys, f"--resume {tmp_path / 'nothing'}: no such directory")
     (tmp_path / "a_file").write_text("")
-    assert_resume_error(algo.main, tmp_path / "a_file", capsys, "a_file: a file, not a run directory")
+    assert_resume_error(algo.main, tmp_path / "a_file", capsys, "a_file: a file, not a run directory\n")  # no run
     run_dir = small_runs(name)
     path = run_dir / common.CHECKPOINT
     assert_resume_error(algo.main, path, capsys, f"checkpoint.pt: a file, not a run directory; its run is {run_dir}")

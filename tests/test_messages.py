@@ -442,6 +442,50 @@ def test_capture_video_where_mujoco_cannot_render_is_one_line_before_the_run(in_
     assert_cli_error(importlib.import_module("td3_sqt").main, ["--capture-video"], capsys, expected)
 
 
+def test_capture_video_that_cannot_render_closes_the_env_and_shows_no_glfw_warning(monkeypatch):
+    from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
+
+    failed, closed, close = [], [], MujocoEnv.close
+
+    def no_display(self):
+        failed.append(self)
+        warnings.warn("X11: The DISPLAY environment variable is missing", UserWarning, stacklevel=1)
+        raise RuntimeError("no OpenGL")
+
+    def recording_close(self):
+        closed.append(self)
+        close(self)
+
+    monkeypatch.setattr(MujocoEnv, "render", no_display)
+    monkeypatch.setattr(MujocoEnv, "close", recording_close)
+    with warnings.catch_warnings(record=True) as caught, pytest.raises(common.ConfigError) as err:
+        warnings.simplefilter("always")
+        common.make_envs(importlib.import_module("td3_sqt").Args(capture_video=True))
+    assert str(err.value).startswith("--capture-video: Hopper-v5 cannot render here (no OpenGL); ")
+    assert len(failed) == 1 and any(env is failed[0] for env in closed)  # the env that failed is closed
+    assert [str(w.message) for w in caught if "DISPLAY" in str(w.message)] == []
+
+
+def test_the_footer_lists_the_videos_folder_when_there_is_one(tmp_path):
+    (tmp_path / common.CHECKPOINT).write_bytes(b"")
+    (tmp_path / "videos").mkdir()
+    run = types.SimpleNamespace(
+        args=types.SimpleNamespace(total_timesteps=300, eval_episodes=2),
+        label="TD3",
+        start_time=0.0,
+        resumed=None,
+        controller=None,
+        trained_alpha=0.0,
+        evaluations=[],
+        run_dir=tmp_path,
+        t_switch=0,
+    )
+    assert common.footer(run).splitlines()[-1] == (
+        f"  outputs in {tmp_path}: evaluations.csv, config.json, TensorBoard events, checkpoint.pt, videos/ "
+        f"(tensorboard --logdir {tmp_path})"
+    )
+
+
 def test_a_missing_minari_dataset_says_how_to_get_it(in_tmp, capsys, monkeypatch, tmp_path):
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
     assert_cli_error(importlib.import_module("td3_sqt").main, ["--offline", "--dataset", "mujoco/hopper/medium-v0"],
@@ -481,6 +525,7 @@ def test_a_flag_typo_is_one_line_naming_the_flag_meant(name, in_tmp, capsys):
         ("--bad", None),  # nothing close once the "--" is left out (before: --tau)
         ("--device", None),  # (before: --env-id)
         ("--eval-frq", "--eval-freq"),
+        ("--t", None),  # begins --total-timesteps, --t-switch, --tau, --torch-threads, ...: none of them
     ],
 )
 def test_a_flag_typo_names_a_flag_only_where_one_is_meant(given, meant, in_tmp, capsys):
@@ -491,6 +536,17 @@ def test_a_flag_typo_names_a_flag_only_where_one_is_meant(given, meant, in_tmp, 
         capsys.readouterr().err
         == f"error: unknown flag {given}" + (f" (did you mean {meant}?)" if meant else "") + "\n"
     )
+
+
+@pytest.mark.parametrize("argv", [["--help", "x"], ["-h", "x"], ["--offline", "--seed", "2", "x"]])
+def test_a_word_after_help_or_after_a_flag_s_value_is_an_unexpected_argument(argv, in_tmp, capsys):
+    """Only a word right after a switch is that switch's value; after --help, or after --seed's value that
+    followed a switch, it is a word where a flag belongs."""
+    with pytest.raises(SystemExit) as exc:
+        importlib.import_module("td3_sqt").main(argv)
+    assert exc.value.code == 2
+    said = "error: unexpected argument 'x': the scripts take flags only (--help lists them)\n"
+    assert capsys.readouterr().err == said
 
 
 def test_a_removed_environment_version_names_the_current_one(in_tmp, capfd):

@@ -372,6 +372,34 @@ def test_no_row_of_runs_in_which_sqt_never_acted_says_so(tmp_path: Path, capsys:
     ]
 
 
+def test_no_row_of_two_never_acted_runs_says_their(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    runs = tmp_path / "runs"
+    for seed in (1, 2):
+        write_never_acted(runs, f"s{seed}", 100, seed=seed, t_switch=3000)
+    assert no_row_error(capsys, runs)[-1] == (
+        "error: no run left to report (2 runs found): 2 +SQT runs in which SQT never acted, not counted as +SQT "
+        "(rerun with a --t-switch below --total-timesteps, or pass their base runs too)"
+    )
+
+
+def test_no_row_with_a_where_that_keeps_every_run_counts_no_run_left_out(tmp_path: Path, capsys) -> None:
+    runs = tmp_path / "runs"
+    write_never_acted(runs, "a", 100, seed=1, t_switch=3000)
+    assert no_row_error(capsys, runs, "--where", "eval_episodes=10")[-1] == (
+        f"error: no run left to report (1 run found): 1 +SQT run in which SQT never acted, not counted as +SQT "
+        f"{NEVER_ACTED_HINT}"
+    )
+
+
+def test_report_help_says_runs_are_required_unless_authors(capsys: pytest.CaptureFixture, monkeypatch) -> None:
+    monkeypatch.setenv("COLUMNS", "200")
+    with pytest.raises(SystemExit) as exc:
+        report.main(["--help"])
+    assert exc.value.code == 0
+    text = " ".join(capsys.readouterr().out.replace("│", " ").split())
+    assert "directories holding a config.json (required unless --authors)" in text
+
+
 def test_an_unfinished_sqt_run_before_its_t_switch_is_not_told_to_lower_it(tmp_path: Path, capsys) -> None:
     """Mid-sweep, with --include-unfinished: a +SQT run whose t_switch (2,500) is below its total (3,000) but not
     yet reached has not acted so far; it is said so, and no smaller --t-switch is suggested: it will act."""
@@ -943,6 +971,8 @@ def test_paper_data_is_the_papers_tables() -> None:
         (True, True, "data/hopper_random-small.hdf5", "Hopper (D4RL random-small)"),
         (True, True, "/d/hopper_medium-small.hdf5", "Hopper (D4RL medium-small)"),  # nor the paper's medium
         (True, False, "data/pendulum_random-small.hdf5", "Hopper (offline random-small, return)"),
+        (True, True, "data/hopper_medium-v10.hdf5", "Hopper (D4RL)"),  # a version of two digits
+        (True, True, "data/hopper_random-small-v12.hdf5", "Hopper (D4RL random-small)"),
     ],
 )
 def test_row_names(offline: bool, d4rl: bool, dataset: str | None, name: str) -> None:

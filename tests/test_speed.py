@@ -205,6 +205,7 @@ def test_adam_step_is_torch_s_adam(compiled):
      "Adam with 2 parameter groups"),
     (lambda p: torch.optim.AdamW([p]), "AdamW with weight_decay"),
     (lambda p: torch.optim.SGD([p], lr=0.1), "SGD"),
+    (lambda p: type("MyAdam", (torch.optim.Adam,), {})([p]), "MyAdam"),  # a copier's subclass: its step may differ
 ])  # fmt: skip
 def test_a_compiled_step_refuses_an_optimizer_adam_step_does_not_compute(make, got):
     """adam_step is Adam's default form (the agents' optimizers). A copier's other optimizer, or

@@ -363,7 +363,9 @@ def test_an_unknown_flag_is_named_a_tool_flag_only_where_one_is_meant(capsys, tm
     """The one flag it begins, else the closest by its letters beyond the "--" every flag shares, if any is close:
     `--max` is --max-parallel (it said --minari), `--auth` none (it said --out)."""
     for given, line in (("--max", "error: unknown flag --max (did you mean --max-parallel?)\n"),
-                        ("--auth", "error: unknown flag --auth\n")):  # fmt: skip
+                        ("--auth", "error: unknown flag --auth\n"),
+                        ("--d", "error: unknown flag --d\n"),  # begins --datasets, --d4rl-dir, --dry-run: none
+                        ("--max_p", "error: unknown flag --max_p (did you mean --max-parallel?)\n")):  # fmt: skip
         assert sweep.main(["--out", str(tmp_path / "out"), given, "1"]) == 2
         assert capsys.readouterr().err == line
 
@@ -427,6 +429,38 @@ def test_address_auto_without_a_cluster_says_what_to_do(capsys, tmp_path, monkey
     assert capsys.readouterr().err == (f"error: cannot connect to Ray at auto: {said} (start one with `ray start "
                                        "--head`, or leave out --address for a local Ray)\n")  # fmt: skip
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("address, error", [("auto", RuntimeError("x")), ("127.0.0.1:6379", ConnectionError("x"))])
+def test_a_ray_error_other_than_auto_finding_no_cluster_has_no_hint(address, error, capsys, tmp_path, monkeypatch):
+    """The `ray start --head` hint is for `auto` finding no cluster (a ConnectionError) only."""
+
+    def init(**kwargs):
+        raise error
+
+    fake = type(sys)("ray")
+    fake.is_initialized, fake.init = lambda: False, init
+    monkeypatch.setitem(sys.modules, "ray", fake)
+    monkeypatch.setattr(sweep, "probe", lambda address: None)  # host:port: as if it answered
+    for name in ("RAY_USAGE_STATS_ENABLED", "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"):
+        monkeypatch.setenv(name, os.environ.get(name, "0"))
+    argv = ["--address", address, "--scripts", "td3", "--env-ids", "Hopper-v5", "--alphas", "0", "--seeds", "1",
+            "--out", str(tmp_path / "out")]  # fmt: skip
+    assert sweep.main(argv) == 2
+    assert capsys.readouterr().err == f"error: cannot connect to Ray at {address}: x\n"
+
+
+def test_sweep_help_says_the_defaults_none_stands_for(capsys, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "200")
+    with pytest.raises(SystemExit) as exc:
+        sweep.main(["--help"])
+    assert exc.value.code == 0
+    text = " ".join(capsys.readouterr().out.replace("│", " ").split())
+    for said in ("td3 td7 maxmin redq; with a preset, the part of it to run (default: all four)",
+                 "numbers (0: the base algorithm) (default: paper 0)",
+                 "seeds of every setting (five, as the paper) (default: 1 2 3 4 5; smoke: 1 2)",
+                 "a path every node shares) (default: sweeps/<preset>, or sweeps/grid)"):  # fmt: skip
+        assert said in text, said
 
 
 # --- real sweeps on a local Ray ------------------------------------------------------------
