@@ -261,3 +261,51 @@ def test_an_old_runs_evaluations_csv_without_the_alpha_column_is_refused(tmp_pat
     with pytest.raises(common.ConfigError, match="evaluations.csv has columns .* this script's are"):
         td3_sqt.train(common.resume_args(td3_sqt.Args, run_dir, "td3_sqt.py", total_timesteps=60))
     assert path.read_bytes() == before
+
+
+def _zero_bias(ctrl: common.AlphaController):
+    """A critic whose mean over the window is the returns' mean exactly: a bias of 0."""
+    return lambda states, actions: ctrl.samples["returns"].copy()
+
+
+def test_from_zero_a_bias_of_exactly_zero_leaves_alpha_at_zero():
+    """u = 0 is no overestimation: alpha stays 0 (only u > 0 sets the floor)."""
+    ctrl = scripted()
+    out = ctrl.update(5, _zero_bias(ctrl))
+    assert out == {"alpha": 0.0, "bias": 0.0, "normalizer": 0.0, "states": 6}
+
+
+def test_alpha_at_the_floor_with_a_bias_of_zero_stays_at_the_floor():
+    """From the floor (0.01), u = 0 multiplies alpha by exp(0) = 1: exactly the floor, which is kept (alpha goes to 0
+    only below it)."""
+    ctrl = scripted()
+    assert ctrl.update(5, q_of_obs())["alpha"] == 0.01
+    out = ctrl.update(15, _zero_bias(ctrl))
+    assert (out["alpha"], out["bias"]) == (0.01, 0.0)
+    assert out["normalizer"] == pytest.approx(0.95 * abs(BIAS), rel=1e-12)
+
+
+def test_the_next_update_is_due_an_interval_after_the_update_s_step():
+    """An update made late (at the end of an episode that ended at step 8, due from 5) sets the next at 8 + 10."""
+    ctrl = scripted()
+    ctrl.update(8, q_of_obs())
+    assert ctrl.next_update == 18 and not ctrl.due(17) and ctrl.due(18)
+
+
+def test_a_checkpoint_holds_the_alpha_controller_and_gives_it_back():
+    """--alpha auto's controller through checkpoint_state and restore_state: its alpha, normalizer, next update and
+    window as they were (the fast tier's resume tests run no controller)."""
+    ctrl = scripted()
+    ctrl.update(5, q_of_obs())
+    agent = types.SimpleNamespace(state_dict=lambda: {})
+    saved = types.SimpleNamespace(
+        args=types.SimpleNamespace(offline=True), metrics={}, trained_alpha=0.0, loop_state=None, controller=ctrl,
+        evaluations=[], start_time=0.0, eval_time=0.0, buffer=None, agent=agent, fingerprint=None, rngs={},
+        device=torch.device("cpu"),
+    )  # fmt: skip
+    state = {**common.checkpoint_state(saved), "step": 9}
+    fresh = scripted(start=0)
+    run = types.SimpleNamespace(args=saved.args, loop_state=None, controller=fresh, rngs={}, device=saved.device)
+    common.restore_state(run, state)
+    assert (fresh.alpha, fresh.normalizer, fresh.next_update) == (0.01, ctrl.normalizer, 15)
+    np.testing.assert_array_equal(fresh.samples["returns"], ctrl.samples["returns"])

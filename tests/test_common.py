@@ -812,3 +812,60 @@ def test_versions_record_mujoco_only_where_the_run_imported_it(monkeypatch):
     monkeypatch.setitem(sys.modules, "mujoco", type(sys)("mujoco"))
     sys.modules["mujoco"].__version__ = "3.9.9"
     assert common.versions()["mujoco"] == "3.9.9"
+
+
+def test_the_horizon_is_the_smallest_when_the_logarithm_overshoots_onto_a_tie():
+    """tail = gamma^k itself: log(tail) / log(gamma) rounds to just above k, so its ceiling is k + 1; gamma^k <= tail
+    holds with equality, so k is the smallest horizon (the downward check, and its `<=`)."""
+    for gamma, k in ((0.9, 4), (0.99, 2), (0.95, 5)):
+        assert np.ceil(np.log(gamma**k) / np.log(gamma)) == k + 1  # the overshoot this test needs
+        assert common.complete_return_horizon(gamma, gamma**k) == k
+
+
+def test_the_d4rl_score_is_of_the_mean_return_over_the_episodes():
+    """Terminated episodes of 1 and 3 rewards of 1: the score is of their mean return, 2, not the first's."""
+    ev = common.evaluate(EpisodesOfLengths([1, 3]), zero_policy, None, 0, 2, GAMMA, "Hopper-v5")
+    assert ev.return_mean == 2.0
+    assert ev.normalized_score == pytest.approx(100 * (2 + 20.272305) / (3234.3 + 20.272305), rel=1e-12)
+
+
+@pytest.mark.parametrize("array", ["observations", "next_observations"])
+def test_111_dim_ant_data_non_zero_at_dim_27_is_refused(array):
+    """Dimension 27 (0-based) is the first of D4RL's 84 cfrc_ext zeros: non-zero there is other data."""
+    data = _zeros_data(111, 8)
+    getattr(data, array)[1, 27] = 0.25
+    with pytest.raises(common.ConfigError) as err:
+        common.make_offline_env(None, data, "ant_medium-v2.hdf5")
+    assert str(err.value) == "test data: 111-dim Ant data with non-zero dims past 27"
+
+
+def test_actions_just_past_the_1e_3_rounding_margin_are_warned_of(capsys):
+    """The margin is 1e-3: 1.002 and -1.002 on Hopper's [-1, 1] Box are outside it, each warned of."""
+    for value in (1.002, -1.002):
+        common.make_offline_env("Hopper-v4", _zeros_data(11, 3, actions=np.full((4, 3), value)), "x")
+        said = "warning: test data: actions outside Hopper-v4's bounds (the data scaled otherwise?)\n"
+        assert capsys.readouterr().err == said
+
+
+def test_a_replayed_episode_s_env_stream_is_the_saved_one_after_a_draw_outside_reset_and_step():
+    """The environment's np_random as saved, not as the replay of reset and steps leaves it: a draw from it between
+    steps (a wrapper's, a callback's) is in the saved state, so the next draw after the replay is the run's."""
+    env = common.ReplayableEpisode(RandomStartEnv())
+    env.reset(seed=3)
+    env.step(np.ones(1, np.float32))
+    env.unwrapped.np_random.uniform()  # outside reset and step
+    saved = env.state_dict()
+    expected = env.unwrapped.np_random.uniform()
+    replay = common.ReplayableEpisode(RandomStartEnv())
+    replay.reset(seed=99)
+    replay.load_state_dict(saved)
+    assert replay.unwrapped.np_random.uniform() == expected
+
+
+def test_an_evaluation_row_s_cells_by_hand():
+    """evaluations.csv's row: the step, returns, score and Q-bias parts to 4 decimals (an empty cell for None), wall
+    time to 2, the state count, alpha to 6 significant digits."""
+    ev = common.Evaluation(1234.56789, 0.5, None, -2.0, 1.23456, 3)
+    assert common.eval_row(7, ev, 12.3456, 0.123456789) == [
+        7, "1234.5679", "0.5000", "", "-2.0000", "1.2346", "12.35", 3, "0.123457"
+    ]  # fmt: skip

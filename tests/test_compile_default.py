@@ -253,3 +253,18 @@ def test_a_compiled_run_resumed_in_a_copy_without_the_speed_section_says_why(in_
     args = common.resume_args(td3_sqt.Args, "run", "td3_sqt.py", total_timesteps=90)
     with pytest.raises(common.ConfigError, match=expected):  # --compile's default on resume: the run's own
         td3_sqt.train(dataclasses.replace(args, compile=None))
+
+
+def test_a_forced_compile_choice_is_the_flag_s_even_without_the_toolchain():
+    """--compile / --no-compile decide whatever the machine lacks: --no-compile's header says --no-compile, not
+    what the default would have stayed eager for (the flag's own check refuses --compile without the toolchain)."""
+    missing = "no C++ compiler: g++ not found; or set CXX"
+    assert common.choose_compile(False, 975_000, missing) == (False, "--no-compile")
+    assert common.choose_compile(True, 40, missing) == (True, "--compile")
+
+
+def test_the_default_compiles_from_100_000_critic_updates():
+    """docs/speed.md's threshold, as a number: 99,999 updates stay eager, 100,000 compile."""
+    said = "99,999 critic updates, fewer than the 100,000 from which compiling pays"
+    assert common.choose_compile(None, 99_999, None) == (False, said)
+    assert common.choose_compile(None, 100_000, None)[0] is True

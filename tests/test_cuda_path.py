@@ -219,3 +219,15 @@ def test_an_environment_step_moves_data_once_each_way(name, in_tmp, monkeypatch)
     assert mode.reads == []
     assert counts["to_host"] <= 400 and counts["to_device"] <= 2 * 400
     assert counts["to_host"] >= 300 - 50  # the policy acted from step 100 (TD7 from its first episode's end)
+
+
+def test_a_gpu_checkpoint_s_cuda_stream_is_not_set_on_a_cpu(monkeypatch):
+    """A run checkpointed on CUDA (its `cuda` stream saved) resumed on a CPU: no CUDA stream is set, the others are."""
+    calls = []
+    monkeypatch.setattr(torch.cuda, "set_rng_state", lambda *args: calls.append(args))
+    state = common.rng_state({}, torch.device("cpu"))
+    state["cuda"] = [torch.zeros(16, dtype=torch.uint8)]
+    common.set_rng_state(state, {}, torch.device("cpu"))
+    assert calls == []
+    common.set_rng_state(state, {}, torch.device("cuda"))  # on CUDA it is set (the stand-in records it)
+    assert len(calls) == 1 and calls[0][1] == torch.device("cuda")

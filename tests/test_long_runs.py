@@ -31,9 +31,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import ROOT, SCRIPTS, read_scalars
+from conftest import ROOT, SCRIPTS, read_csv, read_scalars, write_d4rl_hdf5
 
 import common
+import td3_sqt
 
 ENV_ID = "sqt_test_envs:HookedHopper-v0"
 # Per script: T and a schedule for T/2 as above (eval_freq divides T/2, so an extended run
@@ -1189,3 +1190,126 @@ def test_a_filesystem_without_locks_runs_and_resumes_unlocked(tmp_path, monkeypa
     td3_sqt.train(td3_sqt.Args(**BOX, checkpoint_freq=10, run_dir=str(run_dir)))
     td3_sqt.train(common.resume_args(td3_sqt.Args, run_dir, "td3_sqt.py", total_timesteps=30))
     assert [r["step"] for r in eval_rows(run_dir)] == ["0", "10", "20", "30"] and load(run_dir)["step"] == 30
+
+
+def test_the_nan_stop_sums_finite_float32_metrics_without_overflow():
+    """Two updates' losses of 3e38 each (finite float32) sum to 6e38, past float32's 3.4e38: the sums are float64,
+    so nothing reads as inf and the check passes."""
+    guard = common.DivergenceGuard(step=0, checkpoint_step=None)
+    for _ in range(2):
+        guard.observe({"losses/qf_loss": torch.tensor(3e38, dtype=torch.float32)})
+    guard.check(10)
+    assert guard.checked_step == 10
+
+
+def test_the_nan_stop_names_a_metric_of_several_key_sets_once():
+    """TD3's critic step and its actor step both report losses/qf_loss: NaN in both is named once."""
+    guard = common.DivergenceGuard(step=0, checkpoint_step=None)
+    nan = torch.tensor(float("nan"))
+    guard.observe({"losses/qf_loss": nan})
+    guard.observe({"losses/qf_loss": nan, "losses/actor_loss": torch.tensor(1.0)})
+    with pytest.raises(common.Diverged) as err:
+        guard.check(5)
+    assert str(err.value) == (
+        "losses/qf_loss became NaN or inf between steps 1 and 5; stopped at step 5, keeping no checkpoint and "
+        "every output written so far"
+    )
+
+
+def test_the_next_checkpoint_from_a_step_just_before_one_is_that_one():
+    """From a Ctrl-C's checkpoint at step 99 (freq 100), the next is 100, not 200; with freq 1 every step has one;
+    the end (to extend a finished run) caps it; freq 0: none."""
+    assert common.next_checkpoint_step(99, 100, 1000) == 100
+    assert common.next_checkpoint_step(100, 100, 1000) == 200
+    assert [common.next_checkpoint_step(s, 1, 4) for s in range(4)] == [1, 2, 3, 4]
+    assert common.next_checkpoint_step(950, 100, 990) == 990
+    assert common.next_checkpoint_step(5, 0, 1000) == -1
+
+
+def test_rng_state_puts_back_python_s_numpy_s_torch_s_and_the_script_s_streams():
+    """Every stream rng_state names: after set_rng_state the same draws come again (the four scripts draw from
+    neither python's `random` nor numpy's global stream, so only this checks those two)."""
+    import random
+
+    saved_streams = (random.getstate(), np.random.get_state(), torch.get_rng_state())
+    try:
+        gen = np.random.default_rng(1)
+        state = common.rng_state({"noise": gen}, torch.device("cpu"))
+
+        def draws():
+            return random.random(), float(np.random.rand()), torch.rand(1).item(), float(gen.random())
+
+        first = draws()
+        common.set_rng_state(state, {"noise": gen}, torch.device("cpu"))
+        assert draws() == first
+    finally:
+        random.setstate(saved_streams[0]), np.random.set_state(saved_streams[1]), torch.set_rng_state(saved_streams[2])
+
+
+def test_evaluation_and_log_are_due_at_the_last_step_of_a_total_no_interval_divides():
+    """A 250-step run evaluating every 100: evaluations at 0, 100, 200 and 250 (the last step), none at 249; its
+    losses are logged at each 1,000th step and at 250."""
+    run = types.SimpleNamespace(args=types.SimpleNamespace(eval_freq=100, total_timesteps=250))
+    assert [s for s in range(251) if common.Run.evaluation_due(run, s)] == [0, 100, 200, 250]
+    assert [s for s in range(251) if common.Run.log_due(run, s)] == [0, 250]
+
+
+def test_a_checkpoint_s_loop_state_and_log_come_back_whole(monkeypatch):
+    """checkpoint_state then restore_state (an offline run, so no episode to replay): the latest metrics, SQT's alpha
+    of the latest update, the evaluations, the evaluation time and the wall time so far, the step."""
+    monkeypatch.setattr(common.time, "time", lambda: 1000.0)
+    agent = types.SimpleNamespace(state_dict=lambda: {})
+    saved = types.SimpleNamespace(
+        args=types.SimpleNamespace(offline=True), metrics={"losses/qf_loss": torch.tensor(2.5)}, trained_alpha=0.3,
+        loop_state=None, controller=None, evaluations=[{"step": 0}, {"step": 40}], start_time=900.0, eval_time=7.5,
+        buffer=None, agent=agent, fingerprint="abc", rngs={}, device=torch.device("cpu"),
+    )  # fmt: skip
+    state = {**common.checkpoint_state(saved), "step": 40}
+    monkeypatch.setattr(common.time, "time", lambda: 5000.0)  # resumed later
+    run = types.SimpleNamespace(args=saved.args, loop_state=None, controller=None, rngs={}, device=saved.device)
+    assert common.restore_state(run, state) is None
+    assert (run.metrics, run.trained_alpha, run.evaluations) == (saved.metrics, 0.3, saved.evaluations)
+    assert (run.eval_time, run.start_time, run.start_step) == (7.5, 5000.0 - 100.0, 40)
+
+
+def test_resume_drops_a_row_cut_off_inside_its_step(in_tmp):
+    """The kill came after the first digit of step 90's row: `9` has no newline, so it is cut off and dropped (read
+    as a step, 9 <= 60 would be an evaluation before the checkpoint's)."""
+    td3_sqt.main([*SMALL_TD3, "--run-dir", "run"])
+    with open(in_tmp / "run" / "evaluations.csv", "a") as f:
+        f.write("9")
+    td3_sqt.main(["--resume", "run", "--total-timesteps", "90"])
+    assert [row["step"] for row in read_csv(in_tmp / "run" / "evaluations.csv")] == ["0", "30", "60", "90"]
+
+
+def test_an_offline_run_resumed_from_elsewhere_resumes_again_there(tmp_path, episodes, monkeypatch):
+    """Resumed from data/ with --dataset at its path from there, its checkpoint holds that path while config.json
+    keeps the first; a second resume from there goes on (the dataset is not a setting the two must agree on)."""
+    (tmp_path / "data").mkdir()
+    write_d4rl_hdf5(tmp_path / "data" / "hopper_medium-v2.hdf5", episodes)
+    monkeypatch.chdir(tmp_path)
+    td3_sqt.train(td3_sqt.Args(offline=True, dataset="data/hopper_medium-v2.hdf5", total_timesteps=20, eval_freq=10,
+                               eval_episodes=1, checkpoint_freq=10, run_dir="run"))  # fmt: skip
+    monkeypatch.chdir(tmp_path / "data")
+    for total in ("30", "40"):
+        td3_sqt.main(
+            ["--resume", str(tmp_path / "run"), "--total-timesteps", total, "--dataset", "hopper_medium-v2.hdf5"]
+        )
+    rows = read_csv(tmp_path / "run" / "evaluations.csv")
+    assert [row["step"] for row in rows] == ["0", "10", "20", "30", "40"]
+    assert (
+        torch.load(tmp_path / "run" / common.CHECKPOINT, weights_only=True)["args"]["dataset"]
+        == "hopper_medium-v2.hdf5"
+    )
+
+
+def test_an_offline_run_records_its_device_and_charts_its_d4rl_scores(in_tmp, d4rl_hdf5):
+    """config.json names the device the run trained on (--resume elsewhere warns from it), and TensorBoard's
+    charts/normalized_score holds each evaluation's D4RL score, as evaluations.csv does."""
+    result = td3_sqt.train(td3_sqt.Args(offline=True, dataset=str(d4rl_hdf5), total_timesteps=20, eval_freq=10,
+                                        eval_episodes=1, run_dir="run"))  # fmt: skip
+    assert json.loads((in_tmp / "run" / "config.json").read_text())["device"] == "cpu"
+    scores = {int(row["step"]): float(row["normalized_score"]) for row in read_csv(in_tmp / "run" / "evaluations.csv")}
+    charted = read_scalars(result["run_dir"])["charts/normalized_score"]
+    assert sorted(charted) == sorted(scores) == [0, 10, 20]
+    assert charted == pytest.approx(scores, abs=1e-4)

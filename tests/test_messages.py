@@ -18,9 +18,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from conftest import SCRIPTS, assert_cli_error, read_scalars
 
 import common
+import td3_sqt
 
 TINY = dict(total_timesteps=300, learning_starts=100, eval_freq=150, eval_episodes=1, batch_size=32)
 SMALL_NETS = {"td7_sqt": dict(hidden_dim=32, zs_dim=32), "redq_sqt": dict(num_q=3, utd_ratio=1)}
@@ -784,3 +786,14 @@ def test_the_header_names_the_speed_flags_that_change_numerics(in_tmp, capsys, m
     assert capsys.readouterr().out.splitlines()[0] == (
         "TD3 on sqt_test_envs:RecordingBox-v0, 20 environment steps on cpu, --bf16"
     )
+
+
+def test_an_auto_alpha_run_s_footer_gives_the_alpha_of_its_last_update(in_tmp, capsys):
+    """--alpha auto's footer line: the alpha the last update trained with (the checkpoint's), in 3 digits."""
+    td3_sqt.train(td3_sqt.Args(env_id="sqt_test_envs:RecordingBox-v0", seed=3, total_timesteps=20, learning_starts=10,
+                               batch_size=4, eval_freq=20, eval_episodes=1, alpha="auto", auto_interval=5,
+                               auto_min_states=10, checkpoint_freq=20, run_dir="run"))  # fmt: skip
+    trained = torch.load(in_tmp / "run" / common.CHECKPOINT, weights_only=True)["loop"]["trained_alpha"]
+    lines = capsys.readouterr().out.splitlines()
+    assert f"  --alpha auto: alpha {trained:.3g} at the last update" in lines
+    assert not any(line.startswith("  SQT acted after step") for line in lines)
