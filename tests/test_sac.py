@@ -535,3 +535,79 @@ def test_the_header_names_the_settings_the_script_worked_out(name, in_tmp, capsy
     torch.save(checkpoint, run_dir / common.CHECKPOINT)
     resumed = module.train(common.resume_args(module.Args, run_dir, module.SCRIPT, total_timesteps=30))
     assert resumed["evaluations"][-1]["step"] == 30
+
+
+@pytest.mark.parametrize("name", ["maxmin_sqt", "redq_sqt"])
+def test_exploration_hands_run_record_the_entropy_term_minus_ent_coef_log_pi(name, monkeypatch):
+    """--alpha auto's soft return adds, for each step the policy acted in, -ent_coef * log pi(a|s)
+    of the action it took (0 for the random actions before learning_starts): what `explore` hands
+    `run.record`, checked against the log pi and ent_coef of the very call that drew the action."""
+    algo = importlib.import_module(name)
+    agent_class = getattr(algo, algo.ALGORITHM)
+    agents, drawn, recorded = [], [], []
+    init, sample = agent_class.__init__, algo.Actor.sample
+
+    def spy_init(self, *args, **kwargs):
+        init(self, *args, **kwargs)
+        agents.append(self)
+
+    def spy_sample(self, obs):
+        out = sample(self, obs)
+        if obs.dim() == 1:  # explore's single state (the updates' batches are 2-D)
+            drawn.append((out[0].detach().clone(), -(agents[0].ent_coef * out[1]).item()))
+        return out
+
+    monkeypatch.setattr(agent_class, "__init__", spy_init)
+    monkeypatch.setattr(algo.Actor, "sample", spy_sample)
+    monkeypatch.setattr(
+        common.Run, "record", lambda run, obs, action, reward, entropy=0.0: recorded.append((action, entropy))
+    )
+    extra = {"utd_ratio": 1} if name == "redq_sqt" else {}
+    args = algo.Args(env_id="sqt_test_envs:RecordingBox-v0", seed=3, total_timesteps=20, learning_starts=8,
+                     batch_size=4, alpha=0.0, eval_freq=20, eval_episodes=1, **extra)  # fmt: skip
+    algo.train(args)
+    assert len(recorded) == 20 and len(drawn) == 12
+    assert all(entropy == 0.0 for _, entropy in recorded[:8])
+    for (action, entropy), (drawn_action, expected) in zip(recorded[8:], drawn, strict=True):
+        assert np.array_equal(action, drawn_action.numpy())
+        assert entropy == pytest.approx(expected, rel=1e-6) and expected != 0.0
+
+
+@pytest.mark.parametrize("name", ["maxmin_sqt", "redq_sqt"])
+def test_entropy_step_uses_the_log_pi_of_the_actor_steps_own_sample(name, monkeypatch):
+    """SAC's temperature step takes the log pi of the actions the actor loss drew, from before the
+    actor's update (as REDQ's code): not a fresh sample of the updated actor."""
+    algo = importlib.import_module(name)
+    torch.manual_seed(0)
+    agent = getattr(algo, algo.ALGORITHM)(5, 2, -1.0, 1.0, algo.Args(batch_size=8), torch.device("cpu"), -1.0)
+    seen = []
+    loss = agent.ent_coef_loss
+    monkeypatch.setattr(agent, "ent_coef_loss", lambda log_pi: seen.append(log_pi.detach().clone()) or loss(log_pi))
+    obs, actions = torch.randn(8, 5), torch.rand(8, 2) * 2 - 1
+    _, log_pi, _, _ = agent.actor_step(obs, actions, agent.actor_optimizer, agent.ent_coef_optimizer)
+    assert len(seen) == 1 and torch.equal(seen[0], log_pi)
+
+
+def test_redq_every_critic_update_of_a_step_carries_the_penalty_when_alpha_is_positive(monkeypatch):
+    """With alpha > 0 each of the utd_ratio critic updates of a step has SQT's penalty in its target
+    (std[B] over all N target critics); only with alpha 0 do the first utd_ratio - 1 evaluate the
+    subset alone (std[B] None), the last one all N for its metrics."""
+    torch.manual_seed(0)
+    args = redq_sqt.Args(batch_size=8, utd_ratio=3, num_q=4)
+    agent = redq_sqt.REDQ(5, 2, -1.0, 1.0, args, torch.device("cpu"), -1.0)
+    stds = []
+    target = agent.target
+
+    def spy(*a, **k):
+        y, std = target(*a, **k)
+        stds.append(std)
+        return y, std
+
+    monkeypatch.setattr(agent, "target", spy)
+    batch = (torch.randn(24, 5), torch.rand(24, 2) * 2 - 1, torch.randn(24, 1), torch.randn(24, 5), torch.zeros(24, 1))
+    metrics = agent.update(batch, 0.5)
+    assert len(stds) == 3 and all(std is not None and std.item() > 0 for std in stds)
+    assert metrics["losses/sqt_penalty"].item() == pytest.approx(0.5 * stds[-1].item())
+    stds.clear()
+    agent.update(batch, 0.0)
+    assert [std is None for std in stds] == [True, True, False]

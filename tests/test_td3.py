@@ -346,3 +346,27 @@ def test_learning_check_pendulum(in_tmp):
     assert result["evaluations"][0]["return_mean"] < -1000
     assert result["metrics"]["losses/sqt_penalty"] > 0
     assert max(e["return_mean"] for e in result["evaluations"][-2:]) > -400
+
+
+def test_td3_target_clips_the_smoothed_action_to_the_bounds():
+    """TD3's a' = clip(pi'(s') + noise, low, high): with the target actor saturated at a corner of
+    asymmetric bounds, half the noise points outside, and the critics must see the clipped action."""
+    torch.manual_seed(0)
+    low, high = np.array([-1.0, -2.0]), np.array([1.0, 3.0])
+    agent = td3_sqt.TD3(5, 2, low, high, td3_sqt.Args(), torch.device("cpu"))
+    with torch.no_grad():  # tanh saturates: a = (high[0], low[1]) = (1, -2) for every state
+        agent.actor_target.net[4].weight.zero_()
+        agent.actor_target.net[4].bias.copy_(torch.tensor([20.0, -20.0]))
+    rewards, next_obs, dones = torch.zeros(64, 1), torch.randn(64, 5), torch.zeros(64, 1)
+    torch.manual_seed(1)
+    y, _ = agent.target(rewards, next_obs, dones, 0.0)
+    torch.manual_seed(1)
+    noise = (torch.randn(64, 2) * 0.2).clamp(-0.5, 0.5) * torch.tensor([1.0, 2.5])
+    raw = torch.tensor([1.0, -2.0]) + noise
+    clipped = raw.clamp(torch.tensor([-1.0, -2.0]), torch.tensor([1.0, 3.0]))
+    assert (raw != clipped).any(dim=1).float().mean() > 0.5  # the clip binds on most rows
+    with torch.no_grad():
+        q_clipped = agent.qf_target(next_obs, clipped).min(dim=0).values
+        q_raw = agent.qf_target(next_obs, raw).min(dim=0).values
+    assert torch.equal(y, 0.99 * q_clipped)
+    assert not torch.allclose(y, 0.99 * q_raw, atol=1e-5)

@@ -7,6 +7,7 @@ promises is in test_contract.py."""
 
 from __future__ import annotations
 
+import io
 import math
 from pathlib import Path
 
@@ -726,3 +727,148 @@ def test_online_run_without_checkpoints(in_tmp, capsys):
 # --- bad input only TD7 takes ----------------------------------------------------------------
 def test_bad_target_update_rate(in_tmp, capsys):
     assert_cli_error(td7_sqt.main, ["--target-update-rate", "0"], capsys, "--target-update-rate must be >= 1, got 0")
+
+
+def test_avg_l1_norm_floor_is_1e_minus_8():
+    """TD7's AvgL1Norm floors the mean |x| at 1e-8 exactly: a row whose mean |x| is 2e-3 is divided
+    by it; one whose mean |x| is 2e-9 is divided by 1e-8."""
+    x = torch.tensor([[1e-3, -3e-3], [1e-9, -3e-9]], dtype=torch.float64)
+    out = td7_sqt.avg_l1_norm(x)
+    assert torch.allclose(out[0], torch.tensor([0.5, -1.5], dtype=torch.float64), rtol=1e-12, atol=0)
+    assert torch.allclose(out[1], torch.tensor([0.1, -0.3], dtype=torch.float64), rtol=1e-12, atol=0)
+
+
+@pytest.mark.parametrize("branching", [2, 128])
+def test_sum_tree_find_takes_the_leaf_whose_prefix_is_the_mass(branching):
+    """find(mass) is the leaf i with prefix(i) <= mass < prefix(i) + p_i, boundaries included: a mass
+    equal to a prefix sum belongs to the leaf that starts there, and a leaf of priority 0 is never hit."""
+    tree = td7_sqt.SumTree(6, torch.device("cpu"), branching=branching)
+    tree.update(torch.arange(6), torch.tensor([1.0, 2.0, 0.0, 3.0, 4.0, 0.5]))  # prefixes 0, 1, 3, 3, 6, 10
+    mass = torch.tensor([0.0, 0.5, 1.0, 2.999, 3.0, 5.0, 6.0, 9.0, 10.0, 10.25])
+    assert tree.find(mass).tolist() == [0, 0, 1, 1, 3, 3, 4, 4, 5, 5]
+
+
+def tiny_td7(**overrides) -> td7_sqt.TD7:
+    torch.manual_seed(0)
+    rb = td7_sqt.LAPBuffer(5, 2, 64, torch.device("cpu"))
+    args = td7_sqt.Args(hidden_dim=16, zs_dim=8, batch_size=16, **overrides)
+    return td7_sqt.TD7(5, 2, -np.ones(2), np.ones(2), rb, args, torch.device("cpu"))
+
+
+def test_td7_target_clips_the_smoothed_action_to_minus_one_one():
+    """TD7's a' = clip(pi'(s', zs') + noise, -1, 1): with the target actor saturated at (1, -1), about
+    half the noise points outside, and the target critic must see the clipped action."""
+    agent = tiny_td7()
+    agent.value_min.fill_(-1e9)  # a value clip that never binds: only the action clip is under test
+    agent.value_max.fill_(1e9)
+    with torch.no_grad():
+        agent.actor_target.l3.weight.zero_()
+        agent.actor_target.l3.bias.copy_(torch.tensor([20.0, -20.0]))
+    rewards, next_obs, dones = torch.zeros(64, 1), torch.randn(64, 5), torch.zeros(64, 1)
+    torch.manual_seed(1)
+    y, _ = agent.target(rewards, next_obs, dones, 0.0)
+    torch.manual_seed(1)
+    raw = torch.tensor([1.0, -1.0]) + (torch.randn(64, 2) * 0.2).clamp(-0.5, 0.5)
+    clipped = raw.clamp(-1.0, 1.0)
+    assert (raw != clipped).any(dim=1).float().mean() > 0.5
+
+    def q_min(a):
+        with torch.no_grad():
+            enc = agent.fixed_encoder_target
+            zs = enc.zs(next_obs)
+            return agent.qf_target(next_obs, a, enc.zsa(zs, a), zs).min(dim=0).values
+
+    assert torch.equal(y, 0.99 * q_min(clipped))
+    assert not torch.allclose(y, 0.99 * q_min(raw), atol=1e-5)
+
+
+def test_td7_offline_actor_loss_gradient_has_no_gradient_through_mean_abs_q():
+    """Offline TD7's actor loss -mean Q + bc_alpha * mean|Q| * MSE(pi(s), a) with mean|Q| detached:
+    its gradient is that of the same loss with mean|Q| a float, and differs from the undetached one."""
+    agent = tiny_td7(offline=True, dataset="unused")
+    torch.manual_seed(3)
+    obs, actions = torch.randn(16, 5), torch.rand(16, 2) * 2 - 1
+    with torch.no_grad():
+        zs = agent.fixed_encoder.zs(obs)
+        zs_term = agent.fixed_encoder.zsa1(zs)
+
+    def grads(loss):
+        return torch.autograd.grad(loss, list(agent.actor.parameters()), retain_graph=True)
+
+    loss = agent.actor_loss(obs, actions, zs, zs_term)
+    pi = agent.actor(obs, zs)
+    q = agent.qf(obs, pi, agent.fixed_encoder.zsa(zs, pi), zs)
+    mse = ((pi - actions) ** 2).mean()
+    detached = -q.mean() + 0.1 * q.abs().mean().item() * mse
+    undetached = -q.mean() + 0.1 * q.abs().mean() * mse
+    assert loss.item() == pytest.approx(detached.item(), rel=1e-6)
+    got, want, wrong = grads(loss), grads(detached), grads(undetached)
+    for g, w in zip(got, want, strict=True):
+        torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-8)
+    assert any(not torch.allclose(g, x, rtol=1e-3, atol=1e-6) for g, x in zip(got, wrong, strict=True))
+
+
+def test_td7_state_dict_round_trips_each_value_clip_bound():
+    """The value clip's four bounds (in use and running) come back from a checkpoint each in its
+    place: the running ones set the next [lo, hi] at the next 250-step refresh after a resume."""
+    a = tiny_td7()
+    for tensor, value in zip(
+        (a.value_min, a.value_max, a.running_min, a.running_max), (-1.0, 2.0, -3.0, 4.0), strict=True
+    ):
+        tensor.fill_(value)
+    buf = io.BytesIO()
+    torch.save(a.state_dict(), buf)
+    buf.seek(0)
+    b = tiny_td7()
+    b.load_state_dict(torch.load(buf, weights_only=False))
+    assert [b.value_min.item(), b.value_max.item(), b.running_min.item(), b.running_max.item()] == [-1, 2, -3, 4]
+
+
+def test_td7_offline_buffer_checkpoint_holds_only_priorities_and_resumes_them():
+    """An offline LAP buffer's checkpoint holds its priorities, tree and max priority but not the
+    dataset's transitions (read again from the dataset on resume); loaded into a buffer filled from
+    the same data it gives back the priorities and the transitions exactly."""
+    rng = np.random.default_rng(0)
+    n = 40
+    data = common.OfflineDataset(
+        observations=rng.normal(size=(n, 5)).astype(np.float32),
+        actions=rng.uniform(-1, 1, (n, 2)).astype(np.float32),
+        rewards=rng.normal(size=n).astype(np.float32),
+        next_observations=rng.normal(size=(n, 5)).astype(np.float32),
+        terminals=(rng.random(n) < 0.1).astype(np.float32),
+        source="test",
+    )
+    rb = td7_sqt.LAPBuffer(5, 2, n, torch.device("cpu"))
+    rb.fill(data, data.actions)
+    rb.update_priority(torch.tensor([3, 7]), torch.tensor([2.5, 4.0]))
+    state = rb.state_dict()
+    assert not set(td7_sqt.LAPBuffer.FIELDS) & set(state)
+    again = td7_sqt.LAPBuffer(5, 2, n, torch.device("cpu"))
+    again.fill(data, data.actions)
+    again.load_state_dict(state)
+    assert torch.equal(again.priority, rb.priority) and again.max_priority.item() == 4.0
+    assert all(torch.equal(getattr(again, name), getattr(rb, name)) for name in td7_sqt.LAPBuffer.FIELDS)
+
+
+def test_lap_buffer_is_a_ring_that_overwrites_the_oldest_row_at_the_max_priority():
+    """A full LAP buffer writes over its oldest transition, in a ring, each new one at the max priority."""
+    rb = td7_sqt.LAPBuffer(1, 1, 3, torch.device("cpu"))
+    rb.add([0.0], [0.0], 0.0, [0.0], False)
+    rb.update_priority(torch.tensor([0]), torch.tensor([2.0]))  # max priority 2 from now on
+    for i in range(1, 5):
+        rb.add([float(i)], [0.0], float(i), [0.0], False)
+    assert rb.obs.view(-1).tolist() == [3.0, 4.0, 2.0] and (rb.size, rb.ptr) == (3, 2)
+    assert rb.priority.tolist() == [2.0, 2.0, 2.0] and rb.tree.levels[0].item() == 6.0
+
+
+def test_lap_sample_keeps_a_draw_at_the_total_mass_on_the_last_stored_row(monkeypatch):
+    """A draw at the top of the mass (what float32 round-off can give) belongs to the last stored
+    transition, not to an empty leaf past it."""
+    rb = td7_sqt.LAPBuffer(1, 1, 200, torch.device("cpu"))
+    for i in range(5):
+        rb.add([float(i + 1)], [0.0], 0.0, [0.0], False)
+    rand = torch.rand
+    monkeypatch.setattr(torch, "rand", lambda n, device=None: torch.ones(n, device=device))
+    obs, *_, idx = rb.sample(3)
+    monkeypatch.setattr(torch, "rand", rand)
+    assert idx.tolist() == [4, 4, 4] and obs.view(-1).tolist() == [5.0, 5.0, 5.0]
