@@ -869,3 +869,9 @@ def test_an_evaluation_row_s_cells_by_hand():
     assert common.eval_row(7, ev, 12.3456, 0.123456789) == [
         7, "1234.5679", "0.5000", "", "-2.0000", "1.2346", "12.35", 3, "0.123457"
     ]  # fmt: skip
+
+
+def test_flag_values_takes_every_spelling_and_skips_a_last_flag_without_value():
+    argv = ["--a-b", "x", "--a_b=y", "--a_b", "z", "--other", "w", "--a-b"]
+    assert common._flag_values(argv, "--a-b") == ["x", "y", "z"]
+    assert common._flag_values(["--a-b="], "--a-b") == [""]

@@ -1313,3 +1313,133 @@ def test_an_offline_run_records_its_device_and_charts_its_d4rl_scores(in_tmp, d4
     charted = read_scalars(result["run_dir"])["charts/normalized_score"]
     assert sorted(charted) == sorted(scores) == [0, 10, 20]
     assert charted == pytest.approx(scores, abs=1e-4)
+
+
+def _open_fds() -> int:
+    return len(os.listdir("/proc/self/fd"))
+
+
+@pytest.mark.skipif(not Path("/proc/self/fd").is_dir(), reason="counts open descriptors in /proc")
+def test_a_filesystem_without_locks_leaves_no_descriptor_open(tmp_path, monkeypatch):
+    def refuse(fd, op):
+        raise OSError(38, "Function not implemented")
+
+    monkeypatch.setattr(common, "fcntl", types.SimpleNamespace(flock=refuse, LOCK_EX=2, LOCK_NB=4))
+    before = _open_fds()
+    assert common.hold_run_dir(tmp_path) is None
+    assert _open_fds() == before
+
+
+def test_a_run_directory_under_a_shared_lock_is_still_refused(tmp_path):
+    other = os.open(tmp_path, os.O_RDONLY)  # another open file: flock conflicts with it even in this process
+    try:
+        fcntl.flock(other, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        with pytest.raises(common.ConfigError) as err:
+            common.hold_run_dir(tmp_path)
+        assert str(err.value) == f"--resume {tmp_path}: the run is still going in another process; stop it first"
+    finally:
+        os.close(other)
+
+
+def test_the_dataset_fingerprint_is_a_fixed_hash_of_all_the_bytes():
+    data = types.SimpleNamespace(
+        observations=np.arange(40, dtype=np.float32).reshape(20, 2),
+        actions=np.zeros((20, 1), np.float32),
+        rewards=np.arange(20, dtype=np.float32),
+        next_observations=np.ones((20, 2), np.float32),
+        terminals=np.float32([0] * 19 + [1]),
+    )
+    assert common.dataset_fingerprint(data) == "ef22e42de927a2760ab92e8faad70aee"
+    data.terminals = np.float32([0] * 18 + [1, 0])  # a change past the arrays' first bytes
+    assert common.dataset_fingerprint(data) == "cf03c8a4bcf55901e2dcbfe6480da5bd"
+
+
+def test_the_reason_of_an_error_exactly():
+    assert common._reason(RuntimeError("a:\nb. c")) == "a: b"  # the line after a colon, then the first sentence
+    assert common._reason(RuntimeError("a:")) == "a:"
+    assert common._reason(ValueError("")) == "ValueError"  # no text: the exception's name
+    assert common._reason(ValueError("x" * 200)) == "x" * 200  # 200 exactly: not cut
+    assert common._reason(ValueError("v1.2 fails. next")) == "v1.2 fails"  # a dot inside a word ends no sentence
+
+
+class _FsPath:
+    def __fspath__(self) -> str:
+        return "some/dir"
+
+
+def test_plain_values_turns_numpy_scalars_and_any_path_like_into_python_values():
+    import dataclasses
+
+    @dataclasses.dataclass
+    class Args:
+        alpha: float = 0.1
+        run_dir: object = None
+        dataset: object = None
+        seed: int = 1
+
+    plain = common.plain_values(Args(alpha=np.float64(0.25), run_dir=Path("a/b"), dataset=_FsPath(), seed=np.int64(3)))
+    assert plain == {"run_dir": "a/b", "dataset": "some/dir", "alpha": 0.25, "seed": 3}
+    assert [type(plain[k]) for k in ("alpha", "seed")] == [float, int]
+
+
+def test_trained_state_is_the_networks_optimizers_and_trained_tensors_only():
+    agent = types.SimpleNamespace(net=torch.nn.Linear(1, 1), log_alpha=torch.zeros(1, requires_grad=True))
+    agent.opt = torch.optim.Adam(agent.net.parameters())
+    agent.low, agent.steps = torch.full((1,), -float("inf")), 3  # untrained: may be infinite on purpose
+    state = common.trained_state(agent)
+    assert sorted(state) == ["log_alpha", "net", "opt"]
+    assert state["opt"]["param_groups"][0]["params"] == [0, 1] and state["log_alpha"] is agent.log_alpha
+    assert sorted(state["net"]) == ["bias", "weight"]
+
+
+def _resumed(tmp_path, **state) -> common.Resumed:
+    state = {"loop": {"metrics": {"loss": torch.tensor(0.5)}}, "log": {"evaluations": [{"step": 1000}]}, **state}
+    config = {"args": {"alpha": 0.1, "t_switch": 500, "total_timesteps": 1234}}
+    return common.Resumed(tmp_path, config, state, 1234, [])
+
+
+def test_a_finished_run_says_so_and_returns_its_results_as_python_numbers(tmp_path, capsys):
+    done = common.finished_run(_resumed(tmp_path))
+    assert capsys.readouterr().err == f"{tmp_path} is finished (step 1,234); raise --total-timesteps to extend it\n"
+    assert done == {"run_dir": tmp_path, "evaluations": [{"step": 1000}], "metrics": {"loss": 0.5},
+                    "alpha": 0.1, "t_switch": 500, "train_sps": None}  # fmt: skip
+    assert type(done["metrics"]["loss"]) is float
+
+
+@pytest.mark.parametrize("error", [KeyError("'actor'"), IndexError("list index out of range")])
+def test_a_checkpoint_missing_a_part_is_one_line(tmp_path, error):
+    with pytest.raises(common.ConfigError) as err, common.loading_checkpoint(_resumed(tmp_path, dataset=None), None):
+        raise error
+    assert str(err.value) == f"--resume {tmp_path}: checkpoint.pt does not fit this run ({common._reason(error)})"
+
+
+def test_continue_run_records_the_extension_and_keeps_the_checkpoint_s_rows(tmp_path, capsys):
+    import json
+    import re
+
+    (tmp_path / "evaluations.csv").write_bytes(b"step,x\n100,1\n200,2\n300,3\n")
+    config = {"args": {"total_timesteps": 1000}, "device": "cpu", "extensions": [{"from_total_timesteps": 500}]}
+    resumed = common.Resumed(tmp_path, config, {}, 800, [b"step,x\n", b"100,1\n"])
+    common.continue_run(resumed, 1001, torch.device("cpu"))
+    assert (tmp_path / "evaluations.csv").read_bytes() == b"step,x\n100,1\n"
+    written = json.loads((tmp_path / "config.json").read_text())
+    assert written["args"] == {"total_timesteps": 1001}
+    first, record = written["extensions"]
+    assert first == {"from_total_timesteps": 500}  # an earlier extension stays
+    assert re.fullmatch(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d[+-]\d{4}", record.pop("time"))
+    assert record == {"from_total_timesteps": 1000, "to_total_timesteps": 1001, "at_step": 800}
+    assert capsys.readouterr().err == ""  # the same device: no warning
+
+
+def test_continue_run_at_the_same_total_writes_no_config(tmp_path, capsys):
+    resumed = common.Resumed(tmp_path, {"args": {"total_timesteps": 1000}}, {}, 800, [b"step,x\n"])
+    common.continue_run(resumed, 1000, torch.device("cuda:0"))  # a config.json without a device: no warning
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["evaluations.csv"]
+    assert capsys.readouterr().err == ""
+
+
+def test_an_offline_checkpoint_into_an_online_run_is_refused(tmp_path):
+    resumed = _resumed(tmp_path, dataset="9bc7a54ee8d76fedb2bd7e654d25dbff")
+    with pytest.raises(common.ConfigError) as err, common.loading_checkpoint(resumed, None):
+        pass
+    assert str(err.value) == f"--resume {tmp_path}: the dataset is not the one the run trained on"

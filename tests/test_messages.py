@@ -797,3 +797,86 @@ def test_an_auto_alpha_run_s_footer_gives_the_alpha_of_its_last_update(in_tmp, c
     lines = capsys.readouterr().out.splitlines()
     assert f"  --alpha auto: alpha {trained:.3g} at the last update" in lines
     assert not any(line.startswith("  SQT acted after step") for line in lines)
+
+
+FLAT = common.gym.spaces.Box(-1, 1, (3,))
+
+
+class _ClosingSpaces(common.gym.Env):
+    closed: list[str] = []
+
+    def __init__(self, action_space, observation_space, name="?"):
+        self.action_space, self.observation_space, self.name = action_space, observation_space, name
+
+    def close(self):
+        _ClosingSpaces.closed.append(self.name)
+
+
+def _refusal(env_id: str, **spaces) -> str:
+    common.gym.register(env_id, entry_point=_ClosingSpaces, kwargs={**spaces, "name": env_id})
+    try:
+        with pytest.raises(common.ConfigError) as err:
+            common.make_env(env_id)
+        return str(err.value)
+    finally:
+        del common.gym.registry[env_id]
+
+
+def test_an_action_box_unbounded_above_is_refused():
+    action = common.gym.spaces.Box(np.float32([-1, -1]), np.float32([1, np.inf]))
+    assert _refusal("HalfOpenAbove-v0", action_space=action, observation_space=FLAT) == (
+        "HalfOpenAbove-v0 has the action space Box(-1.0, [ 1. inf], (2,), float32); these algorithms need a "
+        "flat Box with finite low and high"
+    )
+
+
+def test_a_scalar_action_box_is_refused_as_not_flat():
+    action = common.gym.spaces.Box(-1.0, 1.0, ())
+    assert _refusal("ScalarAction-v0", action_space=action, observation_space=FLAT) == (
+        "ScalarAction-v0 has the action space Box(-1.0, 1.0, (), float32); these algorithms need a "
+        "flat Box with finite low and high"
+    )
+
+
+def test_a_refused_environment_is_closed():
+    _ClosingSpaces.closed.clear()
+    _refusal("Discrete4Action-v0", action_space=common.gym.spaces.Discrete(4), observation_space=FLAT)
+    assert _ClosingSpaces.closed == ["Discrete4Action-v0"]
+
+
+def test_a_removed_version_with_the_gymnasium_namespace_names_the_current_one():
+    major = common.gym.__version__.split(".")[0]
+    with pytest.raises(common.ConfigError) as err:
+        common.make_env("gymnasium/Pendulum-v0")
+    assert str(err.value) == f"gymnasium/Pendulum-v0 is not available in gymnasium {major}.x: use gymnasium/Pendulum-v1"
+
+
+def _bare_run(**given) -> common.Run:
+    run = object.__new__(common.Run)  # resolve and the header read only these
+    run.args = types.SimpleNamespace(**{"target_entropy": None, "utd_ratio": None, **given})
+    run.resumed, run.sources = None, {"alpha": "command line", "t_switch": "default"}
+    run.resolved = {"env_id": "Hopper-v5", "alpha": 0.1, "t_switch": 500}
+    return run
+
+
+def test_resolve_takes_the_command_line_even_when_it_is_zero():
+    run = _bare_run(utd_ratio=0)
+    assert run.resolve("target_entropy", -1.5, "REDQ's table") == -1.5
+    assert run.resolve("utd_ratio", 20, "REDQ's default") == 0
+    assert run.sources == {"alpha": "command line", "t_switch": "default", "target_entropy": "REDQ's table",
+                           "utd_ratio": "command line"}  # fmt: skip
+    assert run.resolved == {"env_id": "Hopper-v5", "alpha": 0.1, "t_switch": 500, "target_entropy": -1.5,
+                            "utd_ratio": 0}  # fmt: skip
+
+
+def test_the_header_names_each_worked_out_value_with_its_source(tmp_path):
+    run = _bare_run(total_timesteps=1000, offline=False, bf16=False, cuda_graphs=False, sqt_form="bootstrap",
+                    compile=False)  # fmt: skip
+    run.resolve("target_entropy", -1.5, "REDQ's table")
+    run.resolve("utd_ratio", 20, "REDQ's default")
+    run.resolved["use_checkpoints"] = False  # TD7's: worked out, with no source, not on this line
+    run.algorithm, run.controller, run.t_switch, run.learning_starts = "REDQ", None, 500, 100
+    run.env_id, run.env_kwargs, run.data, run.device = "Hopper-v5", {}, None, torch.device("cpu")
+    run.compile_reason, run.run_dir, run.notes = "short run", tmp_path, []
+    lines = common.header(run).splitlines()
+    assert lines[2] == "  --target-entropy -1.5 (REDQ's table); --utd-ratio 20 (REDQ's default)"
