@@ -1315,19 +1315,26 @@ def test_an_offline_run_records_its_device_and_charts_its_d4rl_scores(in_tmp, d4
     assert charted == pytest.approx(scores, abs=1e-4)
 
 
-def _open_fds() -> int:
-    return len(os.listdir("/proc/self/fd"))
-
-
-@pytest.mark.skipif(not Path("/proc/self/fd").is_dir(), reason="counts open descriptors in /proc")
 def test_a_filesystem_without_locks_leaves_no_descriptor_open(tmp_path, monkeypatch):
+    """The directory's descriptor, opened for the lock the filesystem refuses, is closed (counted by the calls,
+    not /proc: another thread's descriptors would move that count)."""
+    opened, closed, real_open, real_close = [], [], os.open, os.close
+
     def refuse(fd, op):
         raise OSError(38, "Function not implemented")
 
     monkeypatch.setattr(common, "fcntl", types.SimpleNamespace(flock=refuse, LOCK_EX=2, LOCK_NB=4))
-    before = _open_fds()
+
+    def recording_open(path, *args, **kwargs):
+        fd = real_open(path, *args, **kwargs)
+        opened.extend([fd] if Path(path) == tmp_path else [])
+        return fd
+
+    monkeypatch.setattr(os, "open", recording_open)
+    monkeypatch.setattr(os, "close", lambda fd: closed.append(fd) or real_close(fd))
     assert common.hold_run_dir(tmp_path) is None
-    assert _open_fds() == before
+    monkeypatch.undo()
+    assert len(opened) == 1 and opened[0] in closed
 
 
 def test_a_run_directory_under_a_shared_lock_is_still_refused(tmp_path):
