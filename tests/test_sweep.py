@@ -203,6 +203,12 @@ def test_a_grid_of_one_run_is_counted_singular(capsys, tmp_path):
     assert lines[1] == f"1 run in {tmp_path.resolve()}: 1 new, 0 resume, 0 restart, 0 done"
 
 
+def test_ray_s_resources_are_counted_as_they_read():
+    """Ray counts CPUs and GPUs in floats: the start line says `1 CPU, 0 GPUs`, not `1.0 CPUs`."""
+    assert [sweep.plural(n, "CPU") for n in (1.0, 2.0, 0.5)] == ["1 CPU", "2 CPUs", "0.5 CPUs"]
+    assert sweep.plural(0.0, "GPU") == "0 GPUs" and sweep.plural(1234567, "run") == "1234567 runs"
+
+
 def test_an_env_id_without_its_version_is_the_latest_one_as_the_scripts_take_it(capsys, tmp_path):
     """`Hopper` is Hopper-v5 (gymnasium.make's choice, which each run records): its runs are named and given that
     id, and the same sweep with `Hopper-v5` is the same runs, a finished one found done; presets narrow by it."""

@@ -85,9 +85,10 @@ class SweepError(Exception):
     """Bad input: one line on stderr, exit code 2, before any run starts."""
 
 
-def plural(n: int, word: str) -> str:
-    """`1 run`, `16 runs`: every count the sweep prints."""
-    return f"{n} {word}" if n == 1 else f"{n} {word}s"
+def plural(n: float, word: str) -> str:
+    """`1 run`, `16 runs`, `1 CPU`: every count the sweep prints (Ray counts resources in floats)."""
+    text = f"{n:g}" if isinstance(n, float) else str(n)
+    return f"{text} {word}" if n == 1 else f"{text} {word}s"
 
 
 @dataclass(frozen=True)
@@ -922,7 +923,7 @@ def execute(args: Args, grid: Grid, argv: list[str], previous: dict) -> int:
     start = time.time()
     print(f"sweep: {plural(len(grid.runs), 'run')} ({counts['done']} already done) in {grid.out}; "
           f"{capacity} at once on {'a local Ray' if local else args.address} "
-          f"({resources['CPU']:g} CPUs, {resources['GPU']:g} GPUs)", flush=True)  # fmt: skip
+          f"({plural(resources['CPU'], 'CPU')}, {plural(resources['GPU'], 'GPU')})", flush=True)  # fmt: skip
     tty = sys.stderr.isatty()
     # tqdm's own ETA counts runs; ours (in the postfix) weighs them by their scripts' speed.
     bar = tqdm(total=len(grid.runs), initial=counts["done"], unit="run", desc="sweep", dynamic_ncols=True,
