@@ -165,6 +165,13 @@ def test_the_one_line_errors(name, in_tmp, capsys, d4rl_hdf5):
                          f"error: {argv[-2]} applies only with --alpha auto, which this run does not use")  # fmt: skip
 
 
+def test_several_auto_flags_without_alpha_auto_name_the_first_of_them():
+    td3_sqt = importlib.import_module("td3_sqt")
+    with pytest.raises(common.ConfigError) as err:
+        common.check_args(td3_sqt.Args(alpha=0.5, auto_step=0.1, auto_window=10))
+    assert str(err.value) == "--auto-step applies only with --alpha auto, which this run does not use"
+
+
 def test_a_floor_not_below_the_maximum_is_refused(in_tmp, capsys):
     assert_cli_error(importlib.import_module("td3_sqt").main, ["--alpha", "auto", "--auto-floor", "0.5",
                      "--auto-max", "0.5"], capsys, "--auto-floor 0.5 must be below --auto-max 0.5")  # fmt: skip
@@ -187,6 +194,25 @@ def test_a_run_gives_the_controller_every_step_the_agent_acts_in(in_tmp):
     np.testing.assert_array_equal(samples["actions"].numpy(), np.stack([action for _, action, _ in played[10:20]]))
     assert samples["returns"].tolist() == [0.0] * 10
     assert read_scalars(in_tmp / "run")["auto_alpha/states"] == {5: 0.0, 10: 0.0, 15: 5.0, 20: 10.0}
+
+
+def test_an_episode_s_end_is_charted_at_the_next_step_and_told_to_the_controller_as_it_ended():
+    """Run.end_episode at the end of step 41 (of steps 0, 1, ...): the return and length at step 42, the length
+    and how the episode ended to the controller, and its update, when due, charted under auto_alpha/."""
+    calls = []
+    writer = types.SimpleNamespace(add_scalar=lambda tag, value, step: calls.append((tag, value, step)))
+    ctrl = types.SimpleNamespace(
+        end_episode=lambda length, terminated: calls.append(("end_episode", length, terminated)),
+        due=lambda step: calls.append(("due", step)) or True,
+        update=lambda step, q_taken: calls.append(("update", step, q_taken)) or {"alpha": 0.25, "bias": -1.5},
+    )
+    run = object.__new__(common.Run)
+    run.global_step, run.out, run.controller, run.q_value = 41, types.SimpleNamespace(writer=writer), ctrl, "q"
+    run.env = types.SimpleNamespace(episode_return=12.5, episode_length=7)
+    run.end_episode(False)
+    assert calls == [("charts/episodic_return", 12.5, 42), ("charts/episodic_length", 7, 42),
+                     ("end_episode", 7, False), ("due", 42), ("update", 42, "q"),
+                     ("auto_alpha/alpha", 0.25, 42), ("auto_alpha/bias", -1.5, 42)]  # fmt: skip
 
 
 @pytest.fixture(scope="module")

@@ -648,6 +648,8 @@ BAD_FILES = {  # what `replace` makes of the tiny file, and the message after "d
     "empty": ({k: np.zeros((0, 1)) for k in ("observations", "actions", "rewards", "terminals", "timeouts")},
               "holds no transitions"),
     "nan_observation": ({"observations": NAN_OBSERVATIONS}, "'observations' holds NaN or inf"),
+    "short_rewards": ({"rewards": np.zeros(2)}, "arrays have different lengths "
+                      "{'observations': 3, 'actions': 3, 'rewards': 2, 'terminals': 3, 'timeouts': 3}"),
     "no_episode_ends": ({"timeouts": None}, "needs 'timeouts' (or 'next_observations') to find episode ends"),
     "all_time_limits": ({"timeouts": np.ones(3)}, "no transition has a valid next observation"),
     "minari_file": ({"actions": None, "rewards": None, "episode_0": "group"},
@@ -705,6 +707,51 @@ def test_capture_video_renders_one_rgb_array_frame_of_the_evaluation_env_only(mo
     env.close(), eval_env.close()
 
 
+def test_a_new_run_s_outputs_its_settings_table_and_with_track_one_wandb_run_named_as_its_directory(
+    in_tmp, monkeypatch
+):
+    """TensorBoard (stood in for) gets the settings as a table; --track (wandb stood in for: it is not in
+    requirements.txt) makes wandb.init with the project, entity, the run directory's name, the settings and
+    TensorBoard synced; --capture-video (moviepy neither) records the evaluation env into videos/. Closing closes
+    TensorBoard and wandb, and lets the run's lock on its directory go, so the same process may take it again
+    (as --resume does)."""
+    calls = []
+
+    class Writer:
+        def __init__(self, log_dir, purge_step):
+            calls.append(("writer", log_dir, purge_step))
+
+        def add_text(self, tag, text):
+            calls.append(("text", tag, text))
+
+        def close(self):
+            calls.append(("close",))
+
+    monkeypatch.setattr("torch.utils.tensorboard.SummaryWriter", Writer)
+    wandb = types.ModuleType("wandb")
+    wandb.init, wandb.finish = lambda **kw: calls.append(("init", kw)), lambda: calls.append(("finish",))
+    monkeypatch.setitem(sys.modules, "wandb", wandb)
+    monkeypatch.setattr(common, "record_first_episodes", lambda *given: calls.append(("videos", *given)) or "recorded")
+    args = td3_sqt.Args(track=True, wandb_project_name="proj", wandb_entity="team", capture_video=True, eval_episodes=3)
+    settings = {"seed": 1, "env_id": "Hopper-v5"}
+    run = types.SimpleNamespace(args=args, run_dir=in_tmp / "run", data=None, name="TD3+SQT", script="td3_sqt.py",
+                                settings=settings, sources={}, env_source="", env_kwargs={}, device="cpu",
+                                eval_env="eval env")  # fmt: skip
+    run.run_dir.mkdir()
+    outputs = common.Outputs(run, None)
+    assert calls == [
+        ("writer", str(run.run_dir), None),
+        ("text", "hyperparameters", "|param|value|\n|-|-|\n|seed|1|\n|env_id|Hopper-v5|"),
+        ("init", {"project": "proj", "entity": "team", "name": "run", "config": settings, "sync_tensorboard": True,
+                  "save_code": True}),
+        ("videos", "eval env", run.run_dir / "videos", 3),  # --capture-video: each evaluation's first episode
+    ]  # fmt: skip
+    assert run.eval_env == "recorded"
+    outputs.close()
+    assert calls[4:] == [("close",), ("finish",)]
+    common.os.close(common.hold_run_dir(run.run_dir))  # no lock left held: not "still going"
+
+
 def test_a_dataset_path_s_tilde_is_home_and_a_missing_file_is_named_whatever_its_suffix(tmp_path, monkeypatch):
     """`--dataset=~/d4rl/...` (no shell expands that `~`) is under $HOME; a missing .hdf5 or .h5 file is one
     line, naming the working directory only for a relative path (not a Minari id's message)."""
@@ -737,6 +784,35 @@ def test_minari_dataset_directory_is_accepted(minari_root, episodes):
     data = common.load_offline_dataset(str(directory))
     assert len(data) == sum(len(ep["actions"]) for ep in episodes)
     assert data.source == f"Minari dataset directory {directory}"  # the header's: as given, not its data/ inside
+
+
+def test_a_minari_id_found_nowhere_names_where_it_was_looked_for_and_how_to_get_it(monkeypatch, tmp_path):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    with pytest.raises(common.ConfigError) as err:
+        common.load_offline_dataset("mujoco/hopper/medium-v0")
+    assert str(err.value) == (
+        f"dataset 'mujoco/hopper/medium-v0' is neither a file, a directory, nor a Minari dataset under {tmp_path}/"
+        "minari: fetch it on a machine with internet with `minari download mujoco/hopper/medium-v0` and copy it there "
+        "(MINARI_DATASETS_PATH moves where it is looked for), or see docs/offline.md"
+    )
+
+
+@pytest.mark.parametrize(
+    "episodes, said",
+    [([], "holds no episodes"),
+     ([types.SimpleNamespace(observations={"observation": np.zeros((2, 3))})],
+      "observations must be flat arrays, not <class 'dict'>")],
+    ids=["no_episodes", "dict_observations"],
+)  # fmt: skip
+def test_a_minari_dataset_the_loader_cannot_use_is_one_line_naming_why(episodes, said, monkeypatch):
+    """A Minari dataset without episodes, or with a dict observation space (goal-conditioned ones)."""
+    import minari
+
+    dataset = types.SimpleNamespace(iterate_episodes=lambda: iter(episodes), env_spec=None)
+    monkeypatch.setattr(minari, "load_dataset", lambda name, download: dataset)
+    with pytest.raises(common.ConfigError) as err:
+        common.load_offline_dataset("sqttest/none/made-v0")
+    assert str(err.value) == f"Minari dataset sqttest/none/made-v0: {said}"
 
 
 # --- no process-wide surprise --------------------------------------------------------------------

@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import json
+import types
 
 import pytest
 import torch
@@ -33,6 +34,17 @@ def test_the_expected_critic_updates_of_a_run():
     assert common.expected_updates(1_000_000, 0) == 1_000_000  # offline: every step a gradient step
     assert common.expected_updates(5_000, 1_000) == 4_000  # the README's quickstart
     assert common.expected_updates(1_000, 5_000, 20) == 0  # learning never starts
+
+
+def test_an_offline_run_s_default_counts_every_step_as_an_update(monkeypatch):
+    """Offline, --learning-starts does not apply: 100,000 gradient steps compile by default, 99,999 do not."""
+    monkeypatch.setattr(common, "compile_toolchain_missing", lambda on_gpu: None)
+    td3_sqt = importlib.import_module("td3_sqt")
+    on = f"100,000 critic updates; {ON_LONG}"
+    args = td3_sqt.Args(offline=True, total_timesteps=100_000, learning_starts=25_000)
+    assert common.compile_choice(args, None, 1) == (True, on, f"default: {on}")
+    args = dataclasses.replace(args, total_timesteps=99_999)
+    assert common.compile_choice(args, None, 1)[:2] == (False, f"99,999 critic updates, {OFF_SHORT}")
 
 
 def test_long_runs_compile_short_ones_stay_eager():
@@ -219,6 +231,13 @@ def test_an_old_run_resumes_with_what_it_recorded(in_tmp, capsys, compiled):
         assert len(compiled) - before == (2 if forced else 0)
 
 
+def test_a_run_from_before_compile_resumes_eager():
+    """A config.json whose args have no `compile` at all (a run made before the flag): it ran eagerly."""
+    td3_sqt = importlib.import_module("td3_sqt")
+    resumed = types.SimpleNamespace(config={"args": {"total_timesteps": 1000}})
+    assert common.compile_choice(td3_sqt.Args(), resumed, 1)[:2] == (False, "as the run started")
+
+
 def test_resuming_with_the_default_or_against_what_the_run_used(in_tmp, capsys, compiled):
     tiny_run(capsys, run_dir="run")
     td3_sqt = importlib.import_module("td3_sqt")
@@ -253,6 +272,14 @@ def test_a_compiled_run_resumed_in_a_copy_without_the_speed_section_says_why(in_
     args = common.resume_args(td3_sqt.Args, "run", "td3_sqt.py", total_timesteps=90)
     with pytest.raises(common.ConfigError, match=expected):  # --compile's default on resume: the run's own
         td3_sqt.train(dataclasses.replace(args, compile=None))
+
+
+def test_speed_flags_in_a_copy_without_the_speed_section_name_the_first_one_given(monkeypatch):
+    monkeypatch.delitem(vars(common), "check_speed_flags")  # as in a copy cut before the speed flags
+    td3_sqt = importlib.import_module("td3_sqt")
+    with pytest.raises(common.ConfigError) as err:
+        common.check_args(td3_sqt.Args(bf16=True, cuda_graphs=True))
+    assert str(err.value) == "--bf16 needs the speed flags section of common.py, which this copy does not have"
 
 
 def test_a_forced_compile_choice_is_the_flag_s_even_without_the_toolchain():

@@ -33,6 +33,7 @@ ARM_BF16 = {**ARM, "bf16": True, "i8mm": True}
         ({**X86, "avx512_bf16": True}, None),
         ({**X86, "amx_bf16": True}, None),
         (EPYC, "neither AMX (amx_bf16) nor AVX512-BF16 (avx512_bf16)"),
+        ({**X86, "avx2": False}, "neither AMX (amx_bf16) nor AVX512-BF16 (avx512_bf16)"),  # x86 by SSE2, not AVX2
         (ARM_BF16, None),
         (ARM, "no BF16 extension (bf16)"),
         ({"architecture": "ppc64le"}, None),  # another architecture: no refusal
@@ -56,6 +57,18 @@ def test_bf16_on_a_cpu_without_native_bfloat16_is_the_one_line_error(in_tmp, cap
     monkeypatch.setattr(common, "cpu_bf16_missing", lambda: None)
     monkeypatch.delenv(common.FORCE_BF16)
     common.check_speed_flags(False, True, False, False)  # a CPU with AMX
+
+
+def test_bf16_on_a_gpu_without_bfloat16_is_the_one_line_error_and_on_one_with_it_runs(monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "get_device_name", lambda: "Tesla V100-SXM2-16GB")
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda: False)
+    with pytest.raises(common.ConfigError) as err:
+        common.check_speed_flags(False, True, False, True)
+    assert str(err.value) == "--bf16: this GPU (Tesla V100-SXM2-16GB) has no bfloat16 support"
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda: True)
+    monkeypatch.setattr(common, "cpu_bf16_missing", lambda: "no BF16 extension (bf16)")  # the host CPU's: not asked
+    common.check_speed_flags(False, True, False, True)
 
 
 def test_compile_on_a_gpu_needs_a_c_compiler_and_python_s_headers(monkeypatch, tmp_path):
@@ -178,6 +191,17 @@ def test_an_update_reads_nothing_back_to_the_host(name):
         for alpha in (0.0, 0.3, 0.3, 0.0):  # every step kind: actor steps, TD7's copies, an alpha change
             agent.update(rb.sample(rows), alpha)
     assert mode.reads == []
+
+
+def test_on_cuda_a_copy_to_the_device_is_float32_through_pinned_memory_and_not_waited_for(monkeypatch):
+    calls = []
+    monkeypatch.setattr(torch.Tensor, "pin_memory", lambda self: calls.append(("pin", self.dtype)) or self)
+    monkeypatch.setattr(torch.Tensor, "to", lambda self, device, non_blocking=False: calls.append(
+        ("to", str(device), non_blocking)) or self)  # fmt: skip
+    x = common.HostTransfers("cuda").to_device(np.array([1.0, 2.5]))  # an environment's float64
+    assert calls == [("pin", torch.float32), ("to", "cuda", True)] and x.tolist() == [1.0, 2.5]
+    x = common.HostTransfers("cpu").to_device(np.array([1.0, 2.5]))
+    assert len(calls) == 2 and x.dtype == torch.float32  # on the CPU: no copy
 
 
 @pytest.mark.parametrize("name", SCRIPTS)

@@ -84,6 +84,14 @@ def test_the_ranges_are_the_published_ones():
             assert ranges.get(noise, common.Range(0)) == common.Range(0)
 
 
+def test_a_range_says_whole_number_bounds_without_a_point_and_finite_once():
+    """A copier's Range(0.0, 1.0) reads as the scripts' Range(0, 1) does; a flag without a bound is just "finite"."""
+    assert common.Range(0.0, 1.0).describe(1.5) == "in [0, 1]"
+    assert common.Range(0.5, low_open=True, why="a rate").describe(0.25) == "> 0.5 (a rate)"
+    assert common.Range(2.0).describe(math.inf) == "finite and >= 2"
+    assert common.Range().describe(math.nan) == "finite"
+
+
 # Examples from the command line that were once accepted or ended in a traceback.
 @pytest.mark.parametrize(
     ("argv", "expected", "scripts"),
@@ -141,6 +149,12 @@ def test_train_from_python_takes_numpy_numbers_and_paths():
         common.check_args(args(offline=True, dataset=Path("data.hdf5")))
 
 
+def test_train_from_python_takes_numpy_s_float32_and_bool():
+    """np.float32 is no Python float (np.float64 is) and np.bool_ no bool: what `x > 0` and a float32 array give."""
+    args = importlib.import_module("td3_sqt").Args
+    common.check_args(args(alpha=np.float32(0.5), gamma=np.float32(0.5), cuda=np.bool_(False), save_model=np.True_))
+
+
 def copier_args() -> type:
     """td3_sqt's Args with what a copier adds: a tuple flag (network sizes) and a number without a Range."""
     td3_sqt = importlib.import_module("td3_sqt")
@@ -151,6 +165,34 @@ def copier_args() -> type:
         knob: float = 0.5
 
     return Args
+
+
+def test_a_subclass_s_range_wins_and_one_declared_again_without_a_range_keeps_its_base_s():
+    td3_sqt = importlib.import_module("td3_sqt")
+
+    @dataclasses.dataclass
+    class Args(td3_sqt.Args):
+        eval_freq: typing.Annotated[int, common.Range(10)] = 5000
+        seed: int = 3
+
+    ranges = common.arg_ranges(Args)
+    assert (ranges["eval_freq"], ranges["seed"]) == (
+        common.Range(10),
+        common.Range(0, 2**32 - 1, why="numpy's seed range"),
+    )
+
+
+def test_a_copier_s_flag_of_an_int_or_a_float_takes_a_number():
+    td3_sqt = importlib.import_module("td3_sqt")
+
+    @dataclasses.dataclass
+    class Args(td3_sqt.Args):
+        scale: int | float = 1
+
+    with pytest.raises(common.ConfigError) as err:
+        common.check_args(Args(scale="big"))
+    assert str(err.value) == "--scale takes a number, got 'big'"
+    common.check_args(Args(scale=0.5))
 
 
 def test_a_copier_s_own_flags_a_list_and_a_number_without_a_range(tmp_path):

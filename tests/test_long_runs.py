@@ -1092,6 +1092,36 @@ def test_main_s_exit_codes_for_what_stops_a_run_from_outside(raised, code, said,
         common.main(denied, td3_sqt.Args, "td3_sqt.py", [])
 
 
+def test_a_run_stopped_by_a_signal_exits_128_plus_the_signal_with_its_line(capsys):
+    for signum, code in ((signal.SIGTERM, 143), (signal.SIGINT, 130)):
+        stop = common.Interrupted(signum, 1234, Path("r"), "td3_sqt.py", checkpointed=False)
+
+        def train(args, stop=stop):
+            raise stop
+
+        with pytest.raises(SystemExit) as exc:
+            common.main(train, td3_sqt.Args, "td3_sqt.py", [])
+        said = (
+            f"interrupted by {signum.name} at step 1,234 (--checkpoint-freq 0: no checkpoint); the outputs are kept\n"
+        )
+        assert (exc.value.code, capsys.readouterr().err) == (code, said)
+
+
+def test_a_sigterm_before_the_run_takes_it_over_exits_143_and_main_puts_the_handler_back(capsys):
+    """From main's start until the run's own handler (a checkpoint at a step's end): SIGTERM exits 143 at once."""
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(SystemExit) as exc:
+        common.main(lambda args: signal.raise_signal(signal.SIGTERM), td3_sqt.Args, "td3_sqt.py", [])
+    assert exc.value.code == 143 and signal.getsignal(signal.SIGTERM) is before
+
+
+def test_the_last_of_two_resume_flags_is_the_run_resumed(in_tmp, capsys):
+    """tyro takes a repeated flag's last value: so do the run's settings, read before tyro parses."""
+    with pytest.raises(SystemExit) as exc:
+        common.main(lambda args: None, td3_sqt.Args, "td3_sqt.py", ["--resume", "first", "--resume", "second"])
+    assert (exc.value.code, capsys.readouterr().err) == (2, "error: --resume second: no such directory\n")
+
+
 def test_the_dataset_fingerprint_covers_every_array():
     """A resumed offline run must train on the same data: the same arrays give the same fingerprint, one value
     changed in any of them (a terminal flag too) another."""

@@ -236,6 +236,29 @@ def test_two_ends_of_training_steps_at_one_clock_reading_time_nothing():
     bar.close()
 
 
+def test_the_bar_redraws_each_second_on_a_terminal_else_each_30_seconds_and_follows_the_width(monkeypatch):
+    """A bar on a terminal redraws at most once a second, one in a log file every 30 s (a line each time);
+    at every step that time allows (miniters 1), as wide as the terminal is now; a caller's setting wins."""
+    for tty, interval in ((True, 1.0), (False, 30.0)):
+        monkeypatch.setattr(sys, "stderr", types.SimpleNamespace(isatty=lambda tty=tty: tty))
+        bar = common.Progress(0, "TD3+SQT Hopper-v5", 1000, file=io.StringIO())
+        assert (bar.mininterval, bar.miniters, callable(bar.dynamic_ncols)) == (interval, 1, True)
+        bar.close()
+    bar = common.Progress(0, "TD3+SQT Hopper-v5", 1000, file=io.StringIO(), mininterval=0, dynamic_ncols=False)
+    assert (bar.mininterval, bar.dynamic_ncols) == (0, False)
+    bar.close()
+
+
+def test_the_bar_s_note_is_the_last_evaluation_sqt_s_alpha_once_it_acts_and_the_compile_note():
+    run = object.__new__(common.Run)  # _postfix reads these three alone
+    run.evaluations, run.trained_alpha, run.compiling = [], 0.0, False
+    assert run._postfix() == ""
+    run.evaluations = [{"return_mean": 12.34}, {"return_mean": -3.456}]
+    assert run._postfix() == "eval -3.5"  # alpha 0: SQT does not act yet, nothing said of it
+    run.trained_alpha, run.compiling = 0.012345, True
+    assert run._postfix() == "eval -3.5, alpha 0.0123, compiling the update"
+
+
 BOX_RUN = dict(env_id="sqt_test_envs:RecordingBox-v0", total_timesteps=20, learning_starts=8, eval_episodes=1,
                batch_size=4)  # fmt: skip
 
@@ -406,6 +429,18 @@ def test_a_bad_number_is_one_line(name, in_tmp, capsys):
     assert_cli_error(main, ["--total_timesteps", "1e6"], capsys, "--total-timesteps takes an integer, got '1e6'")
 
 
+def test_a_word_that_is_none_of_a_flag_s_words_or_a_fraction_for_an_integer_is_one_line(in_tmp, capsys):
+    """`--sqt-form foo` (tyro's box before), and `--total-timesteps 1.5` with no `write` hint (only 1e6 is whole)."""
+    td3_sqt = importlib.import_module("td3_sqt")
+    for argv, said in (
+        (["--sqt-form", "foo"], "error: --sqt-form takes bootstrap or eq11, got 'foo'"),
+        (["--total-timesteps", "1.5"], "error: --total-timesteps takes an integer, got '1.5'"),
+    ):
+        with pytest.raises(SystemExit) as exc:
+            td3_sqt.main(argv)
+        assert (exc.value.code, capsys.readouterr().err) == (2, said + "\n")
+
+
 def test_none_is_a_value_of_the_flags_that_take_it(in_tmp, capsys):
     """`--alpha None`, `--t-switch None`: the paper's value (a driver's command line resets a flag so); a flag
     without None among its values still refuses it in one line."""
@@ -528,6 +563,8 @@ def test_a_flag_typo_is_one_line_naming_the_flag_meant(name, in_tmp, capsys):
         ("--device", None),  # (before: --env-id)
         ("--eval-frq", "--eval-freq"),
         ("--t", None),  # begins --total-timesteps, --t-switch, --tau, --torch-threads, ...: none of them
+        ("--gama", "--gamma"),  # close by difflib's default cutoff (0.6), not by a stricter one
+        ("--total_timestep", "--total-timesteps"),  # named as given, underscore and all
     ],
 )
 def test_a_flag_typo_names_a_flag_only_where_one_is_meant(given, meant, in_tmp, capsys):

@@ -198,6 +198,29 @@ def test_adam_step_is_torch_s_adam(compiled):
         assert optimizer.state[q]["step"] == torch_adam.state[p]["step"] == 1000
 
 
+def test_a_device_scalar_holds_its_latest_value_in_one_tensor():
+    """SQT's alpha as the steps read it: 0 before it is set, then each value set, up or down, in the same tensor."""
+    scalar = common.DeviceScalar("cpu")
+    tensor = scalar.tensor
+    assert scalar.set(0.0) is tensor and tensor.item() == 0.0
+    for value in (0.5, 0.25, 0.0):
+        assert scalar.set(value) is tensor and (tensor.item(), scalar.value) == (value, value)
+
+
+def test_adam_state_of_a_fresh_optimizer_is_adam_s_and_only_cuda_graphs_mark_it_static():
+    """Before any step: a step count of 0 and zero moments per parameter, as torch's Adam makes them; with
+    `static` (--cuda-graphs) the parameters and the state are marked static, else none is."""
+    for static in (False, True):
+        params = [torch.ones(2, requires_grad=True), torch.ones(3, requires_grad=True)]
+        optimizer = torch.optim.Adam(params, lr=0.5, betas=(0.8, 0.9), eps=1e-6)
+        (ps, exp_avgs, exp_avg_sqs, steps), hyper = common.adam_state(optimizer, static=static)
+        assert ps == params and hyper == {"lr": 0.5, "betas": (0.8, 0.9), "eps": 1e-6}
+        assert [s.item() for s in steps] == [0.0, 0.0] and [t.tolist() for t in exp_avgs + exp_avg_sqs] == [
+            [0.0, 0.0], [0.0, 0.0, 0.0]] * 2  # fmt: skip
+        marked = [getattr(t, "_dynamo_static_input_type", None) for t in ps + exp_avgs + exp_avg_sqs + steps]
+        assert marked == ["unguarded" if static else None] * 8
+
+
 @pytest.mark.parametrize("make, got", [
     (lambda p: torch.optim.Adam([p], weight_decay=0.01), "Adam with weight_decay"),
     (lambda p: torch.optim.Adam([p], amsgrad=True, maximize=True), "Adam with amsgrad, maximize"),
@@ -228,6 +251,16 @@ def test_minimize_steps_every_parameter_group_and_only_the_optimizer_s_parameter
     optimizer = torch.optim.SGD([{"params": [a]}, {"params": [b], "lr": 0.5}], lr=0.25)
     common.minimize(((a + 2 * b) * other).sum(), optimizer)
     assert a.tolist() == [0.75, 0.75] and b.tolist() == [0.0, 0.0] and other.grad is None
+
+
+def test_a_step_runs_in_bfloat16_autocast_only_under_bf16():
+    seen = []
+    optimizer = torch.optim.Adam([torch.zeros(1, requires_grad=True)])
+    for bf16 in (True, False):
+        step = common.Step(lambda *_: seen.append((torch.is_autocast_enabled("cpu"), torch.get_autocast_dtype("cpu"))),
+                           [optimizer], types.SimpleNamespace(compile=False, cuda_graphs=False, bf16=bf16))  # fmt: skip
+        step()
+    assert seen == [(True, torch.bfloat16), (False, torch.bfloat16)]  # (autocast's CPU dtype is bfloat16 when off)
 
 
 @pytest.mark.parametrize("algo", WHOLE_STEP, indirect=True)
@@ -377,6 +410,18 @@ def test_speed_flags_need_what_they_use(algo, in_tmp, capsys, monkeypatch):
     monkeypatch.setattr(common.shutil, "which", lambda name: None)
     monkeypatch.delenv("CXX", raising=False)
     assert_cli_error(algo.main, ["--compile", "--no-cuda"], capsys, "--compile: no C++ compiler: g++ not found")
+
+
+def test_cuda_graphs_with_compile_need_a_cuda_device_too(monkeypatch):
+    """--compile --cuda-graphs on a CPU (or with --no-cuda on a GPU machine): no graph to replay, the one-line error."""
+    monkeypatch.setattr(common, "compile_toolchain_missing", lambda on_gpu: None)
+    expected = "^--cuda-graphs needs --compile and a CUDA device \\(it replays the compiled update\\)$"
+    with pytest.raises(common.ConfigError, match=expected):
+        common.check_speed_flags(True, False, True, True)  # --cuda, but no GPU here
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    with pytest.raises(common.ConfigError, match=expected):
+        common.check_speed_flags(True, False, True, False)  # --no-cuda
+    common.check_speed_flags(True, False, True, True)
 
 
 # --- denormal floats -------------------------------------------------------------------------
