@@ -215,6 +215,27 @@ def test_an_episode_s_end_is_charted_at_the_next_step_and_told_to_the_controller
                      ("auto_alpha/alpha", 0.25, 42), ("auto_alpha/bias", -1.5, 42)]  # fmt: skip
 
 
+def test_td7_gives_the_controller_only_the_steps_its_policy_acts_in(in_tmp):
+    """TD7's policy acts from the first episode end at or after learning_starts (5: the end of step 9). The
+    episode of steps 5-9, from learning_starts on but random (the action space's samples, not the policy's),
+    is left out: the controller's window holds the episodes of steps 10-14 and 15-19 only, their actions in
+    the agent's [-1, 1] space (the buffer's), their returns complete (0) because each episode terminated."""
+    import sqt_test_envs
+
+    td7_sqt = importlib.import_module("td7_sqt")
+    sqt_test_envs.RecordingBox.RECORDED.clear()
+    td7_sqt.train(td7_sqt.Args(env_id="sqt_test_envs:RecordingBox-v0", seed=3, total_timesteps=20, learning_starts=5,
+                               batch_size=4, hidden_dim=16, zs_dim=8, eval_freq=20, eval_episodes=1, alpha="auto",
+                               auto_interval=5, auto_min_states=10, checkpoint_freq=20, run_dir="run"))  # fmt: skip
+    (played,) = [env.steps for env in sqt_test_envs.RecordingBox.RECORDED if env.reset_seeds[:1] == [3]]
+    samples = load(in_tmp / "run")["loop"]["alpha_controller"]["samples"]
+    np.testing.assert_array_equal(samples["obs"].numpy(), np.stack([obs for obs, _, _ in played[10:20]]))
+    scale, bias = np.array([1.0, 2.5]), np.array([0.0, 0.5])  # RecordingBox's bounds [-1, 1] x [-2, 3]
+    agents = np.stack([(action - bias) / scale for _, action, _ in played[10:20]])
+    np.testing.assert_allclose(samples["actions"].numpy(), agents, rtol=0, atol=1e-6)
+    assert samples["returns"].tolist() == [0.0] * 10
+
+
 @pytest.fixture(scope="module")
 def auto_runs(tmp_path_factory):
     """`auto_runs(name)`: (straight run to T, run to T/2 extended to T) of script `name`."""

@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import json
+import math
 import types
 
 import pytest
@@ -155,6 +156,37 @@ def test_a_long_run_compiles(in_tmp, capsys, compiled, monkeypatch):
     assert line == f"  --compile: on (40 critic updates; {ON_LONG})"
     assert recorded(config) == (True, f"default: 40 critic updates; {ON_LONG}")
     assert compiled == ["critic_step", "actor_step"]
+
+
+# The steps each script's agent builds through common.Step, in the order it builds them.
+STEPS = {
+    "td3_sqt": ["critic_step", "actor_step"],
+    "td7_sqt": ["encoder_step", "critic_step", "actor_step"],
+    "maxmin_sqt": ["critic_step", "actor_step"],
+    "redq_sqt": ["critic_step", "actor_step"],
+}
+
+
+@pytest.mark.compiles_by_default
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_every_script_builds_its_steps_with_the_compile_its_run_decided(name, in_tmp, monkeypatch):
+    """The default is decided in common.Run (run.args); the agent must be built from those args, not the ones
+    train() was given (compile None: no step compiled, whatever the header says). Here every run is "long"
+    and compile_step hands back the step itself (nothing is compiled, the compiled path runs eagerly)."""
+    names = []
+    monkeypatch.setattr(common, "COMPILE_FROM_UPDATES", 1)
+    monkeypatch.setattr(common, "compile_step", lambda fn, cuda_graphs, device: names.append(fn.__name__) or fn)
+    module = importlib.import_module(name)
+    small = {
+        "td7_sqt": dict(hidden_dim=16, zs_dim=8),
+        "maxmin_sqt": dict(num_q=2),
+        "redq_sqt": dict(num_q=2, utd_ratio=1),
+    }
+    result = module.train(module.Args(env_id="sqt_test_envs:RecordingBox-v0", total_timesteps=12, learning_starts=4,
+                                      batch_size=4, eval_freq=12, eval_episodes=1, **small.get(name, {})))  # fmt: skip
+    assert names == STEPS[name]
+    config = json.loads((result["run_dir"] / "config.json").read_text())
+    assert config["args"]["compile"] is True and math.isfinite(result["metrics"]["losses/qf_loss"])
 
 
 def test_a_long_run_without_the_toolchain_stays_eager_and_says_why(in_tmp, capsys, compiled, monkeypatch):

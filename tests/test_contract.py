@@ -204,6 +204,15 @@ def test_published_hyperparameters_are_the_defaults(script, algo):
     assert {name: getattr(args, name) for name in expected} == expected
 
 
+# checkpoint.pt's default interval in steps: common.RunArgs' 10,000, sooner where a step costs more (a TD7
+# step, REDQ's 20 critic updates): the defaults docs/long-runs.md gives and prices.
+CHECKPOINT_FREQ = {"td3_sqt": 10_000, "td7_sqt": 5_000, "maxmin_sqt": 10_000, "redq_sqt": 1_000}
+
+
+def test_each_scripts_checkpoint_interval_default(script, algo):
+    assert algo.Args().checkpoint_freq == CHECKPOINT_FREQ[script.name]
+
+
 # --- the uniform replay buffer (TD3, MaxMin, REDQ; TD7's LAP buffer is in test_td7.py) ---------
 @pytest.mark.parametrize("name", ["td3_sqt", "maxmin_sqt", "redq_sqt"])
 def test_replay_buffer_rows_ring_and_uniform_sample(name):
@@ -272,6 +281,13 @@ def test_time_limits_are_not_terminal_and_keep_the_true_final_state(script, reco
         np.testing.assert_allclose(buffer["obs"][t].numpy(), obs, rtol=0, atol=1e-7)
         np.testing.assert_allclose(buffer["next_obs"][t].numpy(), true_next, rtol=0, atol=1e-6)
         assert (k == 0) == (t == 0 or t - 1 in ends)
+
+
+def test_an_online_buffer_holds_at_most_total_timesteps_transitions(script, recording_run):
+    """The replay buffer's capacity is min(--buffer-size, --total-timesteps): a 20-step run allocates its 20
+    rows, not the default 1,000,000 (on a GPU, memory the run never uses)."""
+    result, _, _ = recording_run(script.name, **TIME_LIMIT_RUN[script.name])
+    assert saved_buffer(result["run_dir"])["capacity"] == 20
 
 
 # The first step the policy acts in (online): learning_starts; TD7 the step after the first episode
@@ -453,6 +469,20 @@ def test_offline_run_on_minari_dataset(script, algo, in_tmp, minari_id):
     # The paper's Hopper values (Tables 5 and 6); its t_switch is not reached in 200 steps.
     assert (result["alpha"], result["t_switch"]) == script.paper_hopper
     assert result["metrics"]["losses/sqt_penalty"] == 0.0
+
+
+def test_offline_without_normalize_states_leaves_the_states_raw(script, algo, offline_recording_run):
+    """--no-normalize-states: the saved policy's state map is the identity (mean 0, std 1), so it trains and
+    acts on the raw states, whatever the script's default (on for TD3, MaxMin and REDQ, off for TD7)."""
+    small = {
+        "td3_sqt": {},
+        "td7_sqt": {"hidden_dim": 16, "zs_dim": 8},
+        "maxmin_sqt": {"num_q": 3},
+        "redq_sqt": {"num_q": 3},
+    }
+    result, _ = offline_recording_run(script.name, normalize_states=False, **small[script.name])
+    actor = algo.load_actor(result["run_dir"] / "model.pt")
+    assert torch.equal(actor.obs_mean, torch.zeros(3)) and torch.equal(actor.obs_std, torch.ones(3))
 
 
 # --- --run-dir -------------------------------------------------------------------------------

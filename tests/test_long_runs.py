@@ -754,6 +754,15 @@ def test_buffer_checkpoint_holds_only_the_filled_part():
     assert (again.size, again.ptr) == (10, 10) and torch.equal(again.obs, rb.obs)
 
 
+@pytest.mark.parametrize("name", ["td3_sqt", "maxmin_sqt", "redq_sqt"])
+def test_an_offline_checkpoint_holds_no_copy_of_the_dataset(name, offline_recording_run):
+    """Offline the replay buffer is the dataset, read again on resume: checkpoint.pt holds no buffer (else
+    every checkpoint of a D4RL run would copy its million transitions)."""
+    result, _ = offline_recording_run(name, **({} if name == "td3_sqt" else {"num_q": 3}))
+    state = torch.load(result["run_dir"] / "checkpoint.pt", weights_only=False)
+    assert state["step"] == 10 and state["buffer"] is None
+
+
 def test_a_metric_that_is_not_one_number_is_named():
     """A copier's per-sample penalty logged as a metric: torch.stack's "stack expects each tensor to be equal
     size" named none of them."""

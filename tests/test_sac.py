@@ -500,6 +500,13 @@ def test_bad_redq_num_min(argv, expected, in_tmp, capsys):
     assert_cli_error(redq_sqt.main, argv, capsys, expected)
 
 
+def test_redq_num_min_may_be_every_critic():
+    """M = N is a subset REDQ may take (the min over all N critics, MaxMin's target); M = N + 1 is refused."""
+    redq_sqt.check_settings(redq_sqt.Args(num_q=3, num_min=3))
+    with pytest.raises(common.ConfigError, match=r"^--num-min must be in \[1, --num-q = 3\], got 4$"):
+        redq_sqt.check_settings(redq_sqt.Args(num_q=3, num_min=4))
+
+
 @pytest.mark.parametrize("name", ["maxmin_sqt", "redq_sqt"])
 def test_target_entropy_with_a_fixed_ent_coef_is_refused(name, in_tmp, capsys):
     """A fixed --ent-coef turns SAC's tuning off, so a --target-entropy beside it would be silently unused."""

@@ -14,6 +14,7 @@ import types
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 from conftest import SMOKE, SMOKE_OVERRIDES, assert_cli_error
 from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 
@@ -424,6 +425,46 @@ def test_cuda_graphs_with_compile_need_a_cuda_device_too(monkeypatch):
     common.check_speed_flags(True, False, True, True)
 
 
+# What each script's critic step reads in place at a fixed address besides its optimizers' tensors.
+STATIC = {
+    "td3_sqt": lambda agent: [agent.sqt_alpha.tensor],
+    "td7_sqt": lambda agent: [agent.sqt_alpha.tensor, agent.running_min, agent.running_max],
+    "maxmin_sqt": lambda agent: [agent.sqt_alpha.tensor],
+    "redq_sqt": lambda agent: [agent.sqt_alpha.tensor],
+}
+
+
+def test_cuda_graphs_mark_the_critic_steps_persistent_inputs_static(algo, monkeypatch):
+    """Under --compile --cuda-graphs each Step marks what its step reads or updates in place (SQT's alpha;
+    TD7's running min and max) static, the same tensors the agent holds, and nothing else: an input left
+    unmarked makes inductor skip the graphs, or copy alpha into the graph once and replay that copy."""
+    marked = []
+    monkeypatch.setattr(common, "compile_step", lambda fn, cuda_graphs, device: fn)  # nothing compiled here
+    monkeypatch.setattr(torch._dynamo, "mark_static_address", marked.append)
+    agent, _ = make_agent(algo, compile=True, cuda_graphs=True)
+    assert [id(t) for t in marked] == [id(t) for t in STATIC[algo.__name__](agent)]
+
+
+def test_alpha_reaches_the_critic_step_as_the_one_device_tensor(algo, monkeypatch):
+    """Every critic step gets SQT's alpha as the agent's persistent 0-dim tensor (common.DeviceScalar), holding
+    that update's alpha: a Python float would make a compiled step recompile for each new alpha (a ramp,
+    --alpha auto), and a new tensor each update would not be the static input a CUDA graph reads in place."""
+    agent, rb = make_agent(algo)
+    critic_update, seen = agent.critic_update, []
+
+    def recording(*inputs):
+        seen.append((inputs[5], float(inputs[5])))
+        return critic_update(*inputs)
+
+    monkeypatch.setattr(agent, "critic_update", recording)
+    rows = agent.args.batch_size * getattr(agent.args, "utd_ratio", 1)
+    for alpha in (0.0, 0.5, 0.25):
+        agent.update(rb.sample(rows), alpha)
+    per_update = getattr(agent.args, "utd_ratio", 1)
+    assert [value for _, value in seen] == [a for a in (0.0, 0.5, 0.25) for _ in range(per_update)]
+    assert all(tensor is agent.sqt_alpha.tensor for tensor, _ in seen)
+
+
 # --- denormal floats -------------------------------------------------------------------------
 SMALLEST_DENORMAL = torch.tensor(1, dtype=torch.int32).view(torch.float32)  # 1.4e-45, a 0-dim tensor
 
@@ -525,3 +566,24 @@ def test_bf16_keeps_float32_where_it_matters(algo):
     with bf16.critic_update.autocast:  # as the critic step runs it
         outputs = bf16.critic_loss(obs, actions, rewards, next_obs, dones, 0.5)
     assert all(t.dtype == torch.float32 for t in outputs[:3])  # loss, Q values, then target or std[B]
+
+
+@pytest.mark.parametrize("algo", ["td3_sqt", "td7_sqt"], indirect=True)
+def test_bf16_runs_the_actors_output_layer_in_float32_on_bfloat16_hidden_activations(algo):
+    """Under --bf16's autocast the actor's hidden layers run in bfloat16 and its output layer in float32 on
+    them (an action needs more than bfloat16's 8 bits): the action is tanh of the float32 layer on those
+    activations, to float32 round-off, not of the bfloat16 layer's output (off by up to 2^-8 of it)."""
+    agent, rb = make_agent(algo, bf16=True)
+    obs, actor = rb.sample(16)[0], agent.actor
+    with agent.actor_update.autocast:  # as the actor step runs it
+        if algo.__name__ == "td3_sqt":
+            fc1, relu1, fc2, relu2, out_layer, _ = actor.net
+            hidden, action = relu2(fc2(relu1(fc1(obs)))), actor(obs)
+            scale, bias = actor.action_scale, actor.action_bias
+        else:
+            zs, out_layer = agent.fixed_encoder.zs(obs), actor.l3
+            hidden = F.relu(actor.l2(F.relu(actor.l1(algo.avg_l1_norm(actor.l0(obs)), zs))))
+            action, scale, bias = actor(obs, zs), 1.0, 0.0
+    assert hidden.dtype == torch.bfloat16 and action.dtype == torch.float32
+    expected = torch.tanh(F.linear(hidden.float(), out_layer.weight, out_layer.bias)) * scale + bias
+    torch.testing.assert_close(action, expected, rtol=0, atol=1e-6)

@@ -7,8 +7,10 @@ promises is in test_contract.py."""
 
 from __future__ import annotations
 
+import copy
 import io
 import math
+import types
 from pathlib import Path
 
 import gymnasium as gym
@@ -490,6 +492,43 @@ def test_without_checkpoints_the_policy_trains_every_step_and_is_evaluated_and_s
             np.testing.assert_allclose(action, policy.act(torch.as_tensor(obs)).numpy(), rtol=0, atol=1e-6)
 
 
+def test_each_checkpoint_is_charted_with_its_minimum_return_at_its_episodes_end(recording_run):
+    """charts/checkpoint_return: each time an assessed policy becomes the checkpoint, its minimum return (all
+    of RecordingBox's are 0), at the step its assessment's episode ended: steps 15 and 20 (ends of 14, 19)."""
+    result, _, _ = recording_run("td7_sqt", **RECORDING)
+    assert read_scalars(result["run_dir"])["charts/checkpoint_return"] == {15: 0.0, 20: 0.0}
+
+
+def test_longer_assessments_start_from_the_burst_that_passes_steps_before_checkpointing(recording_run):
+    """The switch to max_eps_when_checkpointing (20) episodes per assessment counts training steps, not
+    environment steps: with steps_before_checkpointing 3 the first burst (training steps 0 -> 5, at step
+    14's end) passes it, so step 19's episode is the first of 20 and no burst follows: 5 updates in all."""
+    result, _, _ = recording_run("td7_sqt", **RECORDING, steps_before_checkpointing=3)
+    assert torch.load(result["run_dir"] / "model.pt", weights_only=False)["training_steps"] == 5
+    loop = torch.load(result["run_dir"] / "checkpoint.pt", weights_only=False)["loop"]
+    assert (loop["checkpointer"]["max_eps_before_update"], loop["checkpointer"]["eps_since_update"]) == (20, 1)
+
+
+def test_a_runs_checkpoint_schedule_takes_its_three_flags(in_tmp, monkeypatch):
+    """--max-eps-when-checkpointing, --steps-before-checkpointing and --reset-weight reach the run's
+    Checkpointer, whose defaults (20, 750,000, 0.9) they would otherwise silently be."""
+    made = []
+
+    class Recording(td7_sqt.Checkpointer):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            made.append(self)
+
+    monkeypatch.setattr(td7_sqt, "Checkpointer", Recording)
+    flags = dict(max_eps_when_checkpointing=3, steps_before_checkpointing=7, reset_weight=0.5)
+    tiny = dict(
+        total_timesteps=2, learning_starts=1, hidden_dim=16, zs_dim=8, batch_size=4, eval_freq=2, eval_episodes=1
+    )
+    td7_sqt.train(td7_sqt.Args(env_id="sqt_test_envs:RecordingBox-v0", **tiny, **flags))
+    (ckpt,) = made
+    assert (ckpt.max_eps_when_checkpointing, ckpt.steps_before_checkpointing, ckpt.reset_weight) == (3, 7, 0.5)
+
+
 def test_evaluation_acts_with_the_checkpoint_and_its_q_estimate_is_the_critics_mean(recording_run):
     """The evaluation's actions are the checkpoint policy's, mapped to the bounds, without noise;
     the last evaluation's Q estimate is the mean over its 5 states of the mean of both heads at
@@ -534,6 +573,13 @@ def test_offline_evaluation_and_q_estimate_normalize_the_raw_states(offline_reco
     last = result["evaluations"][-1]
     assert (last["step"], last["bias_states"]) == (10, 5)
     assert last["q_estimate"] == pytest.approx(q, rel=1e-5, abs=1e-7)
+
+
+def test_offline_td7_makes_one_training_step_per_step(offline_recording_run):
+    """Offline --total-timesteps counts gradient steps (as --t-switch does): the 10-step run trained 10 times,
+    one TD7 update a step, never in bursts (no policy checkpoints offline)."""
+    result, _ = offline_recording_run("td7_sqt", hidden_dim=16, zs_dim=8)
+    assert torch.load(result["run_dir"] / "model.pt", weights_only=False)["training_steps"] == 10
 
 
 def test_offline_actions_are_mapped_to_the_agents_action_space(in_tmp, monkeypatch, box_hdf5):
@@ -583,6 +629,30 @@ def test_checkpoint_schedule_on_scripted_returns():
     assert ckpt.end_episode(7, 17.0, training_steps=1106) == (False, 17)
     assert ckpt.best_min_return == 18.5
     assert ckpt.end_episode(5, 40.0, training_steps=1123) == (False, 0)  # a fresh assessment
+
+
+def test_the_first_assessed_policy_becomes_the_checkpoint_whatever_its_return():
+    """Before any checkpoint there is no minimum to beat (-inf): the first assessment saves its policy even
+    with a negative return (a fresh bar of 0 would keep the untrained initial policy instead)."""
+    ckpt = td7_sqt.Checkpointer()
+    assert ckpt.end_episode(5, -100.0, training_steps=0) == (True, 5)
+    assert ckpt.best_min_return == -100.0
+
+
+def test_the_loop_state_brings_back_whether_the_policy_acts_the_burst_and_the_checkpointer():
+    """Training's part of checkpoint.pt: a run resumed before its policy acts goes on with random actions,
+    the rest of a cut burst and its alpha come back, and so do the Checkpointer's counters."""
+    run = types.SimpleNamespace(args=types.SimpleNamespace(offline=False))
+    saved = td7_sqt.Training(None, run, td7_sqt.Checkpointer())
+    saved.left, saved.alpha = 7, 0.25
+    saved.checkpointer.end_episode(5, 3.0, training_steps=0)
+    state = copy.deepcopy(saved.state_dict())
+    resumed = td7_sqt.Training(None, run, td7_sqt.Checkpointer())
+    resumed.allow_train = True
+    resumed.load_state_dict(state)
+    assert (resumed.allow_train, resumed.left, resumed.alpha) == (False, 7, 0.25)
+    assert resumed.checkpointer.state_dict() == saved.checkpointer.state_dict()
+    assert resumed.checkpointer.best_min_return == 3.0
 
 
 def test_checkpoint_switch_happens_at_the_exact_training_step():
