@@ -216,6 +216,32 @@ def test_cells_with_one_seed_are_warned(tmp_path: Path, capsys: pytest.CaptureFi
     assert "warning: TD3 on Hopper (MuJoCo) (n=1: no comparison): left out of aggregates.md" in captured.err
 
 
+def scored_row(base: list[float], sqt: list[float]) -> rundata.Row:
+    """A TD3 row on Hopper (MuJoCo) of runs evaluated once, at step 10 of 10, with these final scores."""
+    row = rundata.Row("TD3", "Hopper (MuJoCo)")
+    for side, finals in ((row.base, base), (row.sqt, sqt)):
+        for seed, final in enumerate(finals, start=1):
+            side.append(rundata.Run(Path(f"{seed}"), "TD3", side is row.sqt, row.env, False, False, seed, 10, 5, {},
+                                    np.array([10]), np.array([final]), np.array([np.nan])))  # fmt: skip
+    return row
+
+
+@pytest.mark.filterwarnings("error")  # numpy's "Degrees of freedom <= 0" on stderr is not the user's
+def test_one_seed_has_no_std_and_no_numpy_warning() -> None:
+    row = scored_row([100.0], [])
+    n, mean, std = rundata.summarize(row.base, window=1)
+    assert (n, mean) == (1, 100.0) and math.isnan(std)
+    assert rundata.summarize(row.sqt, window=1)[0] == 0
+
+
+def test_equal_means_have_an_improvement_of_zero_and_no_better_side() -> None:
+    """Base 100, 120 and +SQT 120, 100: both means 110, Improv. +0.0%, and tables.csv's `better` names neither side
+    (not base, as a plain `sqt_mean > base_mean` would); Welch's interval 0 +- t * 14.1 holds 0."""
+    (record, average) = report.table_records([scored_row([100.0, 120.0], [120.0, 100.0])], 1, None)
+    assert (record["improv_pct"], record["better"], record["welch"]) == (0.0, "", "not resolved")
+    assert (average["rows_averaged"], average["improv_pct"]) == (1, 0.0)
+
+
 def test_a_comparison_needs_two_seeds_a_side(grid: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     """One seed on one side is enough to leave a row out of Improv., bold and the aggregates; the
     other rows keep theirs, and the aggregates' caption says how many seeds its intervals rest on."""
@@ -453,6 +479,18 @@ def test_cells_that_disagree_are_the_one_line_error(grid: Path, tmp_path: Path, 
     assert not (tmp_path / "out").exists()  # nothing written
 
 
+def test_seeds_of_two_scripts_are_passed_apart_not_selected_by_where(tmp_path: Path, capsys) -> None:
+    """config.json's script is no args key --where could pick: the error says to pass the runs apart."""
+    runs = tmp_path / "runs"
+    write_run(runs, "a", 100, seed=1)
+    config_path = write_run(runs, "b", 110, seed=2) / "config.json"
+    config = json.loads(config_path.read_text())
+    config_path.write_text(json.dumps(config | {"script": "my_td3.py"}))
+    err = expect_error(capsys, [str(runs), "--out", str(tmp_path / "out")])
+    assert "runs of TD3 on Hopper (MuJoCo) disagree on script: 'td3_sqt.py' (" in err and ") vs 'my_td3.py' (" in err
+    assert err.endswith("; pass the runs apart\n")
+
+
 def ad_hoc_runs(root: Path) -> Path:
     """The grid's Hopper cells, plus runs evaluated with 2 episodes instead of 10 in both cells."""
     for seed, (base, sqt) in enumerate([(100, 130), (110, 140), (120, 150)], start=1):
@@ -516,6 +554,14 @@ def test_where_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture, where: l
     flags = [flag for item in where for flag in ("--where", item)]
     assert message in expect_error(capsys, [str(runs), "--out", str(tmp_path / "out"), *flags])
     assert not (tmp_path / "out").exists()
+
+
+def test_where_none_null_and_none_lowercase_match_a_setting_that_is_none() -> None:
+    """`--where dataset=None` (or none, null) picks the runs whose setting is None, as the docstring says."""
+    for text in ("None", "none", "null", " null "):
+        assert rundata.where_matches(text, None, "dataset", Path("c")), text
+    assert not rundata.where_matches("0", None, "dataset", Path("c"))
+    assert not rundata.where_matches("NULL", None, "dataset", Path("c"))
 
 
 def test_settings_that_may_differ_between_seeds(tmp_path: Path) -> None:
@@ -610,11 +656,25 @@ def no_alpha(run: Path) -> None:
     (run / "config.json").write_text(json.dumps(config))
 
 
+def negative_alpha(run: Path) -> None:
+    config = json.loads((run / "config.json").read_text())
+    config["args"]["alpha"] = -0.5
+    (run / "config.json").write_text(json.dumps(config))
+
+
+def bool_seed(run: Path) -> None:
+    config = json.loads((run / "config.json").read_text())
+    config["args"]["seed"] = True  # JSON's true is no seed, though Python's bool is an int
+    (run / "config.json").write_text(json.dumps(config))
+
+
 @pytest.mark.parametrize(
     ("damage", "message"),
     [
         (bad_config, "config.json: malformed config.json"),
         (no_alpha, "config.json: malformed config.json (args.alpha is None)"),
+        (negative_alpha, "config.json: malformed config.json (args.alpha is -0.5)"),
+        (bool_seed, "config.json: malformed config.json (args.seed is True)"),
         (missing_column, "evaluations.csv: malformed evaluations.csv (missing column(s) normalized_score, q_estimate"),
         (not_a_number, "evaluations.csv: malformed evaluations.csv (line 2: return_mean is 'abc')"),
         (ragged_row, "malformed evaluations.csv (line 5 has 2 fields, the header 7)"),
@@ -924,6 +984,25 @@ def test_a_p_only_aggregate_row_draws_no_iqm_panel(grid: Path, tmp_path: Path) -
     assert [t.get_text() for t in fig.legends[0].get_texts()] == ["base", "+SQT"]
 
 
+def test_a_row_left_out_of_the_aggregates_for_one_acting_sqt_seed_says_so_beside_a_run_that_never_acted() -> None:
+    """The never-acted reason is for a row with no +SQT run left; one that acted and one that did not is a +SQT side
+    of one seed."""
+    row = scored_row([100.0, 110.0], [120.0])
+    row.never_acted = [scored_row([], [130.0]).sqt[0]]
+    assert report.aggregate_left_out([row]) == ["TD3 on Hopper (MuJoCo) (+SQT n=1: no comparison)"]
+    row.sqt = []
+    assert report.aggregate_left_out([row]) == ["TD3 on Hopper (MuJoCo) (SQT never acted in its 1 +SQT run)"]
+
+
+def test_the_aggregates_caption_counts_one_number_of_seeds_or_its_range() -> None:
+    def aggregate(*task_seeds: tuple[int, int]) -> report.Aggregate:
+        return report.Aggregate("TD3", "online", [], 0, 0, {}, task_seeds=list(task_seeds))
+
+    assert report.seeds_text([aggregate((3, 3), (3, 3))]) == "3 seeds"
+    assert report.seeds_text([aggregate((1, 1))]) == "1 seed"
+    assert report.seeds_text([aggregate((3, 3)), aggregate((2, 5))]) == "2 to 5 seeds"
+
+
 def test_iqm_limits() -> None:
     assert report.iqm_limits({"iqm_base": (1.0, 0.5, 1.5), "iqm_sqt": (2.0, 1.0, 3.0)}) == pytest.approx((0.3, 3.2))
     assert report.iqm_limits({"iqm_base": (2.0, 2.0, 2.0), "iqm_sqt": (2.0, 2.0, 2.0)}) == pytest.approx((1.9, 2.1))
@@ -1039,6 +1118,15 @@ def test_welch_with_one_side_without_spread_still_has_its_interval() -> None:
     assert (test["low"], test["high"]) == (pytest.approx(20 - half, rel=1e-12), pytest.approx(20 + half, rel=1e-12))
     assert test["p"] == pytest.approx(2 * scipy.stats.t.sf(2.0, 1), rel=1e-12)
     assert rundata.welch(np.array([100.0, 100.0]), np.array([120.0, 120.0])) == "no spread over seeds: no interval"
+
+
+def test_an_interval_with_0_at_an_end_holds_0_so_is_not_resolved() -> None:
+    """Bold needs Welch's interval to exclude 0: [0, 10] and [-10, 0] hold it."""
+    test = dict(diff=5.0, low=0.0, high=10.0, p=0.05, df=2.0)
+    assert rundata.verdict(test) == "not resolved"
+    assert rundata.verdict(test | dict(diff=-5.0, low=-10.0, high=0.0)) == "not resolved"
+    assert rundata.verdict(test | dict(low=1e-9)) == "+SQT higher"
+    assert rundata.verdict(test | dict(low=-10.0, high=-1e-9)) == "+SQT lower"
 
 
 def test_a_resolved_loss_bolds_the_base_mean_and_not_the_improvement(tmp_path: Path) -> None:

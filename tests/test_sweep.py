@@ -203,6 +203,19 @@ def test_a_grid_of_one_run_is_counted_singular(capsys, tmp_path):
     assert lines[1] == f"1 run in {tmp_path.resolve()}: 1 new, 0 resume, 0 restart, 0 done"
 
 
+def test_seeds_run_from_0_to_2_to_the_32_minus_1_numpy_s_seed_range(capsys, tmp_path):
+    runs = dry_run(capsys, ["--scripts", "td3", "--env-ids", "Hopper-v5", "--alphas", "0", "--seeds", "0",
+                            "4294967295", "--out", str(tmp_path)])  # fmt: skip
+    assert [name for _, name, _ in runs] == ["td3/Hopper-v5/alpha_0/seed_0", "td3/Hopper-v5/alpha_0/seed_4294967295"]
+
+
+def test_alphas_auto_runs_the_scripts_alpha_controller(capsys, tmp_path):
+    runs = dry_run(capsys, ["--scripts", "td3", "--env-ids", "Hopper-v5", "--alphas", "auto", "--seeds", "1",
+                            "--out", str(tmp_path)])  # fmt: skip
+    name = "td3/Hopper-v5/alpha_auto/seed_1"
+    assert runs == [("new", name, fresh_command("td3", ["--env-id", "Hopper-v5"], 1, "auto", [], tmp_path / name))]
+
+
 def test_ray_s_resources_are_counted_as_they_read():
     """Ray counts CPUs and GPUs in floats: the start line says `1 CPU, 0 GPUs`, not `1.0 CPUs`."""
     assert [sweep.plural(n, "CPU") for n in (1.0, 2.0, 0.5)] == ["1 CPU", "2 CPUs", "0.5 CPUs"]
@@ -268,12 +281,33 @@ def test_eta_weighs_runs_by_their_scripts_speed():
     assert eta.left([("td7", 20, 0.0)], 1) == "eta 0:00:07"  # (2 + 1 + 0) / 3 s start-up + 20 * 0.3
 
 
+def test_a_run_of_unknown_length_is_estimated_at_its_script_s_latest_finished_run_s_length():
+    """Each finished run's total replaces the one before (a sweep extended from 1000 to 2000 steps); a run whose
+    total is not known (None) keeps the one there."""
+    eta = sweep.Eta()
+    eta.add("td3", 1000, 12.0, 1000, stepping=10.0)  # 0.01 s a step, 2 s of start-up
+    eta.add("td3", 1000, 12.0, 2000, stepping=10.0)
+    eta.add("td3", 1000, 12.0, None, stepping=10.0)
+    assert eta.left([("td3", None, 0.0)], 1) == "eta 0:00:22"  # 2 + 2000 * 0.01, not 2 + 1000 * 0.01
+
+
+def test_a_run_s_stepping_time_counts_at_most_its_wall_time_and_a_run_of_no_steps_not_at_all():
+    eta = sweep.Eta()
+    eta.add("td3", 0, 5.0, 100, stepping=5.0)  # no steps: no speed to learn from
+    assert eta.left([("td3", 100, 0.0)], 1) == "eta ?"
+    eta.add("td3", 1000, 10.0, None, stepping=12.0)  # stepping above the wall time: 10 s of steps, no start-up
+    assert eta.left([("td3", 2000, 0.0)], 1) == "eta 0:00:20"  # 2000 * 0.01, not -2 + 2000 * 0.012
+
+
 def test_train_seconds_is_the_wall_time_between_evaluations(tmp_path):
     (tmp_path / "evaluations.csv").write_text("step,return_mean,wall_time_s\n0,1.0,0.50\n100,2.0,2.50\n200,3.0,4.75\n")
     assert sweep.train_seconds(tmp_path, 0) == 4.25
     assert sweep.train_seconds(tmp_path, 100) == 2.25  # a resumed attempt, from the row it resumed at
     assert sweep.train_seconds(tmp_path, 50) is None and sweep.train_seconds(tmp_path, 200) is None
     assert sweep.train_seconds(tmp_path / "missing", 0) is None
+    # a last row whose wall_time_s is below the first one's (a clock that restarted): no negative time
+    (tmp_path / "evaluations.csv").write_text("step,return_mean,wall_time_s\n0,1.0,5.0\n100,2.0,3.0\n")
+    assert sweep.train_seconds(tmp_path, 0) == 0.0
 
 
 def test_the_last_value_of_a_flag_counts_in_either_spelling():
@@ -330,6 +364,8 @@ BAD_INPUT = [
     (["--preset", "paper-offline", "--d4rl-dir", "."], "walker2d_medium-v2.hdf5 does not exist; --env-ids runs only "
      "the datasets you have (e.g. --env-ids Hopper-v5)"),
     (["--preset", "smoke", "--minari"], "--d4rl-dir and --minari choose the datasets of --preset paper-offline"),
+    (["--preset", "paper-offline", "--d4rl-dir", ".", "--minari"],  # one source of datasets, not both
+     "--preset paper-offline needs --d4rl-dir DIR (D4RL files) or --minari (Minari ids)"),
     (["--preset", "paper-online", "--env-ids", "Pusher-v5"], "Pusher-v5 is not in --preset paper-online for td3 td7 "
      "maxmin redq (its ids: Ant-v5, HalfCheetah-v5, Hopper-v5, Humanoid-v5, HumanoidStandup-v5, Swimmer-v5, "
      "Walker2d-v5)"),
@@ -348,12 +384,14 @@ BAD_INPUT = [
      "--datasets makes a grid of its own; --preset smoke has its datasets"),
     (["--env-ids", "Hopper-v5", "--", "--seed", "3"], "--seed after -- : the sweep sets it for each run (--seeds)"),
     (["--env-ids", "Hopper-v5", "--", "--run_dir=x"], "--run-dir after -- : the sweep sets it for each run"),
+    (["--env-ids", "Hopper-v5", "--", "--offline"], "--offline after -- : the sweep sets it for each run (--datasets)"),
     ([], "nothing to run: give --preset, or --env-ids and/or --datasets"),
     (["--sedes", "1", "--env-ids", "Hopper-v5"], "unknown flag --sedes (did you mean --seeds?)"),  # tyro's box before
     # A number that is none: tyro's box before. Each value of a list, each of a repeated flag, either spelling.
     (["--env-ids", "Hopper-v5", "--seeds", "1", "1.5"], "--seeds takes an integer or None, got '1.5'"),
     (["--env-ids", "Hopper-v5", "--retries", "2", "--retries=x"], "--retries takes an integer, got 'x'"),
     (["--env-ids", "Hopper-v5", "--gpus_per_run", "half"], "--gpus_per_run takes a number, got 'half'"),
+    (["--env-ids", "Hopper-v5", "--retries", "None"], "--retries takes an integer, got 'None'"),  # not optional
     # The scripts check what goes after -- before any run starts (each run failed on it alone before).
     (["--scripts", "td3", "redq", "--env-ids", "Hopper-v5", "--", "--total-timestep", "5"],
      "td3_sqt.py refuses the arguments after --: unknown flag --total-timestep (did you mean --total-timesteps?)"),
@@ -374,6 +412,9 @@ def test_an_unknown_flag_is_named_a_tool_flag_only_where_one_is_meant(capsys, tm
                         ("--max_p", "error: unknown flag --max_p (did you mean --max-parallel?)\n")):  # fmt: skip
         assert sweep.main(["--out", str(tmp_path / "out"), given, "1"]) == 2
         assert capsys.readouterr().err == line
+    # the `--flag=value` form is named by its flag alone
+    assert sweep.main(["--out", str(tmp_path / "out"), "--max=4"]) == 2
+    assert capsys.readouterr().err == "error: unknown flag --max (did you mean --max-parallel?)\n"
 
 
 def assert_one_line_error(err: str, expected: str) -> None:
