@@ -318,6 +318,9 @@ def test_the_last_value_of_a_flag_counts_in_either_spelling():
     assert sweep.flag_value(tokens[:4] + ["--total-timesteps", "200"], "--total-timesteps") == "200"
     run = sweep.Run("td3", sweep.Setting("Hopper-v5", "Hopper-v5"), "0", 1, tuple(tokens))
     assert run.requested_steps() == 300
+    # tyro reads `1_000` as 1000: so does the sweep (a finished 300-step run is then extended, not done)
+    assert sweep.Run("td3", run.setting, "0", 1, ("--total-timesteps", "1_000")).requested_steps() == 1000
+    assert sweep.Run("td3", run.setting, "0", 1, ("--total-timesteps", "1e3")).requested_steps() is None
     preset = ("--total-timesteps", "300", "--eval-freq", "100")
     assert sweep.merge_args(preset, ("--total_timesteps=5000",)) == ("--eval-freq", "100", "--total_timesteps=5000")
     assert sweep.merge_args(preset, ("--eval-freq", "7")) == ("--total-timesteps", "300", "--eval-freq", "7")
@@ -364,8 +367,8 @@ BAD_INPUT = [
     (["--preset", "paper-offline", "--d4rl-dir", "."], "walker2d_medium-v2.hdf5 does not exist; --env-ids runs only "
      "the datasets you have (e.g. --env-ids Hopper-v5)"),
     (["--preset", "smoke", "--minari"], "--d4rl-dir and --minari choose the datasets of --preset paper-offline"),
-    (["--preset", "paper-offline", "--d4rl-dir", ".", "--minari"],  # one source of datasets, not both
-     "--preset paper-offline needs --d4rl-dir DIR (D4RL files) or --minari (Minari ids)"),
+    (["--preset", "paper-offline", "--d4rl-dir", ".", "--minari"],
+     "--preset paper-offline takes one source of datasets: --d4rl-dir DIR or --minari, not both"),
     (["--preset", "paper-online", "--env-ids", "Pusher-v5"], "Pusher-v5 is not in --preset paper-online for td3 td7 "
      "maxmin redq (its ids: Ant-v5, HalfCheetah-v5, Hopper-v5, Humanoid-v5, HumanoidStandup-v5, Swimmer-v5, "
      "Walker2d-v5)"),

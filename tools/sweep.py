@@ -201,7 +201,10 @@ class Run:
 
     def requested_steps(self) -> int | None:
         value = flag_value(self.extra, "--total-timesteps")
-        return int(value) if value is not None and value.isdigit() else None
+        try:  # as the script reads it: `1_000` is 1000 (what is no integer, the script refuses in one line)
+            return None if value is None else int(value)
+        except ValueError:
+            return None
 
 
 def flag_name(token: str) -> str:
@@ -366,7 +369,9 @@ def expand(args: Args, extra: list[str]) -> Grid:
     needs_data = preset is not None and bool(preset.offline)
     if (args.d4rl_dir is not None or args.minari) and not needs_data:
         raise SweepError("--d4rl-dir and --minari choose the datasets of --preset paper-offline")
-    if needs_data and (args.d4rl_dir is None) == (not args.minari):
+    if needs_data and args.d4rl_dir is not None and args.minari:
+        raise SweepError(f"--preset {args.preset} takes one source of datasets: --d4rl-dir DIR or --minari, not both")
+    if needs_data and args.d4rl_dir is None and not args.minari:
         raise SweepError(f"--preset {args.preset} needs --d4rl-dir DIR (D4RL files) or --minari (Minari ids)")
     if preset is not None and args.datasets:
         raise SweepError(f"--datasets makes a grid of its own; --preset {args.preset} has its datasets")
